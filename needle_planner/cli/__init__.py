@@ -1,0 +1,1 @@
+"""Command-line interface ``needle-planner`` (one module per sub-command)."""
