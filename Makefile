@@ -1,0 +1,73 @@
+# needle_planner — two commands: `make demo` and `make test` (both set everything up first).
+#
+#   make setup   .venv from PyPI (pinned by constraints.txt) + colcon build of msg_defs/ and .
+#   make test    setup, then the whole test suite (pytest test/)
+#   make demo    setup, then both ROS 2 nodes + a client on the default scene (PNG in out/)
+#   make lint    ruff over the tree
+#   make clean   remove build/ install/ log/ and stamps (keeps .venv)
+#
+# Set-up is idempotent and keyed on content: the venv stamp carries the hash of
+# constraints.txt and requirements/*.txt, the build stamp depends on the package sources
+# that colcon installs (Python modules are symlinked, so editing them needs no rebuild).
+
+SHELL := /bin/bash
+.SHELLFLAGS := -eu -o pipefail -c
+.DEFAULT_GOAL := test
+
+PYTHON ?= python3.11
+VENV := .venv
+STAMPS := .stamps
+REQUIREMENTS := constraints.txt $(sort $(wildcard requirements/*.txt))
+REQ_HASH := $(shell cat $(REQUIREMENTS) | sha256sum | cut -c1-16)
+VENV_STAMP := $(STAMPS)/venv-$(REQ_HASH)
+BUILD_STAMP := $(STAMPS)/build
+BUILD_INPUTS := $(shell find msg_defs -type f -not -name '*~') package.xml setup.py setup.cfg \
+	resource/needle_planner \
+	$(wildcard config/*.yaml config/scenes/*.yaml launch/*.launch.py rviz/*.rviz)
+
+# Every ROS process started from here keeps DDS on this machine; ROS_DOMAIN_ID is claimed
+# per run by the test conftest and the demo (needle_planner/nodes/dds_isolation.py).
+export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
+export NUMBA_CACHE_DIR := $(CURDIR)/.numba_cache
+export PYTHONNOUSERSITE := 1
+export PIP_DISABLE_PIP_VERSION_CHECK := 1
+export PYTHON
+
+# A stamp whose product was removed by hand is stale.
+ifeq ($(wildcard $(VENV)/bin/python),)
+$(shell rm -f $(STAMPS)/venv-*)
+endif
+ifeq ($(wildcard install/local_setup.bash),)
+$(shell rm -f $(BUILD_STAMP))
+endif
+
+RUN := scripts/run_in_env.sh
+PYTEST_ARGS ?=
+
+.PHONY: setup venv build test demo lint clean
+
+setup: $(BUILD_STAMP)
+
+venv: $(VENV_STAMP)
+
+$(VENV_STAMP): $(REQUIREMENTS)
+	scripts/setup_venv.sh
+	mkdir -p $(STAMPS)
+	rm -f $(STAMPS)/venv-*
+	touch $@
+
+$(BUILD_STAMP): $(VENV_STAMP) $(BUILD_INPUTS)
+	scripts/build.sh
+	touch $@
+
+test: setup
+	$(RUN) python -m pytest test/ $(PYTEST_ARGS)
+
+demo: setup
+	$(RUN) python scripts/demo.py
+
+lint: venv
+	$(VENV)/bin/ruff check .
+
+clean:
+	rm -rf build install log $(STAMPS)

@@ -1,0 +1,32 @@
+# Source me (bash): the environment in which this tree's ROS 2 nodes, tests and demo run.
+#
+#   source scripts/env.sh
+#
+# - the venv's ROS 2 wheels and this tree's colcon install/ (needle_planner_msgs) on the
+#   ament, CMake, library and Python paths;
+# - DDS kept on this machine (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST); ROS_DOMAIN_ID is left to
+#   the caller (tests and the demo claim a free one per run, see needle_planner/nodes/dds_isolation.py);
+# - numba's on-disk cache inside the tree (.numba_cache/, ignored by git).
+_np_root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+_np_venv="${VENV:-$_np_root/.venv}"
+export PATH="$_np_venv/bin:$PATH"
+case ":${AMENT_PREFIX_PATH:-}:" in
+    *":$_np_venv:"*) ;;
+    *) export AMENT_PREFIX_PATH="$_np_venv${AMENT_PREFIX_PATH:+:$AMENT_PREFIX_PATH}" ;;
+esac
+case ":${CMAKE_PREFIX_PATH:-}:" in
+    *":$_np_venv:"*) ;;
+    *) export CMAKE_PREFIX_PATH="$_np_venv${CMAKE_PREFIX_PATH:+:$CMAKE_PREFIX_PATH}" ;;
+esac
+if [[ -f "$_np_root/install/local_setup.bash" ]]; then
+    # colcon's scripts read unset variables; relax `set -u` while they run.
+    case $- in *u*) _np_had_u=1; set +u ;; *) _np_had_u=0 ;; esac
+    # shellcheck disable=SC1091
+    source "$_np_root/install/local_setup.bash"
+    [[ $_np_had_u == 1 ]] && set -u
+    unset _np_had_u
+fi
+export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
+export NUMBA_CACHE_DIR="${NUMBA_CACHE_DIR:-$_np_root/.numba_cache}"
+export PYTHONNOUSERSITE=1
+unset _np_root _np_venv
