@@ -1,0 +1,692 @@
+"""Linear-elastic finite element model of a tissue slice with constant-strain triangles (CST).
+
+Formulation (see ``docs/fem.md``): small-strain linear elasticity in the y-z plane, plane strain
+or plane stress, engineering shear strain ``gamma_yz = du_y/dz + du_z/dy``, strain vector
+``[eps_yy, eps_zz, gamma_yz]``. Element DOFs are ordered ``[y1, z1, y2, z2, y3, z3]`` and node
+``i`` of the mesh owns global DOFs ``2 i`` (y) and ``2 i + 1`` (z). The mass matrix is lumped
+(each element's mass ``rho * A * t`` split in thirds to its nodes); damping is Rayleigh,
+``C = alpha M + beta K`` (defaults ``alpha = 10 1/s``, ``beta = 0 s``).
+
+Rigid elements (bone) are removed from the system; their nodes are fixed by the mesh. A node that
+belongs to no deformable element is fixed too (it has neither mass nor stiffness). A model whose
+supports leave a rigid-body motion free is refused with :class:`SingularModelError`.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field, replace
+from typing import Literal
+
+import numba
+import numpy as np
+import scipy.linalg
+import scipy.sparse
+import scipy.sparse.csgraph
+import scipy.sparse.linalg
+
+from needle_planner.core.errors import InvalidSceneError, NeedlePlannerError
+from needle_planner.core.mesh import TissueMesh
+
+logger = logging.getLogger(__name__)
+
+Plane = Literal["strain", "stress"]
+
+#: An element whose area is at most this fraction of its longest edge squared is degenerate.
+DEGENERATE_AREA_RATIO = 1e-12
+#: The low-rank (Woodbury) update of ``solve_static`` is dropped for a fresh factorization once
+#: the changed free DOFs exceed this count.
+MAX_LOW_RANK_DOFS = 400
+
+
+class InvalidMaterialError(InvalidSceneError):
+    """A material parameter is outside its physical range (E <= 0, nu outside (-1, 0.5), ...)."""
+
+
+class DegenerateElementError(NeedlePlannerError):
+    """A triangle has (near) zero or negative area, so its stiffness is undefined."""
+
+
+class SingularModelError(NeedlePlannerError):
+    """The supports leave a rigid-body motion free, so the stiffness matrix is singular."""
+
+
+# ----------------------------------------------------------------------------- constitutive law
+
+
+def lame_parameters(youngs_modulus: float, poisson_ratio: float) -> tuple[float, float]:
+    """Lamé parameters ``(lambda, mu)`` [Pa] of an isotropic material.
+
+    Parameters
+    ----------
+    youngs_modulus : float
+        Young's modulus E [Pa], > 0.
+    poisson_ratio : float
+        Poisson ratio nu [-], in (-1, 0.5).
+    """
+    e, nu = _validate_material(youngs_modulus, poisson_ratio)
+    lam = e * nu / ((1.0 + nu) * (1.0 - 2.0 * nu))
+    mu = e / (2.0 * (1.0 + nu))
+    return float(lam), float(mu)
+
+
+def _validate_material(youngs_modulus, poisson_ratio, key: str = "material"):
+    e = np.asarray(youngs_modulus, dtype=np.float64)
+    nu = np.asarray(poisson_ratio, dtype=np.float64)
+    bad_e = ~np.isfinite(e) | (e <= 0.0)
+    if np.any(bad_e):
+        raise InvalidMaterialError(
+            f"{key}.youngs_modulus", e[bad_e].ravel()[0] if e.ndim else float(e),
+            "Young's modulus must be a finite positive number [Pa]",
+        )
+    bad_nu = ~np.isfinite(nu) | (nu <= -1.0) | (nu >= 0.5)
+    if np.any(bad_nu):
+        raise InvalidMaterialError(
+            f"{key}.poisson_ratio", nu[bad_nu].ravel()[0] if nu.ndim else float(nu),
+            "Poisson ratio must lie in the open interval (-1, 0.5)",
+        )
+    return e, nu
+
+
+def _validate_plane(plane: str) -> None:
+    if plane not in ("strain", "stress"):
+        raise InvalidSceneError("tissue.plane", plane, "plane must be 'strain' or 'stress'")
+
+
+def constitutive_matrix(youngs_modulus, poisson_ratio, plane: Plane = "strain") -> np.ndarray:
+    """Elasticity matrix D with ``sigma = D eps``, ``eps = [eps_yy, eps_zz, gamma_yz]``.
+
+    Parameters
+    ----------
+    youngs_modulus : float or (m,) array
+        Young's modulus E [Pa].
+    poisson_ratio : float or (m,) array
+        Poisson ratio nu [-].
+    plane : {"strain", "stress"}
+        Plane strain (thick slice, eps_xx = 0) or plane stress (thin slice, sigma_xx = 0).
+
+    Returns
+    -------
+    (3, 3) array, or (m, 3, 3) for array input [Pa].
+    """
+    _validate_plane(plane)
+    e, nu = _validate_material(youngs_modulus, poisson_ratio)
+    scalar = e.ndim == 0 and nu.ndim == 0
+    e, nu = np.broadcast_arrays(np.atleast_1d(e), np.atleast_1d(nu))
+    d = np.zeros(e.shape + (3, 3))
+    if plane == "strain":
+        c = e / ((1.0 + nu) * (1.0 - 2.0 * nu))
+        d[:, 0, 0] = d[:, 1, 1] = c * (1.0 - nu)
+        d[:, 0, 1] = d[:, 1, 0] = c * nu
+        d[:, 2, 2] = c * (1.0 - 2.0 * nu) / 2.0
+    else:
+        c = e / (1.0 - nu * nu)
+        d[:, 0, 0] = d[:, 1, 1] = c
+        d[:, 0, 1] = d[:, 1, 0] = c * nu
+        d[:, 2, 2] = c * (1.0 - nu) / 2.0
+    return d[0] if scalar else d
+
+
+# ----------------------------------------------------------------------------- element kernels
+
+
+def _signed_areas(nodes: np.ndarray, elements: np.ndarray) -> np.ndarray:
+    p = nodes[elements]
+    d1 = p[:, 1] - p[:, 0]
+    d2 = p[:, 2] - p[:, 0]
+    return 0.5 * (d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0])
+
+
+def _check_areas(nodes: np.ndarray, elements: np.ndarray, area: np.ndarray, key: str) -> None:
+    p = nodes[elements]
+    edges = p - np.roll(p, -1, axis=1)
+    longest2 = np.max(np.sum(edges * edges, axis=2), axis=1)
+    bad = ~(area > DEGENERATE_AREA_RATIO * longest2)
+    if np.any(bad):
+        i = int(np.flatnonzero(bad)[0])
+        raise DegenerateElementError(
+            f"{key}[{i}]", elements[i].tolist(),
+            f"triangle has signed area {area[i]:.3e} m^2 (degenerate or clockwise); "
+            f"{int(bad.sum())} such element(s)",
+        )
+
+
+def shape_gradients(nodes: np.ndarray, elements: np.ndarray, key: str = "mesh.elements"):
+    """Gradients of the linear shape functions of each triangle.
+
+    Returns
+    -------
+    grad : (m, 3, 2) array
+        ``grad[e, i] = [dN_i/dy, dN_i/dz]`` [1/m].
+    area : (m,) array
+        Triangle areas [m^2].
+
+    Raises
+    ------
+    DegenerateElementError
+        If a triangle is clockwise or its area is <= ``DEGENERATE_AREA_RATIO`` times its
+        longest edge squared.
+    """
+    nodes = np.asarray(nodes, dtype=np.float64)
+    elements = np.asarray(elements, dtype=np.int64)
+    area = _signed_areas(nodes, elements)
+    _check_areas(nodes, elements, area, key)
+    p = nodes[elements]
+    y, z = p[:, :, 0], p[:, :, 1]
+    # dN_i/dy = (z_j - z_k) / 2A, dN_i/dz = (y_k - y_j) / 2A with (i, j, k) cyclic.
+    b = np.roll(z, -1, axis=1) - np.roll(z, -2, axis=1)
+    c = np.roll(y, -2, axis=1) - np.roll(y, -1, axis=1)
+    grad = np.stack([b, c], axis=2) / (2.0 * area)[:, None, None]
+    return grad, area
+
+
+def element_gradients(nodes: np.ndarray, elements: np.ndarray, key: str = "mesh.elements"):
+    """Strain-displacement matrices of the CST elements.
+
+    Parameters
+    ----------
+    nodes : (n, 2) array
+        Node coordinates [y, z] [m].
+    elements : (m, 3) int array
+        Counter-clockwise node indices.
+
+    Returns
+    -------
+    B : (m, 3, 6) array
+        ``eps = B @ u_e`` with ``u_e = [y1, z1, y2, z2, y3, z3]`` [1/m].
+    area : (m,) array
+        Triangle areas [m^2].
+    """
+    grad, area = shape_gradients(nodes, elements, key)
+    m = grad.shape[0]
+    bmat = np.zeros((m, 3, 6))
+    bmat[:, 0, 0::2] = grad[:, :, 0]
+    bmat[:, 1, 1::2] = grad[:, :, 1]
+    bmat[:, 2, 0::2] = grad[:, :, 1]
+    bmat[:, 2, 1::2] = grad[:, :, 0]
+    return bmat, area
+
+
+@numba.njit(cache=True)
+def _element_stiffness_kernel(p, dmat, thickness):  # pragma: no cover - compiled
+    """CST stiffness ``t A B^T D B`` of each element (numba twin of the numpy version)."""
+    m = p.shape[0]
+    out = np.zeros((m, 6, 6))
+    bm = np.zeros((3, 6))
+    db = np.zeros((3, 6))
+    for e in range(m):
+        y1, z1 = p[e, 0, 0], p[e, 0, 1]
+        y2, z2 = p[e, 1, 0], p[e, 1, 1]
+        y3, z3 = p[e, 2, 0], p[e, 2, 1]
+        two_a = (y2 - y1) * (z3 - z1) - (y3 - y1) * (z2 - z1)
+        b = (z2 - z3, z3 - z1, z1 - z2)
+        c = (y3 - y2, y1 - y3, y2 - y1)
+        bm[:, :] = 0.0
+        for i in range(3):
+            bm[0, 2 * i] = b[i] / two_a
+            bm[1, 2 * i + 1] = c[i] / two_a
+            bm[2, 2 * i] = c[i] / two_a
+            bm[2, 2 * i + 1] = b[i] / two_a
+        for r in range(3):
+            for j in range(6):
+                s = 0.0
+                for k in range(3):
+                    s += dmat[e, r, k] * bm[k, j]
+                db[r, j] = s
+        w = thickness * 0.5 * two_a
+        for i in range(6):
+            for j in range(6):
+                s = 0.0
+                for k in range(3):
+                    s += bm[k, i] * db[k, j]
+                out[e, i, j] = w * s
+    return out
+
+
+def element_stiffness(
+    nodes: np.ndarray,
+    elements: np.ndarray,
+    youngs_modulus,
+    poisson_ratio,
+    plane: Plane,
+    thickness: float,
+    *,
+    backend: Literal["numba", "numpy"] = "numba",
+) -> np.ndarray:
+    """Element stiffness matrices ``t A B^T D B`` of CST elements.
+
+    Parameters
+    ----------
+    nodes, elements : arrays
+        Mesh coordinates [m] and CCW triangles.
+    youngs_modulus, poisson_ratio : float or (m,) arrays
+        Material of each element [Pa], [-].
+    plane : {"strain", "stress"}
+    thickness : float
+        Slice thickness t [m].
+    backend : {"numba", "numpy"}
+        Compiled kernel or the vectorized numpy twin (same numbers to round-off).
+
+    Returns
+    -------
+    (m, 6, 6) array [N/m].
+    """
+    thickness = _validate_thickness(thickness)
+    elements = np.asarray(elements, dtype=np.int64)
+    m = elements.shape[0]
+    dmat = constitutive_matrix(
+        np.broadcast_to(np.asarray(youngs_modulus, float), (m,)),
+        np.broadcast_to(np.asarray(poisson_ratio, float), (m,)), plane,
+    ).reshape(m, 3, 3)
+    if backend == "numpy":
+        bmat, area = element_gradients(nodes, elements)
+        return thickness * area[:, None, None] * np.einsum("eki,ekl,elj->eij", bmat, dmat, bmat)
+    if backend != "numba":
+        raise InvalidSceneError("backend", backend, "backend must be 'numba' or 'numpy'")
+    nodes = np.asarray(nodes, dtype=np.float64)
+    _check_areas(nodes, elements, _signed_areas(nodes, elements), "mesh.elements")
+    return _element_stiffness_kernel(np.ascontiguousarray(nodes[elements]), dmat, thickness)
+
+
+def _validate_thickness(thickness: float) -> float:
+    t = float(thickness)
+    if not np.isfinite(t) or t <= 0.0:
+        raise InvalidSceneError("tissue.thickness", thickness, "thickness must be > 0 [m]")
+    return t
+
+
+def _element_dofs(elements: np.ndarray) -> np.ndarray:
+    dofs = np.empty((elements.shape[0], 6), dtype=np.int64)
+    dofs[:, 0::2] = 2 * elements
+    dofs[:, 1::2] = 2 * elements + 1
+    return dofs
+
+
+def assemble_matrix(element_matrices: np.ndarray, elements: np.ndarray, n_nodes: int):
+    """Assemble (m, 6, 6) element matrices into a (2n, 2n) csr matrix (COO -> CSR, summed)."""
+    dofs = _element_dofs(np.asarray(elements, dtype=np.int64))
+    rows = np.broadcast_to(dofs[:, :, None], element_matrices.shape).ravel()
+    cols = np.broadcast_to(dofs[:, None, :], element_matrices.shape).ravel()
+    n = 2 * n_nodes
+    return scipy.sparse.coo_matrix(
+        (element_matrices.ravel(), (rows, cols)), shape=(n, n)
+    ).tocsr()
+
+
+def assemble_stiffness(
+    nodes, elements, youngs_modulus, poisson_ratio, plane: Plane, thickness: float
+):
+    """Global stiffness matrix (2n, 2n) csr [N/m] of a CST mesh (no supports applied)."""
+    ke = element_stiffness(nodes, elements, youngs_modulus, poisson_ratio, plane, thickness)
+    return assemble_matrix(ke, elements, np.asarray(nodes).shape[0])
+
+
+def lumped_mass(nodes, elements, density, thickness: float) -> np.ndarray:
+    """Lumped nodal mass (2n,) [kg]: each element's ``rho A t`` split in thirds, both DOFs."""
+    thickness = _validate_thickness(thickness)
+    nodes = np.asarray(nodes, dtype=np.float64)
+    elements = np.asarray(elements, dtype=np.int64)
+    rho = np.broadcast_to(np.asarray(density, dtype=np.float64), (elements.shape[0],))
+    if np.any(~np.isfinite(rho) | (rho <= 0.0)):
+        bad = rho[~np.isfinite(rho) | (rho <= 0.0)][0]
+        raise InvalidMaterialError("material.density", float(bad), "density must be > 0")
+    area = np.abs(_signed_areas(nodes, elements))
+    node_mass = np.bincount(
+        elements.ravel(), weights=np.repeat(rho * area * thickness / 3.0, 3),
+        minlength=nodes.shape[0],
+    )
+    return np.repeat(node_mass, 2)
+
+
+def rigid_body_modes(nodes: np.ndarray) -> np.ndarray:
+    """(2n, 3) displacement fields of the rigid motions: y-, z-translation, rotation about 0."""
+    nodes = np.asarray(nodes, dtype=np.float64)
+    n = nodes.shape[0]
+    r = np.zeros((2 * n, 3))
+    r[0::2, 0] = 1.0
+    r[1::2, 1] = 1.0
+    r[0::2, 2] = -nodes[:, 1]
+    r[1::2, 2] = nodes[:, 0]
+    return r
+
+
+# ----------------------------------------------------------------------------- solvers
+
+
+class _FactorizedSolver:
+    """``splu`` factorization of a sparse SPD matrix, optionally with a low-rank correction.
+
+    After a local change ``A_new = A_0 + P D P^T`` (P selects the changed DOFs ``c``), solves use
+    the Woodbury identity in the form that needs no inverse of D:
+    ``A_new^-1 b = x0 - Z (I + D Z_c)^-1 D x0_c`` with ``x0 = A_0^-1 b``, ``Z = A_0^-1 P``.
+    """
+
+    def __init__(self, matrix: scipy.sparse.csr_matrix):
+        self.base = matrix.tocsc()
+        self.lu = scipy.sparse.linalg.splu(self.base)
+        self.changed = np.zeros(0, dtype=np.int64)
+        self.z = np.zeros((matrix.shape[0], 0))
+        self.capacitance = None
+        self.delta = None
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        x = self.lu.solve(np.ascontiguousarray(b))
+        if self.capacitance is None:
+            return x
+        c = self.changed
+        rhs = self.delta @ x[c]
+        y = scipy.linalg.lu_solve(self.capacitance, rhs)
+        return x - self.z @ y
+
+    def updated(self, new_matrix: scipy.sparse.csr_matrix, changed: np.ndarray):
+        """A solver of ``new_matrix``, which differs from this one's in rows/cols ``changed``."""
+        c = np.union1d(self.changed, changed).astype(np.int64)
+        if c.size > MAX_LOW_RANK_DOFS:
+            return _FactorizedSolver(new_matrix)
+        out = object.__new__(_FactorizedSolver)
+        out.base, out.lu = self.base, self.lu
+        # Reuse the columns of Z already computed, solve only for the new DOFs.
+        new = np.setdiff1d(c, self.changed)
+        z = np.empty((self.base.shape[0], c.size))
+        pos_old = np.searchsorted(c, self.changed)
+        pos_new = np.searchsorted(c, new)
+        z[:, pos_old] = self.z
+        if new.size:
+            e = np.zeros((self.base.shape[0], new.size))
+            e[new, np.arange(new.size)] = 1.0
+            z[:, pos_new] = self.lu.solve(e)
+        delta = (new_matrix[c][:, c] - self.base[c][:, c]).toarray()
+        out.changed, out.z, out.delta = c, z, delta
+        out.capacitance = scipy.linalg.lu_factor(np.eye(c.size) + delta @ z[c])
+        return out
+
+
+# ----------------------------------------------------------------------------- the model
+
+
+@dataclass(frozen=True, eq=False)
+class TissueModel:
+    """Linear-elastic CST model of a tissue mesh (material frame), with supports and damping.
+
+    Use :meth:`from_mesh`. Vectors are full-length (2n) unless named ``*_free``; forces on fixed
+    DOFs are ignored and displacements of fixed DOFs are zero.
+    """
+
+    mesh: TissueMesh  # the mesh (nodes may differ from the input after moved_node)
+    plane: str  # "strain" or "stress"
+    thickness: float  # slice thickness [m]
+    K: scipy.sparse.csr_matrix  # (2n, 2n) full stiffness of the deformable elements [N/m]
+    mass: np.ndarray  # (2n,) lumped nodal masses [kg]
+    free_dofs: np.ndarray  # (f,) int64, DOFs that move
+    fixed_dofs: np.ndarray  # (2n - f,) int64, DOFs held at zero
+    K_ff: scipy.sparse.csr_matrix  # (f, f) stiffness restricted to free DOFs [N/m]
+    rayleigh_alpha: float  # mass-proportional damping [1/s]
+    rayleigh_beta: float  # stiffness-proportional damping [s]
+    active_elements: np.ndarray  # (a,) int64, indices of the deformable (non-rigid) elements
+    element_matrices: np.ndarray  # (a, 6, 6) stiffness of each active element [N/m]
+    element_D: np.ndarray  # (m, 3, 3) elasticity matrix per element (zeros if rigid) [Pa]
+    grad: np.ndarray  # (m, 3, 2) shape function gradients [1/m]
+    area: np.ndarray  # (m,) reference element areas [m^2]
+    _cache: dict = field(default_factory=dict, repr=False)
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def from_mesh(
+        cls,
+        mesh: TissueMesh,
+        plane: Plane = "strain",
+        thickness: float = 0.01,
+        *,
+        rayleigh_alpha: float = 10.0,
+        rayleigh_beta: float = 0.0,
+        fixed_dofs: np.ndarray | None = None,
+    ) -> TissueModel:
+        """Assemble the model of ``mesh``.
+
+        Parameters
+        ----------
+        mesh : TissueMesh
+        plane : {"strain", "stress"}
+        thickness : float
+            Slice thickness [m].
+        rayleigh_alpha : float
+            Mass-proportional damping [1/s] (default 10).
+        rayleigh_beta : float
+            Stiffness-proportional damping [s] (default 0).
+        fixed_dofs : int array, optional
+            DOF indices to hold fixed instead of both DOFs of ``mesh.fixed_nodes`` (e.g. roller
+            supports). Nodes touching no deformable element are fixed in any case.
+
+        Raises
+        ------
+        InvalidMaterialError, DegenerateElementError, SingularModelError
+        """
+        _validate_plane(plane)
+        thickness = _validate_thickness(thickness)
+        for key, val in (("simulation.rayleigh_alpha", rayleigh_alpha),
+                         ("simulation.rayleigh_beta", rayleigh_beta)):
+            if not np.isfinite(val) or val < 0.0:
+                raise InvalidSceneError(key, val, "Rayleigh coefficients must be finite, >= 0")
+        nodes = np.asarray(mesh.nodes, dtype=np.float64)
+        elements = np.asarray(mesh.elements, dtype=np.int64)
+        n = nodes.shape[0]
+        rigid = np.asarray(mesh.rigid_elements, dtype=bool)
+        active = np.flatnonzero(~rigid)
+        if active.size == 0:
+            raise SingularModelError("mesh.rigid_elements", int(rigid.sum()),
+                                     "every element is rigid: nothing can deform")
+        grad, area = shape_gradients(nodes, elements)
+        e_act, nu_act = _validate_material(
+            mesh.youngs_modulus[active], mesh.poisson_ratio[active], "tissue.material")
+        d_all = np.zeros((elements.shape[0], 3, 3))
+        d_all[active] = constitutive_matrix(e_act, nu_act, plane).reshape(-1, 3, 3)
+        ke = _element_stiffness_kernel(
+            np.ascontiguousarray(nodes[elements[active]]), d_all[active], thickness)
+        k_full = assemble_matrix(ke, elements[active], n)
+        mass = lumped_mass(nodes, elements[active], mesh.density[active], thickness)
+
+        used = np.zeros(n, dtype=bool)
+        used[elements[active].ravel()] = True
+        if fixed_dofs is None:
+            fixed = np.repeat(np.asarray(mesh.fixed_nodes, dtype=bool), 2)
+        else:
+            fixed = np.zeros(2 * n, dtype=bool)
+            fixed[np.asarray(fixed_dofs, dtype=np.int64)] = True
+        fixed |= np.repeat(~used, 2)
+        model = cls._build(mesh, plane, thickness, k_full, mass, fixed, rayleigh_alpha,
+                           rayleigh_beta, active, ke, d_all, grad, area)
+        model._check_supports()
+        logger.debug("TissueModel: %d nodes, %d active elements, %d free DOFs",
+                     n, active.size, model.free_dofs.size)
+        return model
+
+    @classmethod
+    def _build(cls, mesh, plane, thickness, k_full, mass, fixed, alpha, beta, active, ke,
+               d_all, grad, area) -> TissueModel:
+        free = np.flatnonzero(~fixed)
+        k_ff = k_full[free][:, free].tocsr()
+        return cls(mesh=mesh, plane=plane, thickness=thickness, K=k_full, mass=mass,
+                   free_dofs=free, fixed_dofs=np.flatnonzero(fixed), K_ff=k_ff,
+                   rayleigh_alpha=float(alpha), rayleigh_beta=float(beta),
+                   active_elements=active, element_matrices=ke, element_D=d_all,
+                   grad=grad, area=area)
+
+    def _check_supports(self) -> None:
+        """Each connected piece of deformable tissue must have its 3 rigid motions blocked."""
+        elements = np.asarray(self.mesh.elements)[self.active_elements]
+        n = self.mesh.n_nodes
+        rows = np.repeat(elements, 3, axis=1).ravel()
+        cols = np.tile(elements, (1, 3)).ravel()
+        graph = scipy.sparse.coo_matrix((np.ones(rows.size), (rows, cols)), shape=(n, n))
+        n_comp, label = scipy.sparse.csgraph.connected_components(graph, directed=False)
+        used = np.zeros(n, dtype=bool)
+        used[elements.ravel()] = True
+        modes = rigid_body_modes(self.mesh.nodes)
+        fixed = np.zeros(2 * n, dtype=bool)
+        fixed[self.fixed_dofs] = True
+        for comp in np.unique(label[used]):
+            in_comp = np.repeat(label == comp, 2)
+            nodes_c = self.mesh.nodes[label == comp]
+            scale = max(float(np.ptp(nodes_c, axis=0).max()), 1e-300)
+            r = modes[in_comp & fixed].copy()
+            r[:, 2] /= scale
+            rank = np.linalg.matrix_rank(r, tol=1e-9) if r.size else 0
+            if rank < 3:
+                raise SingularModelError(
+                    "mesh.fixed_nodes", int(fixed[in_comp].sum()),
+                    f"the fixed DOFs leave {3 - rank} rigid-body motion(s) of a tissue piece of "
+                    f"{int((label == comp).sum())} nodes free (stiffness matrix singular); fix "
+                    "an edge or at least two non-coincident nodes",
+                )
+
+    # ------------------------------------------------------------------ vectors
+    @property
+    def n_dofs(self) -> int:
+        """Number of DOFs 2n."""
+        return int(self.K.shape[0])
+
+    def expand(self, u_free: np.ndarray) -> np.ndarray:
+        """Full-length (2n, ...) array from free-DOF values (zeros on fixed DOFs)."""
+        u_free = np.asarray(u_free, dtype=np.float64)
+        out = np.zeros((self.n_dofs,) + u_free.shape[1:])
+        out[self.free_dofs] = u_free
+        return out
+
+    def restrict(self, u: np.ndarray) -> np.ndarray:
+        """Free-DOF part of a full-length array."""
+        u = np.asarray(u, dtype=np.float64)
+        if u.shape[0] != self.n_dofs:
+            raise NeedlePlannerError("u", u.shape, f"expected leading size {self.n_dofs}")
+        return u[self.free_dofs]
+
+    @property
+    def mass_free(self) -> np.ndarray:
+        """Lumped masses of the free DOFs [kg]."""
+        return self.mass[self.free_dofs]
+
+    # ------------------------------------------------------------------ energies, fields
+    def strain_energy(self, u: np.ndarray) -> float:
+        """``0.5 u^T K u`` [J] (fixed DOFs count as zero)."""
+        uf = self.restrict(u)
+        return 0.5 * float(uf @ (self.K_ff @ uf))
+
+    def kinetic_energy(self, v: np.ndarray) -> float:
+        """``0.5 v^T M v`` [J] over the free DOFs."""
+        vf = self.restrict(v)
+        return 0.5 * float(np.sum(self.mass_free * vf * vf))
+
+    def internal_force(self, u: np.ndarray) -> np.ndarray:
+        """Elastic nodal force ``K u`` (2n,) [N] of a full displacement (fixed DOFs included)."""
+        return self.K @ np.asarray(u, dtype=np.float64)
+
+    def _grad_u(self, u: np.ndarray, elements: np.ndarray | None = None) -> np.ndarray:
+        idx = slice(None) if elements is None else np.asarray(elements, dtype=np.int64)
+        ue = np.asarray(u, dtype=np.float64).reshape(-1, 2)[self.mesh.elements[idx]]  # (k,3,2)
+        return np.einsum("eia,eib->eab", ue, self.grad[idx])  # du_a / dX_b
+
+    def element_strain(self, u: np.ndarray) -> np.ndarray:
+        """Small strain ``[eps_yy, eps_zz, gamma_yz]`` of every element (m, 3) [-]."""
+        g = self._grad_u(u)
+        return np.stack([g[:, 0, 0], g[:, 1, 1], g[:, 0, 1] + g[:, 1, 0]], axis=1)
+
+    def element_stress(self, u: np.ndarray) -> np.ndarray:
+        """In-plane stress ``[s_yy, s_zz, s_yz]`` (m, 3) [Pa]; zero in rigid elements."""
+        return np.einsum("eij,ej->ei", self.element_D, self.element_strain(u))
+
+    def deformation_gradient(self, u: np.ndarray, elements: np.ndarray | None = None):
+        """Deformation gradient ``F = I + du/dX`` (k, 2, 2) of the given (or all) elements."""
+        return np.eye(2) + self._grad_u(u, elements)
+
+    def element_areas_deformed(self, u: np.ndarray) -> np.ndarray:
+        """Signed areas (m,) [m^2] of the triangles of ``x = X + u`` (<= 0 means inverted)."""
+        x = self.mesh.nodes + np.asarray(u, dtype=np.float64).reshape(-1, 2)
+        return _signed_areas(x, self.mesh.elements)
+
+    def inverted_elements(self, u: np.ndarray) -> np.ndarray:
+        """Boolean (m,) mask of elements whose deformed signed area is <= 0."""
+        return self.element_areas_deformed(u) <= 0.0
+
+    # ------------------------------------------------------------------ static solves
+    def _static_solver(self) -> _FactorizedSolver:
+        solver = self._cache.get("static")
+        if solver is None:
+            solver = _FactorizedSolver(self.K_ff)
+            self._cache["static"] = solver
+        return solver
+
+    def solve_static(self, force: np.ndarray) -> np.ndarray:
+        """Equilibrium displacement ``u`` (2n,) or (2n, k) of ``K u = f`` [m].
+
+        The factorization of ``K_ff`` is computed once and reused (a model made by
+        :func:`moved_node` reuses its parent's through a low-rank update).
+        """
+        f = np.asarray(force, dtype=np.float64)
+        if f.shape[0] != self.n_dofs or not np.all(np.isfinite(f)):
+            raise NeedlePlannerError("force", f.shape, f"need finite ({self.n_dofs}, ...) force")
+        return self.expand(self._static_solver().solve(f[self.free_dofs]))
+
+    # ------------------------------------------------------------------ local changes
+    def moved_node(self, node: int, new_position) -> TissueModel:
+        """Model with node ``node`` moved to ``new_position`` [y, z] [m] in the material frame.
+
+        Only the elements around the node are recomputed and patched into K, the mass and the
+        element data; the static factorization is carried over by a low-rank (Woodbury) update
+        (see ``docs/fem.md`` for the measured alternatives).
+        """
+        return moved_node(self, node, new_position)
+
+
+def moved_node(model: TissueModel, node: int, new_position) -> TissueModel:
+    """See :meth:`TissueModel.moved_node`."""
+    mesh = model.mesh
+    node = int(node)
+    if not 0 <= node < mesh.n_nodes:
+        raise NeedlePlannerError("node", node, f"node index outside [0, {mesh.n_nodes})")
+    pos = np.asarray(new_position, dtype=np.float64)
+    if pos.shape != (2,) or not np.all(np.isfinite(pos)):
+        raise NeedlePlannerError("new_position", new_position, "need a finite [y, z] point")
+    nodes = mesh.nodes.copy()
+    nodes[node] = pos
+    touched = np.flatnonzero(np.any(mesh.elements == node, axis=1))
+    grad_t, area_t = shape_gradients(nodes, mesh.elements[touched])
+    grad = model.grad.copy()
+    area = model.area.copy()
+    grad[touched], area[touched] = grad_t, area_t
+
+    pos_in_active = np.searchsorted(model.active_elements, touched)
+    is_active = (pos_in_active < model.active_elements.size) & (
+        model.active_elements[np.minimum(pos_in_active, model.active_elements.size - 1)]
+        == touched)
+    act_t = touched[is_active]
+    act_pos = pos_in_active[is_active]
+    ke = model.element_matrices.copy()
+    k_full, mass = model.K, model.mass
+    if act_t.size:
+        elems = mesh.elements[act_t]
+        new_ke = _element_stiffness_kernel(
+            np.ascontiguousarray(nodes[elems]), model.element_D[act_t], model.thickness)
+        dk = assemble_matrix(new_ke - ke[act_pos], elems, mesh.n_nodes)
+        ke[act_pos] = new_ke
+        k_full = (model.K + dk).tocsr()
+        k_full.sort_indices()
+        rho = mesh.density[act_t]
+        old_a = np.abs(_signed_areas(mesh.nodes, elems))
+        dm = np.bincount(elems.ravel(), weights=np.repeat(
+            rho * (area_t[is_active] - old_a) * model.thickness / 3.0, 3),
+            minlength=mesh.n_nodes)
+        mass = model.mass + np.repeat(dm, 2)
+    new_mesh = replace(mesh, nodes=nodes)
+    fixed = np.zeros(model.n_dofs, dtype=bool)
+    fixed[model.fixed_dofs] = True
+    out = TissueModel._build(new_mesh, model.plane, model.thickness, k_full, mass, fixed,
+                             model.rayleigh_alpha, model.rayleigh_beta, model.active_elements,
+                             ke, model.element_D, grad, area)
+    solver = model._cache.get("static")
+    if solver is not None and act_t.size:
+        changed_nodes = np.unique(mesh.elements[act_t])
+        changed = np.concatenate([2 * changed_nodes, 2 * changed_nodes + 1])
+        changed_free = np.flatnonzero(np.isin(out.free_dofs, changed))
+        out._cache["static"] = solver.updated(out.K_ff, changed_free)
+    elif solver is not None:
+        out._cache["static"] = solver
+    return out
