@@ -167,7 +167,7 @@ class InsertionResult:
     displacement: np.ndarray  # (2n,) final nodal displacement [m]
     max_displacement: float  # largest nodal displacement magnitude over the insertion [m]
     frames: tuple[InsertionFrame, ...]  # requested snapshots
-    tip_force: np.ndarray  # (steps,) axial tip force at the end of each frame [N]
+    tip_force: np.ndarray  # (steps,) peak axial tip force of each frame [N] (capped at the cut)
     n_stuck: np.ndarray  # (steps,) shaft nodes in static friction at the end of each frame
     n_slipping: np.ndarray  # (steps,) shaft nodes in dynamic friction at the end of each frame
     cuts: int  # cut events
@@ -294,15 +294,17 @@ class NeedleSimulator:
     """
 
     def __init__(self, model, needle, integrator, z0: float, boundary: np.ndarray, locator=None):
-        from needle_planner.core.locate import PointLocator
-
         self.model = model
         self.mesh = model.mesh
         self.needle = needle
         self.integrator = integrator
         self.z0 = float(z0)
         self.boundary = np.asarray(boundary, dtype=float)
-        self.locator = locator if locator is not None else PointLocator(self.mesh)
+        if locator is None:
+            from needle_planner.core.locate import PointLocator
+
+            locator = PointLocator(self.mesh)
+        self.locator = locator
         self._response_cache: dict[tuple[int, ...], tuple[np.ndarray, np.ndarray]] = {}
         lo, hi = self.mesh.nodes.min(axis=0), self.mesh.nodes.max(axis=0)
         self.scale = float(np.hypot(*(hi - lo)))
@@ -400,7 +402,6 @@ class NeedleSimulator:
         *,
         frame_every: int | None = None,
         callback: Callable[[InsertionFrame], None] | None = None,
-        check_inversion_every: int = 10,
     ) -> InsertionResult:
         """Insert the needle along ``plan`` and return the cut path and the deformation.
 
@@ -413,8 +414,6 @@ class NeedleSimulator:
         callback : callable, optional
             Called with each kept :class:`InsertionFrame` as it is made (progress display,
             streaming to RViz).
-        check_inversion_every : int
-            Check every element for inversion every this many frames (and at the end).
         """
         plan.validate()
         t_start = time.perf_counter()
@@ -544,9 +543,11 @@ class NeedleSimulator:
         kin = needle.kinetic_friction
         stick_speed = needle.stick_velocity_tolerance * v
         tol_pen = 1e-9 * max(needle.cut_step, 1e-12)
+        f_threshold = needle.cut_force / math.cos(theta_d)  # axial tip force that cuts [N]
         status = InsertionStatus.COMPLETED
         status_msg = None
         u_full = zero_u
+        u_good = zero_u
 
         def solve_forces(u_free_pts, contact: bool, push: float, targets: dict):
             """Scalar forces of the active slots; returns (slots, f, u_pts (J,2))."""
@@ -615,6 +616,7 @@ class NeedleSimulator:
                     targets[a] = float(dirs[a] @ u_prev[a]) + step_adv
             gap -= step_adv
             cuts_this_frame = 0
+            peak_tip_force = 0.0
             while True:
                 act_slots = [tip_slot] + shaft
                 if quasi_static:
@@ -642,11 +644,21 @@ class NeedleSimulator:
                     stop = True
                     break
                 tip_force = float(f[0]) if contact else 0.0
+                peak_tip_force = max(peak_tip_force, min(tip_force, f_threshold))
                 if not (contact and cutting.should_cut(tip_force, theta_d, needle.cut_force)):
                     break
                 if cuts_this_frame >= MAX_CUTS_PER_FRAME:
                     break
                 # ---- cut ------------------------------------------------------------
+                # the forces are linear in the penetration (same active set): the cut happens
+                # at the penetration where the tip force first reaches the threshold, not at
+                # the end of the frame's push
+                _, f_z, u_z, _ = solve_forces(u_free_pts, True, push + gap, targets)
+                f_thr = f_threshold
+                span = f[0] - f_z[0]
+                alpha = 1.0 if span <= 0 else min(max((f_thr - f_z[0]) / span, 0.0), 1.0)
+                f = f_z + alpha * (f - f_z)
+                u_pts = u_z + alpha * (u_pts - u_z)
                 u_now, _ = field_from(free_u, act, f, D)
                 x_tip_m = path[-1]
                 el_tip = path_elem[-1]
@@ -723,23 +735,24 @@ class NeedleSimulator:
                     fstate[a] = FrictionState(int(st))
             length, channel_w = needle_length_to_channel_end(u_full)
             gap = length - depth
-            tip_f_hist.append(tip_force)
+            tip_f_hist.append(peak_tip_force)
             n_sl = sum(1 for a in shaft if fstate[a] == FrictionState.SLIPPING)
             n_st_hist.append(len(shaft) - n_sl)
             n_sl_hist.append(n_sl)
             disp = np.hypot(u_full[0::2], u_full[1::2])
-            umax = max(umax, float(disp.max()) if disp.size else 0.0)
-            if not np.isfinite(umax) or umax > self.scale:
+            frame_umax = float(disp.max()) if disp.size else 0.0
+            if not np.isfinite(frame_umax) or frame_umax > self.scale:
                 status, status_msg = InsertionStatus.DIVERGED, "runaway displacement"
-                stop = True
-            elif (
-                (frame_index + 1) % check_inversion_every == 0
-                or stop
-                or frame_index == n_frames_total - 1
-            ) and self.model.inverted_elements(u_full).any():
+            elif self.model.inverted_elements(u_full).any():
                 status = InsertionStatus.DIVERGED
-                status_msg = "an element inverted (tissue pushed too far without cutting)"
+                status_msg = "an element would invert (tissue pushed too far without cutting)"
+            if status is InsertionStatus.DIVERGED:
                 stop = True
+                u_full = u_good  # report the last valid deformation
+                length, channel_w = needle_length_to_channel_end(u_full)
+            else:
+                umax = max(umax, frame_umax)
+            u_good = u_full
             last = stop or frame_index == n_frames_total - 1
             if frame_every is not None and (frame_index % frame_every == 0 or last):
                 frm = self._frame(frame_index, depth, v, u_full, p0, channel_w, tip_force)

@@ -7,8 +7,8 @@ import copy
 import numpy as np
 
 from needle_planner.core.fem import TissueModel
-from needle_planner.core.integrators import make_integrator
 from needle_planner.core.insertion import NeedleSimulator
+from needle_planner.core.integrators import make_integrator
 from needle_planner.core.mesh import TissueMesh
 from needle_planner.core.scene import scene_from_dict
 

@@ -73,7 +73,9 @@ def test_rigid_limit_is_circular_arc(rigid_scene, bevel, mesh_kind):
 
 def test_mirror_symmetric_scene_gives_mirror_paths():
     scene = make_scene(needle__cut_force=0.1)
-    mesh = mirror_mesh(scene, 0.003)
+    # an odd number of cells across: the axis y = 0 runs through element interiors, so every
+    # element met on the axis is its own mirror image and the two runs are mirror-exact
+    mesh = mirror_mesh(scene, 2 * 0.03 / 21)
     sim = model_simulator(scene, mesh)
     left = sim.simulate(InsertionPlan(0.0, 0.0, "left", 0.04))
     right = sim.simulate(InsertionPlan(0.0, 0.0, "right", 0.04))
@@ -82,8 +84,16 @@ def test_mirror_symmetric_scene_gives_mirror_paths():
     mirrored = right.path * np.array([-1.0, 1.0])
     scale = np.max(np.abs(left.path[:, 0]))
     assert scale > 1e-3  # the paths do bend
-    assert np.max(np.abs(left.path - mirrored)) < 1e-6 * max(scale, 1e-3) + 1e-9
-    assert left.max_displacement == pytest.approx(right.max_displacement, rel=1e-6)
+    assert np.max(np.abs(left.path - mirrored)) < 1e-12
+    assert left.max_displacement == pytest.approx(right.max_displacement, rel=1e-9)
+    ux_l, uz_l = left.displacement[0::2], left.displacement[1::2]
+    ux_r, uz_r = right.displacement[0::2], right.displacement[1::2]
+    # mirror map of the nodes
+    key = {tuple(np.round(p * 1e9).astype(int)): i for i, p in enumerate(mesh.nodes)}
+    mirror = np.array([key[tuple(np.round(np.array([-p[0], p[1]]) * 1e9).astype(int))]
+                       for p in mesh.nodes])
+    np.testing.assert_allclose(ux_l, -ux_r[mirror], atol=1e-12)
+    np.testing.assert_allclose(uz_l, uz_r[mirror], atol=1e-12)
 
 
 @pytest.fixture(scope="module")
@@ -138,8 +148,12 @@ def test_path_s_is_insertion_depth_and_prefix_independent():
     assert np.all(np.diff(long.s) >= 0)
     assert long.s[-1] <= 0.045 + 1e-12
     k = len(short.path)
-    np.testing.assert_allclose(long.path[:k], short.path, atol=1e-12)
-    np.testing.assert_allclose(long.s[:k], short.s, atol=1e-12)
+    np.testing.assert_allclose(long.path[:k - 1], short.path[:k - 1], atol=1e-12)
+    np.testing.assert_allclose(long.s[:k - 1], short.s[:k - 1], atol=1e-12)
+    # only the short run's last, partial frame differs, by less than one frame's advance
+    advance = scene.needle.insertion_speed * scene.needle.time_step
+    assert np.hypot(*(long.path[k - 1] - short.path[k - 1])) < advance
+    assert abs(long.s[k - 1] - short.s[k - 1]) < advance
 
 
 @pytest.mark.parametrize("theta", [-math.pi / 4, math.pi / 4])

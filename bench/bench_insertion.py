@@ -1,0 +1,132 @@
+"""Benchmark of NeedleSim: frames per second, full insertions, cost per frame vs shaft nodes.
+
+Run from the repository root: ``.venv/bin/python -m bench.bench_insertion [--repeats N]``.
+Prints medians of N repeats
+(the machine is shared: medians, not means) and ratios against the paper's figures (about 100
+frames/s at 1250 elements on a 1.6 GHz Pentium M) and the project's goals (10,000 frames/s at
+1250 elements, one full insertion of the default scene under 50 ms).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from needle_planner.core.insertion import InsertionPlan, NeedleSimulator
+from needle_planner.core.mesh import build_mesh
+from needle_planner.core.scene import default_scene_path, load_scene, with_mesh, with_needle
+
+PAPER_FPS = 100.0  # frames/s, 1250 elements, Pentium M 1.6 GHz (paper §III-F)
+GOAL_FPS = 10_000.0
+GOAL_INSERTION_S = 0.050
+
+
+def cpu_model() -> str:
+    """CPU model name from /proc/cpuinfo (or the platform string)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def median_time(fn, repeats: int) -> tuple[float, object]:
+    """Median wall time [s] of ``fn()`` over ``repeats`` runs (after one warm-up) and a result."""
+    out = fn()
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t)
+    return statistics.median(times), out
+
+
+def scene_with_elements(scene, target_elements: int):
+    """The scene with its mesh areas scaled until the mesh has about ``target_elements``."""
+    mesh = build_mesh(scene)
+    spec = scene.mesh
+    for _ in range(6):
+        ratio = mesh.n_elements / target_elements
+        if abs(ratio - 1) < 0.1:
+            break
+        changes = {"max_element_area": spec.max_element_area * ratio}
+        if spec.needle_corridor_area:
+            changes["needle_corridor_area"] = spec.needle_corridor_area * ratio
+        scene = with_mesh(scene, **changes)
+        spec = scene.mesh
+        mesh = build_mesh(scene)
+    return scene, mesh
+
+
+def default_plan(scene) -> InsertionPlan:
+    """A plan through the middle of the scene's limits to its full depth."""
+    ins = scene.insertion
+    return InsertionPlan(
+        y0=0.5 * (ins.y_min + ins.y_max),
+        theta=0.5 * (ins.theta_min + ins.theta_max),
+        bevel="left",
+        depth=ins.d_max,
+    )
+
+
+def main() -> int:
+    """Run the benchmark and print the tables."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=7)
+    args = parser.parse_args()
+    scene = load_scene(default_scene_path())
+    print(f"machine: {cpu_model()}, {os.cpu_count()} cores, Python {platform.python_version()}")
+    print(f"scene: {scene.name}")
+
+    # 1. frames/s at about 1250 elements, per integrator, and full insertion time
+    s1250, mesh1250 = scene_with_elements(scene, 1250)
+    plan = default_plan(s1250)
+    print(f"\n== about 1250 elements ({mesh1250.n_elements} elements, {mesh1250.n_nodes} nodes)")
+    print(f"{'integrator':<14}{'substeps':>9}{'frames':>8}{'insertion [ms]':>16}"
+          f"{'frames/s':>11}{'x paper':>9}{'x goal':>8}")
+    for kind in ("quasi_static", "implicit", "explicit"):
+        sim = NeedleSimulator.from_scene(s1250, integrator=kind, mesh=mesh1250)
+        t, res = median_time(lambda sim=sim: sim.simulate(plan), args.repeats)
+        fps = res.steps / t
+        print(f"{kind:<14}{res.substeps:>9}{res.steps:>8}{1e3 * t:>16.1f}{fps:>11.0f}"
+              f"{fps / PAPER_FPS:>9.1f}{fps / GOAL_FPS:>8.2f}")
+
+    # 2. one full insertion of the default scene (its own mesh)
+    mesh = build_mesh(scene)
+    print(f"\n== default scene, full insertion ({mesh.n_elements} elements, d = "
+          f"{scene.insertion.d_max * 1e3:.0f} mm)")
+    for kind in ("quasi_static", "implicit", "explicit"):
+        sim = NeedleSimulator.from_scene(scene, integrator=kind, mesh=mesh)
+        t, res = median_time(lambda sim=sim: sim.simulate(default_plan(scene)), args.repeats)
+        print(f"{kind:<14} {1e3 * t:8.1f} ms  ({res.steps} frames, {res.cuts} cuts, "
+              f"status {res.status}; goal {1e3 * GOAL_INSERTION_S:.0f} ms: "
+              f"{'met' if t < GOAL_INSERTION_S else 'not met'})")
+
+    # 3. cost per frame against the number of shaft nodes (paper: linear)
+    print("\n== cost per frame vs shaft nodes (quasi-static, 1250 elements)")
+    print(f"{'spacing [mm]':>13}{'shaft nodes':>12}{'ms/frame':>10}")
+    rows = []
+    for spacing in (8e-3, 4e-3, 2e-3, 1e-3, 5e-4):
+        sc = with_needle(s1250, shaft_node_spacing=spacing)
+        sim = NeedleSimulator.from_scene(sc, mesh=mesh1250)
+        t, res = median_time(lambda sim=sim, sc=sc: sim.simulate(default_plan(sc)), args.repeats)
+        n_shaft = int(res.n_stuck[-1] + res.n_slipping[-1]) if res.steps else 0
+        rows.append((n_shaft, 1e3 * t / max(res.steps, 1)))
+        print(f"{spacing * 1e3:>13.1f}{n_shaft:>12d}{rows[-1][1]:>10.3f}")
+    n, c = np.array(rows).T
+    slope = np.polyfit(np.log(n), np.log(c), 1)[0]
+    print(f"fitted exponent of ms/frame vs shaft nodes: {slope:.2f} (1 = linear)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
