@@ -1,0 +1,484 @@
+"""The planning objective of the paper (§IV): clearance, implied depth, and the penalty f̂.
+
+For a sampled needle path ``p_s`` (material frame, ``s`` = arc length from the base):
+
+- ``c_s`` is the signed distance from ``p_s`` to the nearest obstacle boundary, negative inside
+  an obstacle (:func:`signed_clearance`, shapely; :class:`ObstacleSet` also has a plain-numpy
+  twin used on large batches);
+- the implied insertion depth ``d`` is the arc length of the path point nearest the target
+  (:func:`path_point_nearest`, on segments, not only vertices);
+- the clearance violation is ``V = int_0^d max(-c_s + eps_o, 0) ds`` (trapezoid rule on the
+  path truncated at ``d``, with extra samples so no step is longer than ``max_step``);
+- the penalty objective is
+  ``f = d + mu * max(||p_d - t|| - eps_t, 0)^2 + mu * V^2`` (:func:`penalty_objective`).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+from numba import njit
+
+logger = logging.getLogger(__name__)
+
+
+class ObstacleSet:
+    """Polygonal obstacles prepared once for fast signed-clearance queries.
+
+    Parameters
+    ----------
+    obstacles : sequence of ndarray
+        ``(k, 2)`` polygons [m] (non-overlapping).
+    """
+
+    def __init__(self, obstacles: Sequence[np.ndarray]) -> None:
+        import shapely
+
+        self.polygons = tuple(np.asarray(o, dtype=np.float64) for o in obstacles)
+        self._shapes = [shapely.Polygon(p) for p in self.polygons]
+        self._rings = [shapely.LinearRing(p) for p in self.polygons]
+        for g in self._shapes + self._rings:
+            shapely.prepare(g)
+        if self.polygons:
+            self._a = np.concatenate(self.polygons)
+            self._b = np.concatenate([np.roll(p, -1, axis=0) for p in self.polygons])
+            lo = np.concatenate([p.min(axis=0)[None] for p in self.polygons])
+            hi = np.concatenate([p.max(axis=0)[None] for p in self.polygons])
+            self.bbox = (lo.min(axis=0), hi.max(axis=0))
+            self.min_size = float(min(np.min(h - low) for low, h in zip(lo, hi)))
+        else:
+            self._a = self._b = np.zeros((0, 2))
+            self.bbox = None
+            self.min_size = math.inf
+        sizes = [p.shape[0] for p in self.polygons]
+        self._start = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+
+    def __len__(self) -> int:
+        return len(self.polygons)
+
+    def signed_clearance(self, points: np.ndarray) -> np.ndarray:
+        """Signed distance [m] of each point to the nearest obstacle (negative inside), shapely.
+
+        ``+inf`` for every point when there is no obstacle.
+        """
+        import shapely
+
+        pts = np.atleast_2d(np.asarray(points, dtype=np.float64))
+        out = np.full(pts.shape[0], np.inf)
+        if not self.polygons:
+            return out
+        geoms = shapely.points(pts)
+        for shape, ring in zip(self._shapes, self._rings):
+            dist = shapely.distance(ring, geoms)
+            inside = shapely.contains_xy(shape, pts[:, 0], pts[:, 1])
+            out = np.minimum(out, np.where(inside, -dist, dist))
+        return out
+
+    def signed_clearance_fast(self, points: np.ndarray) -> np.ndarray:
+        """Compiled (numba) twin of :meth:`signed_clearance`, for ``(k, 2)`` points."""
+        pts = np.ascontiguousarray(np.atleast_2d(points), dtype=np.float64)
+        if not self.polygons:
+            return np.full(pts.shape[0], np.inf)
+        return _signed_clearance_kernel(pts, self._a, self._b, self._start)
+
+    def signed_clearance_numpy(self, points: np.ndarray) -> np.ndarray:
+        """Plain-numpy twin of :meth:`signed_clearance` (vectorized over points and edges).
+
+        Accepts ``(..., 2)`` points and returns an array of shape ``points.shape[:-1]``.
+        """
+        pts = np.asarray(points, dtype=np.float64)
+        shape = pts.shape[:-1]
+        flat = pts.reshape(-1, 2)
+        if not self.polygons:
+            return np.full(shape, np.inf)
+        out = np.full(flat.shape[0], np.inf)
+        start = 0
+        for poly in self.polygons:
+            k = poly.shape[0]
+            a, b = self._a[start:start + k], self._b[start:start + k]
+            start += k
+            dist, inside = _distance_and_inside(flat, a, b)
+            out = np.minimum(out, np.where(inside, -dist, dist))
+        return out.reshape(shape)
+
+
+def _distance_and_inside(
+    pts: np.ndarray, a: np.ndarray, b: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Distance of points to the closed polyline of edges ``a -> b`` and the crossing parity."""
+    e = b - a
+    ee = np.einsum("ij,ij->i", e, e)
+    ry = pts[:, None, 0] - a[None, :, 0]
+    rz = pts[:, None, 1] - a[None, :, 1]
+    t = np.clip((ry * e[None, :, 0] + rz * e[None, :, 1]) / np.maximum(ee, 1e-300), 0.0, 1.0)
+    dy = ry - t * e[None, :, 0]
+    dz = rz - t * e[None, :, 1]
+    dist = np.sqrt((dy * dy + dz * dz).min(axis=1))
+    pz = pts[:, None, 1]
+    straddle = (a[None, :, 1] > pz) != (b[None, :, 1] > pz)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        y_cross = a[None, :, 0] + (pz - a[None, :, 1]) * e[None, :, 0] / e[None, :, 1]
+    inside = (np.sum(straddle & (pts[:, None, 0] < y_cross), axis=1) % 2) == 1
+    return dist, inside
+
+
+def _signed_clearance_kernel(
+    pts: np.ndarray, a: np.ndarray, b: np.ndarray, start: np.ndarray
+) -> np.ndarray:
+    """Signed distance of points to the nearest of the polygons whose edges are a -> b."""
+    return _signed_clearance_loop(pts, a, b, start)
+
+
+def signed_clearance(
+    points: np.ndarray, obstacles: Sequence[np.ndarray] | ObstacleSet
+) -> np.ndarray:
+    """Signed distance [m] from each point to the nearest obstacle boundary (negative inside).
+
+    Parameters
+    ----------
+    points : ndarray
+        ``(k, 2)`` points ``[y, z]`` [m].
+    obstacles : sequence of ndarray or ObstacleSet
+        Non-overlapping polygons.
+
+    Returns
+    -------
+    ndarray
+        ``(k,)``; ``+inf`` everywhere when there is no obstacle.
+    """
+    obs = obstacles if isinstance(obstacles, ObstacleSet) else ObstacleSet(obstacles)
+    return obs.signed_clearance(points)
+
+
+@dataclass(frozen=True)
+class NearestPoint:
+    """The path point nearest a target.
+
+    Attributes
+    ----------
+    d : float
+        Arc length [m] of the nearest point (the implied insertion depth).
+    point : ndarray
+        ``(2,)`` the nearest point [m].
+    index : int
+        Segment index ``i`` (between path points ``i`` and ``i + 1``).
+    fraction : float
+        Position in that segment, in ``[0, 1]``.
+    distance : float
+        Distance [m] from the nearest point to the target (the tip error at depth ``d``).
+    """
+
+    d: float
+    point: np.ndarray
+    index: int
+    fraction: float
+    distance: float
+
+
+def path_point_nearest(path: np.ndarray, s: np.ndarray, target: np.ndarray) -> NearestPoint:
+    """Nearest point to ``target`` on the polyline ``path`` (segments included).
+
+    Ties are resolved toward the smallest arc length.
+    """
+    path = np.asarray(path, dtype=np.float64)
+    s = np.asarray(s, dtype=np.float64)
+    t = np.asarray(target, dtype=np.float64)
+    if path.shape[0] == 1:
+        return NearestPoint(float(s[0]), path[0].copy(), 0, 0.0, float(np.hypot(*(path[0] - t))))
+    a = path[:-1]
+    e = path[1:] - a
+    ee = np.einsum("ij,ij->i", e, e)
+    f = np.clip(np.einsum("ij,ij->i", t - a, e) / np.maximum(ee, 1e-300), 0.0, 1.0)
+    f = np.where(ee > 0.0, f, 0.0)
+    closest = a + f[:, None] * e
+    dist = np.hypot(closest[:, 0] - t[0], closest[:, 1] - t[1])
+    i = int(np.argmin(dist))
+    fr = float(f[i])
+    d = float(s[i] + fr * (s[i + 1] - s[i]))
+    return NearestPoint(d, closest[i].copy(), i, fr, float(dist[i]))
+
+
+def path_first_within(
+    path: np.ndarray, s: np.ndarray, target: np.ndarray, radius: float
+) -> tuple[float, np.ndarray] | None:
+    """Smallest arc length ``d`` [m] at which the polyline enters the disk ``|p - t| <= radius``.
+
+    Exact on segments (a quadratic per segment). Returns ``(d, p_d)`` or None if the path
+    never comes within ``radius`` of the target. This is the shortest depth that meets the
+    target constraint along a given path.
+    """
+    path = np.asarray(path, dtype=np.float64)
+    s = np.asarray(s, dtype=np.float64)
+    t = np.asarray(target, dtype=np.float64)
+    r2 = radius * radius
+    rel0 = path[0] - t
+    if float(rel0 @ rel0) <= r2:
+        return float(s[0]), path[0].copy()
+    if path.shape[0] < 2:
+        return None
+    a = path[:-1] - t
+    e = path[1:] - path[:-1]
+    A = np.einsum("ij,ij->i", e, e)
+    Bh = np.einsum("ij,ij->i", a, e)
+    C = np.einsum("ij,ij->i", a, a) - r2
+    disc = Bh * Bh - A * C
+    ok = (A > 0.0) & (disc >= 0.0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        u = np.where(ok, (-Bh - np.sqrt(np.maximum(disc, 0.0))) / np.where(A > 0, A, 1.0), np.inf)
+    u = np.where(C <= 0.0, 0.0, u)  # segment starts inside the disk
+    hit = ok & (u >= 0.0) & (u <= 1.0) | (C <= 0.0)
+    idx = np.flatnonzero(hit)
+    if idx.size == 0:
+        return None
+    i = int(idx[0])
+    ui = float(u[i])
+    return float(s[i] + ui * (s[i + 1] - s[i])), path[i] + ui * e[i]
+
+
+def truncate_path(path: np.ndarray, s: np.ndarray, d: float) -> tuple[np.ndarray, np.ndarray]:
+    """The part of the polyline with arc length ``<= d`` (interpolating the end point)."""
+    path = np.asarray(path, dtype=np.float64)
+    s = np.asarray(s, dtype=np.float64)
+    if d >= s[-1]:
+        return path, s
+    if d <= s[0]:
+        return path[:1].copy(), s[:1].copy()
+    i = int(np.searchsorted(s, d, side="right")) - 1
+    w = (d - s[i]) / (s[i + 1] - s[i]) if s[i + 1] > s[i] else 0.0
+    end = path[i] + w * (path[i + 1] - path[i])
+    keep = s[: i + 1] < d
+    return (
+        np.concatenate([path[: i + 1][keep], end[None]]),
+        np.concatenate([s[: i + 1][keep], [d]]),
+    )
+
+
+def refine_path(
+    path: np.ndarray, s: np.ndarray, max_step: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Insert samples so that no step of the polyline is longer than ``max_step`` [m]."""
+    path = np.asarray(path, dtype=np.float64)
+    s = np.asarray(s, dtype=np.float64)
+    if path.shape[0] < 2 or not (max_step > 0.0 and math.isfinite(max_step)):
+        return path, s
+    ds = np.diff(s)
+    n_sub = np.maximum(1, np.ceil(ds / max_step).astype(np.int64))
+    if np.all(n_sub == 1):
+        return path, s
+    seg = np.repeat(np.arange(ds.size), n_sub)
+    first = np.cumsum(n_sub) - n_sub
+    offsets = (np.arange(seg.size) - first[seg]) / n_sub[seg]
+    pts = path[seg] + offsets[:, None] * (path[seg + 1] - path[seg])
+    ss = s[seg] + offsets * ds[seg]
+    return np.concatenate([pts, path[-1:]]), np.concatenate([ss, s[-1:]])
+
+
+def violation_integral(
+    path: np.ndarray,
+    s: np.ndarray,
+    obstacles: ObstacleSet,
+    clearance: float,
+    max_step: float | None = None,
+    depth: float | None = None,
+    use_numba: bool = True,
+) -> tuple[float, float]:
+    """``int_0^d max(-c_s + eps_o, 0) ds`` [m^2] (trapezoid rule) and the minimum clearance [m].
+
+    Parameters
+    ----------
+    path, s : ndarray
+        The polyline and its arc lengths.
+    obstacles : ObstacleSet
+        Obstacles.
+    clearance : float
+        Required clearance ``eps_o`` [m].
+    max_step : float, optional
+        Longest step between samples [m]; default :func:`default_sample_step`.
+    depth : float, optional
+        Integrate up to this arc length only (default: the whole path).
+    use_numba : bool
+        Use the compiled kernel (default) or its plain-numpy twin (truncate, refine, sample).
+
+    Returns
+    -------
+    (float, float)
+        The violation integral and ``min_s c_s`` over the samples (``inf`` without obstacles).
+    """
+    if len(obstacles) == 0:
+        return 0.0, math.inf
+    if max_step is None:
+        max_step = default_sample_step(obstacles, clearance)
+    path = np.ascontiguousarray(path, dtype=np.float64)
+    s = np.ascontiguousarray(s, dtype=np.float64)
+    d = float(s[-1]) if depth is None else float(depth)
+    if use_numba:
+        out = _violation_kernel(
+            path, s, d, float(max_step), float(clearance),
+            obstacles._a, obstacles._b, obstacles._start,
+        )
+        return float(out[0]), float(out[1])
+    tp, ts = truncate_path(path, s, d)
+    pts, ss = refine_path(tp, ts, max_step)
+    c = obstacles.signed_clearance_numpy(pts)
+    g = np.maximum(clearance - c, 0.0)
+    integral = float(np.sum(0.5 * (g[1:] + g[:-1]) * np.diff(ss))) if ss.size > 1 else 0.0
+    return integral, float(c.min())
+
+
+@njit(cache=True)
+def _point_clearance(
+    py: float, pz: float, a: np.ndarray, b: np.ndarray, start: np.ndarray
+) -> float:
+    best = np.inf
+    for p in range(start.shape[0] - 1):
+        dmin = np.inf
+        crossings = 0
+        for k in range(start[p], start[p + 1]):
+            ay = a[k, 0]
+            az = a[k, 1]
+            ey = b[k, 0] - ay
+            ez = b[k, 1] - az
+            ee = ey * ey + ez * ez
+            f = ((py - ay) * ey + (pz - az) * ez) / ee if ee > 0.0 else 0.0
+            f = min(max(f, 0.0), 1.0)
+            dy = py - ay - f * ey
+            dz = pz - az - f * ez
+            dmin = min(dmin, dy * dy + dz * dz)
+            if (az > pz) != (b[k, 1] > pz):
+                if py < ay + (pz - az) * ey / ez:
+                    crossings += 1
+        dist = math.sqrt(dmin)
+        if crossings % 2 == 1:
+            dist = -dist
+        best = min(best, dist)
+    return best
+
+
+@njit(cache=True)
+def _signed_clearance_loop(
+    pts: np.ndarray, a: np.ndarray, b: np.ndarray, start: np.ndarray
+) -> np.ndarray:
+    out = np.empty(pts.shape[0])
+    for i in range(pts.shape[0]):
+        out[i] = _point_clearance(pts[i, 0], pts[i, 1], a, b, start)
+    return out
+
+
+@njit(cache=True)
+def _violation_kernel(
+    path: np.ndarray,
+    s: np.ndarray,
+    depth: float,
+    step: float,
+    eps: float,
+    a: np.ndarray,
+    b: np.ndarray,
+    start: np.ndarray,
+) -> np.ndarray:
+    """(violation integral, min clearance) of the polyline up to ``depth``, sampled at ``step``."""
+    out = np.empty(2)
+    c0 = _point_clearance(path[0, 0], path[0, 1], a, b, start)
+    cmin = c0
+    g_prev = max(eps - c0, 0.0)
+    s_prev = s[0]
+    total = 0.0
+    for i in range(path.shape[0] - 1):
+        if s[i] >= depth:
+            break
+        seg = s[i + 1] - s[i]
+        if seg <= 0.0:
+            continue
+        end = min(s[i + 1], depth)
+        w = (end - s[i]) / seg
+        ey = w * (path[i + 1, 0] - path[i, 0])
+        ez = w * (path[i + 1, 1] - path[i, 1])
+        length = end - s[i]
+        n_sub = max(1, int(math.ceil(length / step)))
+        for k in range(1, n_sub + 1):
+            f = k / n_sub
+            c = _point_clearance(path[i, 0] + f * ey, path[i, 1] + f * ez, a, b, start)
+            cmin = min(cmin, c)
+            g = max(eps - c, 0.0)
+            sk = s[i] + f * length
+            total += 0.5 * (g + g_prev) * (sk - s_prev)
+            g_prev = g
+            s_prev = sk
+    out[0] = total
+    out[1] = cmin
+    return out
+
+
+def default_sample_step(obstacles: ObstacleSet, clearance: float) -> float:
+    """Sample spacing [m] used for clearance integrals: fine relative to obstacles and eps_o."""
+    step = obstacles.min_size / 10.0 if math.isfinite(obstacles.min_size) else 1e-3
+    if clearance > 0.0:
+        step = min(step, clearance / 4.0)
+    return max(step, 1e-5)
+
+
+@dataclass(frozen=True)
+class PenaltyValue:
+    """The penalty objective of one path and its parts.
+
+    Attributes
+    ----------
+    f : float
+        ``d + mu * max(err - eps_t, 0)^2 + mu * violation^2``.
+    d : float
+        Implied insertion depth [m] (arc length of the path point nearest the target).
+    tip_error : float
+        ``||p_d - t||`` [m].
+    violation : float
+        ``int_0^d max(-c_s + eps_o, 0) ds`` [m^2].
+    min_clearance : float
+        Smallest signed clearance [m] on the path up to ``d`` (``inf`` without obstacles).
+    tip : ndarray
+        ``p_d`` [m].
+    """
+
+    f: float
+    d: float
+    tip_error: float
+    violation: float
+    min_clearance: float
+    tip: np.ndarray
+
+
+def penalty_objective(
+    path: np.ndarray,
+    s: np.ndarray,
+    target: np.ndarray,
+    obstacles: Sequence[np.ndarray] | ObstacleSet,
+    eps_t: float,
+    eps_o: float,
+    mu: float,
+    max_step: float | None = None,
+) -> PenaltyValue:
+    """The paper's penalty objective f̂ of a path with implied depth (nearest point to target).
+
+    Parameters
+    ----------
+    path, s : ndarray
+        ``(k, 2)`` path [m] from the base and ``(k,)`` arc lengths [m].
+    target : ndarray
+        ``(2,)`` target [m].
+    obstacles : sequence of ndarray or ObstacleSet
+        Obstacles.
+    eps_t, eps_o : float
+        Target tolerance and obstacle clearance [m].
+    mu : float
+        Penalty factor [1/m] (so both penalty terms are lengths like ``d``... up to the
+        paper's mixed units: the violation term has units m^4 * mu).
+    max_step : float, optional
+        Sample spacing for the violation integral (see :func:`violation_integral`).
+    """
+    obs = obstacles if isinstance(obstacles, ObstacleSet) else ObstacleSet(obstacles)
+    near = path_point_nearest(path, s, target)
+    violation, cmin = violation_integral(path, s, obs, eps_o, max_step, depth=near.d)
+    excess = max(near.distance - eps_t, 0.0)
+    f = near.d + mu * excess * excess + mu * violation * violation
+    return PenaltyValue(f, near.d, near.distance, violation, cmin, near.point)

@@ -1,0 +1,1164 @@
+"""Insertion planning (paper §IV): locally optimal, verified plans ``X = (y0, theta, b, d)``.
+
+Problem: given a target ``t``, polygonal obstacles, limits ``y_min <= y0 <= y_max``,
+``theta_min <= theta <= theta_max``, ``0 <= d <= d_max``, a target tolerance ``eps_t`` and a
+clearance ``eps_o``, find the plan of minimal insertion depth ``d`` whose simulated tip
+``p_d`` lies within ``eps_t`` of ``t`` and whose path keeps ``c_s >= eps_o`` from every obstacle.
+
+Two methods (see ``docs/planner.md`` for the full description and measured numbers):
+
+``method="paper"``
+    The paper's penalty method, faithfully: ``d`` implied by the path point nearest the target
+    after simulating to ``d_max``; penalty objective ``f̂`` (:mod:`.penalty`); gradient descent
+    over ``(y0, theta)`` with the limits enforced by projection every iteration; 4 unconstrained
+    problems of 10 iterations, ``mu`` multiplied by 10 after each; derivatives by translating the
+    simulated path by ``Δy0`` and rotating it about ``p0`` by ``Δθ`` (no re-simulation); one start
+    (the middle of the limits); bevels optimized separately. Step size: backtracking Armijo on
+    the path-transform model (the paper gives none), one simulation per iteration.
+
+``method="default"``
+    Global seeding on the constant-curvature kinematic model over a dense ``(y0, theta)`` grid,
+    continuous refinement of the best distinct seeds on that model (SLSQP: minimize ``d``
+    subject to ``p(d) = t`` and the clearance), then *space mapping* onto the deforming-tissue
+    simulation: the difference ``δ(s)`` between the simulated and the kinematic path of the
+    current plan corrects the kinematic model, which is re-optimized; repeated until the
+    simulated tip is on target. A few simulations per bevel instead of ~40.
+
+Whatever the method, the returned plan is re-simulated with ``verify_simulator`` and the tip
+error, minimum clearance and ``feasible`` come from that re-simulation only.
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+import math
+import time
+from dataclasses import dataclass, field, replace
+from typing import Any, Callable, Protocol, Sequence
+
+import numpy as np
+
+from needle_planner.core.errors import InvalidRequestError, NeedlePlannerError
+from needle_planner.core.geometry import normalize_polygon, point_in_polygon, rotate_points
+from needle_planner.core.penalty import (
+    ObstacleSet,
+    default_sample_step,
+    path_first_within,
+    path_point_nearest,
+    penalty_objective,
+    violation_integral,
+)
+
+logger = logging.getLogger(__name__)
+
+#: simulation stability range of the insertion angle (paper §III-C) [rad]
+THETA_STABLE = math.radians(45.0)
+BEVELS = ("left", "right")
+
+
+# --------------------------------------------------------------------------------------------
+# the simulator protocol
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class SimulatedPath:
+    """Material-frame path of one simulated insertion.
+
+    Attributes
+    ----------
+    path : ndarray
+        ``(k, 2)`` points ``[y, z]`` [m] from the base ``p0 = (y0, z0)`` (s = 0) through the tissue
+        entry point to the tip at ``s = depth`` (or where the insertion stopped).
+    s : ndarray
+        ``(k,)`` arc length from the base [m], increasing.
+    status : str
+        ``"completed"``, ``"hit_rigid"``, ``"left_tissue"``, ``"hit_fixed_boundary"``,
+        ``"missed_tissue"``, ``"diverged"``, ...
+    message : str
+        Human-readable detail.
+    """
+
+    path: np.ndarray
+    s: np.ndarray
+    status: str
+    message: str = ""
+
+
+class PathSimulator(Protocol):
+    """Anything that simulates an insertion and returns its material path.
+
+    The path up to arc length ``s`` must not depend on inserting further; a stopped insertion
+    returns a shorter path. Both :class:`~needle_planner.core.kinematic.KinematicSimulator` and
+    :class:`~needle_planner.core.insertion.NeedleSimulator` implement it.
+    """
+
+    def simulate_path(self, y0: float, theta: float, bevel: str, depth: float) -> Any:
+        """Simulate ``(y0, theta, bevel)`` to ``depth`` [m]; ``.path``, ``.s``, ``.status``."""
+        ...
+
+
+# --------------------------------------------------------------------------------------------
+# request and result
+# --------------------------------------------------------------------------------------------
+class PlanStatus(enum.IntEnum):
+    """Outcome of a planning request (0 is never used, so an unset field never reads as ok)."""
+
+    SUCCESS = 1
+    INFEASIBLE = 2
+    TIMEOUT = 3
+    CANCELLED = 4
+    INVALID_TARGET_OUTSIDE_TISSUE = 10
+    INVALID_TARGET_IN_OBSTACLE = 11
+    INVALID_TARGET_IN_RIGID = 12
+    INVALID_LIMITS = 13
+    INVALID_D_MAX = 14
+    INVALID_OBSTACLES = 15
+    INVALID_TOLERANCE = 16
+    INVALID_REQUEST = 17
+
+
+STATUS_MESSAGES: dict[PlanStatus, str] = {
+    PlanStatus.SUCCESS: "feasible plan found and verified by re-simulation",
+    PlanStatus.INFEASIBLE: "no feasible plan found; the best plan found violates a constraint",
+    PlanStatus.TIMEOUT: "planning-time budget exhausted; best plan so far returned",
+    PlanStatus.CANCELLED: "planning cancelled; best plan so far returned",
+    PlanStatus.INVALID_TARGET_OUTSIDE_TISSUE: "the target lies outside the tissue",
+    PlanStatus.INVALID_TARGET_IN_OBSTACLE: "the target lies inside an obstacle",
+    PlanStatus.INVALID_TARGET_IN_RIGID: "the target lies inside a rigid region",
+    PlanStatus.INVALID_LIMITS: "insertion limits out of order, not finite, or outside ±45°",
+    PlanStatus.INVALID_D_MAX: "d_max must be a finite positive length",
+    PlanStatus.INVALID_OBSTACLES: "an obstacle is degenerate, self-intersecting or overlapping",
+    PlanStatus.INVALID_TOLERANCE: "tolerances must be finite, eps_t > 0 and eps_o >= 0",
+    PlanStatus.INVALID_REQUEST: "malformed request (missing/NaN target, bad bevel or budget)",
+}
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Insertion limits (same fields as ``scene.InsertionLimits``).
+
+    ``z0`` [m] base line; ``y_min``/``y_max`` [m]; ``theta_min``/``theta_max`` [rad];
+    ``d_max`` [m].
+    """
+
+    z0: float
+    y_min: float
+    y_max: float
+    theta_min: float
+    theta_max: float
+    d_max: float
+
+
+@dataclass(frozen=True)
+class PlanningProblem:
+    """A planning request.
+
+    Attributes
+    ----------
+    target : ndarray
+        ``(2,)`` target ``t`` [m], material frame.
+    obstacles : tuple of ndarray
+        Polygons [m] the path must keep ``obstacle_clearance`` away from.
+    limits : InsertionLimits or Limits
+        ``z0, y_min, y_max, theta_min, theta_max, d_max``.
+    target_tolerance : float
+        ``eps_t`` [m] (> 0).
+    obstacle_clearance : float
+        ``eps_o`` [m] (>= 0).
+    bevel : str
+        ``"left"``, ``"right"`` or ``"either"`` (plan both, return the shorter feasible one).
+    max_planning_time : float
+        Budget [s] of the search; ``<= 0`` or ``inf`` means no budget. The final verification
+        simulation always runs (a plan is never returned unverified).
+    """
+
+    target: Any
+    obstacles: tuple = ()
+    limits: Any = None
+    target_tolerance: float = 1e-3
+    obstacle_clearance: float = 0.0
+    bevel: str = "either"
+    max_planning_time: float = math.inf
+
+    @classmethod
+    def from_scene(cls, scene: Any, **overrides: Any) -> "PlanningProblem":
+        """The request a scene describes (target, obstacles, limits, tolerances), overridable."""
+        values = dict(
+            target=None if scene.target is None else np.asarray(scene.target, dtype=float),
+            obstacles=tuple(scene.obstacles),
+            limits=scene.insertion,
+            target_tolerance=float(scene.tolerances.target),
+            obstacle_clearance=float(scene.tolerances.clearance),
+        )
+        values.update(overrides)
+        return cls(**values)
+
+
+@dataclass(frozen=True)
+class Plan:
+    """A plan ``X = (y0, theta, bevel, d)``: location [m], angle [rad], bevel, depth [m]."""
+
+    y0: float
+    theta: float
+    bevel: str
+    d: float
+
+
+@dataclass(frozen=True)
+class BevelSummary:
+    """Verified best plan of one bevel (``plan`` is None if that bevel was not searched)."""
+
+    bevel: str
+    plan: Plan | None
+    feasible: bool
+    tip_error: float
+    min_clearance: float
+    violated: tuple[str, ...]
+    path: np.ndarray
+    s: np.ndarray
+
+
+@dataclass(frozen=True)
+class PlanResult:
+    """Result of :func:`plan_insertion` (always returned; only programming errors raise).
+
+    Attributes
+    ----------
+    status : PlanStatus
+    message : str
+    feasible : bool
+        True only if the verification re-simulation meets every constraint.
+    plan : Plan or None
+        Best plan (None only for invalid requests or when nothing was evaluated).
+    path, s : ndarray
+        Verified material path to depth ``plan.d`` and its arc lengths (empty if no plan).
+    tip_error : float
+        ``||p_d - t||`` [m] of the verification (nan if no plan).
+    min_clearance : float
+        Smallest signed obstacle clearance [m] on the verified path (inf without obstacles).
+    violated : tuple of str
+        Constraint names violated by the verified plan: ``"target"``, ``"clearance"``,
+        ``"insertion:<status>"`` (the insertion stopped before ``d``), ``"limits"``.
+    simulations : int
+        Calls of the simulator and of the verify simulator.
+    seed_evaluations : int
+        Calls of the (cheap) seed model.
+    iterations : int
+    wall_time_s : float
+    straight_reachable : bool
+        Whether a straight rigid needle within the limits could reach the target within
+        ``eps_t`` keeping the clearance.
+    per_bevel : dict
+        ``bevel -> BevelSummary`` for every bevel searched.
+    method : str
+    """
+
+    status: PlanStatus
+    message: str
+    feasible: bool
+    plan: Plan | None
+    path: np.ndarray
+    s: np.ndarray
+    tip_error: float
+    min_clearance: float
+    violated: tuple[str, ...]
+    simulations: int
+    seed_evaluations: int
+    iterations: int
+    wall_time_s: float
+    straight_reachable: bool
+    per_bevel: dict = field(default_factory=dict)
+    method: str = "default"
+
+
+@dataclass(frozen=True)
+class IterationInfo:
+    """Progress passed to the per-iteration callback."""
+
+    iteration: int
+    bevel: str
+    best_cost: float  # best d [m] of a feasible candidate, else inf
+    best_plan: Plan | None
+    elapsed_s: float
+    simulations: int
+
+
+class PlanningCancelled(Exception):  # noqa: N818 (name fixed by the API contract)
+    """Raise from the callback (or return True) to cancel planning; CANCELLED is returned."""
+
+
+class _StopError(Exception):
+    def __init__(self, status: PlanStatus) -> None:
+        super().__init__(status.name)
+        self.status = status
+
+
+# --------------------------------------------------------------------------------------------
+# validation
+# --------------------------------------------------------------------------------------------
+def _finite(*values: Any) -> bool:
+    try:
+        return all(math.isfinite(float(v)) for v in values)
+    except (TypeError, ValueError):
+        return False
+
+
+def validate_problem(
+    problem: PlanningProblem,
+    tissue_boundary: np.ndarray,
+    rigid_polygons: Sequence[np.ndarray] = (),
+) -> tuple[PlanStatus, str, tuple[np.ndarray, ...]] | None:
+    """Check a request; None if valid, else ``(INVALID_* status, message, ())``.
+
+    On success the normalized (CCW) obstacles are available through :func:`normalized_obstacles`.
+    """
+    p = problem
+    if p.bevel not in ("left", "right", "either"):
+        msg = f"bevel must be left, right or either (got {p.bevel!r})"
+        return PlanStatus.INVALID_REQUEST, msg, ()
+    if not _finite(p.max_planning_time) and not (
+        isinstance(p.max_planning_time, (int, float)) and p.max_planning_time == math.inf
+    ):
+        return PlanStatus.INVALID_REQUEST, f"max_planning_time is {p.max_planning_time!r}", ()
+    if p.target is None:
+        return PlanStatus.INVALID_REQUEST, "no target given", ()
+    try:
+        target = np.asarray(p.target, dtype=float).reshape(-1)
+    except (TypeError, ValueError):
+        return PlanStatus.INVALID_REQUEST, f"target is not a point: {p.target!r}", ()
+    if target.shape != (2,) or not np.all(np.isfinite(target)):
+        msg = f"target must be 2 finite numbers (got {p.target!r})"
+        return PlanStatus.INVALID_REQUEST, msg, ()
+    lim = p.limits
+    if lim is None:
+        return PlanStatus.INVALID_LIMITS, "no insertion limits given", ()
+    if not _finite(lim.d_max) or lim.d_max <= 0.0:
+        msg = f"d_max must be positive and finite (got {lim.d_max!r})"
+        return PlanStatus.INVALID_D_MAX, msg, ()
+    if not _finite(lim.z0, lim.y_min, lim.y_max, lim.theta_min, lim.theta_max):
+        return PlanStatus.INVALID_LIMITS, f"limits must be finite numbers (got {lim!r})", ()
+    if lim.y_min > lim.y_max:
+        return PlanStatus.INVALID_LIMITS, f"y_min {lim.y_min} > y_max {lim.y_max}", ()
+    if lim.theta_min > lim.theta_max:
+        msg = f"theta_min {lim.theta_min} > theta_max {lim.theta_max}"
+        return PlanStatus.INVALID_LIMITS, msg, ()
+    if lim.theta_min < -THETA_STABLE - 1e-12 or lim.theta_max > THETA_STABLE + 1e-12:
+        return (
+            PlanStatus.INVALID_LIMITS,
+            f"theta limits [{math.degrees(lim.theta_min):.3g}°, "
+            f"{math.degrees(lim.theta_max):.3g}°]"
+            " exceed the simulation's stability range ±45°",
+            (),
+        )
+    if not _finite(p.target_tolerance, p.obstacle_clearance):
+        return PlanStatus.INVALID_TOLERANCE, "tolerances must be finite numbers", ()
+    if p.target_tolerance <= 0.0:
+        return PlanStatus.INVALID_TOLERANCE, f"eps_t must be > 0 (got {p.target_tolerance})", ()
+    if p.obstacle_clearance < 0.0:
+        return PlanStatus.INVALID_TOLERANCE, f"eps_o must be >= 0 (got {p.obstacle_clearance})", ()
+    obstacles = []
+    for i, o in enumerate(p.obstacles):
+        try:
+            obstacles.append(normalize_polygon(o, f"obstacles[{i}]", error=InvalidRequestError))
+        except NeedlePlannerError as exc:
+            return PlanStatus.INVALID_OBSTACLES, str(exc), ()
+    if len(obstacles) > 1:
+        import shapely
+
+        shapes = [shapely.Polygon(o) for o in obstacles]
+        for i in range(len(shapes)):
+            for j in range(i + 1, len(shapes)):
+                area = shapes[i].intersection(shapes[j]).area
+                if area > 1e-12 * min(shapes[i].area, shapes[j].area):
+                    return (
+                        PlanStatus.INVALID_OBSTACLES,
+                        f"obstacles[{i}] and obstacles[{j}] overlap (area {area:.3g} m^2)",
+                        (),
+                    )
+    if not bool(point_in_polygon(target, tissue_boundary)):
+        return PlanStatus.INVALID_TARGET_OUTSIDE_TISSUE, f"target {target.tolist()} is outside", ()
+    for i, r in enumerate(rigid_polygons):
+        if bool(point_in_polygon(target, r)):
+            return PlanStatus.INVALID_TARGET_IN_RIGID, f"target is inside rigid region {i}", ()
+    for i, o in enumerate(obstacles):
+        if bool(point_in_polygon(target, o, tol=0.0)):
+            return PlanStatus.INVALID_TARGET_IN_OBSTACLE, f"target is inside obstacles[{i}]", ()
+    return None
+
+
+def normalized_obstacles(problem: PlanningProblem) -> tuple[np.ndarray, ...]:
+    """The request's obstacles as CCW float64 arrays (raises InvalidRequestError if invalid)."""
+    return tuple(
+        normalize_polygon(o, f"obstacles[{i}]", error=InvalidRequestError)
+        for i, o in enumerate(problem.obstacles)
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# straight-needle reachability
+# --------------------------------------------------------------------------------------------
+def straight_reachable(
+    problem: PlanningProblem,
+    rigid_polygons: Sequence[np.ndarray] = (),
+    obstacles: ObstacleSet | None = None,
+    n_y: int = 401,
+    n_theta: int = 9,
+) -> bool:
+    """Whether a straight rigid needle within the limits reaches the target disk, keeping clear.
+
+    A straight line from ``p0 = (y0, z0)`` reaches the target within ``eps_t`` iff it passes
+    through the target disk; the checked segment runs from ``p0`` to the point nearest the
+    target (its length must be ``<= d_max``) and must keep ``eps_o`` from every obstacle and
+    not cross a rigid region. Dense check: ``n_y`` locations times ``n_theta`` angles inside
+    the reaching window of each location.
+    """
+    lim = problem.limits
+    t = np.asarray(problem.target, dtype=float)
+    eps_t = float(problem.target_tolerance)
+    obs = obstacles if obstacles is not None else ObstacleSet(normalized_obstacles(problem))
+    ys = np.linspace(lim.y_min, lim.y_max, n_y if lim.y_max > lim.y_min else 1)
+    rel = t[None, :] - np.stack([ys, np.full_like(ys, lim.z0)], axis=1)
+    dist = np.hypot(rel[:, 0], rel[:, 1])
+    aim = np.arctan2(rel[:, 0], rel[:, 1])
+    half = np.arcsin(np.clip(eps_t / np.maximum(dist, 1e-300), 0.0, 1.0))
+    frac = np.linspace(-1.0, 1.0, n_theta)
+    th = aim[:, None] + half[:, None] * frac[None, :]
+    th = np.clip(th, lim.theta_min, lim.theta_max)
+    off = th - aim[:, None]
+    perp = dist[:, None] * np.abs(np.sin(off))
+    along = dist[:, None] * np.cos(off)
+    ok = (perp <= eps_t) & (along > 0.0) & (along <= lim.d_max)
+    rows, cols = np.nonzero(ok)
+    if rows.size == 0:
+        return False
+    import shapely
+
+    starts = np.stack([ys[rows], np.full(rows.size, lim.z0)], axis=1)
+    q = np.stack([np.sin(th[rows, cols]), np.cos(th[rows, cols])], axis=1)
+    ends = starts + along[rows, cols][:, None] * q
+    lines = shapely.linestrings(np.stack([starts, ends], axis=1))
+    clear = np.ones(rows.size, dtype=bool)
+    if len(obs):
+        blocked = shapely.union_all([shapely.Polygon(o) for o in obs.polygons])
+        dist = shapely.distance(blocked, lines)
+        clear &= ~shapely.intersects(blocked, lines) & (dist >= problem.obstacle_clearance)
+    if rigid_polygons:
+        bone = shapely.union_all([shapely.Polygon(r) for r in rigid_polygons])
+        clear &= ~shapely.intersects(bone, lines)
+    return bool(np.any(clear))
+
+
+# --------------------------------------------------------------------------------------------
+# planning context: counters, budget, callback, candidates
+# --------------------------------------------------------------------------------------------
+@dataclass
+class _Candidate:
+    y0: float
+    theta: float
+    bevel: str
+    d: float
+    tip_error: float
+    min_clearance: float
+    violation: float
+    source: str
+
+    def feasible(self, eps_t: float, eps_o: float) -> bool:
+        return self.tip_error <= eps_t and self.min_clearance >= eps_o
+
+    def merit(self, eps_t: float, eps_o: float) -> tuple[int, float]:
+        """Sort key: feasible first by d, then by constraint violation."""
+        if self.feasible(eps_t, eps_o):
+            return (0, self.d)
+        excess = max(self.tip_error - eps_t, 0.0) + max(eps_o - self.min_clearance, 0.0)
+        return (1, excess + self.violation)
+
+
+class _Context:
+    def __init__(
+        self,
+        problem: PlanningProblem,
+        simulator: PathSimulator,
+        obstacles: ObstacleSet,
+        callback: Callable[[IterationInfo], Any] | None,
+    ) -> None:
+        self.problem = problem
+        self.simulator = simulator
+        self.obstacles = obstacles
+        self.callback = callback
+        self.t0 = time.perf_counter()
+        budget = float(problem.max_planning_time)
+        self.deadline = self.t0 + budget if (budget > 0.0 and math.isfinite(budget)) else math.inf
+        self.simulations = 0
+        self.seed_evaluations = 0
+        self.iterations = 0
+        self.target = np.asarray(problem.target, dtype=float)
+        self.eps_t = float(problem.target_tolerance)
+        self.eps_o = float(problem.obstacle_clearance)
+        self.best: dict[str, _Candidate] = {}
+        self.sample_step = default_sample_step(obstacles, self.eps_o)
+
+    def elapsed(self) -> float:
+        return time.perf_counter() - self.t0
+
+    def check_time(self) -> None:
+        if time.perf_counter() > self.deadline:
+            raise _StopError(PlanStatus.TIMEOUT)
+
+    def simulate(self, y0: float, theta: float, bevel: str, depth: float) -> Any:
+        self.check_time()
+        self.simulations += 1
+        return self.simulator.simulate_path(float(y0), float(theta), bevel, float(depth))
+
+    def offer(self, cand: _Candidate) -> None:
+        old = self.best.get(cand.bevel)
+        if old is None or cand.merit(self.eps_t, self.eps_o) < old.merit(self.eps_t, self.eps_o):
+            self.best[cand.bevel] = cand
+
+    def best_overall(self) -> _Candidate | None:
+        if not self.best:
+            return None
+        return min(self.best.values(), key=lambda c: c.merit(self.eps_t, self.eps_o))
+
+    def iteration(self, bevel: str) -> None:
+        self.iterations += 1
+        if self.callback is None:
+            return
+        best = self.best_overall()
+        feasible = best is not None and best.feasible(self.eps_t, self.eps_o)
+        info = IterationInfo(
+            iteration=self.iterations,
+            bevel=bevel,
+            best_cost=best.d if feasible else math.inf,
+            best_plan=None if best is None else Plan(best.y0, best.theta, best.bevel, best.d),
+            elapsed_s=self.elapsed(),
+            simulations=self.simulations,
+        )
+        try:
+            stop = self.callback(info)
+        except PlanningCancelled:
+            raise _StopError(PlanStatus.CANCELLED) from None
+        if stop is True:
+            raise _StopError(PlanStatus.CANCELLED)
+
+    def assess(self, path: np.ndarray, s: np.ndarray) -> tuple[float, float, float, float]:
+        """(d implied, tip error, violation integral, min clearance) of a path."""
+        near = path_point_nearest(path, s, self.target)
+        viol, cmin = violation_integral(
+            path, s, self.obstacles, self.eps_o, self.sample_step, depth=near.d
+        )
+        return near.d, near.distance, viol, cmin
+
+
+def _as_arrays(sim: Any) -> tuple[np.ndarray, np.ndarray, str, str]:
+    path = np.asarray(sim.path, dtype=float)
+    s = np.asarray(sim.s, dtype=float)
+    return path, s, str(sim.status), str(getattr(sim, "message", ""))
+
+
+# --------------------------------------------------------------------------------------------
+# the paper's method
+# --------------------------------------------------------------------------------------------
+#: initial penalty factor mu [1/m] of the paper's method (10 mm of tip error weighs 10 mm of d)
+PAPER_MU0 = 100.0
+PAPER_PROBLEMS = 4
+PAPER_ITERATIONS = 10
+
+
+def _transform_path(path: np.ndarray, p0: np.ndarray, dy: float, dtheta: float) -> np.ndarray:
+    """The path-transform model: rotate about ``p0`` by ``dtheta``, then translate by ``dy``."""
+    out = rotate_points(path, p0, dtheta) if dtheta != 0.0 else path.copy()
+    out[:, 0] += dy
+    return out
+
+
+def _paper_bevel(ctx: _Context, bevel: str, start: tuple[float, float] | None) -> None:
+    p = ctx.problem
+    lim = p.limits
+    span = np.array([lim.y_max - lim.y_min, lim.theta_max - lim.theta_min])
+    lo = np.array([lim.y_min, lim.theta_min])
+    hi = np.array([lim.y_max, lim.theta_max])
+    x = 0.5 * (lo + hi) if start is None else np.clip(np.asarray(start, dtype=float), lo, hi)
+    free = span > 0.0
+    # finite-difference steps of the path transforms: 0.1 mm and 0.01°... scaled by the box
+    h = np.array([1e-4, math.radians(0.05)])
+    mu = PAPER_MU0
+    step = 0.25  # trial step length in box-scaled units, adapted between iterations
+
+    def f_of(path: np.ndarray, s: np.ndarray, mu_: float) -> float:
+        return penalty_objective(
+            path, s, ctx.target, ctx.obstacles, ctx.eps_t, ctx.eps_o, mu_, ctx.sample_step
+        ).f
+
+    for _problem in range(PAPER_PROBLEMS):
+        for _it in range(PAPER_ITERATIONS):
+            sim = ctx.simulate(x[0], x[1], bevel, lim.d_max)
+            path, s, _status, _ = _as_arrays(sim)
+            d, err, viol, cmin = ctx.assess(path, s)
+            ctx.offer(_Candidate(x[0], x[1], bevel, d, err, cmin, viol, "paper"))
+            p0 = np.array([x[0], lim.z0])
+            f0 = f_of(path, s, mu)
+            grad = np.zeros(2)
+            for k in range(2):
+                if not free[k]:
+                    continue
+                dv = np.zeros(2)
+                dv[k] = h[k]
+                fp = f_of(_transform_path(path, p0, dv[0], dv[1]), s, mu)
+                fm = f_of(_transform_path(path, p0, -dv[0], -dv[1]), s, mu)
+                grad[k] = (fp - fm) / (2.0 * h[k]) * span[k]  # gradient in box units
+            gnorm = float(np.linalg.norm(grad))
+            if gnorm > 0.0:
+                alpha = min(0.5, 2.0 * step) / gnorm
+                accepted = False
+                for _bt in range(30):
+                    xn = np.clip(x - alpha * grad * span, lo, hi)
+                    dx = xn - x
+                    if not np.any(dx):
+                        break
+                    fn = f_of(_transform_path(path, p0, dx[0], dx[1]), s, mu)
+                    decrease = float(np.dot(grad, dx / np.where(span > 0, span, 1.0)))
+                    if fn <= f0 + 1e-4 * decrease:
+                        accepted = True
+                        break
+                    alpha *= 0.5
+                if accepted:
+                    step = float(np.linalg.norm(dx / np.where(span > 0, span, 1.0)))
+                    x = xn
+            ctx.iteration(bevel)
+        mu *= 10.0
+    # the final iterate is simulated to d_max to imply its depth
+    sim = ctx.simulate(x[0], x[1], bevel, lim.d_max)
+    path, s, _status, _ = _as_arrays(sim)
+    d, err, viol, cmin = ctx.assess(path, s)
+    ctx.offer(_Candidate(x[0], x[1], bevel, d, err, cmin, viol, "paper"))
+
+
+# --------------------------------------------------------------------------------------------
+# the default method
+# --------------------------------------------------------------------------------------------
+#: seeding grid size (locations x angles) of the default method
+GRID_Y = 41
+GRID_THETA = 41
+#: distinct seeds refined per bevel
+MAX_SEEDS = 3
+#: space-mapping iterations per seed
+MAX_SPACE_MAPPING = 6
+#: the kinematic (corrected) model is solved for a tip within this fraction of eps_t ...
+COARSE_AIM = 0.5
+#: ... and a simulated path is accepted at its first point within this fraction of eps_t
+#: (the rest of eps_t is margin for the verification re-simulation)
+FINE_AIM = 0.75
+
+
+def _grid_assess(ctx: _Context, seed: Any, bevel: str) -> dict[str, np.ndarray]:
+    """Kinematic batch over the (y0, theta) grid: implied d, tip error, min clearance."""
+    lim = ctx.problem.limits
+    ny = GRID_Y if lim.y_max > lim.y_min else 1
+    nt = GRID_THETA if lim.theta_max > lim.theta_min else 1
+    ys = np.linspace(lim.y_min, lim.y_max, ny)
+    ts = np.linspace(lim.theta_min, lim.theta_max, nt)
+    Y, T = np.meshgrid(ys, ts, indexing="ij")
+    y, th = Y.ravel(), T.ravel()
+    if hasattr(seed, "simulate_batch"):
+        batch = seed.simulate_batch(y, th, bevel, lim.d_max)
+        pts, ss = batch.points, batch.s
+    else:
+        paths = [seed.simulate_path(a, b, bevel, lim.d_max) for a, b in zip(y, th)]
+        m = max(len(p.s) for p in paths)
+        pts = np.empty((y.size, m, 2))
+        ss = np.empty((y.size, m))
+        for i, p in enumerate(paths):
+            k = len(p.s)
+            pts[i, :k], ss[i, :k] = p.path, p.s
+            pts[i, k:], ss[i, k:] = p.path[-1], p.s[-1]
+    ctx.seed_evaluations += y.size
+    t = ctx.target
+    a = pts[:, :-1]
+    e = pts[:, 1:] - a
+    ee = np.einsum("nij,nij->ni", e, e)
+    f = np.clip(np.einsum("nij,nij->ni", t - a, e) / np.maximum(ee, 1e-300), 0.0, 1.0)
+    cl = a + f[..., None] * e
+    dist = np.hypot(cl[..., 0] - t[0], cl[..., 1] - t[1])
+    idx = np.argmin(dist, axis=1)
+    rows = np.arange(y.size)
+    err = dist[rows, idx]
+    d = ss[rows, idx] + f[rows, idx] * (ss[rows, idx + 1] - ss[rows, idx])
+    if len(ctx.obstacles):
+        # clearance only where it can matter: up to d and near the obstacles' bounding box
+        # (elsewhere it exceeds eps_o + 1 mm, which ranks the same)
+        lo, hi = ctx.obstacles.bbox
+        pad = ctx.eps_o + 1e-3
+        need = (ss <= d[:, None] + 1e-12) & np.all(
+            (pts >= lo - pad) & (pts <= hi + pad), axis=-1
+        )
+        c = np.full(ss.shape, np.inf)
+        c[~need & (ss <= d[:, None] + 1e-12)] = pad
+        if np.any(need):
+            c[need] = ctx.obstacles.signed_clearance_fast(pts[need])
+        cmin = c.min(axis=1)
+    else:
+        cmin = np.full(y.size, np.inf)
+    return {"y0": y, "theta": th, "d": d, "err": err, "cmin": cmin, "shape": np.array([ny, nt])}
+
+
+@dataclass
+class _Seeds:
+    """Grid seeds of one bevel: grid plans ``(y0, theta, d)`` in order and the grid error."""
+
+    bevel: str
+    plans: list[tuple[float, float, float]]
+    slack: float  # how much shorter than its grid d a seed's optimum can be [m]
+
+
+def _select_seeds(ctx: _Context, grid: dict[str, np.ndarray], bevel: str) -> _Seeds:
+    """Distinct promising grid points: near the target, clear of obstacles, short first."""
+    lim = ctx.problem.limits
+    ny, nt = (int(v) for v in grid["shape"])
+    dy = (lim.y_max - lim.y_min) / max(ny - 1, 1)
+    dth = (lim.theta_max - lim.theta_min) / max(nt - 1, 1)
+    reach = float(np.median(grid["d"]))
+    thr = ctx.eps_t + 0.75 * (dy + reach * dth)
+    err, cmin, d = grid["err"], grid["cmin"], grid["d"]
+    ok = (err <= thr) & (cmin >= ctx.eps_o)
+    order = np.flatnonzero(ok)[np.argsort(d[ok], kind="stable")]
+    if order.size == 0:
+        # nothing clean: rank by a crude penalty so the refinement can still try
+        score = d + 10.0 * (np.maximum(err - ctx.eps_t, 0.0) + np.maximum(ctx.eps_o - cmin, 0))
+        order = np.argsort(score, kind="stable")
+    iy, it = np.unravel_index(np.arange(err.size), (ny, nt))
+    chosen: list[int] = []
+    for k in order:
+        if all(abs(iy[k] - iy[c]) + abs(it[k] - it[c]) > 3 for c in chosen):
+            chosen.append(int(k))
+        if len(chosen) >= MAX_SEEDS:
+            break
+    for k in chosen[:1]:
+        # the best grid point is a candidate already (numbers from the seed model)
+        ctx.offer(
+            _Candidate(float(grid["y0"][k]), float(grid["theta"][k]), bevel, float(d[k]),
+                       float(err[k]), float(cmin[k]), 0.0, "grid")
+        )
+    plans = [(float(grid["y0"][k]), float(grid["theta"][k]), float(d[k])) for k in chosen]
+    return _Seeds(bevel, plans, slack=thr)
+
+
+class _CorrectedModel:
+    """Kinematic path plus a fixed correction ``delta(s)`` (space mapping of the fine model)."""
+
+    def __init__(self, ctx: _Context, seed: Any, bevel: str) -> None:
+        self.ctx = ctx
+        self.seed = seed
+        self.bevel = bevel
+        self.delta_s = np.zeros(1)
+        self.delta = np.zeros((1, 2))
+        self._cache: dict[tuple[float, float], tuple[np.ndarray, np.ndarray]] = {}
+
+    def set_delta(self, s: np.ndarray, delta: np.ndarray) -> None:
+        self.delta_s, self.delta = s, delta
+
+    def coarse(self, y0: float, theta: float) -> tuple[np.ndarray, np.ndarray]:
+        key = (float(y0), float(theta))
+        hit = self._cache.get(key)
+        if hit is None:
+            self.ctx.seed_evaluations += 1
+            d_max = self.ctx.problem.limits.d_max
+            sim = self.seed.simulate_path(key[0], key[1], self.bevel, d_max)
+            hit = (np.asarray(sim.path, dtype=float), np.asarray(sim.s, dtype=float))
+            if len(self._cache) > 256:
+                self._cache.clear()
+            self._cache[key] = hit
+        return hit
+
+    def path(self, y0: float, theta: float) -> tuple[np.ndarray, np.ndarray]:
+        path, s = self.coarse(y0, theta)
+        if self.delta_s.size > 1:
+            dyz = np.stack(
+                [np.interp(s, self.delta_s, self.delta[:, k]) for k in range(2)], axis=1
+            )
+            path = path + dyz
+        return path, s
+
+
+def _point_at(path: np.ndarray, s: np.ndarray, d: float) -> np.ndarray:
+    return np.stack([np.interp(d, s, path[:, 0]), np.interp(d, s, path[:, 1])])
+
+
+def _refine_on_model(
+    ctx: _Context, model: _CorrectedModel, x0: tuple[float, float, float]
+) -> tuple[float, float, float] | None:
+    """Min d s.t. |p(d; y0, theta) - t| <= COARSE_AIM eps_t and clearance >= eps_o (SLSQP).
+
+    ``p`` is the (corrected) kinematic model; returns None when SLSQP ends infeasible.
+    """
+    from scipy.optimize import minimize
+
+    lim = ctx.problem.limits
+    lo = np.array([lim.y_min, lim.theta_min, 0.0])
+    hi = np.array([lim.y_max, lim.theta_max, lim.d_max])
+    span = np.where(hi > lo, hi - lo, 1.0)
+    free = hi > lo
+    scale = lim.d_max
+    margin = max(0.02 * ctx.eps_o, 1e-5) if len(ctx.obstacles) else 0.0
+    x0a = np.clip(np.asarray(x0, dtype=float), lo, hi)
+    r_c = COARSE_AIM * ctx.eps_t
+
+    def full(u: np.ndarray) -> np.ndarray:
+        x = x0a.copy()
+        x[free] = lo[free] + u * span[free]
+        return x
+
+    def tip_residual(u: np.ndarray) -> np.ndarray:
+        ctx.check_time()
+        x = full(u)
+        path, s = model.path(x[0], x[1])
+        return (_point_at(path, s, x[2]) - ctx.target) / scale
+
+    def tip_slack(u: np.ndarray) -> float:
+        r = tip_residual(u)
+        return float((r_c / scale) ** 2 - r @ r) * 1e4
+
+    def clearance(u: np.ndarray) -> float:
+        x = full(u)
+        path, s = model.path(x[0], x[1])
+        _, cmin = violation_integral(
+            path, s, ctx.obstacles, ctx.eps_o, ctx.sample_step, depth=x[2]
+        )
+        return (min(cmin, 1.0) - ctx.eps_o - margin) / scale
+
+    cons = [{"type": "ineq", "fun": tip_slack}]
+    if len(ctx.obstacles):
+        cons.append({"type": "ineq", "fun": clearance})
+    u0 = (x0a[free] - lo[free]) / span[free]
+    nf = int(free.sum())
+    grad_d = np.zeros(nf)
+    grad_d[-1] = span[2] / scale
+    res = minimize(
+        lambda u: full(u)[2] / scale,
+        u0,
+        jac=lambda u: grad_d,
+        method="SLSQP",
+        bounds=[(0.0, 1.0)] * nf,
+        constraints=cons,
+        options={"maxiter": 60, "ftol": 1e-12},
+    )
+    u = np.clip(res.x, 0.0, 1.0)
+    x = full(u)
+    tip_ok = float(np.linalg.norm(tip_residual(u))) * scale <= r_c * (1.0 + 1e-3) + 1e-9
+    clear_ok = (not len(ctx.obstacles)) or clearance(u) >= -1e-9
+    if not (tip_ok and clear_ok):
+        return None
+    return float(x[0]), float(x[1]), float(x[2])
+
+
+def _space_map(ctx: _Context, seed: Any, bevel: str, x: tuple[float, float, float]) -> bool:
+    """Space mapping from a kinematic optimum onto the simulator; True when on target."""
+    lim = ctx.problem.limits
+    cut = float(getattr(seed, "cut_step", 1e-3))
+    r_f = FINE_AIM * ctx.eps_t
+    model = _CorrectedModel(ctx, seed, bevel)
+    for _ in range(MAX_SPACE_MAPPING):
+        depth = min(lim.d_max, x[2] + max(0.08 * x[2], 6.0 * cut))
+        sim = ctx.simulate(x[0], x[1], bevel, depth)
+        path, s, status, _ = _as_arrays(sim)
+        d, err, viol, cmin = ctx.assess(path, s)
+        ctx.offer(_Candidate(x[0], x[1], bevel, d, err, cmin, viol, "nearest"))
+        success = False
+        hit = path_first_within(path, s, ctx.target, r_f)
+        if hit is not None:
+            viol_e, cmin_e = violation_integral(
+                path, s, ctx.obstacles, ctx.eps_o, ctx.sample_step, depth=hit[0]
+            )
+            err_e = float(np.hypot(*(hit[1] - ctx.target)))
+            ctx.offer(_Candidate(x[0], x[1], bevel, hit[0], err_e, cmin_e, viol_e, "entry"))
+            success = cmin_e >= ctx.eps_o
+        ctx.iteration(bevel)
+        if success:
+            return True
+        cpath, cs = model.coarse(x[0], x[1])
+        cp = np.stack([np.interp(s, cs, cpath[:, k]) for k in range(2)], axis=1)
+        model.set_delta(s, path - cp)
+        xn = _refine_on_model(ctx, model, x)
+        if xn is None or (abs(xn[0] - x[0]) < 1e-9 and abs(xn[1] - x[1]) < 1e-9):
+            return False
+        x = xn
+    return False
+
+
+def _default_bevel(ctx: _Context, seed: Any, seeds: _Seeds) -> None:
+    """Refine the seeds of one bevel lazily (shortest grid d first) until one succeeds.
+
+    A later seed is tried only if its grid depth could still beat the best feasible plan.
+    """
+    model = _CorrectedModel(ctx, seed, seeds.bevel)
+    done: list[tuple[float, float, float]] = []
+    for x0 in seeds.plans:
+        best = ctx.best.get(seeds.bevel)
+        if best is not None and best.feasible(ctx.eps_t, ctx.eps_o):
+            if x0[2] - seeds.slack >= best.d:
+                continue
+        xr = _refine_on_model(ctx, model, x0)
+        if xr is None:
+            continue
+        if any(abs(xr[0] - u[0]) < 1e-5 and abs(xr[1] - u[1]) < 1e-4 for u in done):
+            continue  # converged to a local optimum already mapped
+        done.append(xr)
+        _space_map(ctx, seed, seeds.bevel, xr)
+
+
+# --------------------------------------------------------------------------------------------
+# verification and the public entry point
+# --------------------------------------------------------------------------------------------
+def _verify(
+    ctx: _Context, verifier: PathSimulator, cand: _Candidate
+) -> tuple[BevelSummary, Plan]:
+    lim = ctx.problem.limits
+    plan = Plan(float(cand.y0), float(cand.theta), cand.bevel, float(min(cand.d, lim.d_max)))
+    ctx.simulations += 1
+    sim = verifier.simulate_path(plan.y0, plan.theta, plan.bevel, plan.d)
+    path, s, status, message = _as_arrays(sim)
+    tip = path[-1]
+    tip_error = float(np.hypot(*(tip - ctx.target)))
+    viol, cmin = violation_integral(path, s, ctx.obstacles, ctx.eps_o, ctx.sample_step)
+    violated: list[str] = []
+    reached = status == "completed" and s[-1] >= plan.d - 1e-9
+    if not reached:
+        violated.append(f"insertion:{status}")
+    if not tip_error <= ctx.eps_t:
+        violated.append("target")
+    if not cmin >= ctx.eps_o:
+        violated.append("clearance")
+    in_limits = (
+        lim.y_min <= plan.y0 <= lim.y_max
+        and lim.theta_min <= plan.theta <= lim.theta_max
+        and 0.0 <= plan.d <= lim.d_max
+    )
+    if not in_limits:
+        violated.append("limits")
+    summary = BevelSummary(
+        bevel=plan.bevel,
+        plan=plan,
+        feasible=not violated,
+        tip_error=tip_error,
+        min_clearance=cmin,
+        violated=tuple(violated),
+        path=path,
+        s=s,
+    )
+    return summary, plan
+
+
+def plan_insertion(
+    problem: PlanningProblem,
+    simulator: PathSimulator,
+    *,
+    tissue_boundary: np.ndarray,
+    rigid_polygons: Sequence[np.ndarray] = (),
+    method: str = "default",
+    seed_simulator: PathSimulator | None = None,
+    verify_simulator: PathSimulator | None = None,
+    callback: Callable[[IterationInfo], Any] | None = None,
+    initial_plan: tuple[float, float] | None = None,
+) -> PlanResult:
+    """Plan an insertion; always returns a :class:`PlanResult`.
+
+    Parameters
+    ----------
+    problem : PlanningProblem
+        The request (validated here; invalid requests give an ``INVALID_*`` status).
+    simulator : PathSimulator
+        The deforming-tissue simulation used by the search.
+    tissue_boundary : ndarray
+        Tissue polygon [m] (for validation).
+    rigid_polygons : sequence of ndarray
+        Rigid regions [m] (validation and the straight-needle check).
+    method : str
+        ``"default"`` or ``"paper"``.
+    seed_simulator : PathSimulator, optional
+        Cheap model for the default method's seeding (a ``KinematicSimulator``; it should have
+        ``simulate_batch``). Required by ``method="default"``.
+    verify_simulator : PathSimulator, optional
+        Re-simulates the returned plan (default: ``simulator``).
+    callback : callable, optional
+        ``callback(IterationInfo)`` once per iteration; returning True or raising
+        :class:`PlanningCancelled` cancels (status CANCELLED, best plan so far).
+    initial_plan : (y0, theta), optional
+        Start of the paper's method (default: the middle of the limits).
+    """
+    t0 = time.perf_counter()
+    if method not in ("default", "paper"):
+        raise ValueError(f"method must be 'default' or 'paper' (got {method!r})")
+    invalid = validate_problem(problem, tissue_boundary, rigid_polygons)
+    empty = np.zeros((0, 2))
+    if invalid is not None:
+        status, message, _ = invalid
+        return PlanResult(
+            status, f"{STATUS_MESSAGES[status]}: {message}", False, None, empty, np.zeros(0),
+            math.nan, math.nan, (), 0, 0, 0, time.perf_counter() - t0, False, {}, method,
+        )
+    problem = replace(
+        problem,
+        target=np.asarray(problem.target, dtype=float).reshape(2),
+        obstacles=normalized_obstacles(problem),
+    )
+    obstacles = ObstacleSet(problem.obstacles)
+    ctx = _Context(problem, simulator, obstacles, callback)
+    verifier = verify_simulator if verify_simulator is not None else simulator
+    bevels = BEVELS if problem.bevel == "either" else (problem.bevel,)
+    reachable = straight_reachable(problem, rigid_polygons, obstacles)
+    stop_status: PlanStatus | None = None
+    try:
+        if method == "paper":
+            for b in bevels:
+                _paper_bevel(ctx, b, initial_plan)
+        else:
+            if seed_simulator is None:
+                raise ValueError("method='default' needs a seed_simulator (a KinematicSimulator)")
+            seeds = {}
+            for b in bevels:
+                seeds[b] = _select_seeds(ctx, _grid_assess(ctx, seed_simulator, b), b)
+                ctx.iteration(b)
+            order = sorted(
+                bevels, key=lambda b: seeds[b].plans[0][2] if seeds[b].plans else math.inf
+            )
+            for b in order:
+                _default_bevel(ctx, seed_simulator, seeds[b])
+    except _StopError as stop:
+        stop_status = stop.status
+
+    per_bevel: dict[str, BevelSummary] = {}
+    for b, cand in ctx.best.items():
+        per_bevel[b], _ = _verify(ctx, verifier, cand)
+    if not per_bevel:
+        status = stop_status or PlanStatus.INFEASIBLE
+        return PlanResult(
+            status, f"{STATUS_MESSAGES[status]} (no plan evaluated)", False, None, empty,
+            np.zeros(0), math.nan, math.nan, (), ctx.simulations, ctx.seed_evaluations,
+            ctx.iterations, time.perf_counter() - t0, reachable, {}, method,
+        )
+
+    def key(summary: BevelSummary) -> tuple[int, float]:
+        if summary.feasible:
+            return (0, summary.plan.d)
+        excess = max(summary.tip_error - ctx.eps_t, 0.0)
+        return (1, excess + max(ctx.eps_o - summary.min_clearance, 0.0))
+
+    best = min(per_bevel.values(), key=key)
+    if stop_status is not None:
+        status = stop_status
+    else:
+        status = PlanStatus.SUCCESS if best.feasible else PlanStatus.INFEASIBLE
+    message = STATUS_MESSAGES[status]
+    if best.violated:
+        message += f"; violated: {', '.join(best.violated)}"
+    if not reachable:
+        message += "; no straight needle within the limits reaches the target"
+    return PlanResult(
+        status=status,
+        message=message,
+        feasible=best.feasible,
+        plan=best.plan,
+        path=best.path,
+        s=best.s,
+        tip_error=best.tip_error,
+        min_clearance=best.min_clearance,
+        violated=best.violated,
+        simulations=ctx.simulations,
+        seed_evaluations=ctx.seed_evaluations,
+        iterations=ctx.iterations,
+        wall_time_s=time.perf_counter() - t0,
+        straight_reachable=reachable,
+        per_bevel=per_bevel,
+        method=method,
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# simulators of a scene and the scene-bound planner
+# --------------------------------------------------------------------------------------------
+#: fidelity names understood by :func:`build_simulators`
+FIDELITIES = ("kinematic", "balanced")
+
+
+def build_simulators(scene: Any, fidelity: str = "balanced") -> tuple[PathSimulator, Any]:
+    """Build ``(simulator, seed_simulator)`` of a scene for a fidelity name.
+
+    ``"kinematic"``: the constant-curvature model for both (rigid-tissue limit);
+    ``"balanced"``: the deforming-tissue simulation (``insertion.NeedleSimulator``) seeded by
+    the kinematic model.
+    """
+    from needle_planner.core.kinematic import KinematicSimulator
+
+    seed = KinematicSimulator.from_scene(scene)
+    if fidelity == "kinematic":
+        return seed, seed
+    if fidelity == "balanced":
+        from needle_planner.core.insertion import NeedleSimulator
+
+        return NeedleSimulator.from_scene(scene), seed
+    raise InvalidRequestError("fidelity", fidelity, f"must be one of {', '.join(FIDELITIES)}")
+
+
+def scene_rigid_polygons(scene: Any) -> tuple[np.ndarray, ...]:
+    """Polygons of the scene's rigid regions."""
+    return tuple(r.polygon for r in scene.tissue.regions if getattr(r.material, "rigid", False))
+
+
+class ScenePlanner:
+    """A scene bound once (simulators built once), planning many requests.
+
+    Parameters
+    ----------
+    scene : Scene
+    simulator : PathSimulator, optional
+        Default: built by :func:`build_simulators` at ``fidelity``.
+    seed_simulator : optional
+        Default: the scene's kinematic model.
+    method : str
+        Default method of :meth:`plan`.
+    fidelity : str
+        Fidelity name used when ``simulator`` is not given.
+    """
+
+    def __init__(
+        self,
+        scene: Any,
+        *,
+        simulator: PathSimulator | None = None,
+        seed_simulator: Any = None,
+        method: str = "default",
+        fidelity: str = "balanced",
+    ) -> None:
+        self.scene = scene
+        if simulator is None or seed_simulator is None:
+            built, seed = build_simulators(scene, fidelity)
+            simulator = simulator if simulator is not None else built
+            seed_simulator = seed_simulator if seed_simulator is not None else seed
+        self.simulator = simulator
+        self.seed_simulator = seed_simulator
+        self.method = method
+        self.tissue_boundary = np.asarray(scene.tissue.boundary, dtype=float)
+        self.rigid_polygons = scene_rigid_polygons(scene)
+
+    def problem(self, **overrides: Any) -> PlanningProblem:
+        """The scene's own request, with overrides."""
+        return PlanningProblem.from_scene(self.scene, **overrides)
+
+    def plan(
+        self,
+        problem: PlanningProblem | None = None,
+        *,
+        method: str | None = None,
+        callback: Callable[[IterationInfo], Any] | None = None,
+        verify_simulator: PathSimulator | None = None,
+    ) -> PlanResult:
+        """Plan ``problem`` (default: the scene's request)."""
+        return plan_insertion(
+            problem if problem is not None else self.problem(),
+            self.simulator,
+            tissue_boundary=self.tissue_boundary,
+            rigid_polygons=self.rigid_polygons,
+            method=method or self.method,
+            seed_simulator=self.seed_simulator,
+            verify_simulator=verify_simulator,
+            callback=callback,
+        )
