@@ -108,6 +108,9 @@ class KinematicSimulator:
         leaving through one of them reports ``"hit_fixed_boundary"``.
     """
 
+    #: an insertion to depth d ends exactly at arc length d (the planner may cut paths anywhere)
+    tip_at_depth = True
+
     def __init__(
         self,
         boundary: np.ndarray,

@@ -427,7 +427,7 @@ class PenaltyValue:
     Attributes
     ----------
     f : float
-        ``d + mu * max(err - eps_t, 0)^2 + mu * violation^2``.
+        ``d + mu max(err - eps_t, 0)^2 + mu violation^2``, lengths in ``length_unit``.
     d : float
         Implied insertion depth [m] (arc length of the path point nearest the target).
     tip_error : float
@@ -457,6 +457,7 @@ def penalty_objective(
     eps_o: float,
     mu: float,
     max_step: float | None = None,
+    length_unit: float = 1.0,
 ) -> PenaltyValue:
     """The paper's penalty objective f̂ of a path with implied depth (nearest point to target).
 
@@ -471,14 +472,20 @@ def penalty_objective(
     eps_t, eps_o : float
         Target tolerance and obstacle clearance [m].
     mu : float
-        Penalty factor [1/m] (so both penalty terms are lengths like ``d``... up to the
-        paper's mixed units: the violation term has units m^4 * mu).
+        Penalty factor, applied to lengths measured in ``length_unit``.
     max_step : float, optional
         Sample spacing for the violation integral (see :func:`violation_integral`).
+    length_unit : float
+        Unit [m] in which the objective is evaluated: ``f`` is
+        ``d/u + mu ((err - eps_t)/u)^2 + mu (V/u^2)^2`` with ``u = length_unit`` (the paper's
+        f̂ mixes a length, a squared length and a squared area, so ``mu`` only means something
+        together with a unit). The other fields of the result stay in SI units.
     """
     obs = obstacles if isinstance(obstacles, ObstacleSet) else ObstacleSet(obstacles)
     near = path_point_nearest(path, s, target)
     violation, cmin = violation_integral(path, s, obs, eps_o, max_step, depth=near.d)
-    excess = max(near.distance - eps_t, 0.0)
-    f = near.d + mu * excess * excess + mu * violation * violation
+    u = float(length_unit)
+    excess = max(near.distance - eps_t, 0.0) / u
+    area = violation / (u * u)
+    f = near.d / u + mu * excess * excess + mu * area * area
     return PenaltyValue(f, near.d, near.distance, violation, cmin, near.point)

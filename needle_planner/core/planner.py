@@ -558,8 +558,10 @@ def _as_arrays(sim: Any) -> tuple[np.ndarray, np.ndarray, str, str]:
 # --------------------------------------------------------------------------------------------
 # the paper's method
 # --------------------------------------------------------------------------------------------
-#: initial penalty factor mu [1/m] of the paper's method (10 mm of tip error weighs 10 mm of d)
-PAPER_MU0 = 100.0
+#: the paper gives neither units nor an initial mu: f̂ is evaluated with lengths in millimetres
+#: and mu = 1, 10, 100, 1000 (1 mm of excess tip error weighs 1, ..., 1000 mm of depth)
+PAPER_LENGTH_UNIT = 1e-3
+PAPER_MU0 = 1.0
 PAPER_PROBLEMS = 4
 PAPER_ITERATIONS = 10
 
@@ -586,7 +588,8 @@ def _paper_bevel(ctx: _Context, bevel: str, start: tuple[float, float] | None) -
 
     def f_of(path: np.ndarray, s: np.ndarray, mu_: float) -> float:
         return penalty_objective(
-            path, s, ctx.target, ctx.obstacles, ctx.eps_t, ctx.eps_o, mu_, ctx.sample_step
+            path, s, ctx.target, ctx.obstacles, ctx.eps_t, ctx.eps_o, mu_, ctx.sample_step,
+            length_unit=PAPER_LENGTH_UNIT,
         ).f
 
     for _problem in range(PAPER_PROBLEMS):
@@ -850,12 +853,35 @@ def _refine_on_model(
     return float(x[0]), float(x[1]), float(x[2])
 
 
+def _first_reach(
+    exact: bool, path: np.ndarray, s: np.ndarray, target: np.ndarray, radius: float
+) -> tuple[float, np.ndarray] | None:
+    """Shortest depth at which a simulated path has its tip within ``radius`` of the target.
+
+    For a simulator whose insertion to depth ``d`` ends exactly at ``s = d`` (``tip_at_depth``,
+    the kinematic model) that is the entry into the disk on a segment; otherwise (the tissue
+    simulation, whose tip advances by cut steps) it is the first path *vertex* in the disk,
+    so re-simulating to that depth ends at that very vertex.
+    """
+    if exact:
+        return path_first_within(path, s, target, radius)
+    dist = np.hypot(path[:, 0] - target[0], path[:, 1] - target[1])
+    inside = np.flatnonzero(dist <= radius)
+    if inside.size == 0:
+        return None
+    k = int(inside[0])
+    # a hair past the vertex's depth, well before the next vertex
+    nxt = float(s[k + 1] - s[k]) if k + 1 < s.size else 1e-3
+    return float(s[k] + min(1e-7, 0.01 * nxt)), path[k].copy()
+
+
 def _space_map(ctx: _Context, seed: Any, bevel: str, x: tuple[float, float, float]) -> bool:
     """Space mapping from a kinematic optimum onto the simulator; True when on target."""
     lim = ctx.problem.limits
     cut = float(getattr(seed, "cut_step", 1e-3))
     r_f = FINE_AIM * ctx.eps_t
     model = _CorrectedModel(ctx, seed, bevel)
+    sim_exact = bool(getattr(ctx.simulator, "tip_at_depth", False))
     for _ in range(MAX_SPACE_MAPPING):
         depth = min(lim.d_max, x[2] + max(0.08 * x[2], 6.0 * cut))
         sim = ctx.simulate(x[0], x[1], bevel, depth)
@@ -863,7 +889,7 @@ def _space_map(ctx: _Context, seed: Any, bevel: str, x: tuple[float, float, floa
         d, err, viol, cmin = ctx.assess(path, s)
         ctx.offer(_Candidate(x[0], x[1], bevel, d, err, cmin, viol, "nearest"))
         success = False
-        hit = path_first_within(path, s, ctx.target, r_f)
+        hit = _first_reach(sim_exact, path, s, ctx.target, r_f)
         if hit is not None:
             viol_e, cmin_e = violation_integral(
                 path, s, ctx.obstacles, ctx.eps_o, ctx.sample_step, depth=hit[0]
@@ -920,7 +946,7 @@ def _verify(
     tip_error = float(np.hypot(*(tip - ctx.target)))
     viol, cmin = violation_integral(path, s, ctx.obstacles, ctx.eps_o, ctx.sample_step)
     violated: list[str] = []
-    reached = status == "completed" and s[-1] >= plan.d - 1e-9
+    reached = status == "completed"
     if not reached:
         violated.append(f"insertion:{status}")
     if not tip_error <= ctx.eps_t:

@@ -1,0 +1,169 @@
+"""The constant-curvature kinematic needle: the rigid limit of the cutting rule."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from needle_planner.core.geometry import direction, point_in_polygon
+from needle_planner.core.kinematic import KinematicSimulator, radius_of_curvature
+
+BOX = np.array([[-0.2, 0.0], [0.2, 0.0], [0.2, 0.4], [-0.2, 0.4]])
+THETA_D = math.radians(0.2)
+CUT = 5e-4
+
+
+def circumcenter(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    m = 2.0 * np.array([b - a, c - a])
+    rhs = np.array([b @ b - a @ a, c @ c - a @ a])
+    return np.linalg.solve(m, rhs)
+
+
+def sim(**kw) -> KinematicSimulator:
+    args = dict(boundary=BOX, deflection_angle=THETA_D, cut_step=CUT, z0=-0.01)
+    args.update(kw)
+    return KinematicSimulator(**args)
+
+
+@pytest.mark.parametrize("bevel", ["left", "right"])
+def test_vertices_lie_on_the_circle_of_radius_r(bevel: str) -> None:
+    ks = sim()
+    res = ks.simulate_path(0.01, 0.2, bevel, 0.15)
+    assert res.status == "completed"
+    verts = res.path[1:]  # entry point and cut vertices (last one is a full cut step here)
+    r = radius_of_curvature(CUT, THETA_D)
+    assert r == pytest.approx(CUT / (2 * math.sin(THETA_D / 2)), rel=1e-15)
+    center = circumcenter(verts[0], verts[len(verts) // 2], verts[-2])
+    dist = np.hypot(*(verts[:-1] - center).T)
+    assert np.max(np.abs(dist - r)) < 1e-12
+    # the centre is on the bevel side: left turns toward increasing angle
+    sign = 1 if bevel == "left" else -1
+    tangent_angle = 0.2 + sign * THETA_D / 2
+    expected_center = verts[0] + r * direction(tangent_angle + sign * math.pi / 2)
+    np.testing.assert_allclose(center, expected_center, atol=1e-12)
+
+
+def test_straight_part_and_entry_point() -> None:
+    ks = sim()
+    theta = 0.3
+    res = ks.simulate_path(0.02, theta, "left", 0.1)
+    p0 = np.array([0.02, -0.01])
+    np.testing.assert_allclose(res.path[0], p0)
+    s_entry = 0.01 / math.cos(theta)  # from z = -0.01 to the boundary z = 0
+    np.testing.assert_allclose(res.path[1], p0 + s_entry * direction(theta), atol=1e-15)
+    assert res.s[1] == pytest.approx(s_entry, rel=1e-14)
+    # arc length parameter equals the summed segment lengths and ends at the depth
+    seg = np.hypot(*np.diff(res.path, axis=0).T)
+    np.testing.assert_allclose(np.diff(res.s), seg, rtol=1e-12, atol=1e-15)
+    assert res.s[-1] == pytest.approx(0.1, abs=1e-15)
+
+
+def test_tangent_at_entry_tends_to_insertion_direction() -> None:
+    """The circle's tangent at the entry is theta + theta_d/2, which -> theta as d_cut -> 0."""
+    r = 0.08
+    offsets, cuts = [], []
+    for cut in (2e-3, 1e-3, 5e-4, 2.5e-4):
+        theta_d = 2 * math.asin(cut / (2 * r))  # same radius, finer cut steps
+        ks = sim(deflection_angle=theta_d, cut_step=cut)
+        res = ks.simulate_path(0.0, 0.1, "left", 0.08)
+        v = res.path[1:-1]
+        c = circumcenter(v[0], v[len(v) // 2], v[-1])
+        radial = v[0] - c
+        tangent = np.array([radial[1], -radial[0]])  # radial turned toward decreasing angle
+        tangent /= np.hypot(*tangent)
+        offset = math.atan2(tangent[0], tangent[1]) - 0.1
+        assert offset == pytest.approx(theta_d / 2, rel=1e-6)
+        offsets.append(offset)
+        cuts.append(cut)
+    slope = np.polyfit(np.log(cuts), np.log(offsets), 1)[0]
+    assert slope == pytest.approx(1.0, abs=0.01)
+
+
+def test_mirror_symmetry_about_the_insertion_axis() -> None:
+    ks = sim()
+    y0, theta = 0.01, 0.25
+    left = ks.simulate_path(y0, theta, "left", 0.2)
+    right = ks.simulate_path(y0, theta, "right", 0.2)
+    p0 = np.array([y0, -0.01])
+    q = direction(theta)
+    rel = right.path - p0
+    along = rel @ q
+    mirrored = p0 + 2 * along[:, None] * q - rel
+    np.testing.assert_allclose(left.path, mirrored, atol=1e-13)
+    np.testing.assert_allclose(left.s, right.s, atol=1e-15)
+
+
+def test_straight_line_limit() -> None:
+    """Deviation from the straight line is L^2 / (2R) to first order: linear in curvature."""
+    depth = 0.1
+    devs, kappas = [], []
+    for theta_d in (1e-3, 1e-4, 1e-5):
+        ks = sim(deflection_angle=theta_d)
+        res = ks.simulate_path(0.0, 0.0, "right", depth)
+        devs.append(float(np.max(np.abs(res.path[:, 0]))))
+        kappas.append(1.0 / radius_of_curvature(CUT, theta_d))
+    slope = np.polyfit(np.log(kappas), np.log(devs), 1)[0]
+    assert slope == pytest.approx(1.0, abs=1e-3)
+    inside = depth - 0.01
+    assert devs[-1] == pytest.approx(inside**2 * kappas[-1] / 2, rel=0.02)
+    straight = sim(deflection_angle=0.0).simulate_path(0.003, 0.0, "left", depth)
+    np.testing.assert_allclose(straight.path[:, 0], 0.003, atol=1e-15)
+
+
+def test_stops_on_rigid_region_and_when_leaving() -> None:
+    bone = np.array([[-0.05, 0.05], [0.05, 0.05], [0.05, 0.06], [-0.05, 0.06]])
+    ks = sim(rigid_polygons=[bone])
+    res = ks.simulate_path(0.0, 0.0, "left", 0.2)
+    assert res.status == "hit_rigid"
+    assert res.path[-1, 1] == pytest.approx(0.05, abs=1e-12)  # stopped on the bone's face
+    assert res.s[-1] < 0.2
+    # a strongly curving needle leaves the narrow tissue through its side
+    narrow = np.array([[-0.01, 0.0], [0.01, 0.0], [0.01, 0.3], [-0.01, 0.3]])
+    ks = KinematicSimulator(narrow, math.radians(2.0), 1e-3, -0.005)
+    res = ks.simulate_path(0.0, 0.0, "left", 0.2)
+    assert res.status == "left_tissue"
+    assert res.path[-1, 0] == pytest.approx(0.01, abs=1e-12)
+    # the same exit through an edge flagged fixed
+    ks = KinematicSimulator(narrow, math.radians(2.0), 1e-3, -0.005, fixed_edges=[1])
+    assert ks.simulate_path(0.0, 0.0, "left", 0.2).status == "hit_fixed_boundary"
+    # a needle that never meets the tissue stays straight
+    res = ks.simulate_path(0.5, 0.0, "left", 0.1)
+    assert res.status == "missed_tissue"
+    assert res.path.shape == (2, 2)
+    np.testing.assert_allclose(res.path[-1], [0.5, 0.095])
+
+
+def test_the_path_up_to_s_does_not_depend_on_inserting_further() -> None:
+    ks = sim()
+    short = ks.simulate_path(0.0, -0.2, "right", 0.06)
+    long = ks.simulate_path(0.0, -0.2, "right", 0.12)
+    k = short.s.size - 1
+    np.testing.assert_allclose(long.path[:k], short.path[:k], atol=1e-15)
+    tip = np.array([np.interp(0.06, long.s, long.path[:, i]) for i in range(2)])
+    np.testing.assert_allclose(short.path[-1], tip, atol=1e-14)
+
+
+def test_numba_kernel_matches_numpy_twin() -> None:
+    rng = np.random.default_rng(3)
+    bone = np.array([[0.02, 0.05], [0.04, 0.05], [0.04, 0.07], [0.02, 0.07]])
+    boundary = np.array([[-0.05, 0.0], [0.05, 0.0], [0.06, 0.05], [0.04, 0.1], [-0.05, 0.09]])
+    ks = KinematicSimulator(
+        boundary, math.radians(1.0), 1e-3, -0.01, rigid_polygons=[bone], fixed_edges=[2]
+    )
+    y0 = rng.uniform(-0.06, 0.06, 400)
+    th = rng.uniform(-0.7, 0.7, 400)
+    for bevel in ("left", "right"):
+        a = ks.simulate_batch(y0, th, bevel, 0.12, use_numba=True)
+        b = ks.simulate_batch(y0, th, bevel, 0.12, use_numba=False)
+        np.testing.assert_array_equal(a.status, b.status)
+        np.testing.assert_array_equal(a.n_valid, b.n_valid)
+        np.testing.assert_allclose(a.points, b.points, atol=1e-14)
+        np.testing.assert_allclose(a.s, b.s, atol=1e-14)
+        assert len(set(a.status.tolist())) >= 3  # the sample exercises several statuses
+    # every stop point lies on the boundary or the bone
+    stopped = (a.status != 0) & (a.status != 4)  # not completed, not missed_tissue
+    ends = a.points[np.arange(400), a.n_valid - 1][stopped]
+    on = point_in_polygon(ends, boundary) | point_in_polygon(ends, bone)
+    assert np.all(on)

@@ -1,0 +1,130 @@
+"""The planning objective: clearance, implied depth, violation integral, penalty f̂."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from needle_planner.core.penalty import (
+    ObstacleSet,
+    path_first_within,
+    path_point_nearest,
+    penalty_objective,
+    refine_path,
+    signed_clearance,
+    truncate_path,
+    violation_integral,
+)
+
+A = 0.01  # half side of the square obstacle [m]
+SQUARE = np.array([[-A, -A], [A, -A], [A, A], [-A, A]])
+
+
+def straight(z0: float, z1: float, y: float = 0.0, n: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    z = np.linspace(z0, z1, n)
+    return np.stack([np.full(n, y), z], axis=1), z - z0
+
+
+def test_signed_clearance_known_values_and_twins_agree() -> None:
+    tri = np.array([[0.03, 0.0], [0.05, 0.0], [0.04, 0.02]])
+    obs = ObstacleSet([SQUARE, tri])
+    pts = np.array([[0.0, 0.0], [0.0, 0.004], [0.02, 0.0], [0.0, 0.013], [0.04, 0.005]])
+    c = signed_clearance(pts, [SQUARE, tri])
+    assert c[0] == pytest.approx(-A, abs=1e-15)  # centre: a half side inside
+    assert c[1] == pytest.approx(-(A - 0.004), abs=1e-15)
+    assert c[2] == pytest.approx(0.01, abs=1e-15)  # between the two: 10 mm from each
+    assert c[3] == pytest.approx(0.003, abs=1e-15)
+    assert c[4] < 0.0  # inside the triangle
+    rng = np.random.default_rng(0)
+    cloud = rng.uniform(-0.03, 0.07, size=(2000, 2))
+    ref = obs.signed_clearance(cloud)
+    np.testing.assert_allclose(obs.signed_clearance_numpy(cloud), ref, atol=1e-14)
+    np.testing.assert_allclose(obs.signed_clearance_fast(cloud), ref, atol=1e-14)
+    assert np.all(np.isinf(signed_clearance(cloud[:5], [])))
+
+
+@pytest.mark.parametrize("use_numba", [True, False])
+def test_violation_integral_of_a_straight_path_through_a_square(use_numba: bool) -> None:
+    """Along y = 0 the integrand is the tent a + eps - |z|: the integral is (a + eps)^2."""
+    eps = 0.002
+    path, s = straight(-0.05, 0.05)
+    obs = ObstacleSet([SQUARE])
+    # samples every 0.1 mm hit the tent's kinks (z = 0, ±(a + eps)): trapezoid rule is exact
+    v, cmin = violation_integral(path, s, obs, eps, max_step=1e-4, use_numba=use_numba)
+    assert v == pytest.approx((A + eps) ** 2, rel=1e-9)
+    assert cmin == pytest.approx(-A, abs=1e-12)
+    # off the kinks the trapezoid rule converges at second order
+    errs, steps = [], []
+    for n in (37, 73, 145, 289):
+        step = 0.1 / n
+        v, _ = violation_integral(path, s, obs, eps, max_step=step, use_numba=use_numba)
+        errs.append(abs(v - (A + eps) ** 2))
+        steps.append(step)
+    slope = np.polyfit(np.log(steps), np.log(errs), 1)[0]
+    assert slope == pytest.approx(2.0, abs=0.15)
+    # a path offset by y = a/2 is inside over |z| < a: tent clipped at depth a/2 ...
+    path2, s2 = straight(-0.05, 0.05, y=A / 2)
+    v2, cmin2 = violation_integral(path2, s2, obs, 0.0, max_step=1e-5, use_numba=use_numba)
+    # integrand min(a - |z|, a/2) on |z| < a: area = 2 * (a/2 * a/2 + 0.5 * (a/2)^2)
+    assert v2 == pytest.approx(2 * ((A / 2) ** 2 + 0.5 * (A / 2) ** 2), rel=1e-6)
+    assert cmin2 == pytest.approx(-A / 2, abs=1e-12)
+    # ... and truncating at depth d integrates only the part before it
+    v3, _ = violation_integral(path, s, obs, eps, max_step=1e-4, depth=0.05, use_numba=use_numba)
+    assert v3 == pytest.approx(0.5 * (A + eps) ** 2, rel=1e-9)
+
+
+def test_nearest_point_is_on_segments() -> None:
+    path = np.array([[0.0, 0.0], [0.0, 0.01], [0.01, 0.02]])
+    s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(path, axis=0).T))])
+    near = path_point_nearest(path, s, np.array([0.003, 0.004]))
+    assert near.index == 0 and near.fraction == pytest.approx(0.4)
+    assert near.d == pytest.approx(0.004)
+    assert near.distance == pytest.approx(0.003)
+    np.testing.assert_allclose(near.point, [0.0, 0.004])
+    near = path_point_nearest(path, s, np.array([0.01, 0.01]))
+    assert near.index == 1
+    assert near.d == pytest.approx(0.01 + 0.5 * math.sqrt(2) * 0.01)
+    assert near.distance == pytest.approx(math.sqrt(2) * 0.005)
+
+
+def test_first_point_within_a_disk() -> None:
+    path, s = straight(0.0, 0.1)
+    h, r = 0.0006, 0.001
+    hit = path_first_within(path, s, np.array([h, 0.05]), r)
+    assert hit is not None
+    assert hit[0] == pytest.approx(0.05 - math.sqrt(r * r - h * h), rel=1e-12)
+    assert path_first_within(path, s, np.array([0.002, 0.05]), r) is None
+    assert path_first_within(path, s, np.array([0.0, 0.0005]), r)[0] == 0.0
+
+
+def test_truncate_and_refine_keep_the_polyline() -> None:
+    path = np.array([[0.0, 0.0], [0.0, 0.01], [0.01, 0.02]])
+    s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(path, axis=0).T))])
+    tp, ts = truncate_path(path, s, 0.012)
+    assert ts[-1] == pytest.approx(0.012)
+    np.testing.assert_allclose(tp[-1], [0.002 / math.sqrt(2), 0.01 + 0.002 / math.sqrt(2)])
+    rp, rs = refine_path(path, s, 1e-3)
+    assert np.max(np.diff(rs)) <= 1e-3 + 1e-15
+    np.testing.assert_allclose(np.diff(rs), np.hypot(*np.diff(rp, axis=0).T), atol=1e-15)
+    assert all(any(np.allclose(p, q) for q in rp) for p in path)
+
+
+def test_penalty_objective_by_hand() -> None:
+    """Straight path at y = 0 through the square; target 3 mm to the side at z = 0.03."""
+    eps_t, eps_o, mu = 1e-3, 2e-3, 50.0
+    path, s = straight(-0.05, 0.05)
+    target = np.array([0.003, 0.03])
+    val = penalty_objective(path, s, target, [SQUARE], eps_t, eps_o, mu, max_step=1e-4)
+    assert val.d == pytest.approx(0.08)
+    assert val.tip_error == pytest.approx(0.003)
+    assert val.violation == pytest.approx((A + eps_o) ** 2, rel=1e-9)
+    expected = 0.08 + mu * (0.003 - eps_t) ** 2 + mu * ((A + eps_o) ** 2) ** 2
+    assert val.f == pytest.approx(expected, rel=1e-12)
+    # the same objective in millimetres: every length divided by 1e-3
+    mm = penalty_objective(path, s, target, [SQUARE], eps_t, eps_o, mu, 1e-4, length_unit=1e-3)
+    assert mm.f == pytest.approx(80.0 + mu * 2.0**2 + mu * (12.0**2) ** 2, rel=1e-9)
+    # a target within eps_t and no obstacles leaves f = d
+    free = penalty_objective(path, s, np.array([0.0005, 0.03]), [], eps_t, eps_o, mu)
+    assert free.f == pytest.approx(0.08) and math.isinf(free.min_clearance)
