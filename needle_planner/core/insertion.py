@@ -218,56 +218,98 @@ def _unit(v: np.ndarray) -> np.ndarray:
     return v / n if n > 0 else v
 
 
-class _ForceNodes:
-    """Slots of the needle points that carry a force (tip and shaft nodes)."""
+class _NeedleNodes:
+    """The force-carrying needle points (tip and shaft nodes) and their coupling.
+
+    A slot holds a point's embedding (node indices ``idx`` and weights ``w``), its integrator
+    response columns (``du``, ``dv``: the tissue state after one frame under unit y and z forces
+    at the point), its needle direction ``dirs`` (material frame), friction ``state``,
+    displacement ``u_prev`` at the end of the last frame, stuck ``target`` (tangential
+    displacement it must have this frame) and ``path_index``. ``compliance`` holds the 2×2
+    blocks ``C_jk = B_j du_k`` between slots and ``S`` their projections on the directions,
+    ``S_jk = d_j · C_jk d_k``, kept up to date as slots come and go.
+    """
 
     def __init__(self, n_dofs: int, width: int, capacity: int = 16) -> None:
         self.n_dofs = n_dofs
         self.width = width
-        self._alloc(capacity)
-        self.free_slots: list[int] = list(range(capacity - 1, -1, -1))
+        self.cap = 0
+        self.free_slots: list[int] = []
+        self._grow(capacity)
 
-    def _alloc(self, cap: int) -> None:
-        self.cap = cap
+    def _grow(self, cap: int) -> None:
+        old = self.__dict__.copy() if self.cap else None
+        c = self.cap
         self.idx = np.zeros((cap, self.width), dtype=np.int64)
         self.w = np.zeros((cap, self.width))
         self.du = np.zeros((self.n_dofs, 2 * cap))
         self.dv = np.zeros((self.n_dofs, 2 * cap))
-        self.compliance = np.zeros((2 * cap, 2 * cap))  # C[2j:2j+2, 2k:2k+2] = B_j du_k
+        self.compliance = np.zeros((2 * cap, 2 * cap))
+        self.S = np.zeros((cap, cap))
+        self.dirs = np.zeros((cap, 2))
+        self.state = np.zeros(cap, dtype=np.int64)
+        self.u_prev = np.zeros((cap, 2))
+        self.target = np.zeros(cap)
+        self.path_index = np.zeros(cap, dtype=np.int64)
         self.active = np.zeros(cap, dtype=bool)
+        if old is not None:
+            for name in ("idx", "w", "dirs", "state", "u_prev", "target", "path_index", "active"):
+                getattr(self, name)[:c] = old[name]
+            self.du[:, : 2 * c], self.dv[:, : 2 * c] = old["du"], old["dv"]
+            self.compliance[: 2 * c, : 2 * c] = old["compliance"]
+            self.S[:c, :c] = old["S"]
+        self.free_slots.extend(range(cap - 1, c - 1, -1))
+        self.cap = cap
 
-    def grow(self) -> None:
-        old = (self.idx, self.w, self.du, self.dv, self.compliance, self.active, self.cap)
-        self._alloc(2 * old[-1])
-        c = old[-1]
-        self.idx[:c], self.w[:c], self.active[:c] = old[0], old[1], old[5]
-        self.du[:, : 2 * c], self.dv[:, : 2 * c] = old[2], old[3]
-        self.compliance[: 2 * c, : 2 * c] = old[4]
-        self.free_slots.extend(range(2 * c - 1, c - 1, -1))
-
-    def add(self, idx: np.ndarray, w: np.ndarray, du: np.ndarray, dv: np.ndarray) -> int:
+    def add(self, idx: np.ndarray, w: np.ndarray, du: np.ndarray, dv: np.ndarray,
+            direction_m: np.ndarray, path_index: int) -> int:
+        """Store a new point; returns its slot."""
         if not self.free_slots:
-            self.grow()
+            self._grow(2 * self.cap)
         k = self.free_slots.pop()
         self.idx[k], self.w[k] = idx, w
         self.du[:, 2 * k : 2 * k + 2], self.dv[:, 2 * k : 2 * k + 2] = du, dv
         self.active[k] = True
+        self.state[k] = FrictionState.STUCK
+        self.path_index[k] = path_index
         act = np.flatnonzero(self.active)
-        # column block: response of every active point to the new point's forces
-        cols = _gather(self.idx[act], self.w[act], du)  # (J, 2, 2)
-        rows = _gather(idx[None, :], w[None, :], self.du)[0]  # (2, 2cap)
+        cols = _gather(self.idx[act], self.w[act], du)  # (J, 2, 2): response at every point
+        rows = _gather(idx[None, :], w[None, :], self.du)[0]  # (2, 2 cap)
         self.compliance[2 * k : 2 * k + 2, :] = rows
-        for j, a in enumerate(act):
-            self.compliance[2 * a : 2 * a + 2, 2 * k : 2 * k + 2] = cols[j]
+        blocks = self.compliance.reshape(self.cap, 2, self.cap, 2)
+        blocks[act, :, k, :] = cols
+        self.u_prev[k] = 0.0
+        self.set_direction(k, direction_m)
         return k
 
+    def set_direction(self, k: int, direction_m: np.ndarray) -> None:
+        """Set a slot's needle direction and refresh its row and column of ``S``."""
+        self.dirs[k] = direction_m
+        act = np.flatnonzero(self.active)
+        blocks = self.compliance.reshape(self.cap, 2, self.cap, 2)
+        d_act = self.dirs[act]
+        row = blocks[k][:, act].transpose(1, 0, 2)  # (J, 2, 2): C_kj
+        self.S[k, act] = np.einsum("a,jab,jb->j", direction_m, row, d_act)
+        self.S[act, k] = np.einsum("ja,jab,b->j", d_act, blocks[act, :, k, :], direction_m)
+
     def remove(self, k: int) -> None:
+        """Free a slot."""
         self.active[k] = False
         self.du[:, 2 * k : 2 * k + 2] = 0.0
         self.dv[:, 2 * k : 2 * k + 2] = 0.0
         self.compliance[2 * k : 2 * k + 2, :] = 0.0
         self.compliance[:, 2 * k : 2 * k + 2] = 0.0
+        self.S[k, :] = 0.0
+        self.S[:, k] = 0.0
         self.free_slots.append(k)
+
+    def at(self, slots: np.ndarray, field2n: np.ndarray) -> np.ndarray:
+        """Field (2n,) interpolated at the slots' points, (J, 2)."""
+        return _gather(self.idx[slots], self.w[slots], field2n)
+
+    def columns(self, slots: np.ndarray) -> np.ndarray:
+        """Column indices of the slots' y and z response columns, in slot order."""
+        return np.stack([2 * slots, 2 * slots + 1], axis=1).reshape(-1)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -305,7 +347,9 @@ class NeedleSimulator:
 
             locator = PointLocator(self.mesh)
         self.locator = locator
-        self._response_cache: dict[tuple[int, ...], tuple[np.ndarray, np.ndarray]] = {}
+        self._response_cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        #: memory cap of the per-node response cache [bytes]
+        self.response_cache_bytes = 256 * 2**20
         lo, hi = self.mesh.nodes.min(axis=0), self.mesh.nodes.max(axis=0)
         self.scale = float(np.hypot(*(hi - lo)))
 
@@ -372,16 +416,41 @@ class NeedleSimulator:
         return idx, w
 
     def _responses(self, idx: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Integrator response (du, dv), each (2n, 2), to unit y and z forces spread on idx/w."""
+        """Integrator response (du, dv), each (2n, 2), to unit y and z forces spread on idx/w.
+
+        Built from per-node responses (unit forces on one node), which are computed in one
+        batched integrator call for the nodes not seen before and kept for the simulator's
+        lifetime (up to ``response_cache_bytes``): the planner's many insertions through the
+        same region reuse them.
+        """
         n2 = self.mesh.n_dofs
-        cols = np.zeros((n2, 2))
-        np.add.at(cols[:, 0], 2 * idx, w)
-        np.add.at(cols[:, 1], 2 * idx + 1, w)
-        free = ~self.mesh.fixed_nodes[idx]
-        if not free.any():
-            return np.zeros((n2, 2)), np.zeros((n2, 2))
-        du, dv = self.integrator.response(cols)
-        return np.asarray(du), np.asarray(dv)
+        nodes, inverse = np.unique(idx, return_inverse=True)
+        weights = np.bincount(inverse, weights=w, minlength=len(nodes))
+        keep = ~self.mesh.fixed_nodes[nodes] & (weights != 0)
+        nodes, weights = nodes[keep], weights[keep]
+        du = np.zeros((n2, 2))
+        dv = np.zeros((n2, 2))
+        if nodes.size == 0:
+            return du, dv
+        cache = self._response_cache
+        missing = [int(i) for i in nodes if int(i) not in cache]
+        if missing:
+            cols = np.zeros((n2, 2 * len(missing)))
+            miss = np.array(missing)
+            cols[2 * miss, 2 * np.arange(len(miss))] = 1.0
+            cols[2 * miss + 1, 2 * np.arange(len(miss)) + 1] = 1.0
+            rdu, rdv = self.integrator.response(cols)
+            rdu, rdv = np.asarray(rdu), np.asarray(rdv)
+            per_node = 2 * rdu[:, :2].nbytes
+            if len(cache) * per_node > self.response_cache_bytes:
+                cache.clear()
+            for k, i in enumerate(missing):
+                cache[i] = (rdu[:, 2 * k : 2 * k + 2].copy(), rdv[:, 2 * k : 2 * k + 2].copy())
+        for i, wi in zip(nodes, weights, strict=True):
+            cdu, cdv = cache[int(i)]
+            du += wi * cdu
+            dv += wi * cdv
+        return du, dv
 
     def _deformation_gradient(self, element: int, u: np.ndarray) -> np.ndarray:
         nodes = self.mesh.elements[element]
@@ -414,394 +483,16 @@ class NeedleSimulator:
         callback : callable, optional
             Called with each kept :class:`InsertionFrame` as it is made (progress display,
             streaming to RViz).
+
+        Returns
+        -------
+        InsertionResult
+            Never raises for a physical outcome: stops and divergence are statuses.
         """
         plan.validate()
-        t_start = time.perf_counter()
-        needle = self.needle
-        sign = bevel_sign(plan.bevel)
-        h = float(self.integrator.time_step)
-        v = float(needle.insertion_speed)
-        advance = v * h
-        theta_d = float(needle.deflection_angle)
-        p0 = np.array([plan.y0, self.z0])
-        q0 = direction(plan.theta)
-        mesh = self.mesh
-        n2 = mesh.n_dofs
-
-        path: list[np.ndarray] = [p0.copy()]
-        svals: list[float] = [0.0]
-        zero_u = np.zeros(n2)
-
-        def finish(status, message, *, entry_index=-1, u=zero_u, needle_w=None, tip_w=None,
-                   frames=(), tip_f=(), n_st=(), n_sl=(), cuts=0, steps=0, umax=0.0):
-            path_arr = np.array(path)
-            tip_m = path_arr[-1].copy()
-            return InsertionResult(
-                status=status,
-                message=message or STATUS_MESSAGES[status],
-                plan=plan,
-                path=path_arr,
-                s=np.array(svals),
-                entry_index=entry_index,
-                tip_material=tip_m,
-                tip_world=tip_m.copy() if tip_w is None else tip_w,
-                needle_world=path_arr.copy() if needle_w is None else needle_w,
-                displacement=u,
-                max_displacement=float(umax),
-                frames=tuple(frames),
-                tip_force=np.asarray(tip_f, dtype=float),
-                n_stuck=np.asarray(n_st, dtype=np.int64),
-                n_slipping=np.asarray(n_sl, dtype=np.int64),
-                cuts=cuts,
-                steps=steps,
-                substeps=int(self.integrator.substeps),
-                integrator=str(self.integrator.kind),
-                wall_time_s=time.perf_counter() - t_start,
-            )
-
-        s_entry = ray_polygon_entry(p0, q0, self.boundary)
-        if s_entry is None or s_entry >= plan.depth:
-            reach = plan.depth
-            path.append(p0 + reach * q0)
-            svals.append(reach)
-            if s_entry is None:
-                return finish(InsertionStatus.MISSED_TISSUE, None)
-            return finish(InsertionStatus.COMPLETED, "depth reached before the tissue")
-        entry = p0 + s_entry * q0
-        if s_entry > 0:
-            path.append(entry.copy())
-            svals.append(float(s_entry))
-        entry_index = len(path) - 1
-        # the entry point, nudged inside to locate it robustly
-        nudge = 1e-9 * self.scale
-        entry_in = entry + nudge * q0
-        e_elem, _ = self.locator.locate(entry_in[None, :])
-        if e_elem[0] < 0:
-            return finish(InsertionStatus.LEFT_TISSUE, "the entry point is not inside the mesh",
-                          entry_index=entry_index)
-        if mesh.rigid_elements[e_elem[0]]:
-            return finish(InsertionStatus.HIT_RIGID, "the needle enters the tissue at a rigid "
-                          "region", entry_index=entry_index)
-        crossing = self.locator.first_boundary_crossing(p0 + max(s_entry - 1e-6, 0) * q0,
-                                                        entry_in)
-        if crossing is not None and mesh.boundary_edge_fixed[crossing[0]]:
-            return finish(InsertionStatus.HIT_FIXED_BOUNDARY, "the needle enters the tissue "
-                          "through a fixed boundary edge", entry_index=entry_index)
-
-        # ---- needle points --------------------------------------------------------------
-        width = 3 * (len(_DISK_WEIGHTS) if needle.contact_radius > 0 else 1)
-        fn = _ForceNodes(n2, width)
-        path_elem: list[int] = []  # element and barycentric coords of each channel point
-        path_bary: list[np.ndarray] = []
-
-        def embed_path_point(x: np.ndarray) -> None:
-            el, ba = self.locator.locate(x[None, :])
-            if el[0] < 0 and path_elem:
-                # on the boundary within round-off: extrapolate from the previous element
-                el = np.array([path_elem[-1]])
-                ba = _barycentric(mesh.nodes[mesh.elements[el[0]]], x)[None, :]
-            path_elem.append(int(el[0]))
-            path_bary.append(ba[0])
-
-        def new_force_node(x: np.ndarray) -> int | None:
-            emb = self._embed(x, spread=True)
-            if emb is None:
-                return None
-            du, dv = self._responses(*emb)
-            return fn.add(emb[0], emb[1], du, dv)
-
-        embed_path_point(entry_in)
-        tip_slot = new_force_node(entry_in)
-        if tip_slot is None:
-            return finish(InsertionStatus.LEFT_TISSUE, "the entry point cannot carry a force",
-                          entry_index=entry_index)
-        # per-slot state
-        cap_state = {"dir": {}, "state": {}, "u": {}, "path_index": {}}
-        dirs = cap_state["dir"]
-        fstate = cap_state["state"]
-        u_prev = cap_state["u"]
-        slot_path = cap_state["path_index"]
-        dirs[tip_slot] = q0.copy()
-        u_prev[tip_slot] = np.zeros(2)
-        slot_path[tip_slot] = entry_index
-        shaft: list[int] = []  # slots of shaft nodes, base to tip
-        last_shaft_s = -math.inf  # material arc position of the last shaft node
-        arc = [0.0]  # material arc length of each channel point from the entry
-        tip_dir_m = q0.copy()  # material direction of the tip segment
-
-        state = self.integrator.initial_state()
-        depth = float(s_entry)
-        n_frames_total = max(math.ceil((plan.depth - s_entry) / advance - 1e-9), 0)
-        tip_f_hist: list[float] = []
-        n_st_hist: list[int] = []
-        n_sl_hist: list[int] = []
-        frames: list[InsertionFrame] = []
-        cuts = 0
-        umax = 0.0
-        gap = 0.0  # channel end ahead of the needle tip along the needle [m]
-        quasi_static = self.integrator.kind == "quasi_static"
-        kin = needle.kinetic_friction
-        stick_speed = needle.stick_velocity_tolerance * v
-        tol_pen = 1e-9 * max(needle.cut_step, 1e-12)
-        f_threshold = needle.cut_force / math.cos(theta_d)  # axial tip force that cuts [N]
-        status = InsertionStatus.COMPLETED
-        status_msg = None
-        u_full = zero_u
-        u_good = zero_u
-
-        def solve_forces(u_free_pts, contact: bool, push: float, targets: dict):
-            """Scalar forces of the active slots; returns (slots, f, u_pts (J,2))."""
-            act = [tip_slot] + shaft
-            J = len(act)
-            D = np.array([dirs[a] for a in act])  # (J, 2)
-            ix = np.array([[2 * a, 2 * a + 1] for a in act]).reshape(-1)
-            C = fn.compliance[np.ix_(ix, ix)].reshape(J, 2, J, 2)
-            S = np.einsum("ja,jakb,kb->jk", D, C, D)
-            A = np.zeros((J, J))
-            b = np.zeros(J)
-            uf_t = np.einsum("ja,ja->j", D, u_free_pts)
-            for r, a in enumerate(act):
-                if r == 0:
-                    if contact:
-                        A[0] = S[0]
-                        b[0] = push - uf_t[0]
-                    else:
-                        A[0, 0] = 1.0
-                elif fstate[a] == FrictionState.STUCK:
-                    A[r] = S[r]
-                    b[r] = targets[a] - uf_t[r]
-                else:
-                    g = kin / h
-                    A[r] = g * S[r]
-                    A[r, r] += 1.0
-                    b[r] = kin * v + g * (float(dirs[a] @ u_prev[a]) - uf_t[r])
-            try:
-                f = np.linalg.solve(A, b)
-            except np.linalg.LinAlgError:
-                f = np.linalg.lstsq(A, b, rcond=None)[0]
-            u_pts = u_free_pts + np.einsum("jakb,kb,k->ja", C, D, f)
-            return act, f, u_pts, D
-
-        def field_from(free_u, act, f, D):
-            F2 = np.zeros(2 * fn.cap)
-            for r, a in enumerate(act):
-                F2[2 * a : 2 * a + 2] = f[r] * D[r]
-            return free_u + fn.du @ F2, F2
-
-        def world_path(u):
-            pe = np.array(path_elem)
-            nodes = mesh.elements[pe]  # (K, 3)
-            bary = np.array(path_bary)
-            uy = (u[2 * nodes] * bary).sum(axis=1)
-            uz = (u[2 * nodes + 1] * bary).sum(axis=1)
-            channel = np.array(path[entry_index:]) + np.stack([uy, uz], axis=1)
-            return channel
-
-        def needle_length_to_channel_end(u):
-            ch = world_path(u)
-            straight = float(np.hypot(*(ch[0] - p0)))
-            return straight + float(np.sum(np.hypot(*np.diff(ch, axis=0).T))), ch
-
-        stop = False
-        frame_index = 0
-        for frame_index in range(n_frames_total):
-            step_adv = min(advance, plan.depth - depth)
-            depth += step_adv
-            free = self.integrator.free_step(state)
-            free_u = np.asarray(free.u)
-            # stuck targets: move with the needle
-            targets = {}
-            for a in shaft:
-                if fstate[a] == FrictionState.STUCK:
-                    targets[a] = float(dirs[a] @ u_prev[a]) + step_adv
-            gap -= step_adv
-            cuts_this_frame = 0
-            peak_tip_force = 0.0
-            while True:
-                act_slots = [tip_slot] + shaft
-                if quasi_static:
-                    u_free_pts = np.zeros((len(act_slots), 2))
-                else:
-                    u_free_pts = _gather(fn.idx[act_slots], fn.w[act_slots], free_u)
-                contact = gap < -tol_pen
-                push = float(dirs[tip_slot] @ u_prev[tip_slot]) - gap if contact else 0.0
-                for _ in range(MAX_FRICTION_PASSES):
-                    act, f, u_pts, D = solve_forces(u_free_pts, contact, push, targets)
-                    if contact and f[0] < 0.0:
-                        contact = False
-                        continue
-                    over = [
-                        r
-                        for r in range(1, len(act))
-                        if fstate[act[r]] == FrictionState.STUCK and abs(f[r]) > needle.slip_force
-                    ]
-                    if not over:
-                        break
-                    for r in over:
-                        fstate[act[r]] = FrictionState.SLIPPING
-                if not np.all(np.isfinite(f)):
-                    status, status_msg = InsertionStatus.DIVERGED, "non-finite needle force"
-                    stop = True
-                    break
-                tip_force = float(f[0]) if contact else 0.0
-                peak_tip_force = max(peak_tip_force, min(tip_force, f_threshold))
-                if not (contact and cutting.should_cut(tip_force, theta_d, needle.cut_force)):
-                    break
-                if cuts_this_frame >= MAX_CUTS_PER_FRAME:
-                    break
-                # ---- cut ------------------------------------------------------------
-                # the forces are linear in the penetration (same active set): the cut happens
-                # at the penetration where the tip force first reaches the threshold, not at
-                # the end of the frame's push
-                _, f_z, u_z, _ = solve_forces(u_free_pts, True, push + gap, targets)
-                f_thr = f_threshold
-                span = f[0] - f_z[0]
-                alpha = 1.0 if span <= 0 else min(max((f_thr - f_z[0]) / span, 0.0), 1.0)
-                f = f_z + alpha * (f - f_z)
-                u_pts = u_z + alpha * (u_pts - u_z)
-                u_now, _ = field_from(free_u, act, f, D)
-                x_tip_m = path[-1]
-                el_tip = path_elem[-1]
-                Fg = self._deformation_gradient(el_tip, u_now)
-                q_world = _unit(Fg @ tip_dir_m)
-                r_world = cutting.cut_direction(q_world, sign, theta_d)
-                dX = cutting.material_cut_step(Fg, r_world, needle.cut_step)
-                x_new = x_tip_m + dX
-                ended = self._check_cut_segment(x_tip_m, x_new)
-                if ended is not None:
-                    status, status_msg, x_stop = ended
-                    if x_stop is not None and np.hypot(*(x_stop - x_tip_m)) > 0:
-                        path.append(x_stop)
-                        svals.append(depth)
-                        embed_path_point(x_stop - nudge * _unit(dX))
-                    stop = True
-                    break
-                cuts += 1
-                cuts_this_frame += 1
-                path.append(x_new)
-                svals.append(depth)
-                embed_path_point(x_new)
-                arc.append(arc[-1] + float(np.hypot(*dX)))
-                # the old tip becomes a shaft node or a plain path point
-                old_tip = tip_slot
-                new_slot = new_force_node(x_new)
-                if new_slot is None:
-                    status, status_msg = InsertionStatus.LEFT_TISSUE, None
-                    stop = True
-                    break
-                u_prev[old_tip] = u_pts[0]
-                old_arc = arc[slot_path[old_tip] - entry_index]
-                if old_arc - last_shaft_s >= needle.shaft_node_spacing:
-                    shaft.append(old_tip)
-                    last_shaft_s = old_arc
-                    prev_pt = path[max(slot_path[old_tip] - 1, entry_index)]
-                    dirs[old_tip] = _unit(x_new - prev_pt) if slot_path[old_tip] > entry_index \
-                        else _unit(dX)
-                    fstate[old_tip] = FrictionState.STUCK
-                    targets[old_tip] = float(dirs[old_tip] @ u_prev[old_tip])
-                else:
-                    fn.remove(old_tip)
-                    for dct in (dirs, fstate, u_prev, slot_path):
-                        dct.pop(old_tip, None)
-                tip_slot = new_slot
-                tip_dir_m = _unit(dX)
-                dirs[tip_slot] = tip_dir_m.copy()
-                slot_path[tip_slot] = len(path) - 1
-                u_new_tip = _gather(fn.idx[[tip_slot]], fn.w[[tip_slot]], u_now)[0]
-                u_prev[tip_slot] = u_new_tip
-                length, _ = needle_length_to_channel_end(u_now)
-                gap = length - depth
-            if stop and status is not InsertionStatus.COMPLETED and not np.all(np.isfinite(f)):
-                break
-            # ---- end of frame: state, friction transitions, bookkeeping -------------------
-            u_full, F2 = field_from(free_u, act, f, D)
-            if not quasi_static:
-                state = type(free)(u=u_full, v=np.asarray(free.v) + fn.dv @ F2,
-                                   t=getattr(free, "t", 0.0))
-            rel = []
-            for r, a in enumerate(act):
-                if r > 0:
-                    rel.append(v - float(D[r] @ (u_pts[r] - u_prev[a])) / h)
-                u_prev[a] = u_pts[r]
-            if len(act) > 1:
-                new_states = update_friction_states(
-                    np.array([fstate[a] for a in act[1:]]),
-                    f[1:],
-                    np.array(rel),
-                    needle.slip_force,
-                    stick_speed,
-                )
-                for a, st in zip(act[1:], new_states, strict=True):
-                    fstate[a] = FrictionState(int(st))
-            length, channel_w = needle_length_to_channel_end(u_full)
-            gap = length - depth
-            tip_f_hist.append(peak_tip_force)
-            n_sl = sum(1 for a in shaft if fstate[a] == FrictionState.SLIPPING)
-            n_st_hist.append(len(shaft) - n_sl)
-            n_sl_hist.append(n_sl)
-            disp = np.hypot(u_full[0::2], u_full[1::2])
-            frame_umax = float(disp.max()) if disp.size else 0.0
-            if not np.isfinite(frame_umax) or frame_umax > self.scale:
-                status, status_msg = InsertionStatus.DIVERGED, "runaway displacement"
-            elif self.model.inverted_elements(u_full).any():
-                status = InsertionStatus.DIVERGED
-                status_msg = "an element would invert (tissue pushed too far without cutting)"
-            if status is InsertionStatus.DIVERGED:
-                stop = True
-                u_full = u_good  # report the last valid deformation
-                length, channel_w = needle_length_to_channel_end(u_full)
-            else:
-                umax = max(umax, frame_umax)
-            u_good = u_full
-            last = stop or frame_index == n_frames_total - 1
-            if frame_every is not None and (frame_index % frame_every == 0 or last):
-                frm = self._frame(frame_index, depth, v, u_full, p0, channel_w, tip_force)
-                frames.append(frm)
-                if callback is not None:
-                    callback(frm)
-            if stop:
-                break
-
-        steps = len(tip_f_hist)
-        if steps == 0:
-            u_full = zero_u
-        length, channel_w = needle_length_to_channel_end(u_full)
-        needle_w = self._needle_shape(p0, channel_w)
-        return finish(
-            status,
-            status_msg,
-            entry_index=entry_index,
-            u=u_full,
-            needle_w=needle_w,
-            tip_w=needle_w[-1].copy(),
-            frames=frames,
-            tip_f=tip_f_hist,
-            n_st=n_st_hist,
-            n_sl=n_sl_hist,
-            cuts=cuts,
-            steps=steps,
-            umax=umax,
-        )
+        return _InsertionRun(self, plan, frame_every, callback).run()
 
     # -- pieces -------------------------------------------------------------------------------
-    @staticmethod
-    def _needle_shape(p0: np.ndarray, channel_w: np.ndarray) -> np.ndarray:
-        """World needle polyline: base, straight to the entry, along the channel to the tip."""
-        return np.vstack([p0[None, :], channel_w])
-
-    def _frame(self, index, depth, v, u, p0, channel_w, tip_force) -> InsertionFrame:
-        shape = self._needle_shape(p0, channel_w)
-        return InsertionFrame(
-            index=index,
-            time=depth / v,
-            depth=depth,
-            displacement=u.copy(),
-            needle_world=shape,
-            tip_world=shape[-1].copy(),
-            tip_material=np.asarray(channel_w[-1]),
-            tip_force=tip_force,
-        )
-
     def _check_cut_segment(self, a: np.ndarray, b: np.ndarray):
         """Status, message and stopping point if the cut a→b leaves cuttable tissue."""
         crossing = self.locator.first_boundary_crossing(a, b)
@@ -826,3 +517,392 @@ class NeedleSimulator:
                     hi = mid
             return InsertionStatus.HIT_RIGID, None, a + lo * (b - a)
         return None
+
+
+class _InsertionRun:
+    """One insertion while it runs: the channel, the needle nodes and the tissue state."""
+
+    def __init__(self, sim: NeedleSimulator, plan: InsertionPlan, frame_every, callback):
+        self.sim = sim
+        self.plan = plan
+        self.frame_every = frame_every
+        self.callback = callback
+        self.t_start = time.perf_counter()
+        needle = sim.needle
+        self.needle = needle
+        self.mesh = sim.mesh
+        self.sign = bevel_sign(plan.bevel)
+        self.h = float(sim.integrator.time_step)
+        self.v = float(needle.insertion_speed)
+        self.theta_d = float(needle.deflection_angle)
+        self.p0 = np.array([plan.y0, sim.z0])
+        self.q0 = direction(plan.theta)
+        self.nudge = 1e-9 * sim.scale
+        self.quasi_static = sim.integrator.kind == "quasi_static"
+        self.f_threshold = needle.cut_force / math.cos(self.theta_d)  # axial force that cuts [N]
+        self.tol_penetration = 1e-9 * max(needle.cut_step, 1e-12)  # [m]
+        self.stick_speed = needle.stick_velocity_tolerance * self.v  # [m/s]
+        # material path: base, entry, cut points; s = insertion depth when reached
+        self.path: list[np.ndarray] = [self.p0.copy()]
+        self.svals: list[float] = [0.0]
+        self.entry_index = -1
+        # channel points (entry to tip): material position, element nodes and barycentric
+        # coordinates, in arrays grown by doubling
+        self.n_channel = 0
+        self.last_elem = -1
+        self.channel_nodes = np.zeros((0, 3), dtype=np.int64)
+        self.channel_bary = np.zeros((0, 3))
+        self.channel_x = np.zeros((0, 2))
+        self.arc: list[float] = []  # material arc length of channel points from the entry
+        self.zero_u = np.zeros(self.mesh.n_dofs)
+        self.u_full = self.zero_u
+        self.u_good = self.zero_u
+        self.umax = 0.0
+        self.tip_force_hist: list[float] = []
+        self.n_stuck_hist: list[int] = []
+        self.n_slip_hist: list[int] = []
+        self.frames: list[InsertionFrame] = []
+        self.cuts = 0
+        self.status = InsertionStatus.COMPLETED
+        self.message: str | None = None
+        self.last_tip_force = 0.0
+
+    # -- result ----------------------------------------------------------------------------
+    def result(self, status: InsertionStatus | None = None, message: str | None = None):
+        """The frozen result of the run so far."""
+        if status is not None:
+            self.status, self.message = status, message
+        path = np.array(self.path)
+        if self.entry_index >= 0 and self.n_channel:
+            channel_w = self.world_channel(self.u_full)
+            needle_w = np.vstack([self.p0[None, :], channel_w])
+        else:
+            needle_w = path.copy()
+        return InsertionResult(
+            status=self.status,
+            message=self.message or STATUS_MESSAGES[self.status],
+            plan=self.plan,
+            path=path,
+            s=np.array(self.svals),
+            entry_index=self.entry_index,
+            tip_material=path[-1].copy(),
+            tip_world=needle_w[-1].copy(),
+            needle_world=needle_w,
+            displacement=self.u_full,
+            max_displacement=float(self.umax),
+            frames=tuple(self.frames),
+            tip_force=np.asarray(self.tip_force_hist, dtype=float),
+            n_stuck=np.asarray(self.n_stuck_hist, dtype=np.int64),
+            n_slipping=np.asarray(self.n_slip_hist, dtype=np.int64),
+            cuts=self.cuts,
+            steps=len(self.tip_force_hist),
+            substeps=int(self.sim.integrator.substeps),
+            integrator=str(self.sim.integrator.kind),
+            wall_time_s=time.perf_counter() - self.t_start,
+        )
+
+    # -- geometry of the channel --------------------------------------------------------------
+    def embed_path_point(self, x: np.ndarray) -> None:
+        """Record the nodes and barycentric coordinates of a new channel point."""
+        el, ba = self.sim.locator.locate(x[None, :])
+        k = self.n_channel
+        if el[0] < 0 and k:
+            # on the boundary within round-off: extrapolate from the previous element
+            el = np.array([self.last_elem])
+            ba = _barycentric(self.mesh.nodes[self.mesh.elements[el[0]]], x)[None, :]
+        if k == len(self.channel_nodes):
+            grow = 2 * max(k, 16)
+            self.channel_nodes = np.resize(self.channel_nodes, (grow, 3))
+            self.channel_bary = np.resize(self.channel_bary, (grow, 3))
+            self.channel_x = np.resize(self.channel_x, (grow, 2))
+        self.last_elem = int(el[0])
+        self.channel_nodes[k] = self.mesh.elements[self.last_elem]
+        self.channel_bary[k] = ba[0]
+        self.channel_x[k] = self.path[-1] if k else self.path[self.entry_index]
+        self.n_channel = k + 1
+
+    def world_channel(self, u: np.ndarray) -> np.ndarray:
+        """World positions (k, 2) of the channel points (entry to tip) under ``u``."""
+        k = self.n_channel
+        nodes = self.channel_nodes[:k]
+        bary = self.channel_bary[:k]
+        uy = (u[2 * nodes] * bary).sum(axis=1)
+        uz = (u[2 * nodes + 1] * bary).sum(axis=1)
+        return self.channel_x[:k] + np.stack([uy, uz], axis=1)
+
+    def gap(self, u: np.ndarray) -> tuple[float, np.ndarray]:
+        """Channel end ahead of the needle tip along the needle [m] (< 0: tip pushes)."""
+        ch = self.world_channel(u)
+        straight = float(np.hypot(*(ch[0] - self.p0)))
+        length = straight + float(np.sum(np.hypot(*np.diff(ch, axis=0).T)))
+        return length - self.depth, ch
+
+    # -- start -------------------------------------------------------------------------------
+    def enter(self) -> InsertionResult | None:
+        """Find the entry point and create the first tip node; a result if it cannot enter."""
+        sim, plan, q0, p0 = self.sim, self.plan, self.q0, self.p0
+        s_entry = ray_polygon_entry(p0, q0, sim.boundary)
+        if s_entry is None or s_entry >= plan.depth:
+            self.path.append(p0 + plan.depth * q0)
+            self.svals.append(plan.depth)
+            if s_entry is None:
+                return self.result(InsertionStatus.MISSED_TISSUE)
+            return self.result(InsertionStatus.COMPLETED, "depth reached before the tissue")
+        self.s_entry = float(s_entry)
+        entry = p0 + s_entry * q0
+        if s_entry > 0:
+            self.path.append(entry.copy())
+            self.svals.append(self.s_entry)
+        self.entry_index = len(self.path) - 1
+        entry_in = entry + self.nudge * q0  # nudged inside to locate it robustly
+        el, _ = sim.locator.locate(entry_in[None, :])
+        if el[0] < 0:
+            return self.result(InsertionStatus.LEFT_TISSUE, "the entry point is not in the mesh")
+        if self.mesh.rigid_elements[el[0]]:
+            return self.result(InsertionStatus.HIT_RIGID, "the needle enters at a rigid region")
+        crossing = sim.locator.first_boundary_crossing(p0 + max(s_entry - 1e-6, 0.0) * q0,
+                                                       entry_in)
+        if crossing is not None and self.mesh.boundary_edge_fixed[crossing[0]]:
+            return self.result(InsertionStatus.HIT_FIXED_BOUNDARY,
+                               "the needle enters through a fixed boundary edge")
+        width = 3 * (len(_DISK_WEIGHTS) if self.needle.contact_radius > 0 else 1)
+        self.nodes = _NeedleNodes(self.mesh.n_dofs, width)
+        self.embed_path_point(entry_in)
+        self.arc.append(0.0)
+        tip = self.new_node(entry_in, q0, self.entry_index)
+        if tip is None:
+            return self.result(InsertionStatus.LEFT_TISSUE, "the entry point cannot carry a force")
+        self.tip = tip
+        self.shaft: list[int] = []  # shaft slots, base to tip
+        self.last_shaft_arc = -math.inf
+        self.tip_dir_m = q0.copy()  # material direction of the tip segment
+        self.depth = self.s_entry
+        self.state = sim.integrator.initial_state()
+        return None
+
+    def new_node(self, x: np.ndarray, direction_m: np.ndarray, path_index: int) -> int | None:
+        """A force-carrying needle point at ``x``; None if it cannot be embedded."""
+        emb = self.sim._embed(x, spread=True)
+        if emb is None:
+            return None
+        du, dv = self.sim._responses(*emb)
+        return self.nodes.add(emb[0], emb[1], du, dv, direction_m, path_index)
+
+    # -- the loop --------------------------------------------------------------------------
+    def run(self) -> InsertionResult:
+        """Simulate to the plan's depth (or until a stop) and return the result."""
+        early = self.enter()
+        if early is not None:
+            return early
+        advance = self.v * self.h
+        n_frames = max(math.ceil((self.plan.depth - self.s_entry) / advance - 1e-9), 0)
+        self.gap_now = 0.0
+        for index in range(n_frames):
+            step = min(advance, self.plan.depth - self.depth)
+            self.depth += step
+            stop = self.frame(step)
+            last = stop or index == n_frames - 1
+            if self.frame_every is not None and (index % self.frame_every == 0 or last):
+                self.keep_frame(index)
+            if stop:
+                break
+        return self.result()
+
+    def active(self) -> np.ndarray:
+        """Active slots, tip first, then the shaft from base to tip."""
+        return np.array([self.tip, *self.shaft], dtype=np.int64)
+
+    def solve(self, act, u_free_pts, contact: bool, push: float):
+        """Scalar needle forces (J,) and point displacements (J, 2) for the active set."""
+        nd = self.nodes
+        kin, h, v = self.needle.kinetic_friction, self.h, self.v
+        S = nd.S[np.ix_(act, act)]
+        D = nd.dirs[act]
+        uf_t = np.einsum("ja,ja->j", D, u_free_pts)
+        slip = nd.state[act] == FrictionState.SLIPPING
+        slip[0] = False
+        A = S.copy()
+        b = nd.target[act] - uf_t
+        if slip.any():
+            g = kin / h
+            A[slip] *= g
+            A[slip, np.flatnonzero(slip)] += 1.0
+            up_t = np.einsum("ja,ja->j", D[slip], nd.u_prev[act[slip]])
+            b[slip] = kin * v + g * (up_t - uf_t[slip])
+        if contact:
+            b[0] = push - uf_t[0]
+        else:
+            A[0] = 0.0
+            A[0, 0] = 1.0
+            b[0] = 0.0
+        try:
+            f = np.linalg.solve(A, b)
+        except np.linalg.LinAlgError:
+            f = np.linalg.lstsq(A, b, rcond=None)[0]
+        cols = nd.columns(act)
+        C = nd.compliance[np.ix_(cols, cols)]
+        u_pts = u_free_pts + (C @ (D * f[:, None]).reshape(-1)).reshape(-1, 2)
+        return f, u_pts
+
+    def slot_forces(self, act: np.ndarray, f: np.ndarray) -> np.ndarray:
+        """Force vector (2 cap,) over all slots' y/z columns (zero on inactive slots)."""
+        F2 = np.zeros(2 * self.nodes.cap)
+        F2[self.nodes.columns(act)] = (self.nodes.dirs[act] * f[:, None]).reshape(-1)
+        return F2
+
+    def field(self, free_u: np.ndarray, act: np.ndarray, f: np.ndarray) -> np.ndarray:
+        """Full displacement (2n,) for needle forces ``f`` on the active slots."""
+        return free_u + self.nodes.du @ self.slot_forces(act, f)
+
+    def frame(self, step: float) -> bool:
+        """Advance one frame; True when the insertion must stop."""
+        nd, needle = self.nodes, self.needle
+        free = self.sim.integrator.free_step(self.state)
+        free_u = np.asarray(free.u)
+        shaft = np.array(self.shaft, dtype=np.int64)
+        if shaft.size:
+            nd.target[shaft] = np.einsum("ja,ja->j", nd.dirs[shaft], nd.u_prev[shaft]) + step
+        self.gap_now -= step
+        peak = 0.0
+        stop = False
+        for _ in range(MAX_CUTS_PER_FRAME):
+            act = self.active()
+            if self.quasi_static:
+                u_free_pts = np.zeros((len(act), 2))
+            else:
+                u_free_pts = nd.at(act, free_u)
+            contact = self.gap_now < -self.tol_penetration
+            base = float(nd.dirs[self.tip] @ nd.u_prev[self.tip])
+            push = base - self.gap_now
+            for _ in range(MAX_FRICTION_PASSES):
+                f, u_pts = self.solve(act, u_free_pts, contact, push)
+                if contact and f[0] < 0.0:
+                    contact = False
+                    continue
+                over = (nd.state[act[1:]] == FrictionState.STUCK) & (
+                    np.abs(f[1:]) > needle.slip_force)
+                if not over.any():
+                    break
+                nd.state[act[1:][over]] = FrictionState.SLIPPING
+            if not np.all(np.isfinite(f)):
+                self.status, self.message = InsertionStatus.DIVERGED, "non-finite needle force"
+                return True
+            tip_force = float(f[0]) if contact else 0.0
+            peak = max(peak, min(tip_force, self.f_threshold))
+            if not (contact and cutting.should_cut(tip_force, self.theta_d, needle.cut_force)):
+                break
+            # the forces are linear in the penetration (same active set): the cut happens at
+            # the penetration where the tip force reaches the threshold, not at the frame's end
+            f_z, u_z = self.solve(act, u_free_pts, True, base)
+            span = f[0] - f_z[0]
+            alpha = 1.0 if span <= 0 else min(max((self.f_threshold - f_z[0]) / span, 0.0), 1.0)
+            f = f_z + alpha * (f - f_z)
+            u_pts = u_z + alpha * (u_pts - u_z)
+            stop = self.cut(free_u, act, f, u_pts)
+            if stop:
+                break
+        else:
+            self.status = InsertionStatus.DIVERGED
+            self.message = f"more than {MAX_CUTS_PER_FRAME} cuts in one frame"
+            return True
+        self.end_frame(free, free_u, act, f, u_pts, peak)
+        return stop or self.status is InsertionStatus.DIVERGED
+
+    def cut(self, free_u, act, f, u_pts) -> bool:
+        """Advance the channel end by one cut step; True when the insertion must stop."""
+        nd, needle, sim = self.nodes, self.needle, self.sim
+        u_now = self.field(free_u, act, f)
+        x_tip = self.path[-1]
+        Fg = sim._deformation_gradient(self.last_elem, u_now)
+        q_world = _unit(Fg @ self.tip_dir_m)
+        r_world = cutting.cut_direction(q_world, self.sign, self.theta_d)
+        dX = cutting.material_cut_step(Fg, r_world, needle.cut_step)
+        x_new = x_tip + dX
+        ended = sim._check_cut_segment(x_tip, x_new)
+        if ended is not None:
+            self.status, self.message, x_stop = ended
+            if x_stop is not None and np.hypot(*(x_stop - x_tip)) > 0:
+                self.path.append(x_stop)
+                self.svals.append(self.depth)
+                self.embed_path_point(x_stop - self.nudge * _unit(dX))
+                self.arc.append(self.arc[-1] + float(np.hypot(*(x_stop - x_tip))))
+            return True
+        self.path.append(x_new)
+        self.svals.append(self.depth)
+        self.embed_path_point(x_new)
+        self.arc.append(self.arc[-1] + float(np.hypot(*dX)))
+        old = self.tip
+        new = self.new_node(x_new, _unit(dX), len(self.path) - 1)
+        if new is None:
+            self.status, self.message = InsertionStatus.LEFT_TISSUE, None
+            return True
+        self.cuts += 1
+        # the old tip becomes a stuck shaft node holding its place, or a plain path point
+        nd.u_prev[old] = u_pts[0]
+        old_arc = self.arc[nd.path_index[old] - self.entry_index]
+        if old_arc - self.last_shaft_arc >= needle.shaft_node_spacing:
+            k = nd.path_index[old]
+            before = self.path[k - 1] if k > self.entry_index else x_tip - dX
+            nd.set_direction(old, _unit(x_new - before))
+            nd.state[old] = FrictionState.STUCK
+            nd.target[old] = float(nd.dirs[old] @ nd.u_prev[old])
+            self.shaft.append(old)
+            self.last_shaft_arc = old_arc
+        else:
+            nd.remove(old)
+        self.tip = new
+        self.tip_dir_m = _unit(dX)
+        nd.u_prev[new] = nd.at(np.array([new]), u_now)[0]
+        self.gap_now, _ = self.gap(u_now)
+        return False
+
+    def end_frame(self, free, free_u, act, f, u_pts, peak: float) -> None:
+        """Tissue state, friction transitions, divergence checks and history of one frame."""
+        nd, sim = self.nodes, self.sim
+        u_full = self.field(free_u, act, f)
+        if not self.quasi_static:
+            v_full = np.asarray(free.v) + nd.dv @ self.slot_forces(act, f)
+            self.state = type(free)(u=u_full, v=v_full, t=free.t)
+        shaft = act[1:]
+        if shaft.size:
+            du_t = np.einsum("ja,ja->j", nd.dirs[shaft], u_pts[1:] - nd.u_prev[shaft])
+            rel = self.v - du_t / self.h
+            nd.state[shaft] = update_friction_states(nd.state[shaft], f[1:], rel,
+                                                     self.needle.slip_force, self.stick_speed)
+        nd.u_prev[act] = u_pts
+        disp = np.hypot(u_full[0::2], u_full[1::2])
+        frame_umax = float(disp.max()) if disp.size else 0.0
+        if not np.isfinite(frame_umax) or frame_umax > sim.scale:
+            self.status, self.message = InsertionStatus.DIVERGED, "runaway displacement"
+        elif sim.model.inverted_elements(u_full).any():
+            self.status = InsertionStatus.DIVERGED
+            self.message = "an element would invert (tissue pushed too far without cutting)"
+        if self.status is InsertionStatus.DIVERGED:
+            u_full = self.u_good  # report the last valid deformation
+        else:
+            self.umax = max(self.umax, frame_umax)
+        self.u_full = self.u_good = u_full
+        self.gap_now, _ = self.gap(u_full)
+        self.tip_force_hist.append(peak)
+        n_slip = int(np.count_nonzero(nd.state[shaft] == FrictionState.SLIPPING))
+        self.n_stuck_hist.append(len(shaft) - n_slip)
+        self.n_slip_hist.append(n_slip)
+        self.last_tip_force = peak
+
+    def keep_frame(self, index: int) -> None:
+        """Store a snapshot (and hand it to the callback)."""
+        channel_w = self.world_channel(self.u_full)
+        shape = np.vstack([self.p0[None, :], channel_w])
+        frame = InsertionFrame(
+            index=index,
+            time=self.depth / self.v,
+            depth=self.depth,
+            displacement=self.u_full.copy(),
+            needle_world=shape,
+            tip_world=shape[-1].copy(),
+            tip_material=self.path[-1].copy(),
+            tip_force=self.last_tip_force,
+        )
+        self.frames.append(frame)
+        if self.callback is not None:
+            self.callback(frame)
