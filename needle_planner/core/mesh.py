@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from needle_planner.core.errors import ModelTooLargeError
+from needle_planner.core.errors import InvalidSceneError, ModelTooLargeError
 from needle_planner.core.scene import Material, Region, Scene
 
 logger = logging.getLogger(__name__)
@@ -378,11 +378,15 @@ def regular_mesh(
 # --------------------------------------------------------------------------------------------
 # constrained Delaunay mesh of a scene (Triangle)
 # --------------------------------------------------------------------------------------------
+# constrained Delaunay mesh of a scene (Triangle)
+# --------------------------------------------------------------------------------------------
 #: ratio (mean element area) / (max element area) assumed for the up-front size estimate;
-#: Triangle's quality meshes measured about 0.45-0.6, so the estimate errs on the large side
-MEAN_AREA_FRACTION = 0.4
+#: Triangle's quality meshes measured 0.55-0.65, so the estimate errs on the large side
+MEAN_AREA_FRACTION = 0.45
 #: margin added around the needle corridor, as a fraction of insertion.d_max
 CORRIDOR_MARGIN = 0.05
+#: at most this many refinement passes for refinement zones and the needle corridor
+MAX_REFINE_PASSES = 8
 
 
 def needle_corridor(scene: Scene, samples: int = 33):
@@ -414,11 +418,25 @@ def needle_corridor(scene: Scene, samples: int = 33):
                     )
                 pts.append(base + d)
     hull = shapely.MultiPoint(np.concatenate(pts)).convex_hull
-    hull = hull.buffer(CORRIDOR_MARGIN * ins.d_max)
+    hull = hull.buffer(CORRIDOR_MARGIN * ins.d_max, quad_segs=4)
     region = hull.intersection(shapely.Polygon(scene.tissue.boundary))
     if region.is_empty or region.area <= 0.0:
         return None
     return region
+
+
+def _refinement_zones(scene: Scene) -> list[tuple[object, float]]:
+    """(shapely polygon, max element area) of the refinement zones and the needle corridor."""
+    import shapely
+
+    zones: list[tuple[object, float]] = [
+        (shapely.Polygon(z.polygon), z.max_element_area) for z in scene.mesh.refine
+    ]
+    if scene.mesh.needle_corridor_area is not None:
+        corridor = needle_corridor(scene)
+        if corridor is not None:
+            zones.append((corridor, scene.mesh.needle_corridor_area))
+    return zones
 
 
 def _line_parts(geom) -> list:
@@ -433,129 +451,128 @@ def _line_parts(geom) -> list:
     return out
 
 
-def _closed_ring(poly: np.ndarray):
-    import shapely
+def _pslg(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices and segments of the planar straight-line graph of a scene.
 
-    return shapely.LineString(np.vstack([poly, poly[:1]]))
-
-
-def _pslg(scene: Scene):
-    """Vertices, segments and faces (seed, max area) of the planar straight-line graph."""
+    The graph is the tissue boundary plus every region and obstacle polygon, noded together
+    with shapely's snap-rounding overlay (grid ``1e-9`` of the boundary size) so that crossing,
+    touching and (nearly) collinear outlines give shared vertices and segments instead of
+    slivers; parts outside the boundary are dropped. Vertices that came from an input polygon
+    get their exact input coordinates back (boundary vertices first), so the boundary is
+    meshed exactly.
+    """
     import shapely
     from scipy.spatial import cKDTree
 
+    from needle_planner.core.geometry import point_in_polygon, polygon_scale
+
     boundary = scene.tissue.boundary
-    outer = shapely.Polygon(boundary)
-    spec = scene.mesh
-    zones: list[tuple[object, float]] = [(shapely.Polygon(z.polygon), z.max_element_area)
-                                         for z in spec.refine]
-    if spec.needle_corridor_area is not None:
-        corridor = needle_corridor(scene)
-        if corridor is not None:
-            zones.append((corridor, spec.needle_corridor_area))
-    rings = [shapely.LineString(np.vstack([boundary, boundary[:1]]))]
-    others = [r.polygon for r in scene.tissue.regions] + list(scene.obstacles)
-    for poly in others:
-        rings.extend(_line_parts(_closed_ring(poly).intersection(outer)))
-    for zone, _ in zones:
-        rings.extend(_line_parts(zone.boundary.intersection(outer)))
-    noded = shapely.unary_union(rings)
+    polys = [boundary] + [r.polygon for r in scene.tissue.regions] + list(scene.obstacles)
+    scale = polygon_scale(boundary)
+    grid = 1e-9 * scale
+    rings = [shapely.LineString(np.vstack([p, p[:1]])) for p in polys]
+    noded = shapely.unary_union(rings, grid_size=grid)
     lines = _line_parts(noded)
-
-    # vertices: boundary polygon vertices first (kept exactly), then the rest
-    coords = [boundary]
-    seg_pairs = []
-    for line in lines:
-        c = np.asarray(line.coords, dtype=np.float64)
-        coords.append(c)
-        seg_pairs.append(np.column_stack([c[:-1], c[1:]]))
-    allc = np.concatenate(coords)
-    uniq, first = np.unique(allc, axis=0, return_index=True)
-    order = np.argsort(first, kind="stable")  # order of first appearance
-    verts = uniq[order]
-    # merge vertices closer than a tiny tolerance (noding round-off), keeping the first
-    tol = 1e-10 * float(np.hypot(*(boundary.max(0) - boundary.min(0))))
-    rep = np.arange(verts.shape[0])
-    for i, j in sorted(cKDTree(verts).query_pairs(tol)):
-        ri, rj = rep[i], rep[j]
-        while rep[ri] != ri:
-            ri = rep[ri]
-        while rep[rj] != rj:
-            rj = rep[rj]
-        if ri != rj:
-            rep[max(ri, rj)] = min(ri, rj)
-    for i in range(rep.size):
-        r = rep[i]
-        while rep[r] != r:
-            r = rep[r]
-        rep[i] = r
-    keep = np.unique(rep)
-    new_index = -np.ones(verts.shape[0], dtype=np.int64)
-    new_index[keep] = np.arange(keep.size)
-    vmap = new_index[rep]
-    verts = verts[keep]
-    lookup = {tuple(v): k for k, v in enumerate(uniq[order])}
-    segs = []
-    for sp in seg_pairs:
-        for row in sp:
-            a = vmap[lookup[(row[0], row[1])]]
-            b = vmap[lookup[(row[2], row[3])]]
-            if a != b:
-                segs.append((min(a, b), max(a, b)))
-    segs = np.unique(np.asarray(segs, dtype=np.int64), axis=0)
-
-    faces = []
-    for face in shapely.get_parts(shapely.polygonize(lines)):
-        seed = face.point_on_surface()
-        if not outer.contains(seed):
-            continue
-        area = spec.max_element_area
-        for zone, zarea in zones:
-            if zone.contains(seed):
-                area = min(area, zarea)
-        faces.append((seed.x, seed.y, face.area, area))
-    return verts, segs, np.asarray(faces, dtype=np.float64)
+    pairs = np.concatenate(
+        [np.column_stack([c[:-1], c[1:]]) for c in
+         (np.asarray(line.coords, dtype=np.float64) for line in lines)]
+    ).reshape(-1, 2, 2)
+    # restore exact input coordinates (boundary vertices have priority: they come first)
+    originals = np.concatenate(polys)
+    tree = cKDTree(originals)
+    flat = pairs.reshape(-1, 2)
+    dist, idx = tree.query(flat, k=1)
+    near = dist <= 2.0 * grid
+    # among equally near originals prefer the lowest index (the boundary)
+    if np.any(near):
+        cand = tree.query_ball_point(flat[near], 2.0 * grid)
+        idx[near] = [min(c) for c in cand]
+    flat = np.where(near[:, None], originals[idx], flat)
+    pairs = flat.reshape(-1, 2, 2)
+    # keep segments inside the closed boundary
+    mids = pairs.mean(axis=1)
+    inside = point_in_polygon(mids, boundary, tol=4.0 * grid)
+    pairs = pairs[inside]
+    verts, inverse = np.unique(pairs.reshape(-1, 2), axis=0, return_inverse=True)
+    seg = inverse.reshape(-1, 2)
+    seg = seg[seg[:, 0] != seg[:, 1]]
+    seg = np.unique(np.sort(seg, axis=1), axis=0)
+    used = np.unique(seg)
+    remap = -np.ones(verts.shape[0], dtype=np.int64)
+    remap[used] = np.arange(used.size)
+    return verts[used], remap[seg]
 
 
 def estimate_node_count(scene: Scene) -> int:
-    """Up-front estimate of the number of mesh nodes of ``build_mesh(scene)``."""
-    if scene.mesh.kind == "regular":
-        b = scene.tissue.boundary
+    """Up-front estimate of the number of nodes ``build_mesh(scene)`` will make.
+
+    Regular meshes: exact. Triangle meshes: (area at each size) / (``MEAN_AREA_FRACTION`` x
+    max element area) elements, half as many nodes plus a boundary term; in practice 1.1-1.5x
+    the actual count.
+    """
+    import shapely
+
+    spec = scene.mesh
+    b = scene.tissue.boundary
+    if spec.kind == "regular":
         lo, hi = b.min(axis=0), b.max(axis=0)
-        ny = max(1, int(round((hi[0] - lo[0]) / scene.mesh.spacing)))
-        nz = max(1, int(round((hi[1] - lo[1]) / scene.mesh.spacing)))
+        ny = max(1, int(round((hi[0] - lo[0]) / spec.spacing)))
+        nz = max(1, int(round((hi[1] - lo[1]) / spec.spacing)))
         return (ny + 1) * (nz + 1)
-    _, _, faces = _pslg(scene)
-    return _estimate_from_faces(faces)
-
-
-def _estimate_from_faces(faces: np.ndarray) -> int:
-    elements = float(np.sum(faces[:, 2] / (MEAN_AREA_FRACTION * faces[:, 3])))
+    outer = shapely.Polygon(b)
+    zones = sorted(_refinement_zones(scene), key=lambda z: z[1])
+    covered = shapely.Polygon()
+    elements = 0.0
+    for zone, area in zones:
+        piece = zone.intersection(outer).difference(covered)
+        elements += piece.area / (MEAN_AREA_FRACTION * area)
+        covered = covered.union(zone)
+    elements += outer.difference(covered).area / (MEAN_AREA_FRACTION * spec.max_element_area)
     return int(math.ceil(0.5 * elements + 2.0 * math.sqrt(elements))) + 3
+
+
+def _zone_targets(nodes: np.ndarray, elements: np.ndarray, global_area: float,
+                  zones: list[tuple[object, float]]) -> np.ndarray:
+    """Max area [m^2] of each element: the smallest area of the zones it touches."""
+    import shapely
+
+    target = np.full(elements.shape[0], global_area)
+    centroids = nodes[elements].mean(axis=1)
+    for zone, area in zones:
+        touch = shapely.contains_xy(zone, centroids[:, 0], centroids[:, 1])
+        for k in range(3):
+            corner = nodes[elements[:, k]]
+            touch |= shapely.contains_xy(zone, corner[:, 0], corner[:, 1])
+        target[touch] = np.minimum(target[touch], area)
+    return target
 
 
 def build_mesh(scene: Scene) -> TissueMesh:
     """Mesh the scene's tissue slice (material frame).
 
     ``mesh.kind: triangle`` gives a constrained Delaunay quality mesh (Triangle, switches
-    ``p q<min_angle> A a``) conforming to the boundary and to every region, obstacle and
-    refinement polygon (clipped to the boundary; intersections are noded with shapely), with
-    the smaller element areas of the refinement zones and the needle corridor
-    (:func:`needle_corridor`). ``mesh.kind: regular`` gives the paper's right-triangle mesh of
-    the (rectangular) boundary. Same scene -> identical mesh.
+    ``p q<min_angle> a<max_area>``) conforming to the boundary and to every region and obstacle
+    polygon (clipped to the boundary; crossings noded with shapely). Refinement zones and the
+    needle corridor (:func:`needle_corridor`) are a size field, not segments: elements
+    touching a zone are refined (Triangle's ``r a`` with per-triangle areas) until they meet
+    its area, so no sliver is forced where a zone's outline grazes other lines.
+    ``mesh.kind: regular`` gives the paper's right-triangle mesh of the (rectangular)
+    boundary. The same scene always gives the identical mesh.
 
     Raises
     ------
     ModelTooLargeError
         The estimated (or actual) node count exceeds ``scene.mesh.max_nodes``.
+    InvalidSceneError
+        Triangle cannot mesh the geometry (key path ``mesh``).
     """
     import triangle
 
     spec = scene.mesh
     tissue = scene.tissue
+    est = estimate_node_count(scene)
+    _check_size(est, spec.max_nodes, "estimated")
     if spec.kind == "regular":
-        est = estimate_node_count(scene)
-        _check_size(est, spec.max_nodes, "estimated")
         b = tissue.boundary
         lo, hi = b.min(axis=0), b.max(axis=0)
         nodes, elements = regular_grid(lo[0], hi[0], lo[1], hi[1], spec.spacing, spec.diagonal)
@@ -565,15 +582,39 @@ def build_mesh(scene: Scene) -> TissueMesh:
                     mesh.n_elements)
         return mesh
 
-    verts, segs, faces = _pslg(scene)
-    est = _estimate_from_faces(faces)
-    _check_size(est, spec.max_nodes, "estimated")
-    regions = np.column_stack([faces[:, 0], faces[:, 1], np.arange(1, len(faces) + 1),
-                               faces[:, 3]])
-    opts = f"pq{spec.min_angle:.12g}AaQ"
-    out = triangle.triangulate(
-        {"vertices": verts, "segments": segs, "regions": regions}, opts
-    )
+    verts, segs = _pslg(scene)
+    angle = f"{spec.min_angle:.12g}"
+    # Triangle's S switch caps the Steiner points, so a refinement that would run away (tiny
+    # input angles) stops at mesh.max_nodes instead of exhausting memory
+    steiner = max(spec.max_nodes - verts.shape[0], 0) + 1
+    try:
+        out = triangle.triangulate(
+            {"vertices": verts, "segments": segs},
+            f"pq{angle}a{spec.max_element_area:.17g}QS{steiner}",
+        )
+        zones = _refinement_zones(scene)
+        for _ in range(MAX_REFINE_PASSES if zones else 0):
+            nodes = np.asarray(out["vertices"], dtype=np.float64)
+            elements = np.asarray(out["triangles"], dtype=np.int64)
+            target = _zone_targets(nodes, elements, spec.max_element_area, zones)
+            areas = np.abs(element_signed_areas(nodes, elements))
+            if np.all(areas <= target):
+                break
+            _check_size(nodes.shape[0], spec.max_nodes, "partial")
+            out = triangle.triangulate(
+                {
+                    "vertices": nodes,
+                    "triangles": elements,
+                    "segments": out["segments"],
+                    "triangle_max_area": target,
+                },
+                f"rpq{angle}aQS{max(spec.max_nodes - nodes.shape[0], 0) + 1}",
+            )
+    except RuntimeError as exc:
+        raise InvalidSceneError(
+            "mesh", scene.name, f"Triangle could not mesh the scene ({exc}); check for "
+            "nearly touching polygons or lower mesh.min_angle"
+        ) from None
     nodes = np.asarray(out["vertices"], dtype=np.float64)
     elements = np.asarray(out["triangles"], dtype=np.int64)
     _check_size(nodes.shape[0], spec.max_nodes, "actual")
