@@ -505,7 +505,8 @@ class _Context:
             raise _StopError(PlanStatus.TIMEOUT)
 
     def simulate(self, y0: float, theta: float, bevel: str, depth: float) -> Any:
-        self.check_time()
+        if self.simulations > 0:  # the first simulation always runs: a best plan exists
+            self.check_time()
         self.simulations += 1
         return self.simulator.simulate_path(float(y0), float(theta), bevel, float(depth))
 

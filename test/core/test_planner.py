@@ -1,0 +1,262 @@
+"""Insertion planning: optimality, the paper's method, the default method, statuses, hooks."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from needle_planner.core.kinematic import KinematicSimulator
+from needle_planner.core.penalty import ObstacleSet, path_first_within, violation_integral
+from needle_planner.core.planner import (
+    Limits,
+    PlanningCancelled,
+    PlanningProblem,
+    PlanStatus,
+    ScenePlanner,
+    plan_insertion,
+    straight_reachable,
+)
+
+BOX = np.array([[-0.05, 0.0], [0.05, 0.0], [0.05, 0.1], [-0.05, 0.1]])
+THETA_D = math.radians(0.5)
+CUT = 5e-4
+KS = KinematicSimulator(BOX, THETA_D, CUT, -0.005)
+LIMITS = Limits(z0=-0.005, y_min=-0.02, y_max=0.02, theta_min=-0.4, theta_max=0.4, d_max=0.1)
+#: wall with a gap on its right (y > 8 mm): the middle start of the paper's method goes into it
+WALL = np.array([[-0.05, 0.025], [0.008, 0.025], [0.008, 0.03], [-0.05, 0.03]])
+
+
+def problem(target, obstacles=(), **kw) -> PlanningProblem:
+    args = dict(
+        target=np.asarray(target, dtype=float),
+        obstacles=tuple(obstacles),
+        limits=LIMITS,
+        target_tolerance=1e-3,
+        obstacle_clearance=5e-4,
+        bevel="right",
+    )
+    args.update(kw)
+    return PlanningProblem(**args)
+
+
+def plan(pr: PlanningProblem, sim=KS, **kw):
+    kw.setdefault("seed_simulator", KS)
+    return plan_insertion(pr, sim, tissue_boundary=BOX, **kw)
+
+
+def brute_force_d(pr: PlanningProblem, bevel: str, n: int = 161) -> float:
+    """Shortest feasible depth over a dense (y0, theta) grid (depth: first entry in the disk)."""
+    lim = pr.limits
+    obs = ObstacleSet(pr.obstacles)
+    best = math.inf
+    ys = np.linspace(lim.y_min, lim.y_max, n)
+    ts = np.linspace(lim.theta_min, lim.theta_max, n)
+    yy, tt = (a.ravel() for a in np.meshgrid(ys, ts, indexing="ij"))
+    batch = KS.simulate_batch(yy, tt, bevel, lim.d_max)
+    for i in range(yy.size):
+        k = int(batch.n_valid[i])
+        path, s = batch.points[i, :k], batch.s[i, :k]
+        hit = path_first_within(path, s, pr.target, pr.target_tolerance)
+        if hit is None or hit[0] >= best:
+            continue
+        _, cmin = violation_integral(path, s, obs, pr.obstacle_clearance, depth=hit[0])
+        if cmin >= pr.obstacle_clearance:
+            best = hit[0]
+    return best
+
+
+def test_no_obstacles_shortest_depth_is_the_symmetric_arc() -> None:
+    """From a base on the tissue boundary the shortest arc rising H is 2R asin(H / 2R).
+
+    It starts at theta* = -asin(H / 2R) (bevel left; the discrete channel's circle is turned
+    by theta_d / 2) and ends straight above the base: y0* = t_y.
+    """
+    ks = KinematicSimulator(BOX, THETA_D, CUT, 0.0)
+    lim = replace(LIMITS, z0=0.0)
+    h, ty = 0.04, 0.003
+    pr = problem([ty, h], limits=lim, target_tolerance=2e-5, obstacle_clearance=0.0, bevel="left")
+    res = plan(pr, ks, seed_simulator=ks)
+    r = ks.radius
+    half = math.asin(h / (2 * r))
+    assert res.status is PlanStatus.SUCCESS and res.feasible
+    assert res.plan.d == pytest.approx(2 * r * half, rel=5e-4)
+    assert res.plan.d <= 2 * r * half + 1e-6
+    assert res.plan.theta == pytest.approx(-half - THETA_D / 2, abs=2e-3)
+    assert res.plan.y0 == pytest.approx(ty, abs=2e-4)
+    assert res.tip_error <= 2e-5
+    assert res.straight_reachable  # a straight needle from y0 = t_y reaches it as well
+
+
+def test_default_matches_brute_force_with_an_obstacle() -> None:
+    pr = problem([0.0, 0.05], [WALL])
+    res = plan(pr)
+    assert res.status is PlanStatus.SUCCESS
+    bf = brute_force_d(pr, "right")
+    assert math.isfinite(bf)
+    assert res.plan.d <= bf * 1.005  # no worse than the dense grid (it is continuous)
+    assert res.plan.d >= bf * 0.97
+
+
+def test_paper_method_converges_on_an_easy_case() -> None:
+    pr = problem([0.004, 0.06])
+    res = plan(pr, method="paper")
+    assert res.status is PlanStatus.SUCCESS and res.feasible
+    assert res.tip_error <= 1e-3
+    # 4 problems x 10 iterations, one simulation each, one to imply d, one verification
+    assert res.iterations == 40 and res.simulations == 42
+    opt = plan(pr)
+    assert res.plan.d == pytest.approx(opt.plan.d, rel=0.02)
+
+
+def test_default_finds_the_basin_the_single_start_misses() -> None:
+    pr = problem([-0.004, 0.05], [WALL])
+    paper = plan(pr, method="paper")
+    default = plan(pr)
+    assert not paper.feasible and paper.status is PlanStatus.INFEASIBLE
+    assert "clearance" in paper.violated
+    assert default.feasible and default.status is PlanStatus.SUCCESS
+    assert default.plan.y0 > 0.008  # it goes through the gap on the right
+    assert default.min_clearance >= pr.obstacle_clearance
+    assert math.isfinite(brute_force_d(pr, "right"))
+    assert default.simulations < paper.simulations
+
+
+@pytest.mark.parametrize("method", ["default", "paper"])
+def test_infeasible_reports_the_violated_constraint(method: str) -> None:
+    wall = np.array([[-0.05, 0.025], [0.05, 0.025], [0.05, 0.03], [-0.05, 0.03]])
+    res = plan(problem([0.0, 0.05], [wall]), method=method)
+    assert res.status is PlanStatus.INFEASIBLE and not res.feasible
+    assert res.plan is not None
+    assert "clearance" in res.violated or "target" in res.violated
+    assert res.min_clearance < 5e-4 or res.tip_error > 1e-3
+
+
+SQUARE = np.array([[0.0, 0.02], [0.01, 0.02], [0.01, 0.03], [0.0, 0.03]])
+
+
+@pytest.mark.parametrize(
+    ("changes", "status"),
+    [
+        ({"target": np.array([0.2, 0.05])}, PlanStatus.INVALID_TARGET_OUTSIDE_TISSUE),
+        ({"target": np.array([0.005, 0.025])}, PlanStatus.INVALID_TARGET_IN_OBSTACLE),
+        ({"target": np.array([-0.03, 0.08])}, PlanStatus.INVALID_TARGET_IN_RIGID),
+        ({"limits": replace(LIMITS, y_min=0.03)}, PlanStatus.INVALID_LIMITS),
+        ({"limits": replace(LIMITS, theta_min=0.5)}, PlanStatus.INVALID_LIMITS),
+        ({"limits": replace(LIMITS, theta_max=math.radians(50))}, PlanStatus.INVALID_LIMITS),
+        ({"limits": replace(LIMITS, y_max=math.nan)}, PlanStatus.INVALID_LIMITS),
+        ({"limits": replace(LIMITS, d_max=0.0)}, PlanStatus.INVALID_D_MAX),
+        ({"limits": replace(LIMITS, d_max=math.nan)}, PlanStatus.INVALID_D_MAX),
+        ({"obstacles": (np.array([[0, 0.02], [0.01, 0.02], [0.02, 0.02]]),)},
+         PlanStatus.INVALID_OBSTACLES),
+        ({"obstacles": (np.array([[0, 0.02], [0.01, 0.03], [0.01, 0.02], [0, 0.03]]),)},
+         PlanStatus.INVALID_OBSTACLES),
+        ({"obstacles": (SQUARE, SQUARE + 0.005)}, PlanStatus.INVALID_OBSTACLES),
+        ({"obstacles": (np.array([[0, 0.02], [math.nan, 0.02], [0.0, 0.03]]),)},
+         PlanStatus.INVALID_OBSTACLES),
+        ({"target_tolerance": 0.0}, PlanStatus.INVALID_TOLERANCE),
+        ({"obstacle_clearance": -1e-3}, PlanStatus.INVALID_TOLERANCE),
+        ({"target_tolerance": math.nan}, PlanStatus.INVALID_TOLERANCE),
+        ({"target": None}, PlanStatus.INVALID_REQUEST),
+        ({"target": np.array([math.nan, 0.05])}, PlanStatus.INVALID_REQUEST),
+        ({"bevel": "up"}, PlanStatus.INVALID_REQUEST),
+        ({"max_planning_time": math.nan}, PlanStatus.INVALID_REQUEST),
+    ],
+)
+def test_invalid_requests_give_their_status(changes: dict, status: PlanStatus) -> None:
+    bone = np.array([[-0.05, 0.07], [-0.01, 0.07], [-0.01, 0.1], [-0.05, 0.1]])
+    pr = replace(problem([0.0, 0.05], [SQUARE]), **changes)
+    res = plan_insertion(pr, KS, tissue_boundary=BOX, rigid_polygons=[bone], seed_simulator=KS)
+    assert res.status is status
+    assert not res.feasible and res.plan is None and res.simulations == 0
+    assert res.message
+
+
+@pytest.mark.parametrize("method", ["default", "paper"])
+def test_tiny_budget_times_out_with_a_verified_best_plan(method: str) -> None:
+    pr = problem([-0.004, 0.05], [WALL], max_planning_time=1e-9, bevel="either")
+    res = plan(pr, method=method)
+    assert res.status is PlanStatus.TIMEOUT
+    assert res.plan is not None
+    check = KS.simulate_path(res.plan.y0, res.plan.theta, res.plan.bevel, res.plan.d)
+    assert res.tip_error == pytest.approx(np.hypot(*(check.path[-1] - pr.target)), abs=1e-15)
+    full = plan(replace(pr, max_planning_time=math.inf), method=method)
+    assert full.simulations > res.simulations
+
+
+def test_callback_sees_progress_and_can_cancel() -> None:
+    seen = []
+
+    def stop_at_third(info) -> bool:
+        seen.append(info)
+        return info.iteration >= 3
+
+    res = plan(problem([-0.004, 0.05], [WALL]), method="paper", callback=stop_at_third)
+    assert res.status is PlanStatus.CANCELLED
+    assert [i.iteration for i in seen] == [1, 2, 3]
+    assert seen[-1].simulations == 3 and res.plan is not None
+    assert all(b.elapsed_s >= a.elapsed_s for a, b in zip(seen, seen[1:]))
+
+    def raise_cancel(info):
+        raise PlanningCancelled()
+
+    res = plan(problem([0.0, 0.05], [WALL]), callback=raise_cancel)
+    assert res.status is PlanStatus.CANCELLED and res.iterations == 1
+
+
+class CountingSimulator:
+    def __init__(self, inner) -> None:
+        self.inner = inner
+        self.calls = []
+
+    def simulate_path(self, y0, theta, bevel, depth):
+        self.calls.append((y0, theta, bevel, depth))
+        return self.inner.simulate_path(y0, theta, bevel, depth)
+
+
+def test_reported_numbers_come_from_the_verification_simulation() -> None:
+    """A verify simulator with 3 % more curvature: the result reports its numbers, not ours."""
+    stiffer = CountingSimulator(KinematicSimulator(BOX, THETA_D * 1.03, CUT, -0.005))
+    pr = problem([0.0, 0.06], bevel="either")
+    res = plan(pr, verify_simulator=stiffer)
+    assert len(stiffer.calls) == 2  # one verification per bevel
+    for call in stiffer.calls:
+        summary = res.per_bevel[call[2]]
+        assert (summary.plan.y0, summary.plan.theta, summary.plan.d) == (call[0], call[1], call[3])
+        again = stiffer.inner.simulate_path(*call)
+        np.testing.assert_array_equal(summary.path, again.path)
+        assert summary.tip_error == pytest.approx(np.hypot(*(again.path[-1] - pr.target)))
+    assert res.tip_error > 1e-3 and not res.feasible
+    assert res.status is PlanStatus.INFEASIBLE and "target" in res.violated
+
+
+def test_space_mapping_converges_onto_a_different_simulator() -> None:
+    """Seeded by the nominal model, the search corrects for a needle 8 % less curved."""
+    softer = CountingSimulator(KinematicSimulator(BOX, THETA_D * 0.92, CUT, -0.005))
+    pr = problem([-0.004, 0.05], [WALL])
+    res = plan(pr, softer)
+    assert res.status is PlanStatus.SUCCESS and res.feasible
+    assert res.simulations == len(softer.calls) <= 8
+    assert res.tip_error <= 1e-3 and res.min_clearance >= 5e-4
+
+
+def test_straight_reachability() -> None:
+    assert straight_reachable(problem([0.0, 0.05]))
+    assert not straight_reachable(problem([0.0, 0.05], [WALL]))
+    # outside the angle window of every base location: |t_y - y0| / height > tan(0.4)
+    assert not straight_reachable(problem([0.045, 0.02]))
+
+
+def test_default_scene_both_methods_both_bevels() -> None:
+    from needle_planner.core.scene import default_scene_path, load_scene
+
+    scene = load_scene(default_scene_path())
+    planner = ScenePlanner(scene, fidelity="kinematic")
+    for method in ("default", "paper"):
+        res = planner.plan(method=method)
+        assert res.status is PlanStatus.SUCCESS, method
+        assert not res.straight_reachable
+        for bevel in ("left", "right"):
+            assert res.per_bevel[bevel].feasible, (method, bevel)
