@@ -21,8 +21,9 @@ REQUIREMENTS := constraints.txt $(sort $(wildcard requirements/*.txt))
 REQ_HASH := $(shell cat $(REQUIREMENTS) | sha256sum | cut -c1-16)
 VENV_STAMP := $(STAMPS)/venv-$(REQ_HASH)
 BUILD_STAMP := $(STAMPS)/build
+# colcon --symlink-install links each Python file: edits are live, a new module needs a build
 BUILD_INPUTS := $(shell find msg_defs -type f -not -name '*~') package.xml setup.py setup.cfg \
-	resource/needle_planner \
+	resource/needle_planner $(shell find needle_planner -name '*.py') \
 	$(wildcard config/*.yaml config/scenes/*.yaml launch/*.launch.py rviz/*.rviz)
 
 # Every ROS process started from here keeps DDS on this machine; ROS_DOMAIN_ID is claimed

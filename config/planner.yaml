@@ -1,0 +1,16 @@
+# Parameters of planner_node (ros2 run needle_planner planner_node --ros-args --params-file ...)
+planner_node:
+  ros__parameters:
+    # Scene YAML; empty = the installed config/scenes/prostate_biopsy_axial.yaml. Read-only.
+    scene_file: ""
+    # Planner method for requests with METHOD_DEFAULT: "default" or "paper".
+    method: "default"
+    # Fidelity for requests with FIDELITY_DEFAULT: "balanced" (deforming tissue, FEM) or
+    # "kinematic" (rigid tissue, constant curvature). Built once at start-up.
+    fidelity: "balanced"
+    # Tip-to-target tolerance [m] for requests that leave target_tolerance at 0;
+    # 0 = the scene's tolerances.target. Range [0, 0.05].
+    target_tolerance: 0.0
+    # Planning-time budget [s] for requests that leave max_planning_time at 0; 0 = no budget.
+    # Range [0, 3600].
+    max_planning_time: 60.0

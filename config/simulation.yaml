@@ -1,0 +1,18 @@
+# Parameters of simulation_node (ros2 run needle_planner simulation_node --ros-args --params-file ...)
+simulation_node:
+  ros__parameters:
+    # Scene YAML; empty = the installed config/scenes/prostate_biopsy_axial.yaml. Read-only.
+    scene_file: ""
+    # InsertionPlan topic whose plans are executed (the planner's latched ~/plan); empty =
+    # none (plans then come only through ~/execute_plan). Read-only.
+    plan_topic: "/planner_node/plan"
+    # "balanced" (deforming tissue, FEM) or "kinematic" (rigid tissue, constant curvature).
+    fidelity: "balanced"
+    # Minimum marker frame rate of a playback [Hz]. Range [1, 200].
+    publish_rate: 30.0
+    # Simulated seconds per wall-clock second of playback (1 = real time). Range [0.1, 100].
+    time_scale: 1.0
+    # Colour of the tissue mesh: "tissue" (by tissue type) or "displacement".
+    color_by: "tissue"
+    # Also draw the mesh edges.
+    show_edges: true
