@@ -37,10 +37,15 @@ The material path is reported with ``s`` = the insertion depth (needle length pa
 which the tip reached each point, so ``p_s`` up to ``s`` does not depend on inserting further:
 the planner's implied-``d`` rule relies on exactly this.
 
-Linearization: needle directions are the material tangents of the channel (the tip direction
-is mapped through the tip element's deformation gradient), and the contact gap is evaluated
-from the exact deformed geometry at the end of each frame, so its linearization error is
-corrected in the next frame.
+Linearization: needle directions are the material tangents of the channel, and the contact
+gap is evaluated from the exact deformed geometry at the end of each frame, so its
+linearization error is corrected in the next frame. The cut direction is mapped to the
+material frame with the deformation gradient of the tissue around the tip *without the tip's
+own load*: in 2D the strain under a point force is singular (its value in the tip's element
+depends on the mesh and on where in the element the tip lies), while the deformation made by
+the rest of the needle (shaft friction, the loads left by earlier cuts) is smooth. With this
+choice the path converges at first order in the cut step and, without friction, reproduces
+the rigid-tissue polygon exactly.
 """
 
 from __future__ import annotations
@@ -452,13 +457,29 @@ class NeedleSimulator:
             dv += wi * cdv
         return du, dv
 
-    def _deformation_gradient(self, element: int, u: np.ndarray) -> np.ndarray:
-        nodes = self.mesh.elements[element]
-        X = self.mesh.nodes[nodes]
-        ue = np.stack([u[2 * nodes], u[2 * nodes + 1]], axis=1)  # (3, 2)
-        dX = np.array([X[1] - X[0], X[2] - X[0]]).T  # columns: edge vectors
-        du = np.array([ue[1] - ue[0], ue[2] - ue[0]]).T
-        return np.eye(2) + du @ np.linalg.inv(dX)
+    def _deformation_gradient(self, point: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """Deformation gradient ``F = I + grad u`` at ``point``, averaged over the contact disk.
+
+        A point force makes the constant-strain field around its own point mesh-dependent
+        (its rotation at the load point is zero in the continuum by symmetry, not so in one
+        element); the average over the contact disk, with the same rule that spreads the
+        force, keeps the cut direction from depending on where in an element the tip lies.
+        """
+        radius = self.needle.contact_radius
+        pts = point[None, :] + radius * _DISK_OFFSETS if radius > 0 else point[None, :]
+        wq = _DISK_WEIGHTS if radius > 0 else np.ones(1)
+        elem, _ = self.locator.locate(pts)
+        ok = elem >= 0
+        if not ok.any():
+            return np.eye(2)
+        elem, wq = elem[ok], wq[ok] / wq[ok].sum()
+        nodes = self.mesh.elements[elem]  # (q, 3)
+        X = self.mesh.nodes[nodes]  # (q, 3, 2)
+        U = np.stack([u[2 * nodes], u[2 * nodes + 1]], axis=-1)  # (q, 3, 2)
+        dX = np.stack([X[:, 1] - X[:, 0], X[:, 2] - X[:, 0]], axis=-1)  # (q, 2, 2) columns
+        dU = np.stack([U[:, 1] - U[:, 0], U[:, 2] - U[:, 0]], axis=-1)
+        grad = dU @ np.linalg.inv(dX)  # (q, 2, 2)
+        return np.eye(2) + np.einsum("q,qab->ab", wq, grad)
 
     # -- the simulation ---------------------------------------------------------------------
     def simulate_path(self, y0: float, theta: float, bevel: str, depth: float) -> InsertionResult:
@@ -813,7 +834,9 @@ class _InsertionRun:
         nd, needle, sim = self.nodes, self.needle, self.sim
         u_now = self.field(free_u, act, f)
         x_tip = self.path[-1]
-        Fg = sim._deformation_gradient(self.last_elem, u_now)
+        # the deformation of the tissue around the tip, without the tip's own (singular) load
+        u_background = u_now - self.field(np.zeros_like(free_u), act[:1], f[:1])
+        Fg = sim._deformation_gradient(x_tip, u_background)
         q_world = _unit(Fg @ self.tip_dir_m)
         r_world = cutting.cut_direction(q_world, self.sign, self.theta_d)
         dX = cutting.material_cut_step(Fg, r_world, needle.cut_step)

@@ -229,21 +229,70 @@ def test_integrators_agree_in_slow_insertion():
     assert np.hypot(*(qs.tip_material - im.tip_material)) < 2e-4
 
 
+def lateral_at(result, z: float) -> float:
+    """y [m] of the material path where it crosses the height z (linear interpolation).
+
+    The tip itself is quantized by one cut step (it is the last cut point), so convergence is
+    measured on the path's shape at a fixed height instead.
+    """
+    p = result.path[result.entry_index:]
+    assert p[-1, 1] > z, "the path must pass the measuring height"
+    i = int(np.searchsorted(p[:, 1], z))
+    a, b = p[i - 1], p[i]
+    return float(a[0] + (z - a[1]) / (b[1] - a[1]) * (b[0] - a[0]))
+
+
+def refinement_series(values, scene_for, z=0.035):
+    """Lateral path position at height z for each refinement value; successive changes."""
+    plan = InsertionPlan(0.0, 0.0, "left", 0.045)
+    ys = []
+    for value in values:
+        scene = scene_for(value)
+        res = simulator(scene).simulate(plan)
+        assert res.status is InsertionStatus.COMPLETED, (value, res.message)
+        ys.append(lateral_at(res, z))
+    return np.array(ys), np.abs(np.diff(ys))
+
+
+def test_cut_step_refinement_converges_at_first_order():
+    steps = np.array([2e-3, 1e-3, 5e-4, 2.5e-4, 1.25e-4])
+    ys, diffs = refinement_series(steps, lambda c: make_scene(needle__cut_step=c))
+    rate = np.polyfit(np.log(steps[1:]), np.log(diffs), 1)[0]
+    print(f"cut-step convergence: changes {diffs} m, fitted rate {rate:.2f}")
+    assert diffs[-1] < diffs[0] / 4
+    assert 0.7 < rate < 1.5
+
+
+def test_cut_step_refinement_frictionless_is_exactly_first_order():
+    steps = np.array([2e-3, 1e-3, 5e-4, 2.5e-4, 1.25e-4])
+    _, diffs = refinement_series(
+        steps, lambda c: make_scene(needle__cut_step=c, needle__slip_force=0.0,
+                                    needle__kinetic_friction=0.0))
+    rate = np.polyfit(np.log(steps[1:]), np.log(diffs), 1)[0]
+    assert rate == pytest.approx(1.0, abs=0.05)
+    np.testing.assert_allclose(diffs[1:] / diffs[:-1], 0.5, atol=0.02)
+
+
 def test_mesh_refinement_converges():
-    """The tip moves less and less as the mesh is refined (fitted rate reported)."""
-    tips = []
-    areas = [8.0e-6, 4.0e-6, 2.0e-6, 1.0e-6]
-    for a in areas:
-        scene = make_scene(mesh={"kind": "triangle", "max_element_area": a, "min_angle": 28.0})
-        res = simulator(scene, mesh=build_mesh(scene)).simulate(
-            InsertionPlan(0.0, 0.0, "left", 0.04))
-        assert res.status is InsertionStatus.COMPLETED
-        tips.append(res.tip_material)
-    tips = np.array(tips)
-    diffs = np.hypot(*np.diff(tips, axis=0).T)
-    # successive changes shrink
+    areas = np.array([8.0e-6, 4.0e-6, 2.0e-6, 1.0e-6, 5.0e-7])
+    _, diffs = refinement_series(
+        areas, lambda a: make_scene(mesh={"kind": "triangle", "max_element_area": a,
+                                          "min_angle": 28.0}))
+    rate = np.polyfit(np.log(np.sqrt(areas[1:])), np.log(diffs), 1)[0]
+    print(f"mesh convergence: changes {diffs} m, fitted rate {rate:.2f} in element size")
     assert diffs[-1] < diffs[0]
-    h = np.sqrt(np.array(areas[1:]))
-    rate = np.polyfit(np.log(h), np.log(diffs), 1)[0]
-    print(f"mesh convergence: successive tip changes {diffs} m, fitted rate {rate:.2f}")
     assert rate > 0.3
+    assert diffs[-1] < 5e-5  # 0.05 mm
+
+
+def test_time_step_refinement():
+    """Quasi-static frames: without friction the path does not depend on h at all (cuts happen
+    at the threshold penetration); with stick-slip friction, h only times the friction events
+    and the path moves by a few hundredths of a millimetre over a 16x range of h."""
+    hs = np.array([0.04, 0.02, 0.01, 0.005, 0.0025])
+    _, d0 = refinement_series(hs, lambda h: make_scene(needle__time_step=h, needle__slip_force=0.0,
+                                                       needle__kinetic_friction=0.0))
+    assert np.all(d0 < 1e-9)
+    ys, d1 = refinement_series(hs, lambda h: make_scene(needle__time_step=h))
+    print(f"time-step series (friction): y at z = 35 mm {ys} m, changes {d1} m")
+    assert np.ptp(ys) < 1.5e-4
