@@ -17,7 +17,6 @@ from insertion_scenes import (
 from needle_planner.core.geometry import direction, rotate_direction
 from needle_planner.core.insertion import InsertionPlan, InsertionStatus
 from needle_planner.core.kinematic import radius_of_curvature
-from needle_planner.core.mesh import build_mesh
 
 
 def circle_error(points: np.ndarray, entry: np.ndarray, tangent: np.ndarray, sign: int,
@@ -230,7 +229,7 @@ def test_integrators_agree_in_slow_insertion():
 
 
 def lateral_at(result, z: float) -> float:
-    """y [m] of the material path where it crosses the height z (linear interpolation).
+    """Lateral position y [m] of the material path where it crosses the height z.
 
     The tip itself is quantized by one cut step (it is the last cut point), so convergence is
     measured on the path's shape at a fixed height instead.
@@ -286,9 +285,12 @@ def test_mesh_refinement_converges():
 
 
 def test_time_step_refinement():
-    """Quasi-static frames: without friction the path does not depend on h at all (cuts happen
-    at the threshold penetration); with stick-slip friction, h only times the friction events
-    and the path moves by a few hundredths of a millimetre over a 16x range of h."""
+    """Time-step refinement of quasi-static frames.
+
+    Without friction the path does not depend on h at all (cuts happen at the threshold
+    penetration); with stick-slip friction h only times the friction events, and the path moves
+    by a few hundredths of a millimetre over a 16x range of h.
+    """
     hs = np.array([0.04, 0.02, 0.01, 0.005, 0.0025])
     _, d0 = refinement_series(hs, lambda h: make_scene(needle__time_step=h, needle__slip_force=0.0,
                                                        needle__kinetic_friction=0.0))
