@@ -488,6 +488,17 @@ def _pslg(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
         cand = tree.query_ball_point(flat[near], 2.0 * grid)
         idx[near] = [min(c) for c in cand]
     flat = np.where(near[:, None], originals[idx], flat)
+    # new vertices (crossings of outlines) were rounded to the grid: put them back on the
+    # input segments they lie on (the boundary first), so the boundary stays straight
+    starts = np.concatenate(polys)
+    ends = np.concatenate([np.roll(p, -1, axis=0) for p in polys])
+    n_boundary = boundary.shape[0]
+    moved = np.flatnonzero(~near)
+    if moved.size:
+        new_pts, inv = np.unique(flat[moved], axis=0, return_inverse=True)
+        fixed_pts = np.array([_snap_to_segments(v, starts, ends, n_boundary, 4.0 * grid)
+                              for v in new_pts])
+        flat[moved] = fixed_pts[inv.ravel()]
     pairs = flat.reshape(-1, 2, 2)
     # keep segments inside the closed boundary
     mids = pairs.mean(axis=1)
@@ -501,6 +512,44 @@ def _pslg(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
     remap = -np.ones(verts.shape[0], dtype=np.int64)
     remap[used] = np.arange(used.size)
     return verts[used], remap[seg]
+
+
+def _snap_to_segments(v: np.ndarray, starts: np.ndarray, ends: np.ndarray, n_boundary: int,
+                      tol: float) -> np.ndarray:
+    """``v`` moved onto the input segments it is within ``tol`` of.
+
+    On one segment: projected onto it; on two or more: the intersection of the two most
+    nearly perpendicular lines, a boundary segment (index < ``n_boundary``) first, then
+    projected onto that boundary segment's line.
+    """
+    from needle_planner.core.geometry import point_segment_distance
+
+    d = point_segment_distance(v[None, :], starts, ends)[0]
+    near = np.flatnonzero(d <= tol)
+    if near.size == 0:
+        return v
+    e = ends - starts
+    unit = e / np.hypot(e[:, 0], e[:, 1])[:, None]
+    first = near[0]  # boundary segments come first
+    out = v
+    if near.size > 1:
+        cross = np.abs(unit[near, 0] * unit[first, 1] - unit[near, 1] * unit[first, 0])
+        other = near[int(np.argmax(cross))]
+        if cross.max() > 1e-6:
+            a, r = starts[first], e[first]
+            b, q = starts[other], e[other]
+            den = r[0] * q[1] - r[1] * q[0]
+            t = ((b[0] - a[0]) * q[1] - (b[1] - a[1]) * q[0]) / den
+            out = a + t * r
+    # project onto the first (preferably boundary) segment's line
+    a, u = starts[first], unit[first]
+    out = a + float((out - a) @ u) * u
+    # keep axis-parallel segments exactly axis-parallel
+    if e[first, 0] == 0.0:
+        out[0] = a[0]
+    if e[first, 1] == 0.0:
+        out[1] = a[1]
+    return out
 
 
 def estimate_node_count(scene: Scene) -> int:

@@ -1,0 +1,275 @@
+"""Tests of needle_planner.core.mesh: conformity, quality, areas, fixed nodes, regular grid."""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import pytest
+import shapely
+
+from needle_planner.core import mesh as M  # noqa: N812
+from needle_planner.core.errors import ModelTooLargeError
+from needle_planner.core.geometry import point_segment_distance
+from needle_planner.core.scene import Material, find_scene, load_scene, scene_from_dict, with_mesh
+
+
+def rect(y0, z0, y1, z1):
+    return [[y0, z0], [y1, z0], [y1, z1], [y0, z1]]
+
+
+BASE = {
+    "name": "mesh_test",
+    "tissue": {
+        # edges: 0 bottom, 1 right, 2 top, 3 left
+        "boundary": rect(0.0, 0.0, 0.06, 0.04),
+        "material": {"youngs_modulus": 20e3, "poisson_ratio": 0.45},
+        "regions": [
+            {"name": "a", "polygon": rect(0.01, 0.01, 0.03, 0.03), "youngs_modulus": 60e3},
+            {"name": "b", "polygon": rect(0.02, 0.005, 0.04, 0.02), "youngs_modulus": 90e3},
+            {"name": "bone", "polygon": rect(0.05, 0.03, 0.06, 0.04), "rigid": True},
+        ],
+        "fixed_edges": [1, 2],
+    },
+    "mesh": {"kind": "triangle", "max_element_area": 1.0e-5, "min_angle": 30.0,
+             "needle_corridor_area": 2.0e-6,
+             "refine": [{"polygon": rect(0.0, 0.03, 0.01, 0.04), "max_element_area": 5e-7}]},
+    "insertion": {"z0": -0.001, "y_min": 0.025, "y_max": 0.035, "theta_min": -0.1,
+                  "theta_max": 0.1, "d_max": 0.03},
+    "obstacles": [
+        rect(0.045, 0.01, 0.07, 0.02),  # sticks out through the right side
+        [[0.005, 0.032], [0.015, 0.032], [0.01, 0.038]],
+    ],
+}
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return scene_from_dict(BASE)
+
+
+@pytest.fixture(scope="module")
+def mesh(scene):
+    return M.build_mesh(scene)
+
+
+def _node_set(mesh):
+    return {tuple(p) for p in mesh.nodes}
+
+
+def test_every_region_and_obstacle_vertex_inside_is_a_node(scene, mesh):
+    nodes = _node_set(mesh)
+    outer = shapely.Polygon(scene.tissue.boundary)
+    polys = [scene.tissue.boundary] + [r.polygon for r in scene.tissue.regions]
+    polys += list(scene.obstacles)
+    for poly in polys:
+        for v in poly:
+            if outer.covers(shapely.Point(v)):
+                assert tuple(v) in nodes, v
+    # where the obstacle crosses the boundary there are nodes too
+    assert (0.06, 0.01) in nodes and (0.06, 0.02) in nodes
+
+
+def test_element_regions_follow_the_last_containing_polygon_and_conform(scene, mesh):
+    areas = M.element_signed_areas(mesh.nodes, mesh.elements)
+    outer = shapely.Polygon(scene.tissue.boundary)
+    regions = scene.tissue.regions
+    assert mesh.region_names == ("tissue", "a", "b", "bone")
+    for i, r in enumerate(regions):
+        later = shapely.unary_union([shapely.Polygon(q.polygon) for q in regions[i + 1:]])
+        expected = shapely.Polygon(r.polygon).intersection(outer).difference(later).area
+        got = areas[mesh.element_region == i + 1].sum()
+        assert got == pytest.approx(expected, rel=1e-12)
+        # all three nodes of the region's elements lie in the closed polygon
+        inside = shapely.covers(shapely.Polygon(r.polygon).buffer(1e-12),
+                                shapely.points(mesh.nodes[mesh.elements[mesh.element_region ==
+                                                                        i + 1]].reshape(-1, 2)))
+        assert inside.all()
+    # conformity to obstacles: elements whose centroid is in an obstacle tile it exactly
+    cent = mesh.nodes[mesh.elements].mean(axis=1)
+    for obst in scene.obstacles:
+        p = shapely.Polygon(obst)
+        in_o = shapely.contains_xy(p, cent[:, 0], cent[:, 1])
+        assert areas[in_o].sum() == pytest.approx(p.intersection(outer).area, rel=1e-12)
+    # materials per element
+    e = np.array([20e3, 60e3, 90e3, 20e3])[mesh.element_region]
+    np.testing.assert_array_equal(mesh.youngs_modulus, e)
+    np.testing.assert_array_equal(mesh.rigid_elements, mesh.element_region == 3)
+    assert np.all(mesh.poisson_ratio == 0.45) and np.all(mesh.density == 1000.0)
+
+
+def test_quality_area_orientation(scene, mesh):
+    angles = np.degrees(M.element_angles(mesh.nodes, mesh.elements))
+    np.testing.assert_allclose(angles.sum(axis=1), 180.0, atol=1e-9)
+    assert angles.min() >= scene.mesh.min_angle - 0.05
+    areas = M.element_signed_areas(mesh.nodes, mesh.elements)
+    assert areas.min() > 0.0  # CCW, none inverted or degenerate
+    assert areas.sum() == pytest.approx(0.06 * 0.04, rel=1e-12)
+    assert M.inverted_elements(mesh).size == 0
+    assert areas.max() <= scene.mesh.max_element_area * (1 + 1e-12)
+    assert mesh.nodes.dtype == np.float64 and mesh.elements.dtype == np.int64
+    # every node is used
+    assert np.unique(mesh.elements).size == mesh.n_nodes
+
+
+def test_refinement_zones_and_needle_corridor_get_their_element_size(scene, mesh):
+    areas = M.element_signed_areas(mesh.nodes, mesh.elements)
+    cent = mesh.nodes[mesh.elements].mean(axis=1)
+    zone = shapely.Polygon(rect(0.0, 0.03, 0.01, 0.04))
+    in_zone = shapely.contains_xy(zone, cent[:, 0], cent[:, 1])
+    assert in_zone.sum() > 20 and areas[in_zone].max() <= 5e-7
+    corridor = M.needle_corridor(scene)
+    assert corridor is not None
+    in_c = shapely.contains_xy(corridor, cent[:, 0], cent[:, 1])
+    assert areas[in_c].max() <= 2.0e-6
+    # the corridor holds the straight rays of the insertion fan
+    for y0 in (0.025, 0.035):
+        for th in (-0.1, 0.1):
+            end = np.array([y0, -0.001]) + 0.03 * np.array([np.sin(th), np.cos(th)])
+            ray = shapely.LineString([(y0, -0.001), tuple(end)]).intersection(
+                shapely.Polygon(scene.tissue.boundary))
+            assert corridor.buffer(1e-12).covers(ray)
+    # coarser away from the needle: the refined mesh has many more elements than without
+    coarse = M.build_mesh(with_mesh(scene, needle_corridor_area=None, refine=[]))
+    assert coarse.n_elements < 0.6 * mesh.n_elements
+
+
+def test_fixed_nodes_are_exactly_fixed_edges_plus_rigid_nodes(scene, mesh):
+    b = scene.tissue.boundary
+    k = b.shape[0]
+    fixed_edges = scene.tissue.fixed_edges
+    d = point_segment_distance(mesh.nodes, b[list(fixed_edges)],
+                               b[[(e + 1) % k for e in fixed_edges]]).min(axis=1)
+    expected = d <= 1e-14
+    expected[mesh.elements[mesh.rigid_elements].ravel()] = True
+    np.testing.assert_array_equal(mesh.fixed_nodes, expected)
+    assert expected.sum() > 10
+
+
+def test_boundary_edges_ccw_loop_with_fixed_flags(scene, mesh):
+    be = mesh.boundary_edges
+    np.testing.assert_array_equal(be[1:, 0], be[:-1, 1])
+    assert be[-1, 1] == be[0, 0]
+    assert tuple(mesh.nodes[be[0, 0]]) == tuple(scene.tissue.boundary[0])
+    loop = mesh.nodes[be[:, 0]]
+    y, z = loop[:, 0], loop[:, 1]
+    assert 0.5 * np.sum(y * np.roll(z, -1) - np.roll(y, -1) * z) == pytest.approx(0.0024)
+    mids = 0.5 * (mesh.nodes[be[:, 0]] + mesh.nodes[be[:, 1]])
+    on_right_or_top = (np.abs(mids[:, 0] - 0.06) < 1e-15) | (np.abs(mids[:, 1] - 0.04) < 1e-15)
+    np.testing.assert_array_equal(mesh.boundary_edge_fixed, on_right_or_top)
+
+
+def test_same_scene_gives_identical_mesh(scene, mesh):
+    again = M.build_mesh(scene_from_dict(copy.deepcopy(BASE)))
+    for name in ("nodes", "elements", "element_region", "fixed_nodes", "boundary_edges",
+                 "boundary_edge_fixed", "youngs_modulus"):
+        np.testing.assert_array_equal(getattr(again, name), getattr(mesh, name))
+
+
+def test_region_touching_boundary_and_nearly_collinear_outline():
+    d = copy.deepcopy(BASE)
+    # a rigid region whose edge runs along a slanted boundary edge: its vertex on that edge
+    # is only on it up to round-off
+    d["tissue"]["boundary"] = [[0.0, 0.0], [0.06, 0.0], [0.06, 0.03], [0.04, 0.04], [0.0, 0.04]]
+    d["tissue"]["regions"] = [{"name": "bone",
+                               "polygon": [[0.046, 0.037], [0.04, 0.04], [0.04, 0.03],
+                                           [0.05, 0.03]], "rigid": True}]
+    d["tissue"]["fixed_edges"] = [1]
+    d["obstacles"] = []
+    d["mesh"] = {"max_element_area": 2e-5, "min_angle": 28.0}
+    s = scene_from_dict(d)
+    m = M.build_mesh(s)
+    angles = np.degrees(M.element_angles(m.nodes, m.elements))
+    assert angles.min() >= 28.0 - 0.05
+    areas = M.element_signed_areas(m.nodes, m.elements)
+    assert areas.sum() == pytest.approx(shapely.Polygon(s.tissue.boundary).area, rel=1e-12)
+    assert areas[m.rigid_elements].sum() == pytest.approx(
+        shapely.Polygon(s.tissue.regions[0].polygon).area, rel=1e-9)
+
+
+def test_model_too_large_is_refused_up_front(scene):
+    small = with_mesh(scene, max_nodes=100)
+    with pytest.raises(ModelTooLargeError) as err:
+        M.build_mesh(small)
+    assert err.value.key_path == "mesh.max_nodes" and "estimated" in str(err.value)
+    huge = with_mesh(scene, max_element_area=1e-9, needle_corridor_area=None, refine=[])
+    assert M.estimate_node_count(huge) > 1_000_000
+    with pytest.raises(ModelTooLargeError):
+        M.build_mesh(huge)
+
+
+@pytest.mark.parametrize("name", ["prostate_biopsy_axial", "prostate_sagittal"])
+def test_shipped_triangle_scenes(name):
+    s = load_scene(find_scene(name))
+    m = M.build_mesh(s)
+    r = M.mesh_report(m)
+    assert 1000 <= r.elements <= 1600  # the paper used 1196 and 1250
+    assert r.min_angle_deg >= s.mesh.min_angle - 0.05
+    assert r.inverted_elements == 0
+    assert r.total_area == pytest.approx(shapely.Polygon(s.tissue.boundary).area, rel=1e-12)
+    est = M.estimate_node_count(s)
+    assert r.nodes <= est <= 2 * r.nodes
+    assert r.regions["pubic_bone"] == r.rigid_elements > 0
+    nodes = _node_set(m)
+    for obst in s.obstacles:
+        assert all(tuple(v) in nodes for v in obst)
+
+
+def test_regular_grid_counts_shape_and_symmetry():
+    nodes, el = M.regular_grid(0.0, 0.06, 0.0, 0.03, 0.003)
+    assert nodes.shape == (21 * 11, 2) and el.shape == (2 * 20 * 10, 3)
+    areas = M.element_signed_areas(nodes, el)
+    np.testing.assert_allclose(areas, 0.003**2 / 2, rtol=1e-10)
+    ang = np.sort(np.degrees(M.element_angles(nodes, el)), axis=1)
+    np.testing.assert_allclose(ang, np.tile([45.0, 45.0, 90.0], (el.shape[0], 1)), atol=1e-9)
+    # checkerboard diagonals with an even cell count: mirror image about y = 0.03 is the mesh
+    mirrored = nodes * [-1, 1] + [0.06, 0]
+    key = {tuple(np.round(p, 12)): i for i, p in enumerate(nodes)}
+    image = np.array([key[tuple(np.round(p, 12))] for p in mirrored])
+    tri = {tuple(sorted(t)) for t in el}
+    assert {tuple(sorted(image[t])) for t in el} == tri
+    for diag in ("right", "left"):
+        _, e2 = M.regular_grid(0.0, 0.06, 0.0, 0.03, 0.003, diag)
+        assert {tuple(sorted(image[t])) for t in e2} != {tuple(sorted(t)) for t in e2}
+    # spacing that does not divide: rounded cell count, exact corners
+    nodes, el = M.regular_grid(-0.01, 0.01, 0.0, 0.0105, 0.004)
+    assert el.shape[0] == 2 * 5 * 3
+    assert nodes[:, 0].max() == 0.01 and nodes[:, 1].max() == 0.0105
+
+
+def test_regular_mesh_fixed_sides_and_report():
+    m = M.regular_mesh(-0.03, 0.03, 0.0, 0.06, 0.0024, fixed_sides=("right", "top", "left"),
+                       material=Material(60e3, 0.45, 1040.0))
+    r = M.mesh_report(m)
+    assert (r.nodes, r.elements) == (26 * 26, 1250)
+    assert r.min_angle_deg == pytest.approx(45.0) and r.max_angle_deg == pytest.approx(90.0)
+    assert r.min_area == pytest.approx(0.0024**2 / 2) and r.max_area == pytest.approx(r.min_area)
+    assert r.fixed_nodes == 26 * 3 - 2  # three sides, two shared corners
+    fixed = m.nodes[m.fixed_nodes]
+    on = (np.isclose(fixed[:, 0], 0.03) | np.isclose(fixed[:, 0], -0.03)
+          | np.isclose(fixed[:, 1], 0.06))
+    assert on.all()
+    assert r.fixed_boundary_edges == 75 and r.boundary_edges == 100
+    assert r.regions == {"tissue": 1250}
+    d = r.to_dict()
+    assert d["nodes"] == 676 and d["elements"] == 1250 and "min_angle_deg" in d
+
+
+def test_square_scene_is_the_papers_regular_mesh():
+    s = load_scene(find_scene("square_three_fixed_sides"))
+    m = M.build_mesh(s)
+    assert m.n_elements == 1250 and m.n_nodes == 676
+    bottom = np.isclose(m.nodes[:, 1], 0.0)
+    assert not m.fixed_nodes[bottom & (np.abs(m.nodes[:, 0]) < 0.03 - 1e-9)].any()
+    assert m.fixed_nodes[~bottom & ((np.abs(m.nodes[:, 0]) > 0.03 - 1e-12)
+                                    | (m.nodes[:, 1] > 0.06 - 1e-12))].all()
+
+
+def test_inverted_elements_detects_a_flip():
+    m = M.regular_mesh(0.0, 0.01, 0.0, 0.01, 0.005)
+    u = np.zeros(m.n_dofs)
+    centre = np.flatnonzero(np.all(np.isclose(m.nodes, 0.005), axis=1))[0]
+    u[2 * centre] = 0.008  # push the centre node beyond the right side
+    bad = M.inverted_elements(m, u)
+    assert bad.size >= 2
+    assert M.inverted_elements(m, np.zeros(m.n_dofs)).size == 0
