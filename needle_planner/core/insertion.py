@@ -587,6 +587,10 @@ class _InsertionRun:
         self.status = InsertionStatus.COMPLETED
         self.message: str | None = None
         self.last_tip_force = 0.0
+        # model only what the needle requires: without friction no shaft node can carry a
+        # force, so none is made (the results are the same; see test_frictionless_rule)
+        self.with_friction = needle.slip_force > 0 or needle.kinetic_friction > 0
+        self.rules: tuple[str, ...] = () if self.with_friction else ("frictionless_shaft",)
 
     # -- result ----------------------------------------------------------------------------
     def result(self, status: InsertionStatus | None = None, message: str | None = None):
@@ -620,6 +624,7 @@ class _InsertionRun:
             substeps=int(self.sim.integrator.substeps),
             integrator=str(self.sim.integrator.kind),
             wall_time_s=time.perf_counter() - self.t_start,
+            rules=self.rules,
         )
 
     # -- geometry of the channel --------------------------------------------------------------
@@ -863,7 +868,7 @@ class _InsertionRun:
         # the old tip becomes a stuck shaft node holding its place, or a plain path point
         nd.u_prev[old] = u_pts[0]
         old_arc = self.arc[nd.path_index[old] - self.entry_index]
-        if old_arc - self.last_shaft_arc >= needle.shaft_node_spacing:
+        if self.with_friction and old_arc - self.last_shaft_arc >= needle.shaft_node_spacing:
             k = nd.path_index[old]
             before = self.path[k - 1] if k > self.entry_index else x_tip - dX
             nd.set_direction(old, _unit(x_new - before))

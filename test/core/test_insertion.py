@@ -298,3 +298,18 @@ def test_time_step_refinement():
     ys, d1 = refinement_series(hs, lambda h: make_scene(needle__time_step=h))
     print(f"time-step series (friction): y at z = 35 mm {ys} m, changes {d1} m")
     assert np.ptp(ys) < 1.5e-4
+
+
+def test_frictionless_rule_skips_shaft_nodes_without_changing_the_result():
+    scene = make_scene(needle__slip_force=0.0, needle__kinetic_friction=0.0)
+    sim = simulator(scene)
+    plan = InsertionPlan(0.001, 0.05, "left", 0.045)
+    fast = sim.simulate(plan)
+    assert fast.rules == ("frictionless_shaft",)
+    assert fast.n_stuck.max() == 0 and fast.n_slipping.max() == 0
+    # the full model with a vanishing friction (so the rule does not fire) gives the same path
+    tiny = simulator(make_scene(needle__slip_force=1e-15, needle__kinetic_friction=1e-15))
+    full = tiny.simulate(plan)
+    assert full.rules == ()
+    assert full.n_slipping.max() > 0
+    np.testing.assert_allclose(full.path, fast.path, atol=1e-9)
