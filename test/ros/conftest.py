@@ -1,0 +1,134 @@
+"""Fixtures of the node tests: nodes in their own processes, a client node in this one.
+
+DDS stays on this machine and on a domain of this run: the domain id is claimed (with a lock
+held for the whole session) before rclpy is initialised, and the node processes inherit it.
+The ROS environment comes from ``scripts/env.sh`` (``make test`` runs pytest inside it).
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from needle_planner.nodes.dds_isolation import claim_domain_id
+
+ROOT = Path(__file__).resolve().parents[2]
+SCENES = Path(__file__).resolve().parent / "scenes"
+SMALL_SCENE = SCENES / "small_square.yaml"
+
+DOMAIN_ID = claim_domain_id()
+
+try:
+    import rclpy
+    from needle_planner_msgs.srv import PlanInsertion  # noqa: F401 - availability check
+    from rclpy.executors import SingleThreadedExecutor
+except ImportError as exc:  # pragma: no cover - environment problem, reported loudly
+    raise RuntimeError(
+        "the node tests need the ROS 2 environment of this tree: run `make test`, or "
+        f"`source scripts/env.sh` after `make setup` (import failed: {exc})"
+    ) from exc
+
+
+class NodeProcess:
+    """A node started as ``python -m needle_planner.nodes.<module>`` from the source tree."""
+
+    def __init__(
+        self, module: str, params: dict[str, Any], log_path: Path, name: str | None = None
+    ) -> None:
+        args = ["--ros-args"] + (["-r", f"__node:={name}"] if name else [])
+        for key, value in params.items():
+            text = str(value).lower() if isinstance(value, bool) else str(value)
+            args += ["-p", f"{key}:={text}"]
+        self.log_path = log_path
+        self._log = open(log_path, "w", encoding="utf-8")  # noqa: SIM115 - closed in stop()
+        env = dict(os.environ)
+        env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")])
+        env["PYTHONUNBUFFERED"] = "1"
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", f"needle_planner.nodes.{module}", *args],
+            cwd=ROOT,
+            env=env,
+            stdout=self._log,
+            stderr=subprocess.STDOUT,
+        )
+
+    def log(self) -> str:
+        """Everything the node printed so far."""
+        self._log.flush()
+        return self.log_path.read_text(encoding="utf-8", errors="replace")
+
+    def alive(self) -> bool:
+        """True while the process runs."""
+        return self.proc.poll() is None
+
+    def stop(self) -> int:
+        """SIGINT, then wait (kill after 10 s); returns the exit code."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        self._log.close()
+        return self.proc.returncode
+
+
+@pytest.fixture(scope="session")
+def ros() -> Iterator[Any]:
+    """Initialise rclpy for this test process and yield a client node."""
+    rclpy.init()
+    node = rclpy.create_node("test_client")
+    yield node
+    node.destroy_node()
+    rclpy.try_shutdown()
+
+
+@pytest.fixture(scope="session")
+def spin(ros: Any) -> Callable[..., Any]:
+    """``spin(future, timeout)``: spin the client node until the future is done."""
+    executor = SingleThreadedExecutor()
+    executor.add_node(ros)
+
+    def run(future: Any, timeout: float = 60.0) -> Any:
+        executor.spin_until_future_complete(future, timeout_sec=timeout)
+        assert future.done(), f"no answer within {timeout} s"
+        return future.result()
+
+    run.executor = executor  # type: ignore[attr-defined]
+    return run
+
+
+@pytest.fixture(scope="session")
+def start_node(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Callable[..., NodeProcess]]:
+    """Factory starting node processes; all are stopped at the end of the session."""
+    started: list[NodeProcess] = []
+    logs = tmp_path_factory.mktemp("node_logs")
+
+    def start(module: str, name: str | None = None, **params: Any) -> NodeProcess:
+        log = logs / f"{name or module}_{len(started)}.log"
+        node = NodeProcess(module, params, log, name)
+        started.append(node)
+        return node
+
+    yield start
+    for node in started:
+        node.stop()
+
+
+def wait_for_service(client: Any, node: NodeProcess, timeout: float = 120.0) -> None:
+    """Wait for a service of a node process (fail early with its log if it died)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if client.wait_for_service(timeout_sec=0.5):
+            return
+        assert node.alive(), f"node exited:\n{node.log()}"
+    raise AssertionError(f"service {client.srv_name} not up after {timeout} s:\n{node.log()}")

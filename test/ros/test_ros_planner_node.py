@@ -1,0 +1,256 @@
+"""planner_node over DDS: service answers match the core, errors have codes, action, params."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import pytest
+from needle_planner_msgs.action import PlanInsertion as PlanInsertionAction
+from needle_planner_msgs.msg import InsertionPlan
+from needle_planner_msgs.srv import PlanInsertion
+from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+from rcl_interfaces.srv import GetParameters, SetParameters
+from rclpy.action import ActionClient
+
+from conftest import SMALL_SCENE, wait_for_service
+from needle_planner.core.planner import PlanningProblem, ScenePlanner
+from needle_planner.core.scene import load_scene
+from needle_planner.nodes import conversions as conv
+
+Codes = PlanInsertion.Response
+SCENE = load_scene(SMALL_SCENE)
+TARGET = np.asarray(SCENE.target, dtype=float)
+
+
+@pytest.fixture(scope="module")
+def planner(start_node, ros):
+    node = start_node("planner_node", scene_file=SMALL_SCENE, max_planning_time=120.0)
+    client = ros.create_client(PlanInsertion, "/planner_node/plan_insertion")
+    wait_for_service(client, node)
+    yield node, client
+    ros.destroy_client(client)
+
+
+def _request(target=TARGET, **fields) -> PlanInsertion.Request:
+    req = PlanInsertion.Request()
+    req.target = conv.yz_to_point(target)
+    for key, value in fields.items():
+        setattr(req, key, value)
+    return req
+
+
+def test_service_plan_matches_core_plan_for_the_same_request(planner, spin):
+    _, client = planner
+    res = spin(client.call_async(_request()), 180.0)
+    assert res.error_code == Codes.SUCCESS, res.error_msg
+    assert res.feasible
+
+    core = ScenePlanner(SCENE).plan(
+        PlanningProblem.from_scene(SCENE, target=TARGET, max_planning_time=120.0)
+    )
+    assert core.feasible
+    plan = core.plan
+    assert res.plan.bevel == conv.bevel_to_msg(plan.bevel)
+    np.testing.assert_allclose(
+        [res.plan.y0, res.plan.theta, res.plan.d], [plan.y0, plan.theta, plan.d], rtol=1e-9,
+        atol=1e-12,
+    )
+    np.testing.assert_allclose(conv.path_msg_to_array(res.path), core.path, atol=1e-12)
+    assert res.tip_error == pytest.approx(core.tip_error, rel=1e-9)
+    assert res.min_clearance == pytest.approx(core.min_clearance, rel=1e-9)
+    # the answer is self-consistent: the path ends at the tip, tip_error is its distance to the
+    # target and within the scene's tolerance, the clearance is kept
+    tip = conv.path_msg_to_array(res.path)[-1]
+    assert np.hypot(*(tip - TARGET)) == pytest.approx(res.tip_error, rel=1e-6, abs=1e-9)
+    assert res.tip_error <= SCENE.tolerances.target
+    assert res.min_clearance >= SCENE.tolerances.clearance
+    assert res.path.header.frame_id == "tissue"
+    assert all(p.pose.position.x == 0.0 for p in res.path.poses)
+    assert res.planning_time > 0.0 and res.simulations >= 1
+
+
+def _bow_tie():
+    return conv.array_to_polygon(
+        np.array([[-0.004, 0.02], [0.004, 0.028], [0.004, 0.02], [-0.004, 0.028]])
+    )
+
+
+def _square_around(point, half=0.002):
+    y, z = point
+    return conv.array_to_polygon(
+        np.array([[y - half, z - half], [y + half, z - half], [y + half, z + half],
+                  [y - half, z + half]])
+    )
+
+
+BAD_REQUESTS = {
+    "nan_target": (_request(target=[math.nan, 0.03]), Codes.INVALID_REQUEST),
+    "outside_tissue": (_request(target=[0.0, 0.2]), Codes.INVALID_TARGET_OUTSIDE_TISSUE),
+    "in_obstacle": (
+        _request(obstacles=[_square_around(TARGET)]), Codes.INVALID_TARGET_IN_OBSTACLE
+    ),
+    "self_intersecting_obstacle": (_request(obstacles=[_bow_tie()]), Codes.INVALID_OBSTACLES),
+    "inverted_limits": (
+        _request(limits=conv.InsertionLimitsMsg(y_min=0.01, y_max=-0.01, theta_min=-0.3,
+                                                theta_max=0.3, d_max=0.04)),
+        Codes.INVALID_LIMITS,
+    ),
+    "negative_d_max": (
+        _request(limits=conv.InsertionLimitsMsg(y_min=-0.01, y_max=0.01, theta_min=-0.3,
+                                                theta_max=0.3, d_max=-0.04)),
+        Codes.INVALID_D_MAX,
+    ),
+    "negative_tolerance": (_request(target_tolerance=-1e-3), Codes.INVALID_TOLERANCE),
+    "unknown_fidelity": (_request(fidelity=99), Codes.INVALID_REQUEST),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_REQUESTS))
+def test_bad_request_gets_its_error_code(planner, spin, case):
+    node, client = planner
+    request, expected = BAD_REQUESTS[case]
+    res = spin(client.call_async(request), 60.0)
+    assert res.error_code == expected, f"{case}: {res.error_code} {res.error_msg}"
+    assert res.error_msg
+    assert not res.feasible
+    assert node.alive()
+
+
+def test_node_keeps_serving_after_bad_requests(planner, spin):
+    _, client = planner
+    for request, _ in BAD_REQUESTS.values():
+        spin(client.call_async(request), 60.0)
+    res = spin(client.call_async(_request()), 180.0)
+    assert res.error_code == Codes.SUCCESS, res.error_msg
+
+
+def test_explicit_fields_override_scene_defaults(planner, spin):
+    """A right-only request returns a right bevel; a tighter budget is honoured as TIMEOUT."""
+    _, client = planner
+    res = spin(client.call_async(_request(bevel_choice=PlanInsertion.Request.BEVEL_LEFT)))
+    assert res.plan.bevel == InsertionPlan.BEVEL_LEFT
+    assert res.error_code in (Codes.SUCCESS, Codes.INFEASIBLE), res.error_msg
+    res = spin(client.call_async(_request(max_planning_time=1e-6)))
+    assert res.error_code == Codes.TIMEOUT, res.error_msg
+
+
+def test_action_reports_feedback_and_honours_cancel(planner, ros, spin):
+    _, _ = planner
+    action = ActionClient(ros, PlanInsertionAction, "/planner_node/plan_insertion_with_feedback")
+    assert action.wait_for_server(timeout_sec=30.0)
+    feedback = []
+    goal = PlanInsertionAction.Goal()
+    goal.target = conv.yz_to_point(TARGET)
+    goal.method = PlanInsertion.Request.METHOD_PAPER
+
+    # uncancelled: feedback with increasing iterations, then a result
+    handle = spin(action.send_goal_async(goal, feedback_callback=lambda f: feedback.append(f)))
+    assert handle.accepted
+    full = spin(handle.get_result_async(), 180.0).result
+    assert full.error_code in (Codes.SUCCESS, Codes.INFEASIBLE), full.error_msg
+    iterations = [f.feedback.iteration for f in feedback]
+    assert len(iterations) >= 3
+    assert iterations == sorted(iterations) and iterations[0] >= 1
+    elapsed = [f.feedback.elapsed for f in feedback]
+    assert elapsed == sorted(elapsed)
+    assert feedback[-1].feedback.simulations <= full.simulations
+
+    # cancelled after the third feedback: CANCELLED with the best plan so far, stopped early
+    feedback.clear()
+    handle = spin(action.send_goal_async(goal, feedback_callback=lambda f: feedback.append(f)))
+    deadline = time.monotonic() + 120.0
+    while len(feedback) < 3 and time.monotonic() < deadline:
+        spin.executor.spin_once(timeout_sec=0.05)
+    assert len(feedback) >= 3
+    spin(handle.cancel_goal_async(), 30.0)
+    wrapped = spin(handle.get_result_async(), 120.0)
+    result = wrapped.result
+    assert result.error_code == Codes.CANCELLED, result.error_msg
+    assert wrapped.status == 5  # action_msgs/GoalStatus.STATUS_CANCELED
+    assert result.simulations < full.simulations
+    assert result.plan.d > 0.0  # the best plan so far is returned
+    action.destroy()
+
+
+def _set(ros, spin, node_name, name, value, kind):
+    client = ros.create_client(SetParameters, f"/{node_name}/set_parameters")
+    assert client.wait_for_service(timeout_sec=30.0)
+    field = {ParameterType.PARAMETER_DOUBLE: "double_value",
+             ParameterType.PARAMETER_STRING: "string_value",
+             ParameterType.PARAMETER_BOOL: "bool_value"}[kind]
+    value_msg = ParameterValue(type=kind, **{field: value})
+    req = SetParameters.Request(parameters=[Parameter(name=name, value=value_msg)])
+    res = spin(client.call_async(req), 30.0).results[0]
+    ros.destroy_client(client)
+    return res
+
+
+def _get(ros, spin, node_name, name):
+    client = ros.create_client(GetParameters, f"/{node_name}/get_parameters")
+    assert client.wait_for_service(timeout_sec=30.0)
+    res = spin(client.call_async(GetParameters.Request(names=[name])), 30.0)
+    ros.destroy_client(client)
+    return res.values[0]
+
+
+@pytest.mark.parametrize(
+    ("name", "value", "kind", "words"),
+    [
+        ("method", "simplex", ParameterType.PARAMETER_STRING, "method"),
+        ("fidelity", "ultra", ParameterType.PARAMETER_STRING, "fidelity"),
+        ("target_tolerance", 1.0, ParameterType.PARAMETER_DOUBLE, "target_tolerance"),
+        ("max_planning_time", -5.0, ParameterType.PARAMETER_DOUBLE, "max_planning_time"),
+        ("scene_file", "/tmp/other.yaml", ParameterType.PARAMETER_STRING, "scene_file"),
+    ],
+)
+def test_out_of_range_parameters_are_rejected_with_a_reason(
+    planner, ros, spin, name, value, kind, words
+):
+    before = _get(ros, spin, "planner_node", name)
+    res = _set(ros, spin, "planner_node", name, value, kind)
+    assert not res.successful
+    assert words in res.reason or "read-only" in res.reason or "range" in res.reason, res.reason
+    assert _get(ros, spin, "planner_node", name) == before
+
+
+def test_valid_parameter_change_is_applied(planner, ros, spin):
+    res = _set(ros, spin, "planner_node", "max_planning_time", 90.0,
+               ParameterType.PARAMETER_DOUBLE)
+    assert res.successful, res.reason
+    assert _get(ros, spin, "planner_node", "max_planning_time").double_value == 90.0
+
+
+def test_parameter_services_answer_while_a_plan_runs(planner, ros, spin):
+    action = ActionClient(ros, PlanInsertionAction, "/planner_node/plan_insertion_with_feedback")
+    assert action.wait_for_server(timeout_sec=30.0)
+    goal = PlanInsertionAction.Goal()
+    goal.target = conv.yz_to_point(TARGET)
+    goal.method = PlanInsertion.Request.METHOD_PAPER
+    feedback = []
+    handle = spin(action.send_goal_async(goal, feedback_callback=feedback.append))
+    result_future = handle.get_result_async()
+    deadline = time.monotonic() + 120.0
+    while not feedback and time.monotonic() < deadline:
+        spin.executor.spin_once(timeout_sec=0.05)
+    assert feedback, "no feedback"
+    value = _get(ros, spin, "planner_node", "method")
+    assert value.string_value == "default"
+    assert not result_future.done(), "the plan finished before the parameter answer"
+    spin(result_future, 180.0)
+    action.destroy()
+
+
+def test_missing_scene_answers_scene_error(start_node, ros, spin):
+    node = start_node("planner_node", name="planner_bad_scene",
+                      scene_file="/nonexistent/scene.yaml")
+    client = ros.create_client(PlanInsertion, "/planner_bad_scene/plan_insertion")
+    wait_for_service(client, node)
+    for _ in range(2):  # every call, not just the first
+        res = spin(client.call_async(_request()), 30.0)
+        assert res.error_code == Codes.SCENE_ERROR
+        assert "/nonexistent/scene.yaml" in res.error_msg
+    assert "could not be loaded" in node.log()
+    ros.destroy_client(client)
+    assert node.stop() == 0
