@@ -1,0 +1,92 @@
+"""The colcon install tree: executables where `ros2 run` looks, share files, importable msgs."""
+
+from __future__ import annotations
+
+import ast
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+INSTALL = ROOT / "install"
+LIB = INSTALL / "needle_planner" / "lib" / "needle_planner"
+SHARE = INSTALL / "needle_planner" / "share" / "needle_planner"
+
+
+@pytest.mark.parametrize("name", ["planner_node", "simulation_node", "needle-planner"])
+def test_executables_are_installed_in_lib_package(name):
+    exe = LIB / name
+    assert exe.is_file() and os.access(exe, os.X_OK), f"{exe} missing (run `make setup`)"
+
+
+def test_share_holds_marker_package_xml_config_launch_and_rviz():
+    index = INSTALL / "needle_planner" / "share" / "ament_index" / "resource_index"
+    assert (index / "packages" / "needle_planner").is_file()
+    for rel in ("package.xml", "config/planner.yaml", "config/simulation.yaml",
+                "config/scenes/prostate_biopsy_axial.yaml", "launch/needle_planner.launch.py",
+                "rviz/needle_planner.rviz"):
+        assert (SHARE / rel).is_file(), rel
+    msgs = INSTALL / "needle_planner_msgs" / "share" / "needle_planner_msgs"
+    for rel in ("msg/InsertionPlan.msg", "msg/InsertionLimits.msg", "srv/PlanInsertion.srv",
+                "srv/ExecutePlan.srv", "action/PlanInsertion.action"):
+        assert (msgs / rel).is_file(), rel
+
+
+def test_msgs_import_after_sourcing_install_setup():
+    """`source install/setup.bash` alone (plus the venv) gives importable interfaces."""
+    script = (
+        f"source {INSTALL / 'setup.bash'} && {sys.executable} -c "
+        "'from needle_planner_msgs.srv import PlanInsertion, ExecutePlan; "
+        "from needle_planner_msgs.action import PlanInsertion as A; "
+        "print(PlanInsertion.Response.SUCCESS, A.Feedback().iteration)'"
+    )
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("PYTHONPATH", "LD_LIBRARY_PATH", "AMENT_PREFIX_PATH")}
+    out = subprocess.run(["bash", "-c", script], env=env, capture_output=True, text=True,
+                         timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["1", "0"]
+
+
+def test_error_codes_equal_the_core_plan_status_values():
+    from needle_planner_msgs.srv import PlanInsertion
+
+    from needle_planner.core.planner import PlanStatus
+
+    for status in PlanStatus:
+        assert getattr(PlanInsertion.Response, status.name) == status.value, status
+    assert PlanInsertion.Response.UNKNOWN == 0
+    assert PlanInsertion.Response().error_code == PlanInsertion.Response.UNKNOWN
+
+
+@pytest.mark.parametrize("name", ["planner_node", "simulation_node"])
+def test_installed_node_starts_and_stops_cleanly(name, tmp_path):
+    log = tmp_path / f"{name}.log"
+    with open(log, "w", encoding="utf-8") as handle:
+        proc = subprocess.Popen(
+            [str(LIB / name), "--ros-args", "-p", "scene_file:=/nonexistent.yaml"],
+            stdout=handle, stderr=subprocess.STDOUT, env=dict(os.environ, PYTHONUNBUFFERED="1"),
+        )
+        deadline = time.monotonic() + 60.0
+        while time.monotonic() < deadline and f"{name} ready" not in log.read_text():
+            assert proc.poll() is None, log.read_text()
+            time.sleep(0.1)
+        text = log.read_text()
+        proc.send_signal(signal.SIGINT)
+        code = proc.wait(timeout=20)
+    assert f"{name} ready" in text, text
+    assert "could not be loaded" in text
+    assert code == 0, log.read_text()
+
+
+def test_launch_file_starts_both_installed_executables_with_their_yaml():
+    tree = ast.parse((ROOT / "launch" / "needle_planner.launch.py").read_text())
+    names = {n.value for n in ast.walk(tree) if isinstance(n, ast.Constant)}
+    assert {"planner_node", "simulation_node", "planner.yaml", "simulation.yaml"} <= names
+    functions = {n.name for n in tree.body if isinstance(n, ast.FunctionDef)}
+    assert "generate_launch_description" in functions
