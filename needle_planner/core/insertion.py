@@ -457,6 +457,19 @@ class NeedleSimulator:
             dv += wi * cdv
         return du, dv
 
+    def point_compliance(self, point: np.ndarray) -> np.ndarray:
+        """Displacement [m] per unit force [N] at ``point`` (2×2), force spread as the needle's.
+
+        For the quasi-static integrator this is the static compliance; for the dynamic ones
+        the response after one frame. Zero where the point cannot carry a force.
+        """
+        emb = self._embed(np.asarray(point, dtype=float), spread=True)
+        if emb is None:
+            return np.zeros((2, 2))
+        idx, w = emb
+        du, _ = self._responses(idx, w)
+        return _gather(idx[None, :], w[None, :], du)[0]
+
     def _deformation_gradient(self, point: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Deformation gradient ``F = I + grad u`` at ``point``, averaged over the contact disk.
 

@@ -1,0 +1,82 @@
+"""Fidelity levels: scaling, the kinematic rule, and auto meeting its tolerance."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from insertion_scenes import make_scene, rigid_changes
+
+from needle_planner.core import fidelity
+from needle_planner.core.errors import InvalidRequestError
+from needle_planner.core.insertion import NeedleSimulator
+from needle_planner.core.kinematic import KinematicSimulator
+
+COARSE = {"mesh": {"kind": "triangle", "max_element_area": 1.6e-5, "min_angle": 28.0}}
+
+
+def test_levels_scale_the_discretization_not_the_physics():
+    scene = make_scene()
+    for name in ("fast", "accurate", "reference"):
+        level = fidelity.get_level(name)
+        scaled = fidelity.scene_at_level(scene, level)
+        assert scaled.mesh.max_element_area == pytest.approx(
+            scene.mesh.max_element_area * level.mesh_area_factor)
+        assert scaled.needle.cut_step == pytest.approx(
+            scene.needle.cut_step * level.cut_step_factor)
+        assert scaled.needle.time_step == pytest.approx(
+            scene.needle.time_step * level.time_step_factor)
+        # the rigid-tissue curvature, the forces and the tissue stay as they were
+        assert scaled.needle.curvature == pytest.approx(scene.needle.curvature, rel=1e-9)
+        assert scaled.needle.cut_force == scene.needle.cut_force
+        assert scaled.tissue.material == scene.tissue.material
+    assert fidelity.scene_at_level(scene, "balanced") is scene
+
+
+def test_simulator_kinds_and_bad_names():
+    scene = make_scene(**COARSE)
+    assert isinstance(fidelity.simulator_for(scene, "kinematic"), KinematicSimulator)
+    assert isinstance(fidelity.simulator_for(scene, "fast"), NeedleSimulator)
+    with pytest.raises(InvalidRequestError, match="fidelity"):
+        fidelity.get_level("ultra")
+
+
+def test_finer_levels_are_slower_and_more_elements():
+    scene = make_scene(**COARSE)
+    sizes = [fidelity.simulator_for(scene, n).mesh.n_elements
+             for n in ("fast", "balanced", "accurate")]
+    assert sizes[0] < sizes[1] < sizes[2]
+
+
+def test_stiff_tissue_uses_the_kinematic_model():
+    stiff = make_scene(**rigid_changes(), **COARSE)
+    choice = fidelity.choose_level(stiff, "balanced")
+    assert choice.level.name == "kinematic"
+    assert choice.rules == ("kinematic_stiff_tissue",)
+    soft = make_scene(**COARSE)
+    assert fidelity.choose_level(soft, "balanced").level.name == "balanced"
+    # the rule is right: in stiff tissue the FEM path and the kinematic path coincide
+    plan = (0.0, 0.1, "left", 0.045)
+    fem = fidelity.simulator_for(stiff, "balanced").simulate_path(*plan)
+    kin = fidelity.simulator_for(stiff, "kinematic").simulate_path(*plan)
+    # (within one cut step: the two models end their sampled paths differently)
+    assert np.hypot(*(np.asarray(fem.path[-1]) - np.asarray(kin.path[-1]))) < 5e-4
+
+
+@pytest.mark.parametrize("tolerance", [1.0e-3, 2.5e-4])
+def test_auto_meets_its_tolerance_against_reference(tolerance):
+    scene = make_scene(**COARSE)
+    sims: dict = {}
+    choice = fidelity.choose_level(scene, "auto", tolerance=tolerance, simulators=sims)
+    plan = fidelity.probe_plan(scene)
+    args = (plan.y0, plan.theta, plan.bevel, plan.depth)
+    chosen = sims[choice.level.name].simulate_path(*args)
+    reference = sims.get("reference") or fidelity.simulator_for(scene, "reference")
+    ref = reference.simulate_path(*args)
+    err = float(np.hypot(*(np.asarray(chosen.path[-1]) - np.asarray(ref.path[-1]))))
+    print(f"auto({tolerance:g}) -> {choice.level.name}: estimates {choice.estimates}, "
+          f"error vs reference {err:.2e} m")
+    assert err <= tolerance
+    # and it is the cheapest such level among those it estimated
+    order = fidelity.LEVEL_ORDER
+    for name in order[: order.index(choice.level.name)]:
+        assert choice.estimates[name] > fidelity.AUTO_SAFETY * tolerance
