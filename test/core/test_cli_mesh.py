@@ -72,3 +72,31 @@ def test_too_large_mesh_is_refused(tmp_path, capsys):
     p.write_text(yaml.safe_dump(d))
     assert main(["mesh", str(p), "--json"]) == 2
     assert "mesh.max_nodes" in capsys.readouterr().err
+
+
+def test_render_module_imports_no_matplotlib_and_draws_displacement(tmp_path):
+    import subprocess
+    import sys
+
+    code = ("import sys, needle_planner.core.render, needle_planner.core.mesh; "
+            "print('matplotlib' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout.strip()
+    assert out == "False"
+
+    from needle_planner.core import render
+    from needle_planner.core.mesh import regular_mesh
+
+    m = regular_mesh(0.0, 0.02, 0.0, 0.02, 0.005)
+    u = np.zeros(m.n_dofs)
+    u[1::2] = 1e-3 * m.nodes[:, 0] / 0.02  # shear-like field, |u| up to 1 mm
+    fig, ax = render.new_figure()
+    coll = render.draw_mesh(ax, m, displacement=u, color_by="displacement")
+    mags = np.asarray(coll.get_array())
+    assert mags.shape == (m.n_elements,) and mags.max() == pytest.approx(1e-3 * (2 * 0.02 + 0.015) / 3 / 0.02)
+    verts = coll.get_paths()[0].vertices[:3]
+    np.testing.assert_allclose(verts, m.nodes[m.elements[0]] + u.reshape(-1, 2)[m.elements[0]])
+    with pytest.raises(ValueError):
+        render.draw_mesh(ax, m, color_by="stress")
+    p = render.save_figure(fig, tmp_path / "d.png")
+    assert p.stat().st_size > 1000

@@ -383,3 +383,29 @@ def test_axial_scene_target_unreachable_straight_reachable_curved():
                 clearance = min(path.distance(o) for o in obstacles)
                 best[bevel] = max(best.get(bevel, 0.0), clearance)
     assert best["left"] > 1.5e-3 and best["right"] > 1.5e-3
+
+
+# ---------------------------------------------------------------------------------------------
+# docs/scene_format.md stays in step with the schema
+# ---------------------------------------------------------------------------------------------
+DOC = sc.scene_search_dirs()[0].parent.parent / "docs" / "scene_format.md"
+
+
+def test_every_schema_key_is_documented():
+    text = DOC.read_text()
+    keys = set(sc.TOP_LEVEL_KEYS) | set(sc.NEEDLE_DEFAULTS) | set(sc.SIMULATION_DEFAULTS)
+    keys |= set(sc.MESH_DEFAULTS) | set(sc.TOLERANCE_DEFAULTS) | set(sc.TISSUE_DEFAULTS)
+    keys |= {"boundary", "material", "regions", "fixed_edges", "youngs_modulus",
+             "poisson_ratio", "density", "rigid", "polygon", "spacing", "needle_corridor_area",
+             "refine", "curvature", "deflection_angle", "z0", "y_min", "y_max", "theta_min",
+             "theta_max", "d_max"}
+    missing = sorted(k for k in keys if f"`{k}`" not in text)
+    assert missing == []
+
+
+def test_documented_example_loads():
+    text = DOC.read_text()
+    block = text.split("## Example")[1].split("```yaml")[1].split("```")[0]
+    s = sc.scene_from_dict(yaml.safe_load(block))
+    assert s.name == "small_square" and s.tissue.fixed_edges == (1, 2, 3)
+    assert s.mesh.kind == "regular"
