@@ -226,8 +226,8 @@ def choose_auto(scene, tolerance: float, simulators: dict | None = None) -> Fide
             err = float(np.hypot(*(tips[previous] - tips[name])))
             estimates[previous] = err
             if err <= AUTO_SAFETY * tolerance:
-                return FidelityChoice(LEVELS[previous], (), estimates,
-                                      f"estimated error {err:.2e} m <= {AUTO_SAFETY} x {tolerance:.2e} m")
+                reason = f"estimated error {err:.2e} m <= {AUTO_SAFETY} x {tolerance:.2e} m"
+                return FidelityChoice(LEVELS[previous], (), estimates, reason)
         previous = name
     return FidelityChoice(LEVELS["reference"], (), estimates,
                           "no cheaper level met the tolerance")
