@@ -496,6 +496,7 @@ class _Context:
         self.eps_o = float(problem.obstacle_clearance)
         self.best: dict[str, _Candidate] = {}
         self.sample_step = default_sample_step(obstacles, self.eps_o)
+        self.grid_dtheta = math.radians(1.0)
 
     def elapsed(self) -> float:
         return time.perf_counter() - self.t0
@@ -647,10 +648,8 @@ GRID_THETA = 41
 MAX_SEEDS = 3
 #: space-mapping iterations per seed
 MAX_SPACE_MAPPING = 6
-#: the kinematic (corrected) model is solved for a tip within this fraction of eps_t ...
-COARSE_AIM = 0.5
-#: ... and a simulated path is accepted at its first point within this fraction of eps_t
-#: (the rest of eps_t is margin for the verification re-simulation)
+#: plans stop at the first path point within this fraction of eps_t of the target (the rest
+#: of eps_t is margin for the verification re-simulation)
 FINE_AIM = 0.75
 
 
@@ -661,6 +660,7 @@ def _grid_assess(ctx: _Context, seed: Any, bevel: str) -> dict[str, np.ndarray]:
     nt = GRID_THETA if lim.theta_max > lim.theta_min else 1
     ys = np.linspace(lim.y_min, lim.y_max, ny)
     ts = np.linspace(lim.theta_min, lim.theta_max, nt)
+    ctx.grid_dtheta = (lim.theta_max - lim.theta_min) / max(nt - 1, 1)
     Y, T = np.meshgrid(ys, ts, indexing="ij")
     y, th = Y.ravel(), T.ravel()
     if hasattr(seed, "simulate_batch"):
@@ -787,71 +787,158 @@ def _point_at(path: np.ndarray, s: np.ndarray, d: float) -> np.ndarray:
     return np.stack([np.interp(d, s, path[:, 0]), np.interp(d, s, path[:, 1])])
 
 
-def _refine_on_model(
-    ctx: _Context, model: _CorrectedModel, x0: tuple[float, float, float]
-) -> tuple[float, float, float] | None:
-    """Min d s.t. |p(d; y0, theta) - t| <= COARSE_AIM eps_t and clearance >= eps_o (SLSQP).
+@dataclass
+class _OnTarget:
+    """A plan of the (corrected) model whose path passes through the target."""
 
-    ``p`` is the (corrected) kinematic model; returns None when SLSQP ends infeasible.
+    y0: float
+    theta: float
+    d: float  # first entry into the disk of radius FINE_AIM * eps_t [m]
+    slack: float  # min clearance - eps_o - margin [m] (>= 0: clear)
+
+
+def _through_target(
+    ctx: _Context, model: _CorrectedModel, theta: float, y_start: float
+) -> _OnTarget | None:
+    """Solve y0 (theta fixed) so the model path passes through the target.
+
+    Newton on the signed lateral offset ``h`` of the target from the path (at the nearest
+    path point); translating the path by ``dy`` changes ``h`` by ``q_z dy`` (the paper's
+    path-transform derivative), exact for a flat entry boundary. Returns None if no y0 within
+    the limits puts the path through the target.
     """
-    from scipy.optimize import minimize
-
+    ctx.check_time()
     lim = ctx.problem.limits
-    lo = np.array([lim.y_min, lim.theta_min, 0.0])
-    hi = np.array([lim.y_max, lim.theta_max, lim.d_max])
-    span = np.where(hi > lo, hi - lo, 1.0)
-    free = hi > lo
-    scale = lim.d_max
-    margin = max(0.02 * ctx.eps_o, 1e-5) if len(ctx.obstacles) else 0.0
-    x0a = np.clip(np.asarray(x0, dtype=float), lo, hi)
-    r_c = COARSE_AIM * ctx.eps_t
-
-    def full(u: np.ndarray) -> np.ndarray:
-        x = x0a.copy()
-        x[free] = lo[free] + u * span[free]
-        return x
-
-    def tip_residual(u: np.ndarray) -> np.ndarray:
-        ctx.check_time()
-        x = full(u)
-        path, s = model.path(x[0], x[1])
-        return (_point_at(path, s, x[2]) - ctx.target) / scale
-
-    def tip_slack(u: np.ndarray) -> float:
-        r = tip_residual(u)
-        return float((r_c / scale) ** 2 - r @ r) * 1e4
-
-    def clearance(u: np.ndarray) -> float:
-        x = full(u)
-        path, s = model.path(x[0], x[1])
-        _, cmin = violation_integral(
-            path, s, ctx.obstacles, ctx.eps_o, ctx.sample_step, depth=x[2]
-        )
-        return (min(cmin, 1.0) - ctx.eps_o - margin) / scale
-
-    cons = [{"type": "ineq", "fun": tip_slack}]
-    if len(ctx.obstacles):
-        cons.append({"type": "ineq", "fun": clearance})
-    u0 = (x0a[free] - lo[free]) / span[free]
-    nf = int(free.sum())
-    grad_d = np.zeros(nf)
-    grad_d[-1] = span[2] / scale
-    res = minimize(
-        lambda u: full(u)[2] / scale,
-        u0,
-        jac=lambda u: grad_d,
-        method="SLSQP",
-        bounds=[(0.0, 1.0)] * nf,
-        constraints=cons,
-        options={"maxiter": 60, "ftol": 1e-12},
-    )
-    u = np.clip(res.x, 0.0, 1.0)
-    x = full(u)
-    tip_ok = float(np.linalg.norm(tip_residual(u))) * scale <= r_c * (1.0 + 1e-3) + 1e-9
-    clear_ok = (not len(ctx.obstacles)) or clearance(u) >= -1e-9
-    if not (tip_ok and clear_ok):
+    t = ctx.target
+    y0 = float(np.clip(y_start, lim.y_min, lim.y_max))
+    fixed_y = not lim.y_max > lim.y_min
+    for _ in range(12):
+        path, s = model.path(y0, theta)
+        near = path_point_nearest(path, s, t)
+        i = min(near.index, path.shape[0] - 2)
+        q = path[i + 1] - path[i]
+        q = q / max(float(np.hypot(*q)), 1e-300)
+        # lateral offset of the target: n . (t - p) with n = (q_z, -q_y); d off / d y0 = -q_z
+        off = float(q[1] * (t[0] - near.point[0]) - q[0] * (t[1] - near.point[1]))
+        if near.distance <= 1e-9 or fixed_y:
+            break
+        if abs(q[1]) < 1e-6:
+            return None
+        y_new = float(np.clip(y0 + off / q[1], lim.y_min, lim.y_max))
+        if y_new == y0:
+            break
+        y0 = y_new
+    path, s = model.path(y0, theta)
+    hit = path_first_within(path, s, t, FINE_AIM * ctx.eps_t)
+    if hit is None or path_point_nearest(path, s, t).distance > 1e-3 * ctx.eps_t:
         return None
-    return float(x[0]), float(x[1]), float(x[2])
+    margin = max(0.02 * ctx.eps_o, 1e-5) if len(ctx.obstacles) else 0.0
+    _, cmin = violation_integral(path, s, ctx.obstacles, ctx.eps_o, ctx.sample_step, depth=hit[0])
+    return _OnTarget(y0, theta, hit[0], min(cmin, 1.0) - ctx.eps_o - margin)
+
+
+def _refine_on_model(
+    ctx: _Context, model: _CorrectedModel, x0: tuple[float, float, float], width: float
+) -> tuple[float, float, float] | None:
+    """Shortest clear plan through the target near a seed, on the (corrected) model.
+
+    The plans through the target form a curve in the (y0, theta) box, parametrized by theta
+    (y0 solved by :func:`_through_target`). Along it: scan ``theta`` around the seed (steps of
+    ``width / 4``, continued while d keeps decreasing), take the shortest clear point, then
+    refine between its neighbours: golden-section search on d where both sides are clear, or
+    bisection on the clearance where d decreases toward an obstacle. Returns ``(y0, theta, d)``
+    or None when no clear plan through the target is found near the seed.
+    """
+    lim = ctx.problem.limits
+    if not lim.theta_max > lim.theta_min:
+        sol = _through_target(ctx, model, lim.theta_min, x0[0])
+        return None if sol is None or sol.slack < 0 else (sol.y0, sol.theta, sol.d)
+    step = max(width / 4.0, 1e-6)
+    th0 = float(np.clip(x0[1], lim.theta_min, lim.theta_max))
+    pts: dict[float, _OnTarget | None] = {}
+
+    def at(theta: float, y_start: float) -> _OnTarget | None:
+        theta = float(np.clip(theta, lim.theta_min, lim.theta_max))
+        if theta not in pts:
+            pts[theta] = _through_target(ctx, model, theta, y_start)
+        return pts[theta]
+
+    centre = at(th0, x0[0])
+    # walk both ways from the seed with warm starts; keep walking while it gets shorter
+    for direction_sign in (-1.0, 1.0):
+        prev = centre
+        y_warm = x0[0] if centre is None else centre.y0
+        k = 1
+        while True:
+            th = th0 + direction_sign * k * step
+            if th < lim.theta_min - 1e-15 or th > lim.theta_max + 1e-15:
+                break
+            cur = at(th, y_warm)
+            if cur is not None:
+                y_warm = cur.y0
+            worse = cur is None or (prev is not None and cur.d > prev.d and cur.slack >= 0)
+            if k >= 4 and worse:
+                break
+            if k >= 40:
+                break
+            prev = cur
+            k += 1
+    thetas = sorted(pts)
+    clear = [th for th in thetas if pts[th] is not None and pts[th].slack >= 0]
+    if not clear:
+        return None
+    best_th = min(clear, key=lambda th: pts[th].d)
+    j = thetas.index(best_th)
+    best = pts[best_th]
+    for nb in (j - 1, j + 1):
+        if nb < 0 or nb >= len(thetas):
+            continue
+        other = pts[thetas[nb]]
+        if other is not None and other.slack >= 0:
+            continue
+        # bisection toward the blocked (or unreachable) neighbour: the clear boundary
+        lo_th, hi_th = best_th, thetas[nb]
+        for _ in range(30):
+            mid = 0.5 * (lo_th + hi_th)
+            sol = _through_target(ctx, model, mid, best.y0)
+            if sol is not None and sol.slack >= 0:
+                lo_th = mid
+                if sol.d < best.d:
+                    best = sol
+            else:
+                hi_th = mid
+            if abs(hi_th - lo_th) < 1e-7:
+                break
+    # golden-section on d between clear neighbours
+    lo_i, hi_i = max(j - 1, 0), min(j + 1, len(thetas) - 1)
+    a_th, b_th = thetas[lo_i], thetas[hi_i]
+    if all(pts[thetas[i]] is not None and pts[thetas[i]].slack >= 0 for i in (lo_i, hi_i)):
+        g = (math.sqrt(5.0) - 1.0) / 2.0
+        c_th = b_th - g * (b_th - a_th)
+        d_th = a_th + g * (b_th - a_th)
+
+        def dval(th: float) -> float:
+            sol = _through_target(ctx, model, th, best.y0)
+            if sol is None or sol.slack < 0:
+                return math.inf
+            nonlocal_best[0] = min(nonlocal_best[0], sol, key=lambda z: z.d)
+            return sol.d
+
+        nonlocal_best = [best]
+        fc, fd = dval(c_th), dval(d_th)
+        for _ in range(40):
+            if abs(b_th - a_th) < 1e-7:
+                break
+            if fc < fd:
+                b_th, d_th, fd = d_th, c_th, fc
+                c_th = b_th - g * (b_th - a_th)
+                fc = dval(c_th)
+            else:
+                a_th, c_th, fc = c_th, d_th, fd
+                d_th = a_th + g * (b_th - a_th)
+                fd = dval(d_th)
+        best = nonlocal_best[0]
+    return best.y0, best.theta, best.d
 
 
 def _first_reach(
@@ -904,7 +991,7 @@ def _space_map(ctx: _Context, seed: Any, bevel: str, x: tuple[float, float, floa
         cpath, cs = model.coarse(x[0], x[1])
         cp = np.stack([np.interp(s, cs, cpath[:, k]) for k in range(2)], axis=1)
         model.set_delta(s, path - cp)
-        xn = _refine_on_model(ctx, model, x)
+        xn = _refine_on_model(ctx, model, x, ctx.grid_dtheta)
         if xn is None or (abs(xn[0] - x[0]) < 1e-9 and abs(xn[1] - x[1]) < 1e-9):
             return False
         x = xn
@@ -923,7 +1010,7 @@ def _default_bevel(ctx: _Context, seed: Any, seeds: _Seeds) -> None:
         if best is not None and best.feasible(ctx.eps_t, ctx.eps_o):
             if x0[2] - seeds.slack >= best.d:
                 continue
-        xr = _refine_on_model(ctx, model, x0)
+        xr = _refine_on_model(ctx, model, x0, ctx.grid_dtheta)
         if xr is None:
             continue
         if any(abs(xr[0] - u[0]) < 1e-5 and abs(xr[1] - u[1]) < 1e-4 for u in done):
@@ -1109,15 +1196,22 @@ FIDELITIES = ("kinematic", "balanced")
 def build_simulators(scene: Any, fidelity: str = "balanced") -> tuple[PathSimulator, Any]:
     """Build ``(simulator, seed_simulator)`` of a scene for a fidelity name.
 
-    ``"kinematic"``: the constant-curvature model for both (rigid-tissue limit);
-    ``"balanced"``: the deforming-tissue simulation (``insertion.NeedleSimulator``) seeded by
-    the kinematic model.
+    ``"kinematic"``: the constant-curvature model for both (rigid-tissue limit). Any other
+    name is resolved by ``fidelity.simulator_for(scene, name)`` when that module exists; until
+    then ``"balanced"`` is the scene's own tissue simulation (``insertion.NeedleSimulator``).
+    The seed simulator is always the scene's kinematic model.
     """
     from needle_planner.core.kinematic import KinematicSimulator
 
     seed = KinematicSimulator.from_scene(scene)
     if fidelity == "kinematic":
         return seed, seed
+    try:
+        from needle_planner.core.fidelity import simulator_for
+    except ImportError:
+        simulator_for = None
+    if simulator_for is not None:
+        return simulator_for(scene, fidelity), seed
     if fidelity == "balanced":
         from needle_planner.core.insertion import NeedleSimulator
 

@@ -96,8 +96,9 @@ def test_default_matches_brute_force_with_an_obstacle() -> None:
     assert res.status is PlanStatus.SUCCESS
     bf = brute_force_d(pr, "right")
     assert math.isfinite(bf)
-    assert res.plan.d <= bf * 1.005  # no worse than the dense grid (it is continuous)
-    assert res.plan.d >= bf * 0.97
+    # the grid may pass up to eps_t beside the target and stop on the eps_t circle; the
+    # default method passes through the target and stops at 0.75 eps_t (verification margin)
+    assert bf * 0.99 <= res.plan.d <= bf * 1.01
 
 
 def test_paper_method_converges_on_an_easy_case() -> None:

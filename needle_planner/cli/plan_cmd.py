@@ -1,0 +1,222 @@
+"""``needle-planner plan``: plan an insertion for a scene, report text/JSON and draw a PNG."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from typing import Any
+
+import numpy as np
+
+from needle_planner.core.planner import (
+    FIDELITIES,
+    IterationInfo,
+    PlanResult,
+    PlanStatus,
+    ScenePlanner,
+    build_simulators,
+)
+from needle_planner.core.scene import load_scene
+
+
+def add_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Register the ``plan`` sub-command."""
+    p = subparsers.add_parser(
+        "plan",
+        help="plan a verified insertion (y0, theta, bevel, d) reaching the scene's target",
+        description="Plan the shortest insertion whose simulated tip reaches the target within "
+        "the scene's tolerance while keeping the obstacle clearance. Lengths in metres, angles "
+        "in radians. Exit code 0 when a verified feasible plan was found, 1 otherwise, 2 for an "
+        "invalid request.",
+    )
+    p.add_argument("scene", help="scene YAML file")
+    p.add_argument("--target", nargs=2, type=float, metavar=("Y", "Z"),
+                   help="target [m] (default: the scene's target)")
+    p.add_argument("--bevel", choices=("left", "right", "either"), default="either",
+                   help="bevel to plan for (default: either, the shorter feasible one)")
+    p.add_argument("--method", choices=("default", "paper"), default="default",
+                   help="planning method (default: multi-start + space mapping; paper: the "
+                   "paper's penalty gradient descent)")
+    p.add_argument("--fidelity", default="balanced",
+                   help=f"simulation fidelity used for planning and verification "
+                   f"({', '.join(FIDELITIES)}, or a level of the fidelity module)")
+    p.add_argument("--max-time", type=float, default=math.inf, metavar="SECONDS",
+                   help="planning-time budget (default: none)")
+    p.add_argument("--json", action="store_true", help="print JSON instead of text")
+    p.add_argument("--png", metavar="FILE", help="draw the tissue, plan(s), target, obstacles")
+    return p
+
+
+def _finite_or_none(x: float) -> float | None:
+    return float(x) if math.isfinite(x) else None
+
+
+def result_to_dict(result: PlanResult, fidelity: str) -> dict[str, Any]:
+    """JSON-ready form of a plan result (non-finite numbers become null)."""
+    def plan_dict(plan):
+        if plan is None:
+            return None
+        return {"y0": plan.y0, "theta": plan.theta, "bevel": plan.bevel, "d": plan.d}
+
+    return {
+        "status": result.status.name,
+        "status_code": int(result.status),
+        "message": result.message,
+        "feasible": result.feasible,
+        "plan": plan_dict(result.plan),
+        "tip_error": _finite_or_none(result.tip_error),
+        "min_clearance": _finite_or_none(result.min_clearance),
+        "violated": list(result.violated),
+        "path": np.asarray(result.path).tolist(),
+        "s": np.asarray(result.s).tolist(),
+        "simulations": result.simulations,
+        "seed_evaluations": result.seed_evaluations,
+        "iterations": result.iterations,
+        "wall_time_s": result.wall_time_s,
+        "straight_reachable": result.straight_reachable,
+        "method": result.method,
+        "fidelity": fidelity,
+        "per_bevel": {
+            b: {
+                "plan": plan_dict(v.plan),
+                "feasible": v.feasible,
+                "tip_error": _finite_or_none(v.tip_error),
+                "min_clearance": _finite_or_none(v.min_clearance),
+                "violated": list(v.violated),
+            }
+            for b, v in result.per_bevel.items()
+        },
+    }
+
+
+def _progress(info: IterationInfo) -> None:
+    best = "none yet" if not math.isfinite(info.best_cost) else f"{info.best_cost * 1e3:.2f} mm"
+    print(f"\r  iteration {info.iteration:3d} ({info.bevel:5s})  best d: {best:12s}  "
+          f"simulations: {info.simulations:3d}  {info.elapsed_s:6.2f} s",
+          end="", file=sys.stderr, flush=True)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Plan and report; 0 = verified feasible, 1 = infeasible/timeout, 2 = invalid request."""
+    scene = load_scene(args.scene)
+    simulator, seed = build_simulators(scene, args.fidelity)
+    planner = ScenePlanner(scene, simulator=simulator, seed_simulator=seed, method=args.method)
+    overrides: dict[str, Any] = {"bevel": args.bevel, "max_planning_time": args.max_time}
+    if args.target is not None:
+        overrides["target"] = np.array(args.target, dtype=float)
+    problem = planner.problem(**overrides)
+    callback = _progress if (not args.json and sys.stderr.isatty()) else None
+    result = planner.plan(problem, callback=callback)
+    if callback is not None:
+        print(file=sys.stderr)
+    if args.json:
+        print(json.dumps(result_to_dict(result, args.fidelity)))
+    else:
+        _print_text(result)
+    if args.png:
+        write_png(args.png, scene, planner, result, problem.target)
+    if result.status >= PlanStatus.INVALID_TARGET_OUTSIDE_TISSUE:
+        return 2
+    return 0 if result.feasible else 1
+
+
+def _print_text(result: PlanResult) -> None:
+    print(f"status: {result.status.name} ({result.message})")
+    if result.plan is not None:
+        p = result.plan
+        print(f"plan: y0 = {p.y0 * 1e3:.3f} mm, theta = {math.degrees(p.theta):.3f} deg, "
+              f"bevel = {p.bevel}, d = {p.d * 1e3:.3f} mm")
+        print(f"verified: tip error {result.tip_error * 1e3:.3f} mm, min clearance "
+              f"{result.min_clearance * 1e3:.3f} mm, feasible = {result.feasible}")
+    for b, v in result.per_bevel.items():
+        if v.plan is not None:
+            print(f"  {b:5s}: d = {v.plan.d * 1e3:.3f} mm, tip error {v.tip_error * 1e3:.3f} mm,"
+                  f" feasible = {v.feasible}")
+    print(f"straight needle could reach the target: {result.straight_reachable}")
+    print(f"{result.method} method: {result.simulations} simulations, {result.iterations} "
+          f"iterations, {result.wall_time_s:.3f} s")
+
+
+BEVEL_COLORS = {"left": "tab:blue", "right": "tab:red"}
+
+
+def write_png(
+    path: str, scene: Any, planner: ScenePlanner, result: PlanResult, target: Any
+) -> None:
+    """Draw the plan: tissue, planned needle(s), target, obstacles and insertion limits.
+
+    The tissue is drawn deformed by the best plan when the simulator is the tissue simulation
+    (the plan is simulated once more for its displacement field); every bevel's verified path
+    is drawn in the material frame (dotted when infeasible).
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    try:
+        from needle_planner.core import render
+    except ImportError:  # pragma: no cover - render lands with the scene module
+        render = None
+    if render is not None:
+        fig, ax = render.new_figure()
+    else:
+        fig, ax = plt.subplots(figsize=(7, 6))
+    sim = planner.simulator
+    deformed = False
+    if render is not None:
+        render.draw_scene(ax, scene, mesh=None)
+        if result.plan is not None and hasattr(sim, "simulate") and hasattr(sim, "mesh"):
+            from needle_planner.core.insertion import InsertionPlan
+
+            p = result.plan
+            full = sim.simulate(InsertionPlan(p.y0, p.theta, p.bevel, p.d))
+            render.draw_mesh(ax, sim.mesh, displacement=full.displacement,
+                             color_by="displacement")
+            ax.plot(full.needle_world[:, 0], full.needle_world[:, 1], "-", color="k", lw=2.0,
+                    label=f"needle ({p.bevel}, deformed tissue)")
+            deformed = True
+    else:
+        _draw_scene_basic(ax, scene)
+    for b, v in result.per_bevel.items():
+        if v.plan is None or len(v.path) == 0:
+            continue
+        style = "-" if v.feasible else ":"
+        ax.plot(v.path[:, 0], v.path[:, 1], style, color=BEVEL_COLORS[b], lw=1.4,
+                label=f"{b}: d = {v.plan.d * 1e3:.1f} mm{'' if v.feasible else ' (infeasible)'}"
+                + (" (material)" if deformed else ""))
+    t = np.asarray(target if target is not None else (), dtype=float)
+    lim = scene.insertion
+    ax.plot([lim.y_min, lim.y_max], [lim.z0, lim.z0], "-", color="tab:green", lw=3,
+            label="insertion limits")
+    ray = 0.15 * lim.d_max
+    for y in (lim.y_min, lim.y_max):
+        for th in (lim.theta_min, lim.theta_max):
+            ax.plot([y, y + ray * math.sin(th)], [lim.z0, lim.z0 + ray * math.cos(th)],
+                    "-", color="tab:green", lw=0.8)
+    if t.shape == (2,):
+        ax.plot(t[0], t[1], "*", color="gold", mec="k", ms=14, label="target")
+    ax.set_aspect("equal")
+    ax.set_xlabel("y [m]")
+    ax.set_ylabel("z [m]")
+    ax.set_title(f"{scene.name}: {result.status.name}, {result.method} method, "
+                 f"{result.simulations} simulations, {result.wall_time_s:.2f} s", fontsize=9)
+    ax.legend(loc="lower right", fontsize=7)
+    if render is not None:
+        render.save_figure(fig, path)
+    else:
+        fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def _draw_scene_basic(ax: Any, scene: Any) -> None:
+    b = np.vstack([scene.tissue.boundary, scene.tissue.boundary[:1]])
+    ax.plot(b[:, 0], b[:, 1], "-", color="0.3", lw=1.0)
+    for r in scene.tissue.regions:
+        p = np.vstack([r.polygon, r.polygon[:1]])
+        ax.fill(p[:, 0], p[:, 1], color="0.6" if r.material.rigid else "0.85", alpha=0.6)
+    for o in scene.obstacles:
+        p = np.vstack([o, o[:1]])
+        ax.fill(p[:, 0], p[:, 1], color="tab:purple", alpha=0.5)
