@@ -632,17 +632,18 @@ def build_mesh(scene: Scene) -> TissueMesh:
         return mesh
 
     verts, segs = _pslg(scene)
-    angle = f"{spec.min_angle:.12g}"
+    # Triangle reads plain decimals only: "a4e-06" would be area 4 followed by switch "e"
+    angle = _decimal(spec.min_angle)
     # Triangle's S switch caps the Steiner points, so a refinement that would run away (tiny
     # input angles) stops at mesh.max_nodes instead of exhausting memory
     steiner = max(spec.max_nodes - verts.shape[0], 0) + 1
     try:
         out = triangle.triangulate(
             {"vertices": verts, "segments": segs},
-            f"pq{angle}a{spec.max_element_area:.17g}QS{steiner}",
+            f"pq{angle}a{_decimal(spec.max_element_area)}QS{steiner}",
         )
         zones = _refinement_zones(scene)
-        for _ in range(MAX_REFINE_PASSES if zones else 0):
+        for _ in range(MAX_REFINE_PASSES):
             nodes = np.asarray(out["vertices"], dtype=np.float64)
             elements = np.asarray(out["triangles"], dtype=np.int64)
             target = _zone_targets(nodes, elements, spec.max_element_area, zones)
@@ -672,6 +673,11 @@ def build_mesh(scene: Scene) -> TissueMesh:
     logger.info("triangle mesh of %s: %d nodes, %d elements (estimated %d nodes)", scene.name,
                 mesh.n_nodes, mesh.n_elements, est)
     return mesh
+
+
+def _decimal(x: float) -> str:
+    """``x`` as a plain decimal string (no exponent), exact to the shortest repr."""
+    return np.format_float_positional(float(x), unique=True, trim="-")
 
 
 def _check_size(nodes: int, max_nodes: int, which: str) -> None:

@@ -273,3 +273,17 @@ def test_inverted_elements_detects_a_flip():
     bad = M.inverted_elements(m, u)
     assert bad.size >= 2
     assert M.inverted_elements(m, np.zeros(m.n_dofs)).size == 0
+
+
+@pytest.mark.parametrize("max_area", [4.0e-6, 1.0e-5, 3.3e-7])
+def test_global_max_area_is_honoured_without_zones(max_area):
+    d = copy.deepcopy(BASE)
+    d["mesh"] = {"max_element_area": max_area, "min_angle": 28.0}
+    d["obstacles"] = []
+    s = scene_from_dict(d)
+    m = M.build_mesh(s)
+    areas = M.element_signed_areas(m.nodes, m.elements)
+    assert areas.max() <= max_area
+    # Triangle's quality meshes average 0.4-0.8 of the bound
+    assert 0.4 < areas.mean() / max_area < 0.8
+    assert m.n_nodes <= M.estimate_node_count(s) <= 2 * m.n_nodes
