@@ -40,14 +40,13 @@ def cut_direction(q_world: np.ndarray, bevel_sign: int, deflection_angle: float)
     return rotate_direction(q_world, bevel_sign * deflection_angle)
 
 
-def tip_force_along_cut(tip_force: float, deflection_angle: float) -> float:
-    """Component along ``r`` [N] of an axial tip force ``tip_force`` [N] acting along ``q``."""
-    return tip_force * math.cos(deflection_angle)
+def cut_threshold(cut_force: float, deflection_angle: float) -> float:
+    """Axial tip force [N] whose component along ``r`` equals ``cut_force`` [N].
 
-
-def should_cut(tip_force: float, deflection_angle: float, cut_force: float) -> bool:
-    """True when the axial tip force resolved along ``r`` exceeds the cut force ``f_cut`` [N]."""
-    return tip_force_along_cut(tip_force, deflection_angle) > cut_force
+    The tip pushes along ``q``; its force resolved along ``r`` is ``f cos(theta_d)``, so the
+    tissue is cut when the axial force exceeds ``cut_force / cos(theta_d)``.
+    """
+    return cut_force / math.cos(deflection_angle)
 
 
 def material_cut_step(

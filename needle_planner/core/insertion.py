@@ -63,6 +63,7 @@ from needle_planner.core import cutting
 from needle_planner.core.errors import InvalidRequestError
 from needle_planner.core.friction import FrictionState, update_friction_states
 from needle_planner.core.geometry import bevel_sign, direction, ray_polygon_entry
+from needle_planner.core.needle_coupling import solve_frame_forces
 
 logger = logging.getLogger(__name__)
 
@@ -573,7 +574,8 @@ class _InsertionRun:
         self.q0 = direction(plan.theta)
         self.nudge = 1e-9 * sim.scale
         self.quasi_static = sim.integrator.kind == "quasi_static"
-        self.f_threshold = needle.cut_force / math.cos(self.theta_d)  # axial force that cuts [N]
+        self.f_threshold = cutting.cut_threshold(needle.cut_force, self.theta_d)  # [N]
+        self.force_solver = solve_frame_forces
         self.tol_penetration = 1e-9 * max(needle.cut_step, 1e-12)  # [m]
         self.stick_speed = needle.stick_velocity_tolerance * self.v  # [m/s]
         # material path: base, entry, cut points; s = insertion depth when reached
@@ -751,37 +753,26 @@ class _InsertionRun:
         """Active slots, tip first, then the shaft from base to tip."""
         return np.array([self.tip, *self.shaft], dtype=np.int64)
 
-    def solve(self, act, u_free_pts, contact: bool, push: float):
-        """Scalar needle forces (J,) and point displacements (J, 2) for the active set."""
-        nd = self.nodes
-        kin, h, v = self.needle.kinetic_friction, self.h, self.v
+    def solve(self, act: np.ndarray, u_free_pts: np.ndarray, contact: bool, push: float,
+              base: float):
+        """Needle forces of the active set this frame (see :mod:`.needle_coupling`).
+
+        Returns ``(f (J,), u_pts (J, 2), contact, cut)``; stick→slip transitions found in the
+        solve are written to the slots.
+        """
+        nd, needle = self.nodes, self.needle
         S = nd.S[np.ix_(act, act)]
-        D = nd.dirs[act]
-        uf_t = np.einsum("ja,ja->j", D, u_free_pts)
-        slip = nd.state[act] == FrictionState.SLIPPING
-        slip[0] = False
-        A = S.copy()
-        b = nd.target[act] - uf_t
-        if slip.any():
-            g = kin / h
-            A[slip] *= g
-            A[slip, np.flatnonzero(slip)] += 1.0
-            up_t = np.einsum("ja,ja->j", D[slip], nd.u_prev[act[slip]])
-            b[slip] = kin * v + g * (up_t - uf_t[slip])
-        if contact:
-            b[0] = push - uf_t[0]
-        else:
-            A[0] = 0.0
-            A[0, 0] = 1.0
-            b[0] = 0.0
-        try:
-            f = np.linalg.solve(A, b)
-        except np.linalg.LinAlgError:
-            f = np.linalg.lstsq(A, b, rcond=None)[0]
         cols = nd.columns(act)
         C = nd.compliance[np.ix_(cols, cols)]
-        u_pts = u_free_pts + (C @ (D * f[:, None]).reshape(-1)).reshape(-1, 2)
-        return f, u_pts
+        D = nd.dirs[act]
+        slipping = nd.state[act] == FrictionState.SLIPPING
+        up_t = np.einsum("ja,ja->j", D, nd.u_prev[act])
+        f, u_pts, contact, cut = self.force_solver(
+            S, C, D, slipping, nd.target[act], up_t, u_free_pts, contact, push, base,
+            float(needle.kinetic_friction), self.h, self.v, float(needle.slip_force),
+            self.f_threshold, MAX_FRICTION_PASSES)
+        nd.state[act[slipping]] = FrictionState.SLIPPING
+        return f, u_pts, bool(contact), bool(cut)
 
     def slot_forces(self, act: np.ndarray, f: np.ndarray) -> np.ndarray:
         """Force vector (2 cap,) over all slots' y/z columns (zero on inactive slots)."""
@@ -795,7 +786,7 @@ class _InsertionRun:
 
     def frame(self, step: float) -> bool:
         """Advance one frame; True when the insertion must stop."""
-        nd, needle = self.nodes, self.needle
+        nd = self.nodes
         free = self.sim.integrator.free_step(self.state)
         free_u = np.asarray(free.u)
         shaft = np.array(self.shaft, dtype=np.int64)
@@ -812,31 +803,14 @@ class _InsertionRun:
                 u_free_pts = nd.at(act, free_u)
             contact = self.gap_now < -self.tol_penetration
             base = float(nd.dirs[self.tip] @ nd.u_prev[self.tip])
-            push = base - self.gap_now
-            for _ in range(MAX_FRICTION_PASSES):
-                f, u_pts = self.solve(act, u_free_pts, contact, push)
-                if contact and f[0] < 0.0:
-                    contact = False
-                    continue
-                over = (nd.state[act[1:]] == FrictionState.STUCK) & (
-                    np.abs(f[1:]) > needle.slip_force)
-                if not over.any():
-                    break
-                nd.state[act[1:][over]] = FrictionState.SLIPPING
+            f, u_pts, contact, cut = self.solve(act, u_free_pts, contact,
+                                                base - self.gap_now, base)
             if not np.all(np.isfinite(f)):
                 self.status, self.message = InsertionStatus.DIVERGED, "non-finite needle force"
                 return True
-            tip_force = float(f[0]) if contact else 0.0
-            peak = max(peak, min(tip_force, self.f_threshold))
-            if not (contact and cutting.should_cut(tip_force, self.theta_d, needle.cut_force)):
+            peak = max(peak, min(float(f[0]) if contact else 0.0, self.f_threshold))
+            if not cut:
                 break
-            # the forces are linear in the penetration (same active set): the cut happens at
-            # the penetration where the tip force reaches the threshold, not at the frame's end
-            f_z, u_z = self.solve(act, u_free_pts, True, base)
-            span = f[0] - f_z[0]
-            alpha = 1.0 if span <= 0 else min(max((self.f_threshold - f_z[0]) / span, 0.0), 1.0)
-            f = f_z + alpha * (f - f_z)
-            u_pts = u_z + alpha * (u_pts - u_z)
             stop = self.cut(free_u, act, f, u_pts)
             if stop:
                 break
