@@ -7,7 +7,8 @@ of N repeats (the machine is shared: medians, not means) of
 - assembly (``TissueModel.from_mesh``: element kernels, COO -> CSR, supports check),
 - one explicit sub-step (numba CSR kernel; one force column and a block of 16),
 - the stability limit (element bound; exact ``eigsh``),
-- one ``splu`` factorization of K_ff and one solve,
+- one ``splu`` factorization of K_ff and one solve (default COLAMD and the symmetric mode
+  ``fem.spd_splu`` the code uses),
 - three ways to keep solves valid after one node moves (``moved_node``): full refactorization,
   low-rank (Woodbury) update of the cached factorization, and condensation onto the changed
   DOFs (Schur complement with a factorization of the rest computed once per needle region),
@@ -76,7 +77,7 @@ class Condensed:
         self.r = np.setdiff1d(np.arange(n), self.c)
         k_ff = k_ff.tocsr()
         self.k_cr = k_ff[self.c][:, self.r]
-        self.lu_rr = scipy.sparse.linalg.splu(k_ff[self.r][:, self.r].tocsc())
+        self.lu_rr = fem.spd_splu(k_ff[self.r][:, self.r])
         self.w = self.lu_rr.solve(self.k_cr.T.toarray())
         self.s0 = self.k_cr @ self.w
         self.s_lu = None
@@ -114,10 +115,14 @@ def bench_size(n_target: int, repeats: int) -> dict:
     u16, v16, f16 = (rng.normal(size=(nf, 16)) * 1e-9 for _ in range(3))
     out["substep16"] = median_time(lambda: ex.advance(u16, v16, f16, 10), repeats) / 10
     k_csc = model.K_ff.tocsc()
-    out["factorize"] = median_time(lambda: scipy.sparse.linalg.splu(k_csc), repeats)
-    lu = scipy.sparse.linalg.splu(k_csc)
+    out["factorize_colamd"] = median_time(lambda: scipy.sparse.linalg.splu(k_csc), repeats)
     b = rng.normal(size=nf)
+    lu_colamd = scipy.sparse.linalg.splu(k_csc)
+    out["solve_colamd"] = median_time(lambda: lu_colamd.solve(b), repeats)
+    out["factorize"] = median_time(lambda: fem.spd_splu(k_csc), repeats)
+    lu = fem.spd_splu(k_csc)
     out["solve"] = median_time(lambda: lu.solve(b), repeats)
+    out["fill_ratio"] = (lu_colamd.L.nnz + lu_colamd.U.nnz) / (lu.L.nnz + lu.U.nnz)
 
     # Local change: move the node nearest the centre by a fraction of an element size.
     node = int(np.argmin(np.sum((mesh.nodes - SIZE / 2) ** 2, axis=1)))
@@ -127,10 +132,10 @@ def bench_size(n_target: int, repeats: int) -> dict:
     out["patch_K"] = median_time(lambda: bare.moved_node(node, target), repeats)
     moved = bare.moved_node(node, target)
     f_full = model.expand(b)
-    u_ref = scipy.sparse.linalg.splu(moved.K_ff.tocsc()).solve(b)
+    u_ref = fem.spd_splu(moved.K_ff).solve(b)
 
     def refactor():
-        return scipy.sparse.linalg.splu(moved.K_ff.tocsc()).solve(b)
+        return fem.spd_splu(moved.K_ff).solve(b)
 
     out["refactor+solve"] = median_time(refactor, repeats)
     model.solve_static(f_full)  # cache the parent's factorization
@@ -172,7 +177,9 @@ def main(argv=None) -> None:
     ms = 1e3
     cols = [("assembly", "assembly"), ("substep", "explicit sub-step"),
             ("substep16", "sub-step 16 cols"), ("bound", "omega bound"), ("eigsh", "eigsh"),
-            ("factorize", "splu"), ("solve", "solve"), ("patch_K", "moved_node patch"),
+            ("factorize_colamd", "splu COLAMD"), ("solve_colamd", "solve COLAMD"),
+            ("factorize", "splu symmetric (used)"), ("solve", "solve symmetric (used)"),
+            ("patch_K", "moved_node patch"),
             ("refactor+solve", "refactor+solve"), ("woodbury_update", "Woodbury update"),
             ("woodbury_solve", "Woodbury solve"), ("condense_setup", "condense setup"),
             ("condense_update", "condense update"), ("condense_solve", "condense solve")]
@@ -184,6 +191,8 @@ def main(argv=None) -> None:
         t = np.array([r[key] for r in rows])
         slope = np.polyfit(np.log(n_el), np.log(t), 1)[0] if len(rows) > 1 else float("nan")
         print(f"| {label} | " + " | ".join(f"{x * ms:.4g}" for x in t) + f" | {slope:.2f} |")
+    print("\nLU fill COLAMD / symmetric: "
+          + ", ".join(f"{r['elements']} el {r['fill_ratio']:.2f}" for r in rows))
     print("\n| mesh | DOFs | free DOFs | explicit sub-steps per 10 ms | changed DOFs | "
           "Woodbury err | condense err | fastest after one moved node (update + 1 solve) |")
     print("|---:|---:|---:|---:|---:|---:|---:|---|")

@@ -353,6 +353,19 @@ def rigid_body_modes(nodes: np.ndarray) -> np.ndarray:
 # ----------------------------------------------------------------------------- solvers
 
 
+def spd_splu(matrix) -> scipy.sparse.linalg.SuperLU:
+    """``splu`` of a sparse symmetric positive definite matrix.
+
+    Symmetric mode (minimum degree on A^T + A, diagonal pivots) keeps about half the fill of the
+    default COLAMD ordering on CST stiffness matrices, so solves are faster (``docs/fem.md``);
+    diagonal pivoting is stable for SPD matrices.
+    """
+    return scipy.sparse.linalg.splu(
+        scipy.sparse.csc_matrix(matrix), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+        options={"SymmetricMode": True},
+    )
+
+
 class _FactorizedSolver:
     """``splu`` factorization of a sparse SPD matrix, optionally with a low-rank correction.
 
@@ -363,7 +376,7 @@ class _FactorizedSolver:
 
     def __init__(self, matrix: scipy.sparse.csr_matrix):
         self.base = matrix.tocsc()
-        self.lu = scipy.sparse.linalg.splu(self.base)
+        self.lu = spd_splu(self.base)
         self.changed = np.zeros(0, dtype=np.int64)
         self.z = np.zeros((matrix.shape[0], 0))
         self.capacitance = None

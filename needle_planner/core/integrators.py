@@ -22,7 +22,7 @@ import scipy.sparse
 import scipy.sparse.linalg
 
 from needle_planner.core.errors import InvalidRequestError, ModelTooLargeError
-from needle_planner.core.fem import TissueModel
+from needle_planner.core.fem import TissueModel, spd_splu
 
 logger = logging.getLogger(__name__)
 
@@ -147,12 +147,20 @@ def element_frequency_bound(model: TissueModel) -> float:
 
 
 def exact_max_frequency(model: TissueModel) -> float:
-    """Largest eigenfrequency [rad/s] of ``K_ff x = omega^2 M_ff x`` by ``eigsh``."""
+    """Largest eigenfrequency [rad/s] of ``K_ff x = omega^2 M_ff x`` by ``eigsh``.
+
+    Returns nan if ARPACK does not converge (the caller then uses the element bound).
+    """
     s = 1.0 / np.sqrt(model.mass_free)
     a = scipy.sparse.diags(s) @ model.K_ff @ scipy.sparse.diags(s)
     if a.shape[0] <= 2:
         return float(np.sqrt(max(np.linalg.eigvalsh(a.toarray()).max(), 0.0)))
-    lam = scipy.sparse.linalg.eigsh(a, k=1, which="LA", return_eigenvectors=False, tol=1e-8)
+    try:
+        lam = scipy.sparse.linalg.eigsh(a, k=1, which="LA", return_eigenvectors=False,
+                                        tol=1e-8)
+    except scipy.sparse.linalg.ArpackNoConvergence:
+        logger.warning("eigsh did not converge; using the element frequency bound")
+        return math.nan
     return float(np.sqrt(max(lam[0], 0.0)))
 
 
@@ -215,7 +223,7 @@ class SymplecticEuler(_Base):
             raise InvalidRequestError("eigenvalue", eigenvalue, "use 'exact' or 'bound'")
         bound = element_frequency_bound(model)
         exact = exact_max_frequency(model) if eigenvalue == "exact" else math.nan
-        used = exact if eigenvalue == "exact" else bound
+        used = exact if eigenvalue == "exact" and np.isfinite(exact) else bound
         dt_crit = symplectic_euler_dt_critical(used, model.rayleigh_alpha, model.rayleigh_beta)
         needed = max(1, math.ceil(self.time_step / (explicit_safety * dt_crit)))
         if needed > int(max_substeps):
@@ -299,7 +307,7 @@ class ImplicitEuler(_Base):
         h, a, b = self.time_step, model.rayleigh_alpha, model.rayleigh_beta
         mf = model.mass_free
         system = (scipy.sparse.diags((1.0 + h * a) * mf) + (h * b + h * h) * model.K_ff).tocsc()
-        self._lu = scipy.sparse.linalg.splu(system)
+        self._lu = spd_splu(system)
         self._mf = mf
 
     def _advance(self, uf, vf, ff):
