@@ -35,7 +35,8 @@ simulation:
   max_substeps: 20000
 insertion: {z0: -0.002, y_min: -0.010, y_max: 0.010, theta_min: -0.3, theta_max: 0.3,
             d_max: 0.050}
-# on the rigid-tissue arc of a bevel-left needle from (0, z0) at theta = 0:
-# (1 - cos(kappa s)) / kappa, z0 + sin(kappa s) / kappa with kappa = 10 1/m, s = 0.04 m
-target: [0.0079, 0.0369]
+# on the rigid-tissue path of a bevel-left needle from (0, z0) at theta = 0: straight to the
+# tissue at (0, 0), then s = 0.04 m of arc: ((1 - cos(kappa s)) / kappa, sin(kappa s) / kappa)
+# with kappa = 10 1/m
+target: [0.0079, 0.0389]
 tolerances: {target: 1.0e-3, clearance: 0.0}

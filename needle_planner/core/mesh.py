@@ -80,6 +80,37 @@ def element_angles(nodes: np.ndarray, elements: np.ndarray) -> np.ndarray:
     return out
 
 
+@dataclass(frozen=True, eq=False)
+class ElementQuality:
+    """Per-element shape measures of a triangle mesh."""
+
+    areas: np.ndarray  # (m,) signed areas [m^2], positive when counter-clockwise
+    min_angle_deg: np.ndarray  # (m,) smallest interior angle [deg]
+    max_angle_deg: np.ndarray  # (m,) largest interior angle [deg]
+    aspect_ratio: np.ndarray  # (m,) longest edge / (2 sqrt(3) inradius): 1 for equilateral
+
+    @property
+    def n_inverted(self) -> int:
+        """Number of elements with non-positive signed area."""
+        return int(np.count_nonzero(self.areas <= 0.0))
+
+
+def element_quality(nodes: np.ndarray, elements: np.ndarray) -> ElementQuality:
+    """Areas, extreme angles and aspect ratios of triangles (reference or deformed nodes)."""
+    p = np.asarray(nodes, dtype=np.float64)
+    t = np.asarray(elements, dtype=np.int64)
+    areas = element_signed_areas(p, t)
+    ang = np.degrees(element_angles(p, t))
+    lengths = np.stack(
+        [np.hypot(*(p[t[:, (k + 1) % 3]] - p[t[:, k]]).T) for k in range(3)], axis=1
+    )
+    semi = 0.5 * lengths.sum(axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inradius = np.abs(areas) / semi
+        aspect = lengths.max(axis=1) / (2.0 * math.sqrt(3.0) * inradius)
+    return ElementQuality(areas, ang.min(axis=1), ang.max(axis=1), aspect)
+
+
 def inverted_elements(
     mesh: TissueMesh, displacement: np.ndarray | None = None, rel_tol: float = 1e-12
 ) -> np.ndarray:

@@ -287,3 +287,18 @@ def test_global_max_area_is_honoured_without_zones(max_area):
     # Triangle's quality meshes average 0.4-0.8 of the bound
     assert 0.4 < areas.mean() / max_area < 0.8
     assert m.n_nodes <= M.estimate_node_count(s) <= 2 * m.n_nodes
+
+
+def test_element_quality_measures():
+    nodes = np.array([[0.0, 0.0], [1.0, 0.0], [0.5, np.sqrt(3) / 2], [1.0, 1.0], [3.0, 0.0]])
+    el = np.array([[0, 1, 2], [0, 4, 3], [0, 2, 1]])  # equilateral, obtuse, clockwise
+    q = M.element_quality(nodes, el)
+    np.testing.assert_allclose(q.areas, [np.sqrt(3) / 4, 1.5, -np.sqrt(3) / 4])
+    np.testing.assert_allclose(q.min_angle_deg[0], 60.0)
+    np.testing.assert_allclose(q.max_angle_deg[0], 60.0)
+    np.testing.assert_allclose(q.aspect_ratio[0], 1.0)
+    assert q.aspect_ratio[1] > 1.5
+    # angles of (0,0), (3,0), (1,1): 45 at the origin, atan(1/2) at (3,0), the rest at (1,1)
+    np.testing.assert_allclose(q.min_angle_deg[1], np.degrees(np.arctan(0.5)))
+    np.testing.assert_allclose(q.max_angle_deg[1], 180 - 45 - np.degrees(np.arctan(0.5)))
+    assert q.n_inverted == 1

@@ -343,11 +343,29 @@ def test_scene_arrays_are_read_only():
 # ---------------------------------------------------------------------------------------------
 # the axial biopsy scene: the target needs a curved needle
 # ---------------------------------------------------------------------------------------------
-def _arc(y0, z0, theta, sign, kappa, s):
+def _arc(y0, z0, theta, sign, kappa, s, boundary=None):
+    """Rigid-tissue needle path at depths ``s``.
+
+    Straight from (y0, z0) until it meets ``boundary`` (if given), then a circle of
+    curvature ``kappa`` turning by ``sign``.
+    """
+    from needle_planner.core.geometry import direction, ray_polygon_entry
+
+    base = np.array([y0, z0])
+    q = direction(theta)
+    s_in = 0.0
+    if boundary is not None:
+        s_in = ray_polygon_entry(base, q, boundary)
+        if s_in is None:
+            return np.full((len(s), 2), np.inf)
+    entry = base + s_in * q
+    a = np.maximum(np.asarray(s) - s_in, 0.0)
     k = sign * kappa
-    phi = theta + k * s
-    return np.column_stack([y0 + (np.cos(theta) - np.cos(phi)) / k,
-                            z0 + (np.sin(phi) - np.sin(theta)) / k])
+    phi = theta + k * a
+    arc = np.column_stack([entry[0] + (np.cos(theta) - np.cos(phi)) / k,
+                           entry[1] + (np.sin(phi) - np.sin(theta)) / k])
+    straight = base + np.asarray(s)[:, None] * q
+    return np.where((np.asarray(s) < s_in)[:, None], straight, arc)
 
 
 def test_axial_scene_target_unreachable_straight_reachable_curved():
@@ -374,7 +392,7 @@ def test_axial_scene_target_unreachable_straight_reachable_curved():
     for sign, bevel in ((1, "left"), (-1, "right")):
         for y0 in np.linspace(ins.y_min, ins.y_max, 11):
             for theta in np.linspace(ins.theta_min, ins.theta_max, 141):
-                p = _arc(y0, ins.z0, theta, sign, kappa, srange)
+                p = _arc(y0, ins.z0, theta, sign, kappa, srange, s.tissue.boundary)
                 dist = np.hypot(*(p - t).T)
                 i = int(np.argmin(dist))
                 if dist[i] > s.tolerances.target:
@@ -409,3 +427,35 @@ def test_documented_example_loads():
     s = sc.scene_from_dict(yaml.safe_load(block))
     assert s.name == "small_square" and s.tissue.fixed_edges == (1, 2, 3)
     assert s.mesh.kind == "regular"
+
+
+@pytest.mark.parametrize("name", SHIPPED)
+def test_shipped_targets_lie_in_tissue_clear_of_obstacles_and_in_reach(name):
+    s = sc.load_scene(sc.find_scene(name))
+    t = shapely.Point(s.target)
+    assert shapely.Polygon(s.tissue.boundary).contains(t)
+    for r in s.tissue.regions:
+        if r.material.rigid:
+            assert not shapely.Polygon(r.polygon).covers(t)
+    assert all(shapely.Polygon(o).distance(t) > 2e-3 for o in s.obstacles)
+    ins = s.insertion
+    base = np.array([0.5 * (ins.y_min + ins.y_max), ins.z0])
+    assert np.hypot(*(s.target - base)) < ins.d_max
+    # some constant-curvature arc (either bevel, the scene's curvature) reaches the target
+    srange = np.linspace(0.0, ins.d_max, 801)
+    reach = min(
+        np.hypot(*(_arc(y0, ins.z0, th, sign, s.needle.curvature, srange,
+                        s.tissue.boundary) - s.target).T).min()
+        for y0 in np.linspace(ins.y_min, ins.y_max, 9)
+        for th in np.linspace(ins.theta_min, ins.theta_max, 61)
+        for sign in (1, -1)
+    )
+    assert reach < s.tolerances.target
+
+
+def test_square_scene_target_is_on_the_rigid_bevel_left_arc():
+    s = sc.load_scene(sc.find_scene("square_three_fixed_sides"))
+    # 2 mm straight to the tissue at z = 0, then 40 mm of arc
+    p = _arc(0.0, s.insertion.z0, 0.0, 1, s.needle.curvature, np.array([0.042]),
+             s.tissue.boundary)[0]
+    assert np.hypot(*(p - s.target)) < 1e-4
