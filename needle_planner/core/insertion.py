@@ -203,13 +203,15 @@ def _gather(idx: np.ndarray, w: np.ndarray, field2n: np.ndarray) -> np.ndarray:
     ``idx``/``w``: ``(J, P)`` node indices and weights; ``field2n``: ``(2n,)`` or ``(2n, c)``.
     Returns ``(J, 2)`` or ``(J, 2, c)``.
     """
-    fy = field2n[2 * idx]
-    fz = field2n[2 * idx + 1]
     if field2n.ndim == 1:
-        return np.stack([(fy * w).sum(axis=1), (fz * w).sum(axis=1)], axis=-1)
-    return np.stack(
-        [(fy * w[..., None]).sum(axis=1), (fz * w[..., None]).sum(axis=1)], axis=1
-    )
+        out = np.empty((idx.shape[0], 2))
+        out[:, 0] = np.einsum("jp,jp->j", field2n[2 * idx], w)
+        out[:, 1] = np.einsum("jp,jp->j", field2n[2 * idx + 1], w)
+        return out
+    out = np.empty((idx.shape[0], 2, field2n.shape[1]))
+    out[:, 0] = np.einsum("jpc,jp->jc", field2n[2 * idx], w)
+    out[:, 1] = np.einsum("jpc,jp->jc", field2n[2 * idx + 1], w)
+    return out
 
 
 def _barycentric(tri: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -315,7 +317,10 @@ class _NeedleNodes:
 
     def columns(self, slots: np.ndarray) -> np.ndarray:
         """Column indices of the slots' y and z response columns, in slot order."""
-        return np.stack([2 * slots, 2 * slots + 1], axis=1).reshape(-1)
+        cols = np.empty(2 * len(slots), dtype=np.int64)
+        cols[0::2] = 2 * slots
+        cols[1::2] = 2 * slots + 1
+        return cols
 
 
 # ---------------------------------------------------------------------------------------------
@@ -487,13 +492,7 @@ class NeedleSimulator:
         if not ok.any():
             return np.eye(2)
         elem, wq = elem[ok], wq[ok] / wq[ok].sum()
-        nodes = self.mesh.elements[elem]  # (q, 3)
-        X = self.mesh.nodes[nodes]  # (q, 3, 2)
-        U = np.stack([u[2 * nodes], u[2 * nodes + 1]], axis=-1)  # (q, 3, 2)
-        dX = np.stack([X[:, 1] - X[:, 0], X[:, 2] - X[:, 0]], axis=-1)  # (q, 2, 2) columns
-        dU = np.stack([U[:, 1] - U[:, 0], U[:, 2] - U[:, 0]], axis=-1)
-        grad = dU @ np.linalg.inv(dX)  # (q, 2, 2)
-        return np.eye(2) + np.einsum("q,qab->ab", wq, grad)
+        return np.einsum("q,qab->ab", wq, self.model.deformation_gradient(u, elem))
 
     # -- the simulation ---------------------------------------------------------------------
     def simulate_path(self, y0: float, theta: float, bevel: str, depth: float) -> InsertionResult:
@@ -665,11 +664,7 @@ class _InsertionRun:
     def world_channel(self, u: np.ndarray) -> np.ndarray:
         """World positions (k, 2) of the channel points (entry to tip) under ``u``."""
         k = self.n_channel
-        nodes = self.channel_nodes[:k]
-        bary = self.channel_bary[:k]
-        uy = (u[2 * nodes] * bary).sum(axis=1)
-        uz = (u[2 * nodes + 1] * bary).sum(axis=1)
-        return self.channel_x[:k] + np.stack([uy, uz], axis=1)
+        return self.channel_x[:k] + _gather(self.channel_nodes[:k], self.channel_bary[:k], u)
 
     def gap(self, u: np.ndarray) -> tuple[float, np.ndarray]:
         """Channel end ahead of the needle tip along the needle [m] (< 0: tip pushes)."""
@@ -824,10 +819,13 @@ class _InsertionRun:
     def cut(self, free_u, act, f, u_pts) -> bool:
         """Advance the channel end by one cut step; True when the insertion must stop."""
         nd, needle, sim = self.nodes, self.needle, self.sim
-        u_now = self.field(free_u, act, f)
         x_tip = self.path[-1]
         # the deformation of the tissue around the tip, without the tip's own (singular) load
-        u_background = u_now - self.field(np.zeros_like(free_u), act[:1], f[:1])
+        F2 = self.slot_forces(act, f)
+        tip_cols = F2[2 * self.tip : 2 * self.tip + 2].copy()
+        F2[2 * self.tip : 2 * self.tip + 2] = 0.0
+        u_background = free_u + nd.du @ F2
+        u_now = u_background + nd.du[:, 2 * self.tip : 2 * self.tip + 2] @ tip_cols
         Fg = sim._deformation_gradient(x_tip, u_background)
         q_world = _unit(Fg @ self.tip_dir_m)
         r_world = cutting.cut_direction(q_world, self.sign, self.theta_d)
