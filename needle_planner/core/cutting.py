@@ -63,4 +63,7 @@ def material_cut_step(
     cut_step : float
         World-frame cut length ``d_cut`` [m].
     """
-    return np.linalg.solve(deformation_gradient, cut_step * np.asarray(r_world, dtype=float))
+    (a, b), (c, d) = deformation_gradient
+    det = a * d - b * c
+    ry, rz = cut_step * float(r_world[0]), cut_step * float(r_world[1])
+    return np.array([(d * ry - b * rz) / det, (a * rz - c * ry) / det])

@@ -358,9 +358,12 @@ class NeedleSimulator:
 
             locator = PointLocator(self.mesh)
         self.locator = locator
-        self._response_cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-        #: memory cap of the per-node response cache [bytes]
+        #: memory cap of the per-node response store [bytes]
         self.response_cache_bytes = 256 * 2**20
+        self._store_slot = np.full(self.mesh.n_nodes, -1, dtype=np.int64)
+        self._store_used = 0
+        self._store_du = np.zeros((0, self.mesh.n_dofs, 2))
+        self._store_dv = np.zeros((0, self.mesh.n_dofs, 2))
         lo, hi = self.mesh.nodes.min(axis=0), self.mesh.nodes.max(axis=0)
         self.scale = float(np.hypot(*(hi - lo)))
 
@@ -431,36 +434,46 @@ class NeedleSimulator:
 
         Built from per-node responses (unit forces on one node), which are computed in one
         batched integrator call for the nodes not seen before and kept for the simulator's
-        lifetime (up to ``response_cache_bytes``): the planner's many insertions through the
-        same region reuse them.
+        lifetime (up to ``response_cache_bytes``, then the store starts afresh): the
+        planner's many insertions through the same region reuse them.
         """
         n2 = self.mesh.n_dofs
         nodes, inverse = np.unique(idx, return_inverse=True)
         weights = np.bincount(inverse, weights=w, minlength=len(nodes))
         keep = ~self.mesh.fixed_nodes[nodes] & (weights != 0)
         nodes, weights = nodes[keep], weights[keep]
-        du = np.zeros((n2, 2))
-        dv = np.zeros((n2, 2))
         if nodes.size == 0:
-            return du, dv
-        cache = self._response_cache
-        missing = [int(i) for i in nodes if int(i) not in cache]
-        if missing:
-            cols = np.zeros((n2, 2 * len(missing)))
-            miss = np.array(missing)
-            cols[2 * miss, 2 * np.arange(len(miss))] = 1.0
-            cols[2 * miss + 1, 2 * np.arange(len(miss)) + 1] = 1.0
+            return np.zeros((n2, 2)), np.zeros((n2, 2))
+        slots = self._store_slot[nodes]
+        missing = nodes[slots < 0]
+        if missing.size:
+            need = self._store_used + missing.size
+            per_node = 2 * n2 * 2 * 8
+            if need * per_node > self.response_cache_bytes:
+                self._store_slot[:] = -1
+                self._store_used = 0
+                missing = nodes
+                need = missing.size
+            if need > self._store_du.shape[0]:
+                cap = max(need, 2 * self._store_du.shape[0], 16)
+                for name in ("_store_du", "_store_dv"):
+                    old = getattr(self, name)
+                    new = np.zeros((cap, n2, 2))
+                    new[: old.shape[0]] = old
+                    setattr(self, name, new)
+            cols = np.zeros((n2, 2 * missing.size))
+            k = np.arange(missing.size)
+            cols[2 * missing, 2 * k] = 1.0
+            cols[2 * missing + 1, 2 * k + 1] = 1.0
             rdu, rdv = self.integrator.response(cols)
-            rdu, rdv = np.asarray(rdu), np.asarray(rdv)
-            per_node = 2 * rdu[:, :2].nbytes
-            if len(cache) * per_node > self.response_cache_bytes:
-                cache.clear()
-            for k, i in enumerate(missing):
-                cache[i] = (rdu[:, 2 * k : 2 * k + 2].copy(), rdv[:, 2 * k : 2 * k + 2].copy())
-        for i, wi in zip(nodes, weights, strict=True):
-            cdu, cdv = cache[int(i)]
-            du += wi * cdu
-            dv += wi * cdv
+            rows = self._store_used + k
+            self._store_du[rows] = np.asarray(rdu).reshape(n2, missing.size, 2).transpose(1, 0, 2)
+            self._store_dv[rows] = np.asarray(rdv).reshape(n2, missing.size, 2).transpose(1, 0, 2)
+            self._store_slot[missing] = rows
+            self._store_used = need
+            slots = self._store_slot[nodes]
+        du = np.tensordot(weights, self._store_du[slots], axes=1)
+        dv = np.tensordot(weights, self._store_dv[slots], axes=1)
         return du, dv
 
     def point_compliance(self, point: np.ndarray) -> np.ndarray:
