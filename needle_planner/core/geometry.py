@@ -137,7 +137,7 @@ def normalize_polygon_with_index(
     """
     try:
         p = np.array(points, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
+    except (TypeError, ValueError, OverflowError) as exc:
         raise error(key_path, points, f"must be a list of [y, z] number pairs ({exc})") from None
     if p.ndim != 2 or p.shape[1] != 2:
         raise error(key_path, points, "must be a list of [y, z] pairs, shape (k, 2)")
@@ -154,8 +154,10 @@ def normalize_polygon_with_index(
         raise error(key_path, points, "a polygon needs at least 3 distinct vertices")
     area = polygon_signed_area(p)
     scale = polygon_scale(p)
+    # collinear: every vertex within round-off of the line through p[0] and the farthest one
     rel = p - p[0]
-    spread = np.abs(_cross(rel[:, None, :], rel[None, :, :])).max()
+    far = rel[int(np.argmax(np.hypot(rel[:, 0], rel[:, 1])))]
+    spread = float(np.abs(_cross(far[None, :], rel)).max())
     if not spread > 1e-12 * scale * scale:
         raise error(key_path, points, "polygon has zero area (all vertices collinear)")
     import shapely

@@ -416,6 +416,8 @@ def regular_mesh(
 MEAN_AREA_FRACTION = 0.45
 #: margin added around the needle corridor, as a fraction of insertion.d_max
 CORRIDOR_MARGIN = 0.05
+#: node-count estimate reported for requests too large to count (beyond any max_nodes in use)
+UNBOUNDED_NODES = 2**62
 #: at most this many refinement passes for refinement zones and the needle corridor
 MAX_REFINE_PASSES = 8
 
@@ -596,19 +598,24 @@ def estimate_node_count(scene: Scene) -> int:
     b = scene.tissue.boundary
     if spec.kind == "regular":
         lo, hi = b.min(axis=0), b.max(axis=0)
-        ny = max(1, int(round((hi[0] - lo[0]) / spec.spacing)))
-        nz = max(1, int(round((hi[1] - lo[1]) / spec.spacing)))
-        return (ny + 1) * (nz + 1)
+        cells = [float(hi[k] - lo[k]) / spec.spacing for k in range(2)]
+        if not all(math.isfinite(c) and c < 1e9 for c in cells):
+            return UNBOUNDED_NODES
+        ny, nz = (max(1, int(round(c))) for c in cells)
+        return min((ny + 1) * (nz + 1), UNBOUNDED_NODES)
     outer = shapely.Polygon(b)
     zones = sorted(_refinement_zones(scene), key=lambda z: z[1])
     covered = shapely.Polygon()
     elements = 0.0
+    # divide by the element area first: MEAN_AREA_FRACTION * 5e-324 would underflow to 0
     for zone, area in zones:
         piece = zone.intersection(outer).difference(covered)
-        elements += piece.area / (MEAN_AREA_FRACTION * area)
+        elements += piece.area / area / MEAN_AREA_FRACTION
         covered = covered.union(zone)
-    elements += outer.difference(covered).area / (MEAN_AREA_FRACTION * spec.max_element_area)
-    return int(math.ceil(0.5 * elements + 2.0 * math.sqrt(elements))) + 3
+    elements += outer.difference(covered).area / spec.max_element_area / MEAN_AREA_FRACTION
+    if not (math.isfinite(elements) and elements < 2.0 * UNBOUNDED_NODES):
+        return UNBOUNDED_NODES
+    return min(int(math.ceil(0.5 * elements + 2.0 * math.sqrt(elements))) + 3, UNBOUNDED_NODES)
 
 
 def _zone_targets(nodes: np.ndarray, elements: np.ndarray, global_area: float,
@@ -667,7 +674,7 @@ def build_mesh(scene: Scene) -> TissueMesh:
     angle = _decimal(spec.min_angle)
     # Triangle's S switch caps the Steiner points, so a refinement that would run away (tiny
     # input angles) stops at mesh.max_nodes instead of exhausting memory
-    steiner = max(spec.max_nodes - verts.shape[0], 0) + 1
+    steiner = min(max(spec.max_nodes - verts.shape[0], 0) + 1, 2**31 - 1)
     try:
         out = triangle.triangulate(
             {"vertices": verts, "segments": segs},
@@ -689,7 +696,7 @@ def build_mesh(scene: Scene) -> TissueMesh:
                     "segments": out["segments"],
                     "triangle_max_area": target,
                 },
-                f"rpq{angle}aQS{max(spec.max_nodes - nodes.shape[0], 0) + 1}",
+                f"rpq{angle}aQS{min(max(spec.max_nodes - nodes.shape[0], 0) + 1, 2**31 - 1)}",
             )
     except RuntimeError as exc:
         raise InvalidSceneError(

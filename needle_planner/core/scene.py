@@ -268,6 +268,8 @@ def _number(
         x = float(value)
     except (TypeError, ValueError):
         raise InvalidSceneError(path, value, "must be a number") from None
+    except OverflowError:
+        raise InvalidSceneError(path, value, "must be finite (beyond float range)") from None
     if not math.isfinite(x):
         raise InvalidSceneError(path, value, "must be finite (no NaN or inf)")
     if positive and not x > 0.0:
@@ -304,7 +306,7 @@ def _polygon(value: Any, path: str) -> np.ndarray:
 def _point(value: Any, path: str) -> np.ndarray:
     try:
         p = np.array(value, dtype=np.float64)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise InvalidSceneError(path, value, "must be a point [y, z] of two numbers") from None
     if p.shape != (2,) or isinstance(value, (str, bytes)):
         raise InvalidSceneError(path, value, "must be a point [y, z] of two numbers")
@@ -697,6 +699,8 @@ def load_scene(path: str | os.PathLike[str]) -> Scene:
         text = p.read_text(encoding="utf-8")
     except OSError as exc:
         raise InvalidSceneError("<file>", str(p), f"cannot read scene file: {exc}") from None
+    except UnicodeDecodeError as exc:
+        raise InvalidSceneError("<file>", str(p), f"not UTF-8 text ({exc})") from None
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:

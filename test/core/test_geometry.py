@@ -170,3 +170,21 @@ def test_segments_intersect():
     assert not g.segments_intersect([0, 0], [1, 0], [0, 1], [1, 1])
     assert g.segments_intersect([0, 0], [1, 0], [1, 0], [2, 5])  # shared end point
     assert not g.segments_intersect([0, 0], [1, 0], [2, 0], [3, 0])  # collinear, apart
+
+
+def test_integer_beyond_float_range_is_a_documented_error():
+    with pytest.raises(InvalidSceneError) as err:
+        g.normalize_polygon([[10**400, 0], [1, 0], [0, 1]], "p")
+    assert err.value.key_path == "p"
+
+
+def test_many_vertex_polygon_normalizes_in_linear_memory():
+    t = np.linspace(0.0, 2.0 * np.pi, 200_000, endpoint=False)
+    cw = np.column_stack([np.cos(t), np.sin(t)])  # clockwise in (y, z)
+    p = g.normalize_polygon(cw, "p")
+    assert p.shape == cw.shape
+    assert g.polygon_signed_area(p) == pytest.approx(np.pi, rel=1e-9)
+    # a many-vertex collinear "polygon" is still refused as zero area
+    line = np.column_stack([t, 2.0 * t])
+    with pytest.raises(InvalidSceneError, match="zero area"):
+        g.normalize_polygon(np.vstack([line, line[::-1][1:-1]]), "p")

@@ -302,3 +302,15 @@ def test_element_quality_measures():
     np.testing.assert_allclose(q.min_angle_deg[1], np.degrees(np.arctan(0.5)))
     np.testing.assert_allclose(q.max_angle_deg[1], 180 - 45 - np.degrees(np.arctan(0.5)))
     assert q.n_inverted == 1
+
+
+@pytest.mark.parametrize("area", [1e-12, 1e-300, 5e-324])
+def test_absurdly_small_elements_are_refused_up_front(scene, area):
+    s = with_mesh(scene, max_element_area=area, needle_corridor_area=None, refine=[])
+    assert M.estimate_node_count(s) > 10**9
+    with pytest.raises(ModelTooLargeError):
+        M.build_mesh(s)
+    reg = with_mesh(scene, kind="regular", spacing=area)
+    assert M.estimate_node_count(reg) > 10**9
+    with pytest.raises(ModelTooLargeError):
+        M.build_mesh(reg)

@@ -459,3 +459,23 @@ def test_square_scene_target_is_on_the_rigid_bevel_left_arc():
     p = _arc(0.0, s.insertion.z0, 0.0, 1, s.needle.curvature, np.array([0.042]),
              s.tissue.boundary)[0]
     assert np.hypot(*(p - s.target)) < 1e-4
+
+
+@pytest.mark.parametrize("where", [("needle", "cut_force"), ("insertion", "z0"),
+                                   ("tissue", "material", "youngs_modulus"),
+                                   ("tolerances", "target"), ("target",)])
+def test_integer_beyond_float_range_is_a_scene_error(where):
+    d = full_dict()
+    _set(d, where, 10**400 if where != ("target",) else [10**400, 0])
+    with pytest.raises(InvalidSceneError) as err:
+        sc.scene_from_dict(d)
+    assert err.value.key_path == ".".join(where)
+
+
+@pytest.mark.parametrize("data", [b"\x80", b"name: \xff\xfe\n", b"\x89PNG\r\n\x1a\n\x00"])
+def test_file_that_is_not_utf8_is_a_scene_error(tmp_path, data):
+    p = tmp_path / "binary.yaml"
+    p.write_bytes(data)
+    with pytest.raises(InvalidSceneError, match="UTF-8") as err:
+        sc.load_scene(p)
+    assert err.value.key_path == "<file>"
