@@ -344,30 +344,32 @@ TARGET_COLOR = (0.1, 0.7, 0.1, 1.0)
 OBSTACLE_COLOR = (0.85, 0.1, 0.6, 1.0)
 BOUNDARY_COLOR = (0.3, 0.3, 0.3, 1.0)
 EDGE_COLOR = (0.35, 0.2, 0.2, 0.6)
+WHITE = (1.0, 1.0, 1.0, 1.0)
 
 
-def _color(rgba: Iterable[float]) -> ColorRGBA:
-    r, g, b, a = (float(c) for c in rgba)
-    return ColorRGBA(r=r, g=g, b=b, a=a)
+@dataclass(frozen=True, eq=False)
+class MarkerData:
+    """One RViz marker as arrays, before it becomes a ``visualization_msgs/Marker``.
+
+    :func:`marker_array` turns a list of these into a ``MarkerArray`` message and
+    :func:`needle_planner.nodes.marker_wire.marker_array_bytes` into the same message's
+    serialized bytes (fast path for the large per-frame mesh markers).
+    """
+
+    ns: str  # marker namespace
+    id: int  # id within the namespace
+    type: int  # Marker.TRIANGLE_LIST, LINE_LIST, LINE_STRIP, SPHERE, ...
+    points: np.ndarray  # (k, 2) [y, z] [m] (x = 0); finite
+    color: tuple[float, float, float, float] = WHITE  # RGBA of the whole marker
+    scale: tuple[float, float, float] = (1.0, 1.0, 1.0)  # [m]
+    colors: np.ndarray | None = None  # (k, 4) per-point RGBA, or None
+    position: tuple[float, float] = (0.0, 0.0)  # pose position [y, z] [m]
+    action: int = Marker.ADD  # ADD or DELETEALL
 
 
-def _points(yz: np.ndarray) -> list[Point]:
-    return [Point(x=0.0, y=float(y), z=float(z)) for y, z in yz]
-
-
-def _marker(ns: str, marker_id: int, kind: int, stamp: Time | None) -> Marker:
-    m = Marker()
-    m.header.frame_id = FRAME_ID
-    if stamp is not None:
-        m.header.stamp = stamp
-    m.ns = ns
-    m.id = marker_id
-    m.type = kind
-    m.action = Marker.ADD
-    m.pose.orientation.w = 1.0
-    m.scale.x = m.scale.y = m.scale.z = 1.0
-    m.frame_locked = True
-    return m
+def _finite_points(yz: np.ndarray) -> np.ndarray:
+    pts = np.asarray(yz, dtype=float).reshape(-1, 2)
+    return pts[np.isfinite(pts).all(axis=1)]
 
 
 def displacement_colors(magnitude: np.ndarray) -> np.ndarray:
@@ -375,7 +377,14 @@ def displacement_colors(magnitude: np.ndarray) -> np.ndarray:
     mag = np.nan_to_num(np.asarray(magnitude, dtype=float), nan=0.0, posinf=0.0)
     top = float(mag.max()) if mag.size else 0.0
     t = mag / top if top > 0.0 else np.zeros_like(mag)
-    return np.column_stack([t, 0.2 + 0.0 * t, 1.0 - t, np.full_like(t, 0.85)])
+    return np.column_stack([t, np.full_like(t, 0.2), 1.0 - t, np.full_like(t, 0.85)])
+
+
+def mesh_edges(elements: np.ndarray) -> np.ndarray:
+    """``(e, 2)`` unique node pairs of the edges of a triangle mesh."""
+    el = np.asarray(elements, dtype=np.int64)
+    pairs = np.concatenate([el[:, [0, 1]], el[:, [1, 2]], el[:, [2, 0]]], axis=0)
+    return np.unique(np.sort(pairs, axis=1), axis=0)
 
 
 def tissue_markers(
@@ -383,9 +392,9 @@ def tissue_markers(
     displacement: np.ndarray | None = None,
     *,
     color_by: str = "tissue",
-    stamp: Time | None = None,
     edges: bool = True,
-) -> list[Marker]:
+    edge_pairs: np.ndarray | None = None,
+) -> list[MarkerData]:
     """The (deformed) tissue mesh as a TRIANGLE_LIST (ns ``tissue``) and a LINE_LIST of edges.
 
     Parameters
@@ -397,25 +406,21 @@ def tissue_markers(
         are shown undeformed so the markers never carry NaN.
     color_by : str
         ``"tissue"`` (one colour per region, rigid regions white) or ``"displacement"``.
-    stamp : builtin_interfaces/Time, optional
-        Header stamp.
     edges : bool
         Also return the element edges (ns ``tissue_edges``).
+    edge_pairs : numpy.ndarray, optional
+        Precomputed :func:`mesh_edges` of the mesh (saves work per frame).
     """
     nodes = np.asarray(mesh.nodes, dtype=float)
     if displacement is not None:
         u = np.asarray(displacement, dtype=float).reshape(-1, 2)
         u = np.where(np.isfinite(u), u, 0.0)
-        world = nodes + u
     else:
         u = np.zeros_like(nodes)
-        world = nodes
+    world = nodes + u
     elements = np.asarray(mesh.elements, dtype=np.int64)
-    tri = _marker("tissue", 0, Marker.TRIANGLE_LIST, stamp)
-    tri.points = _points(world[elements.reshape(-1)])
     if color_by == "displacement":
-        node_rgba = displacement_colors(np.hypot(u[:, 0], u[:, 1]))
-        rgba = node_rgba[elements.reshape(-1)]
+        rgba = displacement_colors(np.hypot(u[:, 0], u[:, 1]))[elements.reshape(-1)]
     elif color_by == "tissue":
         regions = np.asarray(mesh.element_region, dtype=np.int64)
         palette = np.array(REGION_COLORS)
@@ -425,40 +430,37 @@ def tissue_markers(
         rgba = np.repeat(elem_rgba, 3, axis=0)
     else:
         raise InvalidRequestError("color_by", color_by, "must be 'tissue' or 'displacement'")
-    tri.colors = [_color(c) for c in rgba]
-    tri.color = _color((1.0, 1.0, 1.0, 1.0))
-    out = [tri]
+    out = [
+        MarkerData("tissue", 0, Marker.TRIANGLE_LIST, world[elements.reshape(-1)], colors=rgba)
+    ]
     if edges:
-        pairs = np.concatenate(
-            [elements[:, [0, 1]], elements[:, [1, 2]], elements[:, [2, 0]]], axis=0
+        pairs = mesh_edges(elements) if edge_pairs is None else edge_pairs
+        out.append(
+            MarkerData("tissue_edges", 0, Marker.LINE_LIST, world[pairs.reshape(-1)],
+                       color=EDGE_COLOR, scale=(2.0e-4, 2.0e-4, 2.0e-4))
         )
-        pairs = np.unique(np.sort(pairs, axis=1), axis=0)
-        line = _marker("tissue_edges", 0, Marker.LINE_LIST, stamp)
-        line.scale.x = 2.0e-4
-        line.color = _color(EDGE_COLOR)
-        line.points = _points(world[pairs.reshape(-1)])
-        out.append(line)
     return out
 
 
-def needle_markers(
-    needle_world: np.ndarray, tip_world: np.ndarray, stamp: Time | None = None
-) -> list[Marker]:
+def needle_markers(needle_world: np.ndarray, tip_world: np.ndarray) -> list[MarkerData]:
     """The needle as a LINE_STRIP (ns ``needle``) and its tip as a SPHERE (ns ``tip``)."""
-    pts = np.asarray(needle_world, dtype=float).reshape(-1, 2)
-    pts = pts[np.isfinite(pts).all(axis=1)]
-    line = _marker("needle", 0, Marker.LINE_STRIP, stamp)
-    line.scale.x = 8.0e-4
-    line.color = _color(NEEDLE_COLOR)
-    line.points = _points(pts)
-    tip = _marker("tip", 0, Marker.SPHERE, stamp)
+    pts = _finite_points(needle_world)
     tip_yz = np.asarray(tip_world, dtype=float)
     if not np.isfinite(tip_yz).all():
         tip_yz = pts[-1] if len(pts) else np.zeros(2)
-    tip.pose.position = yz_to_point(tip_yz)
-    tip.scale.x = tip.scale.y = tip.scale.z = 1.2e-3
-    tip.color = _color(TIP_COLOR)
-    return [line, tip]
+    if len(pts) == 1:  # a LINE_STRIP needs two points
+        pts = np.vstack([pts, pts])
+    return [
+        MarkerData("needle", 0, Marker.LINE_STRIP, pts, color=NEEDLE_COLOR,
+                   scale=(8.0e-4, 8.0e-4, 8.0e-4)),
+        MarkerData("tip", 0, Marker.SPHERE, np.zeros((0, 2)), color=TIP_COLOR,
+                   scale=(1.2e-3, 1.2e-3, 1.2e-3), position=(float(tip_yz[0]), float(tip_yz[1]))),
+    ]
+
+
+def _closed(poly: np.ndarray) -> np.ndarray:
+    p = np.asarray(poly, dtype=float)
+    return np.vstack([p, p[:1]])
 
 
 def scene_markers(
@@ -466,55 +468,67 @@ def scene_markers(
     obstacles: Sequence[np.ndarray],
     target: np.ndarray | None,
     target_tolerance: float = 0.0,
-    stamp: Time | None = None,
-) -> list[Marker]:
+) -> list[MarkerData]:
     """Static scene markers: boundary (ns ``boundary``), obstacles, target and its tolerance."""
-    out = []
-    b = _marker("boundary", 0, Marker.LINE_STRIP, stamp)
-    b.scale.x = 5.0e-4
-    b.color = _color(BOUNDARY_COLOR)
-    poly = np.asarray(boundary, dtype=float)
-    b.points = _points(np.vstack([poly, poly[:1]]))
-    out.append(b)
+    out = [MarkerData("boundary", 0, Marker.LINE_STRIP, _closed(boundary),
+                      color=BOUNDARY_COLOR, scale=(5.0e-4, 5.0e-4, 5.0e-4))]
     for i, obstacle in enumerate(obstacles):
-        o = _marker("obstacles", i, Marker.LINE_STRIP, stamp)
-        o.scale.x = 6.0e-4
-        o.color = _color(OBSTACLE_COLOR)
-        poly = np.asarray(obstacle, dtype=float)
-        o.points = _points(np.vstack([poly, poly[:1]]))
-        out.append(o)
+        out.append(MarkerData("obstacles", i, Marker.LINE_STRIP, _closed(obstacle),
+                              color=OBSTACLE_COLOR, scale=(6.0e-4, 6.0e-4, 6.0e-4)))
     if target is not None:
-        t = _marker("target", 0, Marker.SPHERE, stamp)
-        t.pose.position = yz_to_point(target)
-        t.scale.x = t.scale.y = t.scale.z = 2.5e-3
-        t.color = _color(TARGET_COLOR)
-        out.append(t)
+        t = (float(target[0]), float(target[1]))
+        out.append(MarkerData("target", 0, Marker.SPHERE, np.zeros((0, 2)), color=TARGET_COLOR,
+                              scale=(2.5e-3, 2.5e-3, 2.5e-3), position=t))
         if target_tolerance > 0.0:
-            ring = _marker("target_tolerance", 0, Marker.LINE_STRIP, stamp)
-            ring.scale.x = 3.0e-4
-            ring.color = _color(TARGET_COLOR)
             a = np.linspace(0.0, 2.0 * math.pi, 49)
-            ring.points = _points(
-                np.asarray(target)[None, :]
-                + target_tolerance * np.column_stack([np.cos(a), np.sin(a)])
+            ring = np.asarray(t)[None, :] + target_tolerance * np.column_stack(
+                [np.cos(a), np.sin(a)]
             )
-            out.append(ring)
+            out.append(MarkerData("target_tolerance", 0, Marker.LINE_STRIP, ring,
+                                  color=TARGET_COLOR, scale=(3.0e-4, 3.0e-4, 3.0e-4)))
     return out
 
 
-def delete_all_marker(stamp: Time | None = None) -> Marker:
+def delete_all_marker() -> MarkerData:
     """A ``DELETEALL`` marker (clears every marker of the publisher's topic in RViz)."""
+    return MarkerData("", 0, Marker.ARROW, np.zeros((0, 2)), action=Marker.DELETEALL)
+
+
+def _color(rgba: Iterable[float]) -> ColorRGBA:
+    r, g, b, a = (float(c) for c in rgba)
+    return ColorRGBA(r=r, g=g, b=b, a=a)
+
+
+def _points(yz: np.ndarray) -> list[Point]:
+    return [Point(x=0.0, y=float(y), z=float(z)) for y, z in np.asarray(yz).reshape(-1, 2)]
+
+
+def to_marker(data: MarkerData, stamp: Time | None = None) -> Marker:
+    """One :class:`MarkerData` → ``visualization_msgs/Marker`` in frame ``tissue``."""
     m = Marker()
     m.header.frame_id = FRAME_ID
     if stamp is not None:
         m.header.stamp = stamp
-    m.action = Marker.DELETEALL
+    m.ns = data.ns
+    m.id = int(data.id)
+    m.type = int(data.type)
+    m.action = int(data.action)
+    if data.action == Marker.DELETEALL:
+        return m
+    m.pose.position = yz_to_point(data.position)
+    m.pose.orientation.w = 1.0
+    m.scale.x, m.scale.y, m.scale.z = (float(v) for v in data.scale)
+    m.color = _color(data.color)
+    m.frame_locked = True
+    m.points = _points(data.points)
+    if data.colors is not None:
+        m.colors = [_color(c) for c in data.colors]
     return m
 
 
-def marker_array(markers: Iterable[Marker]) -> MarkerArray:
-    """Wrap markers in a ``MarkerArray``."""
-    return MarkerArray(markers=list(markers))
+def marker_array(markers: Iterable[MarkerData], stamp: Time | None = None) -> MarkerArray:
+    """:class:`MarkerData` list → ``MarkerArray`` message (all with the same stamp)."""
+    return MarkerArray(markers=[to_marker(m, stamp) for m in markers])
 
 
 def marker_problems(array: MarkerArray) -> list[str]:

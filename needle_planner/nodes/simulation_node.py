@@ -56,6 +56,7 @@ from visualization_msgs.msg import MarkerArray
 from needle_planner.core.errors import NeedlePlannerError
 from needle_planner.nodes import conversions as conv
 from needle_planner.nodes.logging_bridge import forward_core_logging
+from needle_planner.nodes.marker_wire import marker_array_bytes, wire_format_ok
 
 Status = ExecutePlan.Response
 
@@ -151,6 +152,13 @@ class SimulationNode(Node):
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
         self._stop = threading.Event()
+        self._edge_pairs: np.ndarray | None = None
+        self._fast_wire = wire_format_ok()
+        if not self._fast_wire:
+            self.get_logger().warning(
+                "Marker wire layout differs on this ROS install; publishing message objects "
+                "(slower for large meshes)"
+            )
         self._scene: Any = None
         self._simulators: dict[str, Any] = {}
         self._scene_error: str | None = None
@@ -246,34 +254,37 @@ class SimulationNode(Node):
     def _publish_scene(self) -> None:
         scene = self._scene
         markers = conv.scene_markers(
-            scene.tissue.boundary,
-            scene.obstacles,
-            scene.target,
-            float(scene.tolerances.target),
-            stamp=self.get_clock().now().to_msg(),
+            scene.tissue.boundary, scene.obstacles, scene.target, float(scene.tolerances.target)
         )
-        self._scene_pub.publish(conv.marker_array(markers))
+        self._scene_pub.publish(conv.marker_array(markers, self.get_clock().now().to_msg()))
 
-    def _tissue(self, displacement: np.ndarray | None, stamp: Any) -> list[Any]:
+    def _tissue(self, displacement: np.ndarray | None) -> list[conv.MarkerData]:
+        if self._edge_pairs is None:
+            self._edge_pairs = conv.mesh_edges(self.mesh.elements)
         return conv.tissue_markers(
             self.mesh,
             displacement,
             color_by=str(self.get_parameter("color_by").value),
-            stamp=stamp,
             edges=bool(self.get_parameter("show_edges").value),
+            edge_pairs=self._edge_pairs,
         )
+
+    def _publish_markers(self, markers: list[conv.MarkerData], stamp: Any) -> None:
+        """Publish on ``~/markers``: serialized with numpy when the wire check passed."""
+        if self._fast_wire:
+            self._markers_pub.publish(marker_array_bytes(markers, stamp))
+        else:
+            self._markers_pub.publish(conv.marker_array(markers, stamp))
 
     def _publish_rest(self, delete_all: bool) -> None:
         """Publish the undeformed tissue (after a DELETEALL when ``delete_all``)."""
-        stamp = self.get_clock().now().to_msg()
-        markers = [conv.delete_all_marker(stamp)] if delete_all else []
-        markers += self._tissue(None, stamp)
-        self._markers_pub.publish(conv.marker_array(markers))
+        markers = [conv.delete_all_marker()] if delete_all else []
+        self._publish_markers(markers + self._tissue(None), self.get_clock().now().to_msg())
 
     def _publish_frame(self, displacement: Any, needle: np.ndarray, tip: np.ndarray) -> None:
         stamp = self.get_clock().now().to_msg()
-        markers = self._tissue(displacement, stamp) + conv.needle_markers(needle, tip, stamp)
-        self._markers_pub.publish(conv.marker_array(markers))
+        markers = self._tissue(displacement) + conv.needle_markers(needle, tip)
+        self._publish_markers(markers, stamp)
         self._path_pub.publish(conv.path_to_msg(needle, stamp))
 
     # -- execution --------------------------------------------------------------------------

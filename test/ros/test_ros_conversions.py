@@ -6,14 +6,17 @@ import math
 
 import numpy as np
 import pytest
+from builtin_interfaces.msg import Time
 from needle_planner_msgs.msg import InsertionLimits, InsertionPlan
 from needle_planner_msgs.srv import PlanInsertion
+from rclpy.serialization import deserialize_message, serialize_message
 from visualization_msgs.msg import Marker, MarkerArray
 
 from needle_planner.core.errors import InvalidRequestError
 from needle_planner.core.mesh import regular_mesh
 from needle_planner.core.planner import Plan
 from needle_planner.nodes import conversions as conv
+from needle_planner.nodes.marker_wire import marker_array_bytes, wire_format_ok
 
 Req = PlanInsertion.Request
 
@@ -99,32 +102,29 @@ def test_tissue_markers_are_valid_even_with_nan_displacement():
     u = np.zeros(mesh.n_dofs)
     u[::7] = np.nan
     u[1] = 1e-3
-    markers = conv.tissue_markers(mesh, u) + conv.needle_markers(
+    data = conv.tissue_markers(mesh, u) + conv.needle_markers(
         np.array([[0.0, -0.002], [0.0, 0.01], [np.nan, np.nan]]), np.array([np.nan, 0.0])
     )
-    array = conv.marker_array(markers)
+    array = conv.marker_array(data)
     assert conv.marker_problems(array) == []
-    tri = markers[0]
+    tri = array.markers[0]
     assert len(tri.points) == 3 * mesh.n_elements
     # node 0 moved by u[0:2] = (nan -> 0, 1 mm)
     corner = mesh.elements.reshape(-1).tolist().index(0)
     assert (tri.points[corner].y, tri.points[corner].z) == pytest.approx(
         (mesh.nodes[0, 0], mesh.nodes[0, 1] + 1e-3))
-    edges = markers[1]
     # every interior edge is shared by two triangles: E = (3 T + boundary edges) / 2
     n_boundary = len(mesh.boundary_edges)
-    assert len(edges.points) == 2 * (3 * mesh.n_elements + n_boundary) // 2
+    assert len(array.markers[1].points) == 2 * (3 * mesh.n_elements + n_boundary) // 2
 
 
 def test_marker_validator_finds_what_rviz_rejects():
-    bad_tri = Marker(ns="a", id=0, type=Marker.TRIANGLE_LIST)
-    bad_tri.header.frame_id = "tissue"
-    bad_tri.scale.x = bad_tri.scale.y = bad_tri.scale.z = 1.0
-    bad_tri.points = conv._points(np.zeros((4, 2)))
-    dup = conv.needle_markers(np.array([[0.0, 0.0], [0.0, 0.01]]), np.array([0.0, 0.01]))[1]
-    nan = conv.needle_markers(np.array([[0.0, 0.0], [0.0, 0.01]]), np.array([0.0, 0.01]))[0]
-    nan.points[0].y = math.nan
-    problems = conv.marker_problems(MarkerArray(markers=[bad_tri, dup, dup, nan]))
+    bad_tri = conv.to_marker(conv.MarkerData("a", 0, Marker.TRIANGLE_LIST, np.zeros((4, 2))))
+    line, tip = conv.marker_array(
+        conv.needle_markers(np.array([[0.0, 0.0], [0.0, 0.01]]), np.array([0.0, 0.01]))
+    ).markers
+    line.points[0].y = math.nan
+    problems = conv.marker_problems(MarkerArray(markers=[bad_tri, tip, tip, line]))
     assert any("TRIANGLE_LIST with 4 points" in p for p in problems)
     assert any("duplicate" in p for p in problems)
     assert any("non-finite" in p for p in problems)
@@ -132,10 +132,10 @@ def test_marker_validator_finds_what_rviz_rejects():
 
 def test_scene_markers_close_each_polygon_and_have_unique_ids():
     square = np.array([[0.0, 0.0], [0.01, 0.0], [0.01, 0.01], [0.0, 0.01]])
-    markers = conv.scene_markers(square * 2, [square, square + 0.011], np.array([0.005, 0.015]),
-                                 1e-3)
-    array = conv.marker_array(markers)
-    assert conv.marker_problems(array) == []
+    data = conv.scene_markers(square * 2, [square, square + 0.011], np.array([0.005, 0.015]),
+                              1e-3)
+    markers = conv.marker_array(data).markers
+    assert conv.marker_problems(MarkerArray(markers=markers)) == []
     obstacles = [m for m in markers if m.ns == "obstacles"]
     assert [m.id for m in obstacles] == [0, 1]
     for m in obstacles:
@@ -143,3 +143,24 @@ def test_scene_markers_close_each_polygon_and_have_unique_ids():
     ring = next(m for m in markers if m.ns == "target_tolerance")
     r = np.hypot([p.y - 0.005 for p in ring.points], [p.z - 0.015 for p in ring.points])
     np.testing.assert_allclose(r, 1e-3, rtol=1e-9)
+
+
+def test_numpy_wire_bytes_decode_to_the_same_marker_array():
+    """The fast serializer and rclpy's agree on a mesh frame, odd-length strings, DELETEALL."""
+    mesh = _mesh()
+    rng = np.random.default_rng(3)
+    u = rng.normal(scale=1e-3, size=mesh.n_dofs)
+    data = (
+        [conv.delete_all_marker()]
+        + conv.tissue_markers(mesh, u, color_by="displacement")
+        + conv.needle_markers(np.array([[0.0, -0.002], [1e-3, 0.01]]), np.array([1e-3, 0.01]))
+        + conv.scene_markers(np.array([[0, 0], [0.01, 0], [0, 0.01]]), [], np.array([0, 5e-3]))
+        + [conv.MarkerData("x" * k, k, Marker.POINTS, rng.normal(size=(k, 2))) for k in range(5)]
+    )
+    stamp = Time(sec=1_700_000_000, nanosec=123_456_789)
+    ours = deserialize_message(marker_array_bytes(data, stamp), MarkerArray)
+    reference = deserialize_message(serialize_message(conv.marker_array(data, stamp)),
+                                    MarkerArray)
+    assert len(ours.markers) == len(data)
+    assert ours == reference
+    assert wire_format_ok()
