@@ -239,7 +239,8 @@ def _mapping(value: Any, path: str) -> Mapping[str, Any]:
         raise InvalidSceneError(path, value, "must be a mapping of keys to values")
     for key in value:
         if not isinstance(key, str):
-            raise InvalidSceneError(f"{path}.{key}", key, "keys must be strings")
+            raise InvalidSceneError(f"{path}.{key}" if path else str(key), key,
+                                    "keys must be strings")
     return value
 
 
@@ -663,6 +664,8 @@ def scene_from_dict(d: Any, source: str = "<dict>") -> Scene:
     InvalidSceneError
         Naming the key path and value of the first problem found.
     """
+    if not isinstance(d, Mapping):
+        raise InvalidSceneError("<scene>", d, "a scene must be a mapping of keys to values")
     d = _mapping(d, "")
     _check_keys(d, "", TOP_LEVEL_KEYS, {"tissue", "insertion"})
     default_name = pathlib.Path(source).stem if source != "<dict>" else "scene"

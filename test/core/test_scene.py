@@ -479,3 +479,16 @@ def test_file_that_is_not_utf8_is_a_scene_error(tmp_path, data):
     with pytest.raises(InvalidSceneError, match="UTF-8") as err:
         sc.load_scene(p)
     assert err.value.key_path == "<file>"
+
+
+@pytest.mark.parametrize("d, key_path", [
+    ([1, 2, 3], "<scene>"),
+    ("tissue", "<scene>"),
+    ({1: "x", "tissue": {}, "insertion": {}}, "1"),
+    ({"tissue": [], "insertion": {}}, "tissue"),
+    ({"tissue": MINIMAL["tissue"], "insertion": {**MINIMAL["insertion"], 2: 0}}, "insertion.2"),
+])
+def test_malformed_structure_is_a_scene_error(d, key_path):
+    with pytest.raises(InvalidSceneError) as err:
+        sc.scene_from_dict(d)
+    assert err.value.key_path == key_path
