@@ -314,3 +314,25 @@ def test_absurdly_small_elements_are_refused_up_front(scene, area):
     assert M.estimate_node_count(reg) > 10**9
     with pytest.raises(ModelTooLargeError):
         M.build_mesh(reg)
+
+
+def test_mesh_is_identical_in_a_fresh_process():
+    import hashlib
+    import subprocess
+    import sys
+
+    code = (
+        "import hashlib\n"
+        "from needle_planner.core.mesh import build_mesh\n"
+        "from needle_planner.core.scene import default_scene_path, load_scene\n"
+        "m = build_mesh(load_scene(default_scene_path()))\n"
+        "h = hashlib.sha256(m.nodes.tobytes() + m.elements.tobytes()"
+        " + m.fixed_nodes.tobytes()).hexdigest()\n"
+        "print(h)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, cwd=str(find_scene("prostate_biopsy_axial").parents[2]))
+    m = M.build_mesh(load_scene(find_scene("prostate_biopsy_axial")))
+    here = hashlib.sha256(m.nodes.tobytes() + m.elements.tobytes()
+                          + m.fixed_nodes.tobytes()).hexdigest()
+    assert out.stdout.strip() == here
