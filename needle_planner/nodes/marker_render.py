@@ -1,8 +1,8 @@
 """Draw received ``visualization_msgs/MarkerArray`` messages with matplotlib (for the demo).
 
 Only the marker types the suite publishes are drawn (TRIANGLE_LIST, LINE_LIST, LINE_STRIP,
-SPHERE), in the y-z plane of frame ``tissue``: y to the right, z (depth) downwards, as in an
-axial image. matplotlib is imported only when a picture is drawn.
+SPHERE), in the y-z plane of frame ``tissue``: y to the right, z (the insertion axis) up, as
+RViz shows the slice from +x. matplotlib is imported only when a picture is drawn.
 """
 
 from __future__ import annotations
@@ -87,9 +87,8 @@ def render_markers(
             )
     ax.set_aspect("equal")
     ax.autoscale_view()
-    ax.invert_yaxis()
     ax.set_xlabel("y [mm]")
-    ax.set_ylabel("z (depth) [mm]")
+    ax.set_ylabel("z [mm] (insertion axis)")
     if title:
         ax.set_title(title)
     handles, labels = ax.get_legend_handles_labels()
