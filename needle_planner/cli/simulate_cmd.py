@@ -1,0 +1,171 @@
+"""``needle-planner simulate``: one needle insertion, reported as text/JSON, PNG and GIF."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from typing import Any
+
+import numpy as np
+
+from needle_planner.cli.mesh_cmd import resolve_scene_path
+from needle_planner.core.errors import InvalidRequestError
+from needle_planner.core.insertion import InsertionPlan, InsertionResult, NeedleSimulator
+from needle_planner.core.mesh import build_mesh
+from needle_planner.core.scene import load_scene
+
+
+def add_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Register the ``simulate`` sub-command."""
+    p = subparsers.add_parser(
+        "simulate",
+        help="simulate one insertion (y0, theta, bevel, depth) through the deforming tissue",
+        description="Simulate one bevel-tip needle insertion through the scene's tissue. "
+        "Angles in radians unless --degrees; lengths in metres.",
+    )
+    p.add_argument("scene", help="scene YAML file, or the name of a shipped scene")
+    p.add_argument("--y0", type=float, required=True, help="insertion location y0 [m]")
+    p.add_argument("--theta", type=float, required=True, help="insertion angle [rad]")
+    p.add_argument("--degrees", action="store_true", help="--theta is in degrees")
+    p.add_argument("--bevel", choices=("left", "right"), required=True)
+    p.add_argument("--depth", type=float, required=True, help="insertion distance d [m]")
+    p.add_argument("--fidelity", default=None,
+                   help="fidelity level (fast, balanced, accurate, reference, auto); default: "
+                   "the scene's own settings (= balanced)")
+    p.add_argument("--integrator", choices=("quasi_static", "implicit", "explicit"),
+                   default=None, help="override the scene's integrator")
+    p.add_argument("--frames", type=int, default=0,
+                   help="keep a frame every N steps (default: about 40 frames with --animate)")
+    p.add_argument("--json", action="store_true", help="print JSON instead of text")
+    p.add_argument("--png", metavar="FILE", help="draw the deformed tissue and the needle")
+    p.add_argument("--animate", metavar="FILE.gif", help="animate the insertion")
+    return p
+
+
+def _simulator(scene, args) -> tuple[NeedleSimulator, tuple[str, ...]]:
+    """The simulator for the requested fidelity (the scene's own settings by default)."""
+    if args.fidelity:
+        from needle_planner.core.fidelity import choose_level, simulator_for
+
+        choice = choose_level(scene, args.fidelity)
+        if choice.level.kinematic:
+            raise InvalidRequestError(
+                "fidelity", args.fidelity,
+                "resolves to the kinematic model (no tissue to draw or deform); "
+                f"{choice.reason}; use `needle-planner plan --fidelity kinematic` to plan with it")
+        return simulator_for(scene, choice.level, integrator=args.integrator), choice.rules
+    return NeedleSimulator.from_scene(scene, integrator=args.integrator,
+                                      mesh=build_mesh(scene)), ()
+
+
+def result_to_dict(result: InsertionResult, sim: NeedleSimulator) -> dict[str, Any]:
+    """JSON-ready summary of an insertion (material-frame path from entry to tip)."""
+    k = max(result.entry_index, 0)
+    return {
+        "status": str(result.status),
+        "message": result.message,
+        "plan": {"y0": result.plan.y0, "theta": result.plan.theta, "bevel": result.plan.bevel,
+                 "d": result.plan.depth},
+        "base": result.path[0].tolist(),
+        "path": result.path[k:].tolist(),
+        "s": result.s[k:].tolist(),
+        "tip": result.tip_material.tolist(),
+        "tip_world": result.tip_world.tolist(),
+        "needle_world": result.needle_world.tolist(),
+        "depth_reached": result.depth,
+        "max_displacement": result.max_displacement,
+        "max_tip_force": float(result.tip_force.max()) if result.tip_force.size else 0.0,
+        "cuts": result.cuts,
+        "elements": sim.mesh.n_elements,
+        "nodes": sim.mesh.n_nodes,
+        "integrator": result.integrator,
+        "substeps": result.substeps,
+        "frames": result.steps,
+        "frames_kept": len(result.frames),
+        "wall_time_s": result.wall_time_s,
+        "rules": list(result.rules),
+    }
+
+
+def draw_insertion(ax, scene, sim: NeedleSimulator, displacement: np.ndarray,
+                   needle_world: np.ndarray, path: np.ndarray | None = None) -> None:
+    """Deformed mesh, the needle (world frame) and, dashed, the material path."""
+    from needle_planner.core import render
+
+    render.draw_scene(ax, scene, mesh=None)
+    render.draw_mesh(ax, sim.mesh, displacement=displacement, color_by="displacement")
+    ax.plot(needle_world[:, 0], needle_world[:, 1], "-", color="k", lw=2.0, label="needle")
+    ax.plot(needle_world[-1, 0], needle_world[-1, 1], "o", color="k", ms=4)
+    if path is not None:
+        ax.plot(path[:, 0], path[:, 1], "--", color="tab:orange", lw=1.0,
+                label="cut path (material frame)")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Simulate and report; exit code 0 when the insertion completed, 1 when it stopped."""
+    scene = load_scene(resolve_scene_path(args.scene))
+    theta = math.radians(args.theta) if args.degrees else args.theta
+    plan = InsertionPlan(args.y0, theta, args.bevel, args.depth)
+    plan.validate()
+    sim, level_rules = _simulator(scene, args)
+    every = args.frames or (max(1, int(args.depth / (scene.needle.insertion_speed
+                                                      * scene.needle.time_step) / 40))
+                            if args.animate else None)
+    progress = None
+    if not args.json and sys.stderr.isatty():
+        def progress(frame):
+            print(f"\r  depth {frame.depth * 1e3:6.1f} mm  tip force {frame.tip_force:6.3f} N",
+                  end="", file=sys.stderr, flush=True)
+    result = sim.simulate(plan, frame_every=every, callback=progress)
+    if progress is not None:
+        print(file=sys.stderr)
+    summary = result_to_dict(result, sim)
+    summary["rules"] = list(level_rules) + summary["rules"]
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(f"status: {summary['status']} ({summary['message']})")
+        print(f"tip (material) [m]: y = {result.tip_material[0]:.5f}, "
+              f"z = {result.tip_material[1]:.5f}; depth reached {result.depth * 1e3:.2f} mm")
+        print(f"max displacement: {result.max_displacement * 1e3:.3f} mm; cuts: {result.cuts}; "
+              f"frames: {result.steps} ({result.integrator}, {result.substeps} sub-steps)")
+        print(f"mesh: {sim.mesh.n_nodes} nodes, {sim.mesh.n_elements} elements; "
+              f"wall time {result.wall_time_s * 1e3:.1f} ms")
+    if args.png:
+        from needle_planner.core import render
+
+        fig, ax = render.new_figure()
+        draw_insertion(ax, scene, sim, result.displacement, result.needle_world,
+                       result.path[max(result.entry_index, 0):])
+        ax.set_title(f"{scene.name}: {plan.bevel} bevel, y0 = {plan.y0 * 1e3:.1f} mm, "
+                     f"theta = {math.degrees(plan.theta):.1f} deg, d = {plan.depth * 1e3:.1f} mm"
+                     f" ({result.status})", fontsize=9)
+        ax.legend(loc="lower right", fontsize=7)
+        render.save_figure(fig, args.png)
+    if args.animate:
+        write_animation(args.animate, scene, sim, result)
+    return 0 if result.ok else 1
+
+
+def write_animation(path: str, scene, sim: NeedleSimulator, result: InsertionResult) -> None:
+    """GIF of the kept frames (Pillow writer)."""
+    from matplotlib.animation import FuncAnimation, PillowWriter
+
+    from needle_planner.core import render
+
+    fig, ax = render.new_figure()
+    frames = result.frames
+
+    def draw(i):
+        ax.clear()
+        f = frames[i]
+        draw_insertion(ax, scene, sim, f.displacement, f.needle_world)
+        ax.set_title(f"depth {f.depth * 1e3:.1f} mm, tip force {f.tip_force:.3f} N", fontsize=9)
+
+    anim = FuncAnimation(fig, draw, frames=len(frames), interval=80)
+    anim.save(path, writer=PillowWriter(fps=12))
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
