@@ -218,14 +218,22 @@ def test_friction_far_above_cut_force_is_finite():
 
 
 def test_integrators_agree_in_slow_insertion():
-    """Quasi-static and implicit-dynamic insertions agree when the insertion is slow."""
+    """Quasi-static, implicit and explicit (sub-stepped) insertions agree when it is slow."""
     scene = make_scene(needle__insertion_speed=0.01, needle__time_step=0.05,
+                       mesh={"kind": "triangle", "max_element_area": 1.6e-5, "min_angle": 28.0},
                        simulation={"integrator": "quasi_static", "rayleigh_alpha": 50.0})
     plan = InsertionPlan(0.0, 0.0, "left", 0.03)
     qs = simulator(scene).simulate(plan)
     im = simulator(scene, integrator="implicit").simulate(plan)
-    assert qs.status is InsertionStatus.COMPLETED and im.status is InsertionStatus.COMPLETED
-    assert np.hypot(*(qs.tip_material - im.tip_material)) < 2e-4
+    ex = simulator(scene, integrator="explicit").simulate(plan)
+    for res in (qs, im, ex):
+        assert res.status is InsertionStatus.COMPLETED
+    assert ex.substeps > 10  # h = 50 ms is far above the explicit stability limit
+    bend = abs(qs.tip_material[0])
+    assert bend > 2e-3
+    # dynamic effects at 1 cm/s are tiny compared with the 3 mm the path bends
+    assert np.hypot(*(qs.tip_material - im.tip_material)) < 1e-5
+    assert np.hypot(*(im.tip_material - ex.tip_material)) < 2e-5
 
 
 def lateral_at(result, z: float) -> float:
