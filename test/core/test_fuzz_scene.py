@@ -1,0 +1,305 @@
+"""Property-based tests of the scene entry points and the mesh builder (issue 8).
+
+``scene_from_dict`` / ``load_scene`` take anything: a scene, or an :class:`InvalidSceneError`
+naming the key path and value of the problem. YAML is read with ``safe_load`` (python tags are
+refused and never executed). ``build_mesh`` returns a valid mesh no larger than
+``mesh.max_nodes`` or refuses up front with :class:`ModelTooLargeError`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import pathlib
+
+import numpy as np
+import pytest
+import shapely
+import yaml
+from hypothesis import given, note, settings
+from hypothesis import strategies as st
+from strategies import (
+    BIG_INT,
+    base_scene,
+    examples,
+    floats_in,
+    key_path_text,
+    mutated_scene,
+    valid_scene_dict,
+)
+
+from needle_planner.core import scene as sc
+from needle_planner.core.errors import InvalidSceneError, ModelTooLargeError, NeedlePlannerError
+from needle_planner.core.geometry import polygon_signed_area
+from needle_planner.core.mesh import build_mesh, element_signed_areas, estimate_node_count
+
+
+def _walk_finite(obj, where: str = "scene") -> None:
+    """Every float and array inside a (nested) frozen scene dataclass is finite."""
+    if dataclasses.is_dataclass(obj):
+        for f in dataclasses.fields(obj):
+            _walk_finite(getattr(obj, f.name), f"{where}.{f.name}")
+    elif isinstance(obj, (tuple, list)):
+        for i, v in enumerate(obj):
+            _walk_finite(v, f"{where}[{i}]")
+    elif isinstance(obj, np.ndarray):
+        assert np.all(np.isfinite(obj)), where
+    elif isinstance(obj, float):
+        assert math.isfinite(obj), where
+
+
+def _top(key_path: str) -> str:
+    return key_path.split(".")[0].split("[")[0]
+
+
+# --------------------------------------------------------------------------------------------
+# scene_from_dict
+# --------------------------------------------------------------------------------------------
+def test_base_scene_of_the_strategies_is_valid():
+    s = sc.scene_from_dict(base_scene())
+    assert s.name == "fuzz_square" and len(s.tissue.regions) == 2 and len(s.obstacles) == 1
+
+
+@given(mutated_scene())
+def test_mutated_scene_is_a_valid_scene_or_a_documented_error(d_edited):
+    d, edited = d_edited
+    note(f"edited: {[key_path_text(p) for p in edited]}")
+    try:
+        s = sc.scene_from_dict(d)
+    except InvalidSceneError as exc:
+        assert isinstance(exc.key_path, str)
+        assert str(exc).startswith(f"{exc.key_path}: ")
+        # the error is in a block that was edited (a boundary edit can surface in the mesh
+        # block, whose regular-grid and spacing checks depend on the boundary)
+        blocks = {key_path_text(p[:1]) for p in edited}
+        if "tissue" in blocks:
+            blocks.add("mesh")
+        assert _top(exc.key_path) in blocks | {""}, (exc.key_path, blocks)
+        return
+    _walk_finite(s)
+    for poly in [s.tissue.boundary, *(r.polygon for r in s.tissue.regions), *s.obstacles]:
+        assert polygon_signed_area(poly) > 0.0
+    # an accepted scene round-trips exactly
+    d2 = sc.scene_to_dict(s)
+    assert sc.scene_to_dict(sc.scene_from_dict(d2)) == d2
+
+
+@given(st.one_of(st.none(), st.integers(), st.text(max_size=10), st.lists(st.integers()),
+                 st.binary(max_size=10), st.floats()))
+def test_not_a_mapping_is_refused(value):
+    with pytest.raises(InvalidSceneError) as info:
+        sc.scene_from_dict(value)
+    assert info.value.key_path == ""
+
+
+@pytest.mark.xfail(strict=True, raises=OverflowError, reason=(
+    "scene._number / _integer: float(10**400) raises OverflowError, caught only as "
+    "TypeError/ValueError; should be InvalidSceneError 'must be a number' (helper B)"))
+@pytest.mark.parametrize("block", ["needle", "insertion", "tissue.material", "tolerances"])
+def test_integer_beyond_float_range_in_any_number_field(block):
+    d = base_scene()
+    node = d
+    for p in block.split("."):
+        node = node[p]
+    key = next(iter(node))
+    node[key] = BIG_INT
+    with pytest.raises(InvalidSceneError) as info:
+        sc.scene_from_dict(d)
+    assert info.value.key_path == f"{block}.{key}"
+
+
+# --------------------------------------------------------------------------------------------
+# load_scene: files
+# --------------------------------------------------------------------------------------------
+PYTHON_TAGS = [
+    "!!python/object/apply:os.system ['touch {canary}']\n",
+    "tissue: !!python/object/apply:os.system ['touch {canary}']\n",
+    "name: !!python/object/new:subprocess.check_output [['touch', '{canary}']]\n",
+    "!!python/name:os.system\n",
+    "a: !!python/object:builtins.object {{}}\n",
+]
+
+
+@pytest.mark.parametrize("template", PYTHON_TAGS)
+def test_yaml_with_python_tags_is_refused_and_never_executed(tmp_path, template):
+    canary = tmp_path / "executed"
+    path = tmp_path / "evil.yaml"
+    path.write_text(template.format(canary=canary), encoding="utf-8")
+    with pytest.raises(InvalidSceneError) as info:
+        sc.load_scene(path)
+    assert info.value.key_path == "<file>" and "YAML" in str(info.value)
+    assert not canary.exists()
+
+
+def _utf8(data: bytes) -> bool:
+    try:
+        data.decode("utf-8")
+    except UnicodeDecodeError:
+        return False
+    return True
+
+
+@given(st.binary(max_size=300).filter(_utf8))
+@settings(max_examples=examples(1.0))
+def test_arbitrary_utf8_bytes_give_a_scene_error(tmp_path_factory, data):
+    # (bytes that are not UTF-8: see the strict-xfail test below, a known bug)
+    path = tmp_path_factory.mktemp("bytes") / "junk.yaml"
+    path.write_bytes(data)
+    with pytest.raises(InvalidSceneError):
+        sc.load_scene(path)
+
+
+@pytest.mark.xfail(strict=True, raises=UnicodeDecodeError, reason=(
+    "scene.load_scene: p.read_text(encoding='utf-8') raises UnicodeDecodeError for a file "
+    "that is not UTF-8 (a corrupt or binary scene file); only OSError is caught -> should be "
+    "InvalidSceneError('<file>', path, 'not UTF-8 text') (helper B)"))
+@pytest.mark.parametrize("data", [b"\x80", b"name: \xff\xfe\n", b"\x89PNG\r\n\x1a\n\x00"])
+def test_file_that_is_not_utf8_gives_a_scene_error(tmp_path, data):
+    path = tmp_path / "binary.yaml"
+    path.write_bytes(data)
+    with pytest.raises(InvalidSceneError) as info:
+        sc.load_scene(path)
+    assert info.value.key_path == "<file>"
+
+
+@given(st.text(alphabet=st.sampled_from(list("{}[]:,-&*!|>'\"#%@` \n\tab01.")), max_size=200))
+@settings(max_examples=examples(1.0))
+def test_yaml_punctuation_soup_gives_a_scene_error(tmp_path_factory, text):
+    path = tmp_path_factory.mktemp("soup") / "soup.yaml"
+    path.write_text(text, encoding="utf-8")
+    with pytest.raises(InvalidSceneError):
+        sc.load_scene(path)
+
+
+def test_missing_directory_and_empty_files_are_scene_errors(tmp_path):
+    empty = tmp_path / "empty.yaml"
+    empty.write_text("", encoding="utf-8")
+    for p in (tmp_path / "nope.yaml", tmp_path, empty):
+        with pytest.raises(InvalidSceneError) as info:
+            sc.load_scene(p)
+        assert info.value.key_path == "<file>" and str(p) in str(info.value)
+
+
+def test_corrupt_shipped_scene_names_the_file(tmp_path):
+    text = sc.default_scene_path().read_text(encoding="utf-8")
+    path = tmp_path / "truncated.yaml"
+    path.write_text(text[: len(text) // 2] + "\n  boundary: [[0, 0], [1\n", encoding="utf-8")
+    with pytest.raises(InvalidSceneError) as info:
+        sc.load_scene(path)
+    assert str(path) in str(info.value)
+
+
+def _bomb(levels: int) -> str:
+    """A YAML 'billion laughs' document: 9**levels points behind aliases in tissue.boundary."""
+    lines = ["obstacles:", "  - &l0 [0.0, 0.0]"]
+    for i in range(1, levels + 1):
+        lines.append(f"  - &l{i} [" + ", ".join([f"*l{i - 1}"] * 9) + "]")
+    lines += [
+        f"tissue: {{boundary: *l{levels}, material: {{youngs_modulus: 1.0e4, "
+        "poisson_ratio: 0.3}}",
+        "insertion: {z0: 0, y_min: 0, y_max: 0, theta_min: 0, theta_max: 0, d_max: 1}",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+@pytest.mark.parametrize("levels", [3, 6])
+def test_yaml_alias_bomb_is_refused(tmp_path, levels):
+    # aliases are shared by safe_load, so the YAML itself is small; the validator must not
+    # expand 9**levels nested lists into an unbounded array before refusing the shape
+    path = tmp_path / "bomb.yaml"
+    path.write_text(_bomb(levels), encoding="utf-8")
+    with pytest.raises(InvalidSceneError) as info:
+        sc.load_scene(path)
+    assert info.value.key_path == "tissue.boundary"
+
+
+# --------------------------------------------------------------------------------------------
+# hostile sizes
+# --------------------------------------------------------------------------------------------
+@pytest.mark.xfail(strict=True, reason=(
+    "scene -> geometry.normalize_polygon_with_index: the k x k collinearity array makes a "
+    "1e6-vertex tissue.boundary raise MemoryError (helper B: O(k) test or vertex cap)"))
+def test_million_vertex_boundary_is_refused_or_accepted_without_memory_error():
+    d = base_scene()
+    t = np.linspace(0.0, 2.0 * math.pi, 10**6, endpoint=False)
+    d["tissue"]["boundary"] = (0.02 * np.column_stack([-np.sin(t), np.cos(t)])).tolist()
+    d["tissue"]["regions"] = []
+    d["tissue"]["fixed_edges"] = [0]
+    try:
+        sc.scene_from_dict(d)
+    except NeedlePlannerError:
+        pass
+
+
+@pytest.mark.parametrize("max_element_area", [
+    1e-9, 1e-12, 1e-20, 1e-300,
+    pytest.param(5e-324, marks=pytest.mark.xfail(strict=True, raises=ZeroDivisionError, reason=(
+        "mesh.estimate_node_count: MEAN_AREA_FRACTION * 5e-324 underflows to 0 -> "
+        "ZeroDivisionError; divide by the area first or refuse areas below a floor (helper B)"
+    ))),
+])
+def test_tiny_elements_are_refused_up_front_by_the_node_estimate(max_element_area):
+    d = base_scene()
+    d["mesh"]["max_element_area"] = max_element_area
+    s = sc.scene_from_dict(d)
+    assert estimate_node_count(s) > s.mesh.max_nodes
+    with pytest.raises(ModelTooLargeError) as info:
+        build_mesh(s)
+    assert info.value.key_path == "mesh.max_nodes"
+
+
+def test_default_max_nodes_caps_a_huge_request():
+    # without a max_nodes in the file the documented default still refuses 1e-12 m^2 elements
+    d = base_scene()
+    del d["mesh"]["max_nodes"]
+    d["mesh"]["max_element_area"] = 1e-12
+    with pytest.raises(ModelTooLargeError):
+        build_mesh(sc.scene_from_dict(d))
+
+
+# --------------------------------------------------------------------------------------------
+# build_mesh on random valid scenes
+# --------------------------------------------------------------------------------------------
+@given(valid_scene_dict())
+@settings(max_examples=examples(0.5))
+def test_build_mesh_gives_a_valid_bounded_mesh_or_a_documented_error(d):
+    try:
+        s = sc.scene_from_dict(d)
+    except InvalidSceneError as exc:  # e.g. the region pokes out of the boundary
+        note(f"scene refused: {exc}")
+        return
+    try:
+        m = build_mesh(s)
+    except (ModelTooLargeError, InvalidSceneError) as exc:
+        note(f"mesh refused: {exc}")
+        return
+    assert m.n_nodes <= s.mesh.max_nodes
+    assert np.all(np.isfinite(m.nodes))
+    areas = element_signed_areas(m.nodes, m.elements)
+    assert np.all(areas > 0.0)
+    boundary = shapely.Polygon(s.tissue.boundary)
+    assert areas.sum() == pytest.approx(boundary.area, rel=1e-9)
+    assert np.all(shapely.distance(boundary, shapely.points(m.nodes)) <= 1e-12)
+    assert m.youngs_modulus.shape == (m.n_elements,) and np.all(m.youngs_modulus > 0)
+
+
+@given(valid_scene_dict(max_nodes=50), floats_in(0.0005, 0.004))
+@settings(max_examples=examples(0.3))
+def test_low_max_nodes_is_never_exceeded(d, shrink):
+    d["mesh"]["max_element_area"] *= shrink
+    try:
+        s = sc.scene_from_dict(d)
+        m = build_mesh(s)
+    except (ModelTooLargeError, InvalidSceneError):
+        return
+    assert m.n_nodes <= 50
+
+
+@pytest.mark.parametrize("name", ["prostate_biopsy_axial", "prostate_sagittal",
+                                  "square_three_fixed_sides"])
+def test_shipped_scenes_survive_yaml_round_trip(tmp_path, name):
+    s = sc.load_scene(sc.find_scene(name))
+    path = pathlib.Path(tmp_path) / f"{name}.yaml"
+    sc.save_scene(s, path)
+    assert yaml.safe_load(path.read_text(encoding="utf-8")) == sc.scene_to_dict(s)
+    assert sc.scene_to_dict(sc.load_scene(path)) == sc.scene_to_dict(s)
