@@ -34,6 +34,8 @@ Plane = Literal["strain", "stress"]
 
 #: An element whose area is at most this fraction of its longest edge squared is degenerate.
 DEGENERATE_AREA_RATIO = 1e-12
+#: Largest accepted Young's modulus [Pa] (diamond is ~1.2e12 Pa); keeps D and K finite.
+MAX_YOUNGS_MODULUS = 1e15
 #: The low-rank (Woodbury) update of ``solve_static`` is dropped for a fresh factorization once
 #: the changed free DOFs exceed this count.
 MAX_LOW_RANK_DOFS = 400
@@ -71,13 +73,18 @@ def lame_parameters(youngs_modulus: float, poisson_ratio: float) -> tuple[float,
 
 
 def _validate_material(youngs_modulus, poisson_ratio, key: str = "material"):
-    e = np.asarray(youngs_modulus, dtype=np.float64)
-    nu = np.asarray(poisson_ratio, dtype=np.float64)
-    bad_e = ~np.isfinite(e) | (e <= 0.0)
+    arrays = []
+    for name, val in (("youngs_modulus", youngs_modulus), ("poisson_ratio", poisson_ratio)):
+        try:
+            arrays.append(np.asarray(val, dtype=np.float64))
+        except (TypeError, ValueError):
+            raise InvalidMaterialError(f"{key}.{name}", val, "must be real numbers") from None
+    e, nu = arrays
+    bad_e = ~np.isfinite(e) | (e <= 0.0) | (e > MAX_YOUNGS_MODULUS)
     if np.any(bad_e):
         raise InvalidMaterialError(
             f"{key}.youngs_modulus", e[bad_e].ravel()[0] if e.ndim else float(e),
-            "Young's modulus must be a finite positive number [Pa]",
+            f"Young's modulus must be a positive number <= {MAX_YOUNGS_MODULUS:g} Pa",
         )
     bad_nu = ~np.isfinite(nu) | (nu <= -1.0) | (nu >= 0.5)
     if np.any(bad_nu):
@@ -86,6 +93,24 @@ def _validate_material(youngs_modulus, poisson_ratio, key: str = "material"):
             "Poisson ratio must lie in the open interval (-1, 0.5)",
         )
     return e, nu
+
+
+def as_finite_float(value, key_path: str, error: type[NeedlePlannerError] = InvalidSceneError):
+    """``float(value)`` for a real number, else ``error(key_path, value, ...)``.
+
+    Strings, None, booleans, complex and non-finite values are refused with the documented error
+    instead of a bare TypeError/ValueError.
+    """
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.number)) \
+            or isinstance(value, (complex, np.complexfloating)):
+        raise error(key_path, value, "must be a real number")
+    try:
+        out = float(value)
+    except (OverflowError, ValueError, TypeError):
+        raise error(key_path, value, "must be a real number") from None
+    if not np.isfinite(out):
+        raise error(key_path, value, "must be finite")
+    return out
 
 
 def _validate_plane(plane: str) -> None:
@@ -289,8 +314,8 @@ def element_stiffness(
 
 
 def _validate_thickness(thickness: float) -> float:
-    t = float(thickness)
-    if not np.isfinite(t) or t <= 0.0:
+    t = as_finite_float(thickness, "tissue.thickness")
+    if t <= 0.0:
         raise InvalidSceneError("tissue.thickness", thickness, "thickness must be > 0 [m]")
     return t
 
@@ -478,7 +503,7 @@ class TissueModel:
         thickness = _validate_thickness(thickness)
         for key, val in (("simulation.rayleigh_alpha", rayleigh_alpha),
                          ("simulation.rayleigh_beta", rayleigh_beta)):
-            if not np.isfinite(val) or val < 0.0:
+            if as_finite_float(val, key) < 0.0:
                 raise InvalidSceneError(key, val, "Rayleigh coefficients must be finite, >= 0")
         nodes = np.asarray(mesh.nodes, dtype=np.float64)
         elements = np.asarray(mesh.elements, dtype=np.int64)
@@ -506,8 +531,8 @@ class TissueModel:
             fixed = np.zeros(2 * n, dtype=bool)
             fixed[np.asarray(fixed_dofs, dtype=np.int64)] = True
         fixed |= np.repeat(~used, 2)
-        model = cls._build(mesh, plane, thickness, k_full, mass, fixed, rayleigh_alpha,
-                           rayleigh_beta, active, ke, d_all, grad, area)
+        model = cls._build(mesh, plane, thickness, k_full, mass, fixed, float(rayleigh_alpha),
+                           float(rayleigh_beta), active, ke, d_all, grad, area)
         model._check_supports()
         logger.debug("TissueModel: %d nodes, %d active elements, %d free DOFs",
                      n, active.size, model.free_dofs.size)

@@ -22,7 +22,7 @@ import scipy.sparse
 import scipy.sparse.linalg
 
 from needle_planner.core.errors import InvalidRequestError, ModelTooLargeError
-from needle_planner.core.fem import TissueModel, spd_splu
+from needle_planner.core.fem import TissueModel, as_finite_float, spd_splu
 
 logger = logging.getLogger(__name__)
 
@@ -76,11 +76,12 @@ class _Base:
     kind: str = ""
 
     def __init__(self, model: TissueModel, time_step: float):
-        if not np.isfinite(time_step) or time_step <= 0.0:
+        h = as_finite_float(time_step, "simulation.time_step", InvalidRequestError)
+        if h <= 0.0:
             raise InvalidRequestError("simulation.time_step", time_step,
                                       "time step must be a finite positive number [s]")
         self.model = model
-        self.time_step = float(time_step)
+        self.time_step = h
         self.substeps = 1
 
     def initial_state(self) -> TissueState:
@@ -214,29 +215,35 @@ class SymplecticEuler(_Base):
                  max_substeps: int = 20000, eigenvalue: Literal["exact", "bound"] = "exact",
                  backend: Literal["numba", "numpy"] = "numba"):
         super().__init__(model, time_step)
-        if not 0.0 < explicit_safety <= 1.0:
+        safety = as_finite_float(explicit_safety, "simulation.explicit_safety",
+                                 InvalidRequestError)
+        if not 0.0 < safety <= 1.0:
             raise InvalidRequestError("simulation.explicit_safety", explicit_safety,
                                       "safety factor must lie in (0, 1]")
-        if int(max_substeps) < 1:
-            raise InvalidRequestError("simulation.max_substeps", max_substeps, "must be >= 1")
+        max_sub = as_finite_float(max_substeps, "simulation.max_substeps", InvalidRequestError)
+        if max_sub < 1 or max_sub != int(max_sub):
+            raise InvalidRequestError("simulation.max_substeps", max_substeps,
+                                      "must be an integer >= 1")
+        max_sub = int(max_sub)
         if eigenvalue not in ("exact", "bound"):
             raise InvalidRequestError("eigenvalue", eigenvalue, "use 'exact' or 'bound'")
         bound = element_frequency_bound(model)
         exact = exact_max_frequency(model) if eigenvalue == "exact" else math.nan
         used = exact if eigenvalue == "exact" and np.isfinite(exact) else bound
         dt_crit = symplectic_euler_dt_critical(used, model.rayleigh_alpha, model.rayleigh_beta)
-        needed = max(1, math.ceil(self.time_step / (explicit_safety * dt_crit)))
-        if needed > int(max_substeps):
+        ratio = self.time_step / dt_crit / safety  # no underflow for tiny safety factors
+        needed = max(1, math.ceil(ratio)) if ratio <= max_sub else math.inf
+        if needed > max_sub:
             raise ModelTooLargeError(
                 "simulation.time_step", self.time_step,
-                f"explicit integration needs {needed} sub-steps per frame (stable sub-step "
-                f"{dt_crit:.3e} s x safety {explicit_safety}, omega_max {used:.4g} rad/s) but "
-                f"max_substeps is {int(max_substeps)}; use a shorter time step, the implicit or "
+                f"explicit integration needs {ratio:.4g} sub-steps per frame (stable sub-step "
+                f"{dt_crit:.3e} s x safety {safety}, omega_max {used:.4g} rad/s) but "
+                f"max_substeps is {max_sub}; use a shorter time step, the implicit or "
                 "quasi_static integrator, or a coarser/softer mesh",
             )
         self.substeps = int(needed)
         self.substep = self.time_step / self.substeps
-        self.stability = StabilityReport(bound, exact, used, dt_crit, float(explicit_safety),
+        self.stability = StabilityReport(bound, exact, used, dt_crit, safety,
                                          self.time_step, self.substeps, self.substep)
         self.backend = backend
         k = model.K_ff.tocsr()

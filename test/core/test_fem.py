@@ -108,7 +108,9 @@ def test_lame_and_constitutive_matrix_values():
 
 
 @pytest.mark.parametrize("e,nu,key", [(0.0, 0.3, "youngs_modulus"), (-5.0, 0.3, "youngs_modulus"),
-                                      (np.nan, 0.3, "youngs_modulus"), (1e3, 0.5, "poisson_ratio"),
+                                      (np.nan, 0.3, "youngs_modulus"), (1e20, 0.3, "youngs"),
+                                      ("soft", 0.3, "youngs_modulus"), (1e3, None, "poisson"),
+                                      (1e3, 0.5, "poisson_ratio"),
                                       (1e3, -1.0, "poisson_ratio"), (1e3, 0.7, "poisson_ratio")])
 def test_bad_material_raises_named_error(e, nu, key):
     with pytest.raises(fem.InvalidMaterialError, match=key) as info:
@@ -378,6 +380,19 @@ def test_rigid_elements_are_removed_and_their_nodes_fixed():
     u = model.solve_static(np.ones(model.n_dofs) * 1e-3)
     assert np.all(np.isfinite(u)) and not model.inverted_elements(u).any()
     assert np.all(model.element_stress(u)[rigid] == 0.0)
+
+
+@pytest.mark.parametrize("kwargs,key", [({"thickness": "1cm"}, "tissue.thickness"),
+                                        ({"thickness": None}, "tissue.thickness"),
+                                        ({"thickness": -0.01}, "tissue.thickness"),
+                                        ({"rayleigh_alpha": "x"}, "simulation.rayleigh_alpha"),
+                                        ({"rayleigh_beta": None}, "simulation.rayleigh_beta"),
+                                        ({"rayleigh_beta": -1.0}, "simulation.rayleigh_beta")])
+def test_bad_model_settings_raise_named_errors(kwargs, key):
+    nodes, elements = grid(2, 2)
+    mesh = make_mesh(nodes, elements, fixed=np.isclose(nodes[:, 1], 0))
+    with pytest.raises(NeedlePlannerError, match=key):
+        fem.TissueModel.from_mesh(mesh, **kwargs)
 
 
 def test_no_support_raises_singular_model_error():

@@ -255,6 +255,17 @@ def test_too_many_substeps_and_bad_requests_raise(model):
         it.make_integrator(model, "implicit", -0.01)
     with pytest.raises(InvalidRequestError, match="explicit_safety"):
         it.make_integrator(model, "explicit", 0.01, explicit_safety=1.5)
+    for kwargs, key in (({"time_step": None}, "simulation.time_step"),
+                        ({"time_step": "10ms"}, "simulation.time_step"),
+                        ({"explicit_safety": None}, "simulation.explicit_safety"),
+                        ({"max_substeps": 2.5}, "simulation.max_substeps"),
+                        ({"max_substeps": "many"}, "simulation.max_substeps")):
+        args = {"time_step": 0.01, **kwargs}
+        with pytest.raises(InvalidRequestError, match=key):
+            it.make_integrator(model, "explicit", args.pop("time_step"), **args)
+    # A subnormal safety factor asks for ~1e320 sub-steps: refused, not a ZeroDivisionError.
+    with pytest.raises(ModelTooLargeError, match="simulation.time_step"):
+        it.make_integrator(model, "explicit", 0.01, explicit_safety=5e-324)
     integ = it.make_integrator(model, "implicit", 0.01)
     with pytest.raises(InvalidRequestError, match="force"):
         integ.step(integ.initial_state(), np.zeros(5))
