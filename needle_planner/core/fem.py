@@ -598,6 +598,11 @@ class TissueModel:
         return u[self.free_dofs]
 
     @property
+    def K_free(self) -> scipy.sparse.csr_matrix:  # noqa: N802 - math name, as K_ff
+        """Alias of ``K_ff`` (the name used in ``docs/design.md``)."""
+        return self.K_ff
+
+    @property
     def mass_free(self) -> np.ndarray:
         """Lumped masses of the free DOFs [kg]."""
         return self.mass[self.free_dofs]

@@ -436,3 +436,23 @@ def test_moved_node_patches_k_and_keeps_solves_exact():
         # Moving a node across its neighbours inverts an element.
         far = moved.mesh.nodes[interior[0]] + np.array([0.02, 0.02])
         moved.moved_node(interior[0], far)
+
+
+def test_moved_node_refactorizes_past_the_low_rank_limit(monkeypatch):
+    nodes, elements, on_b = unstructured(max_area=2e-5, seed=8)
+    model = fem.TissueModel.from_mesh(
+        make_mesh(nodes, elements, fixed=np.isclose(nodes[:, 1], 0.0)), "stress", T0)
+    assert model.K_free is model.K_ff
+    f = np.random.default_rng(9).normal(size=model.n_dofs)
+    model.solve_static(f)
+    interior = np.flatnonzero(~on_b)
+    one = model.moved_node(interior[0], nodes[interior[0]] + 2e-4)
+    assert one._cache["static"].lu is model._cache["static"].lu  # few DOFs: Woodbury
+    # Lower the limit to the DOFs changed so far: the next move crosses it.
+    monkeypatch.setattr(fem, "MAX_LOW_RANK_DOFS", one._cache["static"].changed.size)
+    far = interior[np.argmax(np.linalg.norm(nodes[interior] - nodes[interior[0]], axis=1))]
+    two = one.moved_node(far, nodes[far] - 2e-4)
+    assert two._cache["static"].lu is not model._cache["static"].lu  # past it: refactorized
+    assert two._cache["static"].changed.size == 0
+    u_fresh = fem.TissueModel.from_mesh(two.mesh, "stress", T0).solve_static(f)
+    assert np.abs(two.solve_static(f) - u_fresh).max() <= 1e-10 * np.abs(u_fresh).max()
