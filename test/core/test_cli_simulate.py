@@ -35,7 +35,7 @@ def test_json_matches_the_core_simulation(capsys):
 def test_png_and_gif_are_written(tmp_path, capsys):
     png, gif = tmp_path / "sim.png", tmp_path / "sim.gif"
     code = main(["simulate", "square_three_fixed_sides", *ARGS, "--png", str(png),
-                 "--animate", str(gif), "--frames", "8"])
+                 "--animate", str(gif), "--frames", "20"])
     assert code == 0
     text = capsys.readouterr().out
     assert "status: completed" in text and "max displacement" in text
@@ -43,7 +43,7 @@ def test_png_and_gif_are_written(tmp_path, capsys):
     from PIL import Image
 
     with Image.open(gif) as im:
-        assert im.n_frames >= 10  # 100 frames, one kept every 8
+        assert im.n_frames >= 5  # 100 frames, one kept every 20, and the last
 
 
 def test_stopped_insertion_exits_1_and_bad_input_exits_2(capsys):
