@@ -465,7 +465,8 @@ class TissueModel:
     element_D: np.ndarray  # (m, 3, 3) elasticity matrix per element (zeros if rigid) [Pa]
     grad: np.ndarray  # (m, 3, 2) shape function gradients [1/m]
     area: np.ndarray  # (m,) reference element areas [m^2]
-    _cache: dict = field(default_factory=dict, repr=False)
+    # Cached factorizations; init=False so dataclasses.replace() never carries a stale one.
+    _cache: dict = field(default_factory=dict, repr=False, init=False)
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -528,8 +529,15 @@ class TissueModel:
         if fixed_dofs is None:
             fixed = np.repeat(np.asarray(mesh.fixed_nodes, dtype=bool), 2)
         else:
+            try:
+                idx = np.asarray(fixed_dofs, dtype=np.int64).ravel()
+            except (TypeError, ValueError):
+                raise NeedlePlannerError("fixed_dofs", fixed_dofs, "need DOF indices") from None
+            if idx.size and (idx.min() < 0 or idx.max() >= 2 * n):
+                raise NeedlePlannerError("fixed_dofs", fixed_dofs,
+                                         f"DOF indices must lie in [0, {2 * n})")
             fixed = np.zeros(2 * n, dtype=bool)
-            fixed[np.asarray(fixed_dofs, dtype=np.int64)] = True
+            fixed[idx] = True
         fixed |= np.repeat(~used, 2)
         model = cls._build(mesh, plane, thickness, k_full, mass, fixed, float(rayleigh_alpha),
                            float(rayleigh_beta), active, ke, d_all, grad, area)
