@@ -121,6 +121,57 @@ def _locate_one_kernel(
     return -1, 0.0, 0.0, 0.0
 
 
+@numba.njit(cache=True)
+def _first_crossing_kernel(
+    py: float, pz: float, qy: float, qz: float, ba: np.ndarray, be: np.ndarray, scale: float
+) -> tuple[int, float]:  # pragma: no cover - compiled
+    dy = qy - py
+    dz = qz - pz
+    dl = math.sqrt(dy * dy + dz * dz)
+    if dl == 0.0:
+        return -1, 0.0
+    tol_len = 1e-10 * scale
+    t_tol = tol_len / dl
+    nb = ba.shape[0]
+    ts = np.empty(nb)
+    ok = np.zeros(nb, dtype=np.bool_)
+    leave = np.zeros(nb, dtype=np.bool_)
+    t_first = np.inf
+    for i in range(nb):
+        ey = be[i, 0]
+        ez = be[i, 1]
+        el = math.sqrt(ey * ey + ez * ez)
+        denom = dy * ez - dz * ey
+        if not abs(denom) > 1e-12 * dl * el:
+            continue
+        apy = ba[i, 0] - py
+        apz = ba[i, 1] - pz
+        t = (apy * ez - apz * ey) / denom
+        u = (apy * dz - apz * dy) / denom
+        u_tol = tol_len / el
+        if t < -t_tol or t > 1.0 + t_tol or u < -u_tol or u > 1.0 + u_tol:
+            continue
+        tc = min(max(t, 0.0), 1.0)
+        leaving = denom > 0.0
+        if not leaving and not tc > t_tol:
+            continue
+        ok[i] = True
+        leave[i] = leaving
+        ts[i] = tc
+        if tc < t_first:
+            t_first = tc
+    best = -1
+    best_leave = False
+    for i in range(nb):
+        if ok[i] and ts[i] <= t_first + t_tol:
+            if best < 0 or (leave[i] and not best_leave):
+                best = i
+                best_leave = leave[i]
+    if best < 0:
+        return -1, 0.0
+    return best, ts[best]
+
+
 def barycentric(triangle: np.ndarray, point: np.ndarray) -> np.ndarray:
     """Barycentric coordinates ``(3,)`` of ``point`` in the triangle ``(3, 2)`` (any point)."""
     a, b, c = np.asarray(triangle, dtype=np.float64)
@@ -340,6 +391,20 @@ class PointLocator:
         return out
 
     def first_boundary_crossing(self, p: np.ndarray, q: np.ndarray) -> tuple[int, float] | None:
+        """First boundary edge the segment ``p -> q`` crosses, as ``(edge_index, t)``.
+
+        numba kernel; :meth:`first_boundary_crossing_numpy` is its plain-numpy twin, whose
+        docstring gives the rules.
+        """
+        e, t = _first_crossing_kernel(float(p[0]), float(p[1]), float(q[0]), float(q[1]),
+                                      self._ba, self._be, self._scale)
+        if e < 0:
+            return None
+        return int(e), float(t)
+
+    def first_boundary_crossing_numpy(
+        self, p: np.ndarray, q: np.ndarray
+    ) -> tuple[int, float] | None:
         """First boundary edge the segment ``p -> q`` crosses, as ``(edge_index, t)``.
 
         ``edge_index`` indexes ``mesh.boundary_edges`` (so ``mesh.boundary_edge_fixed`` tells

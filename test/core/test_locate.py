@@ -194,3 +194,26 @@ def test_first_of_several_crossings():
     assert t == pytest.approx(0.25, rel=1e-12)
     assert m.boundary_edge_fixed[edge]
     assert not m.boundary_edge_fixed[hits[1][0]]
+
+
+def test_crossing_kernel_and_numpy_twin_agree(tri_mesh, locator):
+    rng = np.random.default_rng(7)
+    lo = tri_mesh.nodes.min(axis=0) - 0.01
+    hi = tri_mesh.nodes.max(axis=0) + 0.01
+    p = rng.uniform(lo, hi, (3000, 2))
+    q = p + rng.normal(0.0, 0.02, (3000, 2))
+    # also segments through boundary nodes and from boundary nodes
+    b = tri_mesh.nodes[tri_mesh.boundary_edges[:, 0]]
+    c = tri_mesh.nodes.mean(axis=0)
+    p = np.vstack([p, c + 0.0 * b, b, b])
+    q = np.vstack([q, 2 * b - c, b + 0.01 * (b - c), b - 0.01 * (b - c)])
+    n_hit = 0
+    for a, z in zip(p, q):
+        fast = locator.first_boundary_crossing(a, z)
+        ref = locator.first_boundary_crossing_numpy(a, z)
+        assert (fast is None) == (ref is None)
+        if fast is not None:
+            n_hit += 1
+            assert fast[0] == ref[0]
+            assert fast[1] == pytest.approx(ref[1], abs=1e-15)
+    assert n_hit > 1000
