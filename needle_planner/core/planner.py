@@ -804,8 +804,9 @@ def _through_target(
 
     Newton on the signed lateral offset ``h`` of the target from the path (at the nearest
     path point); translating the path by ``dy`` changes ``h`` by ``q_z dy`` (the paper's
-    path-transform derivative), exact for a flat entry boundary. Returns None if no y0 within
-    the limits puts the path through the target.
+    path-transform derivative), exact for a flat entry boundary. Where the solution lies
+    beyond a y0 limit the clipped y0 is kept if its path still enters the target disk of
+    radius ``FINE_AIM * eps_t``; otherwise None.
     """
     ctx.check_time()
     lim = ctx.problem.limits
@@ -830,7 +831,7 @@ def _through_target(
         y0 = y_new
     path, s = model.path(y0, theta)
     hit = path_first_within(path, s, t, FINE_AIM * ctx.eps_t)
-    if hit is None or path_point_nearest(path, s, t).distance > 1e-3 * ctx.eps_t:
+    if hit is None:  # (a y0 clipped at a limit may still pass close enough)
         return None
     margin = max(0.02 * ctx.eps_o, 1e-5) if len(ctx.obstacles) else 0.0
     _, cmin = violation_integral(path, s, ctx.obstacles, ctx.eps_o, ctx.sample_step, depth=hit[0])
@@ -869,17 +870,18 @@ def _refine_on_model(
         prev = centre
         y_warm = x0[0] if centre is None else centre.y0
         k = 1
+        found = centre is not None
         while True:
             th = th0 + direction_sign * k * step
-            if th < lim.theta_min - 1e-15 or th > lim.theta_max + 1e-15:
+            if th < lim.theta_min - step or th > lim.theta_max + step:
                 break
             cur = at(th, y_warm)
             if cur is not None:
                 y_warm = cur.y0
+                found = True
             worse = cur is None or (prev is not None and cur.d > prev.d and cur.slack >= 0)
-            if k >= 4 and worse:
-                break
-            if k >= 40:
+            # at least a grid cell each way, two if nothing reaches the target yet
+            if (k >= 4 and worse and found) or (k >= 8 and not found) or k >= 40:
                 break
             prev = cur
             k += 1
