@@ -72,9 +72,7 @@ def examples(fraction: float) -> int:
 NON_FINITE = st.sampled_from([math.nan, math.inf, -math.inf])
 EXTREME = st.sampled_from([0.0, -0.0, 1e-300, -1e-300, 5e-324, 1e300, -1e300, 1.7e308,
                            -1.7e308, 1e9, -1e9, 1e6])
-#: an int that does not fit a float: a known bug (OverflowError escapes geometry and scene), so
-#: it is kept out of :data:`JUNK` and exercised by strict-xfail tests of its own; put it back
-#: into JUNK when those tests pass
+#: an int that does not fit a float (OverflowError escaped geometry and scene: fixed)
 BIG_INT = 10**400
 #: values that are not numbers at all
 JUNK = st.one_of(
@@ -85,6 +83,7 @@ JUNK = st.one_of(
     st.dictionaries(st.text(max_size=3), st.integers(), max_size=2),
     st.just(1j),
     st.just(b"\x00\xff"),
+    st.just(BIG_INT),
 )
 
 
@@ -121,7 +120,9 @@ def star_polygon(draw, center=(0.0, 0.0), r_min: float = 0.2, r_max: float = 1.0
     n = draw(st.integers(n_min, n_max))
     angles = np.sort(np.array(draw(st.lists(floats_in(0.0, 2 * math.pi - 1e-3), min_size=n,
                                             max_size=n, unique=True))))
-    if np.min(np.diff(np.concatenate([angles, [angles[0] + 2 * math.pi]]))) < 1e-2:
+    gaps = np.diff(np.concatenate([angles, [angles[0] + 2 * math.pi]]))
+    if gaps.min() < 1e-2 or gaps.max() > 0.9 * math.pi:
+        # sorted angles around the centre give a simple polygon only if no gap reaches pi
         angles = np.linspace(0.0, 2 * math.pi, n, endpoint=False)
     radii = np.array(draw(st.lists(floats_in(r_min, r_max), min_size=n, max_size=n)))
     pts = np.column_stack([np.sin(angles), np.cos(angles)]) * radii[:, None] * scale

@@ -89,10 +89,8 @@ def test_huge_coordinates_give_a_documented_answer(coord):
         _check_normalized(out, raw)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "geometry.normalize_polygon_with_index: np.array(points, float64) raises OverflowError "
-    "for an int beyond float range (10**400); it should raise the error class (helper B)"))
 def test_integer_too_large_for_a_float_is_a_documented_error():
+    # fuzz finding (fixed): OverflowError escaped np.array(points, float64)
     with pytest.raises(InvalidSceneError):
         normalize_polygon([[BIG_INT, 0], [1, 0], [0, 1]], KEY)
 
@@ -102,11 +100,8 @@ def _circle(n: int) -> np.ndarray:
     return np.column_stack([np.sin(-t), np.cos(-t)])  # CCW in (y, z)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "geometry.normalize_polygon_with_index builds the k x k cross-product array `spread` "
-    "(7.3 TiB for 1e6 vertices -> MemoryError); needs an O(k) zero-area test and/or a vertex "
-    "cap raising ModelTooLargeError/InvalidSceneError (helper B)"))
 def test_million_vertex_polygon_is_refused_or_handled_in_bounded_time():
+    # fuzz finding (fixed): a k x k collinearity array made 1e6 vertices a 7.3 TiB MemoryError
     raw = _circle(10**6)
     try:
         out = normalize_polygon(raw, KEY)

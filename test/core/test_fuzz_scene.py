@@ -20,6 +20,7 @@ from hypothesis import given, note, settings
 from hypothesis import strategies as st
 from strategies import (
     BIG_INT,
+    PROFILE,
     base_scene,
     examples,
     floats_in,
@@ -89,14 +90,12 @@ def test_mutated_scene_is_a_valid_scene_or_a_documented_error(d_edited):
 def test_not_a_mapping_is_refused(value):
     with pytest.raises(InvalidSceneError) as info:
         sc.scene_from_dict(value)
-    assert info.value.key_path == ""
+    assert info.value.key_path == "<scene>"
 
 
-@pytest.mark.xfail(strict=True, raises=OverflowError, reason=(
-    "scene._number / _integer: float(10**400) raises OverflowError, caught only as "
-    "TypeError/ValueError; should be InvalidSceneError 'must be a number' (helper B)"))
 @pytest.mark.parametrize("block", ["needle", "insertion", "tissue.material", "tolerances"])
 def test_integer_beyond_float_range_in_any_number_field(block):
+    # fuzz finding (fixed): float(10**400) raised OverflowError out of scene._number
     d = base_scene()
     node = d
     for p in block.split("."):
@@ -131,30 +130,18 @@ def test_yaml_with_python_tags_is_refused_and_never_executed(tmp_path, template)
     assert not canary.exists()
 
 
-def _utf8(data: bytes) -> bool:
-    try:
-        data.decode("utf-8")
-    except UnicodeDecodeError:
-        return False
-    return True
-
-
-@given(st.binary(max_size=300).filter(_utf8))
+@given(st.binary(max_size=300))
 @settings(max_examples=examples(1.0))
-def test_arbitrary_utf8_bytes_give_a_scene_error(tmp_path_factory, data):
-    # (bytes that are not UTF-8: see the strict-xfail test below, a known bug)
+def test_arbitrary_bytes_give_a_scene_error(tmp_path_factory, data):
     path = tmp_path_factory.mktemp("bytes") / "junk.yaml"
     path.write_bytes(data)
     with pytest.raises(InvalidSceneError):
         sc.load_scene(path)
 
 
-@pytest.mark.xfail(strict=True, raises=UnicodeDecodeError, reason=(
-    "scene.load_scene: p.read_text(encoding='utf-8') raises UnicodeDecodeError for a file "
-    "that is not UTF-8 (a corrupt or binary scene file); only OSError is caught -> should be "
-    "InvalidSceneError('<file>', path, 'not UTF-8 text') (helper B)"))
 @pytest.mark.parametrize("data", [b"\x80", b"name: \xff\xfe\n", b"\x89PNG\r\n\x1a\n\x00"])
 def test_file_that_is_not_utf8_gives_a_scene_error(tmp_path, data):
+    # fuzz finding (fixed): UnicodeDecodeError escaped load_scene
     path = tmp_path / "binary.yaml"
     path.write_bytes(data)
     with pytest.raises(InvalidSceneError) as info:
@@ -216,12 +203,24 @@ def test_yaml_alias_bomb_is_refused(tmp_path, levels):
 # --------------------------------------------------------------------------------------------
 # hostile sizes
 # --------------------------------------------------------------------------------------------
-@pytest.mark.xfail(strict=True, reason=(
-    "scene -> geometry.normalize_polygon_with_index: the k x k collinearity array makes a "
-    "1e6-vertex tissue.boundary raise MemoryError (helper B: O(k) test or vertex cap)"))
-def test_million_vertex_boundary_is_refused_or_accepted_without_memory_error():
+def _circle_scene(n: int) -> dict:
     d = base_scene()
-    t = np.linspace(0.0, 2.0 * math.pi, 10**6, endpoint=False)
+    t = np.linspace(0.0, 2.0 * math.pi, n, endpoint=False)
+    d["tissue"]["boundary"] = (0.02 * np.column_stack([-np.sin(t), np.cos(t)])).tolist()
+    d["tissue"]["regions"] = []
+    d["tissue"]["fixed_edges"] = [0]
+    return d
+
+
+#: 1e6 vertices take ~16 s in scene_from_dict (a Python loop over the boundary edges in
+#: scene._parse_tissue), so the bounded profiles use 2e5 and ``thorough`` the full 1e6
+HOSTILE_VERTICES = 10**6 if PROFILE == "thorough" else 2 * 10**5
+
+
+def test_million_vertex_boundary_is_refused_or_accepted_without_memory_error():
+    # fuzz finding (fixed): the k x k collinearity array made this a MemoryError
+    d = base_scene()
+    t = np.linspace(0.0, 2.0 * math.pi, HOSTILE_VERTICES, endpoint=False)
     d["tissue"]["boundary"] = (0.02 * np.column_stack([-np.sin(t), np.cos(t)])).tolist()
     d["tissue"]["regions"] = []
     d["tissue"]["fixed_edges"] = [0]
@@ -231,12 +230,22 @@ def test_million_vertex_boundary_is_refused_or_accepted_without_memory_error():
         pass
 
 
+@pytest.mark.xfail(strict=True, reason=(
+    "mesh.estimate_node_count ignores the polygon vertices (97 nodes estimated for a "
+    "3e5-vertex boundary), so mesh.max_nodes does not refuse it up front; build_mesh then "
+    "reaches _pslg, whose point_in_polygon(mids, boundary) builds a (segments x edges) array "
+    "(84 GiB for 3e5 vertices) -> MemoryError. Count the PSLG vertices in the estimate "
+    "(helper B)"))
+def test_boundary_with_more_vertices_than_max_nodes_is_refused_up_front():
+    s = sc.scene_from_dict(_circle_scene(10**4))
+    assert s.mesh.max_nodes == 4000
+    # the up-front estimate must know the mesh has at least the boundary's 1e4 vertices
+    assert estimate_node_count(s) >= 10**4
+
+
 @pytest.mark.parametrize("max_element_area", [
     1e-9, 1e-12, 1e-20, 1e-300,
-    pytest.param(5e-324, marks=pytest.mark.xfail(strict=True, raises=ZeroDivisionError, reason=(
-        "mesh.estimate_node_count: MEAN_AREA_FRACTION * 5e-324 underflows to 0 -> "
-        "ZeroDivisionError; divide by the area first or refuse areas below a floor (helper B)"
-    ))),
+    5e-324,
 ])
 def test_tiny_elements_are_refused_up_front_by_the_node_estimate(max_element_area):
     d = base_scene()
