@@ -93,10 +93,32 @@ def test_render_module_imports_no_matplotlib_and_draws_displacement(tmp_path):
     fig, ax = render.new_figure()
     coll = render.draw_mesh(ax, m, displacement=u, color_by="displacement")
     mags = np.asarray(coll.get_array())
-    assert mags.shape == (m.n_elements,) and mags.max() == pytest.approx(1e-3 * (2 * 0.02 + 0.015) / 3 / 0.02)
+    assert mags.shape == (m.n_elements,)
+    assert mags.max() == pytest.approx(1e-3 * (2 * 0.02 + 0.015) / 3 / 0.02)
     verts = coll.get_paths()[0].vertices[:3]
     np.testing.assert_allclose(verts, m.nodes[m.elements[0]] + u.reshape(-1, 2)[m.elements[0]])
     with pytest.raises(ValueError):
         render.draw_mesh(ax, m, color_by="stress")
     p = render.save_figure(fig, tmp_path / "d.png")
     assert p.stat().st_size > 1000
+
+
+def test_draw_scene_without_mesh_shows_every_part(tmp_path):
+    from matplotlib.patches import Polygon
+
+    from needle_planner.core import render
+
+    s = load_scene(find_scene("prostate_sagittal"))
+    fig, ax = render.new_figure()
+    render.draw_scene(ax, s)
+    polys = [p for p in ax.patches if isinstance(p, Polygon)]
+    # tissue + 3 regions + 3 obstacles
+    assert len(polys) == 1 + len(s.tissue.regions) + len(s.obstacles)
+    red = [p for p in polys if np.allclose(p.get_edgecolor()[:3], (0.839, 0.153, 0.157),
+                                           atol=1e-2)]
+    assert len(red) == len(s.obstacles)
+    labels = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert "target" in labels and "obstacles" in labels and "fixed edges" in labels
+    assert ax.get_xlabel() == "y [m]" and ax.get_ylabel().startswith("z [m]")
+    assert ax.get_ylim()[0] < ax.get_ylim()[1]  # z upward
+    render.save_figure(fig, tmp_path / "scene.png")
