@@ -59,7 +59,9 @@ def test_executed_plan_gives_valid_markers_ending_at_the_simulated_tip(simulatio
     res = spin(client.call_async(ExecutePlan.Request(plan=PLAN)), 120.0)
     assert res.status == Status.SUCCESS and res.success, res.message
     _settle(spin)
-    assert len(markers.arrays) == res.frames
+    # ~/markers keeps the last array only (depth 1, like RViz needs): a busy subscriber may
+    # miss intermediate frames, never the last one (reliable)
+    assert 1 <= len(markers.arrays) <= res.frames
 
     # the same plan in the core gives the same tip
     core = NeedleSimulator.from_scene(SCENE).simulate(
