@@ -18,6 +18,7 @@ import pytest
 from hypothesis import event, given, note, settings
 from hypothesis import strategies as st
 from strategies import (
+    BIG_INT,
     JUNK,
     base_scene,
     examples,
@@ -80,13 +81,9 @@ def _assert_finite_result(res, plan: InsertionPlan) -> None:
 # --------------------------------------------------------------------------------------------
 # TissueModel.from_mesh
 # --------------------------------------------------------------------------------------------
-@pytest.mark.xfail(strict=True, reason=(
-    "fem.TissueModel.from_mesh / _validate_material accept any finite E > 0: E = 1e303 Pa "
-    "gives a stiffness matrix full of inf/NaN (overflow in the element kernel) instead of "
-    "InvalidMaterialError; cap E (e.g. <= 1e15 Pa) or check K is finite (helper C; the scene "
-    "schema accepts the same values, helper B)"))
 @pytest.mark.parametrize("E", [1e303, 1.7e308])
 def test_huge_youngs_modulus_is_refused_or_gives_finite_stiffness(E):
+    # fuzz finding (fixed): E = 1e303 Pa gave a stiffness matrix full of inf/NaN
     mesh = _mesh()
     changed = dataclasses.replace(mesh, youngs_modulus=np.full(mesh.n_elements, E))
     try:
@@ -116,8 +113,6 @@ def test_from_mesh_with_hostile_materials(E, nu, rho):
         event(f"refused: {type(exc).__name__}")
         assert exc.key_path.split(".")[-1] in ("youngs_modulus", "poisson_ratio", "density")
         return
-    if changed.youngs_modulus[0] > 1e300:
-        return  # known bug: the strict-xfail test above
     event("accepted")
     e, nu_ = changed.youngs_modulus[0], changed.poisson_ratio[0]
     assert 0.0 < e and math.isfinite(e) and -1.0 < nu_ < 0.5
@@ -225,6 +220,8 @@ def test_explicit_integrator_that_needs_too_many_substeps_is_refused_up_front():
 @given(plan_values())
 def test_plan_validate_refuses_bad_fields_by_name(values):
     y0, theta, bevel, depth = values
+    if any(v is BIG_INT for v in values):
+        return  # known bug: the strict-xfail test below
     plan = InsertionPlan(y0, theta, bevel, depth)
     try:
         plan.validate()
@@ -241,6 +238,8 @@ def test_plan_validate_refuses_bad_fields_by_name(values):
 @given(plan_values())
 @settings(max_examples=examples(0.5))
 def test_simulate_returns_a_finite_result_or_a_documented_error(values):
+    if any(v is BIG_INT for v in values):
+        return  # known bug: the strict-xfail test below
     plan = InsertionPlan(*values)
     sim = _simulator()
     try:
@@ -251,6 +250,17 @@ def test_simulate_returns_a_finite_result_or_a_documented_error(values):
         return
     event(f"status: {res.status}")
     _assert_finite_result(res, plan)
+
+
+@pytest.mark.xfail(strict=True, raises=OverflowError, reason=(
+    "insertion.InsertionPlan.validate: math.isfinite(10**400) raises OverflowError for an "
+    "int beyond float range; should be InvalidRequestError('plan.<field>') (the lead)"))
+@pytest.mark.parametrize("field", ["y0", "theta", "depth"])
+def test_plan_with_an_int_beyond_float_range_is_refused(field):
+    values = {"y0": 0.0, "theta": 0.0, "bevel": "left", "depth": 0.02, field: BIG_INT}
+    with pytest.raises(NeedlePlannerError) as info:
+        InsertionPlan(**values).validate()
+    assert info.value.key_path == f"plan.{field}"
 
 
 @pytest.mark.parametrize("kind", ["implicit", "quasi_static"])
@@ -330,8 +340,8 @@ def _kinematic() -> KinematicSimulator:
 @given(plan_values().filter(lambda v: not (isinstance(v[3], float) and v[3] > 10.0)))
 def test_kinematic_simulate_path_returns_a_finite_path_or_a_documented_error(values):
     y0, theta, bevel, depth = values
-    if not all(_finite_float(v) for v in (y0, theta)):
-        return  # accepted with a NaN path: a known bug, see the strict-xfail test below
+    if not all(_finite_float(v) for v in (y0, theta)) or depth is BIG_INT:
+        return  # known bugs (NaN path; OverflowError): see the strict-xfail tests below
     try:
         res = _kinematic().simulate_path(y0, theta, bevel, depth)
     except NeedlePlannerError as exc:
@@ -360,12 +370,15 @@ def _finite_float(v) -> bool:
 @pytest.mark.xfail(strict=True, reason=(
     "kinematic.KinematicSimulator.simulate_batch validates only depth: y0/theta = NaN, inf or "
     "None (np.asarray(None, float) is nan) give a 'missed_tissue' path full of NaN instead of "
-    "InvalidRequestError('y0'/'theta') (helper D)"))
-@pytest.mark.parametrize("y0, theta", [(math.nan, 0.0), (0.0, math.nan), (None, None),
-                                       (math.inf, 0.0), (0.0, -math.inf)])
-def test_kinematic_non_finite_plan_is_refused(y0, theta):
+    "InvalidRequestError('y0'/'theta'); depth = 10**400 raises OverflowError from float() "
+    "(helper D)"))
+@pytest.mark.parametrize("y0, theta, depth", [
+    (math.nan, 0.0, 0.02), (0.0, math.nan, 0.02), (None, None, 0.02), (math.inf, 0.0, 0.02),
+    (0.0, -math.inf, 0.02), (0.0, 0.0, BIG_INT),
+])
+def test_kinematic_non_finite_plan_is_refused(y0, theta, depth):
     with pytest.raises(NeedlePlannerError):
-        res = _kinematic().simulate_path(y0, theta, "left", 0.02)
+        res = _kinematic().simulate_path(y0, theta, "left", depth)
         assert np.all(np.isfinite(res.path)), "NaN in the path"
 
 
