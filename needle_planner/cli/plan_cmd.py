@@ -116,7 +116,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         _print_text(result)
     if args.png:
-        write_png(args.png, scene, planner, result, problem.target)
+        write_png(args.png, scene, planner, result, problem.target, problem.obstacles)
     if result.status >= PlanStatus.INVALID_TARGET_OUTSIDE_TISSUE:
         return 2
     return 0 if result.feasible else 1
@@ -143,80 +143,62 @@ BEVEL_COLORS = {"left": "tab:blue", "right": "tab:red"}
 
 
 def write_png(
-    path: str, scene: Any, planner: ScenePlanner, result: PlanResult, target: Any
+    path: str, scene: Any, planner: ScenePlanner, result: PlanResult, target: Any,
+    obstacles: Any = None,
 ) -> None:
     """Draw the plan: tissue, planned needle(s), target, obstacles and insertion limits.
 
     The tissue is drawn deformed by the best plan when the simulator is the tissue simulation
-    (the plan is simulated once more for its displacement field); every bevel's verified path
-    is drawn in the material frame (dotted when infeasible).
+    (the plan is simulated once more for its displacement field and world-frame needle);
+    every bevel's verified path is drawn in the material frame (dotted when infeasible).
     """
-    import matplotlib
+    from dataclasses import replace
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
 
-    try:
-        from needle_planner.core import render
-    except ImportError:  # pragma: no cover - render lands with the scene module
-        render = None
-    if render is not None:
-        fig, ax = render.new_figure()
-    else:
-        fig, ax = plt.subplots(figsize=(7, 6))
+    from needle_planner.core import render
+
+    shown = replace(
+        scene,
+        target=None if target is None else np.asarray(target, dtype=float),
+        obstacles=scene.obstacles if obstacles is None else tuple(obstacles),
+    )
+    fig, ax = render.new_figure()
     sim = planner.simulator
-    deformed = False
-    if render is not None:
-        render.draw_scene(ax, scene, mesh=None)
-        if result.plan is not None and hasattr(sim, "simulate") and hasattr(sim, "mesh"):
-            from needle_planner.core.insertion import InsertionPlan
+    mesh, displacement, needle_world = None, None, None
+    if result.plan is not None and hasattr(sim, "simulate") and hasattr(sim, "mesh"):
+        from needle_planner.core.insertion import InsertionPlan
 
-            p = result.plan
-            full = sim.simulate(InsertionPlan(p.y0, p.theta, p.bevel, p.d))
-            render.draw_mesh(ax, sim.mesh, displacement=full.displacement,
-                             color_by="displacement")
-            ax.plot(full.needle_world[:, 0], full.needle_world[:, 1], "-", color="k", lw=2.0,
-                    label=f"needle ({p.bevel}, deformed tissue)")
-            deformed = True
-    else:
-        _draw_scene_basic(ax, scene)
+        p = result.plan
+        full = sim.simulate(InsertionPlan(p.y0, p.theta, p.bevel, p.d))
+        mesh, displacement, needle_world = sim.mesh, full.displacement, full.needle_world
+    render.draw_scene(ax, shown, mesh=mesh, displacement=displacement,
+                      color_by="displacement" if mesh is not None else "region", legend=False)
+    handles: list[Any] = []
+    if needle_world is not None:
+        handles += ax.plot(needle_world[:, 0], needle_world[:, 1], "-", color="k", lw=2.0,
+                           label=f"needle ({result.plan.bevel}), deformed tissue")
     for b, v in result.per_bevel.items():
         if v.plan is None or len(v.path) == 0:
             continue
-        style = "-" if v.feasible else ":"
-        ax.plot(v.path[:, 0], v.path[:, 1], style, color=BEVEL_COLORS[b], lw=1.4,
-                label=f"{b}: d = {v.plan.d * 1e3:.1f} mm{'' if v.feasible else ' (infeasible)'}"
-                + (" (material)" if deformed else ""))
-    t = np.asarray(target if target is not None else (), dtype=float)
-    lim = scene.insertion
-    ax.plot([lim.y_min, lim.y_max], [lim.z0, lim.z0], "-", color="tab:green", lw=3,
-            label="insertion limits")
-    ray = 0.15 * lim.d_max
-    for y in (lim.y_min, lim.y_max):
-        for th in (lim.theta_min, lim.theta_max):
-            ax.plot([y, y + ray * math.sin(th)], [lim.z0, lim.z0 + ray * math.cos(th)],
-                    "-", color="tab:green", lw=0.8)
-    if t.shape == (2,):
-        ax.plot(t[0], t[1], "*", color="gold", mec="k", ms=14, label="target")
-    ax.set_aspect("equal")
-    ax.set_xlabel("y [m]")
-    ax.set_ylabel("z [m]")
+        note = "" if v.feasible else " (infeasible)"
+        handles += ax.plot(v.path[:, 0], v.path[:, 1], "-" if v.feasible else ":",
+                           color=BEVEL_COLORS[b], lw=1.4,
+                           label=f"{b} bevel plan, d = {v.plan.d * 1e3:.1f} mm{note}")
+    handles.append(Patch(facecolor=render.OBSTACLE_COLOUR, alpha=0.35,
+                         edgecolor=render.OBSTACLE_COLOUR, label="obstacles"))
+    handles.append(Line2D([], [], color=render.INSERTION_COLOUR, lw=4.0,
+                          label="insertion segment, theta limits"))
+    handles.append(Line2D([], [], marker="x", ms=8, mew=2.0, color=render.TARGET_COLOUR,
+                          ls="none", label="target"))
+    ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.02, 1.0) if mesh is None
+              else (0.0, -0.12), fontsize="small", frameon=False)
     ax.set_title(f"{scene.name}: {result.status.name}, {result.method} method, "
                  f"{result.simulations} simulations, {result.wall_time_s:.2f} s", fontsize=9)
-    ax.legend(loc="lower right", fontsize=7)
-    if render is not None:
-        render.save_figure(fig, path)
-    else:
-        fig.savefig(path, dpi=120)
+    render.save_figure(fig, path)
+    import matplotlib.pyplot as plt
+
     plt.close(fig)
 
 
-def _draw_scene_basic(ax: Any, scene: Any) -> None:
-    b = np.vstack([scene.tissue.boundary, scene.tissue.boundary[:1]])
-    ax.plot(b[:, 0], b[:, 1], "-", color="0.3", lw=1.0)
-    for r in scene.tissue.regions:
-        p = np.vstack([r.polygon, r.polygon[:1]])
-        ax.fill(p[:, 0], p[:, 1], color="0.6" if r.material.rigid else "0.85", alpha=0.6)
-    for o in scene.obstacles:
-        p = np.vstack([o, o[:1]])
-        ax.fill(p[:, 0], p[:, 1], color="tab:purple", alpha=0.5)
