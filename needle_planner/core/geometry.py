@@ -22,6 +22,8 @@ logger = logging.getLogger(__name__)
 
 #: relative tolerance (times the polygon's bounding-box diagonal) for "on the boundary"
 BOUNDARY_RTOL = 1e-9
+#: point x edge work arrays are built in chunks of at most this many entries (memory bound)
+CHUNK_ENTRIES = 2_000_000
 
 
 # --------------------------------------------------------------------------------------------
@@ -223,6 +225,11 @@ def point_in_polygon(points: Any, polygon: np.ndarray, tol: float | None = None)
     poly = np.asarray(polygon, dtype=np.float64)
     if tol is None:
         tol = BOUNDARY_RTOL * polygon_scale(poly)
+    chunk = max(1, CHUNK_ENTRIES // max(poly.shape[0], 1))
+    if pts.shape[0] > chunk:
+        result = np.concatenate([point_in_polygon(pts[i:i + chunk], poly, tol)
+                                 for i in range(0, pts.shape[0], chunk)])
+        return result[0] if single else result
     a = poly
     b = np.roll(poly, -1, axis=0)
     py = pts[:, 0:1]
@@ -258,7 +265,11 @@ def distance_to_boundary(points: Any, polygon: np.ndarray) -> np.ndarray:
     """Distance [m] from each point to the polygon's boundary, shape ``(k,)`` (or scalar)."""
     pts = np.asarray(points, dtype=np.float64)
     poly = np.asarray(polygon, dtype=np.float64)
-    d = point_segment_distance(np.atleast_2d(pts), poly, np.roll(poly, -1, axis=0)).min(axis=1)
+    p2 = np.atleast_2d(pts)
+    b = np.roll(poly, -1, axis=0)
+    chunk = max(1, CHUNK_ENTRIES // max(poly.shape[0], 1))
+    d = np.concatenate([point_segment_distance(p2[i:i + chunk], poly, b).min(axis=1)
+                        for i in range(0, p2.shape[0], chunk)])
     return d[0] if pts.ndim == 1 else d
 
 

@@ -229,6 +229,36 @@ def _ordered_boundary(elements: np.ndarray, start_node: int) -> np.ndarray:
     return np.asarray(ordered, dtype=np.int64)
 
 
+def _boundary_edge_sources(nodes: np.ndarray, bedges: np.ndarray,
+                           boundary: np.ndarray) -> np.ndarray:
+    """Polygon edge each mesh boundary edge lies on (``bedges`` chained CCW from vertex 0).
+
+    Walks the loop: the polygon vertices are mesh nodes in the same CCW order, so the mesh
+    edges between the nodes of polygon vertices ``j`` and ``j + 1`` lie on polygon edge ``j``
+    (O(b)). Falls back to the nearest polygon edge of each edge midpoint if a polygon vertex
+    is not a node.
+    """
+    from scipy.spatial import cKDTree
+
+    from needle_planner.core.geometry import point_segment_distance, polygon_scale
+
+    k = boundary.shape[0]
+    loop = bedges[:, 0]
+    dist, pos = cKDTree(nodes[loop]).query(boundary, k=1)
+    if np.all(dist <= 1e-9 * polygon_scale(boundary)) and pos[0] == 0 and np.all(
+            np.diff(pos) > 0):
+        source = np.zeros(loop.size, dtype=np.int64)
+        source[pos[1:]] = 1
+        return np.cumsum(source)
+    mids = 0.5 * (nodes[bedges[:, 0]] + nodes[bedges[:, 1]])
+    ends = np.roll(boundary, -1, axis=0)
+    chunk = max(1, 2_000_000 // k)
+    return np.concatenate([
+        np.argmin(point_segment_distance(mids[i:i + chunk], boundary, ends), axis=1)
+        for i in range(0, mids.shape[0], chunk)
+    ])
+
+
 def assemble_mesh(
     nodes: np.ndarray,
     elements: np.ndarray,
@@ -258,7 +288,7 @@ def assemble_mesh(
     regions : sequence of Region
         Tissue types; later entries win.
     """
-    from needle_planner.core.geometry import point_in_polygon, point_segment_distance
+    from needle_planner.core.geometry import point_in_polygon
 
     nodes = np.ascontiguousarray(nodes, dtype=np.float64)
     elements = np.array(elements, dtype=np.int64)
@@ -281,10 +311,7 @@ def assemble_mesh(
 
     start = int(np.argmin(np.hypot(*(nodes - boundary[0]).T)))
     bedges = _ordered_boundary(elements, start)
-    mids = 0.5 * (nodes[bedges[:, 0]] + nodes[bedges[:, 1]])
-    source = np.argmin(
-        point_segment_distance(mids, boundary, np.roll(boundary, -1, axis=0)), axis=1
-    )
+    source = _boundary_edge_sources(nodes, bedges, boundary)
     edge_fixed = np.isin(source, np.asarray(list(fixed_edges), dtype=np.int64))
 
     fixed = np.zeros(nodes.shape[0], dtype=bool)
@@ -497,7 +524,7 @@ def _pslg(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
     import shapely
     from scipy.spatial import cKDTree
 
-    from needle_planner.core.geometry import point_in_polygon, polygon_scale
+    from needle_planner.core.geometry import polygon_scale
 
     boundary = scene.tissue.boundary
     polys = [boundary] + [r.polygon for r in scene.tissue.regions] + list(scene.obstacles)
@@ -535,7 +562,9 @@ def _pslg(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
     pairs = flat.reshape(-1, 2, 2)
     # keep segments inside the closed boundary
     mids = pairs.mean(axis=1)
-    inside = point_in_polygon(mids, boundary, tol=4.0 * grid)
+    outer_tol = shapely.Polygon(boundary).buffer(4.0 * grid)
+    shapely.prepare(outer_tol)
+    inside = shapely.contains_xy(outer_tol, mids[:, 0], mids[:, 1])
     pairs = pairs[inside]
     verts, inverse = np.unique(pairs.reshape(-1, 2), axis=0, return_inverse=True)
     seg = inverse.reshape(-1, 2)
@@ -589,8 +618,8 @@ def estimate_node_count(scene: Scene) -> int:
     """Up-front estimate of the number of nodes ``build_mesh(scene)`` will make.
 
     Regular meshes: exact. Triangle meshes: (area at each size) / (``MEAN_AREA_FRACTION`` x
-    max element area) elements, half as many nodes plus a boundary term; in practice 1.1-1.5x
-    the actual count.
+    max element area) elements, half as many nodes plus a boundary term, plus every input
+    polygon vertex; in practice 1.1-1.5x the actual count.
     """
     import shapely
 
@@ -615,7 +644,11 @@ def estimate_node_count(scene: Scene) -> int:
     elements += outer.difference(covered).area / spec.max_element_area / MEAN_AREA_FRACTION
     if not (math.isfinite(elements) and elements < 2.0 * UNBOUNDED_NODES):
         return UNBOUNDED_NODES
-    return min(int(math.ceil(0.5 * elements + 2.0 * math.sqrt(elements))) + 3, UNBOUNDED_NODES)
+    # every input vertex is a node too (a finely drawn outline can outnumber the size field)
+    vertices = sum(p.shape[0] for p in [b] + [r.polygon for r in scene.tissue.regions]
+                   + list(scene.obstacles))
+    est = int(math.ceil(0.5 * elements + 2.0 * math.sqrt(elements))) + 3 + vertices
+    return min(est, UNBOUNDED_NODES)
 
 
 def _zone_targets(nodes: np.ndarray, elements: np.ndarray, global_area: float,
