@@ -497,6 +497,7 @@ class _Context:
         self.best: dict[str, _Candidate] = {}
         self.sample_step = default_sample_step(obstacles, self.eps_o)
         self.grid_dtheta = math.radians(1.0)
+        self.exact_depth = bool(getattr(simulator, "tip_at_depth", False))
 
     def elapsed(self) -> float:
         return time.perf_counter() - self.t0
@@ -543,12 +544,24 @@ class _Context:
             raise _StopError(PlanStatus.CANCELLED)
 
     def assess(self, path: np.ndarray, s: np.ndarray) -> tuple[float, float, float, float]:
-        """(d implied, tip error, violation integral, min clearance) of a path."""
+        """(d implied, tip error, violation integral, min clearance) of a simulated path.
+
+        ``d`` is the arc length of the path point nearest the target, on segments when the
+        simulator ends an insertion exactly there (``tip_at_depth``); otherwise (the tissue
+        simulation, whose tip at a depth between two cut vertices is not on the segment
+        joining them) the nearest path vertex, so re-simulating to ``d`` ends at that point.
+        """
         near = path_point_nearest(path, s, self.target)
+        d, err = near.d, near.distance
+        if not self.exact_depth:
+            dist = np.hypot(path[:, 0] - self.target[0], path[:, 1] - self.target[1])
+            k = int(np.argmin(dist))
+            nxt = float(s[k + 1] - s[k]) if k + 1 < s.size else 1e-3
+            d, err = float(s[k] + min(1e-7, 0.01 * nxt)), float(dist[k])
         viol, cmin = violation_integral(
-            path, s, self.obstacles, self.eps_o, self.sample_step, depth=near.d
+            path, s, self.obstacles, self.eps_o, self.sample_step, depth=d
         )
-        return near.d, near.distance, viol, cmin
+        return d, err, viol, cmin
 
 
 def _as_arrays(sim: Any) -> tuple[np.ndarray, np.ndarray, str, str]:
@@ -971,7 +984,7 @@ def _space_map(ctx: _Context, seed: Any, bevel: str, x: tuple[float, float, floa
     cut = float(getattr(seed, "cut_step", 1e-3))
     r_f = FINE_AIM * ctx.eps_t
     model = _CorrectedModel(ctx, seed, bevel)
-    sim_exact = bool(getattr(ctx.simulator, "tip_at_depth", False))
+    sim_exact = ctx.exact_depth
     for _ in range(MAX_SPACE_MAPPING):
         depth = min(lim.d_max, x[2] + max(0.08 * x[2], 6.0 * cut))
         sim = ctx.simulate(x[0], x[1], bevel, depth)

@@ -261,3 +261,35 @@ def test_default_scene_both_methods_both_bevels() -> None:
         assert not res.straight_reachable
         for bevel in ("left", "right"):
             assert res.per_bevel[bevel].feasible, (method, bevel)
+
+
+class VertexTipSimulator:
+    """The kinematic needle with its tip only at full cut vertices (like the tissue model)."""
+
+    tip_at_depth = False
+
+    def __init__(self, inner: KinematicSimulator) -> None:
+        self.inner = inner
+
+    def simulate_path(self, y0, theta, bevel, depth):
+        res = self.inner.simulate_path(y0, theta, bevel, depth)
+        if res.s.size <= 2:
+            return res
+        steps = (res.s[1:] - res.s[1]) / self.inner.cut_step
+        keep = np.concatenate([[True], np.abs(steps - np.round(steps)) < 1e-9])
+        return replace(res, path=res.path[keep], s=res.s[keep])
+
+
+def test_depths_are_cut_vertices_for_a_simulator_without_exact_tips() -> None:
+    sim = VertexTipSimulator(KS)
+    pr = problem([-0.004, 0.05], [WALL], bevel="either")
+    easy = problem([0.004, 0.06], bevel="either")  # the paper's method solves this one
+    for method, case in (("default", pr), ("paper", easy)):
+        res = plan(case, sim, method=method)
+        assert res.feasible, method
+        # the verified tip is the vertex the search chose: (d - s_entry) is whole cut steps
+        for summary in res.per_bevel.values():
+            steps = (summary.s[-1] - summary.s[1]) / CUT
+            assert abs(steps - round(steps)) < 1e-6
+    res = plan(pr, sim)
+    assert res.tip_error <= 0.75e-3 + 1e-12
