@@ -307,61 +307,63 @@ def validate_problem(
     problem: PlanningProblem,
     tissue_boundary: np.ndarray,
     rigid_polygons: Sequence[np.ndarray] = (),
-) -> tuple[PlanStatus, str, tuple[np.ndarray, ...]] | None:
-    """Check a request; None if valid, else ``(INVALID_* status, message, ())``.
+) -> tuple[PlanStatus, str] | None:
+    """Check a request; None if valid, else ``(INVALID_* status, message)``.
 
-    On success the normalized (CCW) obstacles are available through :func:`normalized_obstacles`.
+    The checks, in order: bevel and budget, target given and finite, limits (``d_max``
+    positive; finite, in order, theta within ±45°), tolerances, obstacles (valid simple
+    polygons, not overlapping), then the target against the tissue, rigid regions and
+    obstacles. The normalized (CCW) obstacles come from :func:`normalized_obstacles`.
     """
     p = problem
     if p.bevel not in ("left", "right", "either"):
         msg = f"bevel must be left, right or either (got {p.bevel!r})"
-        return PlanStatus.INVALID_REQUEST, msg, ()
+        return PlanStatus.INVALID_REQUEST, msg
     if not _finite(p.max_planning_time) and not (
         isinstance(p.max_planning_time, (int, float)) and p.max_planning_time == math.inf
     ):
-        return PlanStatus.INVALID_REQUEST, f"max_planning_time is {p.max_planning_time!r}", ()
+        return PlanStatus.INVALID_REQUEST, f"max_planning_time is {p.max_planning_time!r}"
     if p.target is None:
-        return PlanStatus.INVALID_REQUEST, "no target given", ()
+        return PlanStatus.INVALID_REQUEST, "no target given"
     try:
         target = np.asarray(p.target, dtype=float).reshape(-1)
     except (TypeError, ValueError):
-        return PlanStatus.INVALID_REQUEST, f"target is not a point: {p.target!r}", ()
+        return PlanStatus.INVALID_REQUEST, f"target is not a point: {p.target!r}"
     if target.shape != (2,) or not np.all(np.isfinite(target)):
         msg = f"target must be 2 finite numbers (got {p.target!r})"
-        return PlanStatus.INVALID_REQUEST, msg, ()
+        return PlanStatus.INVALID_REQUEST, msg
     lim = p.limits
     if lim is None:
-        return PlanStatus.INVALID_LIMITS, "no insertion limits given", ()
+        return PlanStatus.INVALID_LIMITS, "no insertion limits given"
     if not _finite(lim.d_max) or lim.d_max <= 0.0:
         msg = f"d_max must be positive and finite (got {lim.d_max!r})"
-        return PlanStatus.INVALID_D_MAX, msg, ()
+        return PlanStatus.INVALID_D_MAX, msg
     if not _finite(lim.z0, lim.y_min, lim.y_max, lim.theta_min, lim.theta_max):
-        return PlanStatus.INVALID_LIMITS, f"limits must be finite numbers (got {lim!r})", ()
+        return PlanStatus.INVALID_LIMITS, f"limits must be finite numbers (got {lim!r})"
     if lim.y_min > lim.y_max:
-        return PlanStatus.INVALID_LIMITS, f"y_min {lim.y_min} > y_max {lim.y_max}", ()
+        return PlanStatus.INVALID_LIMITS, f"y_min {lim.y_min} > y_max {lim.y_max}"
     if lim.theta_min > lim.theta_max:
         msg = f"theta_min {lim.theta_min} > theta_max {lim.theta_max}"
-        return PlanStatus.INVALID_LIMITS, msg, ()
+        return PlanStatus.INVALID_LIMITS, msg
     if lim.theta_min < -THETA_STABLE - 1e-12 or lim.theta_max > THETA_STABLE + 1e-12:
         return (
             PlanStatus.INVALID_LIMITS,
             f"theta limits [{math.degrees(lim.theta_min):.3g}°, "
             f"{math.degrees(lim.theta_max):.3g}°]"
-            " exceed the simulation's stability range ±45°",
-            (),
+            " exceed the simulation's stability range ±45°"
         )
     if not _finite(p.target_tolerance, p.obstacle_clearance):
-        return PlanStatus.INVALID_TOLERANCE, "tolerances must be finite numbers", ()
+        return PlanStatus.INVALID_TOLERANCE, "tolerances must be finite numbers"
     if p.target_tolerance <= 0.0:
-        return PlanStatus.INVALID_TOLERANCE, f"eps_t must be > 0 (got {p.target_tolerance})", ()
+        return PlanStatus.INVALID_TOLERANCE, f"eps_t must be > 0 (got {p.target_tolerance})"
     if p.obstacle_clearance < 0.0:
-        return PlanStatus.INVALID_TOLERANCE, f"eps_o must be >= 0 (got {p.obstacle_clearance})", ()
+        return PlanStatus.INVALID_TOLERANCE, f"eps_o must be >= 0 (got {p.obstacle_clearance})"
     obstacles = []
     for i, o in enumerate(p.obstacles):
         try:
             obstacles.append(normalize_polygon(o, f"obstacles[{i}]", error=InvalidRequestError))
         except NeedlePlannerError as exc:
-            return PlanStatus.INVALID_OBSTACLES, str(exc), ()
+            return PlanStatus.INVALID_OBSTACLES, str(exc)
     if len(obstacles) > 1:
         import shapely
 
@@ -372,17 +374,16 @@ def validate_problem(
                 if area > 1e-12 * min(shapes[i].area, shapes[j].area):
                     return (
                         PlanStatus.INVALID_OBSTACLES,
-                        f"obstacles[{i}] and obstacles[{j}] overlap (area {area:.3g} m^2)",
-                        (),
+                        f"obstacles[{i}] and obstacles[{j}] overlap (area {area:.3g} m^2)"
                     )
     if not bool(point_in_polygon(target, tissue_boundary)):
-        return PlanStatus.INVALID_TARGET_OUTSIDE_TISSUE, f"target {target.tolist()} is outside", ()
+        return PlanStatus.INVALID_TARGET_OUTSIDE_TISSUE, f"target {target.tolist()} is outside"
     for i, r in enumerate(rigid_polygons):
         if bool(point_in_polygon(target, r)):
-            return PlanStatus.INVALID_TARGET_IN_RIGID, f"target is inside rigid region {i}", ()
+            return PlanStatus.INVALID_TARGET_IN_RIGID, f"target is inside rigid region {i}"
     for i, o in enumerate(obstacles):
         if bool(point_in_polygon(target, o, tol=0.0)):
-            return PlanStatus.INVALID_TARGET_IN_OBSTACLE, f"target is inside obstacles[{i}]", ()
+            return PlanStatus.INVALID_TARGET_IN_OBSTACLE, f"target is inside obstacles[{i}]"
     return None
 
 
@@ -1119,7 +1120,7 @@ def plan_insertion(
     invalid = validate_problem(problem, tissue_boundary, rigid_polygons)
     empty = np.zeros((0, 2))
     if invalid is not None:
-        status, message, _ = invalid
+        status, message = invalid
         return PlanResult(
             status, f"{STATUS_MESSAGES[status]}: {message}", False, None, empty, np.zeros(0),
             math.nan, math.nan, (), 0, 0, 0, time.perf_counter() - t0, False, {}, method,
