@@ -67,10 +67,12 @@ LATCHED_QOS = QoSProfile(
 
 
 def available_fidelities() -> tuple[str, ...]:
-    """Fidelity names the core can build a planner for."""
-    from needle_planner.core import planner
-
-    return tuple(planner.FIDELITIES)
+    """Fidelity names the core can plan with (``auto`` resolved per request)."""
+    try:
+        from needle_planner.core.fidelity import LEVEL_NAMES
+    except ImportError:
+        from needle_planner.core.planner import FIDELITIES as LEVEL_NAMES
+    return tuple(LEVEL_NAMES)
 
 
 def error_code_for(exc: NeedlePlannerError) -> int:
@@ -148,6 +150,8 @@ class PlannerNode(Node):
 
         self._plan_lock = threading.Lock()
         self._planners: dict[str, Any] = {}
+        self._level_simulators: dict[str, Any] = {}  # filled by fidelity.choose_level
+        self._auto_levels: dict[float, str] = {}
         self._scene: Any = None
         self._scene_error: str | None = None
         names = ("method", "fidelity", "target_tolerance", "max_planning_time")
@@ -225,8 +229,27 @@ class PlannerNode(Node):
         from needle_planner.core.planner import ScenePlanner
 
         if fidelity not in self._planners:
-            self._planners[fidelity] = ScenePlanner(self._scene, fidelity=fidelity)
+            if fidelity == "auto":  # a start-up default of auto: the scene's tolerance
+                fidelity = self._resolve_auto(float(self._scene.tolerances.target))
+                return self._planner_for(fidelity)
+            self._planners[fidelity] = ScenePlanner(
+                self._scene, fidelity=fidelity, simulator=self._level_simulators.get(fidelity)
+            )
         return self._planners[fidelity]
+
+    def _resolve_auto(self, tolerance: float) -> str:
+        """The level ``auto`` picks for this tolerance (cached per tolerance)."""
+        from needle_planner.core.fidelity import choose_level
+
+        if tolerance not in self._auto_levels:
+            choice = choose_level(self._scene, "auto", tolerance=tolerance,
+                                  simulators=self._level_simulators)
+            self._auto_levels[tolerance] = choice.level.name
+            self.get_logger().info(
+                f"fidelity auto -> {choice.level.name} for tolerance {tolerance:.3g} m "
+                f"({choice.reason})"
+            )
+        return self._auto_levels[tolerance]
 
     # -- planning ---------------------------------------------------------------------------
     def _problem(self, fields: conv.PlanRequestFields) -> Any:
@@ -290,6 +313,8 @@ class PlannerNode(Node):
                     response, Codes.CANCELLED, "cancelled while waiting for the planner", stamp
                 )
         try:
+            if fidelity == "auto":
+                fidelity = self._resolve_auto(float(problem.target_tolerance))
             planner = self._planner_for(fidelity)
             result = planner.plan(problem, method=method, callback=callback)
         except NeedlePlannerError as exc:

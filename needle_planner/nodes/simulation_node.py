@@ -60,8 +60,10 @@ from needle_planner.nodes.marker_wire import marker_array_bytes, wire_format_ok
 
 Status = ExecutePlan.Response
 
-#: simulation fidelities this node can execute with
-FIDELITIES = ("balanced", "kinematic")
+try:  # simulation fidelities this node can execute with
+    from needle_planner.core.fidelity import LEVEL_ORDER as FIDELITIES
+except ImportError:  # pragma: no cover - the fidelity module is optional for this node
+    FIDELITIES = ("kinematic", "balanced")
 #: colourings of the tissue mesh
 COLOR_BY = ("tissue", "displacement")
 
@@ -152,7 +154,7 @@ class SimulationNode(Node):
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
         self._stop = threading.Event()
-        self._edge_pairs: np.ndarray | None = None
+        self._edge_pairs: dict[int, np.ndarray] = {}  # id(mesh) -> its edges
         self._fast_wire = wire_format_ok()
         if not self._fast_wire:
             self.get_logger().warning(
@@ -234,16 +236,24 @@ class SimulationNode(Node):
             )
 
     def _simulator(self, fidelity: str) -> Any:
-        """The (cached) simulator of the scene at a fidelity; the deforming one builds the mesh."""
-        if fidelity not in self._simulators:
+        """The (cached) simulator of the scene at a fidelity level.
+
+        ``balanced`` is the scene as written (its mesh is the one shown at rest), ``kinematic``
+        the constant-curvature model, other levels ``fidelity.simulator_for`` on their mesh.
+        """
+        if "balanced" not in self._simulators:
             from needle_planner.core.insertion import NeedleSimulator
 
-            if "balanced" not in self._simulators:
-                self._simulators["balanced"] = NeedleSimulator.from_scene(self._scene)
+            self._simulators["balanced"] = NeedleSimulator.from_scene(self._scene)
+        if fidelity not in self._simulators:
             if fidelity == "kinematic":
                 from needle_planner.core.kinematic import KinematicSimulator
 
-                self._simulators["kinematic"] = KinematicSimulator.from_scene(self._scene)
+                self._simulators[fidelity] = KinematicSimulator.from_scene(self._scene)
+            else:
+                from needle_planner.core.fidelity import simulator_for
+
+                self._simulators[fidelity] = simulator_for(self._scene, fidelity)
         return self._simulators[fidelity]
 
     @property
@@ -258,15 +268,16 @@ class SimulationNode(Node):
         )
         self._scene_pub.publish(conv.marker_array(markers, self.get_clock().now().to_msg()))
 
-    def _tissue(self, displacement: np.ndarray | None) -> list[conv.MarkerData]:
-        if self._edge_pairs is None:
-            self._edge_pairs = conv.mesh_edges(self.mesh.elements)
+    def _tissue(self, displacement: np.ndarray | None, mesh: Any = None) -> list[Any]:
+        mesh = self.mesh if mesh is None else mesh
+        if id(mesh) not in self._edge_pairs:
+            self._edge_pairs[id(mesh)] = conv.mesh_edges(mesh.elements)
         return conv.tissue_markers(
-            self.mesh,
+            mesh,
             displacement,
             color_by=str(self.get_parameter("color_by").value),
             edges=bool(self.get_parameter("show_edges").value),
-            edge_pairs=self._edge_pairs,
+            edge_pairs=self._edge_pairs[id(mesh)],
         )
 
     def _publish_markers(self, markers: list[conv.MarkerData], stamp: Any) -> None:
@@ -281,9 +292,11 @@ class SimulationNode(Node):
         markers = [conv.delete_all_marker()] if delete_all else []
         self._publish_markers(markers + self._tissue(None), self.get_clock().now().to_msg())
 
-    def _publish_frame(self, displacement: Any, needle: np.ndarray, tip: np.ndarray) -> None:
+    def _publish_frame(
+        self, displacement: Any, needle: np.ndarray, tip: np.ndarray, mesh: Any = None
+    ) -> None:
         stamp = self.get_clock().now().to_msg()
-        markers = self._tissue(displacement) + conv.needle_markers(needle, tip)
+        markers = self._tissue(displacement, mesh) + conv.needle_markers(needle, tip)
         self._publish_markers(markers, stamp)
         self._path_pub.publish(conv.path_to_msg(needle, stamp))
 
@@ -316,7 +329,7 @@ class SimulationNode(Node):
             if fidelity == "kinematic":
                 final = self._play_kinematic(plan)
             else:
-                final = self._play_deforming(plan)
+                final = self._play_deforming(plan, fidelity)
         except _PlaybackStoppedError:
             response.status, response.message = Status.SIMULATION_FAILED, "stopped by reset"
             response.wall_time = time.perf_counter() - t0
@@ -363,17 +376,17 @@ class SimulationNode(Node):
         scale = float(self.get_parameter("time_scale").value)
         return max(1, int(math.floor(scale / (rate * time_step))))
 
-    def _play_deforming(self, plan: conv.PlanFields) -> tuple:
+    def _play_deforming(self, plan: conv.PlanFields, fidelity: str) -> tuple:
         from needle_planner.core.insertion import InsertionPlan
 
-        sim = self._simulator("balanced")
+        sim = self._simulator(fidelity)
         h = float(sim.integrator.time_step)
         wall_start = time.perf_counter()
         count = [0]
 
         def on_frame(frame: Any) -> None:
             self._pace(wall_start, float(frame.time))
-            self._publish_frame(frame.displacement, frame.needle_world, frame.tip_world)
+            self._publish_frame(frame.displacement, frame.needle_world, frame.tip_world, sim.mesh)
             count[0] += 1
 
         result = sim.simulate(
@@ -383,7 +396,9 @@ class SimulationNode(Node):
         )
         if count[0] == 0 or not result.frames:
             # the needle never entered the tissue: show the straight needle once
-            self._publish_frame(result.displacement, result.needle_world, result.tip_world)
+            self._publish_frame(
+                result.displacement, result.needle_world, result.tip_world, sim.mesh
+            )
             count[0] += 1
         sim_time = result.depth / float(sim.needle.insertion_speed)
         return (

@@ -254,3 +254,17 @@ def test_missing_scene_answers_scene_error(start_node, ros, spin):
     assert "could not be loaded" in node.log()
     ros.destroy_client(client)
     assert node.stop() == 0
+
+
+def test_requested_fidelity_level_is_the_one_planned_with(planner, spin):
+    """FIDELITY_KINEMATIC plans on the constant-curvature model: same plan as the core's."""
+    _, client = planner
+    res = spin(client.call_async(_request(fidelity=PlanInsertion.Request.FIDELITY_KINEMATIC)))
+    core = ScenePlanner(SCENE, fidelity="kinematic").plan(
+        PlanningProblem.from_scene(SCENE, target=TARGET, max_planning_time=120.0)
+    )
+    assert res.error_code == int(core.status), res.error_msg
+    np.testing.assert_allclose(
+        [res.plan.y0, res.plan.theta, res.plan.d], [core.plan.y0, core.plan.theta, core.plan.d],
+        rtol=1e-9, atol=1e-12,
+    )

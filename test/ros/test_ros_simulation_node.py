@@ -63,9 +63,11 @@ def test_executed_plan_gives_valid_markers_ending_at_the_simulated_tip(simulatio
     # miss intermediate frames, never the last one (reliable)
     assert 1 <= len(markers.arrays) <= res.frames
 
-    # the same plan in the core gives the same tip
+    # the same plan in the core, with the node's snapshot interval, gives the same tip
+    h = SCENE.needle.time_step
+    frame_every = int(4.0 / (30.0 * h))  # time_scale 4, publish_rate 30 Hz
     core = NeedleSimulator.from_scene(SCENE).simulate(
-        CorePlan(PLAN.y0, PLAN.theta, "right", PLAN.d)
+        CorePlan(PLAN.y0, PLAN.theta, "right", PLAN.d), frame_every=frame_every
     )
     np.testing.assert_allclose([res.tip.y, res.tip.z], core.tip_world, atol=1e-12)
     assert res.tip.x == 0.0
@@ -91,8 +93,7 @@ def test_executed_plan_gives_valid_markers_ending_at_the_simulated_tip(simulatio
     assert len(tissue.colors) == len(tissue.points)
 
     # frames at >= 30 Hz of (scaled) simulated time: frame_every = floor(4 / (30 * h))
-    h = SCENE.needle.time_step
-    assert res.frames >= res.simulated_time / (h * int(4.0 / (30.0 * h)))
+    assert res.frames >= res.simulated_time / (h * frame_every)
     assert res.simulated_time == pytest.approx(core.depth / SCENE.needle.insertion_speed)
 
     # static scene markers: boundary, the obstacle and the target
@@ -137,7 +138,9 @@ def test_plan_from_the_plan_topic_is_executed(simulation, ros, spin):
         shown = latest_markers(markers.arrays)
         if ("needle", 0) in shown and len(markers.arrays) > 3:
             needle = shown[("needle", 0)]
-            core = NeedleSimulator.from_scene(SCENE).simulate(CorePlan(-0.003, -0.1, "left", 0.02))
+            core = NeedleSimulator.from_scene(SCENE).simulate(
+                CorePlan(-0.003, -0.1, "left", 0.02), frame_every=13
+            )
             last = needle.points[-1]
             if np.allclose([last.y, last.z], core.tip_world, atol=1e-12):
                 break
@@ -219,3 +222,21 @@ def test_displacement_colouring_is_applied(simulation, ros, spin):
     assert colours[:, 0].max() == pytest.approx(1.0, abs=1e-6)
     assert colours[:, 0].min() < 0.05
     _set(ros, spin, "simulation_node", "color_by", "tissue", ParameterType.PARAMETER_STRING)
+
+
+def test_fast_fidelity_executes_on_the_coarse_level_mesh(simulation, spin):
+    from needle_planner.core.fidelity import simulator_for
+
+    _, client, markers, _ = simulation
+    markers.arrays.clear()
+    req = ExecutePlan.Request(plan=PLAN, fidelity=ExecutePlan.Request.FIDELITY_FAST)
+    res = spin(client.call_async(req), 120.0)
+    assert res.success, res.message
+    fast = simulator_for(SCENE, "fast")
+    every = int(4.0 / (30.0 * fast.integrator.time_step))
+    core = fast.simulate(CorePlan(PLAN.y0, PLAN.theta, "right", PLAN.d), frame_every=every)
+    np.testing.assert_allclose([res.tip.y, res.tip.z], core.tip_world, atol=1e-12)
+    _settle(spin)
+    tissue = latest_markers(markers.arrays)[("tissue", 0)]
+    assert len(tissue.points) == 3 * fast.mesh.n_elements
+    assert fast.mesh.n_elements < NeedleSimulator.from_scene(SCENE).mesh.n_elements
