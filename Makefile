@@ -21,9 +21,13 @@ REQUIREMENTS := constraints.txt $(sort $(wildcard requirements/*.txt))
 REQ_HASH := $(shell cat $(REQUIREMENTS) | sha256sum | cut -c1-16)
 VENV_STAMP := $(STAMPS)/venv-$(REQ_HASH)
 BUILD_STAMP := $(STAMPS)/build
-# colcon --symlink-install links each Python file: edits are live, a new module needs a build
+# colcon --symlink-install links the package: edits are live; only the list of Python files
+# (rewritten when it changes) and the installed data files trigger a rebuild
+PY_FILES := $(sort $(shell find needle_planner -name '*.py'))
+$(shell mkdir -p $(STAMPS) && (echo '$(PY_FILES)' | cmp -s - $(STAMPS)/py-files \
+	|| echo '$(PY_FILES)' > $(STAMPS)/py-files))
 BUILD_INPUTS := $(shell find msg_defs -type f -not -name '*~') package.xml setup.py setup.cfg \
-	resource/needle_planner $(shell find needle_planner -name '*.py') \
+	resource/needle_planner $(STAMPS)/py-files \
 	$(wildcard config/*.yaml config/scenes/*.yaml launch/*.launch.py rviz/*.rviz)
 
 # Every ROS process started from here keeps DDS on this machine; ROS_DOMAIN_ID is claimed

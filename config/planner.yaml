@@ -5,8 +5,9 @@ planner_node:
     scene_file: ""
     # Planner method for requests with METHOD_DEFAULT: "default" or "paper".
     method: "default"
-    # Fidelity for requests with FIDELITY_DEFAULT: "balanced" (deforming tissue, FEM) or
-    # "kinematic" (rigid tissue, constant curvature). Built once at start-up.
+    # Fidelity for requests with FIDELITY_DEFAULT: "kinematic" (rigid tissue, constant
+    # curvature), "fast", "balanced" (the scene as written), "accurate", "reference" or "auto".
+    # Its planner is built at start-up; other levels on first use.
     fidelity: "balanced"
     # Tip-to-target tolerance [m] for requests that leave target_tolerance at 0;
     # 0 = the scene's tolerances.target. Range [0, 0.05].

@@ -6,7 +6,9 @@ simulation_node:
     # InsertionPlan topic whose plans are executed (the planner's latched ~/plan); empty =
     # none (plans then come only through ~/execute_plan). Read-only.
     plan_topic: "/planner_node/plan"
-    # "balanced" (deforming tissue, FEM) or "kinematic" (rigid tissue, constant curvature).
+    # Level for ExecutePlan requests with FIDELITY_DEFAULT and for the plan topic: "kinematic"
+    # (rigid tissue, constant curvature), "fast", "balanced" (the scene as written), "accurate"
+    # or "reference".
     fidelity: "balanced"
     # Minimum marker frame rate of a playback [Hz]. Range [1, 200].
     publish_rate: 30.0

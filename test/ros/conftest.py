@@ -37,6 +37,14 @@ except ImportError as exc:  # pragma: no cover - environment problem, reported l
     ) from exc
 
 
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Mark every test of this folder ``ros`` (deselect them with ``-m "not ros"``)."""
+    here = Path(__file__).resolve().parent
+    for item in items:
+        if here in Path(str(item.fspath)).resolve().parents:
+            item.add_marker(pytest.mark.ros)
+
+
 class NodeProcess:
     """A node started as ``python -m needle_planner.nodes.<module>`` from the source tree."""
 
