@@ -121,6 +121,13 @@ def part_default_scene(args) -> None:
 def part_generated(args) -> None:
     base = load_scene(default_scene_path())
     cases = generate_cases(base, args.cases, seed=args.seed)
+    if not args.fem_only:
+        part_generated_kinematic(args, base, cases)
+    if args.fem_cases:
+        part_generated_fem(args, base, cases)
+
+
+def part_generated_kinematic(args, base, cases) -> None:
     simulator, seed = build_simulators(base, "kinematic")
     planner = ScenePlanner(base, simulator=simulator, seed_simulator=seed)
     planner.plan(planner.problem(max_planning_time=1e-9))  # warm-up
@@ -152,18 +159,22 @@ def part_generated(args) -> None:
               f"{median([x[3] for x in r]):8.0f}")
     print("  gap = (d_method - d_brute_force) / d_brute_force over the cases the method solved;"
           " negative: shorter than the grid's best")
-    if args.fem_cases:
-        simulator, seed = build_simulators(base, "balanced")
-        fem = ScenePlanner(base, simulator=simulator, seed_simulator=seed)
-        ok, times, sims = [], [], []
-        for case in cases[: args.fem_cases]:
-            res = fem.plan(case.problem, method="default")
-            ok.append(res.feasible)
-            times.append(res.wall_time_s)
-            sims.append(res.simulations)
-        print(f"\n== default method with the tissue simulation on {len(ok)} of them: success "
-              f"{100 * sum(ok) / len(ok):.1f}%, median time {median(times):.2f} s, median "
-              f"simulations {median(sims):.0f} ==")
+
+
+def part_generated_fem(args, base, cases) -> None:
+    simulator, seed = build_simulators(base, "balanced")
+    fem = ScenePlanner(base, simulator=simulator, seed_simulator=seed)
+    ok, times, sims, errs = [], [], [], []
+    for case in cases[: args.fem_cases]:
+        res = fem.plan(case.problem, method="default")
+        ok.append(res.feasible)
+        times.append(res.wall_time_s)
+        sims.append(res.simulations)
+        errs.append(res.tip_error)
+    print(f"\n== default method with the tissue simulation on {len(ok)} of them: success "
+          f"{100 * sum(ok) / len(ok):.1f}%, median time {median(times):.2f} s, median "
+          f"simulations {median(sims):.0f}, median verified tip error "
+          f"{median(errs) * 1e3:.3f} mm ==")
 
 
 def main() -> None:
@@ -178,6 +189,8 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--grid", type=int, default=201)
     ap.add_argument("--fem-cases", type=int, default=0)
+    ap.add_argument("--fem-only", action="store_true",
+                    help="generated cases: only the tissue-simulation run (--fem-cases)")
     ap.add_argument("--skip-scene", action="store_true")
     args = ap.parse_args()
     print(f"machine: {platform.processor() or platform.machine()}, python "
