@@ -63,6 +63,7 @@ from needle_planner.core import cutting
 from needle_planner.core.errors import InvalidRequestError
 from needle_planner.core.friction import FrictionState, update_friction_states
 from needle_planner.core.geometry import bevel_sign, direction, ray_polygon_entry
+from needle_planner.core.insertion_fast import DIVERGED_REASONS, STATUS_CODES, run_quasi_static
 from needle_planner.core.needle_coupling import solve_frame_forces
 
 logger = logging.getLogger(__name__)
@@ -358,6 +359,12 @@ class NeedleSimulator:
 
             locator = PointLocator(self.mesh)
         self.locator = locator
+        #: run quasi-static insertions without frames in the compiled kernel
+        #: (:mod:`.insertion_fast`); False forces the interpreted reference run
+        self.use_compiled = True
+        #: largest model (DOFs) whose dense per-node compliance is kept for the kernel
+        self.dense_max_dofs = 4000
+        self._dense: np.ndarray | None = None
         #: memory cap of the per-node response store [bytes]
         self.response_cache_bytes = 256 * 2**20
         self._store_slot = np.full(self.mesh.n_nodes, -1, dtype=np.int64)
@@ -537,7 +544,29 @@ class NeedleSimulator:
             Never raises for a physical outcome: stops and divergence are statuses.
         """
         plan.validate()
-        return _InsertionRun(self, plan, frame_every, callback).run()
+        run = _InsertionRun(self, plan, frame_every, callback)
+        if frame_every is None and callback is None and self.use_compiled:
+            G = self.dense_compliance()
+            if G is not None:
+                return run.run_compiled(G)
+        return run.run()
+
+    def dense_compliance(self) -> np.ndarray | None:
+        """Per-node static responses ``G[i, :, a]`` (n, 2n, 2) [m/N], or None.
+
+        Only for the quasi-static integrator and models of at most ``dense_max_dofs`` DOFs
+        (the array takes ``8 * 4 n^2`` bytes: 18 MB at 1500 DOFs); computed once, with one
+        multi-right-hand-side solve, and kept.
+        """
+        if self.integrator.kind != "quasi_static" or self.mesh.n_dofs > self.dense_max_dofs:
+            return None
+        if self._dense is None:
+            n, n2 = self.mesh.n_nodes, self.mesh.n_dofs
+            du, _ = self.integrator.response(np.eye(n2))
+            du = np.asarray(du)
+            du[:, np.repeat(self.mesh.fixed_nodes, 2)] = 0.0
+            self._dense = np.ascontiguousarray(du.reshape(n2, n, 2).transpose(1, 0, 2))
+        return self._dense
 
     # -- pieces -------------------------------------------------------------------------------
     def _check_cut_segment(self, a: np.ndarray, b: np.ndarray):
@@ -687,7 +716,7 @@ class _InsertionRun:
         return length - self.depth, ch
 
     # -- start -------------------------------------------------------------------------------
-    def enter(self) -> InsertionResult | None:
+    def enter(self, create_nodes: bool = True) -> InsertionResult | None:
         """Find the entry point and create the first tip node; a result if it cannot enter."""
         sim, plan, q0, p0 = self.sim, self.plan, self.q0, self.p0
         s_entry = ray_polygon_entry(p0, q0, sim.boundary)
@@ -714,6 +743,10 @@ class _InsertionRun:
         if crossing is not None and self.mesh.boundary_edge_fixed[crossing[0]]:
             return self.result(InsertionStatus.HIT_FIXED_BOUNDARY,
                                "the needle enters through a fixed boundary edge")
+        self.entry_in = entry_in
+        self.depth = self.s_entry
+        if not create_nodes:
+            return None
         width = 3 * (len(_DISK_WEIGHTS) if self.needle.contact_radius > 0 else 1)
         self.nodes = _NeedleNodes(self.mesh.n_dofs, width)
         self.embed_path_point(entry_in)
@@ -728,6 +761,44 @@ class _InsertionRun:
         self.depth = self.s_entry
         self.state = sim.integrator.initial_state()
         return None
+
+    def run_compiled(self, G: np.ndarray) -> InsertionResult:
+        """The same run in the compiled quasi-static kernel (see :mod:`.insertion_fast`)."""
+        early = self.enter(create_nodes=False)
+        if early is not None:
+            return early
+        sim, needle, mesh = self.sim, self.needle, self.mesh
+        loc = sim.locator
+        radius = float(needle.contact_radius)
+        params = np.array([
+            self.v, self.h, needle.cut_step, self.theta_d, self.f_threshold, needle.slip_force,
+            needle.kinetic_friction, radius, needle.shaft_node_spacing, self.stick_speed,
+            self.tol_penetration, self.nudge, MAX_FRICTION_PASSES, MAX_CUTS_PER_FRAME,
+        ], dtype=float)
+        entry = self.path[self.entry_index]
+        out = run_quasi_static(
+            mesh.nodes, mesh.elements, mesh.rigid_elements, mesh.fixed_nodes, sim.model.grad, G,
+            (loc._origin, loc._inv_h, loc._ncy, loc._ncz, loc._cell_start, loc._cell_items,
+             loc._affine, loc.tol),
+            loc._ba, loc._be, mesh.boundary_edge_fixed, float(loc._scale),
+            _DISK_OFFSETS, _DISK_WEIGHTS, params, self.p0, self.q0, entry, self.entry_in,
+            self.s_entry, float(self.plan.depth), float(self.sign), self.with_friction)
+        (code, reason, ch_x, ch_s, ch_nodes, ch_bary, u, umax, tip_f, n_st, n_sl, cuts) = out
+        self.path = self.path[: self.entry_index] + list(ch_x)
+        self.svals = self.svals[: self.entry_index] + list(ch_s)
+        self.n_channel = len(ch_x)
+        self.channel_x, self.channel_nodes, self.channel_bary = ch_x, ch_nodes, ch_bary
+        self.u_full = u
+        self.umax = float(umax)
+        self.tip_force_hist = list(tip_f)
+        self.n_stuck_hist = list(n_st)
+        self.n_slip_hist = list(n_sl)
+        self.cuts = int(cuts)
+        status = InsertionStatus(STATUS_CODES[code])
+        message = DIVERGED_REASONS.get(int(reason)) if status is InsertionStatus.DIVERGED else None
+        if status is InsertionStatus.LEFT_TISSUE and int(reason) == 5:
+            message = "the entry point cannot carry a force"
+        return self.result(status, message)
 
     def new_node(self, x: np.ndarray, direction_m: np.ndarray, path_index: int) -> int | None:
         """A force-carrying needle point at ``x``; None if it cannot be embedded."""

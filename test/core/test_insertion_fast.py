@@ -1,0 +1,68 @@
+"""The compiled quasi-static insertion equals the interpreted reference run."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from insertion_scenes import make_scene, simulator
+
+from needle_planner.core.insertion import InsertionPlan, InsertionStatus
+
+BONE = [{"name": "bone", "polygon": [[-0.01, 0.03], [0.01, 0.03], [0.01, 0.04], [-0.01, 0.04]],
+         "rigid": True}]
+CASES = {
+    "default friction": ({}, InsertionPlan(0.0, 0.1, "left", 0.045)),
+    "frictionless": ({"needle__slip_force": 0.0, "needle__kinetic_friction": 0.0},
+                     InsertionPlan(0.002, -0.2, "right", 0.045)),
+    "viscous only": ({"needle__slip_force": 0.0}, InsertionPlan(-0.003, 0.3, "left", 0.04)),
+    "sticky": ({"needle__slip_force": 0.3, "needle__kinetic_friction": 0.0},
+               InsertionPlan(0.0, 0.0, "right", 0.04)),
+    "into bone": ({"tissue__regions": BONE}, InsertionPlan(0.0, 0.0, "right", 0.05)),
+    "into the fixed top": ({}, InsertionPlan(0.0, 0.0, "left", 0.2)),
+    "out a free side": ({"tissue__fixed_edges": [2, 3]}, InsertionPlan(0.02, 0.6, "right", 0.2)),
+    "friction far above the cut force": ({"needle__slip_force": 10.0,
+                                          "needle__kinetic_friction": 100.0},
+                                         InsertionPlan(0.0, 0.0, "left", 0.045)),
+    "soft tissue, high cut force": ({"tissue__material": {"youngs_modulus": 1.0e3,
+                                                          "poisson_ratio": 0.45,
+                                                          "density": 1000.0},
+                                     "needle__cut_force": 5.0},
+                                    InsertionPlan(0.0, 0.0, "left", 0.05)),
+    "coarse cut step": ({"needle__cut_step": 2.0e-3}, InsertionPlan(0.001, 0.05, "left", 0.045)),
+}
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_compiled_run_equals_the_reference(name):
+    changes, plan = CASES[name]
+    sim = simulator(make_scene(**changes))
+    assert sim.dense_compliance() is not None
+    fast = sim.simulate(plan)
+    sim.use_compiled = False
+    ref = sim.simulate(plan)
+    assert fast.status is ref.status, (fast.message, ref.message)
+    assert fast.message == ref.message
+    assert fast.cuts == ref.cuts and fast.steps == ref.steps
+    np.testing.assert_allclose(fast.path, ref.path, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(fast.s, ref.s, rtol=0, atol=1e-12)
+    scale = max(float(np.abs(ref.displacement).max()), 1e-12)
+    np.testing.assert_allclose(fast.displacement, ref.displacement, rtol=0, atol=1e-9 * scale)
+    np.testing.assert_allclose(fast.tip_force, ref.tip_force, rtol=1e-9, atol=1e-12)
+    np.testing.assert_array_equal(fast.n_stuck, ref.n_stuck)
+    np.testing.assert_array_equal(fast.n_slipping, ref.n_slipping)
+    assert fast.max_displacement == pytest.approx(ref.max_displacement, rel=1e-9, abs=1e-15)
+    np.testing.assert_allclose(fast.needle_world, ref.needle_world, rtol=0, atol=1e-12)
+    assert fast.entry_index == ref.entry_index and fast.rules == ref.rules
+
+
+def test_compiled_run_is_used_only_where_it_applies():
+    sim = simulator(make_scene())
+    plan = InsertionPlan(0.0, 0.0, "left", 0.02)
+    with_frames = sim.simulate(plan, frame_every=5)
+    assert len(with_frames.frames) > 0  # frames come from the reference run
+    implicit = simulator(make_scene(), integrator="implicit")
+    assert implicit.dense_compliance() is None
+    big = simulator(make_scene())
+    big.dense_max_dofs = 10
+    assert big.dense_compliance() is None
+    assert big.simulate(plan).status is InsertionStatus.COMPLETED
