@@ -344,6 +344,7 @@ def measure_levels(
     repeat_cap_s: float = REPEAT_TIME_CAP_S,
     memory_cap_s: float = MEMORY_SIM_CAP_S,
     progress: Callable[[str], None] | None = None,
+    plans: Sequence | None = None,
 ) -> tuple[LevelMeasurement, ...]:
     """Measure every level of ``levels`` on ``scene`` (``reference`` is always simulated).
 
@@ -363,6 +364,9 @@ def measure_levels(
         Run the tracemalloc pass.
     progress : callable, optional
         Called with a short text as each piece finishes (the CLI logs it).
+    plans : sequence of InsertionPlan, optional
+        Insertions compared with reference, the first being the timed probe (default:
+        :func:`representative_plans`).
     """
     from needle_planner.core.kinematic import KinematicSimulator
     from needle_planner.core.planner import ScenePlanner
@@ -375,7 +379,9 @@ def measure_levels(
         raise InvalidRequestError("repeats", repeats, "must be >= 1")
     say = progress or (lambda text: logger.info("%s", text))
     order = [n for n in fidelity.LEVEL_ORDER if n in names or n == "reference"]
-    plans = representative_plans(scene)
+    plans = tuple(representative_plans(scene) if plans is None else plans)
+    if not plans:
+        raise InvalidRequestError("plans", plans, "need at least one insertion")
     probe = plans[0]
     seed = KinematicSimulator.from_scene(scene)
     sims: dict[str, Any] = {}
