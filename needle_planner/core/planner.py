@@ -467,11 +467,16 @@ class _Candidate:
         return self.tip_error <= eps_t and self.min_clearance >= eps_o
 
     def merit(self, eps_t: float, eps_o: float) -> tuple[int, float]:
-        """Sort key: feasible first by d, then by constraint violation."""
+        """Sort key: simulated candidates before seed-model-only ones, feasible first by d.
+
+        Seed-model ("grid") numbers are not a simulation of the requested model, so such a
+        candidate is returned only when nothing was simulated (e.g. an exhausted budget).
+        """
+        rank = 2 if self.source == "grid" else 0
         if self.feasible(eps_t, eps_o):
-            return (0, self.d)
+            return (rank, self.d)
         excess = max(self.tip_error - eps_t, 0.0) + max(eps_o - self.min_clearance, 0.0)
-        return (1, excess + self.violation)
+        return (rank + 1, excess + self.violation)
 
 
 class _Context:
@@ -667,8 +672,13 @@ MAX_SPACE_MAPPING = 6
 FINE_AIM = 0.75
 
 
-def _grid_assess(ctx: _Context, seed: Any, bevel: str) -> dict[str, np.ndarray]:
-    """Kinematic batch over the (y0, theta) grid: implied d, tip error, min clearance."""
+def _grid_assess(
+    ctx: _Context, seed: Any, bevel: str, model: "_CorrectedModel | None" = None
+) -> dict[str, np.ndarray]:
+    """Kinematic batch over the (y0, theta) grid: implied d, tip error, min clearance.
+
+    With ``model``, every grid path is corrected by the model's ``delta(s)`` (space mapping).
+    """
     lim = ctx.problem.limits
     ny = GRID_Y if lim.y_max > lim.y_min else 1
     nt = GRID_THETA if lim.theta_max > lim.theta_min else 1
@@ -690,6 +700,10 @@ def _grid_assess(ctx: _Context, seed: Any, bevel: str) -> dict[str, np.ndarray]:
             pts[i, :k], ss[i, :k] = p.path, p.s
             pts[i, k:], ss[i, k:] = p.path[-1], p.s[-1]
     ctx.seed_evaluations += y.size
+    if model is not None and model.delta_s.size > 1:
+        pts = pts + np.stack(
+            [np.interp(ss, model.delta_s, model.delta[:, k]) for k in range(2)], axis=-1
+        )
     t = ctx.target
     a = pts[:, :-1]
     e = pts[:, 1:] - a
@@ -728,8 +742,14 @@ class _Seeds:
     slack: float  # how much shorter than its grid d a seed's optimum can be [m]
 
 
-def _select_seeds(ctx: _Context, grid: dict[str, np.ndarray], bevel: str) -> _Seeds:
-    """Distinct promising grid points: near the target, clear of obstacles, short first."""
+def _select_seeds(
+    ctx: _Context, grid: dict[str, np.ndarray], bevel: str, offer: bool = True
+) -> _Seeds:
+    """Distinct promising grid points: near the target, clear of obstacles, short first.
+
+    With ``offer`` the best one becomes a candidate plan (so a budget that runs out right
+    after seeding still returns a verified plan).
+    """
     lim = ctx.problem.limits
     ny, nt = (int(v) for v in grid["shape"])
     dy = (lim.y_max - lim.y_min) / max(ny - 1, 1)
@@ -750,7 +770,7 @@ def _select_seeds(ctx: _Context, grid: dict[str, np.ndarray], bevel: str) -> _Se
             chosen.append(int(k))
         if len(chosen) >= MAX_SEEDS:
             break
-    for k in chosen[:1]:
+    for k in chosen[:1] if offer else ():
         # the best grid point is a candidate already (numbers from the seed model)
         ctx.offer(
             _Candidate(float(grid["y0"][k]), float(grid["theta"][k]), bevel, float(d[k]),
@@ -1008,6 +1028,15 @@ def _space_map(ctx: _Context, seed: Any, bevel: str, x: tuple[float, float, floa
         cp = np.stack([np.interp(s, cs, cpath[:, k]) for k in range(2)], axis=1)
         model.set_delta(s, path - cp)
         xn = _refine_on_model(ctx, model, x, ctx.grid_dtheta)
+        if xn is None:
+            # nothing near the current plan: search the whole box on the corrected model
+            grid = _grid_assess(ctx, seed, bevel, model)
+            found = [
+                _refine_on_model(ctx, model, x0, ctx.grid_dtheta)
+                for x0 in _select_seeds(ctx, grid, bevel, offer=False).plans
+            ]
+            found = [f for f in found if f is not None]
+            xn = min(found, key=lambda f: f[2]) if found else None
         if xn is None or (abs(xn[0] - x[0]) < 1e-9 and abs(xn[1] - x[1]) < 1e-9):
             return False
         x = xn

@@ -293,3 +293,14 @@ def test_depths_are_cut_vertices_for_a_simulator_without_exact_tips() -> None:
             assert abs(steps - round(steps)) < 1e-6
     res = plan(pr, sim)
     assert res.tip_error <= 0.75e-3 + 1e-12
+
+
+def test_simulated_candidates_outrank_seed_model_numbers() -> None:
+    """A grid point that only the kinematic model calls feasible never beats a simulated plan."""
+    from needle_planner.core.planner import _Candidate
+
+    grid = _Candidate(0.0, 0.1, "left", 0.040, 5e-4, 1e-3, 0.0, "grid")
+    sim_ok = _Candidate(0.0, 0.1, "left", 0.045, 6e-4, 1e-3, 0.0, "entry")
+    sim_bad = _Candidate(0.0, 0.1, "left", 0.041, 2e-3, 1e-3, 0.0, "nearest")
+    ranked = sorted([grid, sim_bad, sim_ok], key=lambda c: c.merit(1e-3, 0.0))
+    assert ranked == [sim_ok, sim_bad, grid]
