@@ -18,11 +18,11 @@ Two methods (see ``docs/planner.md`` for the full description and measured numbe
 
 ``method="default"``
     Global seeding on the constant-curvature kinematic model over a dense ``(y0, theta)`` grid,
-    continuous refinement of the best distinct seeds on that model (SLSQP: minimize ``d``
-    subject to ``p(d) = t`` and the clearance), then *space mapping* onto the deforming-tissue
-    simulation: the difference ``δ(s)`` between the simulated and the kinematic path of the
-    current plan corrects the kinematic model, which is re-optimized; repeated until the
-    simulated tip is on target. A few simulations per bevel instead of ~40.
+    continuous refinement of the best distinct seeds on that model (minimize ``d`` along the
+    curve of plans through the target, subject to the clearance), then *space mapping* onto
+    the deforming-tissue simulation: the difference ``δ(s)`` between the simulated and the
+    kinematic path of the current plan corrects the kinematic model, which is re-optimized;
+    repeated until the simulated tip is on target. A few simulations per bevel, not ~40.
 
 Whatever the method, the returned plan is re-simulated with ``verify_simulator`` and the tip
 error, minimum clearance and ``feasible`` come from that re-simulation only.
