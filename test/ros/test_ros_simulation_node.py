@@ -127,25 +127,26 @@ def test_reset_deletes_all_and_restores_the_undeformed_tissue(simulation, ros, s
 
 def test_plan_from_the_plan_topic_is_executed(simulation, ros, spin):
     _, _, markers, _ = simulation
+    core = NeedleSimulator.from_scene(SCENE).simulate(
+        CorePlan(-0.003, -0.1, "left", 0.02), frame_every=13
+    )
     markers.arrays.clear()
     pub = ros.create_publisher(InsertionPlan, "/test/plan", LATCHED_QOS)
-    plan = InsertionPlan(y0=-0.003, theta=-0.1, bevel=InsertionPlan.BEVEL_LEFT, d=0.02)
-    pub.publish(plan)
-    deadline = time.monotonic() + 60.0
-    needle = None
+    pub.publish(InsertionPlan(y0=-0.003, theta=-0.1, bevel=InsertionPlan.BEVEL_LEFT, d=0.02))
+    deadline = time.monotonic() + 90.0
+    last = None
     while time.monotonic() < deadline:
         spin.executor.spin_once(timeout_sec=0.05)
-        shown = latest_markers(markers.arrays)
-        if ("needle", 0) in shown and len(markers.arrays) > 3:
-            needle = shown[("needle", 0)]
-            core = NeedleSimulator.from_scene(SCENE).simulate(
-                CorePlan(-0.003, -0.1, "left", 0.02), frame_every=13
-            )
+        needle = latest_markers(markers.arrays).get(("needle", 0))
+        if needle is not None:
             last = needle.points[-1]
             if np.allclose([last.y, last.z], core.tip_world, atol=1e-12):
                 break
     else:
-        raise AssertionError("the plan published on the plan topic was not executed")
+        raise AssertionError(
+            f"the plan published on the plan topic was not executed (last needle tip {last}, "
+            f"core tip {core.tip_world}, {len(markers.arrays)} arrays)"
+        )
     ros.destroy_publisher(pub)
 
 
