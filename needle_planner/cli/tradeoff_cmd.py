@@ -130,7 +130,8 @@ def run(args: argparse.Namespace) -> int:
         tradeoff.write_csv(report, csv_path, rules_path if report.rules else None)
         print(f"\ncsv      {csv_path}" + (f", {rules_path}" if report.rules else ""))
     if args.png:
-        print(f"plot     {tradeoff.plot_front(report, args.png)}")
+        png = tradeoff.plot_front(report, args.png, tolerance=scene.tolerances.target)
+        print(f"plot     {png}")
     if args.json:
         out = {"scene": report.scene, "machine": report.machine, "settings": report.settings,
                "levels": tradeoff.level_rows(report), "rules": tradeoff.rule_rows(report),

@@ -392,10 +392,26 @@ def measure_levels(
         sim = fidelity.simulator_for(scene, name)
         setup = time.perf_counter() - t0
         sims[name] = sim
-        first, med, n_rep, _ = _time_runs(lambda s=sim: _simulate(s, probe), repeats, repeat_cap_s)
-        # the representative plans together (the probe is the first), as many samples
-        _, plans_med, _, results = _time_runs(
-            lambda s=sim: [_simulate(s, p) for p in plans], n_rep, math.inf)
+        # each sample runs the probe (first) and the other plans, timing each; a level whose
+        # first probe exceeds the cap gets one sample
+        probe_times: list[float] = []
+        totals: list[float] = []
+        results: list = []
+        for k in range(int(repeats)):
+            results = []
+            t_total = 0.0
+            for p in plans:
+                t1 = time.perf_counter()
+                results.append(_simulate(sim, p))
+                dt = time.perf_counter() - t1
+                t_total += dt
+                if p is probe:
+                    probe_times.append(dt)
+            totals.append(t_total)
+            if k == 0 and probe_times[0] > repeat_cap_s:
+                break
+        first, med = probe_times[0], float(statistics.median(probe_times))
+        plans_med, n_rep = float(statistics.median(totals)), len(totals)
         raw[name] = dict(setup=setup, first=first, sim=med, plans=plans_med, repeats=n_rep,
                          results=results)
         say(f"{name}: setup {setup:.3g} s, probe {med:.3g} s ({n_rep} runs), "
@@ -831,36 +847,89 @@ def write_csv(report: TradeoffReport, path, rules_path=None) -> pathlib.Path:
     return out
 
 
-def plot_front(report: TradeoffReport, path) -> pathlib.Path:
+def read_csv(path, rules_path=None) -> TradeoffReport:
+    """A report back from :func:`write_csv` files (to redraw a kept table)."""
+
+    def num(text: str):
+        try:
+            return float(text)
+        except ValueError:
+            return math.nan
+
+    with open(path, newline="", encoding="utf-8") as fh:
+        rows = list(csv.DictReader(fh))
+    if not rows:
+        raise InvalidRequestError("csv", str(path), "has no rows")
+    levels = []
+    ints = {"nodes", "elements", "free_dofs", "repeats", "plan_simulations",
+            "tracemalloc_peak_bytes", "matrix_bytes", "response_cache_bytes"}
+    for r in rows:
+        kw: dict[str, Any] = {}
+        for f in LevelMeasurement.__dataclass_fields__:
+            text = r.get(f, "")
+            if f in ("level", "plan_status", "memory_scope"):
+                kw[f] = text
+            elif f == "statuses":
+                kw[f] = tuple(text.split())
+            elif f == "plan":
+                parts = text.split()
+                kw[f] = ((float(parts[0]), float(parts[1]), parts[2], float(parts[3]))
+                         if len(parts) == 4 else None)
+            elif f in ints:
+                kw[f] = int(float(text)) if text else 0
+            else:
+                kw[f] = num(text)
+        levels.append(LevelMeasurement(**kw))
+    rules = []
+    if rules_path is not None and pathlib.Path(rules_path).exists():
+        with open(rules_path, newline="", encoding="utf-8") as fh:
+            for r in csv.DictReader(fh):
+                rules.append(RuleMeasurement(
+                    r["rule"], r["applies"] == "True", r["measured"] == "True",
+                    num(r["time_with_s"]), num(r["time_without_s"]), num(r["error_added_m"]),
+                    r["what"], r["note"]))
+    machine = {k: rows[0].get(k, "") for k in ("date", "nproc", "cpu")}
+    return TradeoffReport(rows[0]["scene"], tuple(levels), tuple(rules), machine, {})
+
+
+def plot_front(report: TradeoffReport, path, tolerance: float | None = None) -> pathlib.Path:
     """Error against time on log axes, each level labelled: simulation and planning.
 
     Left: probe simulation time vs path error against ``reference`` (the reference itself has
-    zero error by definition and is drawn on the bottom axis line). Right: planning time vs
-    the plan's tip error re-simulated at ``reference``.
+    zero error by definition: drawn as an open marker on the bottom of the axis, not joined).
+    Right: planning time vs the plan's tip error re-simulated at ``reference``, with the
+    target ``tolerance`` [m] as a dashed line when given.
     """
     from needle_planner.core import render
 
-    fig, first = render.new_figure(width=11.0, height=4.8)
+    fig, first = render.new_figure(width=12.0, height=4.8)
     first.remove()
     axes = fig.subplots(1, 2)
+    fig.subplots_adjust(wspace=0.3)
     panels = (
         (axes[0], "sim_time_s", "path_error_m", "probe simulation time [s]",
-         "path error vs reference (max at equal s) [m]"),
+         "path error vs reference, max at equal s [m]"),
         (axes[1], "plan_time_s", "plan_tip_error_reference_m", "planning time [s]",
-         "plan tip error re-simulated at reference [m]"),
+         "plan's tip error re-simulated at reference [m]"),
     )
     for ax, xkey, ykey, xlabel, ylabel in panels:
         pts = [(m.level, getattr(m, xkey), getattr(m, ykey)) for m in report.levels]
         pts = [(n, x, y) for n, x, y in pts if math.isfinite(x) and x > 0 and math.isfinite(y)]
-        positive = [y for _, _, y in pts if y > 0]
-        floor = (min(positive) / 10.0) if positive else 1e-6
-        xs = [x for _, x, _ in pts]
-        ys = [y if y > 0 else floor for _, _, y in pts]
-        if pts:
-            ax.plot(xs, ys, "-o", color="tab:blue")
-            for (name, x, y), yy in zip(pts, ys, strict=True):
-                label = name if y > 0 else f"{name} (0)"
-                ax.annotate(label, (x, yy), textcoords="offset points", xytext=(5, 5))
+        pos = [(n, x, y) for n, x, y in pts if y > 0]
+        zero = [(n, x, y) for n, x, y in pts if y <= 0]
+        if pos:
+            ax.plot([x for _, x, _ in pos], [y for _, _, y in pos], "-o", color="tab:blue")
+            for name, x, y in pos:
+                ax.annotate(name, (x, y), textcoords="offset points", xytext=(5, 5))
+        floor = min((y for _, _, y in pos), default=1e-3) / 3.0
+        for name, x, _ in zero:
+            ax.plot([x], [floor], "o", mfc="none", color="tab:blue")
+            ax.annotate(f"{name} (0 by definition)", (x, floor), textcoords="offset points",
+                        xytext=(-10, 8), ha="right")
+        if ykey == "plan_tip_error_reference_m" and tolerance:
+            ax.axhline(tolerance, ls="--", color="tab:red", lw=1)
+            ax.annotate("target tolerance", (ax.get_xlim()[0], tolerance),
+                        textcoords="offset points", xytext=(4, 4), color="tab:red")
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.set_xlabel(xlabel)

@@ -137,7 +137,12 @@ def test_csv_has_the_columns_and_the_png_is_written(scene, levels, tmp_path):
         reader = csv.DictReader(fh)
         assert tuple(reader.fieldnames) == tradeoff.RULE_COLUMNS
         assert [r["rule"] for r in reader] == ["frictionless_shaft"]
-    png = tradeoff.plot_front(report, tmp_path / "front.png")
+    back = tradeoff.read_csv(out, tmp_path / "t_rules.csv")
+    for a, b in zip(back.levels, report.levels, strict=True):
+        assert a.level == b.level and a.nodes == b.nodes and a.statuses == b.statuses
+        assert a.path_error_m == pytest.approx(b.path_error_m, rel=1e-5)
+    assert back.rules[0].error_added_m == pytest.approx(rules[0].error_added_m, abs=1e-15)
+    png = tradeoff.plot_front(report, tmp_path / "front.png", tolerance=1e-3)
     with Image.open(png) as img:
         assert img.format == "PNG" and img.size[0] > 300 and img.size[1] > 200
 
