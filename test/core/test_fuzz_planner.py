@@ -191,8 +191,10 @@ def _assert_valid_outcome(res: PlanResult, problem: PlanningProblem) -> None:
     assert lim.y_min - 1e-12 <= p.y0 <= lim.y_max + 1e-12
     assert lim.theta_min - 1e-12 <= p.theta <= lim.theta_max + 1e-12
     assert 0.0 <= p.d <= lim.d_max + 1e-12
-    if res.feasible:
-        assert res.status is PlanStatus.SUCCESS
+    if res.status is PlanStatus.SUCCESS:
+        assert res.feasible
+    if res.feasible:  # SUCCESS, or a TIMEOUT whose verified best plan is feasible
+        assert res.status is not PlanStatus.INFEASIBLE
         assert res.tip_error <= problem.target_tolerance
         assert res.min_clearance >= problem.obstacle_clearance
         assert not res.violated
