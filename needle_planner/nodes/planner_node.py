@@ -60,6 +60,10 @@ Codes = PlanInsertion.Response
 #: planner methods a ``method`` parameter may name
 METHODS = ("default", "paper")
 
+#: requests queue while a plan runs (one at a time): the default depth of 10 would let DDS drop
+#: the 11th queued request without an answer
+SERVICE_QOS = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+
 #: transient-local, reliable, depth 1: late subscribers get the last plan
 LATCHED_QOS = QoSProfile(
     depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
@@ -170,6 +174,7 @@ class PlannerNode(Node):
             PlanInsertion,
             "~/plan_insertion",
             self._on_plan_service,
+            qos_profile=SERVICE_QOS,
             callback_group=self._service_group,
         )
         self._action_server = ActionServer(
