@@ -321,28 +321,31 @@ BONE = {"name": "bone", "polygon": [[0.01, 0.045], [0.025, 0.045], [0.025, 0.055
 
 
 @pytest.mark.parametrize(("target", "status"), [
-    ([0.0, 0.06], None),  # on the fixed top edge
-    ([-0.03, 0.06], None),  # the top-left corner
-    ([0.03, 0.0], None),  # the bottom-right corner (on the entry side)
+    # out of reach (65 mm from the base line, d_max 50 mm): the best plan, reported as such
+    ([0.0, 0.06], PlanStatus.INFEASIBLE),  # on the fixed top edge
+    ([-0.03, 0.06], PlanStatus.INFEASIBLE),  # the top-left corner
+    # 20 mm to the side within 5 mm of depth: beyond the angle limits
+    ([0.03, 0.0], PlanStatus.INFEASIBLE),  # the bottom-right corner (on the entry side)
+    ([0.0, 0.0], PlanStatus.SUCCESS),  # on the free entry edge, in front of the probe
     ([0.0, 0.07], PlanStatus.INVALID_TARGET_OUTSIDE_TISSUE),
     ([0.0175, 0.05], PlanStatus.INVALID_TARGET_IN_RIGID),
-], ids=["on_top_edge", "top_left_corner", "bottom_right_corner", "outside", "in_rigid"])
+], ids=["on_top_edge", "top_left_corner", "bottom_right_corner", "on_entry_edge", "outside",
+        "in_rigid"])
 def test_targets_on_the_boundary_in_a_corner_and_in_a_rigid_region(target, status):
     scene = scene_with(tissue__regions=[BONE])
-    result = kinematic_planner(scene).plan(
-        kinematic_planner(scene).problem(target=np.array(target)))
+    planner = kinematic_planner(scene)
+    result = planner.plan(planner.problem(target=np.array(target)))
     print(target, result.status.name, result.message)
-    if status is not None:
-        assert result.status is status
+    assert result.status is status
+    eps_t = scene.tolerances.target
+    if status.name.startswith("INVALID"):
         assert result.plan is None and not result.feasible
-        return
-    # on the boundary: a clear outcome, never a crash; a reported success is verified
-    assert result.status in (PlanStatus.SUCCESS, PlanStatus.INFEASIBLE,
-                             PlanStatus.INVALID_TARGET_OUTSIDE_TISSUE)
-    if result.status is PlanStatus.SUCCESS:
-        assert result.feasible and result.tip_error <= scene.tolerances.target
-    if result.status is PlanStatus.INFEASIBLE:
-        assert result.violated and result.plan is not None
+    elif status is PlanStatus.INFEASIBLE:
+        assert result.plan is not None and "target" in result.violated
+        assert result.tip_error > eps_t
+    else:
+        assert result.feasible and result.tip_error <= eps_t
+        assert np.hypot(*(result.path[-1] - target)) <= eps_t
 
 
 def test_obstacle_touching_the_entry_edge_is_avoided_or_reported():
