@@ -1,4 +1,4 @@
-"""needle_planner: simulation and planning of steerable bevel-tip needle insertion in 2D soft tissue.
+"""needle_planner: simulating and planning steerable bevel-tip needle insertion in 2D tissue.
 
 The plain-Python core lives in :mod:`needle_planner.core` (no ROS imports); the ROS 2 adapters
 live in :mod:`needle_planner.nodes`.

@@ -28,7 +28,7 @@ DIVERGED_REASONS: dict[int, str] = {
     1: "non-finite needle force",
     2: "an element would invert (tissue pushed too far without cutting)",
     3: "runaway displacement",
-    4: "too many cuts in one frame",
+    4: "too many cuts in one frame (the tissue cannot be cut at this step)",
     5: "the tip cannot carry a force there",
 }
 _COMPLETED, _HIT_RIGID, _HIT_FIXED, _LEFT, _DIVERGED = range(5)
@@ -72,6 +72,38 @@ def _embed(py, pz, radius, offsets, weights, elements, rigid, loc, out_idx, out_
     for p in range(3 * nq):
         out_w[p] /= total
     return True
+
+
+@numba.njit(cache=True)
+def _accumulate_response(s_du, k, idx, w, fixed_nodes, G):
+    """``s_du[k] = sum_p w_p G[idx_p]`` over distinct free nodes, without temporaries."""
+    n = idx.shape[0]
+    nodes = np.empty(n, dtype=np.int64)
+    weights = np.empty(n)
+    m = 0
+    for p in range(n):
+        if w[p] == 0.0 or fixed_nodes[idx[p]]:
+            continue
+        found = False
+        for q in range(m):
+            if nodes[q] == idx[p]:
+                weights[q] += w[p]
+                found = True
+                break
+        if not found:
+            nodes[m] = idx[p]
+            weights[m] = w[p]
+            m += 1
+    n2 = s_du.shape[1]
+    for i in range(n2):
+        s_du[k, i, 0] = 0.0
+        s_du[k, i, 1] = 0.0
+    for q in range(m):
+        g = G[nodes[q]]
+        wq = weights[q]
+        for i in range(n2):
+            s_du[k, i, 0] += wq * g[i, 0]
+            s_du[k, i, 1] += wq * g[i, 1]
 
 
 @numba.njit(cache=True)
@@ -142,7 +174,7 @@ def run_quasi_static(  # noqa: C901 - one kernel mirrors one algorithm
 
     ``params`` = (v, h, cut_step, theta_d, f_threshold, slip_force, kinetic_friction,
     contact_radius, shaft_node_spacing, stick_speed, tol_penetration, nudge, max_passes,
-    max_cuts_per_frame).
+    max_cuts_per_frame, check_every).
 
     Returns
     -------
@@ -156,6 +188,7 @@ def run_quasi_static(  # noqa: C901 - one kernel mirrors one algorithm
     tol_pen, nudge = params[10], params[11]
     max_passes = int(params[12])
     max_cuts = int(params[13])
+    check_every = int(params[14])
     n2 = 2 * nodes.shape[0]
     W = 3 * (offsets.shape[0] if radius > 0 else 1)
     q0y, q0z = q0[0], q0[1]
@@ -224,10 +257,7 @@ def run_quasi_static(  # noqa: C901 - one kernel mirrors one algorithm
     n_free -= 1
     s_idx[k] = tmp_idx
     s_w[k] = tmp_w
-    for p in range(W):
-        node = tmp_idx[p]
-        if tmp_w[p] != 0.0 and not fixed_nodes[node]:
-            s_du[k] += tmp_w[p] * G[node]
+    _accumulate_response(s_du, k, tmp_idx, tmp_w, fixed_nodes, G)
     s_active[k] = True
     s_slip[k] = False
     s_path[k] = 0
@@ -411,11 +441,7 @@ def run_quasi_static(  # noqa: C901 - one kernel mirrors one algorithm
             n_free -= 1
             s_idx[k] = tmp_idx
             s_w[k] = tmp_w
-            s_du[k] = 0.0
-            for p in range(W):
-                node = tmp_idx[p]
-                if tmp_w[p] != 0.0 and not fixed_nodes[node]:
-                    s_du[k] += tmp_w[p] * G[node]
+            _accumulate_response(s_du, k, tmp_idx, tmp_w, fixed_nodes, G)
             s_active[k] = True
             s_slip[k] = False
             s_path[k] = n_ch - 1
@@ -469,26 +495,20 @@ def run_quasi_static(  # noqa: C901 - one kernel mirrors one algorithm
                 n_shaft += 1
                 last_shaft_arc = old_arc
             else:
+                # a released slot is never read again until it is overwritten by a new point
                 s_active[old] = False
-                s_du[old] = 0.0
-                s_C[old, :] = 0.0
-                s_C[:, old] = 0.0
-                s_S[old, :] = 0.0
-                s_S[:, old] = 0.0
                 free_slots[n_free] = old
                 n_free += 1
             tip = k
             tip_dir_y, tip_dir_z = dXy / dl, dXz / dl
         if status == _DIVERGED and reason in (1, 4):
+            u_full = u_good
             break
         # ---- end of frame ----------------------------------------------------------------
         J = 1 + n_shaft
-        u_new = np.zeros(n2)
-        for r in range(J):
-            a_ = tip if r == 0 else shaft[r - 1]
-            fy, fz = f[r] * D[r, 0], f[r] * D[r, 1]
-            for i in range(n2):
-                u_new[i] += s_du[a_, i, 0] * fy + s_du[a_, i, 1] * fz
+        act = np.empty(J, dtype=np.int64)
+        act[0] = tip
+        act[1:] = shaft[:n_shaft]
         n_sl = 0
         for r in range(1, J):
             a_ = shaft[r - 1]
@@ -505,22 +525,33 @@ def run_quasi_static(  # noqa: C901 - one kernel mirrors one algorithm
         for r in range(1, J):
             if s_slip[shaft[r - 1]]:
                 n_sl += 1
-        frame_umax = 0.0
-        for i in range(n2 // 2):
-            m = math.hypot(u_new[2 * i], u_new[2 * i + 1])
-            if m > frame_umax or not np.isfinite(m):
-                frame_umax = m
-        if not np.isfinite(frame_umax) or frame_umax > scale:
-            status, reason = _DIVERGED, 3
-        elif _any_inverted(nodes, elements, u_new):
-            status, reason = _DIVERGED, 2
-        if status == _DIVERGED:
-            u_new = u_good
-        else:
-            umax = max(umax, frame_umax)
-        u_full = u_new
-        u_good = u_new
-        gap = _gap(ch_x, ch_nodes, ch_bary, n_ch, u_full, p0) - depth
+        Fy = np.empty(J)
+        Fz = np.empty(J)
+        for r in range(J):
+            Fy[r] = f[r] * D[r, 0]
+            Fz[r] = f[r] * D[r, 1]
+        gap = _gap_forces(ch_x, ch_nodes, ch_bary, n_ch, act, Fy, Fz, s_du, p0) - depth
+        if check_every_k(_frame, n_frames, check_every) or stop:
+            u_new = np.zeros(n2)
+            for r in range(J):
+                a_ = act[r]
+                for i in range(n2):
+                    u_new[i] += s_du[a_, i, 0] * Fy[r] + s_du[a_, i, 1] * Fz[r]
+            frame_umax = 0.0
+            for i in range(n2 // 2):
+                m = math.hypot(u_new[2 * i], u_new[2 * i + 1])
+                if m > frame_umax or not np.isfinite(m):
+                    frame_umax = m
+            if not np.isfinite(frame_umax) or frame_umax > scale:
+                status, reason = _DIVERGED, 3
+            elif _any_inverted(nodes, elements, u_new):
+                status, reason = _DIVERGED, 2
+            if status == _DIVERGED:
+                u_full = u_good
+            else:
+                umax = max(umax, frame_umax)
+                u_full = u_new
+                u_good = u_new
         if steps == h_tip.shape[0]:
             h_tip = np.concatenate((h_tip, np.zeros(steps)))
             h_stuck = np.concatenate((h_stuck, np.zeros(steps, dtype=np.int64)))
@@ -534,6 +565,12 @@ def run_quasi_static(  # noqa: C901 - one kernel mirrors one algorithm
     return (status, reason, ch_x[:n_ch].copy(), ch_s[:n_ch].copy(), ch_nodes[:n_ch].copy(),
             ch_bary[:n_ch].copy(), u_full, umax, h_tip[:steps].copy(), h_stuck[:steps].copy(),
             h_slip[:steps].copy(), cuts)
+
+
+@numba.njit(cache=True)
+def check_every_k(index, n_frames, k):
+    """Whether frame ``index`` runs the divergence checks (as the reference run does)."""
+    return index % k == k - 1 or index == n_frames - 1
 
 
 @numba.njit(cache=True)
@@ -551,25 +588,11 @@ def _refresh_coupling(k, active, dirs, C, S):
 
 
 @numba.njit(cache=True)
-def _gap(ch_x, ch_nodes, ch_bary, n_ch, u, p0):
-    """Needle length from p0 to the channel end in the world frame [m]."""
-    length = 0.0
-    py, pz = p0[0], p0[1]
-    for c in range(n_ch):
-        y = ch_x[c, 0]
-        z = ch_x[c, 1]
-        for a in range(3):
-            node = ch_nodes[c, a]
-            y += ch_bary[c, a] * u[2 * node]
-            z += ch_bary[c, a] * u[2 * node + 1]
-        length += math.hypot(y - py, z - pz)
-        py, pz = y, z
-    return length
-
-
-@numba.njit(cache=True)
 def _gap_forces(ch_x, ch_nodes, ch_bary, n_ch, act, Fy, Fz, s_du, p0):
-    """:func:`_gap` with the displacement evaluated from slot forces at the channel nodes."""
+    """Needle length [m] from p0 to the channel end in the world frame.
+
+    The displacement is evaluated from the slot forces at the channel points' nodes only.
+    """
     length = 0.0
     py, pz = p0[0], p0[1]
     for c in range(n_ch):
