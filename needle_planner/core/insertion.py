@@ -80,6 +80,9 @@ _DISK_OFFSETS = np.vstack(
 _DISK_WEIGHTS = np.array([0.25] + [0.125] * 6)
 #: cap on cuts within one frame (a frame can need vh / cut_step of them)
 MAX_CUTS_PER_FRAME = 100_000
+#: frames between two divergence checks (every element's orientation, the largest
+#: displacement); the last frame and a stop are always checked
+CHECK_EVERY = 5
 #: passes of the stick→slip active-set iteration within one frame
 MAX_FRICTION_PASSES = 20
 
@@ -774,6 +777,7 @@ class _InsertionRun:
             self.v, self.h, needle.cut_step, self.theta_d, self.f_threshold, needle.slip_force,
             needle.kinetic_friction, radius, needle.shaft_node_spacing, self.stick_speed,
             self.tol_penetration, self.nudge, MAX_FRICTION_PASSES, MAX_CUTS_PER_FRAME,
+            CHECK_EVERY,
         ], dtype=float)
         entry = self.path[self.entry_index]
         out = run_quasi_static(
@@ -820,7 +824,8 @@ class _InsertionRun:
         for index in range(n_frames):
             step = min(advance, self.plan.depth - self.depth)
             self.depth += step
-            stop = self.frame(step)
+            check = index % CHECK_EVERY == CHECK_EVERY - 1 or index == n_frames - 1
+            stop = self.frame(step, check)
             last = stop or index == n_frames - 1
             if self.frame_every is not None and (index % self.frame_every == 0 or last):
                 self.keep_frame(index)
@@ -863,7 +868,7 @@ class _InsertionRun:
         """Full displacement (2n,) for needle forces ``f`` on the active slots."""
         return free_u + self.nodes.du @ self.slot_forces(act, f)
 
-    def frame(self, step: float) -> bool:
+    def frame(self, step: float, check: bool) -> bool:
         """Advance one frame; True when the insertion must stop."""
         nd = self.nodes
         free = self.sim.integrator.free_step(self.state)
@@ -885,7 +890,8 @@ class _InsertionRun:
             f, u_pts, contact, cut = self.solve(act, u_free_pts, contact,
                                                 base - self.gap_now, base)
             if not np.all(np.isfinite(f)):
-                self.status, self.message = InsertionStatus.DIVERGED, "non-finite needle force"
+                self.status, self.message = InsertionStatus.DIVERGED, DIVERGED_REASONS[1]
+                self.u_full = self.u_good
                 return True
             peak = max(peak, min(float(f[0]) if contact else 0.0, self.f_threshold))
             if not cut:
@@ -895,9 +901,10 @@ class _InsertionRun:
                 break
         else:
             self.status = InsertionStatus.DIVERGED
-            self.message = f"more than {MAX_CUTS_PER_FRAME} cuts in one frame"
+            self.message = DIVERGED_REASONS[4]
+            self.u_full = self.u_good
             return True
-        self.end_frame(free, free_u, act, f, u_pts, peak)
+        self.end_frame(free, free_u, act, f, u_pts, peak, check or stop)
         return stop or self.status is InsertionStatus.DIVERGED
 
     def cut(self, free_u, act, f, u_pts) -> bool:
@@ -953,8 +960,13 @@ class _InsertionRun:
         self.gap_now, _ = self.gap(u_now)
         return False
 
-    def end_frame(self, free, free_u, act, f, u_pts, peak: float) -> None:
-        """Tissue state, friction transitions, divergence checks and history of one frame."""
+    def end_frame(self, free, free_u, act, f, u_pts, peak: float, check: bool) -> None:
+        """Tissue state, friction transitions, divergence checks and history of one frame.
+
+        The divergence checks (every element's orientation, the largest displacement) run when
+        ``check``: every :data:`CHECK_EVERY` frames, at the last frame and at a stop. A
+        failed check ends the run with the last checked, valid deformation.
+        """
         nd, sim = self.nodes, self.sim
         u_full = self.field(free_u, act, f)
         if not self.quasi_static:
@@ -967,19 +979,21 @@ class _InsertionRun:
             nd.state[shaft] = update_friction_states(nd.state[shaft], f[1:], rel,
                                                      self.needle.slip_force, self.stick_speed)
         nd.u_prev[act] = u_pts
-        disp = np.hypot(u_full[0::2], u_full[1::2])
-        frame_umax = float(disp.max()) if disp.size else 0.0
-        if not np.isfinite(frame_umax) or frame_umax > sim.scale:
-            self.status, self.message = InsertionStatus.DIVERGED, "runaway displacement"
-        elif sim.model.inverted_elements(u_full).any():
-            self.status = InsertionStatus.DIVERGED
-            self.message = "an element would invert (tissue pushed too far without cutting)"
-        if self.status is InsertionStatus.DIVERGED:
-            u_full = self.u_good  # report the last valid deformation
-        else:
-            self.umax = max(self.umax, frame_umax)
-        self.u_full = self.u_good = u_full
+        self.u_full = u_full
         self.gap_now, _ = self.gap(u_full)
+        if check:
+            disp = np.hypot(u_full[0::2], u_full[1::2])
+            frame_umax = float(disp.max()) if disp.size else 0.0
+            if not np.isfinite(frame_umax) or frame_umax > sim.scale:
+                self.status, self.message = InsertionStatus.DIVERGED, DIVERGED_REASONS[3]
+            elif sim.model.inverted_elements(u_full).any():
+                self.status = InsertionStatus.DIVERGED
+                self.message = DIVERGED_REASONS[2]
+            if self.status is InsertionStatus.DIVERGED:
+                self.u_full = self.u_good  # report the last valid deformation
+            else:
+                self.umax = max(self.umax, frame_umax)
+                self.u_good = u_full
         self.tip_force_hist.append(peak)
         n_slip = int(np.count_nonzero(nd.state[shaft] == FrictionState.SLIPPING))
         self.n_stuck_hist.append(len(shaft) - n_slip)
