@@ -32,7 +32,7 @@ from typing import Any, Sequence
 import numpy as np
 from numba import njit
 
-from needle_planner.core.errors import InvalidRequestError
+from needle_planner.core.errors import InvalidRequestError, ModelTooLargeError
 from needle_planner.core.geometry import (
     BOUNDARY_RTOL,
     bevel_sign,
@@ -52,6 +52,8 @@ STATUS_NAMES: tuple[str, ...] = (
 )
 _COMPLETED, _HIT_RIGID, _LEFT, _FIXED, _MISSED = range(5)
 
+#: largest output of one batch call [bytes] (points and arc lengths)
+MAX_BATCH_BYTES = 2**31
 #: number of insertions processed together by the batch kernel (bounds the temporary arrays)
 _CHUNK = 192
 
@@ -226,6 +228,12 @@ class KinematicSimulator:
             k_max = int(math.ceil(max(depth - float(s_entry[finite].min()), 0.0) / self.cut_step))
             k_max = max(k_max, 0)
         m = k_max + 2
+        if n * m * 3 * 8 > MAX_BATCH_BYTES:
+            raise ModelTooLargeError(
+                "depth", depth,
+                f"{n} insertions of {m} points need {n * m * 24 / 2**30:.3g} GiB "
+                f"(limit {MAX_BATCH_BYTES / 2**30:.3g} GiB); ask for a shorter depth",
+            )
         points = np.empty((n, m, 2))
         s_all = np.empty((n, m))
         status = np.zeros(n, dtype=np.int64)

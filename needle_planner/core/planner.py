@@ -299,7 +299,7 @@ class _StopError(Exception):
 def _finite(*values: Any) -> bool:
     try:
         return all(math.isfinite(float(v)) for v in values)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         return False
 
 
@@ -327,7 +327,7 @@ def validate_problem(
         return PlanStatus.INVALID_REQUEST, "no target given"
     try:
         target = np.asarray(p.target, dtype=float).reshape(-1)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         return PlanStatus.INVALID_REQUEST, f"target is not a point: {p.target!r}"
     if target.shape != (2,) or not np.all(np.isfinite(target)):
         msg = f"target must be 2 finite numbers (got {p.target!r})"
@@ -364,6 +364,8 @@ def validate_problem(
             obstacles.append(normalize_polygon(o, f"obstacles[{i}]", error=InvalidRequestError))
         except NeedlePlannerError as exc:
             return PlanStatus.INVALID_OBSTACLES, str(exc)
+        except OverflowError:
+            return PlanStatus.INVALID_OBSTACLES, f"obstacles[{i}] has a number beyond float range"
     if len(obstacles) > 1:
         import shapely
 
@@ -504,6 +506,22 @@ class _Context:
         self.sample_step = default_sample_step(obstacles, self.eps_o)
         self.grid_dtheta = math.radians(1.0)
         self.exact_depth = bool(getattr(simulator, "tip_at_depth", False))
+        self.sim_depth = float(problem.limits.d_max)
+
+    def cap_depth(self, tissue_boundary: np.ndarray) -> None:
+        """Simulate no deeper than any plan can use: ``min(d_max, reach + pi * diagonal)``.
+
+        ``reach`` bounds the straight part (base to the farthest tissue vertex) and one
+        revolution inside the tissue's bounding box is at most ``pi`` times its diagonal:
+        a longer constant-curvature path only retraces its circle, and a longer straight or
+        weakly curved one has left the tissue.
+        """
+        lim = self.problem.limits
+        b = np.asarray(tissue_boundary, dtype=float)
+        ends = np.array([[lim.y_min, lim.z0], [lim.y_max, lim.z0]])
+        reach = float(np.max(np.hypot(*(b[None, :, :] - ends[:, None, :]).transpose(2, 0, 1))))
+        diag = float(np.hypot(*(b.max(axis=0) - b.min(axis=0))))
+        self.sim_depth = min(float(lim.d_max), reach + math.pi * diag)
 
     def elapsed(self) -> float:
         return time.perf_counter() - self.t0
@@ -615,7 +633,7 @@ def _paper_bevel(ctx: _Context, bevel: str, start: tuple[float, float] | None) -
 
     for _problem in range(PAPER_PROBLEMS):
         for _it in range(PAPER_ITERATIONS):
-            sim = ctx.simulate(x[0], x[1], bevel, lim.d_max)
+            sim = ctx.simulate(x[0], x[1], bevel, ctx.sim_depth)
             path, s, _status, _ = _as_arrays(sim)
             d, err, viol, cmin = ctx.assess(path, s)
             ctx.offer(_Candidate(x[0], x[1], bevel, d, err, cmin, viol, "paper"))
@@ -651,7 +669,7 @@ def _paper_bevel(ctx: _Context, bevel: str, start: tuple[float, float] | None) -
             ctx.iteration(bevel)
         mu *= 10.0
     # the final iterate is simulated to d_max to imply its depth
-    sim = ctx.simulate(x[0], x[1], bevel, lim.d_max)
+    sim = ctx.simulate(x[0], x[1], bevel, ctx.sim_depth)
     path, s, _status, _ = _as_arrays(sim)
     d, err, viol, cmin = ctx.assess(path, s)
     ctx.offer(_Candidate(x[0], x[1], bevel, d, err, cmin, viol, "paper"))
@@ -688,10 +706,10 @@ def _grid_assess(
     Y, T = np.meshgrid(ys, ts, indexing="ij")
     y, th = Y.ravel(), T.ravel()
     if hasattr(seed, "simulate_batch"):
-        batch = seed.simulate_batch(y, th, bevel, lim.d_max)
+        batch = seed.simulate_batch(y, th, bevel, ctx.sim_depth)
         pts, ss = batch.points, batch.s
     else:
-        paths = [seed.simulate_path(a, b, bevel, lim.d_max) for a, b in zip(y, th)]
+        paths = [seed.simulate_path(a, b, bevel, ctx.sim_depth) for a, b in zip(y, th)]
         m = max(len(p.s) for p in paths)
         pts = np.empty((y.size, m, 2))
         ss = np.empty((y.size, m))
@@ -799,8 +817,7 @@ class _CorrectedModel:
         hit = self._cache.get(key)
         if hit is None:
             self.ctx.seed_evaluations += 1
-            d_max = self.ctx.problem.limits.d_max
-            sim = self.seed.simulate_path(key[0], key[1], self.bevel, d_max)
+            sim = self.seed.simulate_path(key[0], key[1], self.bevel, self.ctx.sim_depth)
             hit = (np.asarray(sim.path, dtype=float), np.asarray(sim.s, dtype=float))
             if len(self._cache) > 256:
                 self._cache.clear()
@@ -1001,13 +1018,12 @@ def _first_reach(
 
 def _space_map(ctx: _Context, seed: Any, bevel: str, x: tuple[float, float, float]) -> bool:
     """Space mapping from a kinematic optimum onto the simulator; True when on target."""
-    lim = ctx.problem.limits
     cut = float(getattr(seed, "cut_step", 1e-3))
     r_f = FINE_AIM * ctx.eps_t
     model = _CorrectedModel(ctx, seed, bevel)
     sim_exact = ctx.exact_depth
     for _ in range(MAX_SPACE_MAPPING):
-        depth = min(lim.d_max, x[2] + max(0.08 * x[2], 6.0 * cut))
+        depth = min(ctx.sim_depth, x[2] + max(0.08 * x[2], 6.0 * cut))
         sim = ctx.simulate(x[0], x[1], bevel, depth)
         path, s, status, _ = _as_arrays(sim)
         d, err, viol, cmin = ctx.assess(path, s)
@@ -1161,6 +1177,7 @@ def plan_insertion(
     )
     obstacles = ObstacleSet(problem.obstacles)
     ctx = _Context(problem, simulator, obstacles, callback)
+    ctx.cap_depth(tissue_boundary)
     verifier = verify_simulator if verify_simulator is not None else simulator
     bevels = BEVELS if problem.bevel == "either" else (problem.bevel,)
     reachable = straight_reachable(problem, rigid_polygons, obstacles)

@@ -304,3 +304,27 @@ def test_simulated_candidates_outrank_seed_model_numbers() -> None:
     sim_bad = _Candidate(0.0, 0.1, "left", 0.041, 2e-3, 1e-3, 0.0, "nearest")
     ranked = sorted([grid, sim_bad, sim_ok], key=lambda c: c.merit(1e-3, 0.0))
     assert ranked == [sim_ok, sim_bad, grid]
+
+
+def test_hostile_numbers_give_results_not_exceptions() -> None:
+    # a needle "1e9 m long": simulations are capped at the longest useful path
+    res = plan(problem([0.004, 0.06], limits=replace(LIMITS, d_max=1e9)))
+    assert res.status is PlanStatus.SUCCESS and res.plan.d < 0.2
+    big = 10**400  # an int beyond float range
+    cases = [
+        ({"target": [big, 0.05]}, PlanStatus.INVALID_REQUEST),
+        ({"limits": replace(LIMITS, d_max=big)}, PlanStatus.INVALID_D_MAX),
+        ({"limits": replace(LIMITS, y_min=big)}, PlanStatus.INVALID_LIMITS),
+        ({"target_tolerance": big}, PlanStatus.INVALID_TOLERANCE),
+        ({"max_planning_time": big}, PlanStatus.INVALID_REQUEST),
+        ({"obstacles": ([[0, 0.02], [big, 0.02], [0, 0.03]],)}, PlanStatus.INVALID_OBSTACLES),
+    ]
+    for changes, status in cases:
+        assert plan(replace(problem([0.0, 0.05]), **changes)).status is status, changes
+
+
+def test_kinematic_batch_refuses_an_absurd_depth() -> None:
+    from needle_planner.core.errors import ModelTooLargeError
+
+    with pytest.raises(ModelTooLargeError, match="depth"):
+        KS.simulate_batch(np.zeros(1000), np.zeros(1000), "left", 1e6)
