@@ -175,7 +175,7 @@ class InsertionResult:
     tip_world: np.ndarray  # (2,) final tip, world frame [m]
     needle_world: np.ndarray  # (k, 2) final needle shape, world frame [m]
     displacement: np.ndarray  # (2n,) final nodal displacement [m]
-    max_displacement: float  # largest nodal displacement magnitude over the insertion [m]
+    max_displacement: float  # largest nodal displacement at the checked frame ends [m]
     frames: tuple[InsertionFrame, ...]  # requested snapshots
     tip_force: np.ndarray  # (steps,) peak axial tip force of each frame [N] (capped at the cut)
     n_stuck: np.ndarray  # (steps,) shaft nodes in static friction at the end of each frame
@@ -553,6 +553,11 @@ class NeedleSimulator:
             if G is not None:
                 return run.run_compiled(G)
         return run.run()
+
+    def response_store_bytes(self) -> int:
+        """Bytes held in cached tissue responses (per-node store and dense compliance)."""
+        dense = 0 if self._dense is None else self._dense.nbytes
+        return int(self._store_du.nbytes + self._store_dv.nbytes + dense)
 
     def dense_compliance(self) -> np.ndarray | None:
         """Per-node static responses ``G[i, :, a]`` (n, 2n, 2) [m/N], or None.

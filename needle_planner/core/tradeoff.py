@@ -275,16 +275,12 @@ def matrix_bytes(sim) -> int:
 
 
 def response_cache_bytes(sim) -> int:
-    """Bytes allocated for a :class:`~.insertion.NeedleSimulator`'s cached responses.
+    """Bytes a :class:`~.insertion.NeedleSimulator` holds in cached tissue responses.
 
-    Reads the simulator's response store (``_store_du``/``_store_dv`` arrays, or an older
-    ``_response_cache`` dict); 0 for a simulator without one.
+    0 for a simulator without them (the kinematic model).
     """
-    arrays = [getattr(sim, name, None) for name in ("_store_du", "_store_dv")]
-    if any(a is not None for a in arrays):
-        return int(sum(a.nbytes for a in arrays if a is not None))
-    cache = getattr(sim, "_response_cache", None) or {}
-    return int(sum(a.nbytes + b.nbytes for a, b in cache.values()))
+    fn = getattr(sim, "response_store_bytes", None)
+    return int(fn()) if fn is not None else 0
 
 
 def _model_size(sim) -> tuple[int, int, int]:
