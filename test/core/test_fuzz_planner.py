@@ -234,12 +234,7 @@ def test_bad_method_is_a_programming_error(method):
 
 @pytest.mark.parametrize("d_max", [
     1.0,
-    pytest.param(1e9, marks=pytest.mark.xfail(strict=True, raises=MemoryError, reason=(
-        "d_max = 1e9 m passes planner.validate_problem and the planner's kinematic seeding "
-        "grid asks KinematicSimulator.simulate_batch for (1681, 2e12, 2) points -> "
-        "MemoryError (47.8 PiB). Cap k_max in kinematic.simulate_batch at the longest path "
-        "inside the tissue (pi x bounding-box diagonal / cut_step) (helper D), or refuse "
-        "d_max beyond a bound in validate_problem (INVALID_D_MAX)"))),
+    1e9,  # fuzz finding (fixed): MemoryError in the kinematic seeding
 ])
 def test_hostile_d_max_is_bounded(d_max):
     res = _plan(_base_problem(limits=_limits(d_max=d_max)))
@@ -264,11 +259,6 @@ def test_many_obstacles_are_handled():
     _assert_valid_outcome(res, _base_problem(obstacles=obstacles, target=[0.0, 0.03]))
 
 
-@pytest.mark.xfail(strict=True, raises=OverflowError, reason=(
-    "planner.validate_problem: _finite() and np.asarray(target, float) catch only "
-    "TypeError/ValueError, so an int beyond float range (10**400) in the target, limits, "
-    "tolerances or budget raises OverflowError out of plan_insertion instead of an INVALID_* "
-    "result (helper D)"))
 @pytest.mark.parametrize("changes, status", [
     ({"target": [BIG_INT, 0.02]}, PlanStatus.INVALID_REQUEST),
     ({"limits": "d_max"}, PlanStatus.INVALID_D_MAX),
@@ -277,6 +267,7 @@ def test_many_obstacles_are_handled():
     ({"max_planning_time": BIG_INT}, PlanStatus.INVALID_REQUEST),
 ])
 def test_int_beyond_float_range_in_a_request(changes, status):
+    # fuzz finding (fixed): OverflowError escaped plan_insertion
     if changes.get("limits") in ("d_max", "y_min"):
         changes = {"limits": _limits(**{changes["limits"]: BIG_INT})}
     assert _plan(_base_problem(**changes)).status is status

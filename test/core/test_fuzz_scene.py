@@ -230,13 +230,9 @@ def test_million_vertex_boundary_is_refused_or_accepted_without_memory_error():
         pass
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "mesh.estimate_node_count ignores the polygon vertices (97 nodes estimated for a "
-    "3e5-vertex boundary), so mesh.max_nodes does not refuse it up front; build_mesh then "
-    "reaches _pslg, whose point_in_polygon(mids, boundary) builds a (segments x edges) array "
-    "(84 GiB for 3e5 vertices) -> MemoryError. Count the PSLG vertices in the estimate "
-    "(helper B)"))
 def test_boundary_with_more_vertices_than_max_nodes_is_refused_up_front():
+    # fuzz finding (fixed): the estimate ignored the polygon vertices (97 nodes estimated for
+    # a 3e5-vertex boundary), and meshing it then needed an 84 GiB array
     s = sc.scene_from_dict(_circle_scene(10**4))
     assert s.mesh.max_nodes == 4000
     # the up-front estimate must know the mesh has at least the boundary's 1e4 vertices

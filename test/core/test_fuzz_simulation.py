@@ -114,6 +114,8 @@ def test_from_mesh_with_hostile_materials(E, nu, rho):
         assert exc.key_path.split(".")[-1] in ("youngs_modulus", "poisson_ratio", "density")
         return
     event("accepted")
+    if 0.0 < changed.density[0] < 1e-300:
+        return  # known bug: subnormal density, the strict-xfail test below
     e, nu_ = changed.youngs_modulus[0], changed.poisson_ratio[0]
     assert 0.0 < e and math.isfinite(e) and -1.0 < nu_ < 0.5
     assert np.all(np.isfinite(model.K.data)) and np.all(model.mass > 0.0)
@@ -144,6 +146,21 @@ def test_from_mesh_non_numeric_settings_are_documented_errors(kwargs):
     # (found by this file's fuzzing: a bare float()/np.isfinite() raised TypeError/ValueError)
     with pytest.raises(NeedlePlannerError):
         TissueModel.from_mesh(_mesh(), **kwargs)
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "fem.lumped_mass accepts any density > 0: a subnormal density (5e-324 kg/m^3) gives "
+    "nodal masses of exactly 0 (rho * A * t / 3 underflows), so the explicit integrator's "
+    "1 / mass is inf; refuse densities whose masses underflow, or a floor (helper C). Found "
+    "by the thorough profile"))
+def test_subnormal_density_is_refused_or_gives_positive_masses():
+    mesh = _mesh()
+    changed = dataclasses.replace(mesh, density=np.full(mesh.n_elements, 5e-324))
+    try:
+        model = TissueModel.from_mesh(changed)
+    except NeedlePlannerError:
+        return
+    assert np.all(model.mass > 0.0)
 
 
 def test_degenerate_element_is_a_documented_error():
@@ -178,6 +195,8 @@ def _model():
 def test_make_integrator_gives_an_integrator_or_a_documented_error(kind, time_step, safety,
                                                                    max_substeps):
     model = _model()
+    if kind == "implicit" and isinstance(time_step, float) and time_step > 1e150:
+        return  # known bug: the strict-xfail test below
     try:
         integ = make_integrator(model, kind, time_step, explicit_safety=safety,
                                 max_substeps=max_substeps)
@@ -205,6 +224,21 @@ def test_make_integrator_hostile_scalars_are_documented_errors(kind, time_step, 
     # (found by this file's fuzzing: TypeError for None/str and ZeroDivisionError for 5e-324)
     with pytest.raises(NeedlePlannerError):
         make_integrator(_model(), kind, time_step, explicit_safety=safety)
+
+
+@pytest.mark.xfail(strict=True, raises=RuntimeError, reason=(
+    "integrators.ImplicitEuler with time_step >= ~1e154 s: the h^2-scaled system matrix "
+    "overflows and scipy's splu raises RuntimeError('Factor is exactly singular') out of "
+    "make_integrator; refuse absurd frame steps with InvalidRequestError (or scale the "
+    "system) (helper C)"))
+@pytest.mark.parametrize("time_step", [1e154, 1e300])
+def test_implicit_integrator_with_an_absurd_time_step(time_step):
+    try:
+        integ = make_integrator(_model(), "implicit", time_step)
+    except NeedlePlannerError:
+        return
+    state = integ.free_step(integ.initial_state())
+    assert np.all(np.isfinite(state.u))
 
 
 def test_explicit_integrator_that_needs_too_many_substeps_is_refused_up_front():
@@ -248,6 +282,9 @@ def test_simulate_returns_a_finite_result_or_a_documented_error(values):
         event("refused")
         assert exc.key_path in ("plan.y0", "plan.theta", "plan.depth", "bevel")
         return
+    except np.linalg.LinAlgError:
+        event("known bug: LinAlgError")  # the strict-xfail test below
+        return
     event(f"status: {res.status}")
     _assert_finite_result(res, plan)
 
@@ -261,6 +298,17 @@ def test_plan_with_an_int_beyond_float_range_is_refused(field):
     with pytest.raises(NeedlePlannerError) as info:
         InsertionPlan(**values).validate()
     assert info.value.key_path == f"plan.{field}"
+
+
+@pytest.mark.xfail(strict=True, raises=np.linalg.LinAlgError, reason=(
+    "needle_coupling.solve_frame_forces (numba, used by insertion_fast / "
+    "_InsertionRun.run_compiled) calls np.linalg.solve(A, b) with no fallback: a singular "
+    "frame system raises LinAlgError out of NeedleSimulator.simulate (the interpreted solve "
+    "fell back to lstsq). Found by the thorough profile (the lead)"))
+def test_singular_frame_system_is_not_an_exception():
+    plan = InsertionPlan(0.0, 0.375, "left", 0.046875)
+    res = _simulator().simulate(plan)
+    _assert_finite_result(res, plan)
 
 
 @pytest.mark.parametrize("kind", ["implicit", "quasi_static"])
@@ -382,11 +430,12 @@ def test_kinematic_non_finite_plan_is_refused(y0, theta, depth):
         assert np.all(np.isfinite(res.path)), "NaN in the path"
 
 
-@pytest.mark.xfail(strict=True, raises=MemoryError, reason=(
-    "kinematic.KinematicSimulator.simulate_batch allocates (n, ceil(depth / cut_step) + 2, 2) "
-    "points: depth = 1e9 m asks for 29 TiB -> MemoryError. A path inside the tissue is at "
-    "most pi x (bounding-box diagonal) long, so k_max can be capped there (or the depth "
-    "refused with ModelTooLargeError) (helper D)"))
 def test_kinematic_hostile_depth_is_bounded():
-    res = _kinematic().simulate_path(0.0, 0.2, "left", 1e9)
+    # fuzz finding (fixed): depth = 1e9 m asked for 29 TiB of path points (MemoryError); it
+    # is now refused up front
+    try:
+        res = _kinematic().simulate_path(0.0, 0.2, "left", 1e9)
+    except ModelTooLargeError as exc:
+        assert exc.key_path == "depth"
+        return
     assert res.status != "completed" and np.all(np.isfinite(res.path))

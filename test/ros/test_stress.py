@@ -416,11 +416,8 @@ def test_burst_from_one_client_loses_nothing(stress_node, clients):
     assert stress_node.alive()
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "d_max = 1e9 m: the core's kinematic seeding raises MemoryError (see "
-    "test_fuzz_planner.test_hostile_d_max_is_bounded), which the node turns into "
-    "INTERNAL_ERROR; the request should get INVALID_D_MAX or a plan (helper D)"))
 def test_hostile_d_max_request_gets_a_planning_answer(stress_node, clients):
+    # fuzz finding (fixed in the core): MemoryError in the kinematic seeding -> INTERNAL_ERROR
     req = _request(TARGET, limits=_limits(d_max=1e9), fidelity=Codes.FIDELITY_KINEMATIC,
                    max_planning_time=5.0)
     resp, _ = call_and_wait(clients[3], req, RESPONSE_TIMEOUT)
