@@ -13,7 +13,7 @@ import math
 import numpy as np
 import pytest
 import shapely
-from hypothesis import given, note
+from hypothesis import event, given, note
 from hypothesis import strategies as st
 from strategies import BIG_INT, any_polygon, degenerate_polygon, star_polygon, transformed_polygon
 
@@ -40,9 +40,11 @@ def test_normalize_polygon_returns_valid_polygon_or_documented_error(raw, error)
     try:
         out = normalize_polygon(raw, KEY, error=error)
     except NeedlePlannerError as exc:
+        event("refused")
         assert type(exc) is error
         assert exc.key_path == KEY and str(exc).startswith(KEY + ":")
         return
+    event("accepted")
     _check_normalized(out, raw)
 
 

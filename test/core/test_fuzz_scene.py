@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import shapely
 import yaml
-from hypothesis import given, note, settings
+from hypothesis import event, given, note, settings
 from hypothesis import strategies as st
 from strategies import (
     BIG_INT,
@@ -68,6 +68,7 @@ def test_mutated_scene_is_a_valid_scene_or_a_documented_error(d_edited):
     try:
         s = sc.scene_from_dict(d)
     except InvalidSceneError as exc:
+        event("refused")
         assert isinstance(exc.key_path, str)
         assert str(exc).startswith(f"{exc.key_path}: ")
         # the error is in a block that was edited (a boundary edit can surface in the mesh
@@ -77,6 +78,7 @@ def test_mutated_scene_is_a_valid_scene_or_a_documented_error(d_edited):
             blocks.add("mesh")
         assert _top(exc.key_path) in blocks | {""}, (exc.key_path, blocks)
         return
+    event("accepted")
     _walk_finite(s)
     for poly in [s.tissue.boundary, *(r.polygon for r in s.tissue.regions), *s.obstacles]:
         assert polygon_signed_area(poly) > 0.0
@@ -271,13 +273,16 @@ def test_build_mesh_gives_a_valid_bounded_mesh_or_a_documented_error(d):
     try:
         s = sc.scene_from_dict(d)
     except InvalidSceneError as exc:  # e.g. the region pokes out of the boundary
+        event("refused: scene")
         note(f"scene refused: {exc}")
         return
     try:
         m = build_mesh(s)
     except (ModelTooLargeError, InvalidSceneError) as exc:
+        event(f"refused: mesh ({type(exc).__name__})")
         note(f"mesh refused: {exc}")
         return
+    event("meshed")
     assert m.n_nodes <= s.mesh.max_nodes
     assert np.all(np.isfinite(m.nodes))
     areas = element_signed_areas(m.nodes, m.elements)
@@ -295,8 +300,10 @@ def test_low_max_nodes_is_never_exceeded(d, shrink):
     try:
         s = sc.scene_from_dict(d)
         m = build_mesh(s)
-    except (ModelTooLargeError, InvalidSceneError):
+    except (ModelTooLargeError, InvalidSceneError) as exc:
+        event(f"refused: {type(exc).__name__}")
         return
+    event("meshed")
     assert m.n_nodes <= 50
 
 
