@@ -113,4 +113,4 @@ obstacles:
   - [[0.010, 0.060], [0.030, 0.050], [0.040, 0.056], [0.026, 0.068], [0.013, 0.070]]
   # left pubic arch ramus
   - [[-0.010, 0.060], [-0.013, 0.070], [-0.026, 0.068], [-0.040, 0.056], [-0.030, 0.050]]
-tolerances: {target: 1.0e-3, clearance: 0.0}
+tolerances: {target: 1.0e-3, clearance: 1.0e-3}   # eps_t, eps_o [m]: keep 1 mm from the urethra and the arch

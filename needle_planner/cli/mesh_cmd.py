@@ -8,7 +8,7 @@ import pathlib
 from typing import Any
 
 from needle_planner.core.mesh import build_mesh, estimate_node_count, mesh_report
-from needle_planner.core.scene import Scene, find_scene, load_scene
+from needle_planner.core.scene import Scene, load_scene, resolve_scene_path
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -25,17 +25,6 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.add_argument("--png", metavar="FILE", help="draw the meshed scene into FILE")
     return p
-
-
-def resolve_scene_path(name: str) -> pathlib.Path:
-    """A scene file path: ``name`` itself if it exists, else a shipped scene of that name."""
-    p = pathlib.Path(name)
-    if p.exists() or p.parent != pathlib.Path("."):
-        return p
-    try:
-        return find_scene(name)
-    except ValueError:
-        return p  # load_scene reports the missing file
 
 
 def _text(scene: Scene, path: pathlib.Path, report: dict[str, Any], estimate: int) -> str:

@@ -18,7 +18,7 @@ from needle_planner.core.planner import (
     ScenePlanner,
     build_simulators,
 )
-from needle_planner.core.scene import load_scene
+from needle_planner.core.scene import load_scene, resolve_scene_path
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -100,7 +100,7 @@ def _progress(info: IterationInfo) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Plan and report; 0 = verified feasible, 1 = infeasible/timeout, 2 = invalid request."""
-    scene = load_scene(args.scene)
+    scene = load_scene(resolve_scene_path(args.scene))
     simulator, seed = build_simulators(scene, args.fidelity)
     planner = ScenePlanner(scene, simulator=simulator, seed_simulator=seed, method=args.method)
     overrides: dict[str, Any] = {"bevel": args.bevel, "max_planning_time": args.max_time}

@@ -10,11 +10,10 @@ from typing import Any
 
 import numpy as np
 
-from needle_planner.cli.mesh_cmd import resolve_scene_path
 from needle_planner.core.errors import InvalidRequestError
 from needle_planner.core.insertion import InsertionPlan, InsertionResult, NeedleSimulator
 from needle_planner.core.mesh import build_mesh
-from needle_planner.core.scene import load_scene
+from needle_planner.core.scene import load_scene, resolve_scene_path
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:

@@ -11,7 +11,7 @@ from typing import Any
 
 from needle_planner.core import fidelity, tradeoff
 from needle_planner.core.errors import InvalidRequestError
-from needle_planner.core.scene import load_scene
+from needle_planner.core.scene import load_scene, resolve_scene_path
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -93,8 +93,6 @@ def rule_table(report: tradeoff.TradeoffReport) -> str:
 
 def run(args: argparse.Namespace) -> int:
     """Measure and print; returns 0."""
-    from needle_planner.cli.mesh_cmd import resolve_scene_path
-
     if args.repeats < 1:
         raise InvalidRequestError("--repeats", args.repeats, "must be >= 1")
     if not (args.plan_budget > 0):

@@ -861,6 +861,21 @@ def find_scene(name: str) -> pathlib.Path:
     )
 
 
+def resolve_scene_path(name: str | os.PathLike[str]) -> pathlib.Path:
+    """A scene file path from a path or the name of a shipped scene.
+
+    ``name`` itself if it exists (or has a directory part), else the shipped scene of that
+    name (``"prostate_sagittal"``); :func:`load_scene` reports a missing file.
+    """
+    p = pathlib.Path(name)
+    if p.exists() or p.parent != pathlib.Path("."):
+        return p
+    try:
+        return find_scene(str(name))
+    except InvalidSceneError:
+        return p
+
+
 def default_scene_path() -> pathlib.Path:
     """Path of the shipped ``prostate_biopsy_axial.yaml`` (source tree or installed share)."""
     return find_scene("prostate_biopsy_axial.yaml")
