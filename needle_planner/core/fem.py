@@ -356,9 +356,13 @@ def lumped_mass(nodes, elements, density, thickness: float) -> np.ndarray:
         bad = rho[~np.isfinite(rho) | (rho <= 0.0)][0]
         raise InvalidMaterialError("material.density", float(bad), "density must be > 0")
     area = np.abs(_signed_areas(nodes, elements))
+    element_third = rho * area * thickness / 3.0
+    if np.any(element_third <= 0.0) or not np.all(np.isfinite(element_third)):
+        bad = float(rho[(element_third <= 0.0) | ~np.isfinite(element_third)][0])
+        raise InvalidMaterialError("material.density", bad, "density gives element masses "
+                                   "that underflow or overflow in floating point [kg/m^3]")
     node_mass = np.bincount(
-        elements.ravel(), weights=np.repeat(rho * area * thickness / 3.0, 3),
-        minlength=nodes.shape[0],
+        elements.ravel(), weights=np.repeat(element_third, 3), minlength=nodes.shape[0],
     )
     return np.repeat(node_mass, 2)
 

@@ -136,7 +136,12 @@ class InsertionPlan:
         """Raise :class:`InvalidRequestError` naming the bad field."""
         for name in ("y0", "theta", "depth"):
             value = getattr(self, name)
-            if not isinstance(value, (int, float, np.floating)) or not math.isfinite(value):
+            try:
+                finite = isinstance(value, (int, float, np.floating, np.integer)) and (
+                    not isinstance(value, bool)) and math.isfinite(float(value))
+            except OverflowError:  # an int beyond the float range
+                finite = False
+            if not finite:
                 raise InvalidRequestError(f"plan.{name}", value, "must be a finite number")
         bevel_sign(self.bevel)
         if self.depth < 0:

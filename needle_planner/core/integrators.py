@@ -314,7 +314,14 @@ class ImplicitEuler(_Base):
         h, a, b = self.time_step, model.rayleigh_alpha, model.rayleigh_beta
         mf = model.mass_free
         system = (scipy.sparse.diags((1.0 + h * a) * mf) + (h * b + h * h) * model.K_ff).tocsc()
-        self._lu = spd_splu(system)
+        if not np.all(np.isfinite(system.data)):
+            raise InvalidRequestError("simulation.time_step", h, "the implicit system "
+                                      "overflows at this frame step [s]; use a physical one")
+        try:
+            self._lu = spd_splu(system)
+        except RuntimeError as exc:  # exactly singular in floating point
+            raise InvalidRequestError("simulation.time_step", h, "the implicit system is "
+                                      f"singular in floating point at this step ({exc})") from exc
         self._mf = mf
 
     def _advance(self, uf, vf, ff):

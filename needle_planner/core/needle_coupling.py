@@ -95,7 +95,10 @@ def solve_frame_forces_py(S, C, D, slipping, target, up_t, uf_pts, contact, push
         for j in range(J):
             b[j, 1] = b[j, 0]
         b[0, 1] = base - uf_t[0] if contact else 0.0
-        sol = np.linalg.solve(A, b)
+        try:
+            sol = np.linalg.solve(A, b)
+        except Exception:  # singular: a held point that cannot move (all its nodes fixed)
+            sol = np.linalg.lstsq(A, b)[0]
         f = sol[:, 0].copy()
         f_base = sol[:, 1].copy()
         if contact and f[0] < 0.0:
