@@ -58,6 +58,17 @@ MAX_BATCH_BYTES = 2**31
 _CHUNK = 192
 
 
+def _finite_array(values: Any, name: str) -> np.ndarray:
+    """``values`` as a 1-D float array, refused by name unless every entry is finite."""
+    try:
+        arr = np.atleast_1d(np.asarray(values, dtype=np.float64))
+    except (OverflowError, TypeError, ValueError):
+        raise InvalidRequestError(name, values, "must be finite numbers") from None
+    if arr.ndim != 1 or not np.all(np.isfinite(arr)):
+        raise InvalidRequestError(name, values, "must be finite numbers")
+    return arr
+
+
 def radius_of_curvature(cut_step: float, deflection_angle: float) -> float:
     """Radius [m] of the circle through the cut-step vertices: ``d_cut / (2 sin(theta_d/2))``.
 
@@ -208,11 +219,14 @@ class KinematicSimulator:
         See :class:`KinematicBatch` for the padded layout. ``use_numba=False`` runs the
         vectorized plain-numpy twin of the compiled kernel (same results to rounding).
         """
-        y0 = np.atleast_1d(np.asarray(y0, dtype=np.float64))
-        theta = np.atleast_1d(np.asarray(theta, dtype=np.float64))
+        y0 = _finite_array(y0, "y0")
+        theta = _finite_array(theta, "theta")
         y0, theta = np.broadcast_arrays(y0, theta)
         sign = bevel_sign(bevel)
-        depth = float(depth)
+        try:
+            depth = float(depth)
+        except (OverflowError, TypeError, ValueError):
+            raise InvalidRequestError("depth", depth, "must be a finite length >= 0") from None
         if not (depth >= 0.0 and math.isfinite(depth)):
             raise InvalidRequestError("depth", depth, "must be a finite length >= 0")
         n = y0.shape[0]
