@@ -277,10 +277,11 @@ def test_int_beyond_float_range_in_a_request(changes, status):
 # the deforming-tissue simulation: ScenePlanner.plan and the time budget
 # --------------------------------------------------------------------------------------------
 def _finite_budget(value):
-    """The budget if it is a finite positive number, else None."""
+    """None for a valid but unbounded budget (inf or <= 0), else the value itself."""
     if isinstance(value, (int, float)) and not isinstance(value, bool):
-        return value if math.isfinite(value) and value > 0 else None
-    return math.nan  # junk: keep it (the request must be refused)
+        if value == math.inf or (math.isfinite(value) and value <= 0):
+            return None
+    return value  # finite positive, NaN, -inf or junk: keep it
 
 
 class _TimedSimulator:

@@ -114,8 +114,6 @@ def test_from_mesh_with_hostile_materials(E, nu, rho):
         assert exc.key_path.split(".")[-1] in ("youngs_modulus", "poisson_ratio", "density")
         return
     event("accepted")
-    if 0.0 < changed.density[0] < 1e-300:
-        return  # known bug: subnormal density, the strict-xfail test below
     e, nu_ = changed.youngs_modulus[0], changed.poisson_ratio[0]
     assert 0.0 < e and math.isfinite(e) and -1.0 < nu_ < 0.5
     assert np.all(np.isfinite(model.K.data)) and np.all(model.mass > 0.0)
@@ -148,12 +146,8 @@ def test_from_mesh_non_numeric_settings_are_documented_errors(kwargs):
         TissueModel.from_mesh(_mesh(), **kwargs)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "fem.lumped_mass accepts any density > 0: a subnormal density (5e-324 kg/m^3) gives "
-    "nodal masses of exactly 0 (rho * A * t / 3 underflows), so the explicit integrator's "
-    "1 / mass is inf; refuse densities whose masses underflow, or a floor (helper C). Found "
-    "by the thorough profile"))
 def test_subnormal_density_is_refused_or_gives_positive_masses():
+    # thorough-profile finding (fixed): 5e-324 kg/m^3 gave nodal masses of exactly 0
     mesh = _mesh()
     changed = dataclasses.replace(mesh, density=np.full(mesh.n_elements, 5e-324))
     try:
@@ -195,8 +189,6 @@ def _model():
 def test_make_integrator_gives_an_integrator_or_a_documented_error(kind, time_step, safety,
                                                                    max_substeps):
     model = _model()
-    if kind == "implicit" and isinstance(time_step, float) and time_step > 1e150:
-        return  # known bug: the strict-xfail test below
     try:
         integ = make_integrator(model, kind, time_step, explicit_safety=safety,
                                 max_substeps=max_substeps)
@@ -226,13 +218,9 @@ def test_make_integrator_hostile_scalars_are_documented_errors(kind, time_step, 
         make_integrator(_model(), kind, time_step, explicit_safety=safety)
 
 
-@pytest.mark.xfail(strict=True, raises=RuntimeError, reason=(
-    "integrators.ImplicitEuler with time_step >= ~1e154 s: the h^2-scaled system matrix "
-    "overflows and scipy's splu raises RuntimeError('Factor is exactly singular') out of "
-    "make_integrator; refuse absurd frame steps with InvalidRequestError (or scale the "
-    "system) (helper C)"))
 @pytest.mark.parametrize("time_step", [1e154, 1e300])
 def test_implicit_integrator_with_an_absurd_time_step(time_step):
+    # thorough-profile finding (fixed): splu raised RuntimeError('Factor is exactly singular')
     try:
         integ = make_integrator(_model(), "implicit", time_step)
     except NeedlePlannerError:
@@ -254,8 +242,6 @@ def test_explicit_integrator_that_needs_too_many_substeps_is_refused_up_front():
 @given(plan_values())
 def test_plan_validate_refuses_bad_fields_by_name(values):
     y0, theta, bevel, depth = values
-    if any(v is BIG_INT for v in values):
-        return  # known bug: the strict-xfail test below
     plan = InsertionPlan(y0, theta, bevel, depth)
     try:
         plan.validate()
@@ -272,8 +258,6 @@ def test_plan_validate_refuses_bad_fields_by_name(values):
 @given(plan_values())
 @settings(max_examples=examples(0.5))
 def test_simulate_returns_a_finite_result_or_a_documented_error(values):
-    if any(v is BIG_INT for v in values):
-        return  # known bug: the strict-xfail test below
     plan = InsertionPlan(*values)
     sim = _simulator()
     try:
@@ -282,30 +266,21 @@ def test_simulate_returns_a_finite_result_or_a_documented_error(values):
         event("refused")
         assert exc.key_path in ("plan.y0", "plan.theta", "plan.depth", "bevel")
         return
-    except np.linalg.LinAlgError:
-        event("known bug: LinAlgError")  # the strict-xfail test below
-        return
     event(f"status: {res.status}")
     _assert_finite_result(res, plan)
 
 
-@pytest.mark.xfail(strict=True, raises=OverflowError, reason=(
-    "insertion.InsertionPlan.validate: math.isfinite(10**400) raises OverflowError for an "
-    "int beyond float range; should be InvalidRequestError('plan.<field>') (the lead)"))
 @pytest.mark.parametrize("field", ["y0", "theta", "depth"])
 def test_plan_with_an_int_beyond_float_range_is_refused(field):
+    # fuzz finding (fixed): math.isfinite(10**400) raised OverflowError
     values = {"y0": 0.0, "theta": 0.0, "bevel": "left", "depth": 0.02, field: BIG_INT}
     with pytest.raises(NeedlePlannerError) as info:
         InsertionPlan(**values).validate()
     assert info.value.key_path == f"plan.{field}"
 
 
-@pytest.mark.xfail(strict=True, raises=np.linalg.LinAlgError, reason=(
-    "needle_coupling.solve_frame_forces (numba, used by insertion_fast / "
-    "_InsertionRun.run_compiled) calls np.linalg.solve(A, b) with no fallback: a singular "
-    "frame system raises LinAlgError out of NeedleSimulator.simulate (the interpreted solve "
-    "fell back to lstsq). Found by the thorough profile (the lead)"))
 def test_singular_frame_system_is_not_an_exception():
+    # thorough-profile finding (fixed): the compiled frame solve raised LinAlgError
     plan = InsertionPlan(0.0, 0.375, "left", 0.046875)
     res = _simulator().simulate(plan)
     _assert_finite_result(res, plan)
@@ -388,8 +363,6 @@ def _kinematic() -> KinematicSimulator:
 @given(plan_values().filter(lambda v: not (isinstance(v[3], float) and v[3] > 10.0)))
 def test_kinematic_simulate_path_returns_a_finite_path_or_a_documented_error(values):
     y0, theta, bevel, depth = values
-    if not all(_finite_float(v) for v in (y0, theta)) or depth is BIG_INT:
-        return  # known bugs (NaN path; OverflowError): see the strict-xfail tests below
     try:
         res = _kinematic().simulate_path(y0, theta, bevel, depth)
     except NeedlePlannerError as exc:
@@ -404,8 +377,8 @@ def test_kinematic_simulate_path_returns_a_finite_path_or_a_documented_error(val
     assert res.status in STATUS_NAMES
     assert np.all(np.isfinite(res.path)) and np.all(np.isfinite(res.s))
     assert np.all(np.diff(res.s) >= -1e-12)
-    if math.isfinite(y0) and math.isfinite(depth):
-        assert res.s[-1] <= depth + 1e-9
+    if _finite_float(depth):
+        assert res.s[-1] <= float(depth) + 1e-9
 
 
 def _finite_float(v) -> bool:
@@ -415,19 +388,14 @@ def _finite_float(v) -> bool:
         return False
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "kinematic.KinematicSimulator.simulate_batch validates only depth: y0/theta = NaN, inf or "
-    "None (np.asarray(None, float) is nan) give a 'missed_tissue' path full of NaN instead of "
-    "InvalidRequestError('y0'/'theta'); depth = 10**400 raises OverflowError from float() "
-    "(helper D)"))
 @pytest.mark.parametrize("y0, theta, depth", [
     (math.nan, 0.0, 0.02), (0.0, math.nan, 0.02), (None, None, 0.02), (math.inf, 0.0, 0.02),
     (0.0, -math.inf, 0.02), (0.0, 0.0, BIG_INT),
 ])
 def test_kinematic_non_finite_plan_is_refused(y0, theta, depth):
+    # fuzz finding (fixed): NaN/None y0 or theta gave a path full of NaN; 10**400 overflowed
     with pytest.raises(NeedlePlannerError):
-        res = _kinematic().simulate_path(y0, theta, "left", depth)
-        assert np.all(np.isfinite(res.path)), "NaN in the path"
+        _kinematic().simulate_path(y0, theta, "left", depth)
 
 
 def test_kinematic_hostile_depth_is_bounded():
