@@ -386,14 +386,9 @@ def test_sequential_requests_memory_levels_off(stress_node, clients, one_simulat
         assert r.planning_time <= allowed, (r.planning_time, allowed, r.error_msg)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "planner_node: create_service(PlanInsertion, ...) uses the default service QoS "
-    "(KEEP_LAST, depth 10), so requests arriving while the node is busy beyond the 10 queued "
-    "are dropped by DDS without an answer: 29 of a 40-request burst were lost. Give the "
-    "service a deep queue, e.g. qos_profile=QoSProfile(depth=1000) or KEEP_ALL history "
-    "(helper A, needle_planner/nodes/planner_node.py, PlannerNode.__init__)"))
 def test_burst_from_one_client_loses_nothing(stress_node, clients):
     # BURST requests sent at once, without waiting: the service queue must not drop any
+    # (stress finding, fixed: the default service queue of depth 10 lost 29 of 40)
     rng = np.random.default_rng(10)
     kinds = [BAD_KINDS[i % len(BAD_KINDS)] if i % 4 else "valid_kinematic"
              for i in range(BURST)]
