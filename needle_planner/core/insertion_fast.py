@@ -75,6 +75,32 @@ def _embed(py, pz, radius, offsets, weights, elements, rigid, loc, out_idx, out_
 
 
 @numba.njit(cache=True)
+def _fill_slot(k, idx, w, path_index, dir_y, dir_z, s_idx, s_w, s_du, s_C, s_S, s_dir,
+               s_active, s_slip, s_path, fixed_nodes, G):
+    """Store a new needle point in slot k: embedding, response, couplings with every point."""
+    s_idx[k] = idx
+    s_w[k] = w
+    _accumulate_response(s_du, k, idx, w, fixed_nodes, G)
+    s_active[k] = True
+    s_slip[k] = False
+    s_path[k] = path_index
+    W = idx.shape[0]
+    for j in range(s_active.shape[0]):
+        if s_active[j]:
+            for a in range(2):
+                for b in range(2):
+                    cjk = 0.0
+                    ckj = 0.0
+                    for p in range(W):
+                        cjk += s_w[j, p] * s_du[k, 2 * s_idx[j, p] + a, b]
+                        ckj += s_w[k, p] * s_du[j, 2 * s_idx[k, p] + a, b]
+                    s_C[j, k, a, b] = cjk
+                    s_C[k, j, a, b] = ckj
+    s_dir[k, 0], s_dir[k, 1] = dir_y, dir_z
+    _refresh_coupling(k, s_active, s_dir, s_C, s_S)
+
+
+@numba.njit(cache=True)
 def _accumulate_response(s_du, k, idx, w, fixed_nodes, G):
     """``s_du[k] = sum_p w_p G[idx_p]`` over distinct free nodes, without temporaries."""
     n = idx.shape[0]
@@ -252,28 +278,10 @@ def run_quasi_static(  # noqa: C901 - one kernel mirrors one algorithm
                 h_slip[:0].copy(), cuts)
     free_slots = np.arange(cap - 1, -1, -1)
     n_free = cap
-    # add slot (inline): takes tmp_idx/tmp_w, direction, path index
     k = free_slots[n_free - 1]
     n_free -= 1
-    s_idx[k] = tmp_idx
-    s_w[k] = tmp_w
-    _accumulate_response(s_du, k, tmp_idx, tmp_w, fixed_nodes, G)
-    s_active[k] = True
-    s_slip[k] = False
-    s_path[k] = 0
-    for j in range(cap):
-        if s_active[j]:
-            for a in range(2):
-                for b in range(2):
-                    cjk = 0.0
-                    ckj = 0.0
-                    for p in range(W):
-                        cjk += s_w[j, p] * s_du[k, 2 * s_idx[j, p] + a, b]
-                        ckj += s_w[k, p] * s_du[j, 2 * s_idx[k, p] + a, b]
-                    s_C[j, k, a, b] = cjk
-                    s_C[k, j, a, b] = ckj
-    s_dir[k, 0], s_dir[k, 1] = q0y, q0z
-    _refresh_coupling(k, s_active, s_dir, s_C, s_S)
+    _fill_slot(k, tmp_idx, tmp_w, 0, q0y, q0z, s_idx, s_w, s_du, s_C, s_S, s_dir, s_active,
+               s_slip, s_path, fixed_nodes, G)
     s_uprev[k, 0] = 0.0
     s_uprev[k, 1] = 0.0
     tip = k
@@ -439,25 +447,8 @@ def run_quasi_static(  # noqa: C901 - one kernel mirrors one algorithm
                 cap = s_idx.shape[0]
             k = free_slots[n_free - 1]
             n_free -= 1
-            s_idx[k] = tmp_idx
-            s_w[k] = tmp_w
-            _accumulate_response(s_du, k, tmp_idx, tmp_w, fixed_nodes, G)
-            s_active[k] = True
-            s_slip[k] = False
-            s_path[k] = n_ch - 1
-            for j in range(cap):
-                if s_active[j]:
-                    for a in range(2):
-                        for b in range(2):
-                            cjk = 0.0
-                            ckj = 0.0
-                            for p in range(W):
-                                cjk += s_w[j, p] * s_du[k, 2 * s_idx[j, p] + a, b]
-                                ckj += s_w[k, p] * s_du[j, 2 * s_idx[k, p] + a, b]
-                            s_C[j, k, a, b] = cjk
-                            s_C[k, j, a, b] = ckj
-            s_dir[k, 0], s_dir[k, 1] = dXy / dl, dXz / dl
-            _refresh_coupling(k, s_active, s_dir, s_C, s_S)
+            _fill_slot(k, tmp_idx, tmp_w, n_ch - 1, dXy / dl, dXz / dl, s_idx, s_w, s_du, s_C,
+                       s_S, s_dir, s_active, s_slip, s_path, fixed_nodes, G)
             # displacement at the new tip and the gap, under this solve's forces (before the
             # old tip's slot is released)
             uy, uz = 0.0, 0.0

@@ -601,6 +601,10 @@ def _as_arrays(sim: Any) -> tuple[np.ndarray, np.ndarray, str, str]:
 #: and mu = 1, 10, 100, 1000 (1 mm of excess tip error weighs 1, ..., 1000 mm of depth)
 PAPER_LENGTH_UNIT = 1e-3
 PAPER_MU0 = 1.0
+#: the penalty method stops with a residual violation of about d f / (2 mu); the paper's
+#: method therefore aims at 0.9 eps_t and eps_o + 0.1 eps_t, so that the verification of the
+#: plan it ends on meets the real tolerances (a documented deviation from the paper)
+PAPER_AIM = 0.9
 PAPER_PROBLEMS = 4
 PAPER_ITERATIONS = 10
 
@@ -627,7 +631,8 @@ def _paper_bevel(ctx: _Context, bevel: str, start: tuple[float, float] | None) -
 
     def f_of(path: np.ndarray, s: np.ndarray, mu_: float) -> float:
         return penalty_objective(
-            path, s, ctx.target, ctx.obstacles, ctx.eps_t, ctx.eps_o, mu_, ctx.sample_step,
+            path, s, ctx.target, ctx.obstacles, PAPER_AIM * ctx.eps_t,
+            ctx.eps_o + (1.0 - PAPER_AIM) * ctx.eps_t, mu_, ctx.sample_step,
             length_unit=PAPER_LENGTH_UNIT,
         ).f
 

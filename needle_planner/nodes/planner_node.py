@@ -32,7 +32,6 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import rclpy
 from nav_msgs.msg import Path as PathMsg
 from needle_planner_msgs.action import PlanInsertion as PlanInsertionAction
 from needle_planner_msgs.msg import InsertionPlan as InsertionPlanMsg
@@ -45,13 +44,13 @@ from rcl_interfaces.msg import (
 )
 from rclpy.action import ActionServer, CancelResponse, GoalResponse
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
 from needle_planner.core.errors import NeedlePlannerError
 from needle_planner.nodes import conversions as conv
 from needle_planner.nodes.logging_bridge import forward_core_logging
+from needle_planner.nodes.runner import run_node
 
 logger = logging.getLogger(__name__)
 
@@ -379,19 +378,7 @@ class PlannerNode(Node):
 
 def main(args: list[str] | None = None) -> None:
     """Run the planner node until shutdown (Ctrl-C or ``rclpy.shutdown``)."""
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = PlannerNode()
-        executor = MultiThreadedExecutor(num_threads=4)
-        executor.add_node(node)
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+    run_node(PlannerNode, num_threads=4, args=args)
 
 
 if __name__ == "__main__":

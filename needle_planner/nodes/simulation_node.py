@@ -36,7 +36,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import rclpy
 from nav_msgs.msg import Path as PathMsg
 from needle_planner_msgs.msg import InsertionPlan as InsertionPlanMsg
 from needle_planner_msgs.srv import ExecutePlan
@@ -47,7 +46,6 @@ from rcl_interfaces.msg import (
     SetParametersResult,
 )
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from std_srvs.srv import Trigger
@@ -57,6 +55,7 @@ from needle_planner.core.errors import NeedlePlannerError
 from needle_planner.nodes import conversions as conv
 from needle_planner.nodes.logging_bridge import forward_core_logging
 from needle_planner.nodes.marker_wire import marker_array_bytes, wire_format_ok
+from needle_planner.nodes.runner import run_node
 
 Status = ExecutePlan.Response
 
@@ -448,19 +447,7 @@ class SimulationNode(Node):
 
 def main(args: list[str] | None = None) -> None:
     """Run the simulation node until shutdown (Ctrl-C or ``rclpy.shutdown``)."""
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = SimulationNode()
-        executor = MultiThreadedExecutor(num_threads=3)
-        executor.add_node(node)
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+    run_node(SimulationNode, num_threads=3, args=args)
 
 
 if __name__ == "__main__":

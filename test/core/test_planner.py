@@ -25,8 +25,9 @@ THETA_D = math.radians(0.5)
 CUT = 5e-4
 KS = KinematicSimulator(BOX, THETA_D, CUT, -0.005)
 LIMITS = Limits(z0=-0.005, y_min=-0.02, y_max=0.02, theta_min=-0.4, theta_max=0.4, d_max=0.1)
-#: wall with a gap on its right (y > 8 mm): the middle start of the paper's method goes into it
-WALL = np.array([[-0.05, 0.025], [0.008, 0.025], [0.008, 0.03], [-0.05, 0.03]])
+#: wall with a gap on its right (y > 10 mm): the middle start of the paper's method goes into
+#: it (with the gap at 8 mm the paper's descent still finds it)
+WALL = np.array([[-0.05, 0.025], [0.010, 0.025], [0.010, 0.03], [-0.05, 0.03]])
 
 
 def problem(target, obstacles=(), **kw) -> PlanningProblem:
@@ -119,7 +120,7 @@ def test_default_finds_the_basin_the_single_start_misses() -> None:
     assert not paper.feasible and paper.status is PlanStatus.INFEASIBLE
     assert "clearance" in paper.violated
     assert default.feasible and default.status is PlanStatus.SUCCESS
-    assert default.plan.y0 > 0.008  # it goes through the gap on the right
+    assert default.plan.y0 > 0.010  # it goes through the gap on the right
     assert default.min_clearance >= pr.obstacle_clearance
     assert math.isfinite(brute_force_d(pr, "right"))
     assert default.simulations < paper.simulations
@@ -261,6 +262,23 @@ def test_default_scene_both_methods_both_bevels() -> None:
         assert not res.straight_reachable
         for bevel in ("left", "right"):
             assert res.per_bevel[bevel].feasible, (method, bevel)
+
+
+def test_default_scene_both_methods_both_bevels_in_deforming_tissue() -> None:
+    """Fig. 1 of the paper: plans for both bevels with the tissue simulation, verified."""
+    from needle_planner.core.scene import default_scene_path, load_scene
+
+    scene = load_scene(default_scene_path())
+    planner = ScenePlanner(scene)  # balanced: the deforming-tissue simulation
+    for method in ("default", "paper"):
+        res = planner.plan(method=method)
+        assert res.status is PlanStatus.SUCCESS, method
+        assert not res.straight_reachable
+        for bevel in ("left", "right"):
+            b = res.per_bevel[bevel]
+            assert b.feasible, (method, bevel)
+            assert b.tip_error <= scene.tolerances.target
+            assert b.min_clearance >= scene.tolerances.clearance
 
 
 class VertexTipSimulator:
