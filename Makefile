@@ -33,7 +33,9 @@ BUILD_INPUTS := $(shell find msg_defs -type f -not -name '*~') package.xml setup
 # Every ROS process started from here keeps DDS on this machine; ROS_DOMAIN_ID is claimed
 # per run by the test conftest and the demo (needle_planner/nodes/dds_isolation.py).
 export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
-export NUMBA_CACHE_DIR := $(CURDIR)/.numba_cache
+# numba checks only a cached function's own file, not the kernels it calls from other modules:
+# the cache lives in a directory keyed on the core's sources, so an edit anywhere recompiles.
+export NUMBA_CACHE_DIR := $(CURDIR)/.numba_cache/$(shell cat needle_planner/core/*.py | sha256sum | cut -c1-12)
 export PYTHONNOUSERSITE := 1
 export PIP_DISABLE_PIP_VERSION_CHECK := 1
 export PYTHON

@@ -27,6 +27,10 @@ if [[ -f "$_np_root/install/local_setup.bash" ]]; then
     unset _np_had_u
 fi
 export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
-export NUMBA_CACHE_DIR="${NUMBA_CACHE_DIR:-$_np_root/.numba_cache}"
+# keyed on the core's sources: numba does not notice edits to kernels called across modules
+if [[ -z "${NUMBA_CACHE_DIR:-}" ]]; then
+    NUMBA_CACHE_DIR="$_np_root/.numba_cache/$(cat "$_np_root"/needle_planner/core/*.py | sha256sum | cut -c1-12)"
+    export NUMBA_CACHE_DIR
+fi
 export PYTHONNOUSERSITE=1
 unset _np_root _np_venv
