@@ -79,10 +79,19 @@ STIFF_TISSUE_FRACTION = 0.01
 
 def get_level(name: str | None) -> FidelityLevel:
     """The level called ``name`` (``None`` or ``""``: the default, ``balanced``)."""
-    key = (name or DEFAULT_LEVEL).strip().lower()
+    key = _level_key(name)
     if key not in LEVELS:
         raise InvalidRequestError("fidelity", name, f"must be one of {LEVEL_NAMES}")
     return LEVELS[key]
+
+
+def _level_key(name: object) -> str:
+    """Normalized level name (None or "" → the default); anything but a string is refused."""
+    if name is None or name == "":
+        return DEFAULT_LEVEL
+    if not isinstance(name, str):
+        raise InvalidRequestError("fidelity", name, f"must be one of {LEVEL_NAMES}")
+    return name.strip().lower()
 
 
 def scene_at_level(scene, level: FidelityLevel | str):
@@ -183,10 +192,14 @@ def choose_level(scene, name: str | None, *, tolerance: float | None = None,
     simulators : dict, optional
         Cache ``level name -> simulator`` to reuse (filled in).
     """
-    tol = scene.tolerances.target if tolerance is None else float(tolerance)
+    reason = "must be a positive length [m]"
+    try:
+        tol = scene.tolerances.target if tolerance is None else float(tolerance)
+    except (TypeError, ValueError, OverflowError):
+        raise InvalidRequestError("tolerance", tolerance, reason) from None
     if not (tol > 0 and math.isfinite(tol)):
-        raise InvalidRequestError("tolerance", tolerance, "must be a positive length [m]")
-    key = (name or DEFAULT_LEVEL).strip().lower()
+        raise InvalidRequestError("tolerance", tolerance, reason)
+    key = _level_key(name)
     simulators = {} if simulators is None else simulators
     if key != "auto":
         level = get_level(key)

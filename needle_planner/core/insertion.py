@@ -559,6 +559,21 @@ class NeedleSimulator:
                 return run.run_compiled(G)
         return run.run()
 
+    def warm_up(self) -> float:
+        """Compile (or load from numba's disk cache) what a first insertion needs; seconds.
+
+        Runs one short insertion from the middle of the base line toward the tissue's centre,
+        which also builds the dense compliance. A service calls this at start-up so that its
+        first request is not charged the compile time.
+        """
+        t0 = time.perf_counter()
+        y0 = float(self.boundary[:, 0].mean())
+        s_entry = ray_polygon_entry(np.array([y0, self.z0]), direction(0.0), self.boundary)
+        if s_entry is not None:
+            advance = self.needle.insertion_speed * self.integrator.time_step
+            self.simulate(InsertionPlan(y0, 0.0, "left", s_entry + 3 * advance))
+        return time.perf_counter() - t0
+
     def response_store_bytes(self) -> int:
         """Bytes held in cached tissue responses (per-node store and dense compliance)."""
         dense = 0 if self._dense is None else self._dense.nbytes

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import logging
 import math
+import time
 from dataclasses import dataclass
 from typing import Any, Sequence
 
@@ -205,6 +206,13 @@ class KinematicSimulator:
         path, s = _drop_repeats(path, s)
         message = "" if status == "completed" else f"stopped: {status} at s={s[-1]:.6g} m"
         return SimulatedPath(path=path, s=s, status=status, message=message)
+
+    def warm_up(self) -> float:
+        """Compile (or load from numba's cache) the batch kernel; seconds taken."""
+        t0 = time.perf_counter()
+        y = float(self.boundary[:, 0].mean())
+        self.simulate_batch(np.array([y, y]), np.array([0.0, 0.1]), "left", 4 * self.cut_step)
+        return time.perf_counter() - t0
 
     def simulate_batch(
         self,

@@ -1331,6 +1331,23 @@ class ScenePlanner:
         """The scene's own request, with overrides."""
         return PlanningProblem.from_scene(self.scene, **overrides)
 
+    def warm_up(self) -> float:
+        """Compile (or load from numba's cache) every kernel a plan uses; seconds taken.
+
+        Plans the scene's own request once when the scene has a target (that touches every
+        kernel), else warms the simulators. A service calls this at start-up so that its first
+        request is not charged the compile time.
+        """
+        t0 = time.perf_counter()
+        if self.scene.target is not None:
+            self.plan()
+        else:
+            for sim in (self.simulator, self.seed_simulator):
+                fn = getattr(sim, "warm_up", None)
+                if fn is not None:
+                    fn()
+        return time.perf_counter() - t0
+
     def plan(
         self,
         problem: PlanningProblem | None = None,

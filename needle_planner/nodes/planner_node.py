@@ -217,10 +217,12 @@ class PlannerNode(Node):
             self._scene = load_scene(path)
             fidelity = str(self.get_parameter("fidelity").value)
             t0 = time.perf_counter()
-            self._planner_for(fidelity)
+            planner = self._planner_for(fidelity)
+            # compile (or load from cache) the simulation kernels now, not in the first request
+            compile_s = planner.warm_up()
             self.get_logger().info(
                 f"scene {path} loaded; {fidelity} planner built in "
-                f"{time.perf_counter() - t0:.2f} s"
+                f"{time.perf_counter() - t0:.2f} s (of which {compile_s:.2f} s warm-up)"
             )
         except Exception as exc:  # noqa: BLE001 - any start-up failure becomes SCENE_ERROR
             self._scene = None

@@ -244,6 +244,7 @@ class SimulationNode(Node):
             from needle_planner.core.insertion import NeedleSimulator
 
             self._simulators["balanced"] = NeedleSimulator.from_scene(self._scene)
+            self._simulators["balanced"].warm_up()  # compile the kernels before "ready"
         if fidelity not in self._simulators:
             if fidelity == "kinematic":
                 from needle_planner.core.kinematic import KinematicSimulator

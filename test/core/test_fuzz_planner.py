@@ -353,10 +353,7 @@ def test_get_level_names(name):
     assert level.name == (name or fidelity.DEFAULT_LEVEL).strip().lower()
 
 
-@pytest.mark.xfail(strict=True, raises=AttributeError, reason=(
-    "fidelity.get_level calls (name or DEFAULT_LEVEL).strip(): a non-string name (int, list, "
-    "dict) raises AttributeError instead of InvalidRequestError('fidelity') (the lead); the "
-    "nodes pass a string, but choose_level/get_level are public"))
+# regression: a non-string level name was an AttributeError (fixed in fidelity.get_level)
 @pytest.mark.parametrize("name", [3, ["fast"], {"level": "fast"}, 1.5])
 def test_get_level_non_string_name_is_a_documented_error(name):
     with pytest.raises(InvalidRequestError):
@@ -383,9 +380,7 @@ def test_choose_level_refuses_bad_names_and_tolerances(name, tolerance):
 _LEVEL_CACHE: dict = {}
 
 
-@pytest.mark.xfail(strict=True, raises=(TypeError, ValueError), reason=(
-    "fidelity.choose_level does float(tolerance) unguarded: 'abc', None-like junk or a list "
-    "raise ValueError/TypeError instead of InvalidRequestError('tolerance') (the lead)"))
+# regression: a non-numeric tolerance was a ValueError/TypeError (fixed in choose_level)
 @pytest.mark.parametrize("tolerance", ["abc", [1e-3], {"t": 1}])
 def test_choose_level_non_numeric_tolerance_is_a_documented_error(tolerance):
     with pytest.raises(InvalidRequestError):
