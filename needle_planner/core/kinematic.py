@@ -62,6 +62,8 @@ _CHUNK = 192
 def _finite_array(values: Any, name: str) -> np.ndarray:
     """``values`` as a 1-D float array, refused by name unless every entry is finite."""
     try:
+        if np.iscomplexobj(values):
+            raise TypeError("complex")
         arr = np.atleast_1d(np.asarray(values, dtype=np.float64))
     except (OverflowError, TypeError, ValueError):
         raise InvalidRequestError(name, values, "must be finite numbers") from None
