@@ -76,6 +76,8 @@ def _validate_material(youngs_modulus, poisson_ratio, key: str = "material"):
     arrays = []
     for name, val in (("youngs_modulus", youngs_modulus), ("poisson_ratio", poisson_ratio)):
         try:
+            if np.iscomplexobj(val):
+                raise TypeError("complex")
             arrays.append(np.asarray(val, dtype=np.float64))
         except (TypeError, ValueError):
             raise InvalidMaterialError(f"{key}.{name}", val, "must be real numbers") from None
