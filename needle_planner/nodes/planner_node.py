@@ -29,7 +29,6 @@ import threading
 import time
 import traceback
 from collections.abc import Callable
-from pathlib import Path
 from typing import Any
 
 from nav_msgs.msg import Path as PathMsg
@@ -40,17 +39,16 @@ from rcl_interfaces.msg import (
     FloatingPointRange,
     ParameterDescriptor,
     ParameterType,
-    SetParametersResult,
 )
 from rclpy.action import ActionServer, CancelResponse, GoalResponse
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
-from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
 from needle_planner.core.errors import NeedlePlannerError
 from needle_planner.nodes import conversions as conv
 from needle_planner.nodes.logging_bridge import forward_core_logging
 from needle_planner.nodes.runner import run_node
+from needle_planner.nodes.scene_node import SceneNode
 
 logger = logging.getLogger(__name__)
 
@@ -109,7 +107,7 @@ def _string_param(description: str, read_only: bool = False) -> ParameterDescrip
     )
 
 
-class PlannerNode(Node):
+class PlannerNode(SceneNode):
     """ROS 2 adapter of :class:`needle_planner.core.planner.ScenePlanner`.
 
     Parameters (``config/planner.yaml``)
@@ -155,15 +153,7 @@ class PlannerNode(Node):
         self._planners: dict[str, Any] = {}
         self._level_simulators: dict[str, Any] = {}  # filled by fidelity.choose_level
         self._auto_levels: dict[float, str] = {}
-        self._scene: Any = None
-        self._scene_error: str | None = None
-        names = ("method", "fidelity", "target_tolerance", "max_planning_time")
-        reason = self._check_parameters({n: self.get_parameter(n).value for n in names})
-        if reason is not None:
-            self._scene_error = f"bad start-up parameters: {reason}"
-            self.get_logger().error(self._scene_error)
-        else:
-            self._load_scene()
+        self._start_scene(("method", "fidelity", "target_tolerance", "max_planning_time"))
 
         self._plan_pub = self.create_publisher(InsertionPlanMsg, "~/plan", LATCHED_QOS)
         self._path_pub = self.create_publisher(PathMsg, "~/planned_path", LATCHED_QOS)
@@ -201,35 +191,13 @@ class PlannerNode(Node):
                 return f"{name} must be finite (got {values[name]!r})"
         return None
 
-    def _on_set_parameters(self, params: list[Any]) -> SetParametersResult:
-        reason = self._check_parameters({p.name: p.value for p in params})
-        if reason is not None:
-            return SetParametersResult(successful=False, reason=reason)
-        return SetParametersResult(successful=True)
-
     # -- scene ------------------------------------------------------------------------------
-    def _load_scene(self) -> None:
-        from needle_planner.core.scene import default_scene_path, load_scene
-
-        name = str(self.get_parameter("scene_file").value)
-        try:
-            path = Path(name) if name else default_scene_path()
-            self._scene = load_scene(path)
-            fidelity = str(self.get_parameter("fidelity").value)
-            t0 = time.perf_counter()
-            planner = self._planner_for(fidelity)
-            # compile (or load from cache) the simulation kernels now, not in the first request
-            compile_s = planner.warm_up()
-            self.get_logger().info(
-                f"scene {path} loaded; {fidelity} planner built in "
-                f"{time.perf_counter() - t0:.2f} s (of which {compile_s:.2f} s warm-up)"
-            )
-        except Exception as exc:  # noqa: BLE001 - any start-up failure becomes SCENE_ERROR
-            self._scene = None
-            self._scene_error = f"scene {name or '(default)'} could not be loaded: {exc}"
-            self.get_logger().error(
-                self._scene_error + "; every request will be answered with SCENE_ERROR"
-            )
+    def _build_models(self) -> str:
+        fidelity = str(self.get_parameter("fidelity").value)
+        planner = self._planner_for(fidelity)
+        # compile (or load from cache) the simulation kernels now, not in the first request
+        warm = planner.warm_up()
+        return f"{fidelity} planner built ({warm:.2f} s of it warm-up)"
 
     def _planner_for(self, fidelity: str) -> Any:
         from needle_planner.core.planner import ScenePlanner

@@ -32,7 +32,6 @@ import math
 import threading
 import time
 import traceback
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -43,10 +42,8 @@ from rcl_interfaces.msg import (
     FloatingPointRange,
     ParameterDescriptor,
     ParameterType,
-    SetParametersResult,
 )
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
@@ -56,6 +53,7 @@ from needle_planner.nodes import conversions as conv
 from needle_planner.nodes.logging_bridge import forward_core_logging
 from needle_planner.nodes.marker_wire import marker_array_bytes, wire_format_ok
 from needle_planner.nodes.runner import run_node
+from needle_planner.nodes.scene_node import SceneNode
 
 Status = ExecutePlan.Response
 
@@ -77,7 +75,7 @@ class _PlaybackStoppedError(Exception):
     """Playback stopped by ``~/reset``."""
 
 
-class SimulationNode(Node):
+class SimulationNode(SceneNode):
     """ROS 2 adapter of :class:`needle_planner.core.insertion.NeedleSimulator`.
 
     Parameters (``config/simulation.yaml``)
@@ -160,16 +158,8 @@ class SimulationNode(Node):
                 "Marker wire layout differs on this ROS install; publishing message objects "
                 "(slower for large meshes)"
             )
-        self._scene: Any = None
         self._simulators: dict[str, Any] = {}
-        self._scene_error: str | None = None
-        names = ("fidelity", "color_by", "publish_rate", "time_scale")
-        reason = self._check_parameters({n: self.get_parameter(n).value for n in names})
-        if reason is not None:
-            self._scene_error = f"bad start-up parameters: {reason}"
-            self.get_logger().error(self._scene_error)
-        else:
-            self._load_scene()
+        self._start_scene(("fidelity", "color_by", "publish_rate", "time_scale"))
 
         self._markers_pub = self.create_publisher(MarkerArray, "~/markers", MARKER_QOS)
         self._scene_pub = self.create_publisher(MarkerArray, "~/scene_markers", LATCHED_QOS)
@@ -208,31 +198,10 @@ class SimulationNode(Node):
                 return f"{name} must be a positive finite number (got {values[name]!r})"
         return None
 
-    def _on_set_parameters(self, params: list[Any]) -> SetParametersResult:
-        reason = self._check_parameters({p.name: p.value for p in params})
-        if reason is not None:
-            return SetParametersResult(successful=False, reason=reason)
-        return SetParametersResult(successful=True)
-
     # -- scene ------------------------------------------------------------------------------
-    def _load_scene(self) -> None:
-        from needle_planner.core.scene import default_scene_path, load_scene
-
-        name = str(self.get_parameter("scene_file").value)
-        try:
-            path = Path(name) if name else default_scene_path()
-            self._scene = load_scene(path)
-            t0 = time.perf_counter()
-            self._simulator(str(self.get_parameter("fidelity").value))
-            self.get_logger().info(
-                f"scene {path} loaded; simulator built in {time.perf_counter() - t0:.2f} s"
-            )
-        except Exception as exc:  # noqa: BLE001 - any start-up failure becomes SCENE_ERROR
-            self._scene = None
-            self._scene_error = f"scene {name or '(default)'} could not be loaded: {exc}"
-            self.get_logger().error(
-                self._scene_error + "; every request will be answered with SCENE_ERROR"
-            )
+    def _build_models(self) -> str:
+        self._simulator(str(self.get_parameter("fidelity").value))
+        return "simulator built"
 
     def _simulator(self, fidelity: str) -> Any:
         """The (cached) simulator of the scene at a fidelity level.
