@@ -27,59 +27,6 @@ BARY_TOL = 1e-9
 
 
 @numba.njit(cache=True)
-def _locate_kernel(
-    points: np.ndarray,
-    origin: np.ndarray,
-    inv_h: float,
-    ncy: int,
-    ncz: int,
-    cell_start: np.ndarray,
-    cell_items: np.ndarray,
-    affine: np.ndarray,
-    tol: float,
-    out_elem: np.ndarray,
-    out_bary: np.ndarray,
-) -> None:  # pragma: no cover - compiled
-    n = points.shape[0]
-    for k in range(n):
-        py = points[k, 0]
-        pz = points[k, 1]
-        fy = (py - origin[0]) * inv_h
-        fz = (pz - origin[1]) * inv_h
-        out_elem[k] = -1
-        out_bary[k, 0] = 0.0
-        out_bary[k, 1] = 0.0
-        out_bary[k, 2] = 0.0
-        if not (fy >= 0.0 and fz >= 0.0 and fy < ncy and fz < ncz):
-            continue
-        c = int(fz) * ncy + int(fy)
-        best = -1
-        best_min = -np.inf
-        b0 = 0.0
-        b1 = 0.0
-        b2 = 0.0
-        for idx in range(cell_start[c], cell_start[c + 1]):
-            e = cell_items[idx]
-            dy = py - affine[e, 0]
-            dz = pz - affine[e, 1]
-            l1 = affine[e, 2] * dy + affine[e, 3] * dz
-            l2 = affine[e, 4] * dy + affine[e, 5] * dz
-            l0 = 1.0 - l1 - l2
-            mn = min(l0, min(l1, l2))
-            if mn > best_min:
-                best_min = mn
-                best = e
-                b0 = l0
-                b1 = l1
-                b2 = l2
-        if best >= 0 and best_min >= -tol:
-            out_elem[k] = best
-            out_bary[k, 0] = b0
-            out_bary[k, 1] = b1
-            out_bary[k, 2] = b2
-
-
-@numba.njit(cache=True)
 def _locate_one_kernel(
     py: float,
     pz: float,
@@ -119,6 +66,29 @@ def _locate_one_kernel(
     if best >= 0 and best_min >= -tol:
         return best, b0, b1, b2
     return -1, 0.0, 0.0, 0.0
+
+
+@numba.njit(cache=True)
+def _locate_kernel(
+    points: np.ndarray,
+    origin: np.ndarray,
+    inv_h: float,
+    ncy: int,
+    ncz: int,
+    cell_start: np.ndarray,
+    cell_items: np.ndarray,
+    affine: np.ndarray,
+    tol: float,
+    out_elem: np.ndarray,
+    out_bary: np.ndarray,
+) -> None:  # pragma: no cover - compiled
+    for k in range(points.shape[0]):
+        e, b0, b1, b2 = _locate_one_kernel(points[k, 0], points[k, 1], origin, inv_h, ncy, ncz,
+                                           cell_start, cell_items, affine, tol)
+        out_elem[k] = e
+        out_bary[k, 0] = b0
+        out_bary[k, 1] = b1
+        out_bary[k, 2] = b2
 
 
 @numba.njit(cache=True)
