@@ -19,9 +19,10 @@ from pathlib import Path
 
 import numpy as np
 
+from bench.bench_planner import scene_with_elements
 from needle_planner.core.insertion import InsertionPlan, NeedleSimulator
 from needle_planner.core.mesh import build_mesh
-from needle_planner.core.scene import default_scene_path, load_scene, with_mesh, with_needle
+from needle_planner.core.scene import default_scene_path, load_scene, with_needle
 
 PAPER_FPS = 100.0  # frames/s, 1250 elements, Pentium M 1.6 GHz (paper §III-F)
 GOAL_FPS = 10_000.0
@@ -50,23 +51,6 @@ def median_time(fn, repeats: int) -> tuple[float, object]:
     return statistics.median(times), out
 
 
-def scene_with_elements(scene, target_elements: int):
-    """The scene with its mesh areas scaled until the mesh has about ``target_elements``."""
-    mesh = build_mesh(scene)
-    spec = scene.mesh
-    for _ in range(6):
-        ratio = mesh.n_elements / target_elements
-        if abs(ratio - 1) < 0.1:
-            break
-        changes = {"max_element_area": spec.max_element_area * ratio}
-        if spec.needle_corridor_area:
-            changes["needle_corridor_area"] = spec.needle_corridor_area * ratio
-        scene = with_mesh(scene, **changes)
-        spec = scene.mesh
-        mesh = build_mesh(scene)
-    return scene, mesh
-
-
 def default_plan(scene) -> InsertionPlan:
     """A plan through the middle of the scene's limits to its full depth."""
     ins = scene.insertion
@@ -88,7 +72,8 @@ def main() -> int:
     print(f"scene: {scene.name}")
 
     # 1. frames/s at about 1250 elements, per integrator, and full insertion time
-    s1250, mesh1250 = scene_with_elements(scene, 1250)
+    s1250, _ = scene_with_elements(scene, 1250)
+    mesh1250 = build_mesh(s1250)
     plan = default_plan(s1250)
     print(f"\n== about 1250 elements ({mesh1250.n_elements} elements, {mesh1250.n_nodes} nodes)")
     print(f"{'integrator':<14}{'substeps':>9}{'frames':>8}{'insertion [ms]':>16}"
