@@ -35,11 +35,6 @@ from nav_msgs.msg import Path as PathMsg
 from needle_planner_msgs.action import PlanInsertion as PlanInsertionAction
 from needle_planner_msgs.msg import InsertionPlan as InsertionPlanMsg
 from needle_planner_msgs.srv import PlanInsertion
-from rcl_interfaces.msg import (
-    FloatingPointRange,
-    ParameterDescriptor,
-    ParameterType,
-)
 from rclpy.action import ActionServer, CancelResponse, GoalResponse
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -48,7 +43,7 @@ from needle_planner.core.errors import NeedlePlannerError
 from needle_planner.nodes import conversions as conv
 from needle_planner.nodes.logging_bridge import forward_core_logging
 from needle_planner.nodes.runner import run_node
-from needle_planner.nodes.scene_node import SceneNode
+from needle_planner.nodes.scene_node import SceneNode, float_param, string_param
 
 logger = logging.getLogger(__name__)
 
@@ -90,23 +85,6 @@ def error_code_for(exc: NeedlePlannerError) -> int:
     return Codes.INVALID_REQUEST
 
 
-def _float_param(
-    description: str, low: float, high: float, read_only: bool = False
-) -> ParameterDescriptor:
-    return ParameterDescriptor(
-        type=ParameterType.PARAMETER_DOUBLE,
-        description=description,
-        floating_point_range=[FloatingPointRange(from_value=low, to_value=high, step=0.0)],
-        read_only=read_only,
-    )
-
-
-def _string_param(description: str, read_only: bool = False) -> ParameterDescriptor:
-    return ParameterDescriptor(
-        type=ParameterType.PARAMETER_STRING, description=description, read_only=read_only
-    )
-
-
 class PlannerNode(SceneNode):
     """ROS 2 adapter of :class:`needle_planner.core.planner.ScenePlanner`.
 
@@ -129,23 +107,23 @@ class PlannerNode(SceneNode):
         super().__init__("planner_node", **kwargs)
         forward_core_logging(self.get_logger())
         self.declare_parameter(
-            "scene_file", "", _string_param("scene YAML file; empty = default scene", True)
+            "scene_file", "", string_param("scene YAML file; empty = default scene", True)
         )
         self.declare_parameter(
-            "method", "default", _string_param(f"planner method, one of {METHODS}")
+            "method", "default", string_param(f"planner method, one of {METHODS}")
         )
         self.declare_parameter(
-            "fidelity", "balanced", _string_param("default fidelity level of the simulation")
+            "fidelity", "balanced", string_param("default fidelity level of the simulation")
         )
         self.declare_parameter(
             "target_tolerance",
             0.0,
-            _float_param("default target tolerance [m]; 0 = the scene's", 0.0, 0.05),
+            float_param("default target tolerance [m]; 0 = the scene's", 0.0, 0.05),
         )
         self.declare_parameter(
             "max_planning_time",
             60.0,
-            _float_param("default planning-time budget [s]; 0 = none", 0.0, 3600.0),
+            float_param("default planning-time budget [s]; 0 = none", 0.0, 3600.0),
         )
         self.add_on_set_parameters_callback(self._on_set_parameters)
 

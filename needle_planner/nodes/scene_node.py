@@ -13,8 +13,36 @@ import time
 from pathlib import Path
 from typing import Any
 
-from rcl_interfaces.msg import SetParametersResult
+from rcl_interfaces.msg import (
+    FloatingPointRange,
+    ParameterDescriptor,
+    ParameterType,
+    SetParametersResult,
+)
 from rclpy.node import Node
+
+
+def float_param(description: str, low: float, high: float,
+                read_only: bool = False) -> ParameterDescriptor:
+    """Descriptor of a floating-point parameter limited to ``[low, high]``."""
+    return ParameterDescriptor(
+        type=ParameterType.PARAMETER_DOUBLE,
+        description=description,
+        floating_point_range=[FloatingPointRange(from_value=low, to_value=high, step=0.0)],
+        read_only=read_only,
+    )
+
+
+def string_param(description: str, read_only: bool = False) -> ParameterDescriptor:
+    """Descriptor of a string parameter."""
+    return ParameterDescriptor(
+        type=ParameterType.PARAMETER_STRING, description=description, read_only=read_only
+    )
+
+
+def bool_param(description: str) -> ParameterDescriptor:
+    """Descriptor of a boolean parameter."""
+    return ParameterDescriptor(type=ParameterType.PARAMETER_BOOL, description=description)
 
 
 class SceneNode(Node):

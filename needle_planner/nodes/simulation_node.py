@@ -38,11 +38,6 @@ import numpy as np
 from nav_msgs.msg import Path as PathMsg
 from needle_planner_msgs.msg import InsertionPlan as InsertionPlanMsg
 from needle_planner_msgs.srv import ExecutePlan
-from rcl_interfaces.msg import (
-    FloatingPointRange,
-    ParameterDescriptor,
-    ParameterType,
-)
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from std_srvs.srv import Trigger
@@ -53,7 +48,7 @@ from needle_planner.nodes import conversions as conv
 from needle_planner.nodes.logging_bridge import forward_core_logging
 from needle_planner.nodes.marker_wire import marker_array_bytes, wire_format_ok
 from needle_planner.nodes.runner import run_node
-from needle_planner.nodes.scene_node import SceneNode
+from needle_planner.nodes.scene_node import SceneNode, bool_param, float_param, string_param
 
 Status = ExecutePlan.Response
 
@@ -100,54 +95,19 @@ class SimulationNode(SceneNode):
     def __init__(self, **kwargs: Any) -> None:
         super().__init__("simulation_node", **kwargs)
         forward_core_logging(self.get_logger())
-        string = ParameterType.PARAMETER_STRING
         self.declare_parameter(
-            "scene_file",
-            "",
-            ParameterDescriptor(type=string, description="scene YAML; empty = default scene",
-                                read_only=True),
-        )
+            "scene_file", "", string_param("scene YAML; empty = default scene", read_only=True))
         self.declare_parameter(
-            "plan_topic",
-            "/planner_node/plan",
-            ParameterDescriptor(type=string, description="InsertionPlan topic; empty = none",
-                                read_only=True),
-        )
+            "plan_topic", "/planner_node/plan",
+            string_param("InsertionPlan topic; empty = none", read_only=True))
+        self.declare_parameter("fidelity", "balanced", string_param(f"one of {FIDELITIES}"))
         self.declare_parameter(
-            "fidelity",
-            "balanced",
-            ParameterDescriptor(type=string, description=f"one of {FIDELITIES}"),
-        )
+            "publish_rate", 30.0, float_param("minimum playback frame rate [Hz]", 1.0, 200.0))
         self.declare_parameter(
-            "publish_rate",
-            30.0,
-            ParameterDescriptor(
-                type=ParameterType.PARAMETER_DOUBLE,
-                description="minimum playback frame rate [Hz]",
-                floating_point_range=[FloatingPointRange(from_value=1.0, to_value=200.0)],
-            ),
-        )
-        self.declare_parameter(
-            "time_scale",
-            1.0,
-            ParameterDescriptor(
-                type=ParameterType.PARAMETER_DOUBLE,
-                description="simulated seconds per wall second (1 = real time)",
-                floating_point_range=[FloatingPointRange(from_value=0.1, to_value=100.0)],
-            ),
-        )
-        self.declare_parameter(
-            "color_by",
-            "tissue",
-            ParameterDescriptor(type=string, description=f"one of {COLOR_BY}"),
-        )
-        self.declare_parameter(
-            "show_edges",
-            True,
-            ParameterDescriptor(
-                type=ParameterType.PARAMETER_BOOL, description="publish the mesh edges"
-            ),
-        )
+            "time_scale", 1.0,
+            float_param("simulated seconds per wall second (1 = real time)", 0.1, 100.0))
+        self.declare_parameter("color_by", "tissue", string_param(f"one of {COLOR_BY}"))
+        self.declare_parameter("show_edges", True, bool_param("publish the mesh edges"))
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
         self._stop = threading.Event()
