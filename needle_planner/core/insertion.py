@@ -50,7 +50,6 @@ the rigid-tissue polygon exactly.
 
 from __future__ import annotations
 
-import enum
 import logging
 import math
 import time
@@ -60,11 +59,16 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from needle_planner.core import cutting
-from needle_planner.core.errors import InvalidRequestError
 from needle_planner.core.friction import FrictionState, update_friction_states
 from needle_planner.core.geometry import bevel_sign, direction, ray_polygon_entry
-from needle_planner.core.insertion_fast import DIVERGED_REASONS, STATUS_CODES, run_quasi_static
+from needle_planner.core.insertion_fast import run_quasi_static
 from needle_planner.core.needle_coupling import solve_frame_forces
+from needle_planner.core.paths import (
+    DIVERGED_REASONS,
+    STATUS_MESSAGES,
+    InsertionPlan,
+    InsertionStatus,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -85,67 +89,6 @@ MAX_CUTS_PER_FRAME = 100_000
 CHECK_EVERY = 5
 #: passes of the stick→slip active-set iteration within one frame
 MAX_FRICTION_PASSES = 20
-
-
-class InsertionStatus(str, enum.Enum):
-    """Why an insertion ended (a ``str`` enum: compares equal to its value)."""
-
-    COMPLETED = "completed"  # reached the requested depth
-    MISSED_TISSUE = "missed_tissue"  # the straight needle never meets the tissue
-    HIT_RIGID = "hit_rigid"  # the tip reached a rigid region (bone), which it cannot cut
-    HIT_FIXED_BOUNDARY = "hit_fixed_boundary"  # the tip reached a fixed boundary edge
-    LEFT_TISSUE = "left_tissue"  # the tip left the tissue through a free boundary edge
-    DIVERGED = "diverged"  # non-finite force, inverted element or runaway displacement
-
-    def __str__(self) -> str:
-        return self.value
-
-
-STATUS_MESSAGES: dict[InsertionStatus, str] = {
-    InsertionStatus.COMPLETED: "inserted to the requested depth",
-    InsertionStatus.MISSED_TISSUE: "the needle does not meet the tissue within the depth",
-    InsertionStatus.HIT_RIGID: "the tip reached a rigid region, which the needle cannot cut",
-    InsertionStatus.HIT_FIXED_BOUNDARY: "the tip reached a fixed boundary edge",
-    InsertionStatus.LEFT_TISSUE: "the tip left the tissue through a free boundary edge",
-    InsertionStatus.DIVERGED: "the simulation diverged",
-}
-
-
-@dataclass(frozen=True)
-class InsertionPlan:
-    """A plan ``X = (y0, theta, b, d)``.
-
-    Attributes
-    ----------
-    y0 : float
-        Insertion location [m] on the line ``z = z0``.
-    theta : float
-        Insertion angle [rad] from +z toward +y.
-    bevel : str
-        ``"left"`` (180°, curves toward increasing angle) or ``"right"`` (0°).
-    depth : float
-        Insertion distance ``d`` [m]: needle length pushed past the base point ``p0``.
-    """
-
-    y0: float
-    theta: float
-    bevel: str
-    depth: float
-
-    def validate(self) -> None:
-        """Raise :class:`InvalidRequestError` naming the bad field."""
-        for name in ("y0", "theta", "depth"):
-            value = getattr(self, name)
-            try:
-                finite = isinstance(value, (int, float, np.floating, np.integer)) and (
-                    not isinstance(value, bool)) and math.isfinite(float(value))
-            except OverflowError:  # an int beyond the float range
-                finite = False
-            if not finite:
-                raise InvalidRequestError(f"plan.{name}", value, "must be a finite number")
-        bevel_sign(self.bevel)
-        if self.depth < 0:
-            raise InvalidRequestError("plan.depth", self.depth, "must be >= 0")
 
 
 @dataclass(frozen=True, eq=False)
@@ -823,7 +766,7 @@ class _InsertionRun:
         self.n_stuck_hist = list(n_st)
         self.n_slip_hist = list(n_sl)
         self.cuts = int(cuts)
-        status = InsertionStatus(STATUS_CODES[code])
+        status = InsertionStatus.from_code(code)
         message = DIVERGED_REASONS.get(int(reason)) if status is InsertionStatus.DIVERGED else None
         if status is InsertionStatus.LEFT_TISSUE and int(reason) == 5:
             message = "the entry point cannot carry a force"

@@ -8,7 +8,8 @@ integrator with the tissue's compliance held as one dense per-node response arra
 the planner's many insertions use. ``test_insertion_fast.py`` checks that both give the same
 path, depths, displacement and statuses to round-off.
 
-Status codes: see :data:`STATUS_CODES`; divergence reasons: :data:`DIVERGED_REASONS`.
+Status codes: :attr:`.paths.InsertionStatus.code`; divergence reasons:
+:data:`.paths.DIVERGED_REASONS`.
 """
 
 from __future__ import annotations
@@ -21,16 +22,7 @@ import numpy as np
 from needle_planner.core.locate import _first_crossing_kernel, _locate_one_kernel
 from needle_planner.core.needle_coupling import solve_frame_forces
 
-#: kernel status code -> InsertionStatus value
-STATUS_CODES: tuple[str, ...] = ("completed", "hit_rigid", "hit_fixed_boundary", "left_tissue",
-                                 "diverged")
-DIVERGED_REASONS: dict[int, str] = {
-    1: "non-finite needle force",
-    2: "an element would invert (tissue pushed too far without cutting)",
-    3: "runaway displacement",
-    4: "too many cuts in one frame (the tissue cannot be cut at this step)",
-    5: "the tip cannot carry a force there",
-}
+#: the kernel's status codes (:attr:`.paths.InsertionStatus.code`, checked by a test)
 _COMPLETED, _HIT_RIGID, _HIT_FIXED, _LEFT, _DIVERGED = range(5)
 
 

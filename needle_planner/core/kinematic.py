@@ -40,6 +40,7 @@ from needle_planner.core.geometry import (
     point_in_polygon,
     polygon_scale,
 )
+from needle_planner.core.paths import SimulatedPath
 
 logger = logging.getLogger(__name__)
 
@@ -195,11 +196,9 @@ class KinematicSimulator:
     def simulate_path(self, y0: float, theta: float, bevel: str, depth: float) -> Any:
         """Simulate one insertion to ``depth`` [m] of arc length from the base.
 
-        Returns a ``planner.SimulatedPath`` (path from the base through the entry point to
+        Returns a :class:`.paths.SimulatedPath` (path from the base through the entry point to
         the tip, arc lengths, status).
         """
-        from needle_planner.core.planner import SimulatedPath
-
         batch = self.simulate_batch(np.array([y0]), np.array([theta]), bevel, depth)
         n = int(batch.n_valid[0])
         status = STATUS_NAMES[int(batch.status[0])]

@@ -35,12 +35,14 @@ import logging
 import math
 import time
 from dataclasses import dataclass, field, replace
-from typing import Any, Callable, Protocol, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
 from needle_planner.core.errors import InvalidRequestError, NeedlePlannerError
 from needle_planner.core.geometry import normalize_polygon, point_in_polygon, rotate_points
+from needle_planner.core.paths import BEVELS, PathSimulator
+from needle_planner.core.paths import InsertionPlan as Plan
 from needle_planner.core.penalty import (
     ObstacleSet,
     default_sample_step,
@@ -54,47 +56,6 @@ logger = logging.getLogger(__name__)
 
 #: simulation stability range of the insertion angle (paper §III-C) [rad]
 THETA_STABLE = math.radians(45.0)
-BEVELS = ("left", "right")
-
-
-# --------------------------------------------------------------------------------------------
-# the simulator protocol
-# --------------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class SimulatedPath:
-    """Material-frame path of one simulated insertion.
-
-    Attributes
-    ----------
-    path : ndarray
-        ``(k, 2)`` points ``[y, z]`` [m] from the base ``p0 = (y0, z0)`` (s = 0) through the tissue
-        entry point to the tip at ``s = depth`` (or where the insertion stopped).
-    s : ndarray
-        ``(k,)`` arc length from the base [m], increasing.
-    status : str
-        ``"completed"``, ``"hit_rigid"``, ``"left_tissue"``, ``"hit_fixed_boundary"``,
-        ``"missed_tissue"``, ``"diverged"``, ...
-    message : str
-        Human-readable detail.
-    """
-
-    path: np.ndarray
-    s: np.ndarray
-    status: str
-    message: str = ""
-
-
-class PathSimulator(Protocol):
-    """Anything that simulates an insertion and returns its material path.
-
-    The path up to arc length ``s`` must not depend on inserting further; a stopped insertion
-    returns a shorter path. Both :class:`~needle_planner.core.kinematic.KinematicSimulator` and
-    :class:`~needle_planner.core.insertion.NeedleSimulator` implement it.
-    """
-
-    def simulate_path(self, y0: float, theta: float, bevel: str, depth: float) -> Any:
-        """Simulate ``(y0, theta, bevel)`` to ``depth`` [m]; ``.path``, ``.s``, ``.status``."""
-        ...
 
 
 # --------------------------------------------------------------------------------------------
@@ -192,16 +153,6 @@ class PlanningProblem:
         )
         values.update(overrides)
         return cls(**values)
-
-
-@dataclass(frozen=True)
-class Plan:
-    """A plan ``X = (y0, theta, bevel, d)``: location [m], angle [rad], bevel, depth [m]."""
-
-    y0: float
-    theta: float
-    bevel: str
-    d: float
 
 
 @dataclass(frozen=True)
