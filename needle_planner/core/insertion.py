@@ -54,7 +54,6 @@ import logging
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -66,7 +65,9 @@ from needle_planner.core.needle_coupling import solve_frame_forces
 from needle_planner.core.paths import (
     DIVERGED_REASONS,
     STATUS_MESSAGES,
+    InsertionFrame,
     InsertionPlan,
+    InsertionResult,
     InsertionStatus,
 )
 
@@ -89,61 +90,6 @@ MAX_CUTS_PER_FRAME = 100_000
 CHECK_EVERY = 5
 #: passes of the stick→slip active-set iteration within one frame
 MAX_FRICTION_PASSES = 20
-
-
-@dataclass(frozen=True, eq=False)
-class InsertionFrame:
-    """Snapshot of the insertion at the end of one frame."""
-
-    index: int  # frame number (0 = the frame the needle first touches the tissue)
-    time: float  # simulated time since the start of the insertion [s]
-    depth: float  # needle length past p0 [m]
-    displacement: np.ndarray  # (2n,) nodal displacement u [m]
-    needle_world: np.ndarray  # (k, 2) needle polyline, world frame, base to tip [m]
-    tip_world: np.ndarray  # (2,) tip, world frame [m]
-    tip_material: np.ndarray  # (2,) tip, material frame [m]
-    tip_force: float  # axial force of the tip on the tissue [N]
-
-
-@dataclass(frozen=True, eq=False)
-class InsertionResult:
-    """Everything NeedleSim returns for one plan (material-frame path first).
-
-    ``status`` is a :class:`InsertionStatus`; ``path``/``s`` run from the base ``p0`` (s = 0)
-    through the entry point (``path[entry_index]``) to the tip.
-    """
-
-    status: InsertionStatus
-    message: str
-    plan: InsertionPlan
-    path: np.ndarray  # (k, 2) material-frame path [m], base, entry, cut points
-    s: np.ndarray  # (k,) insertion depth at which the tip reached each point [m]
-    entry_index: int  # index of the tissue entry point in path (-1: never entered)
-    tip_material: np.ndarray  # (2,) final tip, material frame [m]
-    tip_world: np.ndarray  # (2,) final tip, world frame [m]
-    needle_world: np.ndarray  # (k, 2) final needle shape, world frame [m]
-    displacement: np.ndarray  # (2n,) final nodal displacement [m]
-    max_displacement: float  # largest nodal displacement at the checked frame ends [m]
-    frames: tuple[InsertionFrame, ...]  # requested snapshots
-    tip_force: np.ndarray  # (steps,) peak axial tip force of each frame [N] (capped at the cut)
-    n_stuck: np.ndarray  # (steps,) shaft nodes in static friction at the end of each frame
-    n_slipping: np.ndarray  # (steps,) shaft nodes in dynamic friction at the end of each frame
-    cuts: int  # cut events
-    steps: int  # frames simulated inside the tissue
-    substeps: int  # integrator sub-steps per frame
-    integrator: str  # integrator kind
-    wall_time_s: float  # wall-clock time of the simulation [s]
-    rules: tuple[str, ...] = field(default=())  # model-reduction rules that fired
-
-    @property
-    def depth(self) -> float:
-        """Depth [m] the insertion reached (``plan.depth`` unless it stopped early)."""
-        return float(self.s[-1]) if len(self.s) else 0.0
-
-    @property
-    def ok(self) -> bool:
-        """True when the insertion reached its requested depth."""
-        return self.status is InsertionStatus.COMPLETED
 
 
 # ---------------------------------------------------------------------------------------------
