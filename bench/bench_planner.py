@@ -30,7 +30,7 @@ import numpy as np
 
 from bench.scene_generator import generate_cases
 from needle_planner.core.penalty import ObstacleSet, path_first_within, violation_integral
-from needle_planner.core.planner import ScenePlanner, build_simulators
+from needle_planner.core.planning import ScenePlanner, build_simulators
 from needle_planner.core.scene import default_scene_path, load_scene
 
 PAPER_SECONDS = 300.0  # "approximately 5 minutes" (paper §IV-C), Pentium M 1.6 GHz

@@ -23,8 +23,9 @@ import shapely
 
 from needle_planner.core.geometry import distance_to_boundary, point_in_polygon
 from needle_planner.core.kinematic import KinematicSimulator
+from needle_planner.core.paths import InsertionPlan
 from needle_planner.core.penalty import ObstacleSet, violation_integral
-from needle_planner.core.planner import Plan, PlanningProblem, scene_rigid_polygons
+from needle_planner.core.planning import PlanningProblem, scene_rigid_polygons
 
 
 @dataclass(frozen=True)
@@ -33,7 +34,7 @@ class GeneratedCase:
 
     name: str
     problem: PlanningProblem
-    construction_plan: Plan
+    construction_plan: InsertionPlan
 
 
 def _random_convex(rng: np.random.Generator, center: np.ndarray, radius: float) -> np.ndarray:
@@ -143,6 +144,6 @@ def generate_cases(
             bevel="either",
         )
         cases.append(
-            GeneratedCase(f"case{len(cases):03d}", problem, Plan(y0, theta, bevel, d))
+            GeneratedCase(f"case{len(cases):03d}", problem, InsertionPlan(y0, theta, bevel, d))
         )
     return cases

@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from needle_planner.core.planner import (
+from needle_planner.core.planning import (
     FIDELITIES,
     IterationInfo,
     PlanResult,

@@ -365,7 +365,7 @@ def measure_levels(
         :func:`representative_plans`).
     """
     from needle_planner.core.kinematic import KinematicSimulator
-    from needle_planner.core.planner import ScenePlanner
+    from needle_planner.core.planning import ScenePlanner
 
     names = [str(n).strip().lower() for n in levels]
     for n in names:
@@ -707,7 +707,7 @@ def decoy_obstacle(scene, plans=None) -> np.ndarray | None:
 
 def _rule_no_obstacles(scene, repeats: int) -> RuleMeasurement:
     from needle_planner.core.kinematic import KinematicSimulator
-    from needle_planner.core.planner import ScenePlanner
+    from needle_planner.core.planning import ScenePlanner
 
     what = ("planning at kinematic level: no obstacles (clearance skipped) vs one small decoy "
             "obstacle far from every path (clearance evaluated)")

@@ -29,7 +29,7 @@ from needle_planner.core.errors import InvalidSceneError, ModelTooLargeError, Ne
 from needle_planner.core.insertion import InsertionPlan, InsertionStatus, NeedleSimulator
 from needle_planner.core.kinematic import KinematicSimulator
 from needle_planner.core.mesh import build_mesh, mesh_report
-from needle_planner.core.planner import PlanStatus, ScenePlanner
+from needle_planner.core.planning import PlanStatus, ScenePlanner
 from needle_planner.core.scene import scene_from_dict
 
 COARSE = {"kind": "triangle", "max_element_area": 1.6e-5, "min_angle": 28.0}

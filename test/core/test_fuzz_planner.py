@@ -33,8 +33,7 @@ from strategies import (
 from needle_planner.core import fidelity
 from needle_planner.core.errors import InvalidRequestError, NeedlePlannerError
 from needle_planner.core.kinematic import KinematicSimulator
-from needle_planner.core.planner import (
-    Limits,
+from needle_planner.core.planning import (
     PlanningProblem,
     PlanResult,
     PlanStatus,
@@ -42,7 +41,7 @@ from needle_planner.core.planner import (
     plan_insertion,
     scene_rigid_polygons,
 )
-from needle_planner.core.scene import scene_from_dict
+from needle_planner.core.scene import InsertionLimits, scene_from_dict
 
 INVALID = {s for s in PlanStatus if s.name.startswith("INVALID_")}
 VALID_OUTCOMES = {PlanStatus.SUCCESS, PlanStatus.INFEASIBLE, PlanStatus.TIMEOUT}
@@ -77,12 +76,12 @@ def _base_problem(**changes) -> PlanningProblem:
     return PlanningProblem.from_scene(_scene(), **changes)
 
 
-def _limits(**changes) -> Limits:
+def _limits(**changes) -> InsertionLimits:
     ins = _scene().insertion
     values = dict(z0=ins.z0, y_min=ins.y_min, y_max=ins.y_max, theta_min=ins.theta_min,
                   theta_max=ins.theta_max, d_max=ins.d_max)
     values.update(changes)
-    return Limits(**values)
+    return InsertionLimits(**values)
 
 
 # --------------------------------------------------------------------------------------------

@@ -10,8 +10,7 @@ import pytest
 
 from needle_planner.core.kinematic import KinematicSimulator
 from needle_planner.core.penalty import ObstacleSet, path_first_within, violation_integral
-from needle_planner.core.planner import (
-    Limits,
+from needle_planner.core.planning import (
     PlanningCancelled,
     PlanningProblem,
     PlanStatus,
@@ -19,12 +18,15 @@ from needle_planner.core.planner import (
     plan_insertion,
     straight_reachable,
 )
+from needle_planner.core.scene import InsertionLimits
 
 BOX = np.array([[-0.05, 0.0], [0.05, 0.0], [0.05, 0.1], [-0.05, 0.1]])
 THETA_D = math.radians(0.5)
 CUT = 5e-4
 KS = KinematicSimulator(BOX, THETA_D, CUT, -0.005)
-LIMITS = Limits(z0=-0.005, y_min=-0.02, y_max=0.02, theta_min=-0.4, theta_max=0.4, d_max=0.1)
+LIMITS = InsertionLimits(
+    z0=-0.005, y_min=-0.02, y_max=0.02, theta_min=-0.4, theta_max=0.4, d_max=0.1
+)
 #: wall with a gap on its right (y > 10 mm): the middle start of the paper's method goes into
 #: it (with the gap at 8 mm the paper's descent still finds it)
 WALL = np.array([[-0.05, 0.025], [0.010, 0.025], [0.010, 0.03], [-0.05, 0.03]])
@@ -315,7 +317,7 @@ def test_depths_are_cut_vertices_for_a_simulator_without_exact_tips() -> None:
 
 def test_simulated_candidates_outrank_seed_model_numbers() -> None:
     """A grid point that only the kinematic model calls feasible never beats a simulated plan."""
-    from needle_planner.core.planner import _Candidate
+    from needle_planner.core.planning import _Candidate
 
     grid = _Candidate(0.0, 0.1, "left", 0.040, 5e-4, 1e-3, 0.0, "grid")
     sim_ok = _Candidate(0.0, 0.1, "left", 0.045, 6e-4, 1e-3, 0.0, "entry")

@@ -41,8 +41,7 @@ import numpy as np
 
 from needle_planner.core.errors import InvalidRequestError, NeedlePlannerError
 from needle_planner.core.geometry import normalize_polygon, point_in_polygon, rotate_points
-from needle_planner.core.paths import BEVELS, PathSimulator
-from needle_planner.core.paths import InsertionPlan as Plan
+from needle_planner.core.paths import BEVELS, InsertionPlan, PathSimulator
 from needle_planner.core.penalty import (
     ObstacleSet,
     default_sample_step,
@@ -95,22 +94,6 @@ STATUS_MESSAGES: dict[PlanStatus, str] = {
 
 
 @dataclass(frozen=True)
-class Limits:
-    """Insertion limits (same fields as ``scene.InsertionLimits``).
-
-    ``z0`` [m] base line; ``y_min``/``y_max`` [m]; ``theta_min``/``theta_max`` [rad];
-    ``d_max`` [m].
-    """
-
-    z0: float
-    y_min: float
-    y_max: float
-    theta_min: float
-    theta_max: float
-    d_max: float
-
-
-@dataclass(frozen=True)
 class PlanningProblem:
     """A planning request.
 
@@ -120,7 +103,7 @@ class PlanningProblem:
         ``(2,)`` target ``t`` [m], material frame.
     obstacles : tuple of ndarray
         Polygons [m] the path must keep ``obstacle_clearance`` away from.
-    limits : InsertionLimits or Limits
+    limits : InsertionLimits
         ``z0, y_min, y_max, theta_min, theta_max, d_max``.
     target_tolerance : float
         ``eps_t`` [m] (> 0).
@@ -160,7 +143,7 @@ class BevelSummary:
     """Verified best plan of one bevel (``plan`` is None if that bevel was not searched)."""
 
     bevel: str
-    plan: Plan | None
+    plan: InsertionPlan | None
     feasible: bool
     tip_error: float
     min_clearance: float
@@ -179,7 +162,7 @@ class PlanResult:
     message : str
     feasible : bool
         True only if the verification re-simulation meets every constraint.
-    plan : Plan or None
+    plan : InsertionPlan or None
         Best plan (None only for invalid requests or when nothing was evaluated).
     path, s : ndarray
         Verified material path to depth ``plan.d`` and its arc lengths (empty if no plan).
@@ -207,7 +190,7 @@ class PlanResult:
     status: PlanStatus
     message: str
     feasible: bool
-    plan: Plan | None
+    plan: InsertionPlan | None
     path: np.ndarray
     s: np.ndarray
     tip_error: float
@@ -229,7 +212,7 @@ class IterationInfo:
     iteration: int
     bevel: str
     best_cost: float  # best d [m] of a feasible candidate, else inf
-    best_plan: Plan | None
+    best_plan: InsertionPlan | None
     elapsed_s: float
     simulations: int
 
@@ -507,7 +490,10 @@ class _Context:
             iteration=self.iterations,
             bevel=bevel,
             best_cost=best.d if feasible else math.inf,
-            best_plan=None if best is None else Plan(best.y0, best.theta, best.bevel, best.d),
+            best_plan=(
+                None if best is None
+                else InsertionPlan(best.y0, best.theta, best.bevel, best.d)
+            ),
             elapsed_s=self.elapsed(),
             simulations=self.simulations,
         )
@@ -1041,9 +1027,11 @@ def _default_bevel(ctx: _Context, seed: Any, seeds: _Seeds) -> None:
 # --------------------------------------------------------------------------------------------
 def _verify(
     ctx: _Context, verifier: PathSimulator, cand: _Candidate
-) -> tuple[BevelSummary, Plan]:
+) -> tuple[BevelSummary, InsertionPlan]:
     lim = ctx.problem.limits
-    plan = Plan(float(cand.y0), float(cand.theta), cand.bevel, float(min(cand.d, lim.d_max)))
+    plan = InsertionPlan(
+        float(cand.y0), float(cand.theta), cand.bevel, float(min(cand.d, lim.d_max))
+    )
     ctx.simulations += 1
     sim = verifier.simulate_path(plan.y0, plan.theta, plan.bevel, plan.d)
     path, s, status, message = _as_arrays(sim)
