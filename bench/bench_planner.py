@@ -30,7 +30,7 @@ import numpy as np
 
 from bench.scene_generator import generate_cases
 from needle_planner.core.penalty import ObstacleSet, path_first_within, violation_integral
-from needle_planner.core.planning import ScenePlanner, build_simulators
+from needle_planner.core.planning import ScenePlanner
 from needle_planner.core.scene import default_scene_path, load_scene
 
 PAPER_SECONDS = 300.0  # "approximately 5 minutes" (paper §IV-C), Pentium M 1.6 GHz
@@ -96,8 +96,7 @@ def part_default_scene(args) -> None:
           f"{'sims':>5s} {'d [mm]':>8s} {'tip err [mm]':>12s} {'clear [mm]':>10s} bevels ok")
     for fidelity in args.fidelities:
         t0 = time.perf_counter()
-        simulator, seed = build_simulators(scene, fidelity)
-        planner = ScenePlanner(scene, simulator=simulator, seed_simulator=seed)
+        planner = ScenePlanner.from_scene(scene, fidelity)
         build = time.perf_counter() - t0
         planner.plan(planner.problem(max_planning_time=1e-9))  # warm-up (imports, JIT)
         for method in args.methods:
@@ -128,8 +127,8 @@ def part_generated(args) -> None:
 
 
 def part_generated_kinematic(args, base, cases) -> None:
-    simulator, seed = build_simulators(base, "kinematic")
-    planner = ScenePlanner(base, simulator=simulator, seed_simulator=seed)
+    planner = ScenePlanner.from_scene(base, "kinematic")
+    seed = planner.seed_simulator
     planner.plan(planner.problem(max_planning_time=1e-9))  # warm-up
     rows = {m: [] for m in args.methods}
     bf_times = []
@@ -162,8 +161,7 @@ def part_generated_kinematic(args, base, cases) -> None:
 
 
 def part_generated_fem(args, base, cases) -> None:
-    simulator, seed = build_simulators(base, "balanced")
-    fem = ScenePlanner(base, simulator=simulator, seed_simulator=seed)
+    fem = ScenePlanner.from_scene(base, "balanced")
     ok, times, sims, errs = [], [], [], []
     for case in cases[: args.fem_cases]:
         res = fem.plan(case.problem, method="default")

@@ -10,13 +10,12 @@ from typing import Any
 
 import numpy as np
 
+from needle_planner.core.fidelity import FIDELITY_NAMES
 from needle_planner.core.planning import (
-    FIDELITIES,
     IterationInfo,
     PlanResult,
     PlanStatus,
     ScenePlanner,
-    build_simulators,
 )
 from needle_planner.core.scene import load_scene, resolve_scene_path
 
@@ -39,9 +38,10 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--method", choices=("default", "paper"), default="default",
                    help="planning method (default: multi-start + space mapping; paper: the "
                    "paper's penalty gradient descent)")
-    p.add_argument("--fidelity", default="balanced",
-                   help=f"simulation fidelity used for planning and verification "
-                   f"({', '.join(FIDELITIES)}, or a level of the fidelity module)")
+    p.add_argument("--fidelity", default="balanced", choices=FIDELITY_NAMES, metavar="LEVEL",
+                   help="simulation fidelity used for planning and verification, one of "
+                   f"{', '.join(FIDELITY_NAMES)} (auto: the cheapest level meeting the target "
+                   "tolerance on this scene; default: balanced)")
     p.add_argument("--max-time", type=float, default=math.inf, metavar="SECONDS",
                    help="planning-time budget (default: none)")
     p.add_argument("--json", action="store_true", help="print JSON instead of text")
@@ -101,8 +101,7 @@ def _progress(info: IterationInfo) -> None:
 def run(args: argparse.Namespace) -> int:
     """Plan and report; 0 = verified feasible, 1 = infeasible/timeout, 2 = invalid request."""
     scene = load_scene(resolve_scene_path(args.scene))
-    simulator, seed = build_simulators(scene, args.fidelity)
-    planner = ScenePlanner(scene, simulator=simulator, seed_simulator=seed, method=args.method)
+    planner = ScenePlanner.from_scene(scene, args.fidelity, method=args.method)
     overrides: dict[str, Any] = {"bevel": args.bevel, "max_planning_time": args.max_time}
     if args.target is not None:
         overrides["target"] = np.array(args.target, dtype=float)

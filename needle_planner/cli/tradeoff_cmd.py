@@ -9,7 +9,8 @@ import pathlib
 import sys
 from typing import Any
 
-from needle_planner.core import fidelity, tradeoff
+from needle_planner.analysis import tradeoff
+from needle_planner.core import fidelity
 from needle_planner.core.errors import InvalidRequestError
 from needle_planner.core.scene import load_scene, resolve_scene_path
 

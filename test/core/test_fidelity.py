@@ -56,7 +56,7 @@ def test_stiff_tissue_uses_the_kinematic_model():
     assert fidelity.choose_level(soft, "balanced").level.name == "balanced"
     # the rule is right: in stiff tissue the FEM path and the kinematic path coincide
     plan = (0.0, 0.1, "left", 0.045)
-    fem = fidelity.simulator_for(stiff, "balanced").simulate_path(*plan)
+    fem = fidelity.level_simulator(stiff, "balanced").simulate_path(*plan)
     kin = fidelity.simulator_for(stiff, "kinematic").simulate_path(*plan)
     # (within one cut step: the two models end their sampled paths differently)
     assert np.hypot(*(np.asarray(fem.path[-1]) - np.asarray(kin.path[-1]))) < 5e-4
@@ -70,7 +70,7 @@ def test_auto_meets_its_tolerance_against_reference(tolerance):
     plan = fidelity.probe_plan(scene)
     args = (plan.y0, plan.theta, plan.bevel, plan.depth)
     chosen = sims[choice.level.name].simulate_path(*args)
-    reference = sims.get("reference") or fidelity.simulator_for(scene, "reference")
+    reference = sims.get("reference") or fidelity.level_simulator(scene, "reference")
     ref = reference.simulate_path(*args)
     err = float(np.hypot(*(np.asarray(chosen.path[-1]) - np.asarray(ref.path[-1]))))
     print(f"auto({tolerance:g}) -> {choice.level.name}: estimates {choice.estimates}, "

@@ -61,7 +61,7 @@ def _kinematic() -> KinematicSimulator:
 
 @functools.lru_cache(maxsize=None)
 def _scene_planner() -> ScenePlanner:
-    return ScenePlanner(_scene())  # the deforming-tissue simulation ("balanced")
+    return ScenePlanner.from_scene(_scene())  # the deforming-tissue simulation ("balanced")
 
 
 def _plan(problem: PlanningProblem, simulator=None, method: str = "default") -> PlanResult:
@@ -338,7 +338,7 @@ def test_planning_time_budget_is_honoured_within_10_percent_plus_simulations(bud
 # --------------------------------------------------------------------------------------------
 # fidelity
 # --------------------------------------------------------------------------------------------
-@given(st.one_of(st.sampled_from(list(fidelity.LEVEL_NAMES) + ["", None, " Fast ", "BALANCED"]),
+@given(st.one_of(st.sampled_from(list(fidelity.FIDELITY_NAMES) + ["", None, " Fast ", "BALANCED"]),
                  st.text(max_size=10)))
 def test_get_level_names(name):
     try:

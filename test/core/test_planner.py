@@ -18,7 +18,8 @@ from needle_planner.core.planning import (
     plan_insertion,
     straight_reachable,
 )
-from needle_planner.core.scene import InsertionLimits
+from needle_planner.core.planning.context import Candidate
+from needle_planner.core.scene import InsertionLimits, default_scene_path, load_scene
 
 BOX = np.array([[-0.05, 0.0], [0.05, 0.0], [0.05, 0.1], [-0.05, 0.1]])
 THETA_D = math.radians(0.5)
@@ -254,10 +255,8 @@ def test_straight_reachability() -> None:
 
 
 def test_default_scene_both_methods_both_bevels() -> None:
-    from needle_planner.core.scene import default_scene_path, load_scene
-
     scene = load_scene(default_scene_path())
-    planner = ScenePlanner(scene, fidelity="kinematic")
+    planner = ScenePlanner.from_scene(scene, "kinematic")
     for method in ("default", "paper"):
         res = planner.plan(method=method)
         assert res.status is PlanStatus.SUCCESS, method
@@ -268,10 +267,8 @@ def test_default_scene_both_methods_both_bevels() -> None:
 
 def test_default_scene_both_methods_both_bevels_in_deforming_tissue() -> None:
     """Fig. 1 of the paper: plans for both bevels with the tissue simulation, verified."""
-    from needle_planner.core.scene import default_scene_path, load_scene
-
     scene = load_scene(default_scene_path())
-    planner = ScenePlanner(scene)  # balanced: the deforming-tissue simulation
+    planner = ScenePlanner.from_scene(scene)  # balanced: the deforming-tissue simulation
     for method in ("default", "paper"):
         res = planner.plan(method=method)
         assert res.status is PlanStatus.SUCCESS, method
@@ -317,11 +314,9 @@ def test_depths_are_cut_vertices_for_a_simulator_without_exact_tips() -> None:
 
 def test_simulated_candidates_outrank_seed_model_numbers() -> None:
     """A grid point that only the kinematic model calls feasible never beats a simulated plan."""
-    from needle_planner.core.planning import _Candidate
-
-    grid = _Candidate(0.0, 0.1, "left", 0.040, 5e-4, 1e-3, 0.0, "grid")
-    sim_ok = _Candidate(0.0, 0.1, "left", 0.045, 6e-4, 1e-3, 0.0, "entry")
-    sim_bad = _Candidate(0.0, 0.1, "left", 0.041, 2e-3, 1e-3, 0.0, "nearest")
+    grid = Candidate(0.0, 0.1, "left", 0.040, 5e-4, 1e-3, 0.0, "grid")
+    sim_ok = Candidate(0.0, 0.1, "left", 0.045, 6e-4, 1e-3, 0.0, "entry")
+    sim_bad = Candidate(0.0, 0.1, "left", 0.041, 2e-3, 1e-3, 0.0, "nearest")
     ranked = sorted([grid, sim_bad, sim_ok], key=lambda c: c.merit(1e-3, 0.0))
     assert ranked == [sim_ok, sim_bad, grid]
 

@@ -14,7 +14,8 @@ import pytest
 from insertion_scenes import make_scene
 from PIL import Image
 
-from needle_planner.core import fidelity, tradeoff
+from needle_planner.analysis import tradeoff
+from needle_planner.core import fidelity
 
 COARSE = {"mesh": {"kind": "triangle", "max_element_area": 1.6e-5, "min_angle": 28.0}}
 TARGET = [0.008, 0.037]  # reachable by a bevel-left arc from the middle of the limits

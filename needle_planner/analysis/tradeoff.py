@@ -1,7 +1,7 @@
 """The speed/accuracy trade-off of the fidelity levels and of the model-reduction rules, measured.
 
 Everything here measures; nothing prints. :func:`measure_levels` runs every fidelity level of
-:mod:`.fidelity` on a scene: simulation time of the probe insertion and of a few
+:mod:`needle_planner.core.fidelity` on a scene: simulation time of the probe insertion and of a few
 representative plans (median of repeats), planning time of the default planner at that level
 (bounded by a per-level budget, the status says when it ran out), the path error against the
 ``reference`` level (largest distance at equal insertion depth ``s`` and final tip distance),
@@ -30,9 +30,20 @@ from dataclasses import asdict, dataclass, field, replace
 from typing import Any, Callable, Sequence
 
 import numpy as np
+import scipy.sparse
+import scipy.sparse.linalg
+import shapely
+from shapely.geometry import LineString, Polygon
 
 from needle_planner.core import fidelity
 from needle_planner.core.errors import InvalidRequestError
+from needle_planner.core.fem import TissueModel, assemble_matrix, element_stiffness
+from needle_planner.core.geometry import direction
+from needle_planner.core.kinematic import KinematicSimulator
+from needle_planner.core.mesh import build_mesh
+from needle_planner.core.paths import InsertionPlan
+from needle_planner.core.planning import ScenePlanner
+from needle_planner.core.scene import scene_from_dict, scene_to_dict, with_mesh, with_needle
 
 logger = logging.getLogger(__name__)
 
@@ -207,8 +218,6 @@ def representative_plans(scene) -> tuple:
 
     Returns a tuple of :class:`~.insertion.InsertionPlan`.
     """
-    from needle_planner.core.insertion import InsertionPlan
-
     ins = scene.insertion
     probe = fidelity.probe_plan(scene)
 
@@ -320,7 +329,7 @@ def _memory_pass(scene, name: str, probe, simulate_probe: bool) -> int:
         tracemalloc.start()
     tracemalloc.reset_peak()
     base, _ = tracemalloc.get_traced_memory()
-    sim = fidelity.simulator_for(scene, name)
+    sim = fidelity.level_simulator(scene, name)
     if simulate_probe:
         _simulate(sim, probe)
     _, peak = tracemalloc.get_traced_memory()
@@ -364,9 +373,6 @@ def measure_levels(
         Insertions compared with reference, the first being the timed probe (default:
         :func:`representative_plans`).
     """
-    from needle_planner.core.kinematic import KinematicSimulator
-    from needle_planner.core.planning import ScenePlanner
-
     names = [str(n).strip().lower() for n in levels]
     for n in names:
         if n not in fidelity.LEVEL_ORDER:
@@ -385,7 +391,7 @@ def measure_levels(
     # reference first: every other level is compared with its paths
     for name in ["reference"] + [n for n in order if n != "reference"]:
         t0 = time.perf_counter()
-        sim = fidelity.simulator_for(scene, name)
+        sim = fidelity.level_simulator(scene, name)
         setup = time.perf_counter() - t0
         sims[name] = sim
         # each sample runs the probe (first) and the other plans, timing each; a level whose
@@ -500,8 +506,6 @@ def pareto_front(levels: Sequence[LevelMeasurement], key: str = "path_error_m") 
 # the model-reduction rules
 # --------------------------------------------------------------------------------------------
 def _scene_dict_variant(scene, edit: Callable[[dict], None]):
-    from needle_planner.core.scene import scene_from_dict, scene_to_dict
-
     d = scene_to_dict(scene)
     edit(d)
     return scene_from_dict(d, source=f"{scene.name} (tradeoff variant)")
@@ -524,20 +528,17 @@ def _timed_probe(sim, plan, repeats: int) -> tuple[float, Any]:
 
 
 def _rule_frictionless(scene, repeats: int) -> RuleMeasurement:
-    from needle_planner.core.insertion import NeedleSimulator
-    from needle_planner.core.mesh import build_mesh
-    from needle_planner.core.scene import with_needle
-
     applies = scene.needle.slip_force == 0 and scene.needle.kinetic_friction == 0
     free = with_needle(scene, slip_force=0.0, kinetic_friction=0.0)
-    # without the rule: shaft nodes made and driven through the stick/slip state machine,
-    # with a slip force too small to matter (1e-9 N)
-    carried = with_needle(scene, slip_force=1.0e-9, kinetic_friction=0.0)
+    # without the rule (switched off by its flag): shaft nodes made and driven through the
+    # stick/slip state machine, with a slip force too small to matter
     mesh = build_mesh(free)
     plan = fidelity.probe_plan(scene)
-    t_with, r_with = _timed_probe(NeedleSimulator.from_scene(free, mesh=mesh), plan, repeats)
-    t_without, r_without = _timed_probe(NeedleSimulator.from_scene(carried, mesh=mesh), plan,
-                                        repeats)
+    with_rule = fidelity.level_simulator(free, "balanced", mesh=mesh, rules=fidelity.ALL_RULES)
+    off = fidelity.ModelRules.without("frictionless_shaft")
+    without_rule = fidelity.level_simulator(free, "balanced", mesh=mesh, rules=off)
+    t_with, r_with = _timed_probe(with_rule, plan, repeats)
+    t_without, r_without = _timed_probe(without_rule, plan, repeats)
     err = max(path_distance(*_arrays(r_with), *_arrays(r_without)))
     fired = "frictionless_shaft" in tuple(r_with.rules)
     return RuleMeasurement(
@@ -548,9 +549,7 @@ def _rule_frictionless(scene, repeats: int) -> RuleMeasurement:
 
 
 def _rule_stiff(scene, repeats: int, tolerance: float) -> RuleMeasurement:
-    from needle_planner.core.kinematic import KinematicSimulator
-
-    sim = fidelity.simulator_for(scene, "balanced")
+    sim = fidelity.level_simulator(scene, "balanced")
     deformation = fidelity.predicted_tip_deformation(scene, sim)
     limit = fidelity.STIFF_TISSUE_FRACTION * tolerance
     applies = deformation < limit
@@ -559,8 +558,10 @@ def _rule_stiff(scene, repeats: int, tolerance: float) -> RuleMeasurement:
     choice = fidelity.choose_level(stiff, "balanced", tolerance=tolerance)
     fired = "kinematic_stiff_tissue" in choice.rules
     plan = fidelity.probe_plan(scene)
-    fem = fidelity.simulator_for(stiff, "balanced")
-    kin = KinematicSimulator.from_scene(stiff)
+    # the same request with the rule switched off by its flag, and the model it picks
+    fem = fidelity.simulator_for(stiff, "balanced", tolerance=tolerance,
+                                 rules=fidelity.ModelRules.without("kinematic_stiff_tissue"))
+    kin = fidelity.level_simulator(stiff, "kinematic")
     t_without, r_fem = _timed_probe(fem, plan, repeats)
     t_with, r_kin = _timed_probe(kin, plan, repeats)
     err = max(path_distance(*_arrays(r_kin), *_arrays(r_fem)))
@@ -578,10 +579,6 @@ def _carried_rigid_system(model, mesh, plane: str, thickness: float):
 
     The classical way to carry fixed DOFs, for comparison with removing them.
     """
-    import scipy.sparse
-
-    from needle_planner.core.fem import assemble_matrix, element_stiffness
-
     rigid = np.flatnonzero(np.asarray(mesh.rigid_elements, bool))
     e_stiff = 1.0e3 * float(np.max(np.asarray(mesh.youngs_modulus)[~mesh.rigid_elements]))
     nodes = np.asarray(mesh.nodes, float)
@@ -597,11 +594,7 @@ def _carried_rigid_system(model, mesh, plane: str, thickness: float):
 
 
 def _rule_rigid(scene, repeats: int) -> RuleMeasurement:
-    import scipy.sparse.linalg
 
-    from needle_planner.core.fem import TissueModel
-    from needle_planner.core.geometry import direction
-    from needle_planner.core.mesh import build_mesh
 
     mesh = build_mesh(scene)
     n_rigid = int(np.count_nonzero(mesh.rigid_elements))
@@ -645,8 +638,6 @@ def _rule_rigid(scene, repeats: int) -> RuleMeasurement:
 
 
 def _rule_far_field(scene, repeats: int) -> RuleMeasurement:
-    from needle_planner.core.scene import with_mesh
-
     spec = scene.mesh
     what = ("probe insertion at balanced: coarse far field with a fine needle corridor vs a "
             "uniform mesh at the corridor size (setup + probe time)")
@@ -660,7 +651,7 @@ def _rule_far_field(scene, repeats: int) -> RuleMeasurement:
     out = {}
     for key, sc in (("with", scene), ("without", uniform)):
         t0 = time.perf_counter()
-        sim = fidelity.simulator_for(sc, "balanced")
+        sim = fidelity.level_simulator(sc, "balanced")
         setup = time.perf_counter() - t0
         t, res = _timed_probe(sim, plan, repeats)
         out[key] = (setup + t, res, sim.mesh.n_nodes)
@@ -675,11 +666,6 @@ def decoy_obstacle(scene, plans=None) -> np.ndarray | None:
 
     Used to measure the no-obstacle rule: the plan cannot change, but clearance is evaluated.
     """
-    import shapely
-    from shapely.geometry import LineString, Polygon
-
-    from needle_planner.core.kinematic import KinematicSimulator
-
     tissue = Polygon(scene.tissue.boundary)
     blocked = [Polygon(r.polygon) for r in scene.tissue.regions
                if getattr(r.material, "rigid", False)]
@@ -706,9 +692,6 @@ def decoy_obstacle(scene, plans=None) -> np.ndarray | None:
 
 
 def _rule_no_obstacles(scene, repeats: int) -> RuleMeasurement:
-    from needle_planner.core.kinematic import KinematicSimulator
-    from needle_planner.core.planning import ScenePlanner
-
     what = ("planning at kinematic level: no obstacles (clearance skipped) vs one small decoy "
             "obstacle far from every path (clearance evaluated)")
     if scene.target is None:
@@ -744,7 +727,7 @@ RULES: tuple[str, ...] = ("frictionless_shaft", "kinematic_stiff_tissue",
 def measure_rules(scene, *, repeats: int = 3, tolerance: float | None = None,
                   rules: Sequence[str] = RULES,
                   progress: Callable[[str], None] | None = None) -> tuple[RuleMeasurement, ...]:
-    """Measure the model-reduction rules of :mod:`.fidelity` on ``scene``.
+    """Measure the model-reduction rules of :mod:`needle_planner.core.fidelity` on ``scene``.
 
     Each rule is timed with and without it on the same request; when the rule does not fire
     on the scene as written, the measurement uses the variant stated in the result's note.

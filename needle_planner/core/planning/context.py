@@ -1,0 +1,238 @@
+"""The state one planning request shares across methods: budget, counters, candidates.
+
+:class:`PlanningContext` counts simulations, enforces the time budget, calls the progress
+callback and keeps the best :class:`Candidate` per bevel; :func:`verify_candidate`
+re-simulates a candidate with the verification simulator and judges it.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import numpy as np
+
+from needle_planner.core.paths import InsertionPlan, PathSimulator
+from needle_planner.core.penalty import (
+    ObstacleSet,
+    default_sample_step,
+    path_point_nearest,
+    violation_integral,
+)
+from needle_planner.core.planning.problem import (
+    BevelSummary,
+    IterationInfo,
+    PlanningCancelled,
+    PlanningProblem,
+    PlanStatus,
+)
+
+
+class StopPlanningError(Exception):
+    """Raised inside a search to end it with ``status`` (TIMEOUT or CANCELLED)."""
+
+    def __init__(self, status: PlanStatus) -> None:
+        super().__init__(status.name)
+        self.status = status
+
+
+
+@dataclass
+class Candidate:
+    """A plan the search evaluated, with the numbers of that evaluation (``source``: how)."""
+
+    y0: float
+    theta: float
+    bevel: str
+    d: float
+    tip_error: float
+    min_clearance: float
+    violation: float
+    source: str
+
+    def feasible(self, eps_t: float, eps_o: float) -> bool:
+        """Whether the evaluation met both tolerances [m]."""
+        return self.tip_error <= eps_t and self.min_clearance >= eps_o
+
+    def merit(self, eps_t: float, eps_o: float) -> tuple[int, float]:
+        """Sort key: simulated candidates before seed-model-only ones, feasible first by d.
+
+        Seed-model ("grid") numbers are not a simulation of the requested model, so such a
+        candidate is returned only when nothing was simulated (e.g. an exhausted budget).
+        """
+        rank = 2 if self.source == "grid" else 0
+        if self.feasible(eps_t, eps_o):
+            return (rank, self.d)
+        excess = max(self.tip_error - eps_t, 0.0) + max(eps_o - self.min_clearance, 0.0)
+        return (rank + 1, excess + self.violation)
+
+
+class PlanningContext:
+    """One request's shared state: budget, counters, callback and best candidate per bevel."""
+
+    def __init__(
+        self,
+        problem: PlanningProblem,
+        simulator: PathSimulator,
+        obstacles: ObstacleSet,
+        callback: Callable[[IterationInfo], Any] | None,
+    ) -> None:
+        self.problem = problem
+        self.simulator = simulator
+        self.obstacles = obstacles
+        self.callback = callback
+        self.t0 = time.perf_counter()
+        budget = float(problem.max_planning_time)
+        self.deadline = self.t0 + budget if (budget > 0.0 and math.isfinite(budget)) else math.inf
+        self.simulations = 0
+        self.seed_evaluations = 0
+        self.iterations = 0
+        self.target = np.asarray(problem.target, dtype=float)
+        self.eps_t = float(problem.target_tolerance)
+        self.eps_o = float(problem.obstacle_clearance)
+        self.best: dict[str, Candidate] = {}
+        self.sample_step = default_sample_step(obstacles, self.eps_o)
+        self.grid_dtheta = math.radians(1.0)
+        self.exact_depth = bool(getattr(simulator, "tip_at_depth", False))
+        self.sim_depth = float(problem.limits.d_max)
+
+    def cap_depth(self, tissue_boundary: np.ndarray) -> None:
+        """Simulate no deeper than any plan can use: ``min(d_max, reach + pi * diagonal)``.
+
+        ``reach`` bounds the straight part (base to the farthest tissue vertex) and one
+        revolution inside the tissue's bounding box is at most ``pi`` times its diagonal:
+        a longer constant-curvature path only retraces its circle, and a longer straight or
+        weakly curved one has left the tissue.
+        """
+        lim = self.problem.limits
+        b = np.asarray(tissue_boundary, dtype=float)
+        ends = np.array([[lim.y_min, lim.z0], [lim.y_max, lim.z0]])
+        reach = float(np.max(np.hypot(*(b[None, :, :] - ends[:, None, :]).transpose(2, 0, 1))))
+        diag = float(np.hypot(*(b.max(axis=0) - b.min(axis=0))))
+        self.sim_depth = min(float(lim.d_max), reach + math.pi * diag)
+
+    def elapsed(self) -> float:
+        """Seconds since the request started."""
+        return time.perf_counter() - self.t0
+
+    def check_time(self) -> None:
+        """Raise :class:`StopPlanningError` (TIMEOUT) once the budget is spent."""
+        if time.perf_counter() > self.deadline:
+            raise StopPlanningError(PlanStatus.TIMEOUT)
+
+    def simulate(self, y0: float, theta: float, bevel: str, depth: float) -> Any:
+        """Simulate with the search simulator (counted; the budget checked after the first)."""
+        if self.simulations > 0:  # the first simulation always runs: a best plan exists
+            self.check_time()
+        self.simulations += 1
+        return self.simulator.simulate_path(float(y0), float(theta), bevel, float(depth))
+
+    def offer(self, cand: Candidate) -> None:
+        """Keep ``cand`` if it beats the best candidate of its bevel."""
+        old = self.best.get(cand.bevel)
+        if old is None or cand.merit(self.eps_t, self.eps_o) < old.merit(self.eps_t, self.eps_o):
+            self.best[cand.bevel] = cand
+
+    def best_overall(self) -> Candidate | None:
+        """The best candidate over every bevel (None before the first)."""
+        if not self.best:
+            return None
+        return min(self.best.values(), key=lambda c: c.merit(self.eps_t, self.eps_o))
+
+    def iteration(self, bevel: str) -> None:
+        """Count an iteration and call the callback (which may cancel)."""
+        self.iterations += 1
+        if self.callback is None:
+            return
+        best = self.best_overall()
+        feasible = best is not None and best.feasible(self.eps_t, self.eps_o)
+        info = IterationInfo(
+            iteration=self.iterations,
+            bevel=bevel,
+            best_cost=best.d if feasible else math.inf,
+            best_plan=(
+                None if best is None
+                else InsertionPlan(best.y0, best.theta, best.bevel, best.d)
+            ),
+            elapsed_s=self.elapsed(),
+            simulations=self.simulations,
+        )
+        try:
+            stop = self.callback(info)
+        except PlanningCancelled:
+            raise StopPlanningError(PlanStatus.CANCELLED) from None
+        if stop is True:
+            raise StopPlanningError(PlanStatus.CANCELLED)
+
+    def assess(self, path: np.ndarray, s: np.ndarray) -> tuple[float, float, float, float]:
+        """(d implied, tip error, violation integral, min clearance) of a simulated path.
+
+        ``d`` is the arc length of the path point nearest the target, on segments when the
+        simulator ends an insertion exactly there (``tip_at_depth``); otherwise (the tissue
+        simulation, whose tip at a depth between two cut vertices is not on the segment
+        joining them) the nearest path vertex, so re-simulating to ``d`` ends at that point.
+        """
+        near = path_point_nearest(path, s, self.target)
+        d, err = near.d, near.distance
+        if not self.exact_depth:
+            dist = np.hypot(path[:, 0] - self.target[0], path[:, 1] - self.target[1])
+            k = int(np.argmin(dist))
+            nxt = float(s[k + 1] - s[k]) if k + 1 < s.size else 1e-3
+            d, err = float(s[k] + min(1e-7, 0.01 * nxt)), float(dist[k])
+        viol, cmin = violation_integral(
+            path, s, self.obstacles, self.eps_o, self.sample_step, depth=d
+        )
+        return d, err, viol, cmin
+
+
+def as_arrays(sim: Any) -> tuple[np.ndarray, np.ndarray, str, str]:
+    """``(path, s, status, message)`` of a simulator's result as arrays and strings."""
+    path = np.asarray(sim.path, dtype=float)
+    s = np.asarray(sim.s, dtype=float)
+    return path, s, str(sim.status), str(getattr(sim, "message", ""))
+
+
+
+def verify_candidate(
+    ctx: PlanningContext, verifier: PathSimulator, cand: Candidate
+) -> tuple[BevelSummary, InsertionPlan]:
+    """Re-simulate ``cand`` with ``verifier`` and judge it: the only source of a verdict."""
+    lim = ctx.problem.limits
+    plan = InsertionPlan(
+        float(cand.y0), float(cand.theta), cand.bevel, float(min(cand.d, lim.d_max))
+    )
+    ctx.simulations += 1
+    sim = verifier.simulate_path(plan.y0, plan.theta, plan.bevel, plan.d)
+    path, s, status, message = as_arrays(sim)
+    tip = path[-1]
+    tip_error = float(np.hypot(*(tip - ctx.target)))
+    viol, cmin = violation_integral(path, s, ctx.obstacles, ctx.eps_o, ctx.sample_step)
+    violated: list[str] = []
+    reached = status == "completed"
+    if not reached:
+        violated.append(f"insertion:{status}")
+    if not tip_error <= ctx.eps_t:
+        violated.append("target")
+    if not cmin >= ctx.eps_o:
+        violated.append("clearance")
+    in_limits = (
+        lim.y_min <= plan.y0 <= lim.y_max
+        and lim.theta_min <= plan.theta <= lim.theta_max
+        and 0.0 <= plan.d <= lim.d_max
+    )
+    if not in_limits:
+        violated.append("limits")
+    summary = BevelSummary(
+        bevel=plan.bevel,
+        plan=plan,
+        feasible=not violated,
+        tip_error=tip_error,
+        min_clearance=cmin,
+        violated=tuple(violated),
+        path=path,
+        s=s,
+    )
+    return summary, plan
+

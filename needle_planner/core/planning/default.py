@@ -1,0 +1,454 @@
+"""The default method: kinematic seeding, refinement on the model, then space mapping.
+
+Global seeding on the constant-curvature kinematic model over a dense ``(y0, theta)`` grid,
+continuous refinement of the best distinct seeds on that model (minimize ``d`` along the curve
+of plans through the target, subject to the clearance), then *space mapping* onto the
+deforming-tissue simulation: the difference ``δ(s)`` between the simulated and the kinematic
+path of the current plan corrects the kinematic model, which is re-optimized; repeated until
+the simulated tip is on target. A few simulations per bevel, not ~40.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Sequence
+
+import numpy as np
+
+from needle_planner.core.penalty import (
+    path_first_within,
+    path_point_nearest,
+    violation_integral,
+)
+from needle_planner.core.planning.context import Candidate, PlanningContext, as_arrays
+
+#: seeding grid size (locations x angles) of the default method
+GRID_Y = 41
+GRID_THETA = 41
+#: distinct seeds refined per bevel
+MAX_SEEDS = 3
+#: space-mapping iterations per seed
+MAX_SPACE_MAPPING = 6
+#: plans stop at the first path point within this fraction of eps_t of the target (the rest
+#: of eps_t is margin for the verification re-simulation)
+FINE_AIM = 0.75
+
+
+def _grid_assess(
+    ctx: PlanningContext, seed: Any, bevel: str, model: "_CorrectedModel | None" = None
+) -> dict[str, np.ndarray]:
+    """Kinematic batch over the (y0, theta) grid: implied d, tip error, min clearance.
+
+    With ``model``, every grid path is corrected by the model's ``delta(s)`` (space mapping).
+    """
+    lim = ctx.problem.limits
+    ny = GRID_Y if lim.y_max > lim.y_min else 1
+    nt = GRID_THETA if lim.theta_max > lim.theta_min else 1
+    ys = np.linspace(lim.y_min, lim.y_max, ny)
+    ts = np.linspace(lim.theta_min, lim.theta_max, nt)
+    ctx.grid_dtheta = (lim.theta_max - lim.theta_min) / max(nt - 1, 1)
+    Y, T = np.meshgrid(ys, ts, indexing="ij")
+    y, th = Y.ravel(), T.ravel()
+    if hasattr(seed, "simulate_batch"):
+        batch = seed.simulate_batch(y, th, bevel, ctx.sim_depth)
+        pts, ss = batch.points, batch.s
+    else:
+        paths = [seed.simulate_path(a, b, bevel, ctx.sim_depth) for a, b in zip(y, th)]
+        m = max(len(p.s) for p in paths)
+        pts = np.empty((y.size, m, 2))
+        ss = np.empty((y.size, m))
+        for i, p in enumerate(paths):
+            k = len(p.s)
+            pts[i, :k], ss[i, :k] = p.path, p.s
+            pts[i, k:], ss[i, k:] = p.path[-1], p.s[-1]
+    ctx.seed_evaluations += y.size
+    if model is not None and model.delta_s.size > 1:
+        pts = pts + np.stack(
+            [np.interp(ss, model.delta_s, model.delta[:, k]) for k in range(2)], axis=-1
+        )
+    t = ctx.target
+    a = pts[:, :-1]
+    e = pts[:, 1:] - a
+    ee = np.einsum("nij,nij->ni", e, e)
+    f = np.clip(np.einsum("nij,nij->ni", t - a, e) / np.maximum(ee, 1e-300), 0.0, 1.0)
+    cl = a + f[..., None] * e
+    dist = np.hypot(cl[..., 0] - t[0], cl[..., 1] - t[1])
+    idx = np.argmin(dist, axis=1)
+    rows = np.arange(y.size)
+    err = dist[rows, idx]
+    d = ss[rows, idx] + f[rows, idx] * (ss[rows, idx + 1] - ss[rows, idx])
+    if len(ctx.obstacles):
+        # clearance only where it can matter: up to d and near the obstacles' bounding box
+        # (elsewhere it exceeds eps_o + 1 mm, which ranks the same)
+        lo, hi = ctx.obstacles.bbox
+        pad = ctx.eps_o + 1e-3
+        need = (ss <= d[:, None] + 1e-12) & np.all(
+            (pts >= lo - pad) & (pts <= hi + pad), axis=-1
+        )
+        c = np.full(ss.shape, np.inf)
+        c[~need & (ss <= d[:, None] + 1e-12)] = pad
+        if np.any(need):
+            c[need] = ctx.obstacles.signed_clearance_fast(pts[need])
+        cmin = c.min(axis=1)
+    else:
+        cmin = np.full(y.size, np.inf)
+    return {"y0": y, "theta": th, "d": d, "err": err, "cmin": cmin, "shape": np.array([ny, nt])}
+
+
+@dataclass
+class _Seeds:
+    """Grid seeds of one bevel: grid plans ``(y0, theta, d)`` in order and the grid error."""
+
+    bevel: str
+    plans: list[tuple[float, float, float]]
+    slack: float  # how much shorter than its grid d a seed's optimum can be [m]
+
+
+def _select_seeds(
+    ctx: PlanningContext, grid: dict[str, np.ndarray], bevel: str, offer: bool = True
+) -> _Seeds:
+    """Distinct promising grid points: near the target, clear of obstacles, short first.
+
+    With ``offer`` the best one becomes a candidate plan (so a budget that runs out right
+    after seeding still returns a verified plan).
+    """
+    lim = ctx.problem.limits
+    ny, nt = (int(v) for v in grid["shape"])
+    dy = (lim.y_max - lim.y_min) / max(ny - 1, 1)
+    dth = (lim.theta_max - lim.theta_min) / max(nt - 1, 1)
+    reach = float(np.median(grid["d"]))
+    thr = ctx.eps_t + 0.75 * (dy + reach * dth)
+    err, cmin, d = grid["err"], grid["cmin"], grid["d"]
+    ok = (err <= thr) & (cmin >= ctx.eps_o)
+    order = np.flatnonzero(ok)[np.argsort(d[ok], kind="stable")]
+    if order.size == 0:
+        # nothing clean: rank by a crude penalty so the refinement can still try
+        score = d + 10.0 * (np.maximum(err - ctx.eps_t, 0.0) + np.maximum(ctx.eps_o - cmin, 0))
+        order = np.argsort(score, kind="stable")
+    iy, it = np.unravel_index(np.arange(err.size), (ny, nt))
+    chosen: list[int] = []
+    for k in order:
+        if all(abs(iy[k] - iy[c]) + abs(it[k] - it[c]) > 3 for c in chosen):
+            chosen.append(int(k))
+        if len(chosen) >= MAX_SEEDS:
+            break
+    for k in chosen[:1] if offer else ():
+        # the best grid point is a candidate already (numbers from the seed model)
+        ctx.offer(
+            Candidate(float(grid["y0"][k]), float(grid["theta"][k]), bevel, float(d[k]),
+                       float(err[k]), float(cmin[k]), 0.0, "grid")
+        )
+    plans = [(float(grid["y0"][k]), float(grid["theta"][k]), float(d[k])) for k in chosen]
+    return _Seeds(bevel, plans, slack=thr)
+
+
+class _CorrectedModel:
+    """Kinematic path plus a fixed correction ``delta(s)`` (space mapping of the fine model)."""
+
+    def __init__(self, ctx: PlanningContext, seed: Any, bevel: str) -> None:
+        self.ctx = ctx
+        self.seed = seed
+        self.bevel = bevel
+        self.delta_s = np.zeros(1)
+        self.delta = np.zeros((1, 2))
+        self._cache: dict[tuple[float, float], tuple[np.ndarray, np.ndarray]] = {}
+
+    def set_delta(self, s: np.ndarray, delta: np.ndarray) -> None:
+        self.delta_s, self.delta = s, delta
+
+    def coarse(self, y0: float, theta: float) -> tuple[np.ndarray, np.ndarray]:
+        key = (float(y0), float(theta))
+        hit = self._cache.get(key)
+        if hit is None:
+            self.ctx.seed_evaluations += 1
+            sim = self.seed.simulate_path(key[0], key[1], self.bevel, self.ctx.sim_depth)
+            hit = (np.asarray(sim.path, dtype=float), np.asarray(sim.s, dtype=float))
+            if len(self._cache) > 256:
+                self._cache.clear()
+            self._cache[key] = hit
+        return hit
+
+    def path(self, y0: float, theta: float) -> tuple[np.ndarray, np.ndarray]:
+        path, s = self.coarse(y0, theta)
+        if self.delta_s.size > 1:
+            dyz = np.stack(
+                [np.interp(s, self.delta_s, self.delta[:, k]) for k in range(2)], axis=1
+            )
+            path = path + dyz
+        return path, s
+
+
+@dataclass
+class _OnTarget:
+    """A plan of the (corrected) model whose path passes through the target."""
+
+    y0: float
+    theta: float
+    d: float  # first entry into the disk of radius FINE_AIM * eps_t [m]
+    slack: float  # min clearance - eps_o - margin [m] (>= 0: clear)
+
+
+def _through_target(
+    ctx: PlanningContext, model: _CorrectedModel, theta: float, y_start: float
+) -> _OnTarget | None:
+    """Solve y0 (theta fixed) so the model path passes through the target.
+
+    Newton on the signed lateral offset ``h`` of the target from the path (at the nearest
+    path point); translating the path by ``dy`` changes ``h`` by ``q_z dy`` (the paper's
+    path-transform derivative), exact for a flat entry boundary. Where the solution lies
+    beyond a y0 limit the clipped y0 is kept if its path still enters the target disk of
+    radius ``FINE_AIM * eps_t``; otherwise None.
+    """
+    ctx.check_time()
+    lim = ctx.problem.limits
+    t = ctx.target
+    y0 = float(np.clip(y_start, lim.y_min, lim.y_max))
+    fixed_y = not lim.y_max > lim.y_min
+    for _ in range(12):
+        path, s = model.path(y0, theta)
+        near = path_point_nearest(path, s, t)
+        i = min(near.index, path.shape[0] - 2)
+        q = path[i + 1] - path[i]
+        q = q / max(float(np.hypot(*q)), 1e-300)
+        # lateral offset of the target: n . (t - p) with n = (q_z, -q_y); d off / d y0 = -q_z
+        off = float(q[1] * (t[0] - near.point[0]) - q[0] * (t[1] - near.point[1]))
+        if near.distance <= 1e-9 or fixed_y:
+            break
+        if abs(q[1]) < 1e-6:
+            return None
+        y_new = float(np.clip(y0 + off / q[1], lim.y_min, lim.y_max))
+        if y_new == y0:
+            break
+        y0 = y_new
+    path, s = model.path(y0, theta)
+    hit = path_first_within(path, s, t, FINE_AIM * ctx.eps_t)
+    if hit is None:  # (a y0 clipped at a limit may still pass close enough)
+        return None
+    margin = max(0.02 * ctx.eps_o, 1e-5) if len(ctx.obstacles) else 0.0
+    _, cmin = violation_integral(path, s, ctx.obstacles, ctx.eps_o, ctx.sample_step, depth=hit[0])
+    return _OnTarget(y0, theta, hit[0], min(cmin, 1.0) - ctx.eps_o - margin)
+
+
+def _refine_on_model(
+    ctx: PlanningContext, model: _CorrectedModel, x0: tuple[float, float, float], width: float
+) -> tuple[float, float, float] | None:
+    """Shortest clear plan through the target near a seed, on the (corrected) model.
+
+    The plans through the target form a curve in the (y0, theta) box, parametrized by theta
+    (y0 solved by :func:`_through_target`). Along it: scan ``theta`` around the seed (steps of
+    ``width / 4``, continued while d keeps decreasing), take the shortest clear point, then
+    refine between its neighbours: golden-section search on d where both sides are clear, or
+    bisection on the clearance where d decreases toward an obstacle. Returns ``(y0, theta, d)``
+    or None when no clear plan through the target is found near the seed.
+    """
+    lim = ctx.problem.limits
+    if not lim.theta_max > lim.theta_min:
+        sol = _through_target(ctx, model, lim.theta_min, x0[0])
+        return None if sol is None or sol.slack < 0 else (sol.y0, sol.theta, sol.d)
+    step = max(width / 4.0, 1e-6)
+    th0 = float(np.clip(x0[1], lim.theta_min, lim.theta_max))
+    pts: dict[float, _OnTarget | None] = {}
+
+    def at(theta: float, y_start: float) -> _OnTarget | None:
+        theta = float(np.clip(theta, lim.theta_min, lim.theta_max))
+        if theta not in pts:
+            pts[theta] = _through_target(ctx, model, theta, y_start)
+        return pts[theta]
+
+    centre = at(th0, x0[0])
+    # walk both ways from the seed with warm starts; keep walking while it gets shorter
+    for direction_sign in (-1.0, 1.0):
+        prev = centre
+        y_warm = x0[0] if centre is None else centre.y0
+        k = 1
+        found = centre is not None
+        while True:
+            th = th0 + direction_sign * k * step
+            if th < lim.theta_min - step or th > lim.theta_max + step:
+                break
+            cur = at(th, y_warm)
+            if cur is not None:
+                y_warm = cur.y0
+                found = True
+            worse = cur is None or (prev is not None and cur.d > prev.d and cur.slack >= 0)
+            # at least a grid cell each way, two if nothing reaches the target yet
+            if (k >= 4 and worse and found) or (k >= 8 and not found) or k >= 40:
+                break
+            prev = cur
+            k += 1
+    thetas = sorted(pts)
+    clear = [th for th in thetas if pts[th] is not None and pts[th].slack >= 0]
+    if not clear:
+        return None
+    best_th = min(clear, key=lambda th: pts[th].d)
+    j = thetas.index(best_th)
+    best = pts[best_th]
+    for nb in (j - 1, j + 1):
+        if nb < 0 or nb >= len(thetas):
+            continue
+        other = pts[thetas[nb]]
+        if other is not None and other.slack >= 0:
+            continue
+        # bisection toward the blocked (or unreachable) neighbour: the clear boundary
+        lo_th, hi_th = best_th, thetas[nb]
+        for _ in range(30):
+            mid = 0.5 * (lo_th + hi_th)
+            sol = _through_target(ctx, model, mid, best.y0)
+            if sol is not None and sol.slack >= 0:
+                lo_th = mid
+                if sol.d < best.d:
+                    best = sol
+            else:
+                hi_th = mid
+            if abs(hi_th - lo_th) < 1e-7:
+                break
+    # golden-section on d between clear neighbours
+    lo_i, hi_i = max(j - 1, 0), min(j + 1, len(thetas) - 1)
+    a_th, b_th = thetas[lo_i], thetas[hi_i]
+    if all(pts[thetas[i]] is not None and pts[thetas[i]].slack >= 0 for i in (lo_i, hi_i)):
+        g = (math.sqrt(5.0) - 1.0) / 2.0
+        c_th = b_th - g * (b_th - a_th)
+        d_th = a_th + g * (b_th - a_th)
+
+        def dval(th: float) -> float:
+            sol = _through_target(ctx, model, th, best.y0)
+            if sol is None or sol.slack < 0:
+                return math.inf
+            nonlocal_best[0] = min(nonlocal_best[0], sol, key=lambda z: z.d)
+            return sol.d
+
+        nonlocal_best = [best]
+        fc, fd = dval(c_th), dval(d_th)
+        for _ in range(40):
+            if abs(b_th - a_th) < 1e-7:
+                break
+            if fc < fd:
+                b_th, d_th, fd = d_th, c_th, fc
+                c_th = b_th - g * (b_th - a_th)
+                fc = dval(c_th)
+            else:
+                a_th, c_th, fc = c_th, d_th, fd
+                d_th = a_th + g * (b_th - a_th)
+                fd = dval(d_th)
+        best = nonlocal_best[0]
+    return best.y0, best.theta, best.d
+
+
+def _first_reach(
+    exact: bool, path: np.ndarray, s: np.ndarray, target: np.ndarray, radius: float
+) -> tuple[float, np.ndarray] | None:
+    """Shortest depth at which a simulated path has its tip within ``radius`` of the target.
+
+    For a simulator whose insertion to depth ``d`` ends exactly at ``s = d`` (``tip_at_depth``,
+    the kinematic model) that is the entry into the disk on a segment; otherwise (the tissue
+    simulation, whose tip advances by cut steps) it is the first path *vertex* in the disk,
+    so re-simulating to that depth ends at that very vertex.
+    """
+    if exact:
+        return path_first_within(path, s, target, radius)
+    dist = np.hypot(path[:, 0] - target[0], path[:, 1] - target[1])
+    inside = np.flatnonzero(dist <= radius)
+    if inside.size == 0:
+        return None
+    k = int(inside[0])
+    # a hair past the vertex's depth, well before the next vertex
+    nxt = float(s[k + 1] - s[k]) if k + 1 < s.size else 1e-3
+    return float(s[k] + min(1e-7, 0.01 * nxt)), path[k].copy()
+
+
+def _space_map(ctx: PlanningContext, seed: Any, bevel: str, x: tuple[float, float, float]) -> bool:
+    """Space mapping from a kinematic optimum onto the simulator; True when on target."""
+    cut = float(getattr(seed, "cut_step", 1e-3))
+    r_f = FINE_AIM * ctx.eps_t
+    model = _CorrectedModel(ctx, seed, bevel)
+    sim_exact = ctx.exact_depth
+    for _ in range(MAX_SPACE_MAPPING):
+        depth = min(ctx.sim_depth, x[2] + max(0.08 * x[2], 6.0 * cut))
+        sim = ctx.simulate(x[0], x[1], bevel, depth)
+        path, s, status, _ = as_arrays(sim)
+        d, err, viol, cmin = ctx.assess(path, s)
+        ctx.offer(Candidate(x[0], x[1], bevel, d, err, cmin, viol, "nearest"))
+        success = False
+        hit = _first_reach(sim_exact, path, s, ctx.target, r_f)
+        if hit is not None:
+            viol_e, cmin_e = violation_integral(
+                path, s, ctx.obstacles, ctx.eps_o, ctx.sample_step, depth=hit[0]
+            )
+            err_e = float(np.hypot(*(hit[1] - ctx.target)))
+            ctx.offer(Candidate(x[0], x[1], bevel, hit[0], err_e, cmin_e, viol_e, "entry"))
+            success = cmin_e >= ctx.eps_o
+        ctx.iteration(bevel)
+        if success:
+            return True
+        cpath, cs = model.coarse(x[0], x[1])
+        cp = np.stack([np.interp(s, cs, cpath[:, k]) for k in range(2)], axis=1)
+        model.set_delta(s, path - cp)
+        xn = _refine_on_model(ctx, model, x, ctx.grid_dtheta)
+        if xn is None:
+            # nothing near the current plan: search the whole box on the corrected model
+            grid = _grid_assess(ctx, seed, bevel, model)
+            found = [
+                _refine_on_model(ctx, model, x0, ctx.grid_dtheta)
+                for x0 in _select_seeds(ctx, grid, bevel, offer=False).plans
+            ]
+            found = [f for f in found if f is not None]
+            xn = min(found, key=lambda f: f[2]) if found else None
+        if xn is None or (abs(xn[0] - x[0]) < 1e-9 and abs(xn[1] - x[1]) < 1e-9):
+            return False
+        x = xn
+    return False
+
+
+def _default_bevel(ctx: PlanningContext, seed: Any, seeds: _Seeds) -> None:
+    """Refine the seeds of one bevel lazily (shortest grid d first) until one succeeds.
+
+    A later seed is tried only if its grid depth could still beat the best feasible plan.
+    """
+    model = _CorrectedModel(ctx, seed, seeds.bevel)
+    done: list[tuple[float, float, float]] = []
+    for x0 in seeds.plans:
+        best = ctx.best.get(seeds.bevel)
+        if best is not None and best.feasible(ctx.eps_t, ctx.eps_o):
+            if x0[2] - seeds.slack >= best.d:
+                continue
+        xr = _refine_on_model(ctx, model, x0, ctx.grid_dtheta)
+        if xr is None:
+            continue
+        if any(abs(xr[0] - u[0]) < 1e-5 and abs(xr[1] - u[1]) < 1e-4 for u in done):
+            continue  # converged to a local optimum already mapped
+        done.append(xr)
+        _space_map(ctx, seed, seeds.bevel, xr)
+
+
+
+def search(
+    ctx: PlanningContext,
+    bevels: Sequence[str],
+    *,
+    seed_simulator: Any = None,
+    initial_plan: tuple[float, float] | None = None,
+) -> None:
+    """Run the default method: seed every bevel, then refine the most promising bevel first.
+
+    Parameters
+    ----------
+    ctx : PlanningContext
+        The request's shared state (candidates are offered to it).
+    bevels : sequence of str
+        Bevels to plan.
+    seed_simulator : KinematicSimulator
+        The cheap model of the seeding and of the space mapping (``simulate_batch`` used when
+        it has one). Required.
+    initial_plan : optional
+        Ignored (same signature as the paper's method).
+    """
+    if seed_simulator is None:
+        raise ValueError("method='default' needs a seed_simulator (a KinematicSimulator)")
+    seeds = {}
+    for b in bevels:
+        seeds[b] = _select_seeds(ctx, _grid_assess(ctx, seed_simulator, b), b)
+        ctx.iteration(b)
+    order = sorted(bevels, key=lambda b: seeds[b].plans[0][2] if seeds[b].plans else math.inf)
+    for b in order:
+        _default_bevel(ctx, seed_simulator, seeds[b])
