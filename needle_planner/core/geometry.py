@@ -5,18 +5,20 @@ unit direction of ``phi`` is ``(sin phi, cos phi)``. Polygons are ``(k, 2)`` arr
 closed, counter-clockwise in the (y, z) plane (positive shoelace area with y as the first
 coordinate); edge ``i`` joins vertex ``i`` and vertex ``(i + 1) % k``.
 
-Everything here is plain numpy (plus shapely for the simplicity test of polygons).
+Everything here is plain numpy (plus shapely for the simplicity test of polygons and the
+STRtree of :func:`overlapping_pairs`).
 """
 
 from __future__ import annotations
 
 import logging
 import math
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 
 from needle_planner.core.errors import InvalidRequestError, InvalidSceneError, NeedlePlannerError
+from needle_planner.core.work_bounds import MAX_COORDINATE
 
 logger = logging.getLogger(__name__)
 
@@ -137,6 +139,7 @@ def normalize_polygon_with_index(
     the index of the input vertex it came from (useful to remap edge numbers). Vertex 0 stays
     vertex 0 when the orientation is reversed.
     """
+    _refuse_non_numbers(points, key_path, error)
     try:
         p = np.array(points, dtype=np.float64)
     except (TypeError, ValueError, OverflowError) as exc:
@@ -145,6 +148,12 @@ def normalize_polygon_with_index(
         raise error(key_path, points, "must be a list of [y, z] pairs, shape (k, 2)")
     if not np.all(np.isfinite(p)):
         raise error(key_path, points, "vertices must be finite numbers (no NaN or inf)")
+    if p.size and not float(np.abs(p).max()) <= MAX_COORDINATE:
+        raise error(
+            key_path, points,
+            f"coordinates too large: |y| or |z| up to {float(np.abs(p).max()):.3g} m, limit "
+            f"{MAX_COORDINATE:.0e} m (areas and squared lengths would overflow float64)",
+        )
     index = np.arange(p.shape[0], dtype=np.int64)
     if p.shape[0] > 0:
         keep = np.ones(p.shape[0], dtype=bool)
@@ -173,6 +182,36 @@ def normalize_polygon_with_index(
         order = np.concatenate([[0], np.arange(p.shape[0] - 1, 0, -1)])
         p, index = p[order], index[order]
     return np.ascontiguousarray(p), index
+
+
+def _refuse_non_numbers(points: Any, key_path: str, error: type[NeedlePlannerError]) -> None:
+    """Refuse booleans and strings as coordinates (numpy would turn them into 1.0 / floats).
+
+    Callers bound the vertex count first (:func:`~.work_bounds.check_vertex_count`; the
+    scene does), since this is a loop over the vertices; numeric arrays are not looped over.
+    """
+    if isinstance(points, np.ndarray):
+        if points.dtype.kind in "bUS":
+            raise error(key_path, points, f"coordinates must be numbers (got {points.dtype})")
+        if points.dtype.kind != "O":
+            return
+    if isinstance(points, (str, bytes)):
+        raise error(key_path, points, "must be a list of [y, z] number pairs (got a string)")
+    try:
+        vertices = list(points)
+    except TypeError:
+        return  # np.array reports it
+    for i, v in enumerate(vertices):
+        if isinstance(v, (str, bytes)):
+            raise error(key_path, v, f"vertex {i} must be a [y, z] pair of numbers")
+        try:
+            coords = list(v)
+        except TypeError:
+            continue  # np.array reports the shape
+        for c in coords[:3]:
+            if isinstance(c, (bool, np.bool_, str, bytes)):
+                raise error(key_path, v, f"vertex {i}: coordinates must be numbers (not "
+                            "booleans or strings)")
 
 
 def normalize_polygon(
@@ -416,3 +455,45 @@ def segments_intersect(p1: Any, p2: Any, q1: Any, q2: Any, tol: float = 0.0) -> 
     t = float(_cross(w, s)) / den
     u = float(_cross(w, r)) / den
     return 0.0 <= t <= 1.0 and 0.0 <= u <= 1.0
+
+
+# --------------------------------------------------------------------------------------------
+# sets of polygons
+# --------------------------------------------------------------------------------------------
+def overlapping_pairs(
+    polygons: Sequence[np.ndarray], rtol: float = 1e-12
+) -> list[tuple[int, int, float]]:
+    """Pairs of polygons whose interiors overlap, in O(N log N) (shapely STRtree).
+
+    Parameters
+    ----------
+    polygons : sequence of ndarray
+        ``(k, 2)`` simple polygons [m].
+    rtol : float
+        An overlap counts when its area exceeds ``rtol * scale**2``, ``scale`` the larger
+        bounding-box diagonal of the pair (shared edges and round-off do not count).
+
+    Returns
+    -------
+    list of (int, int, float)
+        ``(i, j, area)`` with ``i < j`` and the overlap area [m^2], sorted by ``(j, i)`` (so
+        the first entry names the earliest polygon that overlaps an earlier one).
+    """
+    import shapely
+
+    if len(polygons) < 2:
+        return []
+    geoms = np.array([shapely.Polygon(np.asarray(p, dtype=np.float64)) for p in polygons],
+                     dtype=object)
+    tree = shapely.STRtree(geoms)
+    left, right = tree.query(geoms, predicate="intersects")
+    keep = left < right
+    i, j = left[keep], right[keep]
+    if i.size == 0:
+        return []
+    areas = shapely.area(shapely.intersection(geoms[i], geoms[j]))
+    scales = np.array([polygon_scale(p) for p in polygons])
+    limit = rtol * np.maximum(scales[i], scales[j]) ** 2
+    hit = np.flatnonzero(areas > limit)
+    pairs = [(int(i[k]), int(j[k]), float(areas[k])) for k in hit]
+    return sorted(pairs, key=lambda t: (t[1], t[0]))

@@ -7,6 +7,10 @@ For a sampled needle path ``p_s`` (material frame, ``s`` = arc length from the b
   twin used on large batches);
 - the implied insertion depth ``d`` is the arc length of the path point nearest the target
   (:func:`path_point_nearest`, on segments, not only vertices);
+- the clearance *verdict*, the minimum clearance of a path, is exact on the polyline
+  (:meth:`ObstacleSet.polyline_clearance`: the exact segment-polygon distance when the path
+  stays outside every obstacle, negative when it enters one however thin), so no obstacle
+  thinner than a sample step is missed;
 - the clearance violation is ``V = int_0^d max(-c_s + eps_o, 0) ds`` (trapezoid rule on the
   path truncated at ``d``, with extra samples so no step is longer than ``max_step``);
 - the penalty objective is
@@ -18,12 +22,17 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Any, Sequence
 
 import numpy as np
 from numba import njit
 
 logger = logging.getLogger(__name__)
+
+
+#: points per segment of a path piece inside an obstacle at which the penetration depth is
+#: evaluated (:meth:`ObstacleSet.polyline_clearance`)
+PENETRATION_SAMPLES = 32
 
 
 class ObstacleSet:
@@ -43,6 +52,7 @@ class ObstacleSet:
         self._rings = [shapely.LinearRing(p) for p in self.polygons]
         for g in self._shapes + self._rings:
             shapely.prepare(g)
+        self._tree = shapely.STRtree(self._shapes) if self._shapes else None
         if self.polygons:
             self._a = np.concatenate(self.polygons)
             self._b = np.concatenate([np.roll(p, -1, axis=0) for p in self.polygons])
@@ -77,6 +87,61 @@ class ObstacleSet:
             inside = shapely.contains_xy(shape, pts[:, 0], pts[:, 1])
             out = np.minimum(out, np.where(inside, -dist, dist))
         return out
+
+    def polyline_clearance(self, path: np.ndarray) -> float:
+        """Exact minimum signed clearance [m] of the polyline ``path`` to the obstacles.
+
+        Outside every obstacle it is the exact minimum distance between the polyline's
+        segments and the obstacle polygons (shapely/GEOS, on segments, not samples); ``0.0``
+        when the path only touches an obstacle's boundary. When the path enters an obstacle's
+        interior it is negative: minus the deepest penetration, the largest distance to the
+        obstacle's boundary over the pieces of the path inside it (evaluated at the pieces'
+        vertices and :data:`PENETRATION_SAMPLES` points per piece segment), and never ``>= 0``
+        (at least ``-tiny``), so a path through a wall of any thickness has a negative
+        clearance. ``+inf`` without obstacles.
+
+        Parameters
+        ----------
+        path : ndarray
+            ``(k, 2)`` polyline ``[y, z]`` [m].
+        """
+        import shapely
+
+        pts = np.asarray(path, dtype=np.float64).reshape(-1, 2)
+        if not self.polygons or pts.shape[0] == 0:
+            return math.inf
+        keep = np.ones(pts.shape[0], dtype=bool)
+        keep[1:] = np.any(pts[1:] != pts[:-1], axis=1)
+        pts = pts[keep]
+        if pts.shape[0] < 2:
+            return float(self.signed_clearance(pts)[0])
+        line = shapely.LineString(pts)
+        hits = self._tree.query(line, predicate="intersects")
+        if hits.size:
+            touch = set(self._tree.query(line, predicate="touches").tolist())
+            entered = [int(k) for k in hits if int(k) not in touch]
+            if entered:
+                depth = max(self._penetration(line, k) for k in entered)
+                return -max(depth, np.finfo(np.float64).tiny)
+            return 0.0
+        _, dist = self._tree.query_nearest(line, return_distance=True, all_matches=False)
+        return float(np.min(dist))
+
+    def _penetration(self, line: Any, k: int) -> float:
+        """Largest distance [m] to obstacle ``k``'s boundary of the line's pieces inside it."""
+        import shapely
+
+        inner = shapely.intersection(line, self._shapes[k])
+        best = 0.0
+        for part in shapely.get_parts(inner):
+            c = shapely.get_coordinates(part)
+            if c.shape[0] < 2:
+                continue
+            f = np.linspace(0.0, 1.0, PENETRATION_SAMPLES + 1)
+            samples = (c[:-1, None, :] + f[None, :, None] * (c[1:] - c[:-1])[:, None, :])
+            d = shapely.distance(self._rings[k], shapely.points(samples.reshape(-1, 2)))
+            best = max(best, float(np.max(d)))
+        return best
 
     def signed_clearance_fast(self, points: np.ndarray) -> np.ndarray:
         """Compiled (numba) twin of :meth:`signed_clearance`, for ``(k, 2)`` points."""
@@ -306,7 +371,10 @@ def violation_integral(
     Returns
     -------
     (float, float)
-        The violation integral and ``min_s c_s`` over the samples (``inf`` without obstacles).
+        The violation integral (sampled) and the minimum clearance ``min_s c_s`` up to the
+        depth: exact on the polyline (:meth:`ObstacleSet.polyline_clearance`, negative when
+        the path enters an obstacle however thin) and never above the smallest sample;
+        ``inf`` without obstacles.
     """
     if len(obstacles) == 0:
         return 0.0, math.inf
@@ -320,13 +388,14 @@ def violation_integral(
             path, s, d, float(max_step), float(clearance),
             obstacles._a, obstacles._b, obstacles._start,
         )
-        return float(out[0]), float(out[1])
+        exact = obstacles.polyline_clearance(truncate_path(path, s, d)[0])
+        return float(out[0]), min(float(out[1]), exact)
     tp, ts = truncate_path(path, s, d)
     pts, ss = refine_path(tp, ts, max_step)
     c = obstacles.signed_clearance_numpy(pts)
     g = np.maximum(clearance - c, 0.0)
     integral = float(np.sum(0.5 * (g[1:] + g[:-1]) * np.diff(ss))) if ss.size > 1 else 0.0
-    return integral, float(c.min())
+    return integral, min(float(c.min()), obstacles.polyline_clearance(tp))
 
 
 @njit(cache=True)

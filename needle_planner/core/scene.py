@@ -24,7 +24,22 @@ from typing import Any, Mapping
 import numpy as np
 
 from needle_planner.core.errors import InvalidSceneError
-from needle_planner.core.geometry import normalize_polygon_with_index, polygon_scale
+from needle_planner.core.geometry import (
+    normalize_polygon_with_index,
+    overlapping_pairs,
+    polygon_scale,
+)
+from needle_planner.core.scene_io import read_scene_yaml
+from needle_planner.core.work_bounds import (
+    MAX_MESH_NODES,
+    MAX_OBSTACLE_VERTICES,
+    MAX_OBSTACLES,
+    MAX_REGIONS,
+    SceneTooLargeError,
+    check_count,
+    check_insertion_work,
+    check_vertex_count,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -301,6 +316,7 @@ def _string(value: Any, path: str, choices: tuple[str, ...] | None = None) -> st
 
 
 def _polygon(value: Any, path: str) -> np.ndarray:
+    check_vertex_count(value, path, SceneTooLargeError)
     return _frozen_array(normalize_polygon_with_index(value, path)[0])
 
 
@@ -369,6 +385,7 @@ def _parse_tissue(d: Any, path: str = "tissue") -> Tissue:
         {"boundary", "material"},
     )
     raw_boundary = d["boundary"]
+    check_vertex_count(raw_boundary, f"{path}.boundary", SceneTooLargeError)
     boundary, index = normalize_polygon_with_index(raw_boundary, f"{path}.boundary")
     boundary = _frozen_array(boundary)
     material = _parse_material(_mapping(d["material"], f"{path}.material"),
@@ -387,6 +404,8 @@ def _parse_tissue(d: Any, path: str = "tissue") -> Tissue:
         raw_regions = []
     if not isinstance(raw_regions, list):
         raise InvalidSceneError(f"{path}.regions", raw_regions, "must be a list of regions")
+    check_count(len(raw_regions), MAX_REGIONS, f"{path}.regions",
+                f"<{len(raw_regions)} regions>", "regions", SceneTooLargeError)
     regions: list[Region] = []
     names: set[str] = {"tissue"}
     for i, r in enumerate(raw_regions):
@@ -483,6 +502,8 @@ def _parse_mesh(d: Any, boundary: np.ndarray, path: str = "mesh") -> MeshSpec:
         raw_refine = []
     if not isinstance(raw_refine, list):
         raise InvalidSceneError(f"{path}.refine", raw_refine, "must be a list of zones")
+    check_count(len(raw_refine), MAX_REGIONS, f"{path}.refine",
+                f"<{len(raw_refine)} zones>", "refinement zones", SceneTooLargeError)
     zones = []
     for i, z in enumerate(raw_refine):
         zp = f"{path}.refine[{i}]"
@@ -496,6 +517,9 @@ def _parse_mesh(d: Any, boundary: np.ndarray, path: str = "mesh") -> MeshSpec:
         )
     max_nodes = _integer(d.get("max_nodes", MESH_DEFAULTS["max_nodes"]), f"{path}.max_nodes",
                          minimum=3)
+    if max_nodes > MAX_MESH_NODES:
+        raise SceneTooLargeError(f"{path}.max_nodes", max_nodes,
+                                 f"must be <= {MAX_MESH_NODES} (the mesh-node work limit)")
     diagonal = _string(d.get("diagonal", MESH_DEFAULTS["diagonal"]), f"{path}.diagonal",
                        DIAGONALS)
     if kind == "regular":
@@ -616,17 +640,17 @@ def _parse_obstacles(d: Any, path: str = "obstacles") -> tuple[np.ndarray, ...]:
         return ()
     if not isinstance(d, list):
         raise InvalidSceneError(path, d, "must be a list of polygons")
+    check_count(len(d), MAX_OBSTACLES, path, f"<{len(d)} obstacles>", "obstacles",
+                SceneTooLargeError)
+    total = sum(len(o) if isinstance(o, (list, tuple, np.ndarray)) else 0 for o in d)
+    check_count(total, MAX_OBSTACLE_VERTICES, path, f"<{total} vertices>",
+                "obstacle vertices in all", SceneTooLargeError)
     polys = [_polygon(o, f"{path}[{i}]") for i, o in enumerate(d)]
-    shp = [_shapely_polygon(p) for p in polys]
-    for j in range(len(polys)):
-        for i in range(j):
-            inter = shp[i].intersection(shp[j]).area
-            scale = max(polygon_scale(polys[i]), polygon_scale(polys[j]))
-            if inter > 1e-12 * scale * scale:
-                raise InvalidSceneError(
-                    f"{path}[{j}]", d[j], f"obstacle overlaps obstacles[{i}] (area {inter:.3g} "
-                    "m^2); obstacles must not overlap"
-                )
+    for i, j, inter in overlapping_pairs(polys):
+        raise InvalidSceneError(
+            f"{path}[{j}]", d[j], f"obstacle overlaps obstacles[{i}] (area {inter:.3g} "
+            "m^2); obstacles must not overlap"
+        )
     return tuple(polys)
 
 
@@ -679,6 +703,8 @@ def scene_from_dict(d: Any, source: str = "<dict>") -> Scene:
     insertion = _parse_insertion(d["insertion"])
     target = None if d.get("target") is None else _point(d["target"], "target")
     obstacles = _parse_obstacles(d.get("obstacles"))
+    check_insertion_work(insertion.d_max, needle.insertion_speed, needle.time_step,
+                         needle.cut_step, needle.shaft_node_spacing, error=SceneTooLargeError)
     tolerances = _parse_tolerances(d.get("tolerances"))
     logger.debug("scene %s from %s: %d regions, %d obstacles", name, source,
                  len(tissue.regions), len(obstacles))
@@ -689,31 +715,23 @@ def scene_from_dict(d: Any, source: str = "<dict>") -> Scene:
 def load_scene(path: str | os.PathLike[str]) -> Scene:
     """Read and validate a YAML scene file.
 
+    The file is read by :func:`needle_planner.core.scene_io.read_scene_yaml`: regular files
+    only, at most :data:`~.work_bounds.MAX_SCENE_FILE_BYTES`, aliases and nesting bounded,
+    duplicate keys refused (``docs/scene_format.md``).
+
     Raises
     ------
     InvalidSceneError
-        The file cannot be read, is not valid YAML, or fails validation (key path ``<file>``
-        for file-level problems; the message names the path).
+        The file cannot be read, is not a regular file, is too large, is not valid YAML, or
+        fails validation (key path ``<file>`` for file-level problems; the message names the
+        path and never quotes the file's content).
     """
-    import yaml
-
     p = pathlib.Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise InvalidSceneError("<file>", str(p), f"cannot read scene file: {exc}") from None
-    except UnicodeDecodeError as exc:
-        raise InvalidSceneError("<file>", str(p), f"not UTF-8 text ({exc})") from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise InvalidSceneError("<file>", str(p), f"not valid YAML: {exc}") from None
-    if data is None:
-        raise InvalidSceneError("<file>", str(p), "the scene file is empty")
+    data = read_scene_yaml(p)
     try:
         return scene_from_dict(data, source=str(p))
     except InvalidSceneError as exc:
-        raise InvalidSceneError(exc.key_path, exc.value, f"{exc.reason} [in {p}]") from None
+        raise type(exc)(exc.key_path, exc.value, f"{exc.reason} [in {p}]") from None
 
 
 def _material_dict(m: Material) -> dict[str, Any]:

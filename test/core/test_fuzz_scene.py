@@ -33,6 +33,7 @@ from needle_planner.core import scene as sc
 from needle_planner.core.errors import InvalidSceneError, ModelTooLargeError, NeedlePlannerError
 from needle_planner.core.geometry import polygon_signed_area
 from needle_planner.core.mesh import build_mesh, element_signed_areas, estimate_node_count
+from needle_planner.core.work_bounds import MAX_YAML_NODES, SceneTooLargeError
 
 
 def _walk_finite(obj, where: str = "scene") -> None:
@@ -194,12 +195,20 @@ def _bomb(levels: int) -> str:
 @pytest.mark.parametrize("levels", [3, 6])
 def test_yaml_alias_bomb_is_refused(tmp_path, levels):
     # aliases are shared by safe_load, so the YAML itself is small; the validator must not
-    # expand 9**levels nested lists into an unbounded array before refusing the shape
+    # expand 9**levels nested lists into an unbounded array before refusing the shape.
+    # 9**3 points (2,917 nodes) pass the YAML node limit and are refused as a boundary of the
+    # wrong shape; 9**6 points are refused while composing, where the expanded node count
+    # first passes MAX_YAML_NODES: under obstacles, the first key that expands the bomb
     path = tmp_path / "bomb.yaml"
     path.write_text(_bomb(levels), encoding="utf-8")
     with pytest.raises(InvalidSceneError) as info:
         sc.load_scene(path)
-    assert info.value.key_path == "tissue.boundary"
+    if levels == 3:
+        assert info.value.key_path == "tissue.boundary"
+    else:
+        assert isinstance(info.value, SceneTooLargeError)
+        assert info.value.key_path.startswith("obstacles[")
+        assert f"more than {MAX_YAML_NODES} nodes" in str(info.value)
 
 
 # --------------------------------------------------------------------------------------------
