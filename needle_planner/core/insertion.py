@@ -56,11 +56,29 @@ import time
 from collections.abc import Callable
 
 import numpy as np
+import scipy.spatial
 
-from needle_planner.core import cutting
-from needle_planner.core.friction import FrictionState, update_friction_states
+from needle_planner.core.cutting import cut_threshold, material_cut
+from needle_planner.core.fem import TissueModel
+from needle_planner.core.friction import FrictionState, is_new_shaft_node, update_friction_states
 from needle_planner.core.geometry import bevel_sign, direction, ray_polygon_entry
-from needle_planner.core.insertion_fast import run_quasi_static
+from needle_planner.core.insertion_fast import (
+    NEED_COLUMNS,
+    REASON_ENTRY_CANNOT_CARRY,
+    KernelMesh,
+    KernelParams,
+    KernelStart,
+    cut_segment_end,
+    divergence_reason,
+    embed_channel_point,
+    embed_force_point,
+    field_deformation_gradient,
+    run_quasi_static,
+    shaft_tangent,
+)
+from needle_planner.core.integrators import make_integrator
+from needle_planner.core.locate import PointLocator
+from needle_planner.core.mesh import build_mesh
 from needle_planner.core.needle_coupling import solve_frame_forces
 from needle_planner.core.paths import (
     DIVERGED_REASONS,
@@ -110,13 +128,6 @@ def _gather(idx: np.ndarray, w: np.ndarray, field2n: np.ndarray) -> np.ndarray:
     out[:, 0] = np.einsum("jpc,jp->jc", field2n[2 * idx], w)
     out[:, 1] = np.einsum("jpc,jp->jc", field2n[2 * idx + 1], w)
     return out
-
-
-def _barycentric(tri: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """Barycentric coordinates of ``x`` in the triangle ``tri`` (3, 2) (may lie outside)."""
-    T = np.array([tri[1] - tri[0], tri[2] - tri[0]]).T
-    l12 = np.linalg.solve(T, x - tri[0])
-    return np.array([1.0 - l12.sum(), l12[0], l12[1]])
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -252,24 +263,48 @@ class NeedleSimulator:
         self.z0 = float(z0)
         self.boundary = np.asarray(boundary, dtype=float)
         if locator is None:
-            from needle_planner.core.locate import PointLocator
-
             locator = PointLocator(self.mesh)
         self.locator = locator
         #: run quasi-static insertions without frames in the compiled kernel
         #: (:mod:`.insertion_fast`); False forces the interpreted reference run
         self.use_compiled = True
-        #: largest model (DOFs) whose dense per-node compliance is kept for the kernel
+        #: largest model (DOFs) whose compliance columns are all computed at once (one
+        #: multi-right-hand-side solve); larger models compute the columns the needle touches
         self.dense_max_dofs = 4000
-        self._dense: np.ndarray | None = None
+        self._dense = False
         #: memory cap of the per-node response store [bytes]
         self.response_cache_bytes = 256 * 2**20
+        #: half-width [m] (beyond the contact radius) of the corridor around a plan's
+        #: rigid-tissue arc whose columns a large model computes before a compiled run
+        self.corridor_margin = 1.0e-3
+        #: radius [m] of the neighbourhood whose columns are added when a compiled run
+        #: reaches a node outside the corridor
+        self.fetch_radius = 3.0e-3
+        self._dynamic = integrator.kind != "quasi_static"
         self._store_slot = np.full(self.mesh.n_nodes, -1, dtype=np.int64)
         self._store_used = 0
         self._store_du = np.zeros((0, self.mesh.n_dofs, 2))
         self._store_dv = np.zeros((0, self.mesh.n_dofs, 2))
+        self._node_tree: scipy.spatial.cKDTree | None = None
         lo, hi = self.mesh.nodes.min(axis=0), self.mesh.nodes.max(axis=0)
         self.scale = float(np.hypot(*(hi - lo)))
+        loc = self.locator
+        self.kernel_mesh = KernelMesh(
+            nodes=np.ascontiguousarray(self.mesh.nodes, dtype=np.float64),
+            elements=np.ascontiguousarray(self.mesh.elements, dtype=np.int64),
+            rigid=np.ascontiguousarray(self.mesh.rigid_elements, dtype=np.bool_),
+            fixed_nodes=np.ascontiguousarray(self.mesh.fixed_nodes, dtype=np.bool_),
+            grad=np.ascontiguousarray(model.grad, dtype=np.float64),
+            loc=loc.arrays(),
+            bnd_a=loc._ba,
+            bnd_e=loc._be,
+            bnd_fixed=np.ascontiguousarray(self.mesh.boundary_edge_fixed, dtype=np.bool_),
+            scale=float(loc._scale),
+            disk_offsets=_DISK_OFFSETS,
+            disk_weights=_DISK_WEIGHTS,
+        )
+        #: number of compiled passes of the last compiled run (1 unless columns were missing)
+        self.last_passes = 0
 
     # -- construction from a scene ----------------------------------------------------------
     @classmethod
@@ -287,10 +322,6 @@ class NeedleSimulator:
         needle : NeedleParams, optional
             Override of ``scene.needle``.
         """
-        from needle_planner.core.fem import TissueModel
-        from needle_planner.core.integrators import make_integrator
-        from needle_planner.core.mesh import build_mesh
-
         mesh = build_mesh(scene) if mesh is None else mesh
         sim = scene.simulation
         model = TissueModel.from_mesh(
@@ -313,25 +344,69 @@ class NeedleSimulator:
 
     # -- embedding --------------------------------------------------------------------------
     def _embed(self, point: np.ndarray, spread: bool) -> tuple[np.ndarray, np.ndarray] | None:
-        """Node indices and weights interpolating a (spread) point force at ``point``."""
-        radius = self.needle.contact_radius if spread else 0.0
-        if radius > 0:
-            pts = point[None, :] + radius * _DISK_OFFSETS
-            wq = _DISK_WEIGHTS
-        else:
-            pts, wq = point[None, :], np.ones(1)
-        elem, bary = self.locator.locate(pts)
-        ok = elem >= 0
-        if ok.any():
-            ok &= ~self.mesh.rigid_elements[np.where(ok, elem, 0)]
-        if not ok[0] and not ok.any():
+        """Node indices and weights interpolating a (spread) point force at ``point``.
+
+        See :func:`.insertion_fast.embed_force_point`; None if no disk sample carries force.
+        """
+        radius = float(self.needle.contact_radius) if spread else 0.0
+        width = 3 * (len(_DISK_WEIGHTS) if radius > 0 else 1)
+        idx = np.zeros(width, dtype=np.int64)
+        w = np.zeros(width)
+        if not embed_force_point(float(point[0]), float(point[1]), self.kernel_mesh, radius,
+                                 idx, w):
             return None
-        wq = np.where(ok, wq, 0.0)
-        wq = wq / wq.sum()
-        elem_ok = np.where(ok, elem, 0)
-        idx = self.mesh.elements[elem_ok].reshape(-1)
-        w = (bary * wq[:, None]).reshape(-1)
         return idx, w
+
+    def _ensure_columns(self, nodes: np.ndarray, *, reset_allowed: bool = True) -> bool:
+        """Compute the response columns of ``nodes`` missing from the store.
+
+        The columns (unit y and z forces on one node, one frame of the integrator) come from
+        the integrator's factorization in batches. When the store would exceed
+        ``response_cache_bytes`` it starts afresh if ``reset_allowed`` (the caller keeps no
+        row index across the call); otherwise nothing is computed and False is returned.
+        """
+        n2 = self.mesh.n_dofs
+        missing = nodes[self._store_slot[nodes] < 0]
+        if missing.size == 0:
+            return True
+        per_node = (2 if self._dynamic else 1) * n2 * 2 * 8
+        need = self._store_used + missing.size
+        if need * per_node > self.response_cache_bytes:
+            if not reset_allowed:
+                return False
+            self._store_slot[:] = -1
+            self._store_used = 0
+            self._dense = False
+            missing = nodes
+            need = missing.size
+            if need * per_node > self.response_cache_bytes:
+                return False
+        if need > self._store_du.shape[0]:
+            cap = max(need, 2 * self._store_du.shape[0], 16)
+            if self.response_cache_bytes // per_node > need:
+                cap = min(cap, self.response_cache_bytes // per_node)
+            names = ("_store_du", "_store_dv") if self._dynamic else ("_store_du",)
+            for name in names:
+                old = getattr(self, name)
+                new = np.zeros((cap, n2, 2))
+                new[: old.shape[0]] = old[: new.shape[0]]
+                setattr(self, name, new)
+        batch = max(1, min(missing.size, (64 * 2**20) // (2 * n2 * 8 * 2)))
+        for b0 in range(0, missing.size, batch):
+            part = missing[b0 : b0 + batch]
+            cols = np.zeros((n2, 2 * part.size))
+            k = np.arange(part.size)
+            cols[2 * part, 2 * k] = 1.0
+            cols[2 * part + 1, 2 * k + 1] = 1.0
+            rdu, rdv = self.integrator.response(cols)
+            rows = self._store_used + k
+            self._store_du[rows] = np.asarray(rdu).reshape(n2, part.size, 2).transpose(1, 0, 2)
+            if self._dynamic:
+                self._store_dv[rows] = (
+                    np.asarray(rdv).reshape(n2, part.size, 2).transpose(1, 0, 2))
+            self._store_slot[part] = rows
+            self._store_used += part.size
+        return True
 
     def _responses(self, idx: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Integrator response (du, dv), each (2n, 2), to unit y and z forces spread on idx/w.
@@ -339,7 +414,8 @@ class NeedleSimulator:
         Built from per-node responses (unit forces on one node), which are computed in one
         batched integrator call for the nodes not seen before and kept for the simulator's
         lifetime (up to ``response_cache_bytes``, then the store starts afresh): the
-        planner's many insertions through the same region reuse them.
+        planner's many insertions through the same region reuse them. For the quasi-static
+        integrator ``dv = du / h``.
         """
         n2 = self.mesh.n_dofs
         nodes, inverse = np.unique(idx, return_inverse=True)
@@ -348,36 +424,13 @@ class NeedleSimulator:
         nodes, weights = nodes[keep], weights[keep]
         if nodes.size == 0:
             return np.zeros((n2, 2)), np.zeros((n2, 2))
+        self._ensure_columns(nodes)
         slots = self._store_slot[nodes]
-        missing = nodes[slots < 0]
-        if missing.size:
-            need = self._store_used + missing.size
-            per_node = 2 * n2 * 2 * 8
-            if need * per_node > self.response_cache_bytes:
-                self._store_slot[:] = -1
-                self._store_used = 0
-                missing = nodes
-                need = missing.size
-            if need > self._store_du.shape[0]:
-                cap = max(need, 2 * self._store_du.shape[0], 16)
-                for name in ("_store_du", "_store_dv"):
-                    old = getattr(self, name)
-                    new = np.zeros((cap, n2, 2))
-                    new[: old.shape[0]] = old
-                    setattr(self, name, new)
-            cols = np.zeros((n2, 2 * missing.size))
-            k = np.arange(missing.size)
-            cols[2 * missing, 2 * k] = 1.0
-            cols[2 * missing + 1, 2 * k + 1] = 1.0
-            rdu, rdv = self.integrator.response(cols)
-            rows = self._store_used + k
-            self._store_du[rows] = np.asarray(rdu).reshape(n2, missing.size, 2).transpose(1, 0, 2)
-            self._store_dv[rows] = np.asarray(rdv).reshape(n2, missing.size, 2).transpose(1, 0, 2)
-            self._store_slot[missing] = rows
-            self._store_used = need
-            slots = self._store_slot[nodes]
         du = np.tensordot(weights, self._store_du[slots], axes=1)
-        dv = np.tensordot(weights, self._store_dv[slots], axes=1)
+        if self._dynamic:
+            dv = np.tensordot(weights, self._store_dv[slots], axes=1)
+        else:
+            dv = du / self.integrator.time_step
         return du, dv
 
     def point_compliance(self, point: np.ndarray) -> np.ndarray:
@@ -400,16 +453,11 @@ class NeedleSimulator:
         (its rotation at the load point is zero in the continuum by symmetry, not so in one
         element); the average over the contact disk, with the same rule that spreads the
         force, keeps the cut direction from depending on where in an element the tip lies.
+        See :func:`.insertion_fast.field_deformation_gradient`.
         """
-        radius = self.needle.contact_radius
-        pts = point[None, :] + radius * _DISK_OFFSETS if radius > 0 else point[None, :]
-        wq = _DISK_WEIGHTS if radius > 0 else np.ones(1)
-        elem, _ = self.locator.locate(pts)
-        ok = elem >= 0
-        if not ok.any():
-            return np.eye(2)
-        elem, wq = elem[ok], wq[ok] / wq[ok].sum()
-        return np.einsum("q,qab->ab", wq, self.model.deformation_gradient(u, elem))
+        return field_deformation_gradient(float(point[0]), float(point[1]),
+                                          np.ascontiguousarray(u, dtype=np.float64),
+                                          self.kernel_mesh, float(self.needle.contact_radius))
 
     # -- the simulation ---------------------------------------------------------------------
     def simulate_path(self, y0: float, theta: float, bevel: str, depth: float) -> InsertionResult:
@@ -442,18 +490,20 @@ class NeedleSimulator:
         """
         plan.validate()
         run = _InsertionRun(self, plan, frame_every, callback)
-        if frame_every is None and callback is None and self.use_compiled:
-            G = self.dense_compliance()
-            if G is not None:
-                return run.run_compiled(G)
+        if (frame_every is None and callback is None and self.use_compiled
+                and not self._dynamic):
+            result = run.run_compiled()
+            if result is not None:
+                return result
+            run = _InsertionRun(self, plan, frame_every, callback)
         return run.run()
 
     def warm_up(self) -> float:
         """Compile (or load from numba's disk cache) what a first insertion needs; seconds.
 
         Runs one short insertion from the middle of the base line toward the tissue's centre,
-        which also builds the dense compliance. A service calls this at start-up so that its
-        first request is not charged the compile time.
+        which also builds the dense compliance of a small model. A service calls this at
+        start-up so that its first request is not charged the compile time.
         """
         t0 = time.perf_counter()
         y0 = float(self.boundary[:, 0].mean())
@@ -464,52 +514,67 @@ class NeedleSimulator:
         return time.perf_counter() - t0
 
     def response_store_bytes(self) -> int:
-        """Bytes held in cached tissue responses (per-node store and dense compliance)."""
-        dense = 0 if self._dense is None else self._dense.nbytes
-        return int(self._store_du.nbytes + self._store_dv.nbytes + dense)
+        """Bytes held in cached tissue responses (the per-node column store)."""
+        return int(self._store_du.nbytes + self._store_dv.nbytes)
 
     def dense_compliance(self) -> np.ndarray | None:
-        """Per-node static responses ``G[i, :, a]`` (n, 2n, 2) [m/N], or None.
+        """Per-node static responses ``G[i, :, a]`` (n, 2n, 2) [m/N] of every node, or None.
 
         Only for the quasi-static integrator and models of at most ``dense_max_dofs`` DOFs
-        (the array takes ``8 * 4 n^2`` bytes: 18 MB at 1500 DOFs); computed once, with one
-        multi-right-hand-side solve, and kept.
+        (the array takes ``8 * 4 n^2`` bytes: 18 MB at 1500 DOFs): computed once, with one
+        multi-right-hand-side solve, it becomes the column store (row ``i`` is node ``i``).
+        Larger models compute columns on demand (:meth:`_ensure_columns`).
         """
-        if self.integrator.kind != "quasi_static" or self.mesh.n_dofs > self.dense_max_dofs:
+        if self._dynamic or self.mesh.n_dofs > self.dense_max_dofs:
             return None
-        if self._dense is None:
+        if not self._dense:
             n, n2 = self.mesh.n_nodes, self.mesh.n_dofs
             du, _ = self.integrator.response(np.eye(n2))
             du = np.asarray(du)
             du[:, np.repeat(self.mesh.fixed_nodes, 2)] = 0.0
-            self._dense = np.ascontiguousarray(du.reshape(n2, n, 2).transpose(1, 0, 2))
-        return self._dense
+            self._store_du = np.ascontiguousarray(du.reshape(n2, n, 2).transpose(1, 0, 2))
+            self._store_dv = np.zeros((0, n2, 2))
+            self._store_slot = np.arange(n, dtype=np.int64)
+            self._store_used = n
+            self._dense = True
+        return self._store_du
+
+    def corridor_nodes(self, points: np.ndarray, radius: float) -> np.ndarray:
+        """Free nodes within ``radius`` [m] of any of ``points`` (k, 2) [m], sorted."""
+        if self._node_tree is None:
+            self._node_tree = scipy.spatial.cKDTree(self.mesh.nodes)
+        hits = self._node_tree.query_ball_point(np.atleast_2d(points), r=radius)
+        if len(hits) == 0:
+            return np.zeros(0, dtype=np.int64)
+        nodes = np.unique(np.concatenate([np.asarray(h, dtype=np.int64) for h in hits]))
+        return nodes[~self.mesh.fixed_nodes[nodes]]
+
+    def rigid_arc(self, plan: InsertionPlan, entry: np.ndarray, s_entry: float) -> np.ndarray:
+        """The rigid-tissue channel of ``plan`` from ``entry`` (k, 2) [m]: the cut polygon.
+
+        Each cut turns the channel by the deflection angle toward the bevel and adds one cut
+        step; it is where a needle in undeformed tissue would go (used to pick the columns a
+        large model computes before a compiled run).
+        """
+        needle = self.needle
+        n_cuts = max(int(math.ceil((plan.depth - s_entry) / needle.cut_step)), 0)
+        angles = bevel_sign(plan.bevel) * needle.deflection_angle * np.arange(1, n_cuts + 1)
+        q = direction(plan.theta)
+        c, s = np.cos(angles), np.sin(angles)
+        steps = needle.cut_step * np.column_stack([q[0] * c + q[1] * s, q[1] * c - q[0] * s])
+        return np.vstack([entry[None, :], entry + np.cumsum(steps, axis=0)])
 
     # -- pieces -------------------------------------------------------------------------------
     def _check_cut_segment(self, a: np.ndarray, b: np.ndarray):
-        """Status, message and stopping point if the cut a→b leaves cuttable tissue."""
-        crossing = self.locator.first_boundary_crossing(a, b)
-        if crossing is not None:
-            edge, t = crossing
-            x_stop = a + t * (b - a)
-            if self.mesh.boundary_edge_fixed[edge]:
-                return InsertionStatus.HIT_FIXED_BOUNDARY, None, x_stop
-            return InsertionStatus.LEFT_TISSUE, None, x_stop
-        el, _ = self.locator.locate(b[None, :])
-        if el[0] < 0:
-            return InsertionStatus.LEFT_TISSUE, None, None
-        if self.mesh.rigid_elements[el[0]]:
-            # bisect for the rigid region's boundary along the cut
-            lo, hi = 0.0, 1.0
-            for _ in range(30):
-                mid = 0.5 * (lo + hi)
-                e, _ = self.locator.locate((a + mid * (b - a))[None, :])
-                if e[0] >= 0 and not self.mesh.rigid_elements[e[0]]:
-                    lo = mid
-                else:
-                    hi = mid
-            return InsertionStatus.HIT_RIGID, None, a + lo * (b - a)
-        return None
+        """Status, message and stopping point if the cut a→b leaves cuttable tissue.
+
+        See :func:`.insertion_fast.cut_segment_end`; None when the cut stays in soft tissue.
+        """
+        code, has_stop, sy, sz = cut_segment_end(float(a[0]), float(a[1]), float(b[0] - a[0]),
+                                                 float(b[1] - a[1]), self.kernel_mesh)
+        if code < 0:
+            return None
+        return InsertionStatus.from_code(code), None, np.array([sy, sz]) if has_stop else None
 
 
 class _InsertionRun:
@@ -532,7 +597,7 @@ class _InsertionRun:
         self.q0 = direction(plan.theta)
         self.nudge = 1e-9 * sim.scale
         self.quasi_static = sim.integrator.kind == "quasi_static"
-        self.f_threshold = cutting.cut_threshold(needle.cut_force, self.theta_d)  # [N]
+        self.f_threshold = cut_threshold(needle.cut_force, self.theta_d)  # [N]
         self.force_solver = solve_frame_forces
         self.tol_penetration = 1e-9 * max(needle.cut_step, 1e-12)  # [m]
         self.stick_speed = needle.stick_velocity_tolerance * self.v  # [m/s]
@@ -601,22 +666,22 @@ class _InsertionRun:
         )
 
     # -- geometry of the channel --------------------------------------------------------------
-    def embed_path_point(self, x: np.ndarray) -> None:
-        """Record the nodes and barycentric coordinates of a new channel point."""
-        el, ba = self.sim.locator.locate(x[None, :])
+    def embed_path_point(self, x: np.ndarray, lookup: np.ndarray | None = None) -> None:
+        """Record the nodes and barycentric coordinates of a new channel point ``x``.
+
+        The element is looked up at ``lookup`` (default ``x``; see
+        :func:`.insertion_fast.embed_channel_point`).
+        """
+        look = x if lookup is None else lookup
         k = self.n_channel
-        if el[0] < 0 and k:
-            # on the boundary within round-off: extrapolate from the previous element
-            el = np.array([self.last_elem])
-            ba = _barycentric(self.mesh.nodes[self.mesh.elements[el[0]]], x)[None, :]
         if k == len(self.channel_nodes):
             grow = 2 * max(k, 16)
             self.channel_nodes = np.resize(self.channel_nodes, (grow, 3))
             self.channel_bary = np.resize(self.channel_bary, (grow, 3))
             self.channel_x = np.resize(self.channel_x, (grow, 2))
-        self.last_elem = int(el[0])
-        self.channel_nodes[k] = self.mesh.elements[self.last_elem]
-        self.channel_bary[k] = ba[0]
+        self.last_elem = int(embed_channel_point(
+            float(look[0]), float(look[1]), float(x[0]), float(x[1]), self.sim.kernel_mesh,
+            self.last_elem, self.channel_nodes, self.channel_bary, k))
         self.channel_x[k] = self.path[-1] if k else self.path[self.entry_index]
         self.n_channel = k + 1
 
@@ -679,42 +744,71 @@ class _InsertionRun:
         self.state = sim.integrator.initial_state()
         return None
 
-    def run_compiled(self, G: np.ndarray) -> InsertionResult:
-        """The same run in the compiled quasi-static kernel (see :mod:`.insertion_fast`)."""
+    def kernel_params(self) -> KernelParams:
+        """The run's constants for :func:`.insertion_fast.run_quasi_static`."""
+        needle = self.needle
+        return KernelParams(
+            v=self.v, h=self.h, cut_step=float(needle.cut_step), theta_d=self.theta_d,
+            f_threshold=float(self.f_threshold), slip_force=float(needle.slip_force),
+            kinetic_friction=float(needle.kinetic_friction),
+            contact_radius=float(needle.contact_radius),
+            shaft_node_spacing=float(needle.shaft_node_spacing),
+            stick_speed=float(self.stick_speed), tol_penetration=float(self.tol_penetration),
+            nudge=float(self.nudge), max_passes=MAX_FRICTION_PASSES,
+            max_cuts=MAX_CUTS_PER_FRAME, check_every=CHECK_EVERY, sign=float(self.sign),
+            with_friction=bool(self.with_friction))
+
+    def run_compiled(self) -> InsertionResult | None:
+        """The same run in the compiled quasi-static kernel (see :mod:`.insertion_fast`).
+
+        The kernel reads the tissue's compliance from the simulator's column store: every
+        node's for a small model (:meth:`NeedleSimulator.dense_compliance`), else the nodes
+        within ``contact_radius + corridor_margin`` of the plan's rigid-tissue arc, plus the
+        ``fetch_radius`` neighbourhood of any node the run reaches outside it (the run is
+        repeated then). None when the columns one run needs exceed the store's memory cap
+        (the caller runs the interpreted loop instead).
+        """
         early = self.enter(create_nodes=False)
         if early is not None:
             return early
-        sim, needle, mesh = self.sim, self.needle, self.mesh
-        loc = sim.locator
-        radius = float(needle.contact_radius)
-        params = np.array([
-            self.v, self.h, needle.cut_step, self.theta_d, self.f_threshold, needle.slip_force,
-            needle.kinetic_friction, radius, needle.shaft_node_spacing, self.stick_speed,
-            self.tol_penetration, self.nudge, MAX_FRICTION_PASSES, MAX_CUTS_PER_FRAME,
-            CHECK_EVERY,
-        ], dtype=float)
+        sim = self.sim
         entry = self.path[self.entry_index]
-        out = run_quasi_static(
-            mesh.nodes, mesh.elements, mesh.rigid_elements, mesh.fixed_nodes, sim.model.grad, G,
-            (loc._origin, loc._inv_h, loc._ncy, loc._ncz, loc._cell_start, loc._cell_items,
-             loc._affine, loc.tol),
-            loc._ba, loc._be, mesh.boundary_edge_fixed, float(loc._scale),
-            _DISK_OFFSETS, _DISK_WEIGHTS, params, self.p0, self.q0, entry, self.entry_in,
-            self.s_entry, float(self.plan.depth), float(self.sign), self.with_friction)
-        (code, reason, ch_x, ch_s, ch_nodes, ch_bary, u, umax, tip_f, n_st, n_sl, cuts) = out
-        self.path = self.path[: self.entry_index] + list(ch_x)
-        self.svals = self.svals[: self.entry_index] + list(ch_s)
-        self.n_channel = len(ch_x)
-        self.channel_x, self.channel_nodes, self.channel_bary = ch_x, ch_nodes, ch_bary
-        self.u_full = u
-        self.umax = float(umax)
-        self.tip_force_hist = list(tip_f)
-        self.n_stuck_hist = list(n_st)
-        self.n_slip_hist = list(n_sl)
-        self.cuts = int(cuts)
-        status = InsertionStatus.from_code(code)
-        message = DIVERGED_REASONS.get(int(reason)) if status is InsertionStatus.DIVERGED else None
-        if status is InsertionStatus.LEFT_TISSUE and int(reason) == 5:
+        if sim.dense_compliance() is None:
+            arc = sim.rigid_arc(self.plan, entry, self.s_entry)
+            near = sim.corridor_nodes(arc, float(self.needle.contact_radius)
+                                      + sim.corridor_margin)
+            if not sim._ensure_columns(near, reset_allowed=True):
+                return None
+        params = self.kernel_params()
+        start = KernelStart(p0=self.p0, q0=self.q0, entry=np.asarray(entry, dtype=float),
+                            entry_in=self.entry_in, s_entry=float(self.s_entry),
+                            depth=float(self.plan.depth))
+        sim.last_passes = 0
+        while True:
+            sim.last_passes += 1
+            out = run_quasi_static(sim.kernel_mesh, params, start, sim._store_du,
+                                   sim._store_slot)
+            if out.status != NEED_COLUMNS:
+                break
+            pts = sim.mesh.nodes[out.missing]
+            near = np.union1d(out.missing, sim.corridor_nodes(pts, sim.fetch_radius))
+            if not sim._ensure_columns(near, reset_allowed=False):
+                return None
+        self.path = self.path[: self.entry_index] + list(out.path)
+        self.svals = self.svals[: self.entry_index] + list(out.s)
+        self.n_channel = len(out.path)
+        self.channel_x, self.channel_nodes = out.path, out.channel_nodes
+        self.channel_bary = out.channel_bary
+        self.u_full = out.u
+        self.umax = float(out.umax)
+        self.tip_force_hist = list(out.tip_force)
+        self.n_stuck_hist = list(out.n_stuck)
+        self.n_slip_hist = list(out.n_slipping)
+        self.cuts = int(out.cuts)
+        status = InsertionStatus.from_code(out.status)
+        reason = int(out.reason)
+        message = DIVERGED_REASONS.get(reason) if status is InsertionStatus.DIVERGED else None
+        if status is InsertionStatus.LEFT_TISSUE and reason == REASON_ENTRY_CANNOT_CARRY:
             message = "the entry point cannot carry a force"
         return self.result(status, message)
 
@@ -832,17 +926,18 @@ class _InsertionRun:
         u_background = free_u + nd.du @ F2
         u_now = u_background + nd.du[:, 2 * self.tip : 2 * self.tip + 2] @ tip_cols
         Fg = sim._deformation_gradient(x_tip, u_background)
-        q_world = _unit(Fg @ self.tip_dir_m)
-        r_world = cutting.cut_direction(q_world, self.sign, self.theta_d)
-        dX = cutting.material_cut_step(Fg, r_world, needle.cut_step)
+        dX = np.array(material_cut(Fg, float(self.tip_dir_m[0]), float(self.tip_dir_m[1]),
+                                   float(self.sign), self.theta_d, float(needle.cut_step)))
         x_new = x_tip + dX
-        ended = sim._check_cut_segment(x_tip, x_new)
-        if ended is not None:
-            self.status, self.message, x_stop = ended
-            if x_stop is not None and np.hypot(*(x_stop - x_tip)) > 0:
+        code, has_stop, sy, sz = cut_segment_end(float(x_tip[0]), float(x_tip[1]),
+                                                 float(dX[0]), float(dX[1]), sim.kernel_mesh)
+        if code >= 0:
+            self.status, self.message = InsertionStatus.from_code(code), None
+            x_stop = np.array([sy, sz])
+            if has_stop and np.hypot(*(x_stop - x_tip)) > 0:
                 self.path.append(x_stop)
                 self.svals.append(self.depth)
-                self.embed_path_point(x_stop - self.nudge * _unit(dX))
+                self.embed_path_point(x_stop, lookup=x_stop - self.nudge * _unit(dX))
                 self.arc.append(self.arc[-1] + float(np.hypot(*(x_stop - x_tip))))
             return True
         self.path.append(x_new)
@@ -858,10 +953,12 @@ class _InsertionRun:
         # the old tip becomes a stuck shaft node holding its place, or a plain path point
         nd.u_prev[old] = u_pts[0]
         old_arc = self.arc[nd.path_index[old] - self.entry_index]
-        if self.with_friction and old_arc - self.last_shaft_arc >= needle.shaft_node_spacing:
-            k = nd.path_index[old]
-            before = self.path[k - 1] if k > self.entry_index else x_tip - dX
-            nd.set_direction(old, _unit(x_new - before))
+        if is_new_shaft_node(self.with_friction, old_arc, self.last_shaft_arc,
+                             float(needle.shaft_node_spacing)):
+            ty, tz = shaft_tangent(self.channel_x, int(nd.path_index[old] - self.entry_index), 0,
+                                   float(x_tip[0]), float(x_tip[1]), float(dX[0]),
+                                   float(dX[1]), float(x_new[0]), float(x_new[1]))
+            nd.set_direction(old, np.array([ty, tz]))
             nd.state[old] = FrictionState.STUCK
             nd.target[old] = float(nd.dirs[old] @ nd.u_prev[old])
             self.shaft.append(old)
@@ -896,13 +993,11 @@ class _InsertionRun:
         self.u_full = u_full
         self.gap_now, _ = self.gap(u_full)
         if check:
-            disp = np.hypot(u_full[0::2], u_full[1::2])
-            frame_umax = float(disp.max()) if disp.size else 0.0
-            if not np.isfinite(frame_umax) or frame_umax > sim.scale:
-                self.status, self.message = InsertionStatus.DIVERGED, DIVERGED_REASONS[3]
-            elif sim.model.inverted_elements(u_full).any():
-                self.status = InsertionStatus.DIVERGED
-                self.message = DIVERGED_REASONS[2]
+            km = sim.kernel_mesh
+            why, frame_umax = divergence_reason(km.nodes, km.elements,
+                                                np.ascontiguousarray(u_full), km.scale)
+            if why:
+                self.status, self.message = InsertionStatus.DIVERGED, DIVERGED_REASONS[int(why)]
             if self.status is InsertionStatus.DIVERGED:
                 self.u_full = self.u_good  # report the last valid deformation
             else:

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import logging
 import math
+from typing import NamedTuple
 
 import numba
 import numpy as np
@@ -142,6 +143,27 @@ def _first_crossing_kernel(
     return best, ts[best]
 
 
+class LocatorArrays(NamedTuple):
+    """The bucket grid of a :class:`PointLocator` as plain arrays, for compiled callers."""
+
+    origin: np.ndarray  # (2,) lower corner of the grid [m]
+    inv_h: float  # 1 / cell size [1/m]
+    ncy: int  # cells along y
+    ncz: int  # cells along z
+    cell_start: np.ndarray  # (ncy * ncz + 1,) offsets into cell_items
+    cell_items: np.ndarray  # element indices per cell
+    affine: np.ndarray  # (m, 6) element origin and inverse affine map
+    tol: float  # barycentric tolerance
+
+
+@numba.njit(cache=True)
+def locate_point(py: float, pz: float,
+                 loc: LocatorArrays) -> tuple[int, float, float, float]:  # pragma: no cover
+    """Compiled one-point lookup: ``(element or -1, b0, b1, b2)`` of ``(py, pz)`` [m]."""
+    return _locate_one_kernel(py, pz, loc.origin, loc.inv_h, loc.ncy, loc.ncz, loc.cell_start,
+                              loc.cell_items, loc.affine, loc.tol)
+
+
 def barycentric(triangle: np.ndarray, point: np.ndarray) -> np.ndarray:
     """Barycentric coordinates ``(3,)`` of ``point`` in the triangle ``(3, 2)`` (any point)."""
     a, b, c = np.asarray(triangle, dtype=np.float64)
@@ -221,6 +243,11 @@ class PointLocator:
                      self._ncy, self._ncz, self._h, self._cell_items.size / ncell)
 
     # ----------------------------------------------------------------------------------------
+    def arrays(self) -> LocatorArrays:
+        """The bucket grid as :class:`LocatorArrays` (for :func:`locate_point`)."""
+        return LocatorArrays(self._origin, self._inv_h, self._ncy, self._ncz, self._cell_start,
+                             self._cell_items, self._affine, self.tol)
+
     def locate(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Containing element of each point (numba kernel).
 

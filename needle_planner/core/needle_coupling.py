@@ -15,8 +15,10 @@ passes); a tip that would pull is released. When the tip force exceeds the cutti
 the state at the threshold is found by linear interpolation in the push (the system is
 linear in it for a fixed active set).
 
-:func:`solve_frame_forces` is compiled with numba; :func:`solve_frame_forces_py` is the same
-code run by the interpreter (its plain twin; a test compares them).
+:func:`solve_frame_forces` is compiled with numba and applies the friction rules of
+:mod:`.friction` (:func:`~.friction.slips`, :func:`~.friction.kinetic_row`);
+:func:`solve_frame_forces_py` is the same function run by the interpreter (numba's
+``py_func``, calling the same compiled rules; a test compares them).
 """
 
 from __future__ import annotations
@@ -24,10 +26,13 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from needle_planner.core.friction import kinetic_row, slips
 
-def solve_frame_forces_py(S, C, D, slipping, target, up_t, uf_pts, contact, push, base, kin, h,
+
+@numba.njit(cache=True)
+def solve_frame_forces(S, C, D, slipping, target, up_t, uf_pts, contact, push, base, kin, h,
                           v, slip_force, f_threshold, max_passes):
-    """Solve one frame's needle forces (plain twin of :func:`solve_frame_forces`).
+    """Solve one frame's needle forces (see the module docstring).
 
     Parameters
     ----------
@@ -71,7 +76,6 @@ def solve_frame_forces_py(S, C, D, slipping, target, up_t, uf_pts, contact, push
     uf_t = np.zeros(J)
     for j in range(J):
         uf_t[j] = D[j, 0] * uf_pts[j, 0] + D[j, 1] * uf_pts[j, 1]
-    g = kin / h
     f = np.zeros(J)
     f_base = np.zeros(J)
     for _ in range(max_passes):
@@ -81,10 +85,11 @@ def solve_frame_forces_py(S, C, D, slipping, target, up_t, uf_pts, contact, push
             b[j, 0] = target[j] - uf_t[j]
         for j in range(1, J):
             if slipping[j]:
+                g, rhs = kinetic_row(kin, h, v, up_t[j], uf_t[j])
                 for k in range(J):
                     A[j, k] *= g
                 A[j, j] += 1.0
-                b[j, 0] = kin * v + g * (up_t[j] - uf_t[j])
+                b[j, 0] = rhs
         if contact:
             b[0, 0] = push - uf_t[0]
         else:
@@ -106,7 +111,7 @@ def solve_frame_forces_py(S, C, D, slipping, target, up_t, uf_pts, contact, push
             continue
         changed = False
         for j in range(1, J):
-            if not slipping[j] and abs(f[j]) > slip_force:
+            if not slipping[j] and slips(f[j], slip_force):
                 slipping[j] = True
                 changed = True
         if not changed:
@@ -130,4 +135,5 @@ def solve_frame_forces_py(S, C, D, slipping, target, up_t, uf_pts, contact, push
     return f, u_pts, contact, cut
 
 
-solve_frame_forces = numba.njit(cache=True)(solve_frame_forces_py)
+#: the same solve run by the interpreter (the plain twin a test compares with the kernel)
+solve_frame_forces_py = solve_frame_forces.py_func
