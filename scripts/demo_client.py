@@ -24,6 +24,7 @@ from rclpy.node import Node
 from visualization_msgs.msg import MarkerArray
 
 from needle_planner.nodes import conversions as conv
+from needle_planner.nodes import markers as mk
 from needle_planner.nodes.marker_render import latest_markers, render_markers
 from needle_planner.nodes.simulation_node import LATCHED_QOS, MARKER_QOS
 
@@ -105,7 +106,7 @@ def main(argv: list[str] | None = None) -> int:
         rclpy.spin_once(node, timeout_sec=0.05)
     # DELETEALL clears a topic's own markers only (as in RViz): merge per topic
     shown = {**latest_markers(scene_arrays), **latest_markers(arrays)}
-    problems = conv.marker_problems(MarkerArray(markers=list(shown.values())))
+    problems = mk.marker_problems(MarkerArray(markers=list(shown.values())))
     if problems:
         print("demo: invalid markers: " + "; ".join(problems), file=sys.stderr)
         return 1

@@ -21,8 +21,10 @@ from collections.abc import Iterable, Sequence
 
 import numpy as np
 from builtin_interfaces.msg import Time
+from rclpy.serialization import deserialize_message, serialize_message
+from visualization_msgs.msg import Marker, MarkerArray
 
-from needle_planner.nodes.conversions import FRAME_ID, MarkerData, marker_array
+from needle_planner.nodes.markers import FRAME_ID, MarkerData, marker_array
 
 #: XCDR1 little-endian encapsulation header
 _CDR_LE = b"\x00\x01\x00\x00"
@@ -90,7 +92,7 @@ def _marker(w: _Writer, m: MarkerData, stamp: Time | None) -> None:
     w.i32(int(m.id))
     w.i32(int(m.type))
     w.i32(int(m.action))
-    deleting = m.action == 3  # Marker.DELETEALL: everything else at its default
+    deleting = m.action == Marker.DELETEALL  # everything else at its default
     # pose: position (x = 0, y, z), orientation identity (w = 1, also the message default)
     w.f64(0.0, *(m.position if not deleting else (0.0, 0.0)), 0.0, 0.0, 0.0, 1.0)
     w.f64(*((0.0, 0.0, 0.0) if deleting else m.scale))
@@ -129,9 +131,6 @@ def marker_array_bytes(markers: Sequence[MarkerData], stamp: Time | None = None)
 
 def wire_format_ok(samples: Iterable[MarkerData] | None = None) -> bool:
     """True when :func:`marker_array_bytes` decodes to the message objects on this install."""
-    from rclpy.serialization import deserialize_message, serialize_message
-    from visualization_msgs.msg import Marker, MarkerArray
-
     if samples is None:
         samples = [
             MarkerData("a", 1, Marker.TRIANGLE_LIST, np.arange(6.0).reshape(3, 2) * 1e-3,

@@ -2,9 +2,12 @@
 
 A node of this package loads its scene from the ``scene_file`` parameter (empty: the shipped
 default scene) once, at start-up, and builds its models from it. Any failure there is logged
-once and kept: the node stays up and answers every request with SCENE_ERROR and that reason,
-rather than dying silently. Parameter changes are validated by the node's
-``_check_parameters`` in an on-set callback that rejects bad values with the reason.
+once, in full, at ERROR and kept: the node stays up and answers every request with
+SCENE_ERROR, rather than dying silently. The reason sent to clients names the file, the kind
+of error, the key path and the loader's reason (:func:`client_reason`) — never the offending
+value, which may quote the file's content; that is in the log only.
+Parameter changes are validated by the node's ``_check_parameters`` in an on-set callback
+that rejects bad values with the reason.
 """
 
 from __future__ import annotations
@@ -20,6 +23,20 @@ from rcl_interfaces.msg import (
     SetParametersResult,
 )
 from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+
+from needle_planner.core.errors import NeedlePlannerError
+from needle_planner.core.scene import default_scene_path, load_scene
+from needle_planner.nodes.logging_bridge import forward_core_logging
+
+#: requests queue while a plan or playback runs: the default depth of 10 would let DDS drop
+#: the 11th queued request without an answer (used for every service and action endpoint)
+SERVICE_QOS = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+
+#: transient-local, reliable, depth 1: late subscribers get the last message
+LATCHED_QOS = QoSProfile(
+    depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
+)
 
 
 def float_param(description: str, low: float, high: float,
@@ -45,8 +62,24 @@ def bool_param(description: str) -> ParameterDescriptor:
     return ParameterDescriptor(type=ParameterType.PARAMETER_BOOL, description=description)
 
 
+def client_reason(exc: BaseException) -> str:
+    """What a client is told about a scene error: its kind, where and why — never the value.
+
+    A core error's key path (at most ``80`` characters) and reason (fixed words of the loader,
+    at most ``160``); any other exception by its class name only. The value, which may quote
+    the file, stays in the node's log.
+    """
+    if isinstance(exc, NeedlePlannerError):
+        return f"{type(exc).__name__} at {exc.key_path[:80]}: {exc.reason[:160]}"
+    return f"{type(exc).__name__} (the node's log has the detail)"
+
+
 class SceneNode(Node):
-    """Base class of ``planner_node`` and ``simulation_node``."""
+    """Base class of ``planner_node`` and ``simulation_node`` (core logging forwarded)."""
+
+    def __init__(self, node_name: str, **kwargs: Any) -> None:
+        super().__init__(node_name, **kwargs)
+        forward_core_logging(self.get_logger())
 
     def _check_parameters(self, values: dict[str, Any]) -> str | None:
         """Reason why these parameter values are not acceptable, or None (override)."""
@@ -64,6 +97,7 @@ class SceneNode(Node):
 
     def _start_scene(self, parameter_names: tuple[str, ...]) -> None:
         """Check the start-up parameters, then load the scene (or keep why it could not be)."""
+        self.add_on_set_parameters_callback(self._on_set_parameters)
         self._scene: Any = None
         self._scene_error: str | None = None
         reason = self._check_parameters(
@@ -72,8 +106,6 @@ class SceneNode(Node):
             self._scene_error = f"bad start-up parameters: {reason}"
             self.get_logger().error(self._scene_error)
             return
-        from needle_planner.core.scene import default_scene_path, load_scene
-
         name = str(self.get_parameter("scene_file").value)
         try:
             path = Path(name) if name else default_scene_path()
@@ -84,6 +116,8 @@ class SceneNode(Node):
                 f"scene {path} loaded; {built} in {time.perf_counter() - t0:.2f} s")
         except Exception as exc:  # noqa: BLE001 - any start-up failure becomes SCENE_ERROR
             self._scene = None
-            self._scene_error = f"scene {name or '(default)'} could not be loaded: {exc}"
+            self._scene_error = f"scene {name or '(default)'} could not be loaded: " + (
+                client_reason(exc))
             self.get_logger().error(
-                self._scene_error + "; every request will be answered with SCENE_ERROR")
+                f"scene {name or '(default)'} could not be loaded: {exc}; every request will "
+                "be answered with SCENE_ERROR")

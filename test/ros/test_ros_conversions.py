@@ -12,13 +12,22 @@ from needle_planner_msgs.srv import PlanInsertion
 from rclpy.serialization import deserialize_message, serialize_message
 from visualization_msgs.msg import Marker, MarkerArray
 
+from conftest import SMALL_SCENE
 from needle_planner.core.errors import InvalidRequestError
+from needle_planner.core.fidelity import FIDELITY_NAMES
 from needle_planner.core.mesh import regular_mesh
-from needle_planner.core.planner import Plan
+from needle_planner.core.paths import InsertionPlan as CorePlan
+from needle_planner.core.planning import PlanStatus, status_for_error
+from needle_planner.core.scene import InsertionLimits as InsertionLimits_core
+from needle_planner.core.scene import load_scene
 from needle_planner.nodes import conversions as conv
+from needle_planner.nodes import markers as mk
 from needle_planner.nodes.marker_wire import marker_array_bytes, wire_format_ok
 
 Req = PlanInsertion.Request
+SCENE = load_scene(SMALL_SCENE)
+DEFAULTS = conv.NodeDefaults(fidelity="balanced", method="default", target_tolerance=0.0,
+                             max_planning_time=0.0)
 
 
 def _req(**fields):
@@ -30,60 +39,111 @@ def _req(**fields):
 
 
 def test_a_target_only_request_gets_every_default():
-    f = conv.request_to_fields(_req())
-    np.testing.assert_array_equal(f.target, [0.001, 0.03])
-    assert f.obstacles is None and f.limits is None
-    assert f.target_tolerance is None and f.obstacle_clearance is None
-    assert f.fidelity is None and f.method is None and f.max_planning_time is None
-    assert f.bevels == ("right", "left")
+    r = conv.request_to_plan_request(_req(), SCENE, DEFAULTS)
+    p = r.problem
+    np.testing.assert_array_equal(p.target, [0.001, 0.03])
+    assert len(p.obstacles) == len(SCENE.obstacles)
+    for mine, scene in zip(p.obstacles, SCENE.obstacles, strict=True):
+        np.testing.assert_array_equal(mine, scene)
+    assert p.limits == SCENE.insertion
+    assert p.target_tolerance == SCENE.tolerances.target
+    assert p.obstacle_clearance == SCENE.tolerances.clearance
+    assert p.bevel == "either" and p.max_planning_time == math.inf  # node default 0 = none
+    assert (r.fidelity, r.method) == ("balanced", "default")
+
+
+def test_node_defaults_come_between_the_request_and_the_scene():
+    node = conv.NodeDefaults("kinematic", "paper", target_tolerance=4e-3, max_planning_time=7.0)
+    r = conv.request_to_plan_request(_req(), SCENE, node)
+    assert r.problem.target_tolerance == 4e-3 and r.problem.max_planning_time == 7.0
+    assert (r.fidelity, r.method) == ("kinematic", "paper")
+    r = conv.request_to_plan_request(_req(target_tolerance=1e-3, max_planning_time=2.0), SCENE,
+                                     node)
+    assert r.problem.target_tolerance == 1e-3 and r.problem.max_planning_time == 2.0
 
 
 def test_explicit_fields_are_kept_and_clearance_sentinel_means_zero():
     lim = InsertionLimits(y_min=-0.01, y_max=0.01, theta_min=-0.2, theta_max=0.2, d_max=0.05)
-    f = conv.request_to_fields(_req(
+    r = conv.request_to_plan_request(_req(
         limits=lim, target_tolerance=2e-3, obstacle_clearance=Req.OBSTACLE_CLEARANCE_NONE,
         bevel_choice=Req.BEVEL_LEFT, fidelity=Req.FIDELITY_KINEMATIC,
         method=Req.METHOD_PAPER, max_planning_time=5.0,
         obstacles=[conv.array_to_polygon(np.array([[0, 0.01], [0.002, 0.01], [0.001, 0.012]]))],
-    ))
-    assert f.limits == {"y_min": -0.01, "y_max": 0.01, "theta_min": -0.2, "theta_max": 0.2,
-                        "d_max": 0.05}
-    assert f.target_tolerance == 2e-3 and f.obstacle_clearance == 0.0
-    assert f.bevels == ("left",) and f.fidelity == "kinematic" and f.method == "paper"
-    assert f.max_planning_time == 5.0
-    np.testing.assert_allclose(f.obstacles[0], [[0, 0.01], [0.002, 0.01], [0.001, 0.012]],
+    ), SCENE, DEFAULTS)
+    p = r.problem
+    assert p.limits == InsertionLimits_core(z0=SCENE.insertion.z0, y_min=-0.01, y_max=0.01,
+                                            theta_min=-0.2, theta_max=0.2, d_max=0.05)
+    assert p.target_tolerance == 2e-3 and p.obstacle_clearance == 0.0
+    assert p.bevel == "left" and r.fidelity == "kinematic" and r.method == "paper"
+    assert p.max_planning_time == 5.0
+    np.testing.assert_allclose(p.obstacles[0], [[0, 0.01], [0.002, 0.01], [0.001, 0.012]],
                                atol=1e-7)  # Point32 is float32
-    assert conv.request_to_fields(_req(obstacle_clearance=1e-3)).obstacle_clearance == 1e-3
+    r = conv.request_to_plan_request(_req(obstacle_clearance=1e-3), SCENE, DEFAULTS)
+    assert r.problem.obstacle_clearance == 1e-3
 
 
 @pytest.mark.parametrize(
-    ("fields", "key"),
+    ("fields", "key", "status"),
     [
-        ({"target_tolerance": -1.0}, "request.target_tolerance"),
-        ({"max_planning_time": -1.0}, "request.max_planning_time"),
-        ({"bevel_choice": 9}, "request.bevel_choice"),
-        ({"fidelity": 42}, "request.fidelity"),
-        ({"method": 7}, "request.method"),
-        ({"limits": InsertionLimits(y_min=math.nan)}, "request.limits.y_min"),
+        ({"target_tolerance": -1.0}, "request.target_tolerance", "INVALID_TOLERANCE"),
+        ({"obstacle_clearance": math.nan}, "request.obstacle_clearance", "INVALID_TOLERANCE"),
+        ({"max_planning_time": -1.0}, "request.max_planning_time", "INVALID_REQUEST"),
+        ({"bevel_choice": 9}, "request.bevel_choice", "INVALID_REQUEST"),
+        ({"fidelity": 42}, "request.fidelity", "INVALID_REQUEST"),
+        ({"method": 7}, "request.method", "INVALID_REQUEST"),
+        ({"limits": InsertionLimits(y_min=math.nan)}, "request.limits.y_min", "INVALID_LIMITS"),
+        ({"limits": InsertionLimits(d_max=math.inf)}, "request.limits.d_max", "INVALID_D_MAX"),
     ],
 )
-def test_bad_fields_raise_naming_the_field(fields, key):
+def test_bad_fields_raise_naming_the_field_and_carry_their_status(fields, key, status):
     with pytest.raises(InvalidRequestError) as info:
-        conv.request_to_fields(_req(**fields))
+        conv.request_to_plan_request(_req(**fields), SCENE, DEFAULTS)
     assert info.value.key_path == key
     assert key in str(info.value)
+    assert status_for_error(info.value) == PlanStatus[status]
+
+
+def test_one_bevel_numbering_in_request_and_plan():
+    assert Req.BEVEL_RIGHT == InsertionPlan.BEVEL_RIGHT == 1
+    assert Req.BEVEL_LEFT == InsertionPlan.BEVEL_LEFT == 2
+    assert Req.BEVEL_EITHER == InsertionPlan.BEVEL_UNSET == 0
+    names = [n for n in dir(Req) if n.startswith("FIDELITY_")]
+    assert names and all(getattr(Req, n) == getattr(InsertionPlan, n) for n in names)
+    assert sorted(conv.FIDELITY_BY_CODE.values()) == sorted(FIDELITY_NAMES)
 
 
 def test_plan_round_trip_and_bevel_constants():
     for bevel, code in (("right", InsertionPlan.BEVEL_RIGHT), ("left", InsertionPlan.BEVEL_LEFT)):
-        msg = conv.plan_to_msg(Plan(0.002, -0.1, bevel, 0.04))
-        assert msg.bevel == code
+        msg = conv.plan_to_msg(CorePlan(0.002, -0.1, bevel, 0.04))
+        assert msg.bevel == code and msg.header.frame_id == "tissue"
+        assert msg.target_tolerance == 0.0 and not msg.obstacles  # a bare plan
         back = conv.plan_from_msg(msg)
-        assert (back.y0, back.theta, back.bevel, back.d) == (0.002, -0.1, bevel, 0.04)
-    with pytest.raises(InvalidRequestError, match="plan.bevel"):
-        conv.plan_from_msg(InsertionPlan(bevel=3))
+        assert back == CorePlan(0.002, -0.1, bevel, 0.04)
+    for bad in (0, 3):
+        with pytest.raises(InvalidRequestError, match="plan.bevel"):
+            conv.plan_from_msg(InsertionPlan(bevel=bad))
     with pytest.raises(InvalidRequestError, match="plan.theta"):
-        conv.plan_from_msg(InsertionPlan(theta=math.inf))
+        conv.plan_from_msg(InsertionPlan(theta=math.inf, bevel=InsertionPlan.BEVEL_LEFT))
+    with pytest.raises(InvalidRequestError, match="plan.depth"):
+        conv.plan_from_msg(InsertionPlan(d=-1e-3, bevel=InsertionPlan.BEVEL_LEFT))
+
+
+def test_plan_message_carries_its_problem_and_fidelity():
+    r = conv.request_to_plan_request(_req(
+        target_tolerance=2e-3, obstacle_clearance=5e-4,
+        obstacles=[conv.array_to_polygon(np.array([[0, 0.01], [0.002, 0.01], [0.001, 0.012]]))],
+    ), SCENE, DEFAULTS)
+    stamp = Time(sec=3, nanosec=4)
+    msg = conv.plan_to_msg(CorePlan(0.001, 0.1, "left", 0.03), r.problem, "fast", stamp)
+    assert msg.header.stamp == stamp and msg.header.frame_id == "tissue"
+    assert (msg.target.y, msg.target.z) == (0.001, 0.03)
+    assert msg.target_tolerance == 2e-3 and msg.obstacle_clearance == 5e-4
+    assert msg.fidelity == InsertionPlan.FIDELITY_FAST
+    np.testing.assert_allclose(conv.polygon_to_array(msg.obstacles[0]),
+                               [[0, 0.01], [0.002, 0.01], [0.001, 0.012]], atol=1e-7)
+    np.testing.assert_array_equal(conv.plan_target(msg, SCENE), [0.001, 0.03])
+    bare = conv.plan_to_msg(CorePlan(0.001, 0.1, "left", 0.03))
+    np.testing.assert_array_equal(conv.plan_target(bare, SCENE), SCENE.target)
 
 
 def test_path_round_trip_drops_non_finite_points():
@@ -102,11 +162,11 @@ def test_tissue_markers_are_valid_even_with_nan_displacement():
     u = np.zeros(mesh.n_dofs)
     u[::7] = np.nan
     u[1] = 1e-3
-    data = conv.tissue_markers(mesh, u) + conv.needle_markers(
+    data = mk.tissue_markers(mesh, u) + mk.needle_markers(
         np.array([[0.0, -0.002], [0.0, 0.01], [np.nan, np.nan]]), np.array([np.nan, 0.0])
     )
-    array = conv.marker_array(data)
-    assert conv.marker_problems(array) == []
+    array = mk.marker_array(data)
+    assert mk.marker_problems(array) == []
     tri = array.markers[0]
     assert len(tri.points) == 3 * mesh.n_elements
     # node 0 moved by u[0:2] = (nan -> 0, 1 mm)
@@ -119,12 +179,12 @@ def test_tissue_markers_are_valid_even_with_nan_displacement():
 
 
 def test_marker_validator_finds_what_rviz_rejects():
-    bad_tri = conv.to_marker(conv.MarkerData("a", 0, Marker.TRIANGLE_LIST, np.zeros((4, 2))))
-    line, tip = conv.marker_array(
-        conv.needle_markers(np.array([[0.0, 0.0], [0.0, 0.01]]), np.array([0.0, 0.01]))
+    bad_tri = mk.to_marker(mk.MarkerData("a", 0, Marker.TRIANGLE_LIST, np.zeros((4, 2))))
+    line, tip = mk.marker_array(
+        mk.needle_markers(np.array([[0.0, 0.0], [0.0, 0.01]]), np.array([0.0, 0.01]))
     ).markers
     line.points[0].y = math.nan
-    problems = conv.marker_problems(MarkerArray(markers=[bad_tri, tip, tip, line]))
+    problems = mk.marker_problems(MarkerArray(markers=[bad_tri, tip, tip, line]))
     assert any("TRIANGLE_LIST with 4 points" in p for p in problems)
     assert any("duplicate" in p for p in problems)
     assert any("non-finite" in p for p in problems)
@@ -132,10 +192,10 @@ def test_marker_validator_finds_what_rviz_rejects():
 
 def test_scene_markers_close_each_polygon_and_have_unique_ids():
     square = np.array([[0.0, 0.0], [0.01, 0.0], [0.01, 0.01], [0.0, 0.01]])
-    data = conv.scene_markers(square * 2, [square, square + 0.011], np.array([0.005, 0.015]),
+    data = mk.scene_markers(square * 2, [square, square + 0.011], np.array([0.005, 0.015]),
                               1e-3)
-    markers = conv.marker_array(data).markers
-    assert conv.marker_problems(MarkerArray(markers=markers)) == []
+    markers = mk.marker_array(data).markers
+    assert mk.marker_problems(MarkerArray(markers=markers)) == []
     obstacles = [m for m in markers if m.ns == "obstacles"]
     assert [m.id for m in obstacles] == [0, 1]
     for m in obstacles:
@@ -151,15 +211,15 @@ def test_numpy_wire_bytes_decode_to_the_same_marker_array():
     rng = np.random.default_rng(3)
     u = rng.normal(scale=1e-3, size=mesh.n_dofs)
     data = (
-        [conv.delete_all_marker()]
-        + conv.tissue_markers(mesh, u, color_by="displacement")
-        + conv.needle_markers(np.array([[0.0, -0.002], [1e-3, 0.01]]), np.array([1e-3, 0.01]))
-        + conv.scene_markers(np.array([[0, 0], [0.01, 0], [0, 0.01]]), [], np.array([0, 5e-3]))
-        + [conv.MarkerData("x" * k, k, Marker.POINTS, rng.normal(size=(k, 2))) for k in range(5)]
+        [mk.delete_all_marker()]
+        + mk.tissue_markers(mesh, u, color_by="displacement")
+        + mk.needle_markers(np.array([[0.0, -0.002], [1e-3, 0.01]]), np.array([1e-3, 0.01]))
+        + mk.scene_markers(np.array([[0, 0], [0.01, 0], [0, 0.01]]), [], np.array([0, 5e-3]))
+        + [mk.MarkerData("x" * k, k, Marker.POINTS, rng.normal(size=(k, 2))) for k in range(5)]
     )
     stamp = Time(sec=1_700_000_000, nanosec=123_456_789)
     ours = deserialize_message(marker_array_bytes(data, stamp), MarkerArray)
-    reference = deserialize_message(serialize_message(conv.marker_array(data, stamp)),
+    reference = deserialize_message(serialize_message(mk.marker_array(data, stamp)),
                                     MarkerArray)
     assert len(ours.markers) == len(data)
     assert ours == reference

@@ -56,7 +56,7 @@ def test_msgs_import_after_sourcing_install_setup():
 def test_error_codes_equal_the_core_plan_status_values():
     from needle_planner_msgs.srv import PlanInsertion
 
-    from needle_planner.core.planner import PlanStatus
+    from needle_planner.core.planning import PlanStatus
 
     for status in PlanStatus:
         assert getattr(PlanInsertion.Response, status.name) == status.value, status

@@ -7,6 +7,7 @@ import time
 
 import numpy as np
 import pytest
+from action_msgs.msg import GoalStatus
 from needle_planner_msgs.action import PlanInsertion as PlanInsertionAction
 from needle_planner_msgs.msg import InsertionPlan
 from needle_planner_msgs.srv import PlanInsertion
@@ -15,7 +16,7 @@ from rcl_interfaces.srv import GetParameters, SetParameters
 from rclpy.action import ActionClient
 
 from conftest import SMALL_SCENE, wait_for_service
-from needle_planner.core.planner import PlanningProblem, ScenePlanner
+from needle_planner.core.planning import PlanningProblem, ScenePlanner
 from needle_planner.core.scene import load_scene
 from needle_planner.nodes import conversions as conv
 
@@ -47,7 +48,7 @@ def test_service_plan_matches_core_plan_for_the_same_request(planner, spin):
     assert res.error_code == Codes.SUCCESS, res.error_msg
     assert res.feasible
 
-    core = ScenePlanner(SCENE).plan(
+    core = ScenePlanner.from_scene(SCENE, "balanced").plan(
         PlanningProblem.from_scene(SCENE, target=TARGET, max_planning_time=120.0)
     )
     assert core.feasible
@@ -68,6 +69,15 @@ def test_service_plan_matches_core_plan_for_the_same_request(planner, spin):
     assert res.min_clearance >= SCENE.tolerances.clearance
     assert res.path.header.frame_id == "tissue"
     assert all(p.pose.position.x == 0.0 for p in res.path.poses)
+    # the plan carries what it was planned for and the fidelity that verified it
+    assert res.plan.header.frame_id == "tissue"
+    assert (res.plan.target.y, res.plan.target.z) == tuple(TARGET)
+    assert res.plan.target_tolerance == SCENE.tolerances.target
+    assert res.plan.obstacle_clearance == SCENE.tolerances.clearance
+    assert len(res.plan.obstacles) == len(SCENE.obstacles)
+    np.testing.assert_allclose(conv.polygon_to_array(res.plan.obstacles[0]), SCENE.obstacles[0],
+                               atol=1e-7)
+    assert res.plan.fidelity == InsertionPlan.FIDELITY_BALANCED
     assert res.planning_time > 0.0 and res.simulations >= 1
 
 
@@ -148,8 +158,12 @@ def test_action_reports_feedback_and_honours_cancel(planner, ros, spin):
     # uncancelled: feedback with increasing iterations, then a result
     handle = spin(action.send_goal_async(goal, feedback_callback=lambda f: feedback.append(f)))
     assert handle.accepted
-    full = spin(handle.get_result_async(), 180.0).result
+    wrapped = spin(handle.get_result_async(), 180.0)
+    full = wrapped.result
     assert full.error_code in (Codes.SUCCESS, Codes.INFEASIBLE), full.error_msg
+    # SUCCEEDED only for a feasible plan, ABORTED (code in the result) otherwise
+    expected = GoalStatus.STATUS_SUCCEEDED if full.feasible else GoalStatus.STATUS_ABORTED
+    assert wrapped.status == expected
     iterations = [f.feedback.iteration for f in feedback]
     assert len(iterations) >= 3
     assert iterations == sorted(iterations) and iterations[0] >= 1
@@ -168,7 +182,8 @@ def test_action_reports_feedback_and_honours_cancel(planner, ros, spin):
     wrapped = spin(handle.get_result_async(), 120.0)
     result = wrapped.result
     assert result.error_code == Codes.CANCELLED, result.error_msg
-    assert wrapped.status == 5  # action_msgs/GoalStatus.STATUS_CANCELED
+    assert wrapped.status == GoalStatus.STATUS_CANCELED
+    assert not result.feasible
     assert result.simulations < full.simulations
     assert result.plan.d > 0.0  # the best plan so far is returned
     action.destroy()
@@ -251,6 +266,7 @@ def test_missing_scene_answers_scene_error(start_node, ros, spin):
         res = spin(client.call_async(_request()), 30.0)
         assert res.error_code == Codes.SCENE_ERROR
         assert "/nonexistent/scene.yaml" in res.error_msg
+        assert "InvalidSceneError" in res.error_msg  # the kind of error, not its detail
     assert "could not be loaded" in node.log()
     ros.destroy_client(client)
     assert node.stop() == 0
@@ -260,7 +276,7 @@ def test_requested_fidelity_level_is_the_one_planned_with(planner, spin):
     """FIDELITY_KINEMATIC plans on the constant-curvature model: same plan as the core's."""
     _, client = planner
     res = spin(client.call_async(_request(fidelity=PlanInsertion.Request.FIDELITY_KINEMATIC)))
-    core = ScenePlanner(SCENE, fidelity="kinematic").plan(
+    core = ScenePlanner.from_scene(SCENE, "kinematic").plan(
         PlanningProblem.from_scene(SCENE, target=TARGET, max_planning_time=120.0)
     )
     assert res.error_code == int(core.status), res.error_msg
@@ -268,3 +284,38 @@ def test_requested_fidelity_level_is_the_one_planned_with(planner, spin):
         [res.plan.y0, res.plan.theta, res.plan.d], [core.plan.y0, core.plan.theta, core.plan.d],
         rtol=1e-9, atol=1e-12,
     )
+
+
+#: a wall across the tissue just in front of the target: no plan can reach it
+_WALL = conv.array_to_polygon(
+    np.array([[-0.0195, 0.028], [0.0195, 0.028], [0.0195, 0.030], [-0.0195, 0.030]]))
+
+
+@pytest.mark.parametrize(
+    ("fields", "code"),
+    [
+        ({"max_planning_time": 1e-6}, Codes.TIMEOUT),
+        ({"obstacles": [_WALL], "fidelity": PlanInsertion.Request.FIDELITY_KINEMATIC},
+         Codes.INFEASIBLE),
+        ({"target": conv.yz_to_point([0.0, 0.2])}, Codes.INVALID_TARGET_OUTSIDE_TISSUE),
+    ],
+)
+def test_action_aborts_with_the_code_when_no_feasible_plan(planner, ros, spin, fields, code):
+    action = ActionClient(ros, PlanInsertionAction, "/planner_node/plan_insertion_with_feedback")
+    assert action.wait_for_server(timeout_sec=30.0)
+    plans = []
+    sub = ros.create_subscription(InsertionPlan, "/planner_node/plan", plans.append, 10)
+    goal = PlanInsertionAction.Goal()
+    goal.target = conv.yz_to_point(TARGET)
+    for key, value in fields.items():
+        setattr(goal, key, value)
+    handle = spin(action.send_goal_async(goal))
+    assert handle.accepted
+    wrapped = spin(handle.get_result_async(), 180.0)
+    assert wrapped.result.error_code == code, wrapped.result.error_msg
+    assert wrapped.status == GoalStatus.STATUS_ABORTED
+    assert wrapped.result.error_msg and not wrapped.result.feasible
+    spin.executor.spin_once(timeout_sec=0.2)
+    assert all(p.obstacles != [_WALL] for p in plans)  # an unfeasible plan is not published
+    ros.destroy_subscription(sub)
+    action.destroy()

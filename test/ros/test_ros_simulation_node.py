@@ -14,12 +14,14 @@ from test_ros_planner_node import _get, _set
 from visualization_msgs.msg import Marker, MarkerArray
 
 from conftest import SMALL_SCENE, wait_for_service
-from needle_planner.core.insertion import InsertionPlan as CorePlan
+from needle_planner.core.fidelity import simulator_for
 from needle_planner.core.insertion import NeedleSimulator
+from needle_planner.core.paths import InsertionPlan as CorePlan
 from needle_planner.core.scene import load_scene
-from needle_planner.nodes import conversions as conv
+from needle_planner.nodes import markers as mk
 from needle_planner.nodes.marker_render import latest_markers
-from needle_planner.nodes.simulation_node import LATCHED_QOS, MARKER_QOS
+from needle_planner.nodes.marker_stream import MARKER_QOS
+from needle_planner.nodes.scene_node import LATCHED_QOS
 
 SCENE = load_scene(SMALL_SCENE)
 PLAN = InsertionPlan(y0=0.004, theta=0.16, bevel=InsertionPlan.BEVEL_RIGHT, d=0.035)
@@ -74,7 +76,7 @@ def test_executed_plan_gives_valid_markers_ending_at_the_simulated_tip(simulatio
     assert res.tip_error == pytest.approx(np.hypot(*(core.tip_material - SCENE.target)))
 
     for array in markers.arrays:
-        assert conv.marker_problems(array) == []
+        assert mk.marker_problems(array) == []
     shown = latest_markers(markers.arrays)
     needle = shown[("needle", 0)]
     last = needle.points[-1]
@@ -101,7 +103,7 @@ def test_executed_plan_gives_valid_markers_ending_at_the_simulated_tip(simulatio
     assert {("boundary", 0), ("obstacles", 0), ("target", 0)} <= set(scene)
     target = scene[("target", 0)].pose.position
     np.testing.assert_allclose([target.y, target.z], SCENE.target)
-    assert conv.marker_problems(MarkerArray(markers=list(scene.values()))) == []
+    assert mk.marker_problems(MarkerArray(markers=list(scene.values()))) == []
 
 
 def test_reset_deletes_all_and_restores_the_undeformed_tissue(simulation, ros, spin):
@@ -153,10 +155,11 @@ def test_plan_from_the_plan_topic_is_executed(simulation, ros, spin):
 @pytest.mark.parametrize(
     ("plan", "fidelity"),
     [
-        (InsertionPlan(y0=float("nan"), theta=0.0, bevel=0, d=0.03), 0),
+        (InsertionPlan(y0=float("nan"), theta=0.0, bevel=1, d=0.03), 0),
         (InsertionPlan(y0=0.0, theta=0.0, bevel=7, d=0.03), 0),
-        (InsertionPlan(y0=0.0, theta=0.0, bevel=0, d=-0.01), 0),
-        (InsertionPlan(y0=0.0, theta=0.0, bevel=0, d=0.03), 99),
+        (InsertionPlan(y0=0.0, theta=0.0, bevel=0, d=0.03), 0),  # BEVEL_UNSET is no plan
+        (InsertionPlan(y0=0.0, theta=0.0, bevel=1, d=-0.01), 0),
+        (InsertionPlan(y0=0.0, theta=0.0, bevel=1, d=0.03), 99),
     ],
 )
 def test_invalid_plan_is_refused_and_node_keeps_serving(simulation, spin, plan, fidelity):
@@ -226,8 +229,6 @@ def test_displacement_colouring_is_applied(simulation, ros, spin):
 
 
 def test_fast_fidelity_executes_on_the_coarse_level_mesh(simulation, spin):
-    from needle_planner.core.fidelity import simulator_for
-
     _, client, markers, _ = simulation
     markers.arrays.clear()
     req = ExecutePlan.Request(plan=PLAN, fidelity=ExecutePlan.Request.FIDELITY_FAST)

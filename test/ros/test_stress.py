@@ -456,3 +456,21 @@ def test_corrupt_scene_files_give_a_log_line_and_scene_error_on_every_call(
         assert node.alive()
         ros.destroy_client(client)
         assert node.stop() == 0, node.log()
+
+
+def test_scene_error_sent_to_clients_never_quotes_the_file(start_node, ros, spin, tmp_path):
+    """The value that failed (file content) is in the node's log, never in a client's reply."""
+    secret = "SECRET-7f3a-file-content"
+    path = tmp_path / "leaky.yaml"
+    path.write_bytes(SMALL_SCENE.read_bytes().replace(
+        b"poisson_ratio: 0.45", f"poisson_ratio: '{secret}'".encode()))
+    node = start_node("planner_node", name="planner_leaky", scene_file=path)
+    client = ros.create_client(PlanInsertion, "/planner_leaky/plan_insertion")
+    wait_for_service(client, node)
+    res = spin(client.call_async(_request()), 30.0)
+    assert res.error_code == R.SCENE_ERROR
+    assert str(path) in res.error_msg and "poisson_ratio" in res.error_msg, res.error_msg
+    assert secret not in res.error_msg, res.error_msg
+    assert secret in node.log()  # the full detail, for the operator
+    ros.destroy_client(client)
+    assert node.stop() == 0, node.log()
