@@ -30,8 +30,9 @@ from numba import njit
 logger = logging.getLogger(__name__)
 
 
-#: points per segment of a path piece inside an obstacle at which the penetration depth is
-#: evaluated (:meth:`ObstacleSet.polyline_clearance`)
+#: points evenly spaced along a path piece inside an obstacle at which the penetration depth
+#: is evaluated, besides the piece's vertices and segment midpoints
+#: (:meth:`ObstacleSet.polyline_clearance`)
 PENETRATION_SAMPLES = 32
 
 
@@ -96,7 +97,9 @@ class ObstacleSet:
         when the path only touches an obstacle's boundary. When the path enters an obstacle's
         interior it is negative: minus the deepest penetration, the largest distance to the
         obstacle's boundary over the pieces of the path inside it (evaluated at the pieces'
-        vertices and :data:`PENETRATION_SAMPLES` points per piece segment), and never ``>= 0``
+        vertices, segment midpoints and :data:`PENETRATION_SAMPLES` points along each piece;
+        a chord across a slab is deepest at its middle, so a wall's half thickness is exact),
+        and never ``>= 0``
         (at least ``-tiny``), so a path through a wall of any thickness has a negative
         clearance. ``+inf`` without obstacles.
 
@@ -128,19 +131,32 @@ class ObstacleSet:
         return float(np.min(dist))
 
     def _penetration(self, line: Any, k: int) -> float:
-        """Largest distance [m] to obstacle ``k``'s boundary of the line's pieces inside it."""
+        """Largest distance [m] to obstacle ``k``'s boundary of the line's pieces inside it.
+
+        Evaluated at each piece's vertices, its segment midpoints and
+        :data:`PENETRATION_SAMPLES` points evenly spaced along it.
+        """
         import shapely
 
         inner = shapely.intersection(line, self._shapes[k])
+        a = self._a[self._start[k]:self._start[k + 1]]
+        b = self._b[self._start[k]:self._start[k + 1]]
         best = 0.0
         for part in shapely.get_parts(inner):
             c = shapely.get_coordinates(part)
             if c.shape[0] < 2:
                 continue
-            f = np.linspace(0.0, 1.0, PENETRATION_SAMPLES + 1)
-            samples = (c[:-1, None, :] + f[None, :, None] * (c[1:] - c[:-1])[:, None, :])
-            d = shapely.distance(self._rings[k], shapely.points(samples.reshape(-1, 2)))
-            best = max(best, float(np.max(d)))
+            seg = np.hypot(*(c[1:] - c[:-1]).T)
+            arc = np.concatenate([[0.0], np.cumsum(seg)])
+            if not arc[-1] > 0.0:
+                continue
+            u = np.linspace(0.0, arc[-1], PENETRATION_SAMPLES + 1)
+            even = np.column_stack([np.interp(u, arc, c[:, 0]), np.interp(u, arc, c[:, 1])])
+            pts = np.concatenate([c, 0.5 * (c[1:] + c[:-1]), even])
+            chunk = max(1, 2_000_000 // max(a.shape[0], 1))
+            for i in range(0, pts.shape[0], chunk):
+                dist, _ = _distance_and_inside(pts[i:i + chunk], a, b)
+                best = max(best, float(dist.max()))
         return best
 
     def signed_clearance_fast(self, points: np.ndarray) -> np.ndarray:

@@ -44,8 +44,8 @@ from needle_planner.core.work_bounds import (
     SceneTooLargeError,
 )
 
-try:  # libyaml's parser: about 2x faster than the pure-Python one
-    from yaml import CParser as _Parser
+try:  # libyaml's parser: about 3x faster than the pure-Python one
+    from yaml._yaml import CParser as _Parser
 except ImportError:  # pragma: no cover - PyYAML without libyaml
     from yaml.parser import Parser as _Parser  # type: ignore[assignment]
     from yaml.reader import Reader as _Reader
@@ -94,7 +94,7 @@ class _BoundedComposer(Composer):
     def _key_path(self) -> str:
         parts = self._path
         if len(parts) > 8:  # a deep nesting: the first levels and the depth, one short line
-            parts = [*parts[:6], f"...({len(parts) - 6} more levels)"]
+            parts = [*parts[:6], f"[...{len(parts) - 6} more levels]"]
         out = ""
         for part in parts:
             out = out + part if part.startswith("[") or not out else f"{out}.{part}"

@@ -34,7 +34,7 @@ class SceneTooLargeError(InvalidSceneError, ModelTooLargeError):
 MAX_SCENE_FILE_BYTES = 1 << 20
 #: most YAML nodes in a scene file, counted with every alias expanded (a billion-laughs bomb is
 #: refused after composing only its few literal nodes, since aliases add their stored size)
-MAX_YAML_NODES = 100_000
+MAX_YAML_NODES = 50_000
 #: deepest nesting of YAML collections (the scene format needs 5)
 MAX_YAML_DEPTH = 32
 #: most vertices of one polygon (boundary, region, refinement zone or obstacle)
