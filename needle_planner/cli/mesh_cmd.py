@@ -7,6 +7,8 @@ import json
 import pathlib
 from typing import Any
 
+from needle_planner.cli import options
+from needle_planner.core import render
 from needle_planner.core.mesh import build_mesh, estimate_node_count, mesh_report
 from needle_planner.core.scene import Scene, load_scene, resolve_scene_path
 
@@ -56,6 +58,7 @@ def _text(scene: Scene, path: pathlib.Path, report: dict[str, Any], estimate: in
 
 def run(args: argparse.Namespace) -> int:
     """Mesh the scene and print the report; returns 0."""
+    options.output_file(args.png, "--png", (".png",))
     path = resolve_scene_path(args.scene)
     scene = load_scene(path)
     estimate = estimate_node_count(scene)
@@ -63,8 +66,6 @@ def run(args: argparse.Namespace) -> int:
     report = mesh_report(mesh).to_dict()
     png = None
     if args.png:
-        from needle_planner.core import render
-
         fig, ax = render.new_figure(width=9.0, height=6.5)
         render.draw_scene(ax, scene, mesh=mesh)
         ax.set_title(f"{scene.name}: {report['nodes']} nodes, {report['elements']} elements, "

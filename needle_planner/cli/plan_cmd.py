@@ -6,11 +6,15 @@ import argparse
 import json
 import math
 import sys
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
 
+from needle_planner.cli import options
+from needle_planner.core import render
 from needle_planner.core.fidelity import FIDELITY_NAMES
+from needle_planner.core.paths import InsertionPlan
 from needle_planner.core.planning import (
     IterationInfo,
     PlanResult,
@@ -100,8 +104,10 @@ def _progress(info: IterationInfo) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Plan and report; 0 = verified feasible, 1 = infeasible/timeout, 2 = invalid request."""
+    options.output_file(args.png, "--png", (".png",))
     scene = load_scene(resolve_scene_path(args.scene))
-    planner = ScenePlanner.from_scene(scene, args.fidelity, method=args.method)
+    budget = args.max_time if math.isfinite(args.max_time) and args.max_time > 0 else None
+    planner = ScenePlanner.from_scene(scene, args.fidelity, method=args.method, budget_s=budget)
     overrides: dict[str, Any] = {"bevel": args.bevel, "max_planning_time": args.max_time}
     if args.target is not None:
         overrides["target"] = np.array(args.target, dtype=float)
@@ -111,7 +117,11 @@ def run(args: argparse.Namespace) -> int:
     if callback is not None:
         print(file=sys.stderr)
     if args.json:
-        print(json.dumps(result_to_dict(result, args.fidelity)))
+        out = result_to_dict(result, args.fidelity)
+        choice = planner.fidelity
+        out["fidelity_level"] = choice.level.name
+        out["fidelity_rules"] = list(choice.rules)
+        print(json.dumps(out))
     else:
         _print_text(result)
     if args.png:
@@ -151,12 +161,8 @@ def write_png(
     (the plan is simulated once more for its displacement field and world-frame needle);
     every bevel's verified path is drawn in the material frame (dotted when infeasible).
     """
-    from dataclasses import replace
-
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
-
-    from needle_planner.core import render
 
     shown = replace(
         scene,
@@ -167,8 +173,6 @@ def write_png(
     sim = planner.simulator
     mesh, displacement, needle_world = None, None, None
     if result.plan is not None and hasattr(sim, "simulate") and hasattr(sim, "mesh"):
-        from needle_planner.core.insertion import InsertionPlan
-
         p = result.plan
         full = sim.simulate(InsertionPlan(p.y0, p.theta, p.bevel, p.d))
         mesh, displacement, needle_world = sim.mesh, full.displacement, full.needle_world

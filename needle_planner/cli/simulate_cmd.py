@@ -10,9 +10,11 @@ from typing import Any
 
 import numpy as np
 
+from needle_planner.cli import options
+from needle_planner.core import fidelity, render
 from needle_planner.core.errors import InvalidRequestError
-from needle_planner.core.insertion import InsertionPlan, InsertionResult, NeedleSimulator
-from needle_planner.core.mesh import build_mesh
+from needle_planner.core.fidelity import FIDELITY_NAMES
+from needle_planner.core.paths import InsertionPlan, InsertionResult
 from needle_planner.core.scene import load_scene, resolve_scene_path
 
 
@@ -30,9 +32,10 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--degrees", action="store_true", help="--theta is in degrees")
     p.add_argument("--bevel", choices=("left", "right"), required=True)
     p.add_argument("--depth", type=float, required=True, help="insertion distance d [m]")
-    p.add_argument("--fidelity", default=None,
-                   help="fidelity level (fast, balanced, accurate, reference, auto); default: "
-                   "the scene's own settings (= balanced)")
+    p.add_argument("--fidelity", default=None, choices=FIDELITY_NAMES, metavar="LEVEL",
+                   help=f"fidelity, one of {', '.join(FIDELITY_NAMES)} (auto: the cheapest "
+                   "level meeting the scene's target tolerance); default: the scene's own "
+                   "settings (= balanced)")
     p.add_argument("--integrator", choices=("quasi_static", "implicit", "explicit"),
                    default=None, help="override the scene's integrator")
     p.add_argument("--frames", type=int, default=0,
@@ -43,25 +46,19 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     return p
 
 
-def _simulator(scene, args) -> tuple[NeedleSimulator, tuple[str, ...]]:
-    """The simulator for the requested fidelity (the scene's own settings by default)."""
-    if args.fidelity:
-        from needle_planner.core.fidelity import choose_level, simulator_for
-
-        choice = choose_level(scene, args.fidelity)
-        if choice.level.kinematic:
-            raise InvalidRequestError(
-                "fidelity", args.fidelity,
-                "resolves to the kinematic model (no tissue to draw or deform); "
-                f"{choice.reason}; use `needle-planner plan --fidelity kinematic` to plan with it")
-        return simulator_for(scene, choice.level, integrator=args.integrator), choice.rules
-    return NeedleSimulator.from_scene(scene, integrator=args.integrator,
-                                      mesh=build_mesh(scene)), ()
+def _simulator(scene, args) -> tuple[Any, tuple[str, ...]]:
+    """The simulator of the requested fidelity (the factory's, every rule applied)."""
+    choice, sim = fidelity.resolve(scene, args.fidelity, integrator=args.integrator)
+    return sim, choice.rules
 
 
-def result_to_dict(result: InsertionResult, sim: NeedleSimulator) -> dict[str, Any]:
-    """JSON-ready summary of an insertion (material-frame path from entry to tip)."""
+def result_to_dict(result: InsertionResult, sim: Any) -> dict[str, Any]:
+    """JSON-ready summary of an insertion (material-frame path from entry to tip).
+
+    ``elements`` and ``nodes`` are 0 for the kinematic model (no mesh).
+    """
     k = max(result.entry_index, 0)
+    mesh = getattr(sim, "mesh", None)
     return {
         "status": str(result.status),
         "message": result.message,
@@ -77,8 +74,8 @@ def result_to_dict(result: InsertionResult, sim: NeedleSimulator) -> dict[str, A
         "max_displacement": result.max_displacement,
         "max_tip_force": float(result.tip_force.max()) if result.tip_force.size else 0.0,
         "cuts": result.cuts,
-        "elements": sim.mesh.n_elements,
-        "nodes": sim.mesh.n_nodes,
+        "elements": 0 if mesh is None else mesh.n_elements,
+        "nodes": 0 if mesh is None else mesh.n_nodes,
         "integrator": result.integrator,
         "substeps": result.substeps,
         "frames": result.steps,
@@ -88,13 +85,13 @@ def result_to_dict(result: InsertionResult, sim: NeedleSimulator) -> dict[str, A
     }
 
 
-def draw_insertion(ax, scene, sim: NeedleSimulator, displacement: np.ndarray,
+def draw_insertion(ax, scene, sim: Any, displacement: np.ndarray,
                    needle_world: np.ndarray, path: np.ndarray | None = None) -> None:
-    """Deformed mesh, the needle (world frame) and, dashed, the material path."""
-    from needle_planner.core import render
-
+    """Deformed mesh (the tissue alone for the kinematic model), needle and material path."""
+    mesh = getattr(sim, "mesh", None)
     render.draw_scene(ax, scene, mesh=None)
-    render.draw_mesh(ax, sim.mesh, displacement=displacement, color_by="displacement")
+    if mesh is not None:
+        render.draw_mesh(ax, mesh, displacement=displacement, color_by="displacement")
     ax.plot(needle_world[:, 0], needle_world[:, 1], "-", color="k", lw=2.0, label="needle")
     ax.plot(needle_world[-1, 0], needle_world[-1, 1], "o", color="k", ms=4)
     if path is not None:
@@ -104,8 +101,14 @@ def draw_insertion(ax, scene, sim: NeedleSimulator, displacement: np.ndarray,
 
 def run(args: argparse.Namespace) -> int:
     """Simulate and report; exit code 0 when the insertion completed, 1 when it stopped."""
-    scene = load_scene(resolve_scene_path(args.scene))
+    options.output_file(args.png, "--png", (".png",))
+    options.output_file(args.animate, "--animate", (".gif",))
+    options.finite_length(args.depth, "--depth")
+    if args.frames < 0:
+        raise InvalidRequestError("--frames", args.frames, "must be >= 0 (0: automatic)")
     theta = math.radians(args.theta) if args.degrees else args.theta
+    options.insertion_angle(theta)
+    scene = load_scene(resolve_scene_path(args.scene))
     plan = InsertionPlan(args.y0, theta, args.bevel, args.depth)
     plan.validate()
     sim, level_rules = _simulator(scene, args)
@@ -130,11 +133,9 @@ def run(args: argparse.Namespace) -> int:
               f"z = {result.tip_material[1]:.5f}; depth reached {result.depth * 1e3:.2f} mm")
         print(f"max displacement: {result.max_displacement * 1e3:.3f} mm; cuts: {result.cuts}; "
               f"frames: {result.steps} ({result.integrator}, {result.substeps} sub-steps)")
-        print(f"mesh: {sim.mesh.n_nodes} nodes, {sim.mesh.n_elements} elements; "
+        print(f"mesh: {summary['nodes']} nodes, {summary['elements']} elements; "
               f"wall time {result.wall_time_s * 1e3:.1f} ms")
     if args.png:
-        from needle_planner.core import render
-
         fig, ax = render.new_figure()
         draw_insertion(ax, scene, sim, result.displacement, result.needle_world,
                        result.path[max(result.entry_index, 0):])
@@ -144,15 +145,18 @@ def run(args: argparse.Namespace) -> int:
         ax.legend(loc="lower right", fontsize=7)
         render.save_figure(fig, args.png)
     if args.animate:
+        if not result.frames:
+            raise InvalidRequestError(
+                "--animate", args.animate,
+                f"nothing to animate: the needle did not advance inside the tissue (depth "
+                f"{args.depth:g} m, status {result.status})")
         write_animation(args.animate, scene, sim, result)
     return 0 if result.ok else 1
 
 
-def write_animation(path: str, scene, sim: NeedleSimulator, result: InsertionResult) -> None:
+def write_animation(path: str, scene, sim: Any, result: InsertionResult) -> None:
     """GIF of the kept frames (Pillow writer)."""
     from matplotlib.animation import FuncAnimation, PillowWriter
-
-    from needle_planner.core import render
 
     fig, ax = render.new_figure()
     frames = result.frames

@@ -10,6 +10,7 @@ import sys
 from typing import Any
 
 from needle_planner.analysis import tradeoff
+from needle_planner.cli import options
 from needle_planner.core import fidelity
 from needle_planner.core.errors import InvalidRequestError
 from needle_planner.core.scene import load_scene, resolve_scene_path
@@ -98,6 +99,9 @@ def run(args: argparse.Namespace) -> int:
         raise InvalidRequestError("--repeats", args.repeats, "must be >= 1")
     if not (args.plan_budget > 0):
         raise InvalidRequestError("--plan-budget", args.plan_budget, "must be > 0 [s]")
+    options.output_file(args.csv, "--csv", (".csv",))
+    options.output_file(args.png, "--png", (".png",))
+    options.output_file(args.json, "--json", (".json",))
     path = resolve_scene_path(args.scene)
     scene = load_scene(path)
 

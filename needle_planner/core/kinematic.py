@@ -28,7 +28,7 @@ import logging
 import math
 import time
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 from numba import njit
@@ -40,19 +40,25 @@ from needle_planner.core.geometry import (
     point_in_polygon,
     polygon_scale,
 )
-from needle_planner.core.paths import SimulatedPath
+from needle_planner.core.paths import (
+    STATUS_MESSAGES,
+    InsertionFrame,
+    InsertionPlan,
+    InsertionResult,
+    InsertionStatus,
+    SimulatedPath,
+)
 
 logger = logging.getLogger(__name__)
 
-#: status names of the batch result, indexed by ``KinematicBatch.status`` codes
-STATUS_NAMES: tuple[str, ...] = (
-    "completed",
-    "hit_rigid",
-    "left_tissue",
-    "hit_fixed_boundary",
-    "missed_tissue",
-)
-_COMPLETED, _HIT_RIGID, _LEFT, _FIXED, _MISSED = range(5)
+#: status of each integer code of ``KinematicBatch.status``: the codes are
+#: :class:`~needle_planner.core.paths.InsertionStatus` codes (``InsertionStatus.from_code``)
+STATUS_NAMES: tuple[str, ...] = tuple(status.value for status in InsertionStatus)
+_COMPLETED = InsertionStatus.COMPLETED.code
+_HIT_RIGID = InsertionStatus.HIT_RIGID.code
+_LEFT = InsertionStatus.LEFT_TISSUE.code
+_FIXED = InsertionStatus.HIT_FIXED_BOUNDARY.code
+_MISSED = InsertionStatus.MISSED_TISSUE.code
 
 #: largest output of one batch call [bytes] (points and arc lengths)
 MAX_BATCH_BYTES = 2**31
@@ -94,7 +100,7 @@ class KinematicBatch:
     s : ndarray
         ``(n, m)`` arc length from the base [m], non-decreasing (padding repeats the last).
     status : ndarray
-        ``(n,)`` int codes into :data:`STATUS_NAMES`.
+        ``(n,)`` :class:`~needle_planner.core.paths.InsertionStatus` codes.
     n_valid : ndarray
         ``(n,)`` number of valid points of each path.
     """
@@ -123,6 +129,10 @@ class KinematicSimulator:
     fixed_edges : sequence of int, optional
         Indices of boundary edges (edge ``i`` joins vertex ``i`` and ``i + 1``) that are fixed;
         leaving through one of them reports ``"hit_fixed_boundary"``.
+    insertion_speed : float
+        Needle speed [m/s] of the frames of :meth:`simulate` (no effect on the path).
+    time_step : float
+        Frame time step [s] of :meth:`simulate` (no effect on the path).
     """
 
     #: an insertion to depth d ends exactly at arc length d (the planner may cut paths anywhere)
@@ -136,6 +146,8 @@ class KinematicSimulator:
         z0: float,
         rigid_polygons: Sequence[np.ndarray] = (),
         fixed_edges: Sequence[int] = (),
+        insertion_speed: float = 0.05,
+        time_step: float = 0.01,
     ) -> None:
         self.boundary = np.ascontiguousarray(boundary, dtype=np.float64)
         if not (cut_step > 0.0 and math.isfinite(cut_step)):
@@ -144,6 +156,12 @@ class KinematicSimulator:
             raise InvalidRequestError(
                 "needle.deflection_angle", deflection_angle, "must be a finite angle >= 0"
             )
+        for key, value in (("needle.insertion_speed", insertion_speed),
+                           ("needle.time_step", time_step)):
+            if not (value > 0.0 and math.isfinite(value)):
+                raise InvalidRequestError(key, value, "must be a positive finite number")
+        self.insertion_speed = float(insertion_speed)
+        self.time_step = float(time_step)
         self.deflection_angle = float(deflection_angle)
         self.cut_step = float(cut_step)
         self.z0 = float(z0)
@@ -177,8 +195,9 @@ class KinematicSimulator:
         """Build the kinematic simulator of a :class:`~needle_planner.core.scene.Scene`.
 
         Uses the tissue boundary, the rigid regions, the needle's cut step and deflection
-        angle, the base ``z0`` of the insertion limits, and the fixed boundary edges when the
-        scene declares them (``scene.tissue.fixed_edges``).
+        angle, the base ``z0`` of the insertion limits, the fixed boundary edges when the
+        scene declares them (``scene.tissue.fixed_edges``), and the needle's speed and frame
+        time step (for the frames of :meth:`simulate`).
         """
         tissue = scene.tissue
         rigid = [r.polygon for r in tissue.regions if getattr(r.material, "rigid", False)]
@@ -190,6 +209,8 @@ class KinematicSimulator:
             scene.insertion.z0,
             rigid_polygons=rigid,
             fixed_edges=fixed,
+            insertion_speed=scene.needle.insertion_speed,
+            time_step=scene.needle.time_step,
         )
 
     # ----------------------------------------------------------------------------------------
@@ -201,12 +222,101 @@ class KinematicSimulator:
         """
         batch = self.simulate_batch(np.array([y0]), np.array([theta]), bevel, depth)
         n = int(batch.n_valid[0])
-        status = STATUS_NAMES[int(batch.status[0])]
+        status = InsertionStatus.from_code(int(batch.status[0]))
         path = batch.points[0, :n].copy()
         s = batch.s[0, :n].copy()
         path, s = _drop_repeats(path, s)
         message = "" if status == "completed" else f"stopped: {status} at s={s[-1]:.6g} m"
         return SimulatedPath(path=path, s=s, status=status, message=message)
+
+    def simulate(
+        self,
+        plan: InsertionPlan,
+        *,
+        frame_every: int | None = None,
+        callback: Callable[[InsertionFrame], None] | None = None,
+    ) -> InsertionResult:
+        """Insert the needle along ``plan``: the contract of ``NeedleSimulator.simulate``.
+
+        The tissue is rigid, so the world and material frames coincide and there is no
+        displacement (``displacement`` is empty, ``max_displacement`` 0, every tip force 0).
+        Frames advance the needle by ``insertion_speed * time_step`` from the tissue entry
+        (frame 0 is the first advance inside the tissue), as in the tissue simulation.
+
+        Parameters
+        ----------
+        plan : InsertionPlan
+            ``(y0, theta, bevel, depth)``.
+        frame_every : int, optional
+            Keep a snapshot every this many frames (and always the last one).
+        callback : callable, optional
+            Called with each kept :class:`~needle_planner.core.paths.InsertionFrame` as it is
+            made.
+
+        Returns
+        -------
+        InsertionResult
+            Never raises for a physical outcome: stops are statuses.
+        """
+        t_start = time.perf_counter()
+        plan.validate()
+        if frame_every is not None and (isinstance(frame_every, bool)
+                                        or not isinstance(frame_every, int) or frame_every < 1):
+            raise InvalidRequestError("frame_every", frame_every, "must be an integer >= 1")
+        out = self.simulate_path(plan.y0, plan.theta, plan.bevel, plan.depth)
+        path, s = out.path, out.s
+        status = InsertionStatus(out.status)
+        entered = status is not InsertionStatus.MISSED_TISSUE and path.shape[0] > 1
+        entry_index = 1 if entered else -1
+        frames: list[InsertionFrame] = []
+        steps = 0
+        if entered:
+            s_entry = float(s[1])
+            reached = float(s[-1])
+            advance = self.insertion_speed * self.time_step
+            n_frames = max(math.ceil((reached - s_entry) / advance - 1e-9), 0)
+            steps = n_frames
+            for index in range(n_frames):
+                depth = min(s_entry + (index + 1) * advance, reached)
+                last = index == n_frames - 1
+                if frame_every is None or not (index % frame_every == 0 or last):
+                    continue
+                k = int(np.searchsorted(s, depth, side="left"))
+                tip = np.array([np.interp(depth, s, path[:, 0]), np.interp(depth, s, path[:, 1])])
+                needle = np.vstack([path[:k], tip[None, :]])
+                frame = InsertionFrame(
+                    index=index, time=depth / self.insertion_speed, depth=depth,
+                    displacement=np.zeros(0), needle_world=needle, tip_world=tip.copy(),
+                    tip_material=tip.copy(), tip_force=0.0,
+                )
+                frames.append(frame)
+                if callback is not None:
+                    callback(frame)
+        cuts = 0
+        if entered:
+            cuts = int(math.floor((float(s[-1]) - float(s[1])) / self.cut_step + 1e-9))
+        return InsertionResult(
+            status=status,
+            message=out.message or STATUS_MESSAGES[status],
+            plan=plan,
+            path=path,
+            s=s,
+            entry_index=entry_index,
+            tip_material=path[-1].copy(),
+            tip_world=path[-1].copy(),
+            needle_world=path.copy(),
+            displacement=np.zeros(0),
+            max_displacement=0.0,
+            frames=tuple(frames),
+            tip_force=np.zeros(steps),
+            n_stuck=np.zeros(steps, dtype=np.int64),
+            n_slipping=np.zeros(steps, dtype=np.int64),
+            cuts=cuts,
+            steps=steps,
+            substeps=1,
+            integrator="kinematic",
+            wall_time_s=time.perf_counter() - t_start,
+        )
 
     def warm_up(self) -> float:
         """Compile (or load from numba's cache) the batch kernel; seconds taken."""

@@ -28,6 +28,7 @@ def test_json_report_matches_the_mesh(capsys):
 
 def test_text_report_and_png_of_the_axial_scene(tmp_path, capsys):
     png = tmp_path / "pics" / "axial.png"
+    png.parent.mkdir()  # the CLI creates no directory (issue 18; see test_cli_options)
     assert main(["mesh", "prostate_biopsy_axial", "--png", str(png)]) == 0
     text = capsys.readouterr().out
     report = mesh_report(build_mesh(load_scene(find_scene("prostate_biopsy_axial"))))

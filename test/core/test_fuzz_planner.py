@@ -302,7 +302,8 @@ class _TimedSimulator:
 @settings(max_examples=examples(0.1))
 def test_scene_planner_with_tissue_simulation_answers_every_request(fault_problem):
     fault, problem = fault_problem
-    if _finite_budget(problem.max_planning_time) is None:
+    budget = problem.max_planning_time
+    if budget is not None and _finite_budget(budget) is None:  # (None is a faulty budget)
         # bounded: a 1.5 s budget (planning on the tissue model takes 1-20 s unbudgeted)
         problem = dataclasses.replace(problem, max_planning_time=1.5)
     res = _scene_planner().plan(problem)

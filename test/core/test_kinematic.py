@@ -7,8 +7,10 @@ import math
 import numpy as np
 import pytest
 
+from needle_planner.core.errors import InvalidRequestError
 from needle_planner.core.geometry import direction, point_in_polygon
-from needle_planner.core.kinematic import KinematicSimulator, radius_of_curvature
+from needle_planner.core.kinematic import STATUS_NAMES, KinematicSimulator, radius_of_curvature
+from needle_planner.core.paths import InsertionPlan, InsertionResult, InsertionStatus
 
 BOX = np.array([[-0.2, 0.0], [0.2, 0.0], [0.2, 0.4], [-0.2, 0.4]])
 THETA_D = math.radians(0.2)
@@ -163,7 +165,79 @@ def test_numba_kernel_matches_numpy_twin() -> None:
         np.testing.assert_allclose(a.s, b.s, atol=1e-14)
         assert len(set(a.status.tolist())) >= 3  # the sample exercises several statuses
     # every stop point lies on the boundary or the bone
-    stopped = (a.status != 0) & (a.status != 4)  # not completed, not missed_tissue
+    stopped = (a.status != InsertionStatus.COMPLETED.code) & (
+        a.status != InsertionStatus.MISSED_TISSUE.code)
     ends = a.points[np.arange(400), a.n_valid - 1][stopped]
     on = point_in_polygon(ends, boundary) | point_in_polygon(ends, bone)
     assert np.all(on)
+
+
+def test_status_codes_are_the_contract_codes() -> None:
+    """One status table: the batch codes are ``paths.InsertionStatus`` codes."""
+    assert STATUS_NAMES == tuple(s.value for s in InsertionStatus)
+    bone = np.array([[-0.05, 0.05], [0.05, 0.05], [0.05, 0.06], [-0.05, 0.06]])
+    ks = sim(rigid_polygons=[bone])
+    batch = ks.simulate_batch(np.array([0.0, 0.5, -0.1]), np.zeros(3), "left", 0.2)
+    got = [InsertionStatus.from_code(c) for c in batch.status]
+    assert got == [InsertionStatus.HIT_RIGID, InsertionStatus.MISSED_TISSUE,
+                   InsertionStatus.COMPLETED]
+    assert ks.simulate_path(0.0, 0.0, "left", 0.2).status is InsertionStatus.HIT_RIGID
+
+
+@pytest.mark.parametrize("every", [None, 1, 7])
+def test_simulate_has_the_needle_simulator_contract(every) -> None:
+    """``simulate``: an ``InsertionResult`` on ``simulate_path``'s path, framed by advance.
+
+    Frames every ``insertion_speed * time_step`` of needle advance from the tissue entry.
+    """
+    ks = sim(insertion_speed=0.05, time_step=0.01)  # 0.5 mm per frame
+    plan = InsertionPlan(0.01, 0.2, "left", 0.06)
+    seen: list = []
+    res = ks.simulate(plan, frame_every=every, callback=seen.append if every else None)
+    ref = ks.simulate_path(0.01, 0.2, "left", 0.06)
+    assert isinstance(res, InsertionResult) and res.ok and res.plan == plan
+    np.testing.assert_array_equal(res.path, ref.path)
+    np.testing.assert_array_equal(res.s, ref.s)
+    assert res.entry_index == 1 and res.path[1, 1] == pytest.approx(0.0, abs=1e-15)
+    np.testing.assert_array_equal(res.tip_material, res.tip_world)  # rigid tissue
+    assert res.depth == pytest.approx(0.06, abs=1e-15)
+    advance = 0.05 * 0.01
+    s_entry = float(res.s[1])
+    assert res.steps == math.ceil((0.06 - s_entry) / advance - 1e-9)
+    assert res.tip_force.shape == (res.steps,) and not np.any(res.tip_force)
+    assert res.cuts == math.floor((0.06 - s_entry) / CUT + 1e-9)
+    if every is None:
+        assert res.frames == ()
+        return
+    assert list(res.frames) == seen
+    idx = [f.index for f in res.frames]
+    expected = sorted({*range(0, res.steps, every), res.steps - 1})
+    assert idx == expected
+    for f in res.frames:
+        depth = min(s_entry + (f.index + 1) * advance, 0.06)
+        assert f.depth == pytest.approx(depth, abs=1e-15)
+        assert f.time == pytest.approx(depth / 0.05, rel=1e-15)
+        tip = [np.interp(depth, res.s, res.path[:, k]) for k in range(2)]
+        np.testing.assert_allclose(f.tip_material, tip, atol=1e-15)
+        np.testing.assert_array_equal(f.needle_world[-1], f.tip_world)
+        np.testing.assert_array_equal(f.needle_world[0], res.path[0])
+        # the needle shape is the path up to the tip's depth: arc length = depth
+        assert float(np.hypot(*np.diff(f.needle_world, axis=0).T).sum()) == pytest.approx(
+            depth, rel=1e-9)
+    np.testing.assert_allclose(res.frames[-1].tip_world, res.tip_world, atol=1e-15)
+
+
+def test_simulate_stops_and_misses_like_simulate_path() -> None:
+    bone = np.array([[-0.05, 0.05], [0.05, 0.05], [0.05, 0.06], [-0.05, 0.06]])
+    ks = sim(rigid_polygons=[bone])
+    res = ks.simulate(InsertionPlan(0.0, 0.0, "left", 0.2), frame_every=1)
+    assert res.status is InsertionStatus.HIT_RIGID and not res.ok
+    assert res.frames[-1].depth == pytest.approx(res.depth, abs=1e-15)
+    assert res.depth < 0.2
+    missed = ks.simulate(InsertionPlan(0.5, 0.0, "left", 0.1), frame_every=1)
+    assert missed.status is InsertionStatus.MISSED_TISSUE
+    assert missed.entry_index == -1 and missed.frames == () and missed.steps == 0
+    with pytest.raises(InvalidRequestError, match="frame_every"):
+        ks.simulate(InsertionPlan(0.0, 0.0, "left", 0.1), frame_every=0)
+    with pytest.raises(InvalidRequestError, match="depth"):
+        ks.simulate(InsertionPlan(0.0, 0.0, "left", -1.0))

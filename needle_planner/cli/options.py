@@ -1,0 +1,52 @@
+"""Checks of command-line options shared by the sub-commands, made before any work starts.
+
+Every refusal is an :class:`~needle_planner.core.errors.InvalidRequestError` naming the option,
+which :func:`needle_planner.cli.main.main` prints as one line with exit code 2.
+"""
+
+from __future__ import annotations
+
+import math
+import pathlib
+
+from needle_planner.core.errors import InvalidRequestError
+from needle_planner.core.planning import THETA_STABLE
+
+
+def output_file(path: str | None, option: str, suffixes: tuple[str, ...]) -> pathlib.Path | None:
+    """Check an output file option up front; the path, or None when the option is unset.
+
+    The file must end in one of ``suffixes`` (case-insensitive), must not be an existing
+    directory, and its directory must exist (no directory is ever created).
+    """
+    if path is None:
+        return None
+    p = pathlib.Path(path)
+    if p.is_dir():
+        raise InvalidRequestError(option, path, "is a directory; give a file name")
+    if p.suffix.lower() not in suffixes:
+        raise InvalidRequestError(option, path, f"must be a {' or '.join(suffixes)} file")
+    parent = p.parent if str(p.parent) else pathlib.Path(".")
+    if not parent.is_dir():
+        raise InvalidRequestError(
+            option, path, f"directory {str(parent)!r} does not exist (none is created)")
+    return p
+
+
+def insertion_angle(theta_rad: float, option: str = "--theta") -> float:
+    """Check an insertion angle [rad] against the simulation's stability range (±45°)."""
+    if not math.isfinite(theta_rad) or abs(theta_rad) > THETA_STABLE + 1e-12:
+        raise InvalidRequestError(
+            option, theta_rad,
+            f"must be within ±{math.degrees(THETA_STABLE):.0f}° (the simulation's stability "
+            "range, as for the planner) [rad unless --degrees]")
+    return theta_rad
+
+
+def finite_length(value: float, option: str, *, positive: bool = False) -> float:
+    """Check a length option [m]: finite and ``>= 0`` (``> 0`` with ``positive``)."""
+    ok = math.isfinite(value) and (value > 0.0 if positive else value >= 0.0)
+    if not ok:
+        raise InvalidRequestError(
+            option, value, "must be a finite length " + ("> 0" if positive else ">= 0") + " [m]")
+    return value
