@@ -185,14 +185,16 @@ def normalize_polygon_with_index(
 
 
 def _refuse_non_numbers(points: Any, key_path: str, error: type[NeedlePlannerError]) -> None:
-    """Refuse booleans and strings as coordinates (numpy would turn them into 1.0 / floats).
+    """Refuse booleans as coordinates (numpy would silently turn ``True`` into 1.0).
 
-    Callers bound the vertex count first (:func:`~.work_bounds.check_vertex_count`; the
-    scene does), since this is a loop over the vertices; numeric arrays are not looped over.
+    Numeric strings stay accepted, as for every scene number (YAML 1.1 reads ``1e-3`` as a
+    string); other strings fail the float conversion. Callers bound the vertex count first
+    (:func:`~.work_bounds.check_vertex_count`; the scene does), since this loops over the
+    vertices; numeric arrays are not looped over.
     """
     if isinstance(points, np.ndarray):
-        if points.dtype.kind in "bUS":
-            raise error(key_path, points, f"coordinates must be numbers (got {points.dtype})")
+        if points.dtype.kind == "b":
+            raise error(key_path, points, "coordinates must be numbers (got booleans)")
         if points.dtype.kind != "O":
             return
     if isinstance(points, (str, bytes)):
@@ -209,9 +211,9 @@ def _refuse_non_numbers(points: Any, key_path: str, error: type[NeedlePlannerErr
         except TypeError:
             continue  # np.array reports the shape
         for c in coords[:3]:
-            if isinstance(c, (bool, np.bool_, str, bytes)):
+            if isinstance(c, (bool, np.bool_)):
                 raise error(key_path, v, f"vertex {i}: coordinates must be numbers (not "
-                            "booleans or strings)")
+                            "booleans)")
 
 
 def normalize_polygon(

@@ -6,9 +6,9 @@ mistaken input costs a fast one-line error, never minutes of simulation or gigab
 
 The limits are chosen far above every shipped scene at every fidelity level. The finest level,
 ``reference``, quarters the cut and frame time steps and divides the element area by 16; the
-shipped scenes then need at most 640 frames, 640 cuts, 40 shaft nodes and about 25,000 mesh
-nodes, so one more refinement beyond ``reference`` (another quarter) still passes every limit
-with a margin of at least 7x.
+shipped scenes then need at most 640 frames, 640 cuts, 40 shaft nodes and an estimated 16,000
+mesh nodes, so one more refinement beyond ``reference`` (another quarter) still passes every
+limit with a margin of at least 7x (2,560 frames and cuts; the levels keep the shaft spacing).
 
 A scene file is read through :func:`needle_planner.core.scene_io.read_scene_yaml`, which
 applies the file limits (:data:`MAX_SCENE_FILE_BYTES`, :data:`MAX_YAML_NODES`,
@@ -32,8 +32,10 @@ class SceneTooLargeError(InvalidSceneError, ModelTooLargeError):
 
 #: largest scene file read [bytes] (1 MiB; the shipped scenes are 1.5-4.5 kB)
 MAX_SCENE_FILE_BYTES = 1 << 20
-#: most YAML nodes in a scene file, counted with every alias expanded (a billion-laughs bomb is
-#: refused after composing only its few literal nodes, since aliases add their stored size)
+#: most YAML nodes in a scene file (the shipped ones have 106-310), counted with every alias
+#: expanded (a billion-laughs bomb is refused after composing only its few literal nodes,
+#: since an alias adds the stored size of its anchor; a file at the size limit is refused
+#: after ~0.25 s)
 MAX_YAML_NODES = 50_000
 #: deepest nesting of YAML collections (the scene format needs 5)
 MAX_YAML_DEPTH = 32

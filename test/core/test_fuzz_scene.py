@@ -223,8 +223,8 @@ def _circle_scene(n: int) -> dict:
     return d
 
 
-#: 1e6 vertices take ~16 s in scene_from_dict (a Python loop over the boundary edges in
-#: scene._parse_tissue), so the bounded profiles use 2e5 and ``thorough`` the full 1e6
+#: 1e6 vertices took ~16 s in scene_from_dict (a Python loop over the boundary edges); the
+#: vertex limit now refuses both sizes up front (test_hostile_scene times it)
 HOSTILE_VERTICES = 10**6 if PROFILE == "thorough" else 2 * 10**5
 
 

@@ -351,15 +351,22 @@ def test_huge_boundary_coordinates_are_reported_as_too_large(coord):
     assert "1e+15 m" in msg
 
 
-@pytest.mark.parametrize("bad", [True, False, np.True_, "0.01"])
-def test_booleans_and_strings_are_refused_as_coordinates(bad):
+def test_numeric_strings_stay_accepted_as_coordinates():
+    # the documented YAML 1.1 rule for every scene number: `1e-3` is read as a string
+    d = base()
+    d["tissue"]["boundary"] = [[-0.02, 0.0], [0.02, 0.0], [0.02, "4e-2"], [-0.02, 0.04]]
+    assert sc.scene_from_dict(d).tissue.boundary[2, 1] == 0.04
+
+
+@pytest.mark.parametrize("bad", [True, False, np.True_])
+def test_booleans_are_refused_as_coordinates(bad):
     # issue 18: booleans were accepted as polygon coordinates (True -> 1.0)
     d = base()
     d["tissue"]["boundary"] = [[-0.02, 0.0], [0.02, 0.0], [0.02, bad], [-0.02, 0.04]]
     with pytest.raises(InvalidSceneError) as info:
         sc.scene_from_dict(d)
     assert info.value.key_path == "tissue.boundary"
-    assert "vertex 2" in str(info.value) and "must be numbers" in str(info.value)
+    assert "vertex 2" in str(info.value) and "not booleans" in str(info.value)
     d = base()
     d["obstacles"] = [[[0.0, 0.01], [0.001, 0.01], [True, False]]]
     with pytest.raises(InvalidSceneError) as info:
