@@ -80,3 +80,65 @@ def test_auto_meets_its_tolerance_against_reference(tolerance):
     order = fidelity.LEVEL_ORDER
     for name in order[: order.index(choice.level.name)]:
         assert choice.estimates[name] > fidelity.AUTO_SAFETY * tolerance
+
+
+def test_every_fidelity_name_builds_through_the_factory():
+    scene = make_scene(**COARSE)
+    assert fidelity.FIDELITY_NAMES == (*fidelity.LEVEL_ORDER, "auto")
+    for name in ("kinematic", "fast", "balanced"):
+        sims = fidelity.planner_simulators(scene, name)
+        assert sims.choice.level.name == name
+        assert isinstance(sims.seed, KinematicSimulator)
+        assert sims.verify is sims.search
+        kind = KinematicSimulator if name == "kinematic" else NeedleSimulator
+        assert isinstance(sims.search, kind)
+    with pytest.raises(InvalidRequestError, match="fidelity"):
+        fidelity.simulator_for(scene, "ultra")
+
+
+def test_simulator_for_applies_the_stiff_tissue_rule_and_its_flag_switches_it_off():
+    stiff = make_scene(**rigid_changes(), **COARSE)
+    assert isinstance(fidelity.simulator_for(stiff, "balanced"), KinematicSimulator)
+    off = fidelity.ModelRules(kinematic_stiff_tissue=False)
+    assert off == fidelity.ModelRules.without("kinematic_stiff_tissue")
+    assert isinstance(fidelity.simulator_for(stiff, "balanced", rules=off), NeedleSimulator)
+    # the planner gets the same model as the CLI and the nodes
+    sims = fidelity.planner_simulators(stiff, "balanced")
+    assert sims.choice.rules == ("kinematic_stiff_tissue",)
+    assert isinstance(sims.search, KinematicSimulator) and sims.search is sims.seed
+    with pytest.raises(InvalidRequestError, match="rules"):
+        fidelity.ModelRules.without("no_such_rule")
+
+
+def test_frictionless_rule_flag_keeps_the_shaft_nodes_and_the_path():
+    scene = make_scene(needle__slip_force=0.0, needle__kinetic_friction=0.0, **COARSE)
+    plan = fidelity.probe_plan(scene)
+    on = fidelity.level_simulator(scene, "balanced").simulate(plan)
+    off_rules = fidelity.ModelRules.without("frictionless_shaft")
+    off = fidelity.level_simulator(scene, "balanced", rules=off_rules).simulate(plan)
+    assert "frictionless_shaft" in on.rules and "frictionless_shaft" not in off.rules
+    # a 1e-9 N slip force changes the path by far less than a micrometre
+    assert float(np.hypot(*(on.tip_material - off.tip_material))) < 1e-6
+
+
+def test_auto_calibration_is_cached_per_scene_not_per_tolerance():
+    scene = make_scene(**COARSE)
+    first: dict = {}
+    choice = fidelity.choose_level(scene, "auto", tolerance=1.0e-3, simulators=first)
+    assert first  # the calibration simulated levels
+    again: dict = {}
+    for tol in (1.0e-3, 1.0001e-3, 0.9999e-3, 2.0e-3):
+        other = fidelity.choose_level(scene, "auto", tolerance=tol, simulators=again)
+        assert other.level.name in fidelity.LEVEL_ORDER
+    assert again == {}  # nothing simulated again for a slightly different tolerance
+    assert fidelity.choose_level(scene, "auto", tolerance=1.0e-3).level == choice.level
+
+
+def test_auto_respects_its_budget():
+    scene = make_scene(**COARSE)
+    sims: dict = {}
+    choice = fidelity.choose_level(scene, "auto", tolerance=1e-9, simulators=sims,
+                                   budget_s=1e-9)
+    # the budget is spent after the first (cheapest) level: nothing finer is simulated
+    assert choice.level.name == "kinematic" and "budget" in choice.reason
+    assert set(sims) == {"kinematic"}

@@ -3,11 +3,19 @@
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import replace
 
 import numpy as np
 import pytest
 
+from needle_planner.core import fidelity
+from needle_planner.core.errors import (
+    MAX_SHOWN,
+    InvalidRequestError,
+    ModelTooLargeError,
+    bounded_repr,
+)
 from needle_planner.core.kinematic import KinematicSimulator
 from needle_planner.core.penalty import ObstacleSet, path_first_within, violation_integral
 from needle_planner.core.planning import (
@@ -15,7 +23,9 @@ from needle_planner.core.planning import (
     PlanningProblem,
     PlanStatus,
     ScenePlanner,
+    normalized_obstacles,
     plan_insertion,
+    status_for_error,
     straight_reachable,
 )
 from needle_planner.core.planning.context import Candidate
@@ -339,7 +349,61 @@ def test_hostile_numbers_give_results_not_exceptions() -> None:
 
 
 def test_kinematic_batch_refuses_an_absurd_depth() -> None:
-    from needle_planner.core.errors import ModelTooLargeError
-
     with pytest.raises(ModelTooLargeError, match="depth"):
         KS.simulate_batch(np.zeros(1000), np.zeros(1000), "left", 1e6)
+
+
+# --------------------------------------------------------------------------------------------
+# errors carry their status; messages are bounded and one line
+# --------------------------------------------------------------------------------------------
+def test_errors_carry_their_plan_status() -> None:
+    assert status_for_error(InvalidRequestError("request.x", 1, "bad")) is (
+        PlanStatus.INVALID_REQUEST)
+    named = InvalidRequestError("request.limits.d_max", -1.0, "must be > 0",
+                                status="INVALID_D_MAX")
+    assert status_for_error(named) is PlanStatus.INVALID_D_MAX
+    assert status_for_error(ModelTooLargeError("depth", 1e9, "too long")) is (
+        PlanStatus.INVALID_REQUEST)
+    assert status_for_error(PlanningCancelled()) is PlanStatus.CANCELLED
+    with pytest.raises(TypeError):
+        status_for_error(RuntimeError("not a request error"))
+    # a bad obstacle found by the core carries INVALID_OBSTACLES (no key-path matching)
+    with pytest.raises(InvalidRequestError) as info:
+        normalized_obstacles(problem([0.0, 0.05], [np.array([[0.0, 0.0], [1.0, 1.0]])]))
+    assert status_for_error(info.value) is PlanStatus.INVALID_OBSTACLES
+    # a bad tolerance given to the fidelity factory carries INVALID_TOLERANCE
+    scene = load_scene(default_scene_path())
+    with pytest.raises(InvalidRequestError) as info:
+        fidelity.choose_level(scene, "kinematic", tolerance=-1.0)
+    assert status_for_error(info.value) is PlanStatus.INVALID_TOLERANCE
+
+
+@pytest.mark.parametrize("value", [
+    np.zeros((1000, 1000)),
+    "x" * 10**6,
+    list(range(10**6)),
+    10**5000,
+    "line one\nline two",
+    {"k" * 500: [[[[[1]]]]]},
+], ids=["array", "long_str", "long_list", "huge_int", "newline", "nested"])
+def test_error_messages_are_bounded_one_liners(value) -> None:
+    msg = str(InvalidRequestError("obstacles[0]", value, "must be a polygon"))
+    assert "\n" not in msg
+    assert len(msg) <= len("obstacles[0]: must be a polygon (got )") + MAX_SHOWN
+
+
+def test_error_message_of_an_array_shows_shape_dtype_and_values() -> None:
+    shown = bounded_repr(np.array([[np.nan, 0.053], [1.0, 2.0], [3.0, 4.0]]))
+    assert shown.startswith("array(shape=(3, 2), dtype=float64, [nan, 0.053, 1.0, 2.0, ...")
+
+
+def test_bounded_repr_of_a_recursive_value_is_built_without_expanding_it() -> None:
+    r: list = []
+    r.append(r)
+    r.append(r)
+    assert len(bounded_repr(r)) <= MAX_SHOWN
+    # the bound does not depend on the size of the value: a huge array costs no more
+    big = np.zeros(5 * 10**7, dtype=np.uint8)
+    t0 = time.perf_counter()
+    bounded_repr(big)
+    assert time.perf_counter() - t0 < 0.05
