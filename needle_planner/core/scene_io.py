@@ -131,7 +131,7 @@ class _BoundedComposer(Composer):
             if node is not None:
                 self._add(self._expanded.get(id(node), 1), event)
             return super().compose_node(parent, index)
-        if len(self._path) >= MAX_YAML_DEPTH:
+        if len(self._path) > MAX_YAML_DEPTH:
             self._fail(f"collections nested deeper than {MAX_YAML_DEPTH} levels",
                        self.peek_event(), too_large=True)
         if self.check_event(ScalarEvent):

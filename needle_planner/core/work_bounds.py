@@ -37,7 +37,8 @@ MAX_SCENE_FILE_BYTES = 1 << 20
 #: since an alias adds the stored size of its anchor; a file at the size limit is refused
 #: after ~0.25 s)
 MAX_YAML_NODES = 50_000
-#: deepest nesting of YAML collections (the scene format needs 5)
+#: deepest YAML nesting: keys and indices from the document root to a node (the scene format
+#: needs 5: tissue.regions[i].polygon[j][k])
 MAX_YAML_DEPTH = 32
 #: most vertices of one polygon (boundary, region, refinement zone or obstacle)
 MAX_POLYGON_VERTICES = 10_000

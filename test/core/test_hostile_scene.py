@@ -511,3 +511,51 @@ def test_overlapping_pairs_is_n_log_n_on_ten_thousand_polygons():
     t0 = time.perf_counter()
     assert overlapping_pairs(polys) == []
     assert time.perf_counter() - t0 < 1.0
+
+
+# --------------------------------------------------------------------------------------------
+# the node count is exact
+# --------------------------------------------------------------------------------------------
+def _expanded_size(fan: int, levels: int) -> int:
+    """Nodes of ``colour: [&a0 [x]*fan, &a1 [*a0]*fan, ...]`` with every alias expanded."""
+    sizes = [1 + fan]
+    for _ in range(1, levels):
+        sizes.append(1 + fan * sizes[-1])
+    return 3 + sum(sizes)  # the mapping, the key, the outer list
+
+
+@pytest.mark.parametrize("fan,levels", [(10, 4), (10, 5), (2, 14), (2, 15), (3, 9), (3, 10),
+                                        (220, 2), (230, 2)])
+def test_alias_expansion_is_counted_exactly(fan, levels):
+    items = ["&a0 [" + ", ".join(["x"] * fan) + "]"]
+    items += [f"&a{i} [" + ", ".join([f"*a{i - 1}"] * fan) + "]" for i in range(1, levels)]
+    text = "colour: [" + ", ".join(items) + "]\n"
+    n = _expanded_size(fan, levels)
+    if n <= MAX_YAML_NODES:
+        data = parse_scene_yaml(text)
+        assert len(data["colour"]) == levels
+    else:
+        with pytest.raises(SceneTooLargeError, match=f"more than {MAX_YAML_NODES} nodes"):
+            parse_scene_yaml(text)
+
+
+@pytest.mark.parametrize("extra,accepted", [(0, True), (1, False)])
+def test_node_limit_is_exact_on_a_flat_list(extra, accepted):
+    n = MAX_YAML_NODES - 3 + extra  # + the mapping, the key and the list
+    text = "colour: [" + ",".join(["0"] * n) + "]\n"
+    if accepted:
+        assert len(parse_scene_yaml(text)["colour"]) == n
+    else:
+        with pytest.raises(SceneTooLargeError):
+            parse_scene_yaml(text)
+
+
+@pytest.mark.parametrize("depth,accepted", [(MAX_YAML_DEPTH, True), (MAX_YAML_DEPTH + 1, False)])
+def test_depth_limit_is_exact(depth, accepted):
+    # the value of `colour` is 1 key below the root, each list one more: "0" is `depth` below
+    text = "colour: " + "[" * (depth - 1) + "0" + "]" * (depth - 1) + "\n"
+    if accepted:
+        parse_scene_yaml(text)
+    else:
+        with pytest.raises(SceneTooLargeError, match="nested deeper"):
+            parse_scene_yaml(text)
