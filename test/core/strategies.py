@@ -382,3 +382,44 @@ def plan_values() -> st.SearchStrategy[tuple[Any, Any, Any, Any]]:
         mostly(st.sampled_from(["left", "right"]), BEVEL, 0.15),
         mostly(floats_in(0.0, 0.06), st.one_of(hostile_number(-1, 1), st.just(1e9)), 0.15),
     )
+
+
+# --------------------------------------------------------------------------------------------
+# YAML documents with anchors, aliases and repeated keys (scene_io cross-check)
+# --------------------------------------------------------------------------------------------
+_YAML_SCALARS = st.sampled_from(["0", "1", "-2", "1.5", "1.0e-3", "x", "name", "'q'", '"q w"',
+                                 "true", "null", "~", "0x1f", "1e3"])
+_YAML_KEYS = st.sampled_from(["a", "b", "c", "tissue", "'a'", '"b"', "1"])
+
+
+@st.composite
+def yaml_with_aliases(draw, max_leaves: int = 40) -> str:
+    """A flow-style YAML document with anchors, aliases and repeated keys.
+
+    Nested lists and mappings, some collections anchored and later ones aliasing them (never
+    inside themselves), keys from a small set (so repeats happen). Returns the text;
+    ``yaml.safe_load`` of it is the reference answer.
+    """
+    anchors: list[str] = []
+    budget = [max_leaves]
+
+    def node(depth: int) -> str:
+        if anchors and draw(st.integers(0, 5)) == 0:
+            return "*" + draw(st.sampled_from(anchors))
+        if depth >= 4 or budget[0] <= 0 or draw(st.integers(0, 2)) == 0:
+            budget[0] -= 1
+            return draw(_YAML_SCALARS)
+        n = draw(st.integers(0, 4))
+        if draw(st.booleans()):
+            body = "[" + ", ".join(node(depth + 1) for _ in range(n)) + "]"
+        else:
+            body = "{" + ", ".join(f"{draw(_YAML_KEYS)}: {node(depth + 1)}"
+                                   for _ in range(n)) + "}"
+        if draw(st.integers(0, 2)) == 0:
+            name = f"n{len(anchors)}"
+            anchors.append(name)  # complete before any alias to it is drawn
+            return f"&{name} {body}"
+        return body
+
+    items = [f"k{i}: {node(1)}" for i in range(draw(st.integers(1, 4)))]
+    return "\n".join(items) + "\n"

@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import pathlib
+from typing import Any
 
 import numpy as np
 import pytest
@@ -27,12 +28,14 @@ from strategies import (
     key_path_text,
     mutated_scene,
     valid_scene_dict,
+    yaml_with_aliases,
 )
 
 from needle_planner.core import scene as sc
 from needle_planner.core.errors import InvalidSceneError, ModelTooLargeError, NeedlePlannerError
 from needle_planner.core.geometry import polygon_signed_area
 from needle_planner.core.mesh import build_mesh, element_signed_areas, estimate_node_count
+from needle_planner.core.scene_io import parse_scene_yaml
 from needle_planner.core.work_bounds import MAX_YAML_NODES, SceneTooLargeError
 
 
@@ -324,3 +327,51 @@ def test_shipped_scenes_survive_yaml_round_trip(tmp_path, name):
     sc.save_scene(s, path)
     assert yaml.safe_load(path.read_text(encoding="utf-8")) == sc.scene_to_dict(s)
     assert sc.scene_to_dict(sc.load_scene(path)) == sc.scene_to_dict(s)
+
+
+# --------------------------------------------------------------------------------------------
+# the bounded YAML loader against PyYAML
+# --------------------------------------------------------------------------------------------
+def _expanded_nodes(value: Any) -> int:
+    """YAML nodes of a loaded value with shared (aliased) parts counted every time."""
+    if isinstance(value, list):
+        return 1 + sum(_expanded_nodes(v) for v in value)
+    if isinstance(value, dict):
+        return 1 + sum(_expanded_nodes(k) + _expanded_nodes(v) for k, v in value.items())
+    return 1
+
+
+def _has_repeated_key(text: str) -> bool:
+    """Whether some mapping of the document repeats a key (composed with PyYAML)."""
+    def walk(node: yaml.Node) -> bool:
+        if isinstance(node, yaml.MappingNode):
+            keys = [(k.tag, k.value) for k, _ in node.value if isinstance(k, yaml.ScalarNode)]
+            if len(keys) != len(set(keys)):
+                return True
+            return any(walk(k) or walk(v) for k, v in node.value)
+        if isinstance(node, yaml.SequenceNode):
+            return any(walk(v) for v in node.value)
+        return False
+
+    return walk(yaml.compose(text, Loader=yaml.SafeLoader))
+
+
+@given(yaml_with_aliases())
+@settings(max_examples=examples(2.0))
+def test_bounded_loader_agrees_with_pyyaml(text):
+    # the composer was re-implemented with counters: it must build exactly what PyYAML builds,
+    # refuse exactly the documents with a repeated key, and count aliases expanded
+    note(text)
+    expected = yaml.safe_load(text)
+    if _has_repeated_key(text):
+        event("repeated key")
+        with pytest.raises(InvalidSceneError, match="duplicate key"):
+            parse_scene_yaml(text)
+        return
+    if _expanded_nodes(expected) > MAX_YAML_NODES:
+        event("too many nodes")
+        with pytest.raises(SceneTooLargeError):
+            parse_scene_yaml(text)
+        return
+    event("parsed")
+    assert parse_scene_yaml(text) == expected
