@@ -30,9 +30,10 @@ BUILD_INPUTS := $(shell find msg_defs -type f -not -name '*~') package.xml setup
 	resource/needle_planner $(STAMPS)/py-files \
 	$(wildcard config/*.yaml config/scenes/*.yaml launch/*.launch.py rviz/*.rviz)
 
-# Every ROS process started from here keeps DDS on this machine; ROS_DOMAIN_ID is claimed
-# per run by the test conftest and the demo (needle_planner/nodes/dds_isolation.py).
-export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
+# Every ROS process started from here keeps DDS on this machine unless the user chose a
+# discovery range; ROS_DOMAIN_ID is the user's when set, else claimed per run by the test
+# conftest and the demo (needle_planner/nodes/dds_isolation.py).
+export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
 # numba checks only a cached function's own file, not the kernels it calls from other modules:
 # the cache lives in a directory keyed on the core's sources, so an edit anywhere recompiles.
 export NUMBA_CACHE_DIR := $(CURDIR)/.numba_cache/$(shell cat needle_planner/core/*.py | sha256sum | cut -c1-12)

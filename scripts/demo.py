@@ -25,7 +25,8 @@ def main() -> int:
     parser.add_argument("--scene", default="", help="scene YAML (default: the shipped default)")
     args, client_args = parser.parse_known_args()
     domain = claim_domain_id()
-    print(f"demo: ROS_DOMAIN_ID={domain}, ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST")
+    print(f"demo: ROS_DOMAIN_ID={domain}, "
+          f"ROS_AUTOMATIC_DISCOVERY_RANGE={os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE']}")
     share = INSTALL / "share" / "needle_planner" / "config"
     lib = INSTALL / "lib" / "needle_planner"
     log_dir = ROOT / "out"

@@ -4,8 +4,9 @@
 #
 # - the venv's ROS 2 wheels and this tree's colcon install/ (needle_planner_msgs) on the
 #   ament, CMake, library and Python paths;
-# - DDS kept on this machine (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST); ROS_DOMAIN_ID is left to
-#   the caller (tests and the demo claim a free one per run, see needle_planner/nodes/dds_isolation.py);
+# - DDS kept on this machine (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST) unless the caller set a
+#   range; ROS_DOMAIN_ID is left to the caller (tests and the demo keep the caller's, or claim a
+#   free one per run when unset, see needle_planner/nodes/dds_isolation.py);
 # - numba's on-disk cache inside the tree (.numba_cache/, ignored by git).
 _np_root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 _np_venv="${VENV:-$_np_root/.venv}"
@@ -26,7 +27,7 @@ if [[ -f "$_np_root/install/local_setup.bash" ]]; then
     [[ $_np_had_u == 1 ]] && set -u
     unset _np_had_u
 fi
-export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
+export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"
 # keyed on the core's sources: numba does not notice edits to kernels called across modules
 if [[ -z "${NUMBA_CACHE_DIR:-}" ]]; then
     NUMBA_CACHE_DIR="$_np_root/.numba_cache/$(cat "$_np_root"/needle_planner/core/*.py | sha256sum | cut -c1-12)"

@@ -1,5 +1,9 @@
 """Keep DDS traffic of a test run or demo on this machine and on a domain of its own.
 
+Only when the user has not chosen: a ``ROS_DOMAIN_ID`` or ``ROS_AUTOMATIC_DISCOVERY_RANGE``
+already set in the environment is kept (so a demo can be watched from the user's own domain,
+or from another machine); an unset one is claimed (a free domain id) or set (``LOCALHOST``).
+
 No ROS import here: this runs before ``rclpy.init`` so that the environment it sets is seen by
 the middleware of this process and inherited by the nodes it starts.
 """
@@ -19,13 +23,14 @@ _held: list[IO[str]] = []
 
 
 def claim_domain_id(seed: int | None = None) -> int:
-    """Reserve a ROS domain id no other live run on this machine holds, and export it.
+    """The ROS domain id of this run: the user's ``ROS_DOMAIN_ID``, else a free one, claimed.
 
-    Tries ids starting from one derived from ``seed`` (default: this process id) and keeps an
-    exclusive ``flock`` on ``/tmp/needle_planner-ros-domain-<id>.lock`` for the rest of this
-    process's life, so concurrent runs (parallel test sessions, a demo) never share a domain.
-    Sets ``ROS_DOMAIN_ID`` and ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` in ``os.environ``
-    (child processes inherit them).
+    A ``ROS_DOMAIN_ID`` set (non-empty) in the environment is returned as it is. Otherwise ids
+    are tried starting from one derived from ``seed`` (default: this process id), and an
+    exclusive ``flock`` on ``/tmp/needle_planner-ros-domain-<id>.lock`` is kept for the rest of
+    this process's life, so concurrent runs (parallel test sessions, a demo) never share a
+    domain; ``ROS_DOMAIN_ID`` is exported. ``ROS_AUTOMATIC_DISCOVERY_RANGE`` is set to
+    ``LOCALHOST`` unless the user set it. Child processes inherit both.
 
     Parameters
     ----------
@@ -35,13 +40,18 @@ def claim_domain_id(seed: int | None = None) -> int:
     Returns
     -------
     int
-        The domain id, in ``DOMAIN_IDS``.
+        The domain id (the user's, or one of ``DOMAIN_IDS``).
 
     Raises
     ------
     RuntimeError
         When every id is held by another live process.
     """
+    if not os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE"):
+        os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    user = os.environ.get("ROS_DOMAIN_ID", "").strip()
+    if user:
+        return int(user)
     start = os.getpid() if seed is None else seed
     n = len(DOMAIN_IDS)
     for k in range(n):
@@ -59,6 +69,5 @@ def claim_domain_id(seed: int | None = None) -> int:
         handle.flush()
         _held.append(handle)
         os.environ["ROS_DOMAIN_ID"] = str(domain)
-        os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
         return domain
     raise RuntimeError(f"every ROS domain id in {DOMAIN_IDS} is held by another run")

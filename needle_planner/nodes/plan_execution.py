@@ -25,6 +25,7 @@ from needle_planner.core.kinematic import KinematicSimulator
 from needle_planner.core.mesh import build_mesh
 from needle_planner.nodes import conversions as conv
 from needle_planner.nodes.marker_stream import MarkerStream
+from needle_planner.nodes.plan_requests import describe
 
 Status = ExecutePlan.Response
 
@@ -97,7 +98,7 @@ class PlanExecution:
             response.status, response.message = Status.INVALID_PLAN, str(exc)
             return response
         except Exception as exc:  # noqa: BLE001 - every failure becomes a status
-            self._log.error(f"execution of {msg!r} failed: {traceback.format_exc()}")
+            self._log.error(f"execution of {describe(msg)} failed: {traceback.format_exc()}")
             response.status = Status.INTERNAL_ERROR
             response.message = f"internal error ({type(exc).__name__})"
             return response

@@ -15,6 +15,7 @@ import traceback
 from collections.abc import Callable
 from typing import Any
 
+import numpy as np
 from builtin_interfaces.msg import Time
 from needle_planner_msgs.srv import PlanInsertion
 
@@ -112,8 +113,8 @@ class PlanRequests:
     def internal_error(self, response: Any, exc: BaseException, request: Any,
                        stamp: Time) -> None:
         """Fill INTERNAL_ERROR (logged at ERROR with the request and the traceback)."""
-        self._log.error(
-            f"internal error for request {request!r}: {traceback.format_exc()}")
+        self._log.error(f"internal error for request {describe(request)}: "
+                        f"{traceback.format_exc()}")
         conv.fill_error_response(
             response, Codes.INTERNAL_ERROR, f"internal error ({type(exc).__name__})", stamp)
 
@@ -124,3 +125,17 @@ def code_name(code: int) -> str:
         if name.isupper() and getattr(Codes, name) == code:
             return name
     return str(code)
+
+
+def describe(request: Any) -> str:
+    """One line naming a request (a prepared one by its problem), at most 300 characters."""
+    if isinstance(request, conv.PlanRequest):
+        p = request.problem
+        text = (f"target={np.asarray(p.target, dtype=float).tolist()} "
+                f"obstacles={len(p.obstacles)} tolerance={p.target_tolerance!r} m "
+                f"clearance={p.obstacle_clearance!r} m bevel={p.bevel} "
+                f"budget={p.max_planning_time!r} s fidelity={request.fidelity} "
+                f"method={request.method}")
+    else:
+        text = repr(request)
+    return " ".join(text.split())[:300]

@@ -37,6 +37,9 @@ from needle_planner.nodes.scene_node import (
 )
 from needle_planner.nodes.serial_worker import SerialWorker
 
+#: how long a finished goal's result is kept for a client that asks late [s] (rclpy: 10)
+RESULT_TIMEOUT_S = 300
+
 
 class PlannerNode(SceneNode):
     """ROS 2 adapter of :class:`needle_planner.core.planning.ScenePlanner`.
@@ -69,7 +72,8 @@ class PlannerNode(SceneNode):
             execute_callback=self._goal_queue.execute, goal_callback=lambda _: GoalResponse.ACCEPT,
             handle_accepted_callback=self._on_goal, cancel_callback=self._goal_queue.cancel,
             callback_group=ReentrantCallbackGroup(), goal_service_qos_profile=SERVICE_QOS,
-            result_service_qos_profile=SERVICE_QOS, cancel_service_qos_profile=SERVICE_QOS)
+            result_service_qos_profile=SERVICE_QOS, cancel_service_qos_profile=SERVICE_QOS,
+            result_timeout=RESULT_TIMEOUT_S)
         self.get_logger().info("planner_node ready")
 
     def _check_parameters(self, values: dict[str, Any]) -> str | None:
