@@ -29,6 +29,7 @@ from dataclasses import replace
 import numpy as np
 
 from bench.scene_generator import generate_cases
+from needle_planner.core.mesh import build_mesh
 from needle_planner.core.penalty import ObstacleSet, path_first_within, violation_integral
 from needle_planner.core.planning import ScenePlanner
 from needle_planner.core.scene import default_scene_path, load_scene
@@ -38,8 +39,6 @@ PAPER_SECONDS = 300.0  # "approximately 5 minutes" (paper §IV-C), Pentium M 1.6
 
 def scene_with_elements(scene, target_elements: int):
     """The scene re-meshed (coarser/finer everywhere) to about ``target_elements`` elements."""
-    from needle_planner.core.mesh import build_mesh
-
     mesh = build_mesh(scene)
     scale = mesh.n_elements / target_elements
     for _ in range(6):

@@ -35,7 +35,7 @@ import scipy.sparse.linalg
 import shapely
 from shapely.geometry import LineString, Polygon
 
-from needle_planner.core import fidelity
+from needle_planner.core import fidelity, render
 from needle_planner.core.errors import InvalidRequestError
 from needle_planner.core.fem import TissueModel, assemble_matrix, element_stiffness
 from needle_planner.core.geometry import direction
@@ -879,8 +879,6 @@ def plot_front(report: TradeoffReport, path, tolerance: float | None = None) -> 
     Right: planning time vs the plan's tip error re-simulated at ``reference``, with the
     target ``tolerance`` [m] as a dashed line when given.
     """
-    from needle_planner.core import render
-
     fig, first = render.new_figure(width=12.0, height=4.8)
     first.remove()
     axes = fig.subplots(1, 2)

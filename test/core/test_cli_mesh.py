@@ -3,13 +3,17 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pytest
 import yaml
+from PIL import Image
 
 from needle_planner.cli.main import main
-from needle_planner.core.mesh import build_mesh, mesh_report
+from needle_planner.core import render
+from needle_planner.core.mesh import build_mesh, mesh_report, regular_mesh
 from needle_planner.core.scene import find_scene, load_scene
 
 
@@ -36,8 +40,6 @@ def test_text_report_and_png_of_the_axial_scene(tmp_path, capsys):
     assert f"nodes      {report.nodes}" in text
     assert "pubic_bone" in text
     assert png.is_file() and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    from PIL import Image
-
     img = np.asarray(Image.open(png).convert("RGB")).astype(int)
     assert img.shape[0] > 300 and img.shape[1] > 400
     # the picture shows obstacle red and target blue somewhere
@@ -76,18 +78,11 @@ def test_too_large_mesh_is_refused(tmp_path, capsys):
 
 
 def test_render_module_imports_no_matplotlib_and_draws_displacement(tmp_path):
-    import subprocess
-    import sys
-
     code = ("import sys, needle_planner.core.render, needle_planner.core.mesh; "
             "print('matplotlib' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True).stdout.strip()
     assert out == "False"
-
-    from needle_planner.core import render
-    from needle_planner.core.mesh import regular_mesh
-
     m = regular_mesh(0.0, 0.02, 0.0, 0.02, 0.005)
     u = np.zeros(m.n_dofs)
     u[1::2] = 1e-3 * m.nodes[:, 0] / 0.02  # shear-like field, |u| up to 1 mm
@@ -106,8 +101,6 @@ def test_render_module_imports_no_matplotlib_and_draws_displacement(tmp_path):
 
 def test_draw_scene_without_mesh_shows_every_part(tmp_path):
     from matplotlib.patches import Polygon
-
-    from needle_planner.core import render
 
     s = load_scene(find_scene("prostate_sagittal"))
     fig, ax = render.new_figure()

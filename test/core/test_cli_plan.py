@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 import pytest
+from PIL import Image
 
 from needle_planner.cli.main import main
 from needle_planner.core.scene import default_scene_path, load_scene
@@ -64,8 +65,6 @@ def test_text_output_and_png(tmp_path, capsys) -> None:
     text = capsys.readouterr().out
     assert code == 0
     assert "status: SUCCESS" in text and "left" in text and "right" in text
-    from PIL import Image
-
     with Image.open(png) as im:
         assert im.size[0] > 200 and im.size[1] > 200
         pixels = np.asarray(im.convert("RGB"), dtype=float)

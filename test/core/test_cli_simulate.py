@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+from PIL import Image
 
 from needle_planner.cli.main import main
 from needle_planner.core.insertion import InsertionPlan, NeedleSimulator
@@ -40,8 +41,6 @@ def test_png_and_gif_are_written(tmp_path, capsys):
     text = capsys.readouterr().out
     assert "status: completed" in text and "max displacement" in text
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    from PIL import Image
-
     with Image.open(gif) as im:
         assert im.n_frames >= 5  # 100 frames, one kept every 20, and the last
 

@@ -27,9 +27,11 @@ from needle_planner.core.planning import (
     plan_insertion,
     status_for_error,
     straight_reachable,
+    validate_problem,
 )
 from needle_planner.core.planning.context import Candidate
 from needle_planner.core.scene import InsertionLimits, default_scene_path, load_scene
+from needle_planner.core.work_bounds import MAX_OBSTACLES
 
 BOX = np.array([[-0.05, 0.0], [0.05, 0.0], [0.05, 0.1], [-0.05, 0.1]])
 THETA_D = math.radians(0.5)
@@ -407,3 +409,22 @@ def test_bounded_repr_of_a_recursive_value_is_built_without_expanding_it() -> No
     t0 = time.perf_counter()
     bounded_repr(big)
     assert time.perf_counter() - t0 < 0.05
+
+
+def test_many_obstacles_are_validated_in_n_log_n_and_bounded_by_count() -> None:
+    """1,000 disjoint obstacles validate fast (an STRtree, not pairs); more are refused."""
+    side = 2e-4
+    squares = [np.array([[y, z], [y + side, z], [y + side, z + side], [y, z + side]])
+               for y in np.linspace(-0.04, 0.04, 40) for z in np.linspace(0.07, 0.095, 25)]
+    assert len(squares) == MAX_OBSTACLES
+    t0 = time.perf_counter()
+    assert validate_problem(problem([0.0, 0.05], squares), BOX) is None
+    assert time.perf_counter() - t0 < 5.0
+    overlap = [*squares[:-1], squares[0] + 0.5 * side]  # the last one overlaps the first
+    status, message = validate_problem(problem([0.0, 0.05], overlap), BOX)
+    assert status is PlanStatus.INVALID_OBSTACLES
+    assert f"obstacles[0] and obstacles[{MAX_OBSTACLES - 1}] overlap" in message
+    t0 = time.perf_counter()
+    status, message = validate_problem(problem([0.0, 0.05], squares * 10), BOX)
+    assert status is PlanStatus.INVALID_OBSTACLES and str(MAX_OBSTACLES) in message
+    assert time.perf_counter() - t0 < 0.1  # refused before any polygon is built

@@ -11,10 +11,12 @@ import math
 
 import numpy as np
 import pytest
-from insertion_scenes import make_scene
+import yaml
+from insertion_scenes import make_scene, scene_dict
 from PIL import Image
 
 from needle_planner.analysis import tradeoff
+from needle_planner.cli.main import main
 from needle_planner.core import fidelity
 
 COARSE = {"mesh": {"kind": "triangle", "max_element_area": 1.6e-5, "min_angle": 28.0}}
@@ -149,11 +151,6 @@ def test_csv_has_the_columns_and_the_png_is_written(scene, levels, tmp_path):
 
 
 def test_cli_prints_the_tables(tmp_path, capsys):
-    import yaml
-    from insertion_scenes import scene_dict
-
-    from needle_planner.cli.main import main
-
     path = tmp_path / "tiny.yaml"
     tiny = {"mesh": {"kind": "triangle", "max_element_area": 6.4e-5, "min_angle": 28.0}}
     path.write_text(yaml.safe_dump(scene_dict(**tiny, target=TARGET)))

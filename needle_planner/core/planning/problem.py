@@ -16,10 +16,11 @@ from typing import Any, Sequence
 import numpy as np
 import shapely
 
-from needle_planner.core.errors import InvalidRequestError, NeedlePlannerError
-from needle_planner.core.geometry import normalize_polygon, point_in_polygon
+from needle_planner.core.errors import InvalidRequestError, NeedlePlannerError, bounded_repr
+from needle_planner.core.geometry import normalize_polygon, overlapping_pairs, point_in_polygon
 from needle_planner.core.paths import InsertionPlan
 from needle_planner.core.penalty import ObstacleSet
+from needle_planner.core.work_bounds import MAX_OBSTACLE_VERTICES, MAX_OBSTACLES
 
 #: simulation stability range of the insertion angle (paper §III-C) [rad]
 THETA_STABLE = math.radians(45.0)
@@ -233,34 +234,37 @@ def validate_problem(
 
     The checks, in order: bevel and budget, target given and finite, limits (``d_max``
     positive; finite, in order, theta within ±45°), tolerances, obstacles (valid simple
-    polygons, not overlapping), then the target against the tissue, rigid regions and
-    obstacles. The normalized (CCW) obstacles come from :func:`normalized_obstacles`.
+    polygons, not overlapping: ``geometry.overlapping_pairs``, O(N log N)), then the target
+    against the tissue, rigid regions and obstacles. The normalized (CCW) obstacles come from
+    :func:`normalized_obstacles`.
     """
     p = problem
     if p.bevel not in ("left", "right", "either"):
-        msg = f"bevel must be left, right or either (got {p.bevel!r})"
+        msg = f"bevel must be left, right or either (got {bounded_repr(p.bevel)})"
         return PlanStatus.INVALID_REQUEST, msg
     if not _finite(p.max_planning_time) and not (
         isinstance(p.max_planning_time, (int, float)) and p.max_planning_time == math.inf
     ):
-        return PlanStatus.INVALID_REQUEST, f"max_planning_time is {p.max_planning_time!r}"
+        shown = bounded_repr(p.max_planning_time)
+        return PlanStatus.INVALID_REQUEST, f"max_planning_time is {shown}"
     if p.target is None:
         return PlanStatus.INVALID_REQUEST, "no target given"
     try:
         target = np.asarray(p.target, dtype=float).reshape(-1)
     except (TypeError, ValueError, OverflowError):
-        return PlanStatus.INVALID_REQUEST, f"target is not a point: {p.target!r}"
+        return PlanStatus.INVALID_REQUEST, f"target is not a point: {bounded_repr(p.target)}"
     if target.shape != (2,) or not np.all(np.isfinite(target)):
-        msg = f"target must be 2 finite numbers (got {p.target!r})"
+        msg = f"target must be 2 finite numbers (got {bounded_repr(p.target)})"
         return PlanStatus.INVALID_REQUEST, msg
     lim = p.limits
     if lim is None:
         return PlanStatus.INVALID_LIMITS, "no insertion limits given"
     if not _finite(lim.d_max) or lim.d_max <= 0.0:
-        msg = f"d_max must be positive and finite (got {lim.d_max!r})"
+        msg = f"d_max must be positive and finite (got {bounded_repr(lim.d_max)})"
         return PlanStatus.INVALID_D_MAX, msg
     if not _finite(lim.z0, lim.y_min, lim.y_max, lim.theta_min, lim.theta_max):
-        return PlanStatus.INVALID_LIMITS, f"limits must be finite numbers (got {lim!r})"
+        msg = f"limits must be finite numbers (got {bounded_repr(lim)})"
+        return PlanStatus.INVALID_LIMITS, msg
     if lim.y_min > lim.y_max:
         return PlanStatus.INVALID_LIMITS, f"y_min {lim.y_min} > y_max {lim.y_max}"
     if lim.theta_min > lim.theta_max:
@@ -279,6 +283,14 @@ def validate_problem(
         return PlanStatus.INVALID_TOLERANCE, f"eps_t must be > 0 (got {p.target_tolerance})"
     if p.obstacle_clearance < 0.0:
         return PlanStatus.INVALID_TOLERANCE, f"eps_o must be >= 0 (got {p.obstacle_clearance})"
+    try:
+        n_obstacles = len(p.obstacles)
+    except TypeError:
+        msg = f"obstacles must be a sequence of polygons (got {bounded_repr(p.obstacles)})"
+        return PlanStatus.INVALID_OBSTACLES, msg
+    if n_obstacles > MAX_OBSTACLES:  # refused before any polygon is built
+        return (PlanStatus.INVALID_OBSTACLES,
+                f"{n_obstacles} obstacles exceed the limit of {MAX_OBSTACLES}")
     obstacles = []
     for i, o in enumerate(p.obstacles):
         try:
@@ -287,16 +299,17 @@ def validate_problem(
             return PlanStatus.INVALID_OBSTACLES, str(exc)
         except OverflowError:
             return PlanStatus.INVALID_OBSTACLES, f"obstacles[{i}] has a number beyond float range"
-    if len(obstacles) > 1:
-        shapes = [shapely.Polygon(o) for o in obstacles]
-        for i in range(len(shapes)):
-            for j in range(i + 1, len(shapes)):
-                area = shapes[i].intersection(shapes[j]).area
-                if area > 1e-12 * min(shapes[i].area, shapes[j].area):
-                    return (
-                        PlanStatus.INVALID_OBSTACLES,
-                        f"obstacles[{i}] and obstacles[{j}] overlap (area {area:.3g} m^2)"
-                    )
+    n_vertices = sum(o.shape[0] for o in obstacles)
+    if n_vertices > MAX_OBSTACLE_VERTICES:
+        return (PlanStatus.INVALID_OBSTACLES,
+                f"{n_vertices} obstacle vertices exceed the limit of {MAX_OBSTACLE_VERTICES}")
+    overlaps = overlapping_pairs(obstacles)  # O(N log N): an STRtree
+    if overlaps:
+        i, j, area = overlaps[0]
+        return (
+            PlanStatus.INVALID_OBSTACLES,
+            f"obstacles[{i}] and obstacles[{j}] overlap (area {area:.3g} m^2)"
+        )
     if not bool(point_in_polygon(target, tissue_boundary)):
         return PlanStatus.INVALID_TARGET_OUTSIDE_TISSUE, f"target {target.tolist()} is outside"
     for i, r in enumerate(rigid_polygons):
