@@ -32,12 +32,11 @@ from needle_planner.core.geometry import (
 from needle_planner.core.scene_io import read_scene_yaml
 from needle_planner.core.work_bounds import (
     MAX_MESH_NODES,
-    MAX_OBSTACLE_VERTICES,
-    MAX_OBSTACLES,
     MAX_REGIONS,
     SceneTooLargeError,
     check_count,
     check_insertion_work,
+    check_polygon_set,
     check_vertex_count,
 )
 
@@ -640,11 +639,7 @@ def _parse_obstacles(d: Any, path: str = "obstacles") -> tuple[np.ndarray, ...]:
         return ()
     if not isinstance(d, list):
         raise InvalidSceneError(path, d, "must be a list of polygons")
-    check_count(len(d), MAX_OBSTACLES, path, f"<{len(d)} obstacles>", "obstacles",
-                SceneTooLargeError)
-    total = sum(len(o) if isinstance(o, (list, tuple, np.ndarray)) else 0 for o in d)
-    check_count(total, MAX_OBSTACLE_VERTICES, path, f"<{total} vertices>",
-                "obstacle vertices in all", SceneTooLargeError)
+    check_polygon_set(d, path, SceneTooLargeError)
     polys = [_polygon(o, f"{path}[{i}]") for i, o in enumerate(d)]
     for i, j, inter in overlapping_pairs(polys):
         raise InvalidSceneError(

@@ -247,6 +247,8 @@ def _read_bytes(p: pathlib.Path) -> bytes:
         st = os.stat(p)
     except OSError as exc:
         raise _file_error(p, f"cannot read scene file: {exc.strerror or exc}") from None
+    except ValueError:  # an embedded NUL byte
+        raise _file_error(p, "cannot read scene file: the path contains a NUL byte") from None
     if not stat.S_ISREG(st.st_mode):
         raise _file_error(p, f"not a regular file ({_kind(st.st_mode)})")
     if st.st_size > MAX_SCENE_FILE_BYTES:

@@ -218,3 +218,34 @@ def check_vertex_count(
             key_path, f"<{n} vertices>",
             f"a polygon may have at most {MAX_POLYGON_VERTICES} vertices (has {n})",
         )
+
+
+def check_polygon_set(
+    polygons: Any, key_path: str, error: type[NeedlePlannerError] = ModelTooLargeError
+) -> None:
+    """Refuse a list of obstacle polygons above the count and vertex limits, in O(len).
+
+    Checks :data:`MAX_OBSTACLES`, :data:`MAX_POLYGON_VERTICES` for each polygon and
+    :data:`MAX_OBSTACLE_VERTICES` in all, looking only at ``len()`` of the list and of each
+    polygon (nothing is converted). Meant for scene obstacles and for planning requests
+    before their (O(N log N)) validation starts.
+
+    Raises
+    ------
+    error
+        Key path ``key_path`` (the count) or ``key_path[i]`` (a polygon's vertices).
+    """
+    try:
+        n = len(polygons)
+    except TypeError:
+        return
+    check_count(n, MAX_OBSTACLES, key_path, f"<{n} obstacles>", "obstacles", error)
+    total = 0
+    for i, poly in enumerate(polygons):
+        check_vertex_count(poly, f"{key_path}[{i}]", error)
+        try:
+            total += 0 if isinstance(poly, (str, bytes)) else len(poly)
+        except TypeError:
+            continue
+    check_count(total, MAX_OBSTACLE_VERTICES, key_path, f"<{total} vertices>",
+                "obstacle vertices in all", error)

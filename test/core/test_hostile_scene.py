@@ -32,6 +32,7 @@ from needle_planner.core.work_bounds import (
     MAX_CUTS,
     MAX_FRAMES,
     MAX_MESH_NODES,
+    MAX_OBSTACLE_VERTICES,
     MAX_OBSTACLES,
     MAX_POLYGON_VERTICES,
     MAX_SCENE_FILE_BYTES,
@@ -465,6 +466,29 @@ def test_too_many_obstacles_are_refused_by_count_up_front():
     assert time.perf_counter() - t0 < 0.05
     assert info.value.key_path == "obstacles"
     assert f"limit of {MAX_OBSTACLES}" in str(info.value)
+
+
+def test_obstacle_vertex_limits_are_refused_by_name_up_front():
+    d = base()
+    ring = 1e-4 * np.column_stack([np.sin(np.linspace(0, 6.28, 100, endpoint=False)),
+                                   np.cos(np.linspace(0, 6.28, 100, endpoint=False))])
+    d["obstacles"] = [(ring + [0.0, 0.02]).tolist()] * (MAX_OBSTACLE_VERTICES // 100 + 1)
+    t0 = time.perf_counter()
+    with pytest.raises(SceneTooLargeError) as info:
+        sc.scene_from_dict(d)
+    assert time.perf_counter() - t0 < 0.05
+    assert info.value.key_path == "obstacles"
+    assert f"limit of {MAX_OBSTACLE_VERTICES}" in str(info.value)
+    d["obstacles"] = [[[0.0, 0.0]] * (MAX_POLYGON_VERTICES + 1)]
+    with pytest.raises(SceneTooLargeError) as info:
+        sc.scene_from_dict(d)
+    assert info.value.key_path == "obstacles[0]"
+
+
+def test_path_with_a_nul_byte_is_a_scene_error():
+    with pytest.raises(InvalidSceneError) as info:
+        sc.load_scene("scene\0.yaml")
+    assert info.value.key_path == "<file>" and "NUL" in str(info.value)
 
 
 def test_obstacles_at_the_limit_load_in_bounded_time_and_overlaps_are_found():
