@@ -36,7 +36,7 @@ from yaml.events import AliasEvent, ScalarEvent
 from yaml.nodes import MappingNode, Node, ScalarNode, SequenceNode
 from yaml.resolver import Resolver
 
-from needle_planner.core.errors import InvalidSceneError
+from needle_planner.core.errors import InvalidSceneError, bounded_repr
 from needle_planner.core.work_bounds import (
     MAX_SCENE_FILE_BYTES,
     MAX_YAML_DEPTH,
@@ -234,11 +234,16 @@ else:  # pragma: no cover - PyYAML without libyaml
             Resolver.__init__(self)
 
 
+def _where(p: pathlib.Path) -> str:
+    """`` (scene file P)`` when the error's shown value would shorten the path, else ``""``."""
+    return "" if bounded_repr(str(p)) == repr(str(p)) else f" (scene file {p})"
+
+
 def _file_error(
     p: pathlib.Path, reason: str, cls: type[InvalidSceneError] = InvalidSceneError
 ) -> InvalidSceneError:
     """A ``<file>`` error whose message names the path in full (the value may be shortened)."""
-    return cls("<file>", str(p), f"{reason} (scene file {p})")
+    return cls("<file>", str(p), f"{reason}{_where(p)}")
 
 
 def _read_bytes(p: pathlib.Path) -> bytes:
@@ -326,7 +331,7 @@ def parse_scene_yaml(text: str, source: str | os.PathLike[str] = "<text>") -> An
     except _YamlLimitError as exc:
         where = f" at line {exc.line}" if exc.line is not None else ""
         cls = SceneTooLargeError if exc.too_large else InvalidSceneError
-        raise cls(exc.key_path, str(src), f"{exc.reason}{where} (scene file {src})") from None
+        raise cls(exc.key_path, str(src), f"{exc.reason}{where}{_where(src)}") from None
     except yaml.YAMLError as exc:
         raise _file_error(src, f"not valid YAML: {_yaml_reason(exc)}") from None
     except RecursionError:  # pragma: no cover - the depth limit comes first
