@@ -111,6 +111,7 @@ class ObstacleSet:
         import shapely
 
         pts = np.asarray(path, dtype=np.float64).reshape(-1, 2)
+        pts = pts[np.all(np.isfinite(pts), axis=1)]  # a diverged path's NaN tail says nothing
         if not self.polygons or pts.shape[0] == 0:
             return math.inf
         keep = np.ones(pts.shape[0], dtype=bool)

@@ -128,6 +128,15 @@ def test_no_obstacles_and_single_points():
     assert one == pytest.approx(WALL_Z, rel=1e-12)
 
 
+def test_non_finite_path_points_are_ignored():
+    obs = ObstacleSet([wall()])
+    path, _ = straight(0.0, 0.0, 0.06, 13)
+    bad = path.copy()
+    bad[-3:] = np.nan
+    assert obs.polyline_clearance(bad) == obs.polyline_clearance(path[:-3])
+    assert obs.polyline_clearance(np.full((4, 2), np.nan)) == math.inf
+
+
 def test_outside_clearance_equals_brute_force_segment_distances():
     rng = np.random.default_rng(18)
     for _ in range(40):
