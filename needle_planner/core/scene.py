@@ -723,6 +723,10 @@ def load_scene(path: str | os.PathLike[str]) -> Scene:
     """
     p = pathlib.Path(path)
     data = read_scene_yaml(p)
+    if not isinstance(data, Mapping):  # e.g. a text file: name the type, not the content
+        raise InvalidSceneError(
+            "<file>", str(p), f"the document is a {type(data).__name__}, not a mapping of keys "
+            f"to values (a scene starts with keys such as tissue:) [in {p}]")
     try:
         return scene_from_dict(data, source=str(p))
     except InvalidSceneError as exc:

@@ -309,6 +309,14 @@ def test_yaml_syntax_error_is_one_line_without_the_source(tmp_path):
     assert_refused(out, key_path="<file>", words=("not valid YAML", "line"))
 
 
+@pytest.mark.parametrize("text", [f"{SECRET} is a password\n", f"- {SECRET}\n- 2\n",
+                                  f"'{SECRET}'\n"])
+def test_a_document_that_is_not_a_mapping_is_refused_without_its_content(tmp_path, text):
+    # issue 18: the SCENE_ERROR message quoted the first ~117 characters of the scene file
+    out = load_in_child(write(tmp_path, "text.yaml", text))
+    assert_refused(out, key_path="<file>", words=("not a mapping",))
+
+
 def test_valid_scene_loads_in_the_child(tmp_path):
     out = load_in_child(write(tmp_path, "ok.yaml", minimal_scene_text()))
     assert out["ok"], out
