@@ -108,6 +108,9 @@ MAX_CUTS_PER_FRAME = 100_000
 CHECK_EVERY = 5
 #: passes of the stick→slip active-set iteration within one frame
 MAX_FRICTION_PASSES = 20
+#: compiled passes of one large-model insertion (each adds the response columns the last one
+#: missed) before the interpreted run takes over
+MAX_COMPILED_PASSES = 20
 
 
 # ---------------------------------------------------------------------------------------------
@@ -286,6 +289,12 @@ class NeedleSimulator:
         self._store_du = np.zeros((0, self.mesh.n_dofs, 2))
         self._store_dv = np.zeros((0, self.mesh.n_dofs, 2))
         self._node_tree: scipy.spatial.cKDTree | None = None
+        # the compiled run's column store of a large model: columns restricted to the rows of
+        # the nodes that have one (see :mod:`.insertion_fast`)
+        self._cslot = np.full(self.mesh.n_nodes, -1, dtype=np.int64)
+        self._cnodes = np.zeros(0, dtype=np.int64)
+        self._cstore = np.zeros((0, 0, 2))
+        self._all_rows = np.arange(self.mesh.n_nodes, dtype=np.int64)
         lo, hi = self.mesh.nodes.min(axis=0), self.mesh.nodes.max(axis=0)
         self.scale = float(np.hypot(*(hi - lo)))
         loc = self.locator
@@ -357,30 +366,25 @@ class NeedleSimulator:
             return None
         return idx, w
 
-    def _ensure_columns(self, nodes: np.ndarray, *, reset_allowed: bool = True) -> bool:
-        """Compute the response columns of ``nodes`` missing from the store.
+    def _ensure_columns(self, nodes: np.ndarray) -> None:
+        """Compute the full response columns of ``nodes`` missing from the store.
 
         The columns (unit y and z forces on one node, one frame of the integrator) come from
         the integrator's factorization in batches. When the store would exceed
-        ``response_cache_bytes`` it starts afresh if ``reset_allowed`` (the caller keeps no
-        row index across the call); otherwise nothing is computed and False is returned.
+        ``response_cache_bytes`` it starts afresh (with at least ``nodes``).
         """
         n2 = self.mesh.n_dofs
         missing = nodes[self._store_slot[nodes] < 0]
         if missing.size == 0:
-            return True
+            return
         per_node = (2 if self._dynamic else 1) * n2 * 2 * 8
         need = self._store_used + missing.size
         if need * per_node > self.response_cache_bytes:
-            if not reset_allowed:
-                return False
             self._store_slot[:] = -1
             self._store_used = 0
             self._dense = False
             missing = nodes
             need = missing.size
-            if need * per_node > self.response_cache_bytes:
-                return False
         if need > self._store_du.shape[0]:
             cap = max(need, 2 * self._store_du.shape[0], 16)
             if self.response_cache_bytes // per_node > need:
@@ -406,7 +410,6 @@ class NeedleSimulator:
                     np.asarray(rdv).reshape(n2, part.size, 2).transpose(1, 0, 2))
             self._store_slot[part] = rows
             self._store_used += part.size
-        return True
 
     def _responses(self, idx: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Integrator response (du, dv), each (2n, 2), to unit y and z forces spread on idx/w.
@@ -514,8 +517,59 @@ class NeedleSimulator:
         return time.perf_counter() - t0
 
     def response_store_bytes(self) -> int:
-        """Bytes held in cached tissue responses (the per-node column store)."""
-        return int(self._store_du.nbytes + self._store_dv.nbytes)
+        """Bytes held in cached tissue responses (per-node column stores)."""
+        return int(self._store_du.nbytes + self._store_dv.nbytes + self._cstore.nbytes)
+
+    def _ensure_rows(self, nodes: np.ndarray) -> bool:
+        """Add ``nodes`` (free ones) to the compiled run's row store of a large model.
+
+        Each new node's static response columns come from one sparse solve (in batches); their
+        values at every node of the store fill the new columns, and, by the symmetry of the
+        compliance (``C[2j+a, 2i+b] = C[2i+b, 2j+a]``), the new rows of the old columns. The
+        store starts afresh when it would exceed ``response_cache_bytes``; False when even
+        ``nodes`` alone do not fit.
+        """
+        nodes = np.unique(np.asarray(nodes, dtype=np.int64))
+        new = nodes[(self._cslot[nodes] < 0) & ~self.mesh.fixed_nodes[nodes]]
+        if new.size == 0:
+            return True
+        m0 = self._cnodes.size
+        m1 = m0 + new.size
+        if m1 * 2 * m1 * 2 * 8 > self.response_cache_bytes:
+            self._cslot[:] = -1
+            self._cnodes = np.zeros(0, dtype=np.int64)
+            new = nodes[~self.mesh.fixed_nodes[nodes]]
+            m0, m1 = 0, new.size
+            if m1 * 2 * m1 * 2 * 8 > self.response_cache_bytes:
+                return False
+        cap = self._cstore.shape[0]
+        if m1 > cap:
+            cap = max(m1, 2 * cap, 64)
+            cap = min(cap, max(m1, int(math.isqrt(self.response_cache_bytes // 32))))
+            grown = np.zeros((cap, 2 * cap, 2))
+            grown[:m0, : 2 * m0] = self._cstore[:m0, : 2 * m0]
+            self._cstore = grown
+        self._cslot[new] = np.arange(m0, m1)
+        self._cnodes = np.concatenate([self._cnodes, new])
+        dofs = np.empty(2 * m1, dtype=np.int64)
+        dofs[0::2] = 2 * self._cnodes
+        dofs[1::2] = 2 * self._cnodes + 1
+        n2 = self.mesh.n_dofs
+        batch = 8
+        for b0 in range(0, new.size, batch):
+            part = new[b0 : b0 + batch]
+            cols = np.zeros((n2, 2 * part.size))
+            k = np.arange(part.size)
+            cols[2 * part, 2 * k] = 1.0
+            cols[2 * part + 1, 2 * k + 1] = 1.0
+            du = np.asarray(self.model.solve_static(cols))[dofs]  # (2 m1, 2 b)
+            self._cstore[m0 + b0 + k, : 2 * m1] = du.reshape(2 * m1, part.size, 2).transpose(
+                1, 0, 2)
+        nn = m1 - m0
+        if m0:
+            x = self._cstore[m0:m1, : 2 * m0].reshape(nn, m0, 2, 2)
+            self._cstore[:m0, 2 * m0 : 2 * m1] = x.transpose(1, 0, 3, 2).reshape(m0, 2 * nn, 2)
+        return True
 
     def dense_compliance(self) -> np.ndarray | None:
         """Per-node static responses ``G[i, :, a]`` (n, 2n, 2) [m/N] of every node, or None.
@@ -540,29 +594,42 @@ class NeedleSimulator:
         return self._store_du
 
     def corridor_nodes(self, points: np.ndarray, radius: float) -> np.ndarray:
-        """Free nodes within ``radius`` [m] of any of ``points`` (k, 2) [m], sorted."""
+        """Free nodes of the elements within ``radius`` [m] of any of ``points`` (k, 2) [m].
+
+        The disks are sampled on a 9 x 9 grid (and the nodes within ``radius`` added), so an
+        element a needle force or a deformation gradient there reads is included.
+        """
+        pts = np.atleast_2d(np.asarray(points, dtype=float))
+        radius = max(float(radius), 0.0)
+        g = np.linspace(-1.0, 1.0, 9)
+        gy, gz = np.meshgrid(g, g)
+        inside = gy * gy + gz * gz <= 1.0
+        offsets = radius * np.column_stack([gy[inside], gz[inside]])
+        cloud = (pts[:, None, :] + offsets[None, :, :]).reshape(-1, 2)
+        elem, _ = self.locator.locate(cloud)
+        nodes = self.mesh.elements[np.unique(elem[elem >= 0])].reshape(-1)
         if self._node_tree is None:
             self._node_tree = scipy.spatial.cKDTree(self.mesh.nodes)
-        hits = self._node_tree.query_ball_point(np.atleast_2d(points), r=radius)
-        if len(hits) == 0:
-            return np.zeros(0, dtype=np.int64)
-        nodes = np.unique(np.concatenate([np.asarray(h, dtype=np.int64) for h in hits]))
+        hits = self._node_tree.query_ball_point(pts, r=radius)
+        near = [np.asarray(h, dtype=np.int64) for h in hits]
+        nodes = np.unique(np.concatenate([nodes.astype(np.int64), *near]))
         return nodes[~self.mesh.fixed_nodes[nodes]]
 
-    def rigid_arc(self, plan: InsertionPlan, entry: np.ndarray, s_entry: float) -> np.ndarray:
-        """The rigid-tissue channel of ``plan`` from ``entry`` (k, 2) [m]: the cut polygon.
+    def rigid_arc(self, theta: float, sign: int, start: np.ndarray, length: float) -> np.ndarray:
+        """The rigid-tissue channel (k, 2) [m] cut from ``start`` along ``direction(theta)``.
 
-        Each cut turns the channel by the deflection angle toward the bevel and adds one cut
-        step; it is where a needle in undeformed tissue would go (used to pick the columns a
-        large model computes before a compiled run).
+        Each cut turns the channel by the deflection angle toward the bevel (``sign`` +1
+        left, -1 right) and adds one cut step, for ``length`` [m]: where a needle in
+        undeformed tissue would go (used to pick the columns a large model computes before a
+        compiled run).
         """
         needle = self.needle
-        n_cuts = max(int(math.ceil((plan.depth - s_entry) / needle.cut_step)), 0)
-        angles = bevel_sign(plan.bevel) * needle.deflection_angle * np.arange(1, n_cuts + 1)
-        q = direction(plan.theta)
+        n_cuts = max(int(math.ceil(length / needle.cut_step)), 0)
+        angles = sign * needle.deflection_angle * np.arange(1, n_cuts + 1)
+        q = direction(theta)
         c, s = np.cos(angles), np.sin(angles)
         steps = needle.cut_step * np.column_stack([q[0] * c + q[1] * s, q[1] * c - q[0] * s])
-        return np.vstack([entry[None, :], entry + np.cumsum(steps, axis=0)])
+        return np.vstack([start[None, :], start + np.cumsum(steps, axis=0)])
 
     # -- pieces -------------------------------------------------------------------------------
     def _check_cut_segment(self, a: np.ndarray, b: np.ndarray):
@@ -772,35 +839,61 @@ class _InsertionRun:
         if early is not None:
             return early
         sim = self.sim
-        entry = self.path[self.entry_index]
-        if sim.dense_compliance() is None:
-            arc = sim.rigid_arc(self.plan, entry, self.s_entry)
-            near = sim.corridor_nodes(arc, float(self.needle.contact_radius)
-                                      + sim.corridor_margin)
-            if not sim._ensure_columns(near, reset_allowed=True):
+        entry = np.asarray(self.path[self.entry_index], dtype=float)
+        dense = sim.dense_compliance() is not None
+        reach = float(self.needle.contact_radius) + sim.corridor_margin
+        if not dense:
+            arc = sim.rigid_arc(self.plan.theta, self.sign, entry, self.plan.depth - self.s_entry)
+            if not sim._ensure_rows(sim.corridor_nodes(arc, reach)):
                 return None
         params = self.kernel_params()
-        start = KernelStart(p0=self.p0, q0=self.q0, entry=np.asarray(entry, dtype=float),
-                            entry_in=self.entry_in, s_entry=float(self.s_entry),
-                            depth=float(self.plan.depth))
+        start = KernelStart(p0=self.p0, q0=self.q0, entry=entry, entry_in=self.entry_in,
+                            s_entry=float(self.s_entry), depth=float(self.plan.depth))
         sim.last_passes = 0
         while True:
             sim.last_passes += 1
-            out = run_quasi_static(sim.kernel_mesh, params, start, sim._store_du,
-                                   sim._store_slot)
+            if dense:
+                out = run_quasi_static(sim.kernel_mesh, params, start, sim._store_du,
+                                       sim._store_slot, 2 * sim.mesh.n_nodes)
+            else:
+                out = run_quasi_static(sim.kernel_mesh, params, start, sim._cstore, sim._cslot,
+                                       2 * sim._cnodes.size)
             if out.status != NEED_COLUMNS:
                 break
-            pts = sim.mesh.nodes[out.missing]
-            near = np.union1d(out.missing, sim.corridor_nodes(pts, sim.fetch_radius))
-            if not sim._ensure_columns(near, reset_allowed=False):
+            if dense or sim.last_passes > MAX_COMPILED_PASSES:
                 return None
+            # the needle left the corridor: the missing node's neighbourhood and the rest of
+            # the rigid-tissue arc from where the tip is now
+            tip = out.path[-1]
+            if len(out.path) > 1:
+                dy, dz = out.path[-1] - out.path[-2]
+            else:
+                dy, dz = self.q0
+            ahead = sim.rigid_arc(math.atan2(dy, dz), self.sign, tip,
+                                  max(self.plan.depth - float(out.s[-1]), 0.0))
+            need = np.concatenate([sim.corridor_nodes(sim.mesh.nodes[out.missing],
+                                                      sim.fetch_radius),
+                                   sim.corridor_nodes(ahead, reach), out.missing])
+            if not sim._ensure_rows(need):
+                return None
+        u = out.u
+        umax = float(out.umax)
+        if not dense:
+            # the whole field of the checked state, checked whole
+            u = np.asarray(sim.model.solve_static(out.force))
+            km = sim.kernel_mesh
+            why, full_umax = divergence_reason(km.nodes, km.elements, u, sim._all_rows,
+                                               km.fixed_nodes, km.scale)
+            if why:
+                return None
+            umax = max(umax, float(full_umax))
         self.path = self.path[: self.entry_index] + list(out.path)
         self.svals = self.svals[: self.entry_index] + list(out.s)
         self.n_channel = len(out.path)
         self.channel_x, self.channel_nodes = out.path, out.channel_nodes
         self.channel_bary = out.channel_bary
-        self.u_full = out.u
-        self.umax = float(out.umax)
+        self.u_full = u
+        self.umax = umax
         self.tip_force_hist = list(out.tip_force)
         self.n_stuck_hist = list(out.n_stuck)
         self.n_slip_hist = list(out.n_slipping)
@@ -995,7 +1088,8 @@ class _InsertionRun:
         if check:
             km = sim.kernel_mesh
             why, frame_umax = divergence_reason(km.nodes, km.elements,
-                                                np.ascontiguousarray(u_full), km.scale)
+                                                np.ascontiguousarray(u_full), sim._all_rows,
+                                                km.fixed_nodes, km.scale)
             if why:
                 self.status, self.message = InsertionStatus.DIVERGED, DIVERGED_REASONS[int(why)]
             if self.status is InsertionStatus.DIVERGED:

@@ -16,12 +16,18 @@ same functions from Python:
   force solve (:mod:`.needle_coupling`).
 
 The compiled run holds the tissue's static compliance as per-node response columns
-``store[store_slot[i], :, a]`` (the displacement under a unit force on node ``i`` along axis
-``a``), filled on demand by the simulator from one sparse factorization: when a needle point
-needs a node whose column is not in the store, the run returns :data:`NEED_COLUMNS` with the
-missing nodes, and the simulator computes them and runs again (the run is deterministic, so
-the answer does not depend on how many passes it took). ``test_insertion_fast.py`` checks that
-both runs give the same path, depths, displacement and statuses to round-off.
+restricted to a set of *rows*: ``store[store_slot[i], 2 * store_slot[j] + b, a]`` is the
+displacement of node ``j`` along ``b`` under a unit force on node ``i`` along ``a``. For a
+small model every node is a row (the dense compliance, ``store_slot[i] = i``); for a large one
+the rows are the nodes the needle touches (its corridor), filled on demand by the simulator
+from one sparse factorization. Fixed nodes without a row have zero displacement. When the run
+needs a free node that has no row (a force point, a channel point or the tip's disk), it
+returns :data:`NEED_COLUMNS` with the node, and the simulator adds it (and its neighbourhood)
+and runs again: the run is deterministic, so the answer does not depend on how many passes it
+took. The per-frame divergence checks read the rows; the simulator checks the final field
+of a large model whole (from the returned nodal forces, one sparse solve).
+``test_insertion_fast.py`` checks that both runs give the same path, depths, displacement and
+statuses to round-off.
 
 Status codes: :attr:`.paths.InsertionStatus.code`; divergence reasons:
 :data:`.paths.DIVERGED_REASONS`.
@@ -114,6 +120,8 @@ class KernelResult(NamedTuple):
     n_slipping: np.ndarray  # (steps,)
     cuts: int
     missing: np.ndarray  # nodes whose response columns the store lacks (NEED_COLUMNS)
+    force: np.ndarray  # (2n,) nodal needle forces of the checked state ``u`` [N]
+    n_rows_used: int  # rows of the store the run read (2 per node)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -279,27 +287,46 @@ def cut_segment_end(ay, az, dy, dz, mesh):
 
 
 @numba.njit(cache=True)
-def divergence_reason(nodes, elements, u, scale):
-    """The divergence checks of a frame's field ``u`` (2n,) [m].
+def divergence_reason(nodes, elements, u, rows, fixed_nodes, scale):
+    """The divergence checks of a frame's displacement ``u`` [m], held on ``rows``.
+
+    Node ``i``'s displacement is ``u[2 * rows[i] : 2 * rows[i] + 2]``; a node without a row
+    (``rows[i] < 0``) has zero displacement if fixed, else is unknown (the elements touching it
+    are not checked). A full field ``u`` (2n,) has ``rows = arange(n)``.
 
     Returns ``(reason, umax)``: reason 3 when the largest nodal displacement is not finite or
     exceeds ``scale`` [m], 2 when an element is inverted (deformed signed area <= 0), else 0.
     """
     umax = 0.0
-    for i in range(u.shape[0] // 2):
-        m = math.hypot(u[2 * i], u[2 * i + 1])
+    for i in range(rows.shape[0]):
+        r = rows[i]
+        if r < 0:
+            continue
+        m = math.hypot(u[2 * r], u[2 * r + 1])
         if m > umax or not np.isfinite(m):
             umax = m
     if not np.isfinite(umax) or umax > scale:
         return 3, umax
+    x = np.empty((3, 2))
     for e in range(elements.shape[0]):
-        i, j, k = elements[e, 0], elements[e, 1], elements[e, 2]
-        ay = nodes[i, 0] + u[2 * i]
-        az = nodes[i, 1] + u[2 * i + 1]
-        by = nodes[j, 0] + u[2 * j] - ay
-        bz = nodes[j, 1] + u[2 * j + 1] - az
-        cy = nodes[k, 0] + u[2 * k] - ay
-        cz = nodes[k, 1] + u[2 * k + 1] - az
+        known = True
+        for a in range(3):
+            node = elements[e, a]
+            r = rows[node]
+            if r >= 0:
+                x[a, 0] = nodes[node, 0] + u[2 * r]
+                x[a, 1] = nodes[node, 1] + u[2 * r + 1]
+            elif fixed_nodes[node]:
+                x[a, 0] = nodes[node, 0]
+                x[a, 1] = nodes[node, 1]
+            else:
+                known = False
+        if not known:
+            continue
+        by = x[1, 0] - x[0, 0]
+        bz = x[1, 1] - x[0, 1]
+        cy = x[2, 0] - x[0, 0]
+        cz = x[2, 1] - x[0, 1]
         if 0.5 * (by * cz - bz * cy) <= 0.0:
             return 2, umax
     return 0, umax
@@ -351,8 +378,12 @@ def _fill_slot(k, idx, w, path_index, dir_y, dir_z, s_idx, s_w, s_du, s_C, s_S, 
                     cjk = 0.0
                     ckj = 0.0
                     for p in range(W):
-                        cjk += s_w[j, p] * s_du[k, 2 * s_idx[j, p] + a, b]
-                        ckj += s_w[k, p] * s_du[j, 2 * s_idx[k, p] + a, b]
+                        rj = store_slot[s_idx[j, p]]
+                        rk = store_slot[s_idx[k, p]]
+                        if s_w[j, p] != 0.0 and rj >= 0:
+                            cjk += s_w[j, p] * s_du[k, 2 * rj + a, b]
+                        if s_w[k, p] != 0.0 and rk >= 0:
+                            ckj += s_w[k, p] * s_du[j, 2 * rk + a, b]
                     s_C[j, k, a, b] = cjk
                     s_C[k, j, a, b] = ckj
     s_dir[k, 0], s_dir[k, 1] = dir_y, dir_z
@@ -411,19 +442,27 @@ def _accumulate_response(s_du, k, idx, w, fixed_nodes, store, store_slot):
 
 
 @numba.njit(cache=True)
-def _nodal_u(node, act, Fy, Fz, s_du):
-    """Displacement of one node under the slot forces (Fy, Fz) of the active slots."""
+def _nodal_u(node, act, Fy, Fz, s_du, store_slot, fixed_nodes, miss):
+    """Displacement of one node under the slot forces (Fy, Fz) of the active slots.
+
+    A node without a row is at rest if fixed; a free one is recorded in ``miss[0]``.
+    """
+    row = store_slot[node]
+    if row < 0:
+        if not fixed_nodes[node]:
+            miss[0] = node
+        return 0.0, 0.0
     uy = 0.0
     uz = 0.0
     for r in range(act.shape[0]):
         a_ = act[r]
-        uy += s_du[a_, 2 * node, 0] * Fy[r] + s_du[a_, 2 * node, 1] * Fz[r]
-        uz += s_du[a_, 2 * node + 1, 0] * Fy[r] + s_du[a_, 2 * node + 1, 1] * Fz[r]
+        uy += s_du[a_, 2 * row, 0] * Fy[r] + s_du[a_, 2 * row, 1] * Fz[r]
+        uz += s_du[a_, 2 * row + 1, 0] * Fy[r] + s_du[a_, 2 * row + 1, 1] * Fz[r]
     return uy, uz
 
 
 @numba.njit(cache=True)
-def _slot_deformation_gradient(py, pz, act, Fy, Fz, s_du, mesh, radius):
+def _slot_deformation_gradient(py, pz, act, Fy, Fz, s_du, mesh, radius, store_slot, miss):
     """:func:`disk_gradient` at ``(py, pz)`` under the slot forces (nodal values only)."""
     nq = mesh.disk_offsets.shape[0] if radius > 0 else 1
     elem = np.empty(nq, dtype=np.int64)
@@ -433,8 +472,9 @@ def _slot_deformation_gradient(py, pz, act, Fy, Fz, s_du, mesh, radius):
     for q in range(nq):
         if elem[q] >= 0:
             for i in range(3):
-                u_disk[q, i, 0], u_disk[q, i, 1] = _nodal_u(mesh.elements[elem[q], i], act, Fy,
-                                                            Fz, s_du)
+                u_disk[q, i, 0], u_disk[q, i, 1] = _nodal_u(
+                    mesh.elements[elem[q], i], act, Fy, Fz, s_du, store_slot, mesh.fixed_nodes,
+                    miss)
     return disk_gradient(elem, wq, total, u_disk, mesh.grad)
 
 
@@ -453,7 +493,8 @@ def _refresh_coupling(k, active, dirs, C, S):
 
 
 @numba.njit(cache=True)
-def _gap_forces(ch_x, ch_nodes, ch_bary, n_ch, act, Fy, Fz, s_du, p0):
+def _gap_forces(ch_x, ch_nodes, ch_bary, n_ch, act, Fy, Fz, s_du, p0, store_slot, fixed_nodes,
+                miss):
     """Needle length [m] from p0 to the channel end in the world frame.
 
     The displacement is evaluated from the slot forces at the channel points' nodes only.
@@ -464,7 +505,7 @@ def _gap_forces(ch_x, ch_nodes, ch_bary, n_ch, act, Fy, Fz, s_du, p0):
         y = ch_x[c, 0]
         z = ch_x[c, 1]
         for a in range(3):
-            uy, uz = _nodal_u(ch_nodes[c, a], act, Fy, Fz, s_du)
+            uy, uz = _nodal_u(ch_nodes[c, a], act, Fy, Fz, s_du, store_slot, fixed_nodes, miss)
             y += ch_bary[c, a] * uy
             z += ch_bary[c, a] * uz
         length += math.hypot(y - py, z - pz)
@@ -528,7 +569,7 @@ def _grow_slots(s_idx, s_w, s_du, s_C, s_S, s_dir, s_slip, s_uprev, s_target, s_
 # the compiled quasi-static run
 # ---------------------------------------------------------------------------------------------
 @numba.njit(cache=True)
-def run_quasi_static(mesh, params, start, store, store_slot):  # noqa: C901 - one algorithm
+def run_quasi_static(mesh, params, start, store, store_slot, n_rows):  # noqa: C901
     """Run one quasi-static insertion from its entry point.
 
     Parameters
@@ -536,18 +577,21 @@ def run_quasi_static(mesh, params, start, store, store_slot):  # noqa: C901 - on
     mesh : KernelMesh
     params : KernelParams
     start : KernelStart
-    store : ndarray (m, 2n, 2)
-        Per-node static response columns [m/N].
+    store : ndarray (m, >= n_rows, 2)
+        Per-node static response columns [m/N] on the rows (see the module docstring).
     store_slot : ndarray (n,)
-        Row of each node's column in ``store`` (-1: not computed).
+        Slot of each node's column and rows in ``store`` (-1: none).
+    n_rows : int
+        Rows in use (twice the nodes with a slot).
 
     Returns
     -------
     KernelResult
     """
     p = params
-    nodes, elements = mesh.nodes, mesh.elements
-    n2 = 2 * nodes.shape[0]
+    nodes, elements, fixed = mesh.nodes, mesh.elements, mesh.fixed_nodes
+    n2 = n_rows
+    n2_full = 2 * nodes.shape[0]
     radius = p.contact_radius
     W = 3 * (mesh.disk_offsets.shape[0] if radius > 0 else 1)
     p0 = start.p0
@@ -590,6 +634,8 @@ def run_quasi_static(mesh, params, start, store, store_slot):  # noqa: C901 - on
     status = _COMPLETED
     reason = 0
     missing = np.zeros(0, dtype=np.int64)
+    miss = np.full(1, -1, dtype=np.int64)
+    force_good = np.zeros(n2_full)
 
     # channel point 0: the entry
     e0, b0, b1, b2 = locate_point(entry_in[0], entry_in[1], mesh.loc)
@@ -609,19 +655,19 @@ def run_quasi_static(mesh, params, start, store, store_slot):  # noqa: C901 - on
         return KernelResult(_LEFT, REASON_ENTRY_CANNOT_CARRY, ch_x[:n_ch].copy(),
                             ch_s[:n_ch].copy(), ch_nodes[:n_ch].copy(), ch_bary[:n_ch].copy(),
                             u_full, umax, h_tip[:0].copy(), h_stuck[:0].copy(),
-                            h_slip[:0].copy(), cuts, missing)
-    missing = _missing_columns(tmp_idx, tmp_w, mesh.fixed_nodes, store_slot)
+                            h_slip[:0].copy(), cuts, missing, force_good, n2)
+    missing = _missing_columns(tmp_idx, tmp_w, fixed, store_slot)
     if missing.shape[0]:
         return KernelResult(NEED_COLUMNS, 0, ch_x[:n_ch].copy(), ch_s[:n_ch].copy(),
                             ch_nodes[:n_ch].copy(), ch_bary[:n_ch].copy(), u_full, umax,
                             h_tip[:0].copy(), h_stuck[:0].copy(), h_slip[:0].copy(), cuts,
-                            missing)
+                            missing, force_good, n2)
     free_slots = np.arange(cap - 1, -1, -1)
     n_free = cap
     k = free_slots[n_free - 1]
     n_free -= 1
     _fill_slot(k, tmp_idx, tmp_w, 0, q0y, q0z, s_idx, s_w, s_du, s_C, s_S, s_dir, s_active,
-               s_slip, s_path, mesh.fixed_nodes, store, store_slot)
+               s_slip, s_path, fixed, store, store_slot)
     s_uprev[k, 0] = 0.0
     s_uprev[k, 1] = 0.0
     tip = k
@@ -704,7 +750,10 @@ def run_quasi_static(mesh, params, start, store, store_slot):  # noqa: C901 - on
             Fy_bg[0] = 0.0  # without the tip's own load
             Fz_bg[0] = 0.0
             xt_y, xt_z = ch_x[n_ch - 1, 0], ch_x[n_ch - 1, 1]
-            F = _slot_deformation_gradient(xt_y, xt_z, act, Fy_bg, Fz_bg, s_du, mesh, radius)
+            F = _slot_deformation_gradient(xt_y, xt_z, act, Fy_bg, Fz_bg, s_du, mesh, radius,
+                                           store_slot, miss)
+            if miss[0] >= 0:
+                break
             dXy, dXz = material_cut(F, tip_dir_y, tip_dir_z, p.sign, p.theta_d, p.cut_step)
             xn_y, xn_z = xt_y + dXy, xt_z + dXz
             dl = math.sqrt(dXy * dXy + dXz * dXz)
@@ -727,12 +776,13 @@ def run_quasi_static(mesh, params, start, store, store_slot):  # noqa: C901 - on
                 break
             ok = embed_force_point(xn_y, xn_z, mesh, radius, tmp_idx, tmp_w)
             if ok:
-                missing = _missing_columns(tmp_idx, tmp_w, mesh.fixed_nodes, store_slot)
+                missing = _missing_columns(tmp_idx, tmp_w, fixed, store_slot)
                 if missing.shape[0]:
-                    return KernelResult(NEED_COLUMNS, 0, ch_x[:n_ch].copy(), ch_s[:n_ch].copy(),
-                                        ch_nodes[:n_ch].copy(), ch_bary[:n_ch].copy(), u_full,
-                                        umax, h_tip[:0].copy(), h_stuck[:0].copy(),
-                                        h_slip[:0].copy(), cuts, missing)
+                    return KernelResult(NEED_COLUMNS, 0, ch_x[:n_ch].copy(),
+                                        ch_s[:n_ch].copy(), ch_nodes[:n_ch].copy(),
+                                        ch_bary[:n_ch].copy(), u_full, umax, h_tip[:0].copy(),
+                                        h_stuck[:0].copy(), h_slip[:0].copy(), cuts, missing,
+                                        force_good, n2)
             if n_ch == ch_x.shape[0]:
                 ch_x, ch_s, ch_arc, ch_nodes, ch_bary = _grow_channel(ch_x, ch_s, ch_arc,
                                                                       ch_nodes, ch_bary)
@@ -756,18 +806,21 @@ def run_quasi_static(mesh, params, start, store, store_slot):  # noqa: C901 - on
             k = free_slots[n_free - 1]
             n_free -= 1
             _fill_slot(k, tmp_idx, tmp_w, n_ch - 1, dXy / dl, dXz / dl, s_idx, s_w, s_du, s_C,
-                       s_S, s_dir, s_active, s_slip, s_path, mesh.fixed_nodes, store,
-                       store_slot)
+                       s_S, s_dir, s_active, s_slip, s_path, fixed, store, store_slot)
             # displacement at the new tip and the gap, under this solve's forces (before the
             # old tip's slot is released)
             uy, uz = 0.0, 0.0
             for pp in range(W):
                 if s_w[k, pp] != 0.0:
-                    ny, nz = _nodal_u(s_idx[k, pp], act, Fy, Fz, s_du)
+                    ny, nz = _nodal_u(s_idx[k, pp], act, Fy, Fz, s_du, store_slot, fixed,
+                                      miss)
                     uy += s_w[k, pp] * ny
                     uz += s_w[k, pp] * nz
             s_uprev[k, 0], s_uprev[k, 1] = uy, uz
-            gap = _gap_forces(ch_x, ch_nodes, ch_bary, n_ch, act, Fy, Fz, s_du, p0) - depth
+            gap = _gap_forces(ch_x, ch_nodes, ch_bary, n_ch, act, Fy, Fz, s_du, p0, store_slot,
+                              fixed, miss) - depth
+            if miss[0] >= 0:
+                break
             cuts += 1
             n_cut_frame += 1
             s_uprev[old, 0], s_uprev[old, 1] = u_pts[0, 0], u_pts[0, 1]
@@ -794,6 +847,8 @@ def run_quasi_static(mesh, params, start, store, store_slot):  # noqa: C901 - on
                 n_free += 1
             tip = k
             tip_dir_y, tip_dir_z = dXy / dl, dXz / dl
+        if miss[0] >= 0:
+            break
         if status == _DIVERGED and (reason == 1 or reason == 4):
             u_full = u_good
             break
@@ -820,14 +875,18 @@ def run_quasi_static(mesh, params, start, store, store_slot):  # noqa: C901 - on
         for r in range(J):
             Fy[r] = f[r] * D[r, 0]
             Fz[r] = f[r] * D[r, 1]
-        gap = _gap_forces(ch_x, ch_nodes, ch_bary, n_ch, act, Fy, Fz, s_du, p0) - depth
+        gap = _gap_forces(ch_x, ch_nodes, ch_bary, n_ch, act, Fy, Fz, s_du, p0, store_slot,
+                          fixed, miss) - depth
+        if miss[0] >= 0:
+            break
         if check_every_k(_frame, n_frames, p.check_every) or stop:
             u_new = np.zeros(n2)
             for r in range(J):
                 a_ = act[r]
                 for i in range(n2):
                     u_new[i] += s_du[a_, i, 0] * Fy[r] + s_du[a_, i, 1] * Fz[r]
-            why, frame_umax = divergence_reason(nodes, elements, u_new, mesh.scale)
+            why, frame_umax = divergence_reason(nodes, elements, u_new, store_slot, fixed,
+                                                mesh.scale)
             if why:
                 status, reason = _DIVERGED, why
             if status == _DIVERGED:
@@ -836,6 +895,13 @@ def run_quasi_static(mesh, params, start, store, store_slot):  # noqa: C901 - on
                 umax = max(umax, frame_umax)
                 u_full = u_new
                 u_good = u_new
+                force_good = np.zeros(n2_full)
+                for r in range(J):
+                    a_ = act[r]
+                    for pp in range(W):
+                        node = s_idx[a_, pp]
+                        force_good[2 * node] += s_w[a_, pp] * Fy[r]
+                        force_good[2 * node + 1] += s_w[a_, pp] * Fz[r]
         if steps == h_tip.shape[0]:
             h_tip = np.concatenate((h_tip, np.zeros(steps)))
             h_stuck = np.concatenate((h_stuck, np.zeros(steps, dtype=np.int64)))
@@ -846,7 +912,13 @@ def run_quasi_static(mesh, params, start, store, store_slot):  # noqa: C901 - on
         steps += 1
         if stop or status == _DIVERGED:
             break
+    if miss[0] >= 0:
+        missing = miss.copy()
+        return KernelResult(NEED_COLUMNS, 0, ch_x[:n_ch].copy(), ch_s[:n_ch].copy(),
+                            ch_nodes[:n_ch].copy(), ch_bary[:n_ch].copy(), u_full, umax,
+                            h_tip[:0].copy(), h_stuck[:0].copy(), h_slip[:0].copy(), cuts,
+                            missing, force_good, n2)
     return KernelResult(status, reason, ch_x[:n_ch].copy(), ch_s[:n_ch].copy(),
                         ch_nodes[:n_ch].copy(), ch_bary[:n_ch].copy(), u_full, umax,
                         h_tip[:steps].copy(), h_stuck[:steps].copy(), h_slip[:steps].copy(),
-                        cuts, missing[:0].copy())
+                        cuts, missing[:0].copy(), force_good, n2)

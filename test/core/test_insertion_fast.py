@@ -66,3 +66,82 @@ def test_compiled_run_is_used_only_where_it_applies():
     big.dense_max_dofs = 10
     assert big.dense_compliance() is None
     assert big.simulate(plan).status is InsertionStatus.COMPLETED
+
+
+def large(sim):
+    """The simulator with its dense-compliance limit below its size (columns on demand)."""
+    sim.dense_max_dofs = 10
+    return sim
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_compiled_run_of_a_large_model_equals_the_reference(name):
+    """Columns only for the nodes the needle touches: the same insertion to round-off."""
+    changes, plan = CASES[name]
+    sim = large(simulator(make_scene(**changes)))
+    fast = sim.simulate(plan)
+    assert sim.dense_compliance() is None and sim.last_passes >= 1
+    assert 0 < sim._cnodes.size < sim.mesh.n_nodes
+    sim.use_compiled = False
+    ref = sim.simulate(plan)
+    assert fast.status is ref.status, (fast.message, ref.message)
+    assert fast.message == ref.message
+    assert fast.cuts == ref.cuts and fast.steps == ref.steps
+    np.testing.assert_allclose(fast.path, ref.path, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(fast.s, ref.s, rtol=0, atol=1e-12)
+    scale = max(float(np.abs(ref.displacement).max()), 1e-12)
+    np.testing.assert_allclose(fast.displacement, ref.displacement, rtol=0, atol=1e-9 * scale)
+    np.testing.assert_allclose(fast.tip_force, ref.tip_force, rtol=1e-9, atol=1e-12)
+    np.testing.assert_array_equal(fast.n_stuck, ref.n_stuck)
+    np.testing.assert_array_equal(fast.n_slipping, ref.n_slipping)
+    assert fast.max_displacement == pytest.approx(ref.max_displacement, rel=1e-9, abs=1e-15)
+    np.testing.assert_allclose(fast.needle_world, ref.needle_world, rtol=0, atol=1e-12)
+
+
+def test_columns_found_outside_the_corridor_give_the_same_insertion():
+    """A run that leaves its corridor adds the columns it missed and runs again."""
+    plan = CASES["default friction"][1]
+    wide = large(simulator(make_scene()))
+    one = wide.simulate(plan)
+    narrow = large(simulator(make_scene()))
+    narrow.corridor_margin = -narrow.needle.contact_radius  # the arc's own nodes only
+    narrow.fetch_radius = 1e-4  # and only the missed node's elements
+    again = narrow.simulate(plan)
+    assert narrow.last_passes > 1 and wide.last_passes == 1
+    assert again.status is one.status and again.cuts == one.cuts
+    np.testing.assert_allclose(again.path, one.path, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(again.displacement, one.displacement, rtol=0,
+                               atol=1e-9 * float(np.abs(one.displacement).max()))
+
+
+def test_compliance_store_is_symmetric_and_matches_direct_solves():
+    """The row store holds K^-1 on the corridor's DOFs (rows filled by symmetry)."""
+    sim = large(simulator(make_scene()))
+    sim.simulate(CASES["default friction"][1])
+    nodes = sim._cnodes
+    m = nodes.size
+    G = sim._cstore[:m, : 2 * m].reshape(m, m, 2, 2)  # [i, j, b, a]: u_b(j) per f_a(i)
+    # symmetry of the compliance: u_b(j) per f_a(i) == u_a(i) per f_b(j)
+    np.testing.assert_allclose(G, G.transpose(1, 0, 3, 2), rtol=1e-10,
+                               atol=1e-12 * np.abs(G).max())
+    pick = nodes[[0, m // 2, m - 1]]
+    cols = np.zeros((sim.mesh.n_dofs, 2 * pick.size))
+    for k, node in enumerate(pick):
+        cols[2 * node, 2 * k] = cols[2 * node + 1, 2 * k + 1] = 1.0
+    direct = sim.model.solve_static(cols)
+    dofs = np.stack([2 * nodes, 2 * nodes + 1], axis=1).reshape(-1)
+    for k, node in enumerate(pick):
+        slot = sim._cslot[node]
+        np.testing.assert_allclose(sim._cstore[slot, : 2 * m], direct[dofs, 2 * k : 2 * k + 2],
+                                   rtol=1e-10, atol=1e-12 * np.abs(direct).max())
+
+
+def test_a_store_too_small_for_one_run_falls_back_to_the_reference():
+    plan = CASES["default friction"][1]
+    sim = large(simulator(make_scene()))
+    sim.response_cache_bytes = 4096
+    out = sim.simulate(plan)
+    sim.use_compiled = False
+    ref = sim.simulate(plan)
+    assert out.status is ref.status and out.cuts == ref.cuts
+    np.testing.assert_allclose(out.path, ref.path, rtol=0, atol=1e-12)
