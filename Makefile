@@ -1,6 +1,7 @@
 # needle_planner — two commands: `make demo` and `make test` (both set everything up first).
 #
 #   make setup   .venv from PyPI (pinned by constraints.txt) + colcon build of msg_defs/ and .
+#                + the numba kernels compiled into .numba_cache/ (first plan in seconds)
 #   make test    setup, then the whole test suite (pytest test/)
 #   make demo    setup, then both ROS 2 nodes + a client on the default scene (PNG in out/)
 #   make lint    ruff over the tree
@@ -35,8 +36,10 @@ BUILD_INPUTS := $(shell find msg_defs -type f -not -name '*~') package.xml setup
 # conftest and the demo (needle_planner/nodes/dds_isolation.py).
 export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
 # numba checks only a cached function's own file, not the kernels it calls from other modules:
-# the cache lives in a directory keyed on the core's sources, so an edit anywhere recompiles.
-export NUMBA_CACHE_DIR := $(CURDIR)/.numba_cache/$(shell cat needle_planner/core/*.py | sha256sum | cut -c1-12)
+# the cache lives in a directory keyed on the core's sources (scripts/numba_cache_dir.sh, the
+# rule scripts/env.sh uses too), so an edit anywhere recompiles; `setup` fills it.
+export NUMBA_CACHE_DIR ?= $(shell scripts/numba_cache_dir.sh)
+KERNEL_STAMP := $(STAMPS)/kernels-$(notdir $(NUMBA_CACHE_DIR))
 export PYTHONNOUSERSITE := 1
 export PIP_DISABLE_PIP_VERSION_CHECK := 1
 export PYTHON
@@ -54,7 +57,7 @@ PYTEST_ARGS ?=
 
 .PHONY: setup venv build test demo lint clean
 
-setup: $(BUILD_STAMP)
+setup: $(BUILD_STAMP) $(KERNEL_STAMP)
 
 venv: $(VENV_STAMP)
 
@@ -66,6 +69,13 @@ $(VENV_STAMP): $(REQUIREMENTS)
 
 $(BUILD_STAMP): $(VENV_STAMP) $(BUILD_INPUTS)
 	scripts/build.sh
+	touch $@
+
+# compile the numba kernels once per core version, so the first plan or node start after
+# `make setup` loads them instead of compiling (see scripts/warm_kernels.py)
+$(KERNEL_STAMP): $(BUILD_STAMP)
+	$(RUN) python scripts/warm_kernels.py
+	rm -f $(STAMPS)/kernels-*
 	touch $@
 
 test: setup

@@ -25,13 +25,20 @@
   <exec_depend>ament_index_python</exec_depend>
   <exec_depend>launch</exec_depend>
   <exec_depend>launch_ros</exec_depend>
+  <!-- rosdep keys checked against ros/rosdistro rosdep/python.yaml (2026-12): each resolves
+       on Ubuntu 24.04 (Jazzy) and later, to the apt package of the same name except
+       python3-triangle-pip (a pip key: Shewchuk's Triangle bindings are on PyPI only) and
+       python3-pil (apt python3-pil: Pillow); llvmlite comes with python3-numba.
+       Apt's numba may lag the numpy it is built for; the tested versions are the PyPI pins
+       of constraints.txt (`make setup` installs them in .venv; see docs/ros_interfaces.md). -->
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-numba</exec_depend>
   <exec_depend>python3-shapely</exec_depend>
+  <exec_depend>python3-triangle-pip</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
-  <!-- Jonathan Shewchuk's Triangle bindings are on PyPI only (pip: triangle). -->
+  <exec_depend>python3-pil</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
   <test_depend>python3-hypothesis</test_depend>

@@ -11,10 +11,14 @@ export PATH="$VENV/bin:$PATH"
 export AMENT_PREFIX_PATH="$VENV${AMENT_PREFIX_PATH:+:$AMENT_PREFIX_PATH}"
 export CMAKE_PREFIX_PATH="$VENV${CMAKE_PREFIX_PATH:+:$CMAKE_PREFIX_PATH}"
 export PYTHONNOUSERSITE=1
-exec "$VENV/bin/colcon" --log-base log build \
+"$VENV/bin/colcon" --log-base log build \
     --paths msg_defs . \
     --build-base build --install-base install \
     --symlink-install \
     --event-handlers console_cohesion- console_direct- status- summary+ \
     --cmake-args -DPython3_EXECUTABLE="$VENV/bin/python" -DBUILD_TESTING=OFF \
     "$@"
+# `needle-planner` on PATH after `source scripts/env.sh` (which adds install/needle_planner/bin),
+# without the nodes' executables (`ros2 run` finds those in lib/needle_planner).
+mkdir -p install/needle_planner/bin
+ln -sfn ../lib/needle_planner/needle-planner install/needle_planner/bin/needle-planner

@@ -7,7 +7,8 @@
 # - DDS kept on this machine (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST) unless the caller set a
 #   range; ROS_DOMAIN_ID is left to the caller (tests and the demo keep the caller's, or claim a
 #   free one per run when unset, see needle_planner/nodes/dds_isolation.py);
-# - numba's on-disk cache inside the tree (.numba_cache/, ignored by git).
+# - numba's on-disk cache inside the tree (.numba_cache/<hash>, ignored by git);
+# - `needle-planner` on PATH (install/needle_planner/bin, made by scripts/build.sh).
 _np_root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 _np_venv="${VENV:-$_np_root/.venv}"
 export PATH="$_np_venv/bin:$PATH"
@@ -28,10 +29,16 @@ if [[ -f "$_np_root/install/local_setup.bash" ]]; then
     unset _np_had_u
 fi
 export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"
-# keyed on the core's sources: numba does not notice edits to kernels called across modules
+# keyed on the core's sources (scripts/numba_cache_dir.sh): numba does not notice edits to
+# kernels called across modules; `make setup` compiles the kernels into this directory
 if [[ -z "${NUMBA_CACHE_DIR:-}" ]]; then
-    NUMBA_CACHE_DIR="$_np_root/.numba_cache/$(cat "$_np_root"/needle_planner/core/*.py | sha256sum | cut -c1-12)"
+    NUMBA_CACHE_DIR="$(bash "$_np_root/scripts/numba_cache_dir.sh")"
     export NUMBA_CACHE_DIR
 fi
+# the command-line tool (only it: the nodes run with `ros2 run needle_planner <node>`)
+case ":$PATH:" in
+    *":$_np_root/install/needle_planner/bin:"*) ;;
+    *) export PATH="$_np_root/install/needle_planner/bin:$PATH" ;;
+esac
 export PYTHONNOUSERSITE=1
 unset _np_root _np_venv

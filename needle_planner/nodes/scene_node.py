@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
 from rcl_interfaces.msg import (
     FloatingPointRange,
     ParameterDescriptor,
@@ -60,6 +61,16 @@ def string_param(description: str, read_only: bool = False) -> ParameterDescript
 def bool_param(description: str) -> ParameterDescriptor:
     """Descriptor of a boolean parameter."""
     return ParameterDescriptor(type=ParameterType.PARAMETER_BOOL, description=description)
+
+
+def installed_default_scene() -> Path:
+    """The default scene: from this package's share when it is installed, else the source's."""
+    try:
+        share = Path(get_package_share_directory("needle_planner"))
+    except PackageNotFoundError:
+        return default_scene_path()
+    installed = share / "config" / "scenes" / default_scene_path().name
+    return installed if installed.is_file() else default_scene_path()
 
 
 def client_reason(exc: BaseException) -> str:
@@ -108,7 +119,7 @@ class SceneNode(Node):
             return
         name = str(self.get_parameter("scene_file").value)
         try:
-            path = Path(name) if name else default_scene_path()
+            path = Path(name) if name else installed_default_scene()
             self._scene = load_scene(path)
             t0 = time.perf_counter()
             built = self._build_models()

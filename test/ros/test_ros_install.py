@@ -90,3 +90,48 @@ def test_launch_file_starts_both_installed_executables_with_their_yaml():
     assert {"planner_node", "simulation_node", "planner.yaml", "simulation.yaml"} <= names
     functions = {n.name for n in tree.body if isinstance(n, ast.FunctionDef)}
     assert "generate_launch_description" in functions
+
+
+def test_needle_planner_is_on_path_after_the_readme_set_up(tmp_path):
+    """A fresh shell, `source scripts/env.sh` (README), then `needle-planner` from anywhere."""
+    script = (f"source {ROOT / 'scripts' / 'env.sh'} && cd {tmp_path} && "
+              "command -v needle-planner && needle-planner --help")
+    env = {"HOME": os.environ.get("HOME", "/root"), "PATH": "/usr/bin:/bin"}
+    out = subprocess.run(["bash", "-c", script], env=env, capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr
+    where, rest = out.stdout.split("\n", 1)
+    assert Path(where) == INSTALL / "needle_planner" / "bin" / "needle-planner"
+    assert Path(where).resolve() == (LIB / "needle-planner").resolve()
+    assert "usage: needle-planner" in rest
+
+
+def test_default_scene_of_the_nodes_is_the_installed_share():
+    from needle_planner.nodes.scene_node import installed_default_scene
+
+    path = installed_default_scene()
+    assert path == SHARE / "config" / "scenes" / "prostate_biopsy_axial.yaml"
+    assert path.is_file()
+
+
+#: third-party rosdep keys of package.xml, each checked in ros/rosdistro rosdep/python.yaml to
+#: resolve on Ubuntu 24.04 (apt package of the same name; python3-triangle-pip: pip)
+CHECKED_ROSDEP_KEYS = {
+    "python3-numpy", "python3-scipy", "python3-numba", "python3-shapely",
+    "python3-triangle-pip", "python3-yaml", "python3-matplotlib", "python3-pil",
+    "python3-pytest", "python3-hypothesis",
+}
+
+
+def test_package_xml_declares_only_checked_rosdep_keys_and_every_core_dependency():
+    import xml.etree.ElementTree as ET
+
+    root = ET.parse(ROOT / "package.xml").getroot()
+    keys = {e.text for e in root if e.tag.endswith("depend") and e.text.startswith("python3-")}
+    assert keys <= CHECKED_ROSDEP_KEYS, keys - CHECKED_ROSDEP_KEYS
+    lines = (ROOT / "requirements" / "core.txt").read_text(encoding="utf-8").splitlines()
+    core = [line.split("#")[0].strip() for line in lines]
+    names = {"pyyaml": "yaml", "pillow": "pil", "llvmlite": "numba"}  # llvmlite: numba's
+    for req in (r.split("=")[0].split("<")[0].split(">")[0].lower() for r in core if r):
+        key = f"python3-{names.get(req, req)}"
+        assert key in keys or f"{key}-pip" in keys, f"{req} has no rosdep key in package.xml"
