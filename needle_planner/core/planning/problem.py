@@ -20,7 +20,7 @@ from needle_planner.core.errors import InvalidRequestError, NeedlePlannerError, 
 from needle_planner.core.geometry import normalize_polygon, overlapping_pairs, point_in_polygon
 from needle_planner.core.paths import InsertionPlan
 from needle_planner.core.penalty import ObstacleSet
-from needle_planner.core.work_bounds import MAX_OBSTACLE_VERTICES, MAX_OBSTACLES
+from needle_planner.core.work_bounds import check_polygon_set
 
 #: simulation stability range of the insertion angle (paper §III-C) [rad]
 THETA_STABLE = math.radians(45.0)
@@ -284,13 +284,14 @@ def validate_problem(
     if p.obstacle_clearance < 0.0:
         return PlanStatus.INVALID_TOLERANCE, f"eps_o must be >= 0 (got {p.obstacle_clearance})"
     try:
-        n_obstacles = len(p.obstacles)
+        len(p.obstacles)
     except TypeError:
         msg = f"obstacles must be a sequence of polygons (got {bounded_repr(p.obstacles)})"
         return PlanStatus.INVALID_OBSTACLES, msg
-    if n_obstacles > MAX_OBSTACLES:  # refused before any polygon is built
-        return (PlanStatus.INVALID_OBSTACLES,
-                f"{n_obstacles} obstacles exceed the limit of {MAX_OBSTACLES}")
+    try:  # count and vertex bounds, before any polygon is built (O(len))
+        check_polygon_set(p.obstacles, "obstacles", error=InvalidRequestError)
+    except NeedlePlannerError as exc:
+        return PlanStatus.INVALID_OBSTACLES, str(exc)
     obstacles = []
     for i, o in enumerate(p.obstacles):
         try:
@@ -299,10 +300,6 @@ def validate_problem(
             return PlanStatus.INVALID_OBSTACLES, str(exc)
         except OverflowError:
             return PlanStatus.INVALID_OBSTACLES, f"obstacles[{i}] has a number beyond float range"
-    n_vertices = sum(o.shape[0] for o in obstacles)
-    if n_vertices > MAX_OBSTACLE_VERTICES:
-        return (PlanStatus.INVALID_OBSTACLES,
-                f"{n_vertices} obstacle vertices exceed the limit of {MAX_OBSTACLE_VERTICES}")
     overlaps = overlapping_pairs(obstacles)  # O(N log N): an STRtree
     if overlaps:
         i, j, area = overlaps[0]
