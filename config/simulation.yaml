@@ -6,12 +6,15 @@ simulation_node:
     # InsertionPlan topic whose plans are executed (the planner's latched ~/plan); empty =
     # none (plans then come only through ~/execute_plan). Read-only.
     plan_topic: "/planner_node/plan"
-    # Level for ExecutePlan requests with FIDELITY_DEFAULT and for the plan topic: "kinematic"
-    # (rigid tissue, constant curvature), "fast", "balanced" (the scene as written), "accurate"
-    # or "reference".
+    # Level for bare plans (no problem attached) with FIDELITY_DEFAULT: "kinematic" (rigid
+    # tissue, constant curvature), "fast", "balanced" (the scene as written), "accurate",
+    # "reference" or "auto". A plan from the planner is executed at its verified fidelity.
     fidelity: "balanced"
-    # Minimum marker frame rate of a playback [Hz]. Range [1, 200].
+    # Minimum needle frame rate of a playback [Hz]. Range [1, 200].
     publish_rate: 30.0
+    # Most deformed-mesh frames per wall second (the mesh is ~99 % of the marker bytes; the
+    # last frame always has it) [Hz]. Range [0.1, 200].
+    mesh_rate: 5.0
     # Simulated seconds per wall-clock second of playback (1 = real time). Range [0.1, 100].
     time_scale: 1.0
     # Colour of the tissue mesh: "tissue" (by tissue type) or "displacement".

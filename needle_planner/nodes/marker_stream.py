@@ -2,9 +2,11 @@
 
 - ``~/scene_markers`` (transient local): boundary, obstacles, target and its tolerance ring,
   republished only when they change (a plan with its own target and obstacles);
-- ``~/markers`` (transient local, last array kept): the deformed mesh (TRIANGLE_LIST ns
-  ``tissue``, its edges LINE_LIST ns ``tissue_edges``), the needle (LINE_STRIP) and the tip;
-  a ``DELETEALL`` starts the array after a reset;
+- ``~/markers`` (transient local, last array kept): the needle (LINE_STRIP) and the tip every
+  frame, the deformed mesh (TRIANGLE_LIST ns ``tissue``, its edges LINE_LIST ns
+  ``tissue_edges``) at most ``mesh_rate`` times a second and with the last frame (the mesh is
+  nearly all the bytes: 276 KB of a 277 KB frame on the default scene); a ``DELETEALL``
+  starts the array after a reset;
 - ``~/needle_path`` (``nav_msgs/Path``): the needle of the last frame.
 
 The large per-frame arrays are serialized with numpy (:mod:`.marker_wire`) when the wire
@@ -89,7 +91,12 @@ class MarkerStream:
 
     def frame(self, mesh: Any, displacement: np.ndarray | None, needle: np.ndarray,
               tip: np.ndarray) -> None:
-        """One playback frame: the deformed mesh (``displacement`` None: at rest), the needle."""
+        """One playback frame: the needle, and the deformed mesh unless ``mesh`` is None.
+
+        ``displacement`` None shows the mesh at rest. A frame without the mesh leaves the last
+        mesh shown in RViz (markers are replaced by namespace and id).
+        """
         stamp = self._stamp()
-        self._publish(self._tissue(mesh, displacement) + mk.needle_markers(needle, tip), stamp)
+        tissue = [] if mesh is None else self._tissue(mesh, displacement)
+        self._publish(tissue + mk.needle_markers(needle, tip), stamp)
         self._path.publish(conv.path_to_msg(needle, stamp))

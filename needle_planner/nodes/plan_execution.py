@@ -118,25 +118,33 @@ class PlanExecution:
         return response
 
     def _play(self, sim: Any, plan: Any) -> tuple[Any, int]:
-        """Simulate with paced frame publication; the result and the frames published."""
+        """Simulate with paced frame publication; the result and the frames published.
+
+        Every frame carries the needle; the deformed mesh (most of the bytes) goes at most
+        ``mesh_rate`` times per wall second, and always with the last frame.
+        """
         kinematic = isinstance(sim, KinematicSimulator)
         mesh = self.rest_mesh if kinematic else sim.mesh
         h = float(sim.time_step if kinematic else sim.integrator.time_step)
         rate, scale = float(self._param("publish_rate")), float(self._param("time_scale"))
-        wall_start, count = time.perf_counter(), [0]
+        mesh_period = 1.0 / float(self._param("mesh_rate"))
+        wall_start, count, mesh_wall = time.perf_counter(), [0], [-math.inf]
 
         def on_frame(frame: Any) -> None:
             delay = wall_start + float(frame.time) / scale - time.perf_counter()
             if self.stop.is_set() or (delay > 0.0 and self.stop.wait(delay)):
                 raise PlaybackStoppedError
+            now = time.perf_counter()
+            with_mesh = now - mesh_wall[0] >= mesh_period
             shown = None if kinematic else frame.displacement
-            self._stream.frame(mesh, shown, frame.needle_world, frame.tip_world)
+            self._stream.frame(mesh if with_mesh else None, shown, frame.needle_world,
+                               frame.tip_world)
+            mesh_wall[0] = now if with_mesh else mesh_wall[0]
             count[0] += 1
 
         result = sim.simulate(plan, frame_every=max(1, math.floor(scale / (rate * h))),
                               callback=on_frame)
-        if count[0] == 0:  # the needle never entered the tissue: show it once
-            shown = None if kinematic else result.displacement
-            self._stream.frame(mesh, shown, result.needle_world, result.tip_world)
-            count[0] = 1
-        return result, count[0]
+        # the last frame as the simulation ended, mesh included (what stays on the topic)
+        shown = None if kinematic else result.displacement
+        self._stream.frame(mesh, shown, result.needle_world, result.tip_world)
+        return result, count[0] + 1

@@ -45,7 +45,8 @@ class SimulationNode(SceneNode):
     """ROS 2 adapter of the core simulators (through :class:`.PlanExecution`).
 
     Parameters (``config/simulation.yaml``): ``scene_file``, ``plan_topic`` (read-only),
-    ``fidelity`` (for bare plans), ``publish_rate`` [Hz] in [1, 200], ``time_scale`` in
+    ``fidelity`` (for bare plans), ``publish_rate`` [Hz] in [1, 200] (needle frames),
+    ``mesh_rate`` [Hz] in [0.1, 200] (deformed-mesh frames, at most), ``time_scale`` in
     [0.1, 100], ``color_by`` (``tissue``/``displacement``), ``show_edges``.
     """
 
@@ -57,6 +58,7 @@ class SimulationNode(SceneNode):
         self.declare_parameter("fidelity", "balanced",
                                string_param(f"one of {FIDELITY_NAMES} (for bare plans)"))
         self.declare_parameter("publish_rate", 30.0, float_param("min frame rate [Hz]", 1, 200))
+        self.declare_parameter("mesh_rate", 5.0, float_param("max mesh rate [Hz]", 0.1, 200))
         self.declare_parameter("time_scale", 1.0, float_param("sim s per wall s", 0.1, 100.0))
         self.declare_parameter("color_by", "tissue", string_param(f"one of {COLOR_BY}"))
         self.declare_parameter("show_edges", True, bool_param("publish the mesh edges"))

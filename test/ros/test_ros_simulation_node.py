@@ -9,6 +9,7 @@ import pytest
 from needle_planner_msgs.msg import InsertionPlan
 from needle_planner_msgs.srv import ExecutePlan
 from rcl_interfaces.msg import ParameterType
+from rclpy.qos import QoSProfile, ReliabilityPolicy
 from std_srvs.srv import Trigger
 from test_ros_planner_node import _get, _set
 from visualization_msgs.msg import Marker, MarkerArray
@@ -21,6 +22,7 @@ from needle_planner.core.scene import load_scene
 from needle_planner.nodes import markers as mk
 from needle_planner.nodes.marker_render import latest_markers
 from needle_planner.nodes.marker_stream import MARKER_QOS
+from needle_planner.nodes.marker_wire import marker_array_bytes
 from needle_planner.nodes.scene_node import LATCHED_QOS
 
 SCENE = load_scene(SMALL_SCENE)
@@ -242,3 +244,32 @@ def test_fast_fidelity_executes_on_the_coarse_level_mesh(simulation, spin):
     tissue = latest_markers(markers.arrays)[("tissue", 0)]
     assert len(tissue.points) == 3 * fast.mesh.n_elements
     assert fast.mesh.n_elements < NeedleSimulator.from_scene(SCENE).mesh.n_elements
+
+
+def test_marker_traffic_sends_the_mesh_at_most_mesh_rate_times_a_second(simulation, ros, spin):
+    """Needle every frame, the mesh (nearly all the bytes) at <= mesh_rate Hz and at the end."""
+    _, client, _, _ = simulation
+    arrays: list[tuple[float, int]] = []
+    qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+    sub = ros.create_subscription(MarkerArray, "/simulation_node/markers",
+                                  lambda raw: arrays.append((time.monotonic(), len(raw))), qos,
+                                  raw=True)
+    _settle(spin)
+    arrays.clear()
+    res = spin(client.call_async(ExecutePlan.Request(plan=PLAN)), 120.0)
+    assert res.success, res.message
+    _settle(spin)
+    ros.destroy_subscription(sub)
+    sim = NeedleSimulator.from_scene(SCENE)
+    full = len(marker_array_bytes(mk.tissue_markers(sim.mesh, None)
+                                  + mk.needle_markers(np.zeros((40, 2)), np.zeros(2))))
+    with_mesh = [n for _, n in arrays if n > full // 2]
+    needle_only = [n for _, n in arrays if n <= full // 2]
+    mesh_rate = 5.0  # the parameter's default
+    assert 1 <= len(with_mesh) <= res.wall_time * mesh_rate + 2
+    assert needle_only and max(needle_only) < full / 20
+    before = res.frames * full / res.wall_time  # every frame with the mesh
+    after = sum(n for _, n in arrays) / res.wall_time
+    print(f"\n[markers] {res.frames} frames in {res.wall_time:.2f} s: {before / 1e3:.0f} kB/s "
+          f"with the mesh in every frame, {after / 1e3:.0f} kB/s sent")
+    assert after < 0.5 * before
