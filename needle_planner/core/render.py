@@ -42,10 +42,14 @@ def new_figure(width: float = 7.0, height: float = 6.0, dpi: int = 120) -> tuple
 
 
 def save_figure(fig: Any, path: str | os.PathLike[str], dpi: int | None = None) -> pathlib.Path:
-    """Write the figure (format from the file suffix, e.g. ``.png``); returns the path."""
+    """Write the figure (format from the file suffix, e.g. ``.png``); returns the path.
+
+    The directory must exist (no directory is created on a user's behalf):
+    ``FileNotFoundError`` naming it otherwise.
+    """
     p = pathlib.Path(path)
-    if p.parent and not p.parent.exists():
-        p.parent.mkdir(parents=True, exist_ok=True)
+    if not p.parent.is_dir():
+        raise FileNotFoundError(f"{p}: directory {p.parent} does not exist")
     fig.savefig(p, dpi=dpi, bbox_inches="tight")
     logger.info("wrote %s", p)
     return p
