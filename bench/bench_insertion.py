@@ -1,5 +1,11 @@
 """Benchmark of NeedleSim: frames per second, full insertions, cost per frame vs shaft nodes.
 
+Also, for the quasi-static physics: the full insertion and frames/s at every fidelity level of
+the default scene, and at about 1k / 5k / 20k / 80k elements with the fitted exponent of the
+time against the element count — each *cold* (a new simulator: the compliance columns its
+corridor needs are computed, after the model's factorization) and *warm* (columns cached, as in
+the planner's repeated insertions).
+
 Run from the repository root: ``.venv/bin/python -m bench.bench_insertion [--repeats N]``.
 Prints medians of N repeats
 (the machine is shared: medians, not means) and ratios against the paper's figures (about 100
@@ -20,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from bench.bench_planner import scene_with_elements
+from needle_planner.core.fidelity import scene_at_level
 from needle_planner.core.insertion import InsertionPlan, NeedleSimulator
 from needle_planner.core.mesh import build_mesh
 from needle_planner.core.scene import default_scene_path, load_scene, with_needle
@@ -62,15 +69,81 @@ def default_plan(scene) -> InsertionPlan:
     )
 
 
+def cold_and_warm(scene, plan: InsertionPlan, repeats: int, mesh=None) -> dict:
+    """Build a quasi-static simulator of ``scene``; time its first and its repeated insertions.
+
+    Returns the element count, the build time [s] (mesh, model, factorization), the first
+    insertion [s] (compliance columns computed), the median repeated one [s], the result, the
+    compiled passes and the store's rows (nodes).
+    """
+    t = time.perf_counter()
+    sim = NeedleSimulator.from_scene(scene, integrator="quasi_static", mesh=mesh)
+    build = time.perf_counter() - t
+    t = time.perf_counter()
+    sim.simulate(plan)
+    cold = time.perf_counter() - t
+    passes = sim.last_passes
+    warm, res = median_time(lambda: sim.simulate(plan), repeats)
+    rows = sim.mesh.n_nodes if sim.dense_compliance() is not None else int(sim._cnodes.size)
+    return dict(elements=sim.mesh.n_elements, build=build, cold=cold, warm=warm, result=res,
+                passes=passes, rows=rows)
+
+
+def print_sweep(rows: list[dict]) -> None:
+    """The level/size table and the fitted exponents of time vs elements."""
+    print(f"{'':<12}{'elements':>9}{'build [s]':>10}{'cold [ms]':>11}{'warm [ms]':>11}"
+          f"{'frames':>8}{'frames/s':>10}{'rows':>7}{'passes':>7}")
+    for r in rows:
+        res = r["result"]
+        print(f"{r['name']:<12}{r['elements']:>9d}{r['build']:>10.2f}{1e3 * r['cold']:>11.1f}"
+              f"{1e3 * r['warm']:>11.1f}{res.steps:>8d}{res.steps / r['warm']:>10.0f}"
+              f"{r['rows']:>7d}{r['passes']:>7d}")
+    if len(rows) >= 2:
+        n = np.log([r["elements"] for r in rows])
+        for key in ("warm", "cold"):
+            slope = np.polyfit(n, np.log([r[key] for r in rows]), 1)[0]
+            print(f"fitted exponent of the {key} insertion time vs elements: {slope:.2f}")
+
+
 def main() -> int:
     """Run the benchmark and print the tables."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--sizes", type=int, nargs="*", default=[1000, 5000, 20000, 80000],
+                        help="element counts of the size sweep (quasi-static)")
+    parser.add_argument("--skip-basic", action="store_true",
+                        help="only the level and size sweeps")
     args = parser.parse_args()
     scene = load_scene(default_scene_path())
     print(f"machine: {cpu_model()}, {os.cpu_count()} cores, Python {platform.python_version()}")
     print(f"scene: {scene.name}")
 
+    if not args.skip_basic:
+        basic(scene, args.repeats)
+
+    # 4. every fidelity level, quasi-static physics (kernels compiled first, not timed)
+    NeedleSimulator.from_scene(scene_at_level(scene, "fast")).warm_up()
+    print("\n== fidelity levels of the default scene, quasi-static (full insertion, default "
+          "plan)")
+    rows = []
+    for level in ("fast", "balanced", "accurate", "reference"):
+        sc = scene_at_level(scene, level)
+        rows.append(dict(name=level, **cold_and_warm(sc, default_plan(sc), args.repeats)))
+    print_sweep(rows)
+
+    # 5. model size, quasi-static
+    print("\n== model size (default scene re-meshed, quasi-static, full insertion)")
+    rows = []
+    for target in args.sizes:
+        sc, _ = scene_with_elements(scene, target)
+        rows.append(dict(name=f"~{target}", **cold_and_warm(sc, default_plan(sc),
+                                                              max(1, args.repeats // 2))))
+    print_sweep(rows)
+    return 0
+
+
+def basic(scene, repeats: int) -> None:
+    """Sections 1-3: integrators at 1250 elements, the default scene, shaft-node cost."""
     # 1. frames/s at about 1250 elements, per integrator, and full insertion time
     s1250, _ = scene_with_elements(scene, 1250)
     mesh1250 = build_mesh(s1250)
@@ -80,7 +153,7 @@ def main() -> int:
           f"{'frames/s':>11}{'x paper':>9}{'x goal':>8}")
     for kind in ("quasi_static", "implicit", "explicit"):
         sim = NeedleSimulator.from_scene(s1250, integrator=kind, mesh=mesh1250)
-        t, res = median_time(lambda sim=sim: sim.simulate(plan), args.repeats)
+        t, res = median_time(lambda sim=sim: sim.simulate(plan), repeats)
         fps = res.steps / t
         print(f"{kind:<14}{res.substeps:>9}{res.steps:>8}{1e3 * t:>16.1f}{fps:>11.0f}"
               f"{fps / PAPER_FPS:>9.1f}{fps / GOAL_FPS:>8.2f}")
@@ -91,7 +164,7 @@ def main() -> int:
           f"{scene.insertion.d_max * 1e3:.0f} mm)")
     for kind in ("quasi_static", "implicit", "explicit"):
         sim = NeedleSimulator.from_scene(scene, integrator=kind, mesh=mesh)
-        t, res = median_time(lambda sim=sim: sim.simulate(default_plan(scene)), args.repeats)
+        t, res = median_time(lambda sim=sim: sim.simulate(default_plan(scene)), repeats)
         print(f"{kind:<14} {1e3 * t:8.1f} ms  ({res.steps} frames, {res.cuts} cuts, "
               f"status {res.status}; goal {1e3 * GOAL_INSERTION_S:.0f} ms: "
               f"{'met' if t < GOAL_INSERTION_S else 'not met'})")
@@ -103,14 +176,13 @@ def main() -> int:
     for spacing in (8e-3, 4e-3, 2e-3, 1e-3, 5e-4):
         sc = with_needle(s1250, shaft_node_spacing=spacing)
         sim = NeedleSimulator.from_scene(sc, mesh=mesh1250)
-        t, res = median_time(lambda sim=sim, sc=sc: sim.simulate(default_plan(sc)), args.repeats)
+        t, res = median_time(lambda sim=sim, sc=sc: sim.simulate(default_plan(sc)), repeats)
         n_shaft = int(res.n_stuck[-1] + res.n_slipping[-1]) if res.steps else 0
         rows.append((n_shaft, 1e3 * t / max(res.steps, 1)))
         print(f"{spacing * 1e3:>13.1f}{n_shaft:>12d}{rows[-1][1]:>10.3f}")
     n, c = np.array(rows).T
     slope = np.polyfit(np.log(n), np.log(c), 1)[0]
     print(f"fitted exponent of ms/frame vs shaft nodes: {slope:.2f} (1 = linear)")
-    return 0
 
 
 if __name__ == "__main__":
