@@ -11,8 +11,12 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+import shapely
+import triangle
+from scipy.spatial import cKDTree
 
-from needle_planner.core.errors import InvalidSceneError, ModelTooLargeError
+from needle_planner.core.errors import InvalidRequestError, InvalidSceneError, ModelTooLargeError
+from needle_planner.core.geometry import point_in_polygon, point_segment_distance, polygon_scale
 from needle_planner.core.scene import Material, Region, Scene
 
 logger = logging.getLogger(__name__)
@@ -155,9 +159,14 @@ class MeshReport:
     fixed_boundary_edges: int = 0
     rigid_elements: int = 0
     inverted_elements: int = 0
+    corridor_elements: int | None = None  # elements touching the corridor (when given)
+    far_field_elements: int | None = None  # the others
 
     def to_dict(self) -> dict[str, object]:
-        """Plain JSON-ready dictionary."""
+        """Plain JSON-ready dictionary (corridor counts only when a corridor was given)."""
+        corridor = ({} if self.corridor_elements is None else
+                    {"corridor_elements": self.corridor_elements,
+                     "far_field_elements": self.far_field_elements})
         return {
             "nodes": self.nodes,
             "elements": self.elements,
@@ -172,11 +181,28 @@ class MeshReport:
             "fixed_boundary_edges": self.fixed_boundary_edges,
             "rigid_elements": self.rigid_elements,
             "inverted_elements": self.inverted_elements,
+            **corridor,
         }
 
 
-def mesh_report(mesh: TissueMesh) -> MeshReport:
-    """Node and element counts, angle and area extremes, fixed nodes, elements per region."""
+def corridor_element_mask(mesh: TissueMesh, corridor) -> np.ndarray:
+    """Elements touching ``corridor`` (a shapely geometry): centroid or a corner inside.
+
+    The same test the refinement size field uses (:func:`build_mesh`); ``(m,)`` bool.
+    """
+    return _touching(mesh.nodes, mesh.elements, corridor)
+
+
+def mesh_report(mesh: TissueMesh, corridor=None) -> MeshReport:
+    """Node and element counts, angle and area extremes, fixed nodes, elements per region.
+
+    With a ``corridor`` (shapely geometry, e.g. from :func:`path_corridor`), also the elements
+    touching it and the far-field elements (the others).
+    """
+    extra: dict[str, int] = {}
+    if corridor is not None:
+        inside = int(np.count_nonzero(corridor_element_mask(mesh, corridor)))
+        extra = {"corridor_elements": inside, "far_field_elements": mesh.n_elements - inside}
     areas = element_signed_areas(mesh.nodes, mesh.elements)
     angles = np.degrees(element_angles(mesh.nodes, mesh.elements))
     counts = np.bincount(mesh.element_region, minlength=len(mesh.region_names))
@@ -194,6 +220,7 @@ def mesh_report(mesh: TissueMesh) -> MeshReport:
         fixed_boundary_edges=int(np.count_nonzero(mesh.boundary_edge_fixed)),
         rigid_elements=int(np.count_nonzero(mesh.rigid_elements)),
         inverted_elements=int(np.count_nonzero(areas <= 0.0)),
+        **extra,
     )
 
 
@@ -238,10 +265,6 @@ def _boundary_edge_sources(nodes: np.ndarray, bedges: np.ndarray,
     (O(b)). Falls back to the nearest polygon edge of each edge midpoint if a polygon vertex
     is not a node.
     """
-    from scipy.spatial import cKDTree
-
-    from needle_planner.core.geometry import point_segment_distance, polygon_scale
-
     k = boundary.shape[0]
     loop = bedges[:, 0]
     dist, pos = cKDTree(nodes[loop]).query(boundary, k=1)
@@ -288,8 +311,6 @@ def assemble_mesh(
     regions : sequence of Region
         Tissue types; later entries win.
     """
-    from needle_planner.core.geometry import point_in_polygon
-
     nodes = np.ascontiguousarray(nodes, dtype=np.float64)
     elements = np.array(elements, dtype=np.int64)
     areas = element_signed_areas(nodes, elements)
@@ -433,9 +454,6 @@ def regular_mesh(
     return assemble_mesh(nodes, elements, boundary, fixed, material, regions)
 
 
-# --------------------------------------------------------------------------------------------
-# constrained Delaunay mesh of a scene (Triangle)
-# --------------------------------------------------------------------------------------------
 # constrained Delaunay mesh of a scene (Triangle)
 # --------------------------------------------------------------------------------------------
 #: ratio (mean element area) / (max element area) assumed for the up-front size estimate;
@@ -447,6 +465,101 @@ CORRIDOR_MARGIN = 0.05
 UNBOUNDED_NODES = 2**62
 #: at most this many refinement passes for refinement zones and the needle corridor
 MAX_REFINE_PASSES = 8
+#: at most this many passes when graded zones are given (the size field is then continuous)
+MAX_GRADED_PASSES = 16
+#: default growth of the element size [m/m] per element layer away from a graded zone
+GRADING = 1.3
+
+
+@dataclass(frozen=True)
+class GradedZone:
+    """A refinement zone with a graded transition to the far field.
+
+    Inside ``polygon`` elements are at most ``max_element_area``; at a distance ``d`` from it
+    the element size ``sqrt(area)`` may grow linearly, ``sqrt(max_element_area) + (grading -
+    1) d``, which is a growth by ``grading`` per element layer (each layer as thick as its
+    element size), until it reaches the scene's far-field area.
+    """
+
+    polygon: object  # shapely geometry [m]
+    max_element_area: float  # [m^2]
+    grading: float = GRADING  # size ratio per element layer (> 1)
+
+    def area_at(self, distance: np.ndarray) -> np.ndarray:
+        """Max element area [m^2] at ``distance`` [m] from the zone (0 inside)."""
+        d = np.maximum(np.asarray(distance, dtype=np.float64), 0.0)
+        return (math.sqrt(self.max_element_area) + (self.grading - 1.0) * d) ** 2
+
+    def reach(self, far_area: float) -> float:
+        """Distance [m] at which the graded size reaches ``far_area``."""
+        gap = math.sqrt(far_area) - math.sqrt(self.max_element_area)
+        return max(gap, 0.0) / (self.grading - 1.0)
+
+
+def path_corridor(paths, half_width: float):
+    """The region within ``half_width`` [m] of any of ``paths`` (a shapely Polygon).
+
+    Parameters
+    ----------
+    paths : sequence of array_like
+        Polylines ``(n, 2)`` [m] (e.g. the kinematic paths of the plans considered);
+        non-finite points (a diverged tail) are dropped, a single point gives a disk.
+    half_width : float
+        Buffer distance [m] (> 0): the expected deflection plus the fine-element margin.
+
+    Returns
+    -------
+    shapely.Polygon or shapely.MultiPolygon
+        The union of the buffered polylines (empty Polygon when no path has a finite point).
+    """
+    hw = float(half_width)
+    if not (math.isfinite(hw) and hw > 0.0):
+        raise InvalidRequestError("half_width", half_width, "must be a positive length [m]")
+    parts = []
+    for path in paths:
+        pts = np.asarray(path, dtype=np.float64).reshape(-1, 2)
+        pts = pts[np.all(np.isfinite(pts), axis=1)]
+        if pts.shape[0] == 0:
+            continue
+        if pts.shape[0] == 1 or np.all(pts == pts[0]):
+            geom = shapely.Point(pts[0])
+        else:
+            geom = shapely.LineString(pts)
+        parts.append(geom.buffer(hw, quad_segs=8))
+    if not parts:
+        return shapely.Polygon()
+    return shapely.unary_union(parts)
+
+
+def graded_zones(zones) -> list[GradedZone]:
+    """``zones`` as :class:`GradedZone` objects (validated by key path ``zones[i]``).
+
+    Each entry is a :class:`GradedZone` or a pair ``(polygon, max_element_area)`` where the
+    polygon is a shapely geometry or an ``(k, 2)`` array of vertices [m].
+    """
+    out = []
+    for i, z in enumerate(zones or ()):
+        if isinstance(z, GradedZone):
+            zone = z
+        else:
+            try:
+                poly, area = z
+            except (TypeError, ValueError):
+                raise InvalidRequestError(f"zones[{i}]", z,
+                                          "must be (polygon, max_element_area)") from None
+            if not isinstance(poly, shapely.Geometry):
+                poly = shapely.Polygon(np.asarray(poly, dtype=np.float64).reshape(-1, 2))
+            zone = GradedZone(poly, float(area))
+        if not (math.isfinite(zone.max_element_area) and zone.max_element_area > 0.0):
+            raise InvalidRequestError(f"zones[{i}].max_element_area", zone.max_element_area,
+                                      "must be a positive area [m^2]")
+        if not (math.isfinite(zone.grading) and zone.grading > 1.0):
+            raise InvalidRequestError(f"zones[{i}].grading", zone.grading,
+                                      "must be a finite ratio > 1")
+        if zone.polygon.is_empty:
+            continue
+        out.append(zone)
+    return out
 
 
 def needle_corridor(scene: Scene, samples: int = 33):
@@ -457,8 +570,6 @@ def needle_corridor(scene: Scene, samples: int = 33):
     ``[theta_min, theta_max]`` and length up to ``d_max``, widened by ``CORRIDOR_MARGIN *
     d_max`` (tissue deformation moves the path), intersected with the tissue boundary.
     """
-    import shapely
-
     ins = scene.insertion
     kappa = scene.needle.curvature
     s = np.linspace(0.0, ins.d_max, samples)
@@ -487,8 +598,6 @@ def needle_corridor(scene: Scene, samples: int = 33):
 
 def _refinement_zones(scene: Scene) -> list[tuple[object, float]]:
     """(shapely polygon, max element area) of the refinement zones and the needle corridor."""
-    import shapely
-
     zones: list[tuple[object, float]] = [
         (shapely.Polygon(z.polygon), z.max_element_area) for z in scene.mesh.refine
     ]
@@ -500,8 +609,6 @@ def _refinement_zones(scene: Scene) -> list[tuple[object, float]]:
 
 
 def _line_parts(geom) -> list:
-    import shapely
-
     out = []
     for part in shapely.get_parts(geom):
         if part.geom_type in ("LineString", "LinearRing"):
@@ -521,11 +628,6 @@ def _pslg(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
     get their exact input coordinates back (boundary vertices first), so the boundary is
     meshed exactly.
     """
-    import shapely
-    from scipy.spatial import cKDTree
-
-    from needle_planner.core.geometry import polygon_scale
-
     boundary = scene.tissue.boundary
     polys = [boundary] + [r.polygon for r in scene.tissue.regions] + list(scene.obstacles)
     scale = polygon_scale(boundary)
@@ -584,8 +686,6 @@ def _snap_to_segments(v: np.ndarray, starts: np.ndarray, ends: np.ndarray, n_bou
     nearly perpendicular lines, a boundary segment (index < ``n_boundary``) first, then
     projected onto that boundary segment's line.
     """
-    from needle_planner.core.geometry import point_segment_distance
-
     d = point_segment_distance(v[None, :], starts, ends)[0]
     near = np.flatnonzero(d <= tol)
     if near.size == 0:
@@ -614,15 +714,31 @@ def _snap_to_segments(v: np.ndarray, starts: np.ndarray, ends: np.ndarray, n_bou
     return out
 
 
-def estimate_node_count(scene: Scene) -> int:
-    """Up-front estimate of the number of nodes ``build_mesh(scene)`` will make.
+#: bands a graded transition is cut into for the up-front size estimate
+ESTIMATE_BANDS = 6
+
+
+def _graded_bands(zone: GradedZone, far_area: float) -> list[tuple[object, float]]:
+    """(geometry, area) pieces bounding a graded zone's size field from below (estimate)."""
+    reach = zone.reach(far_area)
+    bands: list[tuple[object, float]] = [(zone.polygon, zone.max_element_area)]
+    if reach <= 0.0:
+        return bands
+    edges = np.linspace(0.0, reach, ESTIMATE_BANDS + 1)
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        bands.append((zone.polygon.buffer(float(hi), quad_segs=4),
+                      float(zone.area_at(np.array(lo)))))
+    return bands
+
+
+def estimate_node_count(scene: Scene, zones=None) -> int:
+    """Up-front estimate of the number of nodes ``build_mesh(scene, zones)`` will make.
 
     Regular meshes: exact. Triangle meshes: (area at each size) / (``MEAN_AREA_FRACTION`` x
     max element area) elements, half as many nodes plus a boundary term, plus every input
-    polygon vertex; in practice 1.1-1.5x the actual count.
+    polygon vertex; in practice 1.1-1.5x the actual count. A graded zone counts as bands at
+    the smallest size of each (:data:`ESTIMATE_BANDS` bands out to its reach).
     """
-    import shapely
-
     spec = scene.mesh
     b = scene.tissue.boundary
     if spec.kind == "regular":
@@ -633,7 +749,10 @@ def estimate_node_count(scene: Scene) -> int:
         ny, nz = (max(1, int(round(c))) for c in cells)
         return min((ny + 1) * (nz + 1), UNBOUNDED_NODES)
     outer = shapely.Polygon(b)
-    zones = sorted(_refinement_zones(scene), key=lambda z: z[1])
+    pieces = list(_refinement_zones(scene))
+    for zone in graded_zones(zones):
+        pieces.extend(_graded_bands(zone, spec.max_element_area))
+    zones = sorted(pieces, key=lambda z: z[1])
     covered = shapely.Polygon()
     elements = 0.0
     # divide by the element area first: MEAN_AREA_FRACTION * 5e-324 would underflow to 0
@@ -651,24 +770,45 @@ def estimate_node_count(scene: Scene) -> int:
     return min(est, UNBOUNDED_NODES)
 
 
-def _zone_targets(nodes: np.ndarray, elements: np.ndarray, global_area: float,
-                  zones: list[tuple[object, float]]) -> np.ndarray:
-    """Max area [m^2] of each element: the smallest area of the zones it touches."""
-    import shapely
-
-    target = np.full(elements.shape[0], global_area)
+def _touching(nodes: np.ndarray, elements: np.ndarray, zone) -> np.ndarray:
+    """Elements whose centroid or a corner lies in ``zone`` (shapely geometry); ``(m,)``."""
     centroids = nodes[elements].mean(axis=1)
+    touch = shapely.contains_xy(zone, centroids[:, 0], centroids[:, 1])
+    for k in range(3):
+        corner = nodes[elements[:, k]]
+        touch |= shapely.contains_xy(zone, corner[:, 0], corner[:, 1])
+    return touch
+
+
+def _zone_targets(nodes: np.ndarray, elements: np.ndarray, global_area: float,
+                  zones: list[tuple[object, float]],
+                  graded: list[GradedZone] = ()) -> np.ndarray:
+    """Max area [m^2] of each element: the smallest area of the zones it touches.
+
+    A graded zone gives, besides its own area where an element touches it, the graded area at
+    the element's distance from it (the smallest over its corners and centroid).
+    """
+    target = np.full(elements.shape[0], global_area)
     for zone, area in zones:
-        touch = shapely.contains_xy(zone, centroids[:, 0], centroids[:, 1])
-        for k in range(3):
-            corner = nodes[elements[:, k]]
-            touch |= shapely.contains_xy(zone, corner[:, 0], corner[:, 1])
+        touch = _touching(nodes, elements, zone)
         target[touch] = np.minimum(target[touch], area)
+    if graded:
+        probes = np.concatenate([nodes[elements].mean(axis=1)[:, None, :], nodes[elements]],
+                                axis=1)  # (m, 4, 2)
+        for zone in graded:
+            near = zone.polygon.buffer(zone.reach(global_area), quad_segs=4)
+            shapely.prepare(near)
+            cand = np.flatnonzero(_touching(nodes, elements, near))
+            if cand.size == 0:
+                continue
+            pts = shapely.points(probes[cand].reshape(-1, 2))
+            dist = shapely.distance(zone.polygon, pts).reshape(-1, 4).min(axis=1)
+            target[cand] = np.minimum(target[cand], zone.area_at(dist))
     return target
 
 
-def build_mesh(scene: Scene) -> TissueMesh:
-    """Mesh the scene's tissue slice (material frame).
+def build_mesh(scene: Scene, zones=None) -> TissueMesh:
+    """Mesh the scene's tissue slice (material frame), optionally with graded extra zones.
 
     ``mesh.kind: triangle`` gives a constrained Delaunay quality mesh (Triangle, switches
     ``p q<min_angle> a<max_area>``) conforming to the boundary and to every region and obstacle
@@ -679,6 +819,13 @@ def build_mesh(scene: Scene) -> TissueMesh:
     ``mesh.kind: regular`` gives the paper's right-triangle mesh of the (rectangular)
     boundary. The same scene always gives the identical mesh.
 
+    ``zones`` (triangle meshes only) are extra refinement zones with a graded transition
+    (:class:`GradedZone`, or pairs ``(polygon, max_element_area)`` graded by
+    :data:`GRADING`), e.g. ``[(path_corridor(paths, w), a)]``: elements in a zone meet its
+    area, the element size grows by the zone's grading per layer away from it, and the far
+    field keeps the scene's ``max_element_area``. Region and obstacle outlines stay
+    segments (the size field adds no segment).
+
     Raises
     ------
     ModelTooLargeError
@@ -686,11 +833,13 @@ def build_mesh(scene: Scene) -> TissueMesh:
     InvalidSceneError
         Triangle cannot mesh the geometry (key path ``mesh``).
     """
-    import triangle
-
     spec = scene.mesh
     tissue = scene.tissue
-    est = estimate_node_count(scene)
+    graded = graded_zones(zones)
+    if graded and spec.kind != "triangle":
+        raise InvalidRequestError("zones", len(graded),
+                                  f"graded zones need a triangle mesh, not {spec.kind!r}")
+    est = estimate_node_count(scene, graded)
     _check_size(est, spec.max_nodes, "estimated")
     if spec.kind == "regular":
         b = tissue.boundary
@@ -713,11 +862,12 @@ def build_mesh(scene: Scene) -> TissueMesh:
             {"vertices": verts, "segments": segs},
             f"pq{angle}a{_decimal(spec.max_element_area)}QS{steiner}",
         )
-        zones = _refinement_zones(scene)
-        for _ in range(MAX_REFINE_PASSES):
+        scene_zones = _refinement_zones(scene)
+        for _ in range(MAX_GRADED_PASSES if graded else MAX_REFINE_PASSES):
             nodes = np.asarray(out["vertices"], dtype=np.float64)
             elements = np.asarray(out["triangles"], dtype=np.int64)
-            target = _zone_targets(nodes, elements, spec.max_element_area, zones)
+            target = _zone_targets(nodes, elements, spec.max_element_area, scene_zones,
+                                   graded)
             areas = np.abs(element_signed_areas(nodes, elements))
             if np.all(areas <= target):
                 break

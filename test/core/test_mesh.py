@@ -336,3 +336,171 @@ def test_mesh_is_identical_in_a_fresh_process():
     here = hashlib.sha256(m.nodes.tobytes() + m.elements.tobytes()
                           + m.fixed_nodes.tobytes()).hexdigest()
     assert out.stdout.strip() == here
+
+
+# --------------------------------------------------------------------------------------------
+# graded needle corridor (extra zones of build_mesh)
+# --------------------------------------------------------------------------------------------
+CORRIDOR_SCENE = {
+    "name": "corridor_test",
+    "tissue": {
+        "boundary": rect(0.0, 0.0, 0.07, 0.04),
+        "material": {"youngs_modulus": 20e3, "poisson_ratio": 0.45},
+        "regions": [{"name": "a", "polygon": rect(0.025, 0.01, 0.035, 0.03),
+                     "youngs_modulus": 60e3}],
+        "fixed_edges": [1, 2, 3],
+    },
+    "mesh": {"kind": "triangle", "max_element_area": 2.0e-5, "min_angle": 28.0},
+    "insertion": {"z0": -0.001, "y_min": 0.015, "y_max": 0.025, "theta_min": -0.1,
+                  "theta_max": 0.1, "d_max": 0.03},
+    "obstacles": [rect(0.005, 0.025, 0.01, 0.03)],
+}
+#: a straight and a curved needle path through the square (material frame) [m]
+_ARC = np.column_stack([0.02 + 0.05 * (1 - np.cos(np.linspace(0, 0.6, 30))),
+                        0.05 * np.sin(np.linspace(0, 0.6, 30))])
+CORRIDOR_PATHS = [np.array([[0.02, 0.0], [0.02, 0.03]]), _ARC]
+CORRIDOR_AREA = 4.0e-7
+CORRIDOR_HALF_WIDTH = 2.0e-3
+
+
+@pytest.fixture(scope="module")
+def corridor_case():
+    scene = scene_from_dict(CORRIDOR_SCENE)
+    corridor = M.path_corridor(CORRIDOR_PATHS, CORRIDOR_HALF_WIDTH)
+    zone = M.GradedZone(corridor, CORRIDOR_AREA, 1.3)
+    return scene, corridor, zone, M.build_mesh(scene, zones=[zone])
+
+
+def _neighbour_pairs(mesh):
+    t = mesh.elements
+    edges = np.sort(np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]]), axis=1)
+    owner = np.tile(np.arange(t.shape[0]), 3)
+    key = edges[:, 0] * mesh.n_nodes + edges[:, 1]
+    order = np.argsort(key, kind="stable")
+    same = key[order][1:] == key[order][:-1]
+    return owner[order][:-1][same], owner[order][1:][same]
+
+
+def test_path_corridor_is_the_union_of_buffered_paths():
+    corridor = M.path_corridor(CORRIDOR_PATHS, CORRIDOR_HALF_WIDTH)
+    line = shapely.LineString(CORRIDOR_PATHS[0])
+    # a straight segment buffered by w: area 2 w L + pi w^2 (the union only adds the arc)
+    assert line.buffer(CORRIDOR_HALF_WIDTH, quad_segs=64).area == pytest.approx(
+        2 * CORRIDOR_HALF_WIDTH * 0.03 + np.pi * CORRIDOR_HALF_WIDTH ** 2, rel=1e-3)
+    for path in CORRIDOR_PATHS:
+        for p in path:
+            assert corridor.contains(shapely.Point(p))
+    assert not corridor.contains(shapely.Point(0.02 - 1.01 * CORRIDOR_HALF_WIDTH, 0.015))
+    # non-finite points dropped, a single point gives a disk, nothing gives an empty polygon
+    nan_tail = np.vstack([CORRIDOR_PATHS[0], [[np.nan, np.nan]]])
+    assert M.path_corridor([nan_tail], 1e-3).equals(M.path_corridor(CORRIDOR_PATHS[:1], 1e-3))
+    disk = M.path_corridor([np.array([[0.01, 0.01]])], 1e-3)
+    assert disk.area == pytest.approx(np.pi * 1e-6, rel=1e-2)
+    assert M.path_corridor([np.full((2, 2), np.nan)], 1e-3).is_empty
+    with pytest.raises(M.InvalidRequestError, match="half_width"):
+        M.path_corridor(CORRIDOR_PATHS, 0.0)
+
+
+def test_graded_corridor_sizes_quality_and_far_field(corridor_case):
+    scene, corridor, zone, mesh = corridor_case
+    q = M.element_quality(mesh.nodes, mesh.elements)
+    assert q.n_inverted == 0
+    assert q.min_angle_deg.min() >= scene.mesh.min_angle - 1e-6
+    areas = np.abs(q.areas)
+    inside = M.corridor_element_mask(mesh, corridor)
+    assert areas[inside].max() <= CORRIDOR_AREA * (1 + 1e-9)
+    # every element meets the graded size field at its distance from the corridor
+    centroids = mesh.nodes[mesh.elements].mean(axis=1)
+    corners = mesh.nodes[mesh.elements]
+    probes = np.concatenate([centroids[:, None], corners], axis=1).reshape(-1, 2)
+    dist = shapely.distance(corridor, shapely.points(probes)).reshape(-1, 4).min(axis=1)
+    assert np.all(areas <= zone.area_at(dist) * (1 + 1e-9))
+    # the far field is at the scene's coarse size: elements far beyond the transition
+    far = dist > zone.reach(scene.mesh.max_element_area) + 1e-3
+    assert far.sum() > 10
+    assert areas[far].max() <= scene.mesh.max_element_area * (1 + 1e-9)
+    assert np.median(areas[far]) > 0.25 * scene.mesh.max_element_area
+    report = M.mesh_report(mesh, corridor)
+    assert report.corridor_elements == int(inside.sum()) > 0
+    assert report.corridor_elements + report.far_field_elements == mesh.n_elements
+    assert "corridor_elements" in report.to_dict()
+    assert "corridor_elements" not in M.mesh_report(mesh).to_dict()
+
+
+def test_graded_transition_has_no_abrupt_size_jump(corridor_case):
+    scene, corridor, zone, mesh = corridor_case
+    a, b = _neighbour_pairs(mesh)
+    areas = np.abs(M.element_signed_areas(mesh.nodes, mesh.elements))
+    size_ratio = np.sqrt(np.maximum(areas[a], areas[b]) / np.minimum(areas[a], areas[b]))
+    # the same zone ungraded (size jumps from the corridor to the far field at once)
+    abrupt = M.build_mesh(scene, zones=[M.GradedZone(corridor, CORRIDOR_AREA, 1e3)])
+    a2, b2 = _neighbour_pairs(abrupt)
+    ar2 = np.abs(M.element_signed_areas(abrupt.nodes, abrupt.elements))
+    ratio2 = np.sqrt(np.maximum(ar2[a2], ar2[b2]) / np.minimum(ar2[a2], ar2[b2]))
+    # neighbouring sizes (measured: graded p99 1.58, max 2.01; ungraded p99 1.73, max 2.60):
+    # the graded mesh stays within the quality mesh's own spread, the ungraded jumps further
+    assert np.percentile(size_ratio, 99) <= 1.6
+    assert size_ratio.max() <= 2.1
+    assert ratio2.max() > size_ratio.max()
+    assert np.percentile(ratio2, 99) > np.percentile(size_ratio, 99)
+    # the graded field spends more elements in a transition band than the abrupt one
+    band = corridor.buffer(3e-3).difference(corridor)
+    n_band = M.corridor_element_mask(mesh, band).sum()
+    n_band2 = M.corridor_element_mask(abrupt, band).sum()
+    assert n_band > n_band2
+
+
+def test_graded_corridor_keeps_every_outline_and_is_far_below_uniform(corridor_case):
+    scene, corridor, zone, mesh = corridor_case
+    # conformity: every boundary, region and obstacle edge is a union of mesh edges
+    edges = np.concatenate([mesh.elements[:, [0, 1]], mesh.elements[:, [1, 2]],
+                            mesh.elements[:, [2, 0]]])
+    p, q = mesh.nodes[edges[:, 0]], mesh.nodes[edges[:, 1]]
+    polys = [scene.tissue.boundary, scene.tissue.regions[0].polygon, scene.obstacles[0]]
+    for poly in polys:
+        ends = np.roll(poly, -1, axis=0)
+        for s0, s1 in zip(poly, ends):
+            on = (point_segment_distance(p, s0[None], s1[None])[:, 0] < 1e-12) & (
+                point_segment_distance(q, s0[None], s1[None])[:, 0] < 1e-12)
+            covered = np.sum(np.hypot(*(q[on] - p[on]).T)) / 2.0  # each edge seen twice inside
+            length = np.hypot(*(s1 - s0))
+            # boundary edges appear once (one element), interior outlines twice
+            assert covered == pytest.approx(length, rel=1e-9) or covered == pytest.approx(
+                length / 2.0, rel=1e-9)
+    # far fewer elements than a uniform mesh at the corridor size
+    uniform_estimate = 0.07 * 0.04 / CORRIDOR_AREA / 0.65
+    assert mesh.n_elements < 0.3 * uniform_estimate
+    # the up-front estimate bounds the node count within the documented factor
+    est = M.estimate_node_count(scene, [zone])
+    assert mesh.n_nodes <= est <= 2.0 * mesh.n_nodes
+
+
+def test_graded_zones_refused_by_name():
+    scene = scene_from_dict(CORRIDOR_SCENE)
+    corridor = M.path_corridor(CORRIDOR_PATHS, CORRIDOR_HALF_WIDTH)
+    with pytest.raises(M.InvalidRequestError, match=r"zones\[0\].max_element_area"):
+        M.build_mesh(scene, zones=[(corridor, -1.0)])
+    with pytest.raises(M.InvalidRequestError, match=r"zones\[0\].grading"):
+        M.build_mesh(scene, zones=[M.GradedZone(corridor, 1e-6, 1.0)])
+    with pytest.raises(M.InvalidRequestError, match=r"zones\[0\]"):
+        M.build_mesh(scene, zones=[corridor])
+    square = load_scene(find_scene("square_three_fixed_sides"))
+    with pytest.raises(M.InvalidRequestError, match="zones"):
+        M.build_mesh(square, zones=[(corridor, 1e-6)])
+    # a zone given as a vertex array is the same zone as its polygon
+    box = np.array(rect(0.015, 0.0, 0.025, 0.01))
+    m1 = M.build_mesh(scene, zones=[(box, 1e-6)])
+    m2 = M.build_mesh(scene, zones=[(shapely.Polygon(box), 1e-6)])
+    np.testing.assert_array_equal(m1.nodes, m2.nodes)
+
+
+@pytest.mark.parametrize("grading", [1.2, 1.3, 1.5])
+def test_graded_size_field_grows_by_the_grading_per_layer(grading):
+    # a layer as thick as its element size h(d) ends where the size is h(d) * grading
+    zone = M.GradedZone(shapely.Point(0.0, 0.0).buffer(1e-3), 1e-7, grading)
+    for d in (0.0, 1e-3, 5e-3):
+        h = np.sqrt(zone.area_at(np.array(d)))
+        assert np.sqrt(zone.area_at(np.array(d + h))) / h == pytest.approx(grading, rel=1e-12)
+    assert zone.area_at(np.array(-1.0)) == pytest.approx(1e-7)
+    far = 2e-5
+    assert zone.area_at(np.array(zone.reach(far))) == pytest.approx(far, rel=1e-12)
