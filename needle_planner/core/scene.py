@@ -194,6 +194,87 @@ class Tolerances:
     clearance: float  # epsilon_o [m], >= 0
 
 
+#: distribution kinds of the ``uncertainty:`` block
+DISTRIBUTIONS = ("lognormal", "normal", "truncated_normal")
+#: uncertain material fields (per tissue type)
+UNCERTAIN_MATERIAL_FIELDS = ("youngs_modulus", "poisson_ratio")
+#: uncertain needle fields (``curvature`` [1/m] keeps the cut step: theta_d is recomputed)
+UNCERTAIN_NEEDLE_FIELDS = ("cut_force", "slip_force", "kinetic_friction", "curvature")
+#: uncertain entry fields: errors [m] and [rad] added to the plan's y0 and theta
+UNCERTAIN_ENTRY_FIELDS = ("y0", "theta")
+#: the largest standard-normal quantile a sample can reach (u = 1 - 2**-53); a lognormal
+#: block is refused when its largest sample would leave the parameter's valid range
+LARGEST_NORMAL_QUANTILE = 8.3
+
+
+@dataclass(frozen=True)
+class Distribution:
+    """Distribution of one uncertain quantity (``docs/scene_format.md``, ``uncertainty``).
+
+    Attributes
+    ----------
+    kind : str
+        ``"lognormal"`` (multiplicative, mean = the nominal value, coefficient of variation
+        ``cv``), ``"normal"`` (entry errors only: mean 0, standard deviation ``std``) or
+        ``"truncated_normal"`` (mean parameter = the nominal value, or 0 for entry errors,
+        ``std``, restricted to ``[low, high]``: absolute values for a parameter, error
+        bounds for an entry error).
+    cv : float
+        Coefficient of variation [-] (lognormal), ``std / mean``.
+    std : float
+        Standard deviation of the underlying normal, in the quantity's unit (SI).
+    low, high : float
+        Truncation bounds (truncated normal), in the quantity's unit.
+    """
+
+    kind: str
+    cv: float = 0.0
+    std: float = 0.0
+    low: float = -math.inf
+    high: float = math.inf
+
+    @property
+    def spread(self) -> float:
+        """``cv`` (lognormal) or ``std`` (normal kinds): zero means no uncertainty."""
+        return self.cv if self.kind == "lognormal" else self.std
+
+
+@dataclass(frozen=True)
+class UncertainParameter:
+    """One uncertain quantity: its key path in the block and its distribution.
+
+    ``path`` is ``"materials.<tissue type>.<field>"`` (``tissue`` = the base material, else a
+    region name), ``"needle.<field>"`` or ``"entry.<y0|theta>"``; ``nominal`` is the scene's
+    value (0 for an entry error).
+    """
+
+    path: str
+    distribution: Distribution
+    nominal: float
+
+
+@dataclass(frozen=True)
+class SceneUncertainty:
+    """The ``uncertainty:`` block: every uncertain quantity in a fixed order.
+
+    The order (materials in tissue order ``tissue`` then regions, fields as in
+    :data:`UNCERTAIN_MATERIAL_FIELDS`; needle fields as in :data:`UNCERTAIN_NEEDLE_FIELDS`;
+    entry ``y0`` then ``theta``) is the dimension order of a sample.
+    """
+
+    parameters: tuple[UncertainParameter, ...]
+
+    @property
+    def uncertain(self) -> tuple[UncertainParameter, ...]:
+        """The parameters with a non-zero spread."""
+        return tuple(p for p in self.parameters if p.distribution.spread > 0.0)
+
+    @property
+    def scene_changing(self) -> bool:
+        """Whether some uncertain parameter changes the tissue or needle (not only the entry)."""
+        return any(not p.path.startswith("entry.") for p in self.uncertain)
+
+
 @dataclass(frozen=True, eq=False)
 class Scene:
     """A complete scene: tissue model, meshing, needle, simulation and planning problem."""
@@ -208,6 +289,7 @@ class Scene:
     target: np.ndarray | None  # (2,) float64 [m] or None
     obstacles: tuple[np.ndarray, ...] = field(default=())  # CCW (k, 2) polygons [m]
     tolerances: Tolerances = field(default_factory=lambda: Tolerances(1.0e-3, 0.0))
+    uncertainty: SceneUncertainty | None = None  # the uncertainty: block (None: deterministic)
 
 
 # --------------------------------------------------------------------------------------------
@@ -659,12 +741,140 @@ def _parse_tolerances(d: Any, path: str = "tolerances") -> Tolerances:
     return Tolerances(target, clearance)
 
 
+def _parse_distribution(d: Any, path: str, nominal: float, *, entry: bool,
+                        lower: float | None, lower_open: bool, upper: float | None,
+                        upper_open: bool, lognormal: bool) -> Distribution:
+    """One distribution; ``lower``/``upper`` bound the parameter's valid range (None: none)."""
+    d = _mapping(d, path)
+    if "distribution" not in d:
+        raise InvalidSceneError(f"{path}.distribution", None, "required key is missing")
+    kind = _string(d["distribution"], f"{path}.distribution", DISTRIBUTIONS)
+    keys = {"lognormal": {"cv"}, "normal": {"std"}, "truncated_normal": {"std", "low", "high"}}
+    _check_keys(d, path, keys[kind] | {"distribution"}, keys[kind])
+    if kind == "lognormal":
+        if not lognormal:
+            raise InvalidSceneError(
+                f"{path}.distribution", kind,
+                "lognormal is for positive parameters; use normal or truncated_normal"
+                if entry else "lognormal can leave this parameter's range; use "
+                "truncated_normal with bounds inside it")
+        cv = _number(d["cv"], f"{path}.cv", nonnegative=True)
+        sigma = math.sqrt(math.log1p(cv * cv))
+        largest = nominal * math.exp(-0.5 * sigma * sigma + LARGEST_NORMAL_QUANTILE * sigma)
+        if upper is not None and not largest < upper:
+            raise InvalidSceneError(
+                f"{path}.cv", d["cv"], f"too large: the largest sample ({largest:.4g}) would "
+                f"reach the parameter's limit {upper:.4g}")
+        return Distribution("lognormal", cv=cv)
+    std = _number(d["std"], f"{path}.std", nonnegative=True)
+    if kind == "normal":
+        if not entry:
+            raise InvalidSceneError(
+                f"{path}.distribution", kind, "an unbounded normal can leave this parameter's "
+                "range; use truncated_normal (or lognormal for a positive parameter)")
+        return Distribution("normal", std=std)
+    low = _number(d["low"], f"{path}.low")
+    high = _number(d["high"], f"{path}.high")
+    centre = 0.0 if entry else nominal
+    if not low < high:
+        raise InvalidSceneError(f"{path}.high", d["high"], f"must be > {path}.low ({low:g})")
+    what = "the error 0" if entry else f"the nominal value {nominal:.6g}"
+    if not low <= centre <= high:
+        raise InvalidSceneError(f"{path}.low", d["low"], f"[low, high] must contain {what}")
+    if lower is not None and (low < lower or (lower_open and low == lower)):
+        raise InvalidSceneError(f"{path}.low", d["low"],
+                                f"must be {'>' if lower_open else '>='} {lower:g}")
+    if upper is not None and (high > upper or (upper_open and high == upper)):
+        raise InvalidSceneError(f"{path}.high", d["high"],
+                                f"must be {'<' if upper_open else '<='} {upper:g}")
+    return Distribution("truncated_normal", std=std, low=low, high=high)
+
+
+def _parse_uncertainty(d: Any, tissue: Tissue, needle: NeedleParams,
+                       path: str = "uncertainty") -> SceneUncertainty | None:
+    """The ``uncertainty:`` block (None when absent); errors name the key path and value."""
+    if d is None:
+        return None
+    d = _mapping(d, path)
+    _check_keys(d, path, {"materials", "needle", "entry"}, set())
+    params: list[UncertainParameter] = []
+    mats = _mapping({} if d.get("materials") is None else d["materials"], f"{path}.materials")
+    types = {"tissue": tissue.material, **{r.name: r.material for r in tissue.regions}}
+    _check_keys(mats, f"{path}.materials", set(types), set())
+    for name, material in types.items():
+        if name not in mats:
+            continue
+        mp = f"{path}.materials.{name}"
+        block = _mapping({} if mats[name] is None else mats[name], mp)
+        _check_keys(block, mp, set(UNCERTAIN_MATERIAL_FIELDS), set())
+        if block and material.rigid:
+            raise InvalidSceneError(mp, name, "a rigid region has no elastic parameters "
+                                    "(its nodes are fixed)")
+        for key in UNCERTAIN_MATERIAL_FIELDS:
+            if key not in block:
+                continue
+            nominal = float(getattr(material, key))
+            if key == "youngs_modulus":
+                dist = _parse_distribution(block[key], f"{mp}.{key}", nominal, entry=False,
+                                           lower=0.0, lower_open=True, upper=None,
+                                           upper_open=False, lognormal=True)
+            else:
+                dist = _parse_distribution(block[key], f"{mp}.{key}", nominal, entry=False,
+                                           lower=-1.0, lower_open=True, upper=0.5,
+                                           upper_open=True, lognormal=False)
+            params.append(UncertainParameter(f"materials.{name}.{key}", dist, nominal))
+    nd = _mapping({} if d.get("needle") is None else d["needle"], f"{path}.needle")
+    _check_keys(nd, f"{path}.needle", set(UNCERTAIN_NEEDLE_FIELDS), set())
+    for key in UNCERTAIN_NEEDLE_FIELDS:
+        if key not in nd:
+            continue
+        if key == "curvature":
+            nominal = needle.curvature
+            upper, upper_open = 2.0 / needle.cut_step, True  # curvature * cut_step < 2
+        else:
+            nominal = float(getattr(needle, key))
+            upper, upper_open = None, False
+        dist = _parse_distribution(nd[key], f"{path}.needle.{key}", nominal, entry=False,
+                                   lower=0.0, lower_open=False, upper=upper,
+                                   upper_open=upper_open, lognormal=True)
+        params.append(UncertainParameter(f"needle.{key}", dist, nominal))
+    ed = _mapping({} if d.get("entry") is None else d["entry"], f"{path}.entry")
+    _check_keys(ed, f"{path}.entry", set(UNCERTAIN_ENTRY_FIELDS), set())
+    for key in UNCERTAIN_ENTRY_FIELDS:
+        if key in ed:
+            dist = _parse_distribution(ed[key], f"{path}.entry.{key}", 0.0, entry=True,
+                                       lower=None, lower_open=False, upper=None,
+                                       upper_open=False, lognormal=False)
+            params.append(UncertainParameter(f"entry.{key}", dist, 0.0))
+    return SceneUncertainty(tuple(params))
+
+
+def uncertainty_to_dict(u: SceneUncertainty) -> dict[str, Any]:
+    """The block as a plain dictionary; :func:`scene_from_dict` of it gives the same block."""
+    out: dict[str, Any] = {}
+    for p in u.parameters:
+        dist = p.distribution
+        if dist.kind == "lognormal":
+            value: dict[str, Any] = {"distribution": "lognormal", "cv": dist.cv}
+        elif dist.kind == "normal":
+            value = {"distribution": "normal", "std": dist.std}
+        else:
+            value = {"distribution": "truncated_normal", "std": dist.std, "low": dist.low,
+                     "high": dist.high}
+        parts = p.path.split(".")
+        node = out
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+        node[parts[-1]] = value
+    return out
+
+
 # --------------------------------------------------------------------------------------------
 # public API
 # --------------------------------------------------------------------------------------------
 TOP_LEVEL_KEYS = {
     "name", "description", "tissue", "mesh", "needle", "simulation", "insertion", "target",
-    "obstacles", "tolerances",
+    "obstacles", "tolerances", "uncertainty",
 }
 
 
@@ -701,10 +911,11 @@ def scene_from_dict(d: Any, source: str = "<dict>") -> Scene:
     check_insertion_work(insertion.d_max, needle.insertion_speed, needle.time_step,
                          needle.cut_step, needle.shaft_node_spacing, error=SceneTooLargeError)
     tolerances = _parse_tolerances(d.get("tolerances"))
+    uncertainty = _parse_uncertainty(d.get("uncertainty"), tissue, needle)
     logger.debug("scene %s from %s: %d regions, %d obstacles", name, source,
                  len(tissue.regions), len(obstacles))
     return Scene(name, description, tissue, mesh, needle, simulation, insertion, target,
-                 obstacles, tolerances)
+                 obstacles, tolerances, uncertainty)
 
 
 def load_scene(path: str | os.PathLike[str]) -> Scene:
@@ -795,6 +1006,8 @@ def scene_to_dict(scene: Scene) -> dict[str, Any]:
     }
     if scene.target is not None:
         out["target"] = [float(scene.target[0]), float(scene.target[1])]
+    if scene.uncertainty is not None:
+        out["uncertainty"] = uncertainty_to_dict(scene.uncertainty)
     return out
 
 
