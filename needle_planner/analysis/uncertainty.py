@@ -54,6 +54,9 @@ ERROR_CODE = -1
 BATCHES_PER_WORKER = 4
 #: largest batch [samples] (bounds the work lost to a cancel and the progress granularity)
 MAX_BATCH = 256
+#: workers assumed when batching for a scheduler address (the count is not known before
+#: connecting; batches stay at most MAX_BATCH samples)
+REMOTE_WORKERS_GUESS = 8
 #: studies whose simulators a worker process keeps
 WORKER_CACHE_STUDIES = 2
 INTERVALS = ("wilson", "clopper_pearson")
@@ -486,7 +489,12 @@ def estimate_success(
     n = study.design.n
     n_workers = 0 if deterministic else check_workers(workers)
     remote = not deterministic and (client is not None or scheduler_address is not None)
-    batches = batch_indices(n, n_workers if n_workers else 1, batch_size)
+    if remote:  # batches for the cluster's workers (an address's count is not known yet)
+        n_batching = (len(client.scheduler_info(n_workers=-1).get("workers", {}))
+                      if client is not None else REMOTE_WORKERS_GUESS)
+    else:
+        n_batching = max(1, n_workers)
+    batches = batch_indices(n, max(1, n_batching), batch_size)
     sizes = [b.size for b in batches]
 
     def on_batch(done: int, total: int) -> None:
