@@ -29,6 +29,8 @@
        on Ubuntu 24.04 (Jazzy) and later, to the apt package of the same name except
        python3-triangle-pip (a pip key: Shewchuk's Triangle bindings are on PyPI only) and
        python3-pil (apt python3-pil: Pillow); llvmlite comes with python3-numba.
+       No rosdep key exists for dask and distributed (pip only: pip install -c constraints.txt
+       dask distributed).
        Apt's numba may lag the numpy it is built for; the tested versions are the PyPI pins
        of constraints.txt (`make setup` installs them in .venv; see docs/ros_interfaces.md). -->
   <exec_depend>python3-numpy</exec_depend>

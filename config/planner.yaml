@@ -15,3 +15,7 @@ planner_node:
     # Planning-time budget [s] for requests that leave max_planning_time at 0; 0 = no budget.
     # Range [0, 3600].
     max_planning_time: 60.0
+    # Managed (lifecycle) node: true = configure (load the scene, warm up) and activate at
+    # start-up, so `ros2 run` just works; false = wait for a lifecycle manager (requests are
+    # answered NOT_READY until active). Read-only.
+    autostart: true

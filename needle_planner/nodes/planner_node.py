@@ -5,6 +5,11 @@ action ``~/plan_insertion_with_feedback`` (feedback per planner iteration; SUCCE
 a feasible plan, ABORTED with the error code otherwise, CANCELED on cancel), topics ``~/plan``
 and ``~/planned_path`` (transient local: the last feasible plan, never a cancelled one).
 
+A managed (lifecycle) node (:mod:`.managed_node`): ``configure`` loads the scene and warms
+the planner up, ``activate`` serves; ``autostart`` (default true) does both before spinning.
+Its endpoints appear once an autostarted node is active; until a managed node is active every
+request is answered at once with ``NOT_READY`` (``SCENE_ERROR`` when the scene failed).
+
 Concurrency: requests are checked on the executor thread that received them (a refusal is
 answered at once, no lock); checked requests queue on one planning thread (one plan at a
 time, CPU bound). Queued goals hold no executor thread, so parameters, cancels and refusals
@@ -26,12 +31,12 @@ from needle_planner.core.fidelity import FIDELITY_NAMES
 from needle_planner.core.planning import METHODS
 from needle_planner.nodes import conversions as conv
 from needle_planner.nodes.goal_queue import GoalQueue
+from needle_planner.nodes.managed_node import ManagedSceneNode
 from needle_planner.nodes.plan_requests import Codes, PlanRequests
 from needle_planner.nodes.runner import run_node
 from needle_planner.nodes.scene_node import (
     LATCHED_QOS,
     SERVICE_QOS,
-    SceneNode,
     float_param,
     string_param,
 )
@@ -41,14 +46,16 @@ from needle_planner.nodes.serial_worker import SerialWorker
 RESULT_TIMEOUT_S = 300
 
 
-class PlannerNode(SceneNode):
+class PlannerNode(ManagedSceneNode):
     """ROS 2 adapter of :class:`needle_planner.core.planning.ScenePlanner`.
 
     Parameters (``config/planner.yaml``): ``scene_file`` (read-only; empty = the installed
     default scene), ``method`` (``default``/``paper``), ``fidelity`` (a core fidelity name,
     ``auto`` included), ``target_tolerance`` [m] (0 = the scene's), ``max_planning_time`` [s]
-    (0 = no budget).
+    (0 = no budget), ``autostart`` (read-only; configure and activate at start-up).
     """
+
+    STARTUP_PARAMETERS = ("method", "fidelity", "target_tolerance", "max_planning_time")
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__("planner_node", **kwargs)
@@ -60,7 +67,7 @@ class PlannerNode(SceneNode):
         self.declare_parameter("max_planning_time", 60.0,
                                float_param("default planning budget [s]; 0 = none", 0, 3600))
         self._worker = SerialWorker("planner")
-        self._start_scene(("method", "fidelity", "target_tolerance", "max_planning_time"))
+        self.autostart()  # before the endpoints: they appear once the node can serve
         self._plan_pub = self.create_publisher(InsertionPlanMsg, "~/plan", LATCHED_QOS)
         self._path_pub = self.create_publisher(PathMsg, "~/planned_path", LATCHED_QOS)
         self.create_service(PlanInsertion, "~/plan_insertion", self._on_service,
@@ -74,7 +81,6 @@ class PlannerNode(SceneNode):
             callback_group=ReentrantCallbackGroup(), goal_service_qos_profile=SERVICE_QOS,
             result_service_qos_profile=SERVICE_QOS, cancel_service_qos_profile=SERVICE_QOS,
             result_timeout=RESULT_TIMEOUT_S)
-        self.get_logger().info("planner_node ready")
 
     def _check_parameters(self, values: dict[str, Any]) -> str | None:
         for name, allowed in (("method", tuple(METHODS)), ("fidelity", FIDELITY_NAMES)):
@@ -99,6 +105,9 @@ class PlannerNode(SceneNode):
         stamp = self.get_clock().now().to_msg()
         if self._scene_error is not None:
             conv.fill_error_response(response, Codes.SCENE_ERROR, self._scene_error, stamp)
+            return None
+        if (reason := self.not_ready_reason()) is not None:
+            conv.fill_error_response(response, Codes.NOT_READY, reason, stamp)
             return None
         return self._requests.prepare(request, response, self._defaults(), stamp)
 

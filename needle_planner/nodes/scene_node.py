@@ -58,9 +58,10 @@ def string_param(description: str, read_only: bool = False) -> ParameterDescript
     )
 
 
-def bool_param(description: str) -> ParameterDescriptor:
+def bool_param(description: str, read_only: bool = False) -> ParameterDescriptor:
     """Descriptor of a boolean parameter."""
-    return ParameterDescriptor(type=ParameterType.PARAMETER_BOOL, description=description)
+    return ParameterDescriptor(type=ParameterType.PARAMETER_BOOL, description=description,
+                               read_only=read_only)
 
 
 def installed_default_scene() -> Path:
@@ -91,6 +92,9 @@ class SceneNode(Node):
     def __init__(self, node_name: str, **kwargs: Any) -> None:
         super().__init__(node_name, **kwargs)
         forward_core_logging(self.get_logger())
+        self._scene: Any = None
+        self._scene_error: str | None = None
+        self._watching_parameters = False
 
     def _check_parameters(self, values: dict[str, Any]) -> str | None:
         """Reason why these parameter values are not acceptable, or None (override)."""
@@ -108,9 +112,11 @@ class SceneNode(Node):
 
     def _start_scene(self, parameter_names: tuple[str, ...]) -> None:
         """Check the start-up parameters, then load the scene (or keep why it could not be)."""
-        self.add_on_set_parameters_callback(self._on_set_parameters)
-        self._scene: Any = None
-        self._scene_error: str | None = None
+        if not self._watching_parameters:  # once, even when configured again
+            self.add_on_set_parameters_callback(self._on_set_parameters)
+            self._watching_parameters = True
+        self._scene = None
+        self._scene_error = None
         reason = self._check_parameters(
             {n: self.get_parameter(n).value for n in parameter_names})
         if reason is not None:

@@ -123,15 +123,23 @@ CHECKED_ROSDEP_KEYS = {
 }
 
 
+#: core requirements rosdistro has no key for (checked): installed with pip
+PIP_ONLY = {"dask", "distributed"}
+
+
 def test_package_xml_declares_only_checked_rosdep_keys_and_every_core_dependency():
     import xml.etree.ElementTree as ET
 
-    root = ET.parse(ROOT / "package.xml").getroot()
+    text = (ROOT / "package.xml").read_text(encoding="utf-8")
+    root = ET.fromstring(text)
     keys = {e.text for e in root if e.tag.endswith("depend") and e.text.startswith("python3-")}
     assert keys <= CHECKED_ROSDEP_KEYS, keys - CHECKED_ROSDEP_KEYS
     lines = (ROOT / "requirements" / "core.txt").read_text(encoding="utf-8").splitlines()
     core = [line.split("#")[0].strip() for line in lines]
     names = {"pyyaml": "yaml", "pillow": "pil", "llvmlite": "numba"}  # llvmlite: numba's
     for req in (r.split("=")[0].split("<")[0].split(">")[0].lower() for r in core if r):
+        if req in PIP_ONLY:  # no rosdep key: package.xml must say how to install it
+            assert f"{req}" in text and "pip only" in text, req
+            continue
         key = f"python3-{names.get(req, req)}"
         assert key in keys or f"{key}-pip" in keys, f"{req} has no rosdep key in package.xml"

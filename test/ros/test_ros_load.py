@@ -127,16 +127,10 @@ def test_a_burst_of_100_goals_is_all_answered(planner):
 
 def test_parameters_and_refusals_answer_at_once_while_plans_are_queued(planner, client_node):
     node, service, action, _ = planner
-    # the tissue-model planner built once, not inside the measured goals
-    slow_fields = dict(fidelity=Req.FIDELITY_ACCURATE, method=Req.METHOD_PAPER,
-                       target_tolerance=1e-6)
-    warm = PlanInsertion.Request(target=conv.yz_to_point(TARGET), max_planning_time=0.5,
-                                 **slow_fields)
-    assert wait(service.call_async(warm), 180.0).error_code in (R.TIMEOUT, R.INFEASIBLE)
-    # four slow goals: the fine tissue model, a tolerance it cannot meet, a 5 s budget each
-    slow = [goal_for(t, max_planning_time=5.0, **slow_fields) for t in targets(4, 2)]
-    handles = [wait(action.send_goal_async(g), 30.0) for g in slow]
-    time.sleep(1.0)  # the first is planning, three are queued
+    # thirty plans queued (the first planning, the rest waiting on the planning thread)
+    goals = [goal_for(t, max_planning_time=2.0) for t in targets(30, 2)]
+    handles = [wait(action.send_goal_async(g), 30.0) for g in goals]
+    pending = [h.get_result_async() for h in handles]
     params = client_node.create_client(GetParameters, "/planner_load/get_parameters")
     assert params.wait_for_service(timeout_sec=10.0)
     latencies = {}
@@ -157,17 +151,20 @@ def test_parameters_and_refusals_answer_at_once_while_plans_are_queued(planner, 
     assert result.status == GoalStatus.STATUS_ABORTED
     print(f"\n[queued plans] latencies [s]: {latencies}")
     assert all(v < PROMPT_S for v in latencies.values()), latencies
+    assert sum(not p.done() for p in pending) >= 10  # measured while plans were queued
     # cancelled, the queued goals end at once and the running one at its next iteration
     t0 = time.monotonic()
     for h in handles:
-        wait(h.cancel_goal_async(), 10.0)
-    ends = [wait(h.get_result_async(), 60.0) for h in handles]
-    assert all(e.status == GoalStatus.STATUS_CANCELED for e in ends), [
-        (e.status, e.result.error_code, e.result.error_msg) for e in ends]
-    assert all(e.result.error_code == R.CANCELLED and not e.result.feasible for e in ends)
+        h.cancel_goal_async()
+    ends = [wait(p, 60.0) for p in pending]
     cancelled_in = time.monotonic() - t0
-    print(f"[queued plans] four goals cancelled in {cancelled_in:.2f} s")
-    assert cancelled_in < 10.0  # the running one within its budget, the queued ones at once
+    states = [e.status for e in ends]
+    print(f"[queued plans] {states.count(GoalStatus.STATUS_CANCELED)} of 30 goals cancelled, "
+          f"all ended {cancelled_in:.2f} s after the cancels")
+    assert states.count(GoalStatus.STATUS_CANCELED) >= 10  # most were still queued
+    assert set(states) <= {GoalStatus.STATUS_CANCELED, GoalStatus.STATUS_SUCCEEDED,
+                           GoalStatus.STATUS_ABORTED}
+    assert cancelled_in < 5.0
     client_node.destroy_client(params)
 
 

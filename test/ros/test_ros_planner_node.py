@@ -8,6 +8,8 @@ import time
 import numpy as np
 import pytest
 from action_msgs.msg import GoalStatus
+from lifecycle_msgs.msg import State, Transition
+from lifecycle_msgs.srv import ChangeState, GetState
 from needle_planner_msgs.action import PlanInsertion as PlanInsertionAction
 from needle_planner_msgs.msg import InsertionPlan
 from needle_planner_msgs.srv import PlanInsertion
@@ -319,3 +321,54 @@ def test_action_aborts_with_the_code_when_no_feasible_plan(planner, ros, spin, f
     assert all(p.obstacles != [_WALL] for p in plans)  # an unfeasible plan is not published
     ros.destroy_subscription(sub)
     action.destroy()
+
+
+def test_lifecycle_transitions_and_not_ready_until_active(start_node, ros, spin):
+    """Autostart false: NOT_READY at once until configured and activated; transitions work."""
+    node = start_node("planner_node", name="planner_managed", scene_file=SMALL_SCENE,
+                      fidelity="kinematic", autostart=False)
+    client = ros.create_client(PlanInsertion, "/planner_managed/plan_insertion")
+    wait_for_service(client, node)
+    change = ros.create_client(ChangeState, "/planner_managed/change_state")
+    get = ros.create_client(GetState, "/planner_managed/get_state")
+    assert change.wait_for_service(timeout_sec=30.0) and get.wait_for_service(timeout_sec=30.0)
+
+    def state() -> int:
+        return spin(get.call_async(GetState.Request()), 30.0).current_state.id
+
+    def go(transition: int) -> None:
+        req = ChangeState.Request(transition=Transition(id=transition))
+        assert spin(change.call_async(req), 120.0).success
+
+    def answer() -> tuple[int, float]:
+        t0 = time.monotonic()
+        res = spin(client.call_async(_request()), 60.0)
+        return res.error_code, time.monotonic() - t0
+
+    assert state() == State.PRIMARY_STATE_UNCONFIGURED
+    code, latency = answer()
+    assert code == Codes.NOT_READY and latency < 0.5
+    go(Transition.TRANSITION_CONFIGURE)  # loads the scene, warms the planner up
+    assert state() == State.PRIMARY_STATE_INACTIVE
+    assert answer()[0] == Codes.NOT_READY
+    go(Transition.TRANSITION_ACTIVATE)
+    assert state() == State.PRIMARY_STATE_ACTIVE
+    assert answer()[0] == Codes.SUCCESS
+    go(Transition.TRANSITION_DEACTIVATE)
+    assert state() == State.PRIMARY_STATE_INACTIVE and answer()[0] == Codes.NOT_READY
+    go(Transition.TRANSITION_CLEANUP)
+    assert state() == State.PRIMARY_STATE_UNCONFIGURED and answer()[0] == Codes.NOT_READY
+    go(Transition.TRANSITION_CONFIGURE)
+    go(Transition.TRANSITION_ACTIVATE)
+    assert answer()[0] == Codes.SUCCESS  # configured again from scratch
+    for c in (client, change, get):
+        ros.destroy_client(c)
+    assert node.stop() == 0, node.log()
+
+
+def test_autostart_node_is_active_when_its_service_answers(planner, ros, spin):
+    get = ros.create_client(GetState, "/planner_node/get_state")
+    assert get.wait_for_service(timeout_sec=30.0)
+    res = spin(get.call_async(GetState.Request()), 30.0)
+    assert res.current_state.id == State.PRIMARY_STATE_ACTIVE
+    ros.destroy_client(get)
