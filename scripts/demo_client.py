@@ -26,9 +26,10 @@ from visualization_msgs.msg import MarkerArray
 from needle_planner.nodes import conversions as conv
 from needle_planner.nodes import markers as mk
 from needle_planner.nodes.marker_render import latest_markers, render_markers
-from needle_planner.nodes.simulation_node import LATCHED_QOS, MARKER_QOS
+from needle_planner.nodes.marker_stream import MARKER_QOS
+from needle_planner.nodes.scene_node import LATCHED_QOS
 
-BEVEL = {0: "right", 1: "left"}
+BEVEL = conv.BEVEL_BY_CODE  # InsertionPlan.BEVEL_RIGHT (1) / BEVEL_LEFT (2)
 
 
 def _wait(node: Node, future, timeout: float, what: str):
