@@ -286,25 +286,31 @@ def test_material_samples_use_the_tissue_model(tmp_path) -> None:
     assert out.stat().st_size > 10_000
 
 
-def test_robust_plan_buys_margin_with_depth() -> None:
-    """An obstacle beside the target: the nominal plan grazes it; the robust one keeps off."""
-    tip = nominal_tip(10.0)
-    wall = [[tip[0] + 1.2e-3, tip[1] - 0.03], [tip[0] + 8e-3, tip[1] - 0.03],
-            [tip[0] + 8e-3, tip[1] + 0.01], [tip[0] + 1.2e-3, tip[1] + 0.01]]
-    block = {"entry": {"y0": {"distribution": "normal", "std": 3.0e-4},
-                       "theta": {"distribution": "normal", "std": 0.002}}}
-    scene = box_scene(10.0, block, obstacles=[wall], eps_t=1.5e-3, eps_o=0.5e-3)
+def test_robust_plan_buys_probability_with_depth() -> None:
+    """A tighter eps_t' = k eps_t buys success probability with depth.
+
+    The shortest nominal plan stops near the edge of the target disk, so under entry noise
+    it often misses; a plan for k eps_t goes deeper, toward the middle.
+    """
+    block = {"entry": {"y0": {"distribution": "normal", "std": 0.8e-3}}}
+    scene = box_scene(10.0, block, eps_t=1.5e-3)
     res = uncertainty.plan_robust(scene, 0.9, samples=400, screen_samples=100,
                                   fidelity_name="kinematic", screen_fidelity=None, seed=5)
-    assert res.status in (PlanStatus.SUCCESS, PlanStatus.INFEASIBLE)
+    assert res.status is PlanStatus.SUCCESS, res.message
     first = res.candidates[0]
     assert (first.target_factor, first.clearance_margin) == (1.0, 0.0)
-    assert res.plan is not None and res.estimate is not None
-    if res.status is PlanStatus.SUCCESS:
-        assert res.estimate.probability >= 0.9
-    # nothing confirmed beats the returned plan where it met the minimum first by depth
+    assert first.screen.interval[1] < 0.9  # the nominal plan was screened out
+    assert res.estimate.probability >= 0.9 and res.estimate.samples == 400
+    assert res.nominal_plan == first.screen_plan
+    assert res.extra_depth > 0.0
+    assert res.plan.depth == pytest.approx(res.nominal_plan.depth + res.extra_depth)
+    # the returned plan is the shallowest confirmed plan meeting the minimum
     confirmed = [c for c in res.candidates if c.confirm is not None]
-    assert res.estimate in [c.confirm for c in confirmed]
-    nominal_p = first.screen.probability
-    assert res.estimate.probability >= nominal_p - 0.1
-    assert math.isfinite(res.extra_depth) or res.nominal_plan is None
+    winners = [c for c in confirmed if c.confirm.probability >= 0.9]
+    assert res.plan == min(winners, key=lambda c: c.plan.depth).plan
+    # y0 noise only: P is the 1-D closed form 2 Phi(eps / sigma) - 1 at most (tip centred)
+    assert res.estimate.probability <= location_noise_probability(1.5e-3, 0.8e-3) + 0.05
+    # the estimate is reproducible
+    again = uncertainty.estimate_success(scene, res.plan, samples=400, seed=5,
+                                         fidelity_name="kinematic")
+    assert again.probability == res.estimate.probability
