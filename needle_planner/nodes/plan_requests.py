@@ -10,6 +10,7 @@ errors at ERROR with the request.
 
 from __future__ import annotations
 
+import math
 import time
 import traceback
 from collections.abc import Callable
@@ -51,16 +52,21 @@ class PlanRequests:
         self._rigid_polygons = scene_rigid_polygons(scene)
         self._planners: dict[tuple[str, float | None], ScenePlanner] = {}
 
-    def planner(self, fidelity: str, tolerance: float | None = None) -> ScenePlanner:
-        """The (cached) planner at a fidelity name; ``auto`` is resolved for ``tolerance``."""
+    def planner(self, fidelity: str, tolerance: float | None = None,
+                budget_s: float | None = None) -> ScenePlanner:
+        """The (cached) planner of a fidelity name, from ``ScenePlanner.from_scene``.
+
+        The core's factory applies the CLI's rules (stiff-tissue rule; ``auto`` calibrated
+        once per scene within ``budget_s``). A planner per name; for ``auto`` one per
+        tolerance [m] asked for (at most ``MAX_AUTO_PLANNERS``, the oldest dropped first).
+        """
         key = (fidelity, tolerance if fidelity == "auto" else None)
         if key not in self._planners:
-            if fidelity == "auto":
-                autos = [k for k in self._planners if k[0] == "auto"]
-                if len(autos) >= MAX_AUTO_PLANNERS:
-                    del self._planners[autos[0]]
+            autos = [k for k in self._planners if k[0] == "auto"]
+            if fidelity == "auto" and len(autos) >= MAX_AUTO_PLANNERS:
+                del self._planners[autos[0]]
             self._planners[key] = ScenePlanner.from_scene(
-                self.scene, fidelity, tolerance=tolerance)
+                self.scene, fidelity, tolerance=tolerance, budget_s=budget_s)
         return self._planners[key]
 
     def refuse(self, response: Any, code: int, message: str, stamp: Time) -> Any:
@@ -96,7 +102,9 @@ class PlanRequests:
         t0 = time.perf_counter()
         problem = prepared.problem
         try:
-            planner = self.planner(prepared.fidelity, float(problem.target_tolerance))
+            budget = float(problem.max_planning_time)
+            planner = self.planner(prepared.fidelity, float(problem.target_tolerance),
+                                   budget if math.isfinite(budget) else None)
             result = planner.plan(problem, method=prepared.method, callback=callback)
         except NeedlePlannerError as exc:
             return self.refuse(response, int(status_for_error(exc)), str(exc), stamp)
