@@ -20,7 +20,14 @@ import sys
 from types import ModuleType
 from typing import Sequence
 
-from needle_planner.cli import mesh_cmd, plan_cmd, simulate_cmd, tradeoff_cmd
+from needle_planner.cli import (
+    convergence_cmd,
+    mesh_cmd,
+    plan_cmd,
+    robustness_cmd,
+    simulate_cmd,
+    tradeoff_cmd,
+)
 from needle_planner.core.errors import NeedlePlannerError
 
 #: sub-command name -> module implementing it
@@ -29,6 +36,8 @@ COMMANDS: dict[str, ModuleType] = {
     "simulate": simulate_cmd,
     "plan": plan_cmd,
     "tradeoff": tradeoff_cmd,
+    "convergence": convergence_cmd,
+    "robustness": robustness_cmd,
 }
 
 
