@@ -678,6 +678,7 @@ def plan_robust(
     client: Any = None,
     progress: Callable[[str, int, int], Any] | None = None,
     cancel: Any = None,
+    nominal_plan: InsertionPlan | None = None,
 ) -> RobustPlanResult:
     """The shortest plan whose estimated success probability meets a minimum.
 
@@ -691,7 +692,8 @@ def plan_robust(
        screened plan first (else the most probable rung), plan each at ``fidelity_name`` with
        the same tightened tolerances and estimate P with ``samples`` samples at
        ``fidelity_name``; the first meeting the minimum is returned (SUCCESS); after
-       ``max_confirm`` rungs the most probable confirmed plan is returned (INFEASIBLE).
+       ``max_confirm`` rungs (taken by screening P when none can reach the minimum) the
+       most probable confirmed plan is returned (INFEASIBLE).
 
     ``screen_fidelity=None`` screens at ``fidelity_name`` (then a rung's plan is planned
     once). Success is always judged with the scene's own ``eps_t`` and ``eps_o``.
@@ -721,6 +723,9 @@ def plan_robust(
         batch of samples.
     cancel : callable or threading.Event, optional
         Cancels (status CANCELLED; outstanding sample batches cancelled).
+    nominal_plan : InsertionPlan, optional
+        The plan ``extra_depth`` is measured from (default: the rung ``(1, 0)`` planned at
+        ``fidelity_name``, when it was).
     """
     t0 = time.perf_counter()
     p_min = _check_probability(min_success_probability, "min_success_probability")
@@ -780,7 +785,6 @@ def plan_robust(
         return est
 
     candidates: list[RobustCandidate] = []
-    nominal_plan: InsertionPlan | None = None
     chosen: RobustCandidate | None = None
     status = PlanStatus.INFEASIBLE
     use_cluster = remote or n_workers > 0
@@ -798,9 +802,9 @@ def plan_robust(
             order = [c for c in candidates if c.screen is not None
                      and c.screen.interval[1] >= p_min]
             order.sort(key=lambda c: c.screen_plan.depth)
-            if not order:
+            if not order:  # none can reach the minimum: confirm the most probable ones
                 order = sorted((c for c in candidates if c.screen is not None),
-                               key=lambda c: -c.screen.probability)[:1]
+                               key=lambda c: -c.screen.probability)
             confirmed: list[RobustCandidate] = []
             for cand in order[:max(1, int(max_confirm))]:
                 if screen_name == fidelity_name:
@@ -820,7 +824,7 @@ def plan_robust(
             if chosen is None and confirmed:
                 chosen = max(confirmed, key=lambda c: c.confirm.probability)
             first = rungs[0]
-            if first == (1.0, 0.0):
+            if nominal_plan is None and first == (1.0, 0.0):
                 nominal = next((c for c in candidates if c.plan is not None and
                                 (c.target_factor, c.clearance_margin) == first), None)
                 nominal_plan = (nominal.plan if nominal is not None else
