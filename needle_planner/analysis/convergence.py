@@ -30,17 +30,19 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import datetime
 import json
 import logging
 import math
+import os
 import pathlib
+import platform
 import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from needle_planner.analysis.tradeoff import machine_info, representative_plans
 from needle_planner.core import fidelity, render, richardson
 from needle_planner.core.errors import InvalidRequestError
 from needle_planner.core.kinematic import KinematicSimulator
@@ -80,6 +82,46 @@ def refined_level(base: str = "reference") -> fidelity.FidelityLevel:
         mesh_area_factor=level.mesh_area_factor / (RATIO * RATIO),
         cut_step_factor=level.cut_step_factor / RATIO,
         time_step_factor=level.time_step_factor / RATIO)
+
+
+def machine_info() -> dict:
+    """Date (UTC), host CPU count usable by this process, CPU model, Python and numpy."""
+    model = platform.processor() or ""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as fh:
+            for line in fh:
+                if line.lower().startswith("model name"):
+                    model = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    try:
+        nproc = len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not Linux
+        nproc = os.cpu_count() or 0
+    return {
+        "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+        "nproc": nproc,
+        "cpu": model,
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+    }
+
+
+def representative_plans(scene) -> tuple:
+    """The probe insertion and two others spanning the limits (both bevels, 80 % depth).
+
+    Returns a tuple of :class:`~.insertion.InsertionPlan`.
+    """
+    ins = scene.insertion
+    probe = fidelity.probe_plan(scene)
+
+    def at(fy: float, ft: float, bevel: str) -> InsertionPlan:
+        return InsertionPlan(ins.y_min + fy * (ins.y_max - ins.y_min),
+                             ins.theta_min + ft * (ins.theta_max - ins.theta_min),
+                             bevel, 0.8 * ins.d_max)
+
+    return (probe, at(0.25, 0.25, "right"), at(0.75, 0.75, "left"))
 
 
 # --------------------------------------------------------------------------------------------
@@ -303,7 +345,7 @@ def study_scene(scene, plans: Sequence[InsertionPlan] | None = None, *,
     ----------
     scene : Scene
     plans : sequence of InsertionPlan, optional
-        Default: :func:`~needle_planner.analysis.tradeoff.representative_plans` (the probe
+        Default: :func:`representative_plans` (the probe
         and two plans spanning the limits, both bevels).
     levels : sequence of FidelityLevel, optional
         Discretizations refined by :data:`RATIO` each, coarsest first (default:

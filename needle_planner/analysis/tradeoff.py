@@ -17,12 +17,10 @@ described by :func:`machine_info`.
 from __future__ import annotations
 
 import csv
-import datetime
+import dataclasses
 import logging
 import math
-import os
 import pathlib
-import platform
 import statistics
 import time
 import tracemalloc
@@ -35,13 +33,19 @@ import scipy.sparse.linalg
 import shapely
 from shapely.geometry import LineString, Polygon
 
-from needle_planner.core import fidelity, render
+from needle_planner.analysis.convergence import (
+    level_estimates,
+    machine_info,
+    refined_level,
+    representative_plans,
+    resample_path,
+)
+from needle_planner.core import fidelity, render, richardson
 from needle_planner.core.errors import InvalidRequestError
 from needle_planner.core.fem import TissueModel, assemble_matrix, element_stiffness
 from needle_planner.core.geometry import direction
 from needle_planner.core.kinematic import KinematicSimulator
 from needle_planner.core.mesh import build_mesh
-from needle_planner.core.paths import InsertionPlan
 from needle_planner.core.planning import ScenePlanner
 from needle_planner.core.scene import scene_from_dict, scene_to_dict, with_mesh, with_needle
 
@@ -109,6 +113,18 @@ class LevelMeasurement:
         Bytes of the model's sparse stiffness matrices and mass vector.
     response_cache_bytes : int
         Bytes of the cached integrator responses after the measured simulations.
+    tip_error_limit_m : float
+        Largest tip distance [m] to the Richardson-extrapolated limit of each plan (from
+        ``accurate``, ``reference`` and the refined check beyond it; nan when not measured).
+    path_error_limit_m : float
+        Largest distance [m] at equal depth to the extrapolated limit path.
+    tip_error_refined_m : float
+        Largest tip distance [m] to the refined check (one refinement beyond ``reference``).
+    tip_estimate_m : float
+        The level's a-posteriori tip-error estimate [m], largest over the plans (see
+        :func:`measure_levels`).
+    estimate_source : str
+        Which estimate: ``"fidelity.estimate_tip_error"`` or ``"successive levels"``.
     """
 
     level: str
@@ -134,6 +150,11 @@ class LevelMeasurement:
     memory_scope: str = ""
     matrix_bytes: int = 0
     response_cache_bytes: int = 0
+    tip_error_limit_m: float = math.nan
+    path_error_limit_m: float = math.nan
+    tip_error_refined_m: float = math.nan
+    tip_estimate_m: float = math.nan
+    estimate_source: str = ""
 
 
 @dataclass(frozen=True)
@@ -189,46 +210,6 @@ class TradeoffReport:
 # --------------------------------------------------------------------------------------------
 # small pieces
 # --------------------------------------------------------------------------------------------
-def machine_info() -> dict:
-    """Date (UTC), host CPU count usable by this process, CPU model, Python and numpy."""
-    model = platform.processor() or ""
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as fh:
-            for line in fh:
-                if line.lower().startswith("model name"):
-                    model = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    try:
-        nproc = len(os.sched_getaffinity(0))
-    except AttributeError:  # pragma: no cover - not Linux
-        nproc = os.cpu_count() or 0
-    return {
-        "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
-        "nproc": nproc,
-        "cpu": model,
-        "python": platform.python_version(),
-        "numpy": np.__version__,
-    }
-
-
-def representative_plans(scene) -> tuple:
-    """The probe insertion and two others spanning the limits (both bevels, 80 % depth).
-
-    Returns a tuple of :class:`~.insertion.InsertionPlan`.
-    """
-    ins = scene.insertion
-    probe = fidelity.probe_plan(scene)
-
-    def at(fy: float, ft: float, bevel: str) -> InsertionPlan:
-        return InsertionPlan(ins.y_min + fy * (ins.y_max - ins.y_min),
-                             ins.theta_min + ft * (ins.theta_max - ins.theta_min),
-                             bevel, 0.8 * ins.d_max)
-
-    return (probe, at(0.25, 0.25, "right"), at(0.75, 0.75, "left"))
-
-
 def _arrays(result) -> tuple[np.ndarray, np.ndarray]:
     path = np.asarray(result.path, dtype=float).reshape(-1, 2)
     s = np.asarray(result.s, dtype=float).reshape(-1)
@@ -350,8 +331,19 @@ def measure_levels(
     memory_cap_s: float = MEMORY_SIM_CAP_S,
     progress: Callable[[str], None] | None = None,
     plans: Sequence | None = None,
+    refined: bool = True,
 ) -> tuple[LevelMeasurement, ...]:
     """Measure every level of ``levels`` on ``scene`` (``reference`` is always simulated).
+
+    With ``refined`` (default), every level is also measured against the truth estimate: the
+    plans are simulated at ``accurate``, ``reference`` and one refinement beyond it
+    (:func:`~needle_planner.analysis.convergence.refined_level`), and each level's tip and
+    path are compared with the Richardson-extrapolated limit of each plan
+    (:mod:`needle_planner.core.richardson`; the refined run itself when no order is
+    observed) and with the refined check; each level's error estimate is reported beside:
+    ``fidelity.estimate_tip_error`` when the fidelity module provides it, else the
+    successive-level estimate of :func:`~needle_planner.analysis.convergence.level_estimates`
+    from the tissue levels up to it.
 
     Parameters
     ----------
@@ -372,6 +364,8 @@ def measure_levels(
     plans : sequence of InsertionPlan, optional
         Insertions compared with reference, the first being the timed probe (default:
         :func:`representative_plans`).
+    refined : bool
+        Measure against the extrapolated limit (simulates the refined check: expensive).
     """
     names = [str(n).strip().lower() for n in levels]
     for n in names:
@@ -420,6 +414,7 @@ def measure_levels(
             f"plans {plans_med:.3g} s")
 
     ref_results = raw["reference"]["results"]
+    against = _limit_measures(scene, plans, raw, say) if refined else {}
     target = None if scene.target is None else np.asarray(scene.target, float)
     ref_tip_cache: dict[tuple, float] = {}
     out = []
@@ -463,9 +458,92 @@ def measure_levels(
             setup_time_s=r["setup"], first_sim_s=r["first"], sim_time_s=r["sim"],
             plans_time_s=r["plans"], repeats=r["repeats"], path_error_m=path_err,
             tip_error_m=tip_err, statuses=statuses, matrix_bytes=matrix_bytes(sim),
-            response_cache_bytes=response_cache_bytes(sim), **extra))
+            response_cache_bytes=response_cache_bytes(sim), **against.get(name, {}), **extra))
     keep = [m for m in out if m.level in names]
     return tuple(keep)
+
+
+#: tissue levels whose runs feed the successive-level estimate, coarsest first
+_TISSUE_LEVELS = tuple(n for n in fidelity.LEVEL_ORDER if n != "kinematic")
+
+
+def _limit_measures(scene, plans: Sequence, raw: dict, say: Callable[[str], None]) -> dict:
+    """Per level: errors against the extrapolated limit and the refined check, and estimate.
+
+    Simulates the plans at the refined check (and at ``accurate`` when it was not measured).
+    """
+    depth = [float(p.depth) for p in plans]
+
+    def stations(results) -> list[tuple[np.ndarray, np.ndarray]]:
+        out = []
+        for res, d in zip(results, depth, strict=True):
+            path, s = _arrays(res)
+            out.append((path[-1].copy(), resample_path(path, s, d)))
+        return out
+
+    runs = {name: stations(r["results"]) for name, r in raw.items()}
+    extra = {}
+    for name in ("accurate", REFINED_NAME):
+        if name in runs:
+            continue
+        level = refined_level() if name == REFINED_NAME else fidelity.get_level(name)
+        t0 = time.perf_counter()
+        sim = fidelity.level_simulator(scene, level)
+        extra[name] = [_simulate(sim, p) for p in plans]
+        runs[name] = stations(extra[name])
+        say(f"{name}: {_model_size(sim)[0]} nodes, plans {time.perf_counter() - t0:.3g} s "
+            "(for the extrapolated limit)")
+    limits = []
+    for i in range(len(plans)):
+        tips = [runs[n][i][0] for n in ("accurate", "reference", REFINED_NAME)]
+        paths = [runs[n][i][1] for n in ("accurate", "reference", REFINED_NAME)]
+        tip_limit = richardson.richardson(*tips).limit
+        path_est = richardson.richardson(*paths)
+        limits.append((np.asarray(tip_limit), np.asarray(path_est.limit)))
+    estimate_fn = getattr(fidelity, "estimate_tip_error", None)
+    chain = [n for n in _TISSUE_LEVELS if n in runs]
+    successive = {}
+    if chain == list(_TISSUE_LEVELS):
+        for i in range(len(plans)):
+            est = level_estimates([runs[n][i][0] for n in chain] + [runs[REFINED_NAME][i][0]])
+            for n, e in zip(chain, est):
+                successive.setdefault(n, []).append(e)
+    out: dict[str, dict] = {}
+    for name in raw:
+        if name == "kinematic":
+            source, estimates = "", [math.nan]
+        elif estimate_fn is not None:
+            source, estimates = "fidelity.estimate_tip_error", []
+            for plan, res in zip(plans, raw[name]["results"], strict=True):
+                try:
+                    estimates.append(float(estimate_fn(scene, name, plan, res).tip_error_bound))
+                except InvalidRequestError:
+                    estimates.append(math.nan)
+        else:
+            source, estimates = "successive levels", successive.get(name, [math.nan])
+        tip_l = [richardson.distance(runs[name][i][0], limits[i][0]) for i in range(len(plans))]
+        path_l = [richardson.distance(runs[name][i][1], limits[i][1])
+                  for i in range(len(plans))]
+        tip_r = [richardson.distance(runs[name][i][0], runs[REFINED_NAME][i][0])
+                 for i in range(len(plans))]
+        out[name] = dict(tip_error_limit_m=_worst(tip_l), path_error_limit_m=_worst(path_l),
+                         tip_error_refined_m=_worst(tip_r), tip_estimate_m=_worst(estimates),
+                         estimate_source=source)
+    return out
+
+
+#: name of the refined check in messages
+REFINED_NAME = "refined"
+
+
+def _worst(values: Sequence[float]) -> float:
+    """Largest value; a non-finite entry (a run that stopped early) makes it ``inf``."""
+    vals = list(values)
+    if not vals or all(math.isnan(v) for v in vals):
+        return math.nan
+    if any(not math.isfinite(v) for v in vals):
+        return math.inf
+    return float(max(vals))
 
 
 def non_monotone(levels: Sequence[LevelMeasurement], key: str = "path_error_m") -> list[str]:
@@ -754,14 +832,15 @@ def measure_rules(scene, *, repeats: int = 3, tolerance: float | None = None,
 
 def measure_tradeoff(scene, *, levels: Sequence[str] = fidelity.LEVEL_ORDER, repeats: int = 3,
                      plan: bool = True, plan_budget_s: float | dict = PLAN_BUDGET_S,
-                     rules: bool = True, memory: bool = True,
+                     rules: bool = True, memory: bool = True, refined: bool = True,
                      progress: Callable[[str], None] | None = None) -> TradeoffReport:
     """Levels and rules of one scene, with the machine description and the settings used."""
     lv = measure_levels(scene, levels, repeats=repeats, plan=plan, plan_budget_s=plan_budget_s,
-                        memory=memory, progress=progress)
+                        memory=memory, progress=progress, refined=refined)
     rl = measure_rules(scene, repeats=repeats, progress=progress) if rules else ()
     settings = {"repeats": int(repeats), "plan": bool(plan),
-                "plan_budget_s": plan_budget_s, "levels": list(levels)}
+                "plan_budget_s": plan_budget_s, "levels": list(levels),
+                "refined": dataclasses.asdict(refined_level()) if refined else None}
     return TradeoffReport(scene.name, lv, rl, machine_info(), settings)
 
 
@@ -774,7 +853,9 @@ CSV_COLUMNS: tuple[str, ...] = (
     "sim_time_s", "plans_time_s", "repeats", "path_error_m", "tip_error_m", "statuses",
     "plan_status", "plan_time_s", "plan_budget_s", "plan_simulations", "plan",
     "plan_tip_error_m", "plan_tip_error_reference_m", "tracemalloc_peak_bytes",
-    "memory_scope", "matrix_bytes", "response_cache_bytes", "date", "nproc", "cpu",
+    "memory_scope", "matrix_bytes", "response_cache_bytes", "tip_error_limit_m",
+    "path_error_limit_m", "tip_error_refined_m", "tip_estimate_m", "estimate_source", "date",
+    "nproc", "cpu",
 )
 #: CSV columns of the rule table
 RULE_COLUMNS: tuple[str, ...] = (
@@ -846,7 +927,7 @@ def read_csv(path, rules_path=None) -> TradeoffReport:
         kw: dict[str, Any] = {}
         for f in LevelMeasurement.__dataclass_fields__:
             text = r.get(f, "")
-            if f in ("level", "plan_status", "memory_scope"):
+            if f in ("level", "plan_status", "memory_scope", "estimate_source"):
                 kw[f] = text
             elif f == "statuses":
                 kw[f] = tuple(text.split())
@@ -874,8 +955,9 @@ def read_csv(path, rules_path=None) -> TradeoffReport:
 def plot_front(report: TradeoffReport, path, tolerance: float | None = None) -> pathlib.Path:
     """Error against time on log axes, each level labelled: simulation and planning.
 
-    Left: probe simulation time vs path error against ``reference`` (the reference itself has
-    zero error by definition: drawn as an open marker on the bottom of the axis, not joined).
+    Left: probe simulation time vs path error against the extrapolated limit when measured
+    (else against ``reference``, which then has zero error by definition: drawn as an open
+    marker on the bottom of the axis, not joined).
     Right: planning time vs the plan's tip error re-simulated at ``reference``, with the
     target ``tolerance`` [m] as a dashed line when given.
     """
@@ -883,7 +965,10 @@ def plot_front(report: TradeoffReport, path, tolerance: float | None = None) -> 
     first.remove()
     axes = fig.subplots(1, 2)
     fig.subplots_adjust(wspace=0.3)
+    against_limit = any(math.isfinite(m.path_error_limit_m) for m in report.levels)
     panels = (
+        (axes[0], "sim_time_s", "path_error_limit_m", "probe simulation time [s]",
+         "path error vs extrapolated limit, max at equal s [m]") if against_limit else
         (axes[0], "sim_time_s", "path_error_m", "probe simulation time [s]",
          "path error vs reference, max at equal s [m]"),
         (axes[1], "plan_time_s", "plan_tip_error_reference_m", "planning time [s]",

@@ -23,7 +23,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         help="measure speed versus accuracy of each fidelity level and each model rule",
         description="Run each fidelity level on the scene and print simulation time (median "
         "of N runs of the probe and of representative insertions), planning time (default "
-        "planner, a time budget per level), path error against the reference level (max at "
+        "planner, a time budget per level), tip and path error against the Richardson-"
+        "extrapolated limit (from accurate, reference and a refined check beyond it) with "
+        "each level's error estimate beside, path error against the reference level (max at "
         "equal depth and final tip distance), the plan's tip error re-simulated at reference, "
         "and memory; then the time saved and error added by each model-reduction rule.",
     )
@@ -44,6 +46,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                    "verification simulation runs after it")
     p.add_argument("--no-rules", action="store_true", help="skip the model-reduction rules")
     p.add_argument("--no-memory", action="store_true", help="skip the tracemalloc pass")
+    p.add_argument("--no-limit", action="store_true",
+                   help="skip the refined check beyond reference and the errors against the "
+                   "extrapolated limit (only against reference)")
     p.add_argument("--json", metavar="FILE", help="write the whole report as JSON")
     return p
 
@@ -59,7 +64,8 @@ def _s(x: float) -> str:
 def level_table(report: tradeoff.TradeoffReport) -> str:
     """The level table as fixed-width text."""
     head = (f"{'level':<10} {'nodes':>6} {'setup s':>8} {'probe s':>8} {'n':>2} "
-            f"{'plans s':>8} {'path mm':>8} {'tip mm':>8} {'plan':<9} {'plan s':>7} "
+            f"{'plans s':>8} {'tip@lim':>8} {'estim.':>8} {'path@lim':>8} {'tip@chk':>8} "
+            f"{'path mm':>8} {'tip mm':>8} {'plan':<9} {'plan s':>7} "
             f"{'budget':>6} {'tip@lvl':>8} {'tip@ref':>8} {'peak MB':>8} {'K MB':>6}")
     lines = [head, "-" * len(head)]
     for m in report.levels:
@@ -68,11 +74,17 @@ def level_table(report: tradeoff.TradeoffReport) -> str:
                 if m.memory_scope else "-")
         lines.append(
             f"{m.level:<10} {m.nodes:>6} {_s(m.setup_time_s):>8} {_s(m.sim_time_s):>8} "
-            f"{m.repeats:>2} {_s(m.plans_time_s):>8} {_mm(m.path_error_m):>8} "
+            f"{m.repeats:>2} {_s(m.plans_time_s):>8} {_mm(m.tip_error_limit_m):>8} "
+            f"{_mm(m.tip_estimate_m):>8} {_mm(m.path_error_limit_m):>8} "
+            f"{_mm(m.tip_error_refined_m):>8} {_mm(m.path_error_m):>8} "
             f"{_mm(m.tip_error_m):>8} {(m.plan_status or '-'):<9} {_s(m.plan_time_s):>7} "
             f"{_s(m.plan_budget_s):>6} {_mm(m.plan_tip_error_m):>8} "
             f"{_mm(m.plan_tip_error_reference_m):>8} {peak:>8} "
             f"{m.matrix_bytes / 2**20:>6.2f}")
+    source = next((m.estimate_source for m in report.levels if m.estimate_source), "")
+    lines.append("tip@lim / path@lim: vs the Richardson-extrapolated limit (accurate, "
+                 "reference, refined check); estim.: the level's error estimate"
+                 + (f" ({source})" if source else "") + "; tip@chk: vs the refined check")
     lines.append("path/tip mm: vs reference over the probe and representative insertions; "
                  "tip@lvl / tip@ref: the level's plan, verified at the level / re-simulated "
                  "at reference; peak MB* = building the simulator only")
@@ -111,7 +123,7 @@ def run(args: argparse.Namespace) -> int:
     report = tradeoff.measure_tradeoff(
         scene, levels=args.levels, repeats=args.repeats, plan=not args.no_plan,
         plan_budget_s=args.plan_budget, rules=not args.no_rules, memory=not args.no_memory,
-        progress=progress)
+        refined=not args.no_limit, progress=progress)
     mach = report.machine
     print(f"scene    {scene.name}  ({path})")
     print(f"machine  {mach['date']}, nproc {mach['nproc']}, {mach['cpu']}, "

@@ -33,7 +33,8 @@ def levels(scene):
     # the probe and one insertion of the other bevel near the lower limits
     plans = tradeoff.representative_plans(scene)[:2]
     return {m.level: m for m in tradeoff.measure_levels(scene, repeats=1, plan=False,
-                                                        memory=False, plans=plans)}
+                                                        memory=False, plans=plans,
+                                                        refined=False)}
 
 
 @pytest.fixture(scope="module")
@@ -203,3 +204,31 @@ def test_coarse_far_field_rule_is_smaller_and_close():
     assert n_with < n_without
     print(f"coarse far field: {m.note}, path difference {m.error_added_m:.3e} m")
     assert m.error_added_m < sc.tolerances.target
+
+
+def test_levels_measured_against_the_extrapolated_limit():
+    """Every level against the Richardson limit of accurate/reference/refined, estimate beside.
+
+    A very coarse square (1e-4 m^2 elements as written) keeps the refined check cheap.
+    """
+    scene = make_scene(mesh={"kind": "triangle", "max_element_area": 1.0e-4, "min_angle": 28.0})
+    plan = fidelity.probe_plan(scene)
+    plan = type(plan)(plan.y0, plan.theta, plan.bevel, 0.03)
+    got = {m.level: m for m in tradeoff.measure_levels(
+        scene, ("fast", "balanced", "accurate", "reference"), repeats=1, plan=False,
+        memory=False, plans=[plan])}
+    ref = got["reference"]
+    for m in got.values():
+        assert math.isfinite(m.tip_error_limit_m) and math.isfinite(m.tip_error_refined_m)
+        assert m.path_error_limit_m >= m.tip_error_limit_m - 1e-15  # the tip is a station
+        assert m.estimate_source
+        # triangle inequality through the limit: |e_lim - e_chk| <= |limit - check|
+        gap = abs(ref.tip_error_limit_m - ref.tip_error_refined_m)
+        assert abs(m.tip_error_limit_m - m.tip_error_refined_m) <= (
+            ref.tip_error_limit_m + ref.tip_error_refined_m + 1e-15)
+        assert gap <= ref.tip_error_limit_m + ref.tip_error_refined_m + 1e-15
+    # reference is no longer its own yardstick: it has a measured, non-zero error
+    assert ref.tip_error_limit_m > 0.0 and ref.tip_error_refined_m > 0.0
+    assert ref.tip_error_m == 0.0  # against itself, as before
+    for name in ("accurate", "reference"):
+        assert math.isfinite(got[name].tip_estimate_m) and got[name].tip_estimate_m >= 0.0
