@@ -447,11 +447,24 @@ def _nodal_u(node, act, Fy, Fz, s_du, store_slot, fixed_nodes, miss):
 
     A node without a row is at rest if fixed; a free one is recorded in ``miss[0]``.
     """
-    row = store_slot[node]
+    row = _row_of(node, store_slot, fixed_nodes, miss)
     if row < 0:
-        if not fixed_nodes[node]:
-            miss[0] = node
         return 0.0, 0.0
+    return _row_u(row, act, Fy, Fz, s_du)
+
+
+@numba.njit(cache=True)
+def _row_of(node, store_slot, fixed_nodes, miss):
+    """Row slot of a node (-1: none; a free node without one is recorded in ``miss[0]``)."""
+    row = store_slot[node]
+    if row < 0 and not fixed_nodes[node]:
+        miss[0] = node
+    return row
+
+
+@numba.njit(cache=True)
+def _row_u(row, act, Fy, Fz, s_du):
+    """Displacement of the node of row slot ``row`` under the active slots' forces."""
     uy = 0.0
     uz = 0.0
     for r in range(act.shape[0]):
@@ -493,11 +506,11 @@ def _refresh_coupling(k, active, dirs, C, S):
 
 
 @numba.njit(cache=True)
-def _gap_forces(ch_x, ch_nodes, ch_bary, n_ch, act, Fy, Fz, s_du, p0, store_slot, fixed_nodes,
-                miss):
+def _gap_forces(ch_x, ch_rows, ch_bary, n_ch, act, Fy, Fz, s_du, p0):
     """Needle length [m] from p0 to the channel end in the world frame.
 
-    The displacement is evaluated from the slot forces at the channel points' nodes only.
+    The displacement is evaluated from the slot forces at the channel points' nodes only
+    (their row slots ``ch_rows``; -1: a fixed node, at rest).
     """
     length = 0.0
     py, pz = p0[0], p0[1]
@@ -505,7 +518,10 @@ def _gap_forces(ch_x, ch_nodes, ch_bary, n_ch, act, Fy, Fz, s_du, p0, store_slot
         y = ch_x[c, 0]
         z = ch_x[c, 1]
         for a in range(3):
-            uy, uz = _nodal_u(ch_nodes[c, a], act, Fy, Fz, s_du, store_slot, fixed_nodes, miss)
+            row = ch_rows[c, a]
+            if row < 0:
+                continue
+            uy, uz = _row_u(row, act, Fy, Fz, s_du)
             y += ch_bary[c, a] * uy
             z += ch_bary[c, a] * uz
         length += math.hypot(y - py, z - pz)
@@ -514,19 +530,21 @@ def _gap_forces(ch_x, ch_nodes, ch_bary, n_ch, act, Fy, Fz, s_du, p0, store_slot
 
 
 @numba.njit(cache=True)
-def _grow_channel(ch_x, ch_s, ch_arc, ch_nodes, ch_bary):
+def _grow_channel(ch_x, ch_s, ch_arc, ch_nodes, ch_bary, ch_rows):
     n = ch_x.shape[0]
     x = np.zeros((2 * n, 2))
     s = np.zeros(2 * n)
     arc = np.zeros(2 * n)
     nd = np.zeros((2 * n, 3), dtype=np.int64)
     ba = np.zeros((2 * n, 3))
+    rows = np.zeros((2 * n, 3), dtype=np.int64)
+    rows[:n] = ch_rows
     x[:n] = ch_x
     s[:n] = ch_s
     arc[:n] = ch_arc
     nd[:n] = ch_nodes
     ba[:n] = ch_bary
-    return x, s, arc, nd, ba
+    return x, s, arc, nd, ba, rows
 
 
 @numba.njit(cache=True)
@@ -604,6 +622,7 @@ def run_quasi_static(mesh, params, start, store, store_slot, n_rows):  # noqa: C
     ch_arc = np.zeros(cap_c)
     ch_nodes = np.zeros((cap_c, 3), dtype=np.int64)
     ch_bary = np.zeros((cap_c, 3))
+    ch_rows = np.zeros((cap_c, 3), dtype=np.int64)  # row slots of the channel points' nodes
     # ---- force slots ----------------------------------------------------------------------------
     cap = 16
     s_idx = np.zeros((cap, W), dtype=np.int64)
@@ -645,6 +664,8 @@ def run_quasi_static(mesh, params, start, store, store_slot, n_rows):  # noqa: C
     for a in range(3):
         ch_nodes[0, a] = elements[e0, a]
     ch_bary[0, 0], ch_bary[0, 1], ch_bary[0, 2] = b0, b1, b2
+    for a in range(3):
+        ch_rows[0, a] = _row_of(ch_nodes[0, a], store_slot, fixed, miss)
     last_elem = e0
     n_ch = 1
     entry_index = 0  # channel index of the entry (the caller prepends the base)
@@ -762,8 +783,8 @@ def run_quasi_static(mesh, params, start, store, store_slot, n_rows):  # noqa: C
                 status = ended
                 if has_stop and math.hypot(stop_y - xt_y, stop_z - xt_z) > 0:
                     if n_ch == ch_x.shape[0]:
-                        ch_x, ch_s, ch_arc, ch_nodes, ch_bary = _grow_channel(
-                            ch_x, ch_s, ch_arc, ch_nodes, ch_bary)
+                        ch_x, ch_s, ch_arc, ch_nodes, ch_bary, ch_rows = _grow_channel(
+                            ch_x, ch_s, ch_arc, ch_nodes, ch_bary, ch_rows)
                     ch_x[n_ch, 0], ch_x[n_ch, 1] = stop_y, stop_z
                     ch_s[n_ch] = depth
                     ch_arc[n_ch] = ch_arc[n_ch - 1] + math.hypot(stop_y - xt_y, stop_z - xt_z)
@@ -771,6 +792,8 @@ def run_quasi_static(mesh, params, start, store, store_slot, n_rows):  # noqa: C
                                                     stop_z - p.nudge * dXz / dl, stop_y,
                                                     stop_z, mesh, last_elem, ch_nodes, ch_bary,
                                                     n_ch)
+                    for a in range(3):
+                        ch_rows[n_ch, a] = _row_of(ch_nodes[n_ch, a], store_slot, fixed, miss)
                     n_ch += 1
                 stop = True
                 break
@@ -784,13 +807,15 @@ def run_quasi_static(mesh, params, start, store, store_slot, n_rows):  # noqa: C
                                         h_stuck[:0].copy(), h_slip[:0].copy(), cuts, missing,
                                         force_good, n2)
             if n_ch == ch_x.shape[0]:
-                ch_x, ch_s, ch_arc, ch_nodes, ch_bary = _grow_channel(ch_x, ch_s, ch_arc,
-                                                                      ch_nodes, ch_bary)
+                ch_x, ch_s, ch_arc, ch_nodes, ch_bary, ch_rows = _grow_channel(
+                    ch_x, ch_s, ch_arc, ch_nodes, ch_bary, ch_rows)
             ch_x[n_ch, 0], ch_x[n_ch, 1] = xn_y, xn_z
             ch_s[n_ch] = depth
             ch_arc[n_ch] = ch_arc[n_ch - 1] + dl
             last_elem = embed_channel_point(xn_y, xn_z, xn_y, xn_z, mesh, last_elem, ch_nodes,
                                             ch_bary, n_ch)
+            for a in range(3):
+                ch_rows[n_ch, a] = _row_of(ch_nodes[n_ch, a], store_slot, fixed, miss)
             n_ch += 1
             old = tip
             if not ok:
@@ -817,8 +842,7 @@ def run_quasi_static(mesh, params, start, store, store_slot, n_rows):  # noqa: C
                     uy += s_w[k, pp] * ny
                     uz += s_w[k, pp] * nz
             s_uprev[k, 0], s_uprev[k, 1] = uy, uz
-            gap = _gap_forces(ch_x, ch_nodes, ch_bary, n_ch, act, Fy, Fz, s_du, p0, store_slot,
-                              fixed, miss) - depth
+            gap = _gap_forces(ch_x, ch_rows, ch_bary, n_ch, act, Fy, Fz, s_du, p0) - depth
             if miss[0] >= 0:
                 break
             cuts += 1
@@ -875,8 +899,7 @@ def run_quasi_static(mesh, params, start, store, store_slot, n_rows):  # noqa: C
         for r in range(J):
             Fy[r] = f[r] * D[r, 0]
             Fz[r] = f[r] * D[r, 1]
-        gap = _gap_forces(ch_x, ch_nodes, ch_bary, n_ch, act, Fy, Fz, s_du, p0, store_slot,
-                          fixed, miss) - depth
+        gap = _gap_forces(ch_x, ch_rows, ch_bary, n_ch, act, Fy, Fz, s_du, p0) - depth
         if miss[0] >= 0:
             break
         if check_every_k(_frame, n_frames, p.check_every) or stop:
