@@ -314,3 +314,21 @@ def test_robust_plan_buys_probability_with_depth() -> None:
     again = uncertainty.estimate_success(scene, res.plan, samples=400, seed=5,
                                          fidelity_name="kinematic")
     assert again.probability == res.estimate.probability
+
+
+def test_entry_only_samples_reuse_one_simulator_per_process() -> None:
+    scene = box_scene(10.0, THETA_NOISE)
+    uncertainty._STATES.clear()
+    first = uncertainty.estimate_success(scene, plan(), samples=50, fidelity_name="kinematic",
+                                         batch_size=10, token="h7-reuse")
+    state = uncertainty._STATES["h7-reuse"]
+    second = uncertainty.estimate_success(scene, plan(), samples=50, fidelity_name="kinematic",
+                                          batch_size=10, token="h7-reuse")
+    assert uncertainty._STATES["h7-reuse"] is state  # nothing rebuilt for the second study
+    assert first.build_time_s > 0.0 and second.build_time_s == 0.0
+    np.testing.assert_array_equal(first.tips, second.tips)
+    # the cache keeps a bounded number of studies
+    for k in range(uncertainty.WORKER_CACHE_STUDIES + 2):
+        uncertainty.estimate_success(scene, plan(), samples=2, fidelity_name="kinematic",
+                                     token=f"h7-{k}")
+    assert len(uncertainty._STATES) == uncertainty.WORKER_CACHE_STUDIES
