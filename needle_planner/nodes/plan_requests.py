@@ -21,6 +21,7 @@ from builtin_interfaces.msg import Time
 from needle_planner_msgs.srv import PlanInsertion
 
 from needle_planner.core.errors import NeedlePlannerError
+from needle_planner.core.fidelity import FIDELITY_NAMES
 from needle_planner.core.planning import (
     ScenePlanner,
     scene_rigid_polygons,
@@ -110,8 +111,9 @@ class PlanRequests:
             return self.refuse(response, int(status_for_error(exc)), str(exc), stamp)
         except Exception as exc:  # noqa: BLE001 - every failure becomes an error code
             return self.internal_error(response, exc, prepared, stamp)
-        choice = planner.fidelity
-        verified = choice.level.name if choice is not None else prepared.fidelity
+        verified = str(result.verified_fidelity)  # the ladder may climb above the search's
+        if verified not in FIDELITY_NAMES:  # "given": a simulator without a ladder
+            verified = planner.fidelity.level.name if planner.fidelity else prepared.fidelity
         conv.fill_plan_response(response, result, prepared, verified, stamp)
         self._log.info(
             f"plan: {result.status.name} at {verified} fidelity in "

@@ -45,7 +45,9 @@ def test_simulation_tip_error_equals_the_planners_for_a_custom_problem(both, spi
     res = spin(plan_client.call_async(req), 180.0)
     assert res.error_code == PlanInsertion.Response.SUCCESS, res.error_msg
     plan = res.plan
-    assert plan.fidelity == InsertionPlan.FIDELITY_BALANCED
+    # verified at the search's tissue level or above (the verification may climb the ladder)
+    assert plan.fidelity in (InsertionPlan.FIDELITY_BALANCED, InsertionPlan.FIDELITY_ACCURATE,
+                             InsertionPlan.FIDELITY_REFERENCE)
     assert (plan.target.y, plan.target.z) == tuple(TARGET)
     assert len(plan.obstacles) == 1 and plan.target_tolerance == 2e-3
     done = spin(exec_client.call_async(ExecutePlan.Request(plan=plan)), 180.0)
