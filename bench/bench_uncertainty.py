@@ -10,29 +10,34 @@ plan of the scene's own request), at the default fidelity (``balanced``):
 2. ``literature`` block (``docs/uncertainty/prostate_literature.yaml``: materials, needle,
    entry; every sample builds its own tissue model on the shared mesh, a cold simulation):
    the per-sample cost and the nominal plan's P from a smaller sample;
-3. scaling on paper: the wall time of a 10,000-sample, 20-slice study on 1, 8 and 64 workers
+3. the nominal and robust plans' P (entry block, P >= 0.95) on generated problems
+   (``bench/scene_generator.py``) at the kinematic level;
+4. scaling on paper: the wall time of a 10,000-sample, 20-slice study on 1, 8 and 64 workers
    from the measured per-sample costs (assumptions printed).
 
 Run from the repository root (the ``__main__`` guard is needed: Dask's worker processes are
 spawned and import this module): ``.venv/bin/python -m bench.bench_uncertainty
-[--samples 1000] [--literature-samples 100] [--no-robust] [--json FILE] [--png FILE]``.
+[--samples 1000] [--literature-samples 100] [--no-robust] [--generated 10]
+[--only-generated] [--json FILE] [--png FILE]``.
 The machine may be shared: figures are single runs, quoted with the load average.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
 import time
 from pathlib import Path
 
+from bench.scene_generator import generate_cases
 from needle_planner.analysis import dask_runner, uncertainty
 from needle_planner.cli.robustness_cmd import with_uncertainty_file
 from needle_planner.core import fidelity
 from needle_planner.core.planning import ScenePlanner
-from needle_planner.core.scene import default_scene_path, load_scene
+from needle_planner.core.scene import Tolerances, default_scene_path, load_scene
 
 ROOT = Path(__file__).resolve().parents[1]
 ENTRY = ROOT / "docs" / "uncertainty" / "entry_precision.yaml"
@@ -49,6 +54,29 @@ def summary(est: uncertainty.SuccessEstimate) -> dict:
             "tip_error_m": uncertainty.tip_error_quantiles(est.tip_errors)}
 
 
+def generated_study(base, n_cases: int, samples: int, level: str, p_min: float) -> list:
+    """Nominal and robust P (entry block) on ``n_cases`` generated problems at ``level``."""
+    entry = with_uncertainty_file(base, str(ENTRY))
+    rows = []
+    for case in generate_cases(base, n_cases, seed=1):
+        pr = case.problem
+        scene = dataclasses.replace(
+            entry, target=pr.target, obstacles=tuple(pr.obstacles),
+            tolerances=Tolerances(pr.target_tolerance, pr.obstacle_clearance))
+        t = time.perf_counter()
+        res = uncertainty.plan_robust(scene, p_min, samples=samples, fidelity_name=level,
+                                      screen_fidelity=None, workers=0)
+        first = res.candidates[0]
+        nominal_p = None if first.screen is None else first.screen.probability
+        rows.append({"case": case.name, "status": res.status.name,
+                     "nominal_P_screen": nominal_p, "robust_P": res.success_probability,
+                     "extra_depth_m": res.extra_depth, "wall_s": time.perf_counter() - t})
+        print(f"  {case.name}: nominal P {nominal_p} (screen sample), robust "
+              f"{res.status.name} P {res.success_probability:.3f}, extra depth "
+              f"{1e3 * res.extra_depth:.3f} mm ({time.perf_counter() - t:.1f} s)")
+    return rows
+
+
 def main() -> None:
     """Run the benchmark and print its figures."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -56,11 +84,22 @@ def main() -> None:
     ap.add_argument("--literature-samples", type=int, default=100)
     ap.add_argument("--literature-workers", type=int, default=2)
     ap.add_argument("--no-robust", action="store_true")
+    ap.add_argument("--generated", type=int, default=10, help="generated problems")
+    ap.add_argument("--generated-fidelity", default="kinematic")
+    ap.add_argument("--only-generated", action="store_true")
     ap.add_argument("--json", type=Path)
     ap.add_argument("--png", type=Path)
     args = ap.parse_args()
     out: dict = {"load_average": os.getloadavg(), "cpus": dask_runner.default_workers()}
     base = load_scene(default_scene_path())
+    if args.generated > 0:
+        print(f"{args.generated} generated problems, entry block, {args.generated_fidelity}:")
+        out["generated"] = generated_study(base, args.generated, args.samples,
+                                           args.generated_fidelity, 0.95)
+    if args.only_generated:
+        if args.json is not None:
+            args.json.write_text(json.dumps(out, indent=1, default=str))
+        return
     t0 = time.perf_counter()
     planner = ScenePlanner.from_scene(base, "balanced")
     nominal = planner.plan()
