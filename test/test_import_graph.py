@@ -34,6 +34,7 @@ LAYERS: dict[str, int] = {
     "needle_planner.core.work_bounds": 0,
     "needle_planner.core.geometry": 0,
     "needle_planner.core.paths": 0,
+    "needle_planner.core.richardson": 0,  # error-estimate arithmetic, numpy only
     # scene, mesh, FEM
     "needle_planner.core.scene_io": 1,
     "needle_planner.core.scene": 1,
