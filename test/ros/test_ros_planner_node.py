@@ -79,7 +79,9 @@ def test_service_plan_matches_core_plan_for_the_same_request(planner, spin):
     assert len(res.plan.obstacles) == len(SCENE.obstacles)
     np.testing.assert_allclose(conv.polygon_to_array(res.plan.obstacles[0]), SCENE.obstacles[0],
                                atol=1e-7)
-    assert res.plan.fidelity == InsertionPlan.FIDELITY_BALANCED
+    # the level the core verified the plan at (the verification may climb above balanced)
+    assert res.plan.fidelity == conv.fidelity_to_msg(core.verified_fidelity)
+    assert res.plan.fidelity != InsertionPlan.FIDELITY_DEFAULT
     assert res.planning_time > 0.0 and res.simulations >= 1
 
 

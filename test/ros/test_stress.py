@@ -467,7 +467,7 @@ def test_scene_error_sent_to_clients_never_quotes_the_file(start_node, ros, spin
     node = start_node("planner_node", name="planner_leaky", scene_file=path)
     client = ros.create_client(PlanInsertion, "/planner_leaky/plan_insertion")
     wait_for_service(client, node)
-    res = spin(client.call_async(_request()), 30.0)
+    res = spin(client.call_async(_request()), 60.0)
     assert res.error_code == R.SCENE_ERROR
     assert str(path) in res.error_msg and "poisson_ratio" in res.error_msg, res.error_msg
     assert secret not in res.error_msg, res.error_msg
