@@ -50,3 +50,10 @@ def finite_length(value: float, option: str, *, positive: bool = False) -> float
         raise InvalidRequestError(
             option, value, "must be a finite length " + ("> 0" if positive else ">= 0") + " [m]")
     return value
+
+
+def angle_precision(value: float, option: str = "--theta-precision") -> float:
+    """Check an angle precision option [rad]: finite and ``>= 0``."""
+    if not (math.isfinite(value) and value >= 0.0):
+        raise InvalidRequestError(option, value, "must be a finite angle >= 0 [rad]")
+    return value

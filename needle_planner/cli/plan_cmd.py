@@ -48,6 +48,11 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                    "tolerance on this scene; default: balanced)")
     p.add_argument("--max-time", type=float, default=math.inf, metavar="SECONDS",
                    help="planning-time budget (default: none)")
+    p.add_argument("--y0-precision", type=float, default=1.0e-4, metavar="METRES",
+                   help="robot precision in y0 [m]: the plan's corners y0 +/- this are simulated "
+                   "to report robust (default: 1e-4)")
+    p.add_argument("--theta-precision", type=float, default=math.radians(0.1), metavar="RAD",
+                   help="robot precision in theta [rad] (default: 0.1 deg)")
     p.add_argument("--json", action="store_true", help="print JSON instead of text")
     p.add_argument("--png", metavar="FILE", help="draw the tissue, plan(s), target, obstacles")
     return p
@@ -55,6 +60,11 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 def _finite_or_none(x: float) -> float | None:
     return float(x) if math.isfinite(x) else None
+
+
+def _order(estimate: Any) -> float | None:
+    """Observed order of a result's error estimate (None when none was observed)."""
+    return None if estimate is None else _finite_or_none(estimate.observed_order)
 
 
 def result_to_dict(result: PlanResult, fidelity: str) -> dict[str, Any]:
@@ -71,11 +81,18 @@ def result_to_dict(result: PlanResult, fidelity: str) -> dict[str, Any]:
         "feasible": result.feasible,
         "plan": plan_dict(result.plan),
         "tip_error": _finite_or_none(result.tip_error),
+        "tip_error_bound": _finite_or_none(result.tip_error_bound),
         "min_clearance": _finite_or_none(result.min_clearance),
+        "clearance_bound": _finite_or_none(result.clearance_bound),
+        "verified_fidelity": result.verified_fidelity,
+        "robust": result.robust,
+        "worst_perturbed_tip_error": _finite_or_none(result.worst_perturbed_tip_error),
+        "observed_order": _order(result.error_estimate),
         "violated": list(result.violated),
         "path": np.asarray(result.path).tolist(),
         "s": np.asarray(result.s).tolist(),
         "simulations": result.simulations,
+        "corner_simulations": result.corner_simulations,
         "seed_evaluations": result.seed_evaluations,
         "iterations": result.iterations,
         "wall_time_s": result.wall_time_s,
@@ -87,7 +104,10 @@ def result_to_dict(result: PlanResult, fidelity: str) -> dict[str, Any]:
                 "plan": plan_dict(v.plan),
                 "feasible": v.feasible,
                 "tip_error": _finite_or_none(v.tip_error),
+                "tip_error_bound": _finite_or_none(v.tip_error_bound),
                 "min_clearance": _finite_or_none(v.min_clearance),
+                "clearance_bound": _finite_or_none(v.clearance_bound),
+                "verified_fidelity": v.verified_fidelity,
                 "violated": list(v.violated),
             }
             for b, v in result.per_bevel.items()
@@ -108,7 +128,11 @@ def run(args: argparse.Namespace) -> int:
     scene = load_scene(resolve_scene_path(args.scene))
     budget = args.max_time if math.isfinite(args.max_time) and args.max_time > 0 else None
     planner = ScenePlanner.from_scene(scene, args.fidelity, method=args.method, budget_s=budget)
-    overrides: dict[str, Any] = {"bevel": args.bevel, "max_planning_time": args.max_time}
+    overrides: dict[str, Any] = {
+        "bevel": args.bevel, "max_planning_time": args.max_time,
+        "y0_precision": options.finite_length(args.y0_precision, "--y0-precision"),
+        "theta_precision": options.angle_precision(args.theta_precision),
+    }
     if args.target is not None:
         overrides["target"] = np.array(args.target, dtype=float)
     problem = planner.problem(**overrides)
@@ -137,8 +161,13 @@ def _print_text(result: PlanResult) -> None:
         p = result.plan
         print(f"plan: y0 = {p.y0 * 1e3:.3f} mm, theta = {math.degrees(p.theta):.3f} deg, "
               f"bevel = {p.bevel}, d = {p.d * 1e3:.3f} mm")
-        print(f"verified: tip error {result.tip_error * 1e3:.3f} mm, min clearance "
-              f"{result.min_clearance * 1e3:.3f} mm, feasible = {result.feasible}")
+        print(f"verified at {result.verified_fidelity}: tip error "
+              f"{result.tip_error * 1e3:.3f} ± {result.tip_error_bound * 1e3:.3f} mm, min "
+              f"clearance {result.min_clearance * 1e3:.3f} ± {result.clearance_bound * 1e3:.3f}"
+              f" mm, feasible = {result.feasible}")
+        if result.robust is not None:
+            print(f"robust to the precision: {result.robust} (worst corner tip error "
+                  f"{result.worst_perturbed_tip_error * 1e3:.3f} mm)")
     for b, v in result.per_bevel.items():
         if v.plan is not None:
             print(f"  {b:5s}: d = {v.plan.d * 1e3:.3f} mm, tip error {v.tip_error * 1e3:.3f} mm,"

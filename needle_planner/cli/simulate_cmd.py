@@ -40,16 +40,14 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                    default=None, help="override the scene's integrator")
     p.add_argument("--frames", type=int, default=0,
                    help="keep a frame every N steps (default: about 40 frames with --animate)")
+    p.add_argument("--error-estimate", action="store_true",
+                   help="also simulate the plan at the two next coarser discretizations and "
+                   "report the Richardson-type estimate of the tip's discretization error [m] "
+                   "(tissue levels only)")
     p.add_argument("--json", action="store_true", help="print JSON instead of text")
     p.add_argument("--png", metavar="FILE", help="draw the deformed tissue and the needle")
     p.add_argument("--animate", metavar="FILE.gif", help="animate the insertion")
     return p
-
-
-def _simulator(scene, args) -> tuple[Any, tuple[str, ...]]:
-    """The simulator of the requested fidelity (the factory's, every rule applied)."""
-    choice, sim = fidelity.resolve(scene, args.fidelity, integrator=args.integrator)
-    return sim, choice.rules
 
 
 def result_to_dict(result: InsertionResult, sim: Any) -> dict[str, Any]:
@@ -111,7 +109,11 @@ def run(args: argparse.Namespace) -> int:
     scene = load_scene(resolve_scene_path(args.scene))
     plan = InsertionPlan(args.y0, theta, args.bevel, args.depth)
     plan.validate()
-    sim, level_rules = _simulator(scene, args)
+    choice, sim = fidelity.resolve(scene, args.fidelity, integrator=args.integrator)
+    level_rules = choice.rules
+    if args.error_estimate and (choice.level.kinematic or args.integrator is not None):
+        raise InvalidRequestError("--error-estimate", choice.level.name,
+                                  "needs a tissue level with the scene's integrator")
     every = args.frames or (max(1, int(args.depth / (scene.needle.insertion_speed
                                                       * scene.needle.time_step) / 40))
                             if args.animate else None)
@@ -125,6 +127,17 @@ def run(args: argparse.Namespace) -> int:
         print(file=sys.stderr)
     summary = result_to_dict(result, sim)
     summary["rules"] = list(level_rules) + summary["rules"]
+    if args.error_estimate:
+        est = fidelity.estimate_tip_error(scene, choice.level, plan, result)
+        summary["error_estimate"] = {
+            "level": est.level, "coarser": list(est.coarser),
+            "tip_error_bound": est.tip_error_bound if math.isfinite(est.tip_error_bound)
+            else None,
+            "path_error_bound": est.path_error_bound if math.isfinite(est.path_error_bound)
+            else None,
+            "observed_order": est.observed_order if math.isfinite(est.observed_order) else None,
+            "tip_changes": [c if math.isfinite(c) else None for c in est.tip_changes],
+        }
     if args.json:
         print(json.dumps(summary))
     else:
@@ -135,6 +148,11 @@ def run(args: argparse.Namespace) -> int:
               f"frames: {result.steps} ({result.integrator}, {result.substeps} sub-steps)")
         print(f"mesh: {summary['nodes']} nodes, {summary['elements']} elements; "
               f"wall time {result.wall_time_s * 1e3:.1f} ms")
+        if args.error_estimate:
+            e = summary["error_estimate"]
+            print(f"error estimate at {e['level']} (from {', '.join(e['coarser'])}): tip "
+                  f"{e['tip_error_bound']} m, path {e['path_error_bound']} m, observed order "
+                  f"{e['observed_order']}")
     if args.png:
         fig, ax = render.new_figure()
         draw_insertion(ax, scene, sim, result.displacement, result.needle_world,

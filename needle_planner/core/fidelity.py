@@ -1,11 +1,13 @@
 """Fidelity: the only place that turns (scene, fidelity name, tolerance) into simulators.
 
 A level scales the scene's own discretization (its mesh areas, cut step and frame time step)
-and picks the integrator; ``balanced`` is the scene exactly as written. ``kinematic`` drops the
+and nothing else: the physics (integrator, material, friction law, needle) is the scene's at
+every level, so the levels are discretizations of one model; ``balanced`` is the scene
+exactly as written. ``kinematic`` drops the
 FEM altogether (the constant-curvature rigid-tissue limit). ``auto`` picks the cheapest level
-whose *measured* error on the scene itself stays below a requested tolerance: each level's
-tip is compared with the next finer level's on a probe insertion (an a-posteriori estimate of
-the kind used in adaptive refinement), from the cheapest up. The calibration is cached per
+whose *estimated* error on the scene itself stays below a requested tolerance: each level's
+:class:`ErrorEstimate` of a probe insertion (Richardson-type, from the two next coarser
+discretizations), from the cheapest up. The calibration is cached per
 scene (not per tolerance: a later request continues the ladder where it stopped) and stops
 at a time budget when one is given.
 
@@ -40,12 +42,13 @@ from typing import Any
 
 import numpy as np
 
+from needle_planner.core import richardson
 from needle_planner.core.errors import InvalidRequestError
 from needle_planner.core.geometry import direction, ray_polygon_entry
 from needle_planner.core.insertion import NeedleSimulator
 from needle_planner.core.kinematic import KinematicSimulator
 from needle_planner.core.paths import InsertionPlan, PathSimulator
-from needle_planner.core.scene import with_mesh, with_needle, with_simulation
+from needle_planner.core.scene import with_mesh, with_needle
 
 logger = logging.getLogger(__name__)
 
@@ -60,7 +63,6 @@ class FidelityLevel:
     mesh_area_factor: float = 1.0  # x the scene's max element areas (mesh size ~ sqrt)
     cut_step_factor: float = 1.0  # x the scene's cut step (curvature kept)
     time_step_factor: float = 1.0  # x the scene's frame time step
-    integrator: str | None = None  # None: the scene's integrator
     planner_derivatives: str = "resimulate"  # "path_transform" (paper) or "resimulate"
 
 
@@ -69,25 +71,44 @@ LEVELS: dict[str, FidelityLevel] = {
     for level in (
         FidelityLevel("kinematic", "rigid-tissue constant-curvature model, no FEM",
                       kinematic=True, planner_derivatives="path_transform"),
-        FidelityLevel("fast", "coarse mesh (4x area), 2x cut and time steps, quasi-static",
+        FidelityLevel("fast", "coarse mesh (4x area), 2x cut and time steps",
                       mesh_area_factor=4.0, cut_step_factor=2.0, time_step_factor=2.0,
-                      integrator="quasi_static", planner_derivatives="path_transform"),
-        FidelityLevel("balanced", "the scene as written (quasi-static unless it says otherwise)"),
-        FidelityLevel("accurate", "fine mesh (1/4 area), half cut and time steps, implicit "
-                      "dynamics", mesh_area_factor=0.25, cut_step_factor=0.5,
-                      time_step_factor=0.5, integrator="implicit"),
-        FidelityLevel("reference", "finest mesh (1/16 area), quarter cut and time steps, "
-                      "implicit dynamics", mesh_area_factor=1.0 / 16, cut_step_factor=0.25,
-                      time_step_factor=0.25, integrator="implicit"),
+                      planner_derivatives="path_transform"),
+        FidelityLevel("balanced", "the scene as written"),
+        FidelityLevel("accurate", "fine mesh (1/4 area), half cut and time steps",
+                      mesh_area_factor=0.25, cut_step_factor=0.5, time_step_factor=0.5),
+        FidelityLevel("reference", "finest mesh (1/16 area), quarter cut and time steps",
+                      mesh_area_factor=1.0 / 16, cut_step_factor=0.25, time_step_factor=0.25),
     )
 }
+#: ratio of successive levels' element size, cut step and time step (area ratio 4)
+REFINEMENT_RATIO = 2.0
+
+
+def refined_level(halvings: int = 1) -> FidelityLevel:
+    """A discretization beyond ``reference``: its element size, cut and time steps halved.
+
+    ``halvings`` times (mesh areas / 4, cut and time steps / 2 each time). No named level is
+    this fine: it is the independent check a level's error is measured against.
+    """
+    k = int(halvings)
+    if k < 1:
+        raise InvalidRequestError("halvings", halvings, "must be an integer >= 1")
+    ref = LEVELS["reference"]
+    h = REFINEMENT_RATIO ** -k
+    return FidelityLevel(f"reference/{2 ** k}", f"reference with its element size, cut and "
+                         f"time steps / {2 ** k}", mesh_area_factor=ref.mesh_area_factor * h * h,
+                         cut_step_factor=ref.cut_step_factor * h,
+                         time_step_factor=ref.time_step_factor * h)
+
+
 #: levels from the cheapest to the most faithful
 LEVEL_ORDER: tuple[str, ...] = ("kinematic", "fast", "balanced", "accurate", "reference")
 #: every name accepted where a fidelity is asked for (``auto`` resolved per tolerance)
 FIDELITY_NAMES: tuple[str, ...] = (*LEVEL_ORDER, "auto")
 DEFAULT_LEVEL = "balanced"
-#: auto accepts a level whose estimated error is below this fraction of the tolerance (the
-#: successive-level difference estimates the error of the coarser level, not a bound)
+#: auto accepts a level whose estimated error (its ErrorEstimate on the probe insertion) is
+#: below this fraction of the tolerance (an estimate, not a proven bound)
 AUTO_SAFETY = 0.5
 #: the kinematic model is used for a scene whose predicted tip deformation is below this
 #: fraction of the target tolerance
@@ -179,10 +200,12 @@ def _tolerance(scene: Any, tolerance: float | None) -> float:
 
 
 def scene_at_level(scene, level: FidelityLevel | str):
-    """The scene with its mesh, cut step, time step and integrator set for ``level``.
+    """The scene with its mesh areas, cut step and time step scaled for ``level``.
 
-    The needle's curvature in rigid tissue is kept when the cut step changes, so a level
-    changes the discretization, never the physics.
+    The integrator, material, friction law and needle are the scene's at every level, and the
+    needle's curvature in rigid tissue is kept when the cut step changes: a level changes the
+    discretization, never the physics. ``level`` may be a name or any
+    :class:`FidelityLevel` (e.g. :func:`refined_level`, beyond ``reference``).
     """
     level = get_level(level) if isinstance(level, str) else level
     out = scene
@@ -208,8 +231,6 @@ def scene_at_level(scene, level: FidelityLevel | str):
         out = with_needle(out, cut_step=n.cut_step * level.cut_step_factor,
                           curvature=n.curvature,
                           time_step=n.time_step * level.time_step_factor)
-    if level.integrator is not None and level.integrator != scene.simulation.integrator:
-        out = with_simulation(out, integrator=level.integrator)
     return out
 
 
@@ -305,10 +326,10 @@ def choose_level(scene: Any, name: str | None, *, tolerance: float | None = None
 
 @dataclass
 class _Calibration:
-    """Successive-level estimates of one scene, as far up the ladder as computed so far."""
+    """Per-level error estimates of one scene's probe insertion, as far up as computed."""
 
     estimates: dict[str, float] = field(default_factory=dict)
-    tips: dict[str, np.ndarray] = field(default_factory=dict)
+    ladder: Any = None
 
 
 #: per-scene ``auto`` calibrations (weak: a scene that is dropped drops its calibration)
@@ -319,42 +340,49 @@ def choose_auto(scene: Any, tolerance: float, simulators: dict | None = None, *,
                 budget_s: float | None = None) -> FidelityChoice:
     """The cheapest level whose estimated tip error on the probe insertion is below tolerance.
 
-    The error of level k is estimated as the distance between its tip and level k+1's (for
-    a convergent discretization, the finer level is closer to the limit); ``reference`` is
-    the last resort and carries no estimate. The estimates are cached per scene whatever the
-    tolerance: a second request reuses them and simulates only levels not yet reached. With a
-    budget, no further level is simulated once it is spent; the finest level reached is chosen.
+    Each tissue level's error is its :class:`ErrorEstimate` on the probe insertion
+    (Richardson-type, from the two next coarser discretizations); ``kinematic``'s is its
+    tip's distance from ``fast``'s plus ``fast``'s estimate (the kinematic model is another
+    model, not a discretization: the triangle inequality bounds its distance from the
+    converged tissue tip by what is estimated of ``fast``). A level is accepted when its
+    estimate is at most :data:`AUTO_SAFETY` times the tolerance; ``reference`` is the last
+    resort. The estimates are cached per scene whatever the tolerance: a second request
+    reuses them and simulates only levels not yet reached. With a budget, no further level
+    is estimated once it is spent; the finest level reached is chosen.
     """
     tolerance = _tolerance(scene, tolerance)
     simulators = {} if simulators is None else simulators
     cal = _CALIBRATIONS.setdefault(scene, _Calibration())
+    if cal.ladder is None:
+        cal.ladder = LevelLadder(scene)
+    ladder = cal.ladder
     plan = probe_plan(scene)
     t0 = time.perf_counter()
     limited = budget_s is not None and budget_s > 0 and math.isfinite(budget_s)
     previous = None
     for name in LEVEL_ORDER:
-        if previous is not None:
-            err = cal.estimates.get(previous)
-            if err is None:
-                if limited and time.perf_counter() - t0 > budget_s:
-                    return FidelityChoice(
-                        LEVELS[previous], (), dict(cal.estimates),
-                        f"calibration budget {budget_s:.3g} s spent; finest level reached")
-                if name not in cal.tips:
-                    sim = simulators.get(name) or level_simulator(scene, name)
-                    simulators[name] = sim
-                    res = sim.simulate_path(plan.y0, plan.theta, plan.bevel, plan.depth)
-                    cal.tips[name] = np.asarray(res.path[-1], dtype=float).copy()
-                err = float(np.hypot(*(cal.tips[previous] - cal.tips[name])))
-                cal.estimates[previous] = err
-            if err <= AUTO_SAFETY * tolerance:
-                reason = f"estimated error {err:.2e} m <= {AUTO_SAFETY} x {tolerance:.2e} m"
-                return FidelityChoice(LEVELS[previous], (), dict(cal.estimates), reason)
-        elif name not in cal.tips:
-            sim = simulators.get(name) or level_simulator(scene, name)
-            simulators[name] = sim
-            res = sim.simulate_path(plan.y0, plan.theta, plan.bevel, plan.depth)
-            cal.tips[name] = np.asarray(res.path[-1], dtype=float).copy()
+        err = cal.estimates.get(name)
+        if err is None:
+            if previous is not None and limited and time.perf_counter() - t0 > budget_s:
+                return FidelityChoice(
+                    LEVELS[previous], (), dict(cal.estimates),
+                    f"calibration budget {budget_s:.3g} s spent; finest level reached")
+            if name == "kinematic":
+                kin = simulators.get("kinematic") or KinematicSimulator.from_scene(scene)
+                simulators["kinematic"] = kin
+                tip = np.asarray(kin.simulate_path(plan.y0, plan.theta, plan.bevel,
+                                                   plan.depth).path[-1], dtype=float)
+                fast = ladder.estimate("fast", plan)
+                err = richardson.distance(tip, fast.tip) + fast.tip_error_bound
+                cal.estimates["fast"] = fast.tip_error_bound
+                simulators.setdefault("fast", ladder.simulator("fast"))
+            else:
+                err = ladder.estimate(name, plan).tip_error_bound
+                simulators.setdefault(name, ladder.simulator(name))
+            cal.estimates[name] = err
+        if err <= AUTO_SAFETY * tolerance:
+            reason = f"estimated error {err:.2e} m <= {AUTO_SAFETY} x {tolerance:.2e} m"
+            return FidelityChoice(LEVELS[name], (), dict(cal.estimates), reason)
         previous = name
     return FidelityChoice(LEVELS["reference"], (), dict(cal.estimates),
                           "no cheaper level met the tolerance")
@@ -434,3 +462,206 @@ def planner_simulators(scene: Any, name: str | None = "balanced", *,
     seed = simulators.get("kinematic") or KinematicSimulator.from_scene(scene)
     simulators["kinematic"] = seed
     return PlannerSimulators(choice, search, seed, search)
+
+
+# --------------------------------------------------------------------------------------------
+# per-simulation error estimates (Richardson-type, from coarser discretizations of one model)
+# --------------------------------------------------------------------------------------------
+#: tissue levels in refinement order; index ``i`` has element areas ``4^(1 - i)``, cut and time
+#: steps ``2^(1 - i)`` times the scene's (``fast`` = 0, ``balanced`` = 1, ...)
+TISSUE_LADDER: tuple[str, ...] = ("fast", "balanced", "accurate", "reference")
+#: safety factors of the estimate (Roache's grid convergence index): with an observed order
+#: from three discretizations, and with the last change alone (order not observed)
+ESTIMATE_SAFETY_OBSERVED = 1.25
+ESTIMATE_SAFETY_UNOBSERVED = 3.0
+#: formal order of the discretization (the tip staircase of the cut step and the frame's
+#: Euler step are first order): an observed order above it is capped at it in the estimate
+#: (the GCI procedure's rule; a larger apparent order is outside the asymptotic range)
+FORMAL_ORDER = 1.0
+#: path stations compared between discretizations (path error estimate)
+PATH_STATIONS = 64
+
+
+def ladder_level(index: int) -> FidelityLevel:
+    """The tissue level at ``index`` of the refinement ladder (any integer).
+
+    ``0..3`` are ``fast, balanced, accurate, reference``; above, :func:`refined_level`;
+    below 0, coarsenings of ``fast`` by the same ratio (used only as the coarser
+    discretizations an estimate of ``fast`` compares with).
+    """
+    i = int(index)
+    if 0 <= i < len(TISSUE_LADDER):
+        return LEVELS[TISSUE_LADDER[i]]
+    if i >= len(TISSUE_LADDER):
+        return refined_level(i - len(TISSUE_LADDER) + 1)
+    h = REFINEMENT_RATIO ** (1 - i)
+    return FidelityLevel(f"fast*{2 ** -i}", f"fast with element size, cut and time steps x "
+                         f"{2 ** -i}", mesh_area_factor=h * h, cut_step_factor=h,
+                         time_step_factor=h)
+
+
+def ladder_index(level: str | FidelityLevel) -> int:
+    """Index of a tissue level on the ladder (``InvalidRequestError`` for ``kinematic``)."""
+    name = level.name if isinstance(level, FidelityLevel) else _level_key(level)
+    if name in TISSUE_LADDER:
+        return TISSUE_LADDER.index(name)
+    if name.startswith("reference/"):
+        return len(TISSUE_LADDER) - 1 + int(round(math.log2(int(name.split("/")[1]))))
+    if name.startswith("fast*"):
+        return -int(round(math.log2(int(name.split("*")[1]))))
+    raise InvalidRequestError("fidelity", name, f"must be a tissue level {TISSUE_LADDER}")
+
+
+@dataclass(frozen=True)
+class ErrorEstimate:
+    """Estimated discretization error of one simulation of a plan at one level.
+
+    From the plan simulated at ``level`` and at the two next coarser discretizations
+    (``coarser``, ratio :data:`REFINEMENT_RATIO` in element size, cut and time steps):
+    observed order ``p = log(e1 / e2) / log r`` of the successive tip changes ``e1, e2``, and
+    the error of the ``level`` tip ``≈ e2 / (r^q − 1)`` with ``q = min(p, FORMAL_ORDER)``
+    (``needle_planner.core.richardson``), times :data:`ESTIMATE_SAFETY_OBSERVED`; when no
+    order is observed (changes that do not shrink or reverse), ``e2`` times
+    :data:`ESTIMATE_SAFETY_UNOBSERVED`. The assumption is the asymptotic range
+    (``x_h = L + C h^p``); it is an estimate, not a proof of a bound (``order_trusted``
+    says whether the order was observed). ``inf`` when a simulation did
+    not complete.
+
+    Attributes
+    ----------
+    level : str
+        The level whose simulation is estimated.
+    coarser : tuple of str
+        The two coarser discretizations it is compared with (coarsest first).
+    tip : ndarray
+        ``(2,)`` tip [m] at ``level``.
+    tip_error_bound : float
+        Estimated distance [m] of the tip from the converged tip.
+    path_error_bound : float
+        Estimated largest distance [m] of the path (at :data:`PATH_STATIONS` stations of
+        equal arc length along each path) from the converged path, and at least
+        ``tip_error_bound``; it bounds the change of any obstacle clearance.
+    observed_order : float
+        Observed order of the tip (``nan`` when not observed).
+    order_trusted : bool
+        Whether ``observed_order`` was observed (else the unobserved-order rule was used).
+    tip_changes : tuple of float
+        ``(e1, e2)`` [m]: tip changes coarsest → middle → ``level``.
+    """
+
+    level: str
+    coarser: tuple[str, str]
+    tip: np.ndarray
+    tip_error_bound: float
+    path_error_bound: float
+    observed_order: float
+    order_trusted: bool
+    tip_changes: tuple[float, float]
+
+
+def _stations(path: np.ndarray, s: np.ndarray, stations: np.ndarray) -> np.ndarray:
+    return np.stack([np.interp(stations, s, path[:, k]) for k in range(2)], axis=1)
+
+
+def _bound(values: list[np.ndarray]) -> tuple[float, float, bool]:
+    """(error bound of the finest, observed order, trusted) of three values (coarsest first)."""
+    est = richardson.richardson(values[0], values[1], values[2], REFINEMENT_RATIO)
+    if est.trusted:
+        used = min(est.order, FORMAL_ORDER)
+        err = richardson.error_estimate(values[1], values[2], used, REFINEMENT_RATIO)
+        return ESTIMATE_SAFETY_OBSERVED * err, est.order, True
+    change = richardson.distance(values[2], values[1])
+    return ESTIMATE_SAFETY_UNOBSERVED * change, float("nan"), False
+
+
+class LevelLadder:
+    """One scene's tissue levels: cached simulators and per-plan error estimates.
+
+    Parameters
+    ----------
+    scene : Scene
+        The scene.
+    rules : ModelRules
+        Rules passed to :func:`level_simulator` (the frictionless-shaft rule).
+    simulators : dict, optional
+        ``level name -> simulator`` cache to reuse (filled in).
+    """
+
+    def __init__(self, scene: Any, rules: ModelRules = ALL_RULES,
+                 simulators: dict | None = None) -> None:
+        self.scene = scene
+        self.rules = rules
+        self.simulators = {} if simulators is None else simulators
+        self.simulations = 0
+        self._runs: dict[tuple, Any] = {}
+
+    def simulator(self, level: str | FidelityLevel) -> PathSimulator:
+        """The (cached) simulator of a tissue level of the ladder."""
+        lv = level if isinstance(level, FidelityLevel) else (
+            LEVELS[level] if level in LEVELS else ladder_level(ladder_index(level)))
+        sim = self.simulators.get(lv.name)
+        if sim is None or isinstance(sim, KinematicSimulator):
+            sim = level_simulator(self.scene, lv, rules=self.rules)
+            self.simulators[lv.name] = sim
+        return sim
+
+    def simulate(self, level: str | FidelityLevel, plan: InsertionPlan) -> Any:
+        """The plan simulated at a level (cached per level and plan)."""
+        name = level.name if isinstance(level, FidelityLevel) else level
+        key = (name, plan.y0, plan.theta, plan.bevel, plan.d)
+        hit = self._runs.get(key)
+        if hit is None:
+            if len(self._runs) > 64:
+                self._runs.clear()
+            self.simulations += 1
+            hit = self.simulator(level).simulate_path(plan.y0, plan.theta, plan.bevel, plan.d)
+            self._runs[key] = hit
+        return hit
+
+    def estimate(self, level: str | FidelityLevel, plan: InsertionPlan,
+                 result: Any = None) -> ErrorEstimate:
+        """The :class:`ErrorEstimate` of ``plan`` simulated at ``level`` (``result`` reused)."""
+        i = ladder_index(level)
+        names = [ladder_level(i - 2).name, ladder_level(i - 1).name, ladder_level(i).name]
+        runs = [self.simulate(ladder_level(i - 2), plan), self.simulate(ladder_level(i - 1), plan),
+                result if result is not None else self.simulate(ladder_level(i), plan)]
+        paths = [np.asarray(r.path, dtype=float) for r in runs]
+        tip = paths[2][-1].copy()
+        ok = all(str(r.status) == "completed" for r in runs) and all(
+            p.shape[0] >= 2 and np.all(np.isfinite(p)) for p in paths)
+        if not ok:
+            return ErrorEstimate(names[2], (names[0], names[1]), tip, math.inf, math.inf,
+                                 float("nan"), False, (math.nan, math.nan))
+        tips = [p[-1] for p in paths]
+        tip_bound, order, trusted = _bound(tips)
+        arcs = [np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(p, axis=0).T))])
+                for p in paths]
+        st = np.linspace(0.0, min(float(a[-1]) for a in arcs), PATH_STATIONS)
+        sampled = [_stations(p, a, st) for p, a in zip(paths, arcs)]
+        path_bound, _, _ = _bound(sampled)
+        changes = (richardson.distance(tips[1], tips[0]), richardson.distance(tips[2], tips[1]))
+        return ErrorEstimate(names[2], (names[0], names[1]), tip, tip_bound,
+                             max(path_bound, tip_bound), order, trusted, changes)
+
+
+#: per-scene ladders of :func:`estimate_tip_error` (weak: dropped with the scene)
+_LADDERS: "weakref.WeakKeyDictionary[Any, LevelLadder]" = weakref.WeakKeyDictionary()
+
+
+def scene_ladder(scene: Any, rules: ModelRules = ALL_RULES) -> LevelLadder:
+    """The scene's shared :class:`LevelLadder` (one per scene while the scene lives)."""
+    ladder = _LADDERS.get(scene)
+    if ladder is None or ladder.rules != rules:
+        ladder = LevelLadder(scene, rules)
+        _LADDERS[scene] = ladder
+    return ladder
+
+
+def estimate_tip_error(scene: Any, level: str | FidelityLevel, plan: InsertionPlan,
+                       result: Any = None) -> ErrorEstimate:
+    """Error estimate of ``plan`` simulated at a tissue ``level`` of ``scene``.
+
+    Simulates the plan at the two next coarser discretizations (and at ``level`` unless its
+    ``result`` is given); see :class:`ErrorEstimate` for the formula and its assumption.
+    """
+    return scene_ladder(scene).estimate(level, plan, result)

@@ -42,6 +42,24 @@ def test_json_has_the_contract_keys_and_a_verified_plan(capsys) -> None:
     assert out["tip_error"] <= scene.tolerances.target
     assert out["straight_reachable"] is False  # the scene is built so only a curve reaches it
     assert set(out["per_bevel"]) == {"left", "right"}
+    # issue 13 fields: the kinematic model is exact at any depth (bound 0), verified there
+    assert out["verified_fidelity"] == "kinematic"
+    assert out["tip_error_bound"] == 0.0 and out["clearance_bound"] == 0.0
+    assert out["tip_error"] + out["tip_error_bound"] <= scene.tolerances.target
+    assert isinstance(out["robust"], bool) and out["corner_simulations"] == 4
+    assert out["worst_perturbed_tip_error"] >= 0.0
+    if out["robust"]:
+        assert out["worst_perturbed_tip_error"] <= scene.tolerances.target
+    for v in out["per_bevel"].values():
+        assert v["verified_fidelity"] == "kinematic" and v["tip_error_bound"] == 0.0
+
+
+def test_precision_options_set_the_corners(capsys) -> None:
+    code, out = run_json(capsys, "--y0-precision", "0", "--theta-precision", "0")
+    assert code == 0 and out["robust"] is None and out["corner_simulations"] == 0
+    for option, value in (("--y0-precision", "-1e-4"), ("--theta-precision", "nan")):
+        code = main(["plan", SCENE, "--fidelity", "kinematic", "--json", option, value])
+        assert code == 2 and option in capsys.readouterr().err
 
 
 def test_bevel_target_and_method_overrides(capsys) -> None:

@@ -9,6 +9,7 @@ import pytest
 from PIL import Image
 
 from needle_planner.cli.main import main
+from needle_planner.core import fidelity, richardson
 from needle_planner.core.insertion import InsertionPlan, NeedleSimulator
 from needle_planner.core.scene import find_scene, load_scene
 
@@ -66,3 +67,27 @@ def test_fidelity_levels_from_the_command_line(capsys):
     balanced = json.loads(capsys.readouterr().out)
     assert fast["elements"] < balanced["elements"]
     assert np.hypot(*(np.subtract(fast["tip"], balanced["tip"]))) < 2e-3
+
+
+def test_error_estimate_from_the_command_line(capsys):
+    """--error-estimate: the Richardson arithmetic on the plan at fast*2, fast and balanced."""
+    assert main(["simulate", "square_three_fixed_sides", *ARGS, "--error-estimate",
+                 "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    est = out["error_estimate"]
+    assert est["level"] == "balanced" and est["coarser"] == ["fast*2", "fast"]
+    scene = load_scene(find_scene("square_three_fixed_sides"))
+    plan = InsertionPlan(0.0, 0.05, "right", 0.05)
+    tips = [fidelity.level_simulator(scene, fidelity.ladder_level(i)).simulate_path(
+        plan.y0, plan.theta, plan.bevel, plan.depth).path[-1] for i in (-1, 0, 1)]
+    np.testing.assert_allclose(tips[2], out["tip"], atol=1e-12)
+    r = richardson.richardson(*tips)
+    if r.trusted:  # the observed order, capped at the formal order
+        q = min(r.order, fidelity.FORMAL_ORDER)
+        expect = fidelity.ESTIMATE_SAFETY_OBSERVED * richardson.error_estimate(
+            tips[1], tips[2], q)
+    else:
+        expect = fidelity.ESTIMATE_SAFETY_UNOBSERVED * r.differences[1]
+    assert est["tip_error_bound"] == pytest.approx(expect, rel=1e-9)
+    assert main(["simulate", "square_three_fixed_sides", *ARGS, "--fidelity", "kinematic",
+                 "--error-estimate"]) == 2

@@ -139,6 +139,9 @@ def test_auto_respects_its_budget():
     sims: dict = {}
     choice = fidelity.choose_level(scene, "auto", tolerance=1e-9, simulators=sims,
                                    budget_s=1e-9)
-    # the budget is spent after the first (cheapest) level: nothing finer is simulated
-    assert choice.level.name == "kinematic" and "budget" in choice.reason
-    assert set(sims) == {"kinematic"}
+    # the budget is spent after the first (cheapest) level's estimate, which needs the
+    # kinematic tip and fast's own estimate (fast and its two coarsenings): nothing finer;
+    # the finest level reached (estimated) is fast
+    assert choice.level.name == "fast" and "budget" in choice.reason
+    assert set(sims) == {"kinematic", "fast"}
+    assert set(choice.estimates) == {"kinematic", "fast"}

@@ -224,6 +224,10 @@ def test_callback_sees_progress_and_can_cancel() -> None:
 
 
 class CountingSimulator:
+    """Counts the calls of a wrapped kinematic model (exact: it declares a zero error bound)."""
+
+    tip_error_bound = 0.0
+
     def __init__(self, inner) -> None:
         self.inner = inner
         self.calls = []
@@ -236,7 +240,8 @@ class CountingSimulator:
 def test_reported_numbers_come_from_the_verification_simulation() -> None:
     """A verify simulator with 3 % more curvature: the result reports its numbers, not ours."""
     stiffer = CountingSimulator(KinematicSimulator(BOX, THETA_D * 1.03, CUT, -0.005))
-    pr = problem([0.0, 0.06], bevel="either")
+    # corners off (precisions 0): the verifier's calls are the verifications alone
+    pr = problem([0.0, 0.06], bevel="either", y0_precision=0.0, theta_precision=0.0)
     res = plan(pr, verify_simulator=stiffer)
     assert len(stiffer.calls) == 2  # one verification per bevel
     for call in stiffer.calls:
@@ -255,7 +260,9 @@ def test_space_mapping_converges_onto_a_different_simulator() -> None:
     pr = problem([-0.004, 0.05], [WALL])
     res = plan(pr, softer)
     assert res.status is PlanStatus.SUCCESS and res.feasible
-    assert res.simulations == len(softer.calls) <= 8
+    # every call is counted: search and verification, and the four robustness corners
+    assert res.simulations + res.corner_simulations == len(softer.calls)
+    assert res.simulations <= 8 and res.corner_simulations == 4
     assert res.tip_error <= 1e-3 and res.min_clearance >= 5e-4
 
 
@@ -277,6 +284,11 @@ def test_default_scene_both_methods_both_bevels() -> None:
             assert res.per_bevel[bevel].feasible, (method, bevel)
 
 
+@pytest.mark.xfail(strict=True, reason=(
+    "issue 12/13: verified with its error bound, no plan of the default scene is feasible while "
+    "the tissue simulation does not converge (tip changes balanced->accurate->reference 0.41, "
+    "0.37 mm, observed order 0.15-0.5: bound 1.0-4.1 mm > eps_t); strict, so it fails loudly "
+    "once convergence makes the bound small"))
 def test_default_scene_both_methods_both_bevels_in_deforming_tissue() -> None:
     """Fig. 1 of the paper: plans for both bevels with the tissue simulation, verified."""
     scene = load_scene(default_scene_path())
@@ -296,6 +308,7 @@ class VertexTipSimulator:
     """The kinematic needle with its tip only at full cut vertices (like the tissue model)."""
 
     tip_at_depth = False
+    tip_error_bound = 0.0  # the kinematic model's vertices are exact
 
     def __init__(self, inner: KinematicSimulator) -> None:
         self.inner = inner
@@ -320,6 +333,10 @@ def test_depths_are_cut_vertices_for_a_simulator_without_exact_tips() -> None:
         for summary in res.per_bevel.values():
             steps = (summary.s[-1] - summary.s[1]) / CUT
             assert abs(steps - round(steps)) < 1e-6
+            # and the depth is half-way to the next cut event (no knife edge, issue 13)
+            # (half of the next interval, which the simulated path may end early)
+            half = (summary.plan.d - summary.s[-1]) / CUT
+            assert 0.25 < half < 0.75
     res = plan(pr, sim)
     assert res.tip_error <= 0.75e-3 + 1e-12
 

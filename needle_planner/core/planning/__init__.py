@@ -31,11 +31,7 @@ from needle_planner.core import fidelity as fidelity_factory
 from needle_planner.core.paths import BEVELS, InsertionPlan, PathSimulator
 from needle_planner.core.penalty import ObstacleSet
 from needle_planner.core.planning import default, paper
-from needle_planner.core.planning.context import (
-    PlanningContext,
-    StopPlanningError,
-    verify_candidate,
-)
+from needle_planner.core.planning.context import PlanningContext, StopPlanningError
 from needle_planner.core.planning.problem import (
     STATUS_MESSAGES,
     THETA_STABLE,
@@ -51,12 +47,14 @@ from needle_planner.core.planning.problem import (
     straight_reachable,
     validate_problem,
 )
+from needle_planner.core.planning.verify import Verification, check_corners, verify_plan
 
 __all__ = [
     "METHODS",
     "STATUS_MESSAGES",
     "THETA_STABLE",
     "BevelSummary",
+    "Verification",
     "InsertionPlan",
     "IterationInfo",
     "PlanResult",
@@ -87,6 +85,7 @@ def plan_insertion(
     verify_simulator: PathSimulator | None = None,
     callback: Callable[[IterationInfo], Any] | None = None,
     initial_plan: tuple[float, float] | None = None,
+    verification: Verification | None = None,
 ) -> PlanResult:
     """Plan an insertion; always returns a :class:`PlanResult`.
 
@@ -112,6 +111,10 @@ def plan_insertion(
         :class:`PlanningCancelled` cancels (status CANCELLED, best plan so far).
     initial_plan : (y0, theta), optional
         Start of the paper's method (default: the middle of the limits).
+    verification : Verification, optional
+        The scene's level ladder and the level verification starts at
+        (:mod:`.verify`); None: ``verify_simulator`` alone (bound 0 if it is exact at any
+        depth, else unknown and the plan not feasible).
     """
     t0 = time.perf_counter()
     if method not in METHODS:
@@ -143,9 +146,11 @@ def plan_insertion(
     except StopPlanningError as stop:
         stop_status = stop.status
 
+    verification = verification or Verification()
     per_bevel: dict[str, BevelSummary] = {}
     for b, cand in ctx.best.items():
-        per_bevel[b], _ = verify_candidate(ctx, verifier, cand)
+        per_bevel[b] = verify_plan(ctx, verifier, verification, cand, method=method,
+                                   seed=seed_simulator)
     if not per_bevel:
         status = stop_status or PlanStatus.INFEASIBLE
         return PlanResult(
@@ -161,6 +166,8 @@ def plan_insertion(
         return (1, excess + max(ctx.eps_o - summary.min_clearance, 0.0))
 
     best = min(per_bevel.values(), key=key)
+    best = check_corners(ctx, verifier, verification, best)
+    per_bevel[best.bevel] = best
     if stop_status is not None:
         status = stop_status
     else:
@@ -187,6 +194,13 @@ def plan_insertion(
         straight_reachable=reachable,
         per_bevel=per_bevel,
         method=method,
+        tip_error_bound=best.tip_error_bound,
+        clearance_bound=best.clearance_bound,
+        verified_fidelity=best.verified_fidelity,
+        robust=best.robust,
+        worst_perturbed_tip_error=best.worst_perturbed_tip_error,
+        error_estimate=best.error_estimate,
+        corner_simulations=ctx.corner_simulations,
     )
 
 
@@ -211,6 +225,8 @@ class ScenePlanner:
         Default method of :meth:`plan` (a key of :data:`METHODS`).
     fidelity : FidelityChoice, optional
         What the simulators were built for (reported, not used).
+    verification : Verification, optional
+        Where returned plans are verified (:mod:`.verify`; default: ``verify_simulator``).
     """
 
     def __init__(
@@ -222,6 +238,7 @@ class ScenePlanner:
         verify_simulator: PathSimulator | None = None,
         method: str = "default",
         fidelity: Any = None,
+        verification: Verification | None = None,
     ) -> None:
         self.scene = scene
         self.simulator = simulator
@@ -229,6 +246,7 @@ class ScenePlanner:
         self.verify_simulator = verify_simulator
         self.method = method
         self.fidelity = fidelity
+        self.verification = verification
         self.tissue_boundary = np.asarray(scene.tissue.boundary, dtype=float)
         self.rigid_polygons = scene_rigid_polygons(scene)
 
@@ -263,6 +281,12 @@ class ScenePlanner:
         sims = fidelity_factory.planner_simulators(
             scene, fidelity, tolerance=tolerance, rules=rules, budget_s=budget_s
         )
+        level = sims.choice.level
+        verification = None
+        if not level.kinematic:
+            ladder = fidelity_factory.scene_ladder(scene, rules or fidelity_factory.ALL_RULES)
+            ladder.simulators.setdefault(level.name, sims.search)
+            verification = Verification(ladder, level.name)
         return cls(
             scene,
             simulator=sims.search,
@@ -270,6 +294,7 @@ class ScenePlanner:
             verify_simulator=sims.verify,
             method=method,
             fidelity=sims.choice,
+            verification=verification,
         )
 
     def problem(self, **overrides: Any) -> PlanningProblem:
@@ -311,4 +336,5 @@ class ScenePlanner:
             seed_simulator=self.seed_simulator,
             verify_simulator=verify_simulator or self.verify_simulator,
             callback=callback,
+            verification=None if verify_simulator is not None else self.verification,
         )

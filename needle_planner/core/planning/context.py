@@ -1,8 +1,7 @@
 """The state one planning request shares across methods: budget, counters, candidates.
 
 :class:`PlanningContext` counts simulations, enforces the time budget, calls the progress
-callback and keeps the best :class:`Candidate` per bevel; :func:`verify_candidate`
-re-simulates a candidate with the verification simulator and judges it.
+callback and keeps the best :class:`Candidate` per bevel (:mod:`.verify` judges them).
 """
 
 from __future__ import annotations
@@ -22,7 +21,6 @@ from needle_planner.core.penalty import (
     violation_integral,
 )
 from needle_planner.core.planning.problem import (
-    BevelSummary,
     IterationInfo,
     PlanningCancelled,
     PlanningProblem,
@@ -87,6 +85,7 @@ class PlanningContext:
         budget = float(problem.max_planning_time)
         self.deadline = self.t0 + budget if (budget > 0.0 and math.isfinite(budget)) else math.inf
         self.simulations = 0
+        self.corner_simulations = 0
         self.seed_evaluations = 0
         self.iterations = 0
         self.target = np.asarray(problem.target, dtype=float)
@@ -172,19 +171,41 @@ class PlanningContext:
         ``d`` is the arc length of the path point nearest the target, on segments when the
         simulator ends an insertion exactly there (``tip_at_depth``); otherwise (the tissue
         simulation, whose tip at a depth between two cut vertices is not on the segment
-        joining them) the nearest path vertex, so re-simulating to ``d`` ends at that point.
+        joining them) the depth half-way between the cut event of the nearest path vertex
+        and the next one (:func:`depth_between_cuts`), so re-simulating to ``d`` ends at that
+        vertex and a perturbation must move a cut event by half a cut step to change it.
         """
         near = path_point_nearest(path, s, self.target)
         d, err = near.d, near.distance
         if not self.exact_depth:
-            dist = np.hypot(path[:, 0] - self.target[0], path[:, 1] - self.target[1])
-            k = int(np.argmin(dist))
-            nxt = float(s[k + 1] - s[k]) if k + 1 < s.size else 1e-3
-            d, err = float(s[k] + min(1e-7, 0.01 * nxt)), float(dist[k])
+            k, err = closest_vertex(path, self.target)
+            d = depth_between_cuts(s, k)
         viol, cmin = violation_integral(
             path, s, self.obstacles, self.eps_o, self.sample_step, depth=d
         )
         return d, err, viol, cmin
+
+
+def closest_vertex(path: np.ndarray, target: np.ndarray) -> tuple[int, float]:
+    """``(index, distance [m])`` of the path vertex nearest ``target``."""
+    dist = np.hypot(path[:, 0] - target[0], path[:, 1] - target[1])
+    k = int(np.argmin(dist))
+    return k, float(dist[k])
+
+
+def depth_between_cuts(s: np.ndarray, k: int) -> float:
+    """Insertion depth [m] that ends with the tip on cut vertex ``k``, away from cut events.
+
+    The tissue simulation's tip stays on the last cut vertex until the next cut event, where
+    it jumps one cut step. A depth just past event ``k`` (``s[k] + 1e-7``) sits on a knife
+    edge: a perturbation that delays the event by 0.1 µm drops the cut. The depth half-way
+    between event ``k`` and event ``k + 1`` (or, at the path's last vertex, half the previous
+    interval past it) tolerates an event moving by half a cut step either way.
+    """
+    if k + 1 < s.size:
+        return float(s[k] + 0.5 * (s[k + 1] - s[k]))
+    prev = float(s[k] - s[k - 1]) if k > 0 else 1e-3
+    return float(s[k] + 0.5 * prev)
 
 
 def as_arrays(sim: Any) -> tuple[np.ndarray, np.ndarray, str, str]:
@@ -192,47 +213,3 @@ def as_arrays(sim: Any) -> tuple[np.ndarray, np.ndarray, str, str]:
     path = np.asarray(sim.path, dtype=float)
     s = np.asarray(sim.s, dtype=float)
     return path, s, str(sim.status), str(getattr(sim, "message", ""))
-
-
-
-def verify_candidate(
-    ctx: PlanningContext, verifier: PathSimulator, cand: Candidate
-) -> tuple[BevelSummary, InsertionPlan]:
-    """Re-simulate ``cand`` with ``verifier`` and judge it: the only source of a verdict."""
-    lim = ctx.problem.limits
-    plan = InsertionPlan(
-        float(cand.y0), float(cand.theta), cand.bevel, float(min(cand.d, lim.d_max))
-    )
-    ctx.simulations += 1
-    sim = verifier.simulate_path(plan.y0, plan.theta, plan.bevel, plan.d)
-    path, s, status, message = as_arrays(sim)
-    tip = path[-1]
-    tip_error = float(np.hypot(*(tip - ctx.target)))
-    viol, cmin = violation_integral(path, s, ctx.obstacles, ctx.eps_o, ctx.sample_step)
-    violated: list[str] = []
-    reached = status == "completed"
-    if not reached:
-        violated.append(f"insertion:{status}")
-    if not tip_error <= ctx.eps_t:
-        violated.append("target")
-    if not cmin >= ctx.eps_o:
-        violated.append("clearance")
-    in_limits = (
-        lim.y_min <= plan.y0 <= lim.y_max
-        and lim.theta_min <= plan.theta <= lim.theta_max
-        and 0.0 <= plan.d <= lim.d_max
-    )
-    if not in_limits:
-        violated.append("limits")
-    summary = BevelSummary(
-        bevel=plan.bevel,
-        plan=plan,
-        feasible=not violated,
-        tip_error=tip_error,
-        min_clearance=cmin,
-        violated=tuple(violated),
-        path=path,
-        s=s,
-    )
-    return summary, plan
-

@@ -21,7 +21,13 @@ from needle_planner.core.penalty import (
     path_point_nearest,
     violation_integral,
 )
-from needle_planner.core.planning.context import Candidate, PlanningContext, as_arrays
+from needle_planner.core.planning.context import (
+    Candidate,
+    PlanningContext,
+    as_arrays,
+    closest_vertex,
+    depth_between_cuts,
+)
 
 #: seeding grid size (locations x angles) of the default method
 GRID_Y = 41
@@ -338,29 +344,33 @@ def _refine_on_model(
 def _first_reach(
     exact: bool, path: np.ndarray, s: np.ndarray, target: np.ndarray, radius: float
 ) -> tuple[float, np.ndarray] | None:
-    """Shortest depth at which a simulated path has its tip within ``radius`` of the target.
+    """Depth at which a simulated path has its tip within ``radius`` of the target (or None).
 
     For a simulator whose insertion to depth ``d`` ends exactly at ``s = d`` (``tip_at_depth``,
-    the kinematic model) that is the entry into the disk on a segment; otherwise (the tissue
-    simulation, whose tip advances by cut steps) it is the first path *vertex* in the disk,
-    so re-simulating to that depth ends at that very vertex.
+    the kinematic model, exact at any depth) that is the shortest such depth: the entry into
+    the disk on a segment. Otherwise (the tissue simulation, whose tip advances by cut steps
+    and carries a discretization error) it is the closest approach: the path vertex nearest
+    the target, at the depth half-way to the next cut event
+    (:func:`~.context.depth_between_cuts`), so the tip is robust to a small shift of the cut
+    events and the rest of ``eps_t`` is margin for the error bound.
     """
     if exact:
         return path_first_within(path, s, target, radius)
-    dist = np.hypot(path[:, 0] - target[0], path[:, 1] - target[1])
-    inside = np.flatnonzero(dist <= radius)
-    if inside.size == 0:
+    k, dist = closest_vertex(path, target)
+    if dist > radius:
         return None
-    k = int(inside[0])
-    # a hair past the vertex's depth, well before the next vertex
-    nxt = float(s[k + 1] - s[k]) if k + 1 < s.size else 1e-3
-    return float(s[k] + min(1e-7, 0.01 * nxt)), path[k].copy()
+    return depth_between_cuts(s, k), path[k].copy()
 
 
-def _space_map(ctx: PlanningContext, seed: Any, bevel: str, x: tuple[float, float, float]) -> bool:
-    """Space mapping from a kinematic optimum onto the simulator; True when on target."""
+def space_map(ctx: PlanningContext, seed: Any, bevel: str, x: tuple[float, float, float],
+              aim: float | None = None) -> bool:
+    """Space mapping from a kinematic optimum onto ``ctx.simulator``; True when on target.
+
+    ``aim``: the tip must come within this distance [m] of the target (default
+    ``FINE_AIM * eps_t``); the verification passes ``eps_t`` minus the level's error bound.
+    """
     cut = float(getattr(seed, "cut_step", 1e-3))
-    r_f = FINE_AIM * ctx.eps_t
+    r_f = FINE_AIM * ctx.eps_t if aim is None else float(aim)
     model = _CorrectedModel(ctx, seed, bevel)
     sim_exact = ctx.exact_depth
     for _ in range(MAX_SPACE_MAPPING):
@@ -418,7 +428,7 @@ def _default_bevel(ctx: PlanningContext, seed: Any, seeds: _Seeds) -> None:
         if any(abs(xr[0] - u[0]) < 1e-5 and abs(xr[1] - u[1]) < 1e-4 for u in done):
             continue  # converged to a local optimum already mapped
         done.append(xr)
-        _space_map(ctx, seed, seeds.bevel, xr)
+        space_map(ctx, seed, seeds.bevel, xr)
 
 
 

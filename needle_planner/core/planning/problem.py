@@ -83,6 +83,11 @@ class PlanningProblem:
     max_planning_time : float
         Budget [s] of the search; ``<= 0`` or ``inf`` means no budget. The final verification
         simulation always runs (a plan is never returned unverified).
+    y0_precision : float
+        The robot's precision [m] in ``y0`` (>= 0, default 0.1 mm): the returned plan is
+        simulated at ``y0 ± y0_precision`` (its corners) to report ``robust``.
+    theta_precision : float
+        The robot's precision [rad] in ``theta`` (>= 0, default 0.1°).
     """
 
     target: Any
@@ -92,6 +97,8 @@ class PlanningProblem:
     obstacle_clearance: float = 0.0
     bevel: str = "either"
     max_planning_time: float = math.inf
+    y0_precision: float = 1.0e-4
+    theta_precision: float = math.radians(0.1)
 
     @classmethod
     def from_scene(cls, scene: Any, **overrides: Any) -> "PlanningProblem":
@@ -119,6 +126,12 @@ class BevelSummary:
     violated: tuple[str, ...]
     path: np.ndarray
     s: np.ndarray
+    tip_error_bound: float = math.nan
+    clearance_bound: float = math.nan
+    verified_fidelity: str = ""
+    error_estimate: Any = None
+    robust: bool | None = None
+    worst_perturbed_tip_error: float = math.nan
 
 
 @dataclass(frozen=True)
@@ -154,6 +167,26 @@ class PlanResult:
     per_bevel : dict
         ``bevel -> BevelSummary`` for every bevel searched.
     method : str
+    tip_error_bound : float
+        Estimated discretization error [m] of the verified tip (``fidelity.ErrorEstimate``;
+        0 for a model exact at any depth, nan when the verifier has no estimate).
+        ``feasible`` requires ``tip_error + tip_error_bound <= eps_t``.
+    clearance_bound : float
+        Estimated error [m] of ``min_clearance`` (the path's); ``feasible`` requires
+        ``min_clearance - clearance_bound >= eps_o``.
+    verified_fidelity : str
+        The level the plan was verified at (``kinematic``, a tissue level, or ``given`` for a
+        simulator passed without a ladder).
+    robust : bool or None
+        Whether the plan stays feasible (with the bounds) at its four corners
+        ``(y0 ± y0_precision, theta ± theta_precision)`` simulated at ``verified_fidelity``;
+        None when not checked (no plan, or no precision asked).
+    worst_perturbed_tip_error : float
+        Largest tip error [m] over those corners (nan when not checked).
+    error_estimate : ErrorEstimate or None
+        The estimate behind the bounds (observed order, coarser levels).
+    corner_simulations : int
+        Simulations of the robustness check (not in ``simulations``).
     """
 
     status: PlanStatus
@@ -172,6 +205,13 @@ class PlanResult:
     straight_reachable: bool
     per_bevel: dict = field(default_factory=dict)
     method: str = "default"
+    tip_error_bound: float = math.nan
+    clearance_bound: float = math.nan
+    verified_fidelity: str = ""
+    robust: bool | None = None
+    worst_perturbed_tip_error: float = math.nan
+    error_estimate: Any = None
+    corner_simulations: int = 0
 
 
 @dataclass(frozen=True)
@@ -247,6 +287,10 @@ def validate_problem(
     ):
         shown = bounded_repr(p.max_planning_time)
         return PlanStatus.INVALID_REQUEST, f"max_planning_time is {shown}"
+    if not (_finite(p.y0_precision, p.theta_precision)
+            and p.y0_precision >= 0 and p.theta_precision >= 0):
+        shown = bounded_repr((p.y0_precision, p.theta_precision))
+        return PlanStatus.INVALID_REQUEST, f"y0/theta precisions must be finite >= 0: {shown}"
     if p.target is None:
         return PlanStatus.INVALID_REQUEST, "no target given"
     try:

@@ -1,0 +1,281 @@
+"""Verification that means something: a plan judged with its discretization error bound.
+
+A returned plan is re-simulated at a level whose error estimate is known
+(:class:`~needle_planner.core.fidelity.ErrorEstimate`, Richardson-type from the two next
+coarser discretizations of the same model) and judged *with* that bound::
+
+    feasible  <=>  completed  and  tip_error + tip_error_bound <= eps_t
+                   and  min_clearance - clearance_bound >= eps_o  and  within the limits
+
+Multi-fidelity: the verification starts at the level the search ran on and climbs the ladder
+(``balanced → accurate → reference``) while the plan is not feasible with its bound; at each
+level the default method first corrects the plan on that level by space mapping (the
+simulated path of the level corrects the kinematic model, which is re-optimized), so a level
+costs a few simulations, not a search. The paper's method is only re-verified (it stays the
+paper's search). The returned plan's corners ``(y0 ± δy, theta ± δθ)`` (the robot's stated
+precision) are simulated at the verification level: ``robust`` and the worst tip error.
+
+A verifier passed without a ladder is judged with the bound it declares (an attribute
+``tip_error_bound`` [m]), else ``0`` when it is exact at any depth (``tip_at_depth``, the
+kinematic model), else an unknown bound (nan: the plan is not feasible, ``violated`` names
+``no_error_estimate``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+
+from needle_planner.core import fidelity
+from needle_planner.core.paths import InsertionPlan, PathSimulator
+from needle_planner.core.penalty import violation_integral
+from needle_planner.core.planning import default
+from needle_planner.core.planning.context import (
+    Candidate,
+    PlanningContext,
+    StopPlanningError,
+    as_arrays,
+    closest_vertex,
+)
+from needle_planner.core.planning.problem import BevelSummary
+
+#: space-mapping corrections tried per verification level (default method)
+MAX_CORRECTIONS = 2
+
+
+@dataclass(frozen=True)
+class Verification:
+    """Where and how a planner verifies its plans.
+
+    Attributes
+    ----------
+    ladder : LevelLadder or None
+        The scene's tissue levels and their error estimates (None: a bare verifier).
+    level : str or None
+        The tissue level verification starts at (None: verify with the bare verifier).
+    max_level : str
+        The finest level the verification may climb to.
+    correct : bool
+        Whether the default method may correct a plan on a verification level.
+    """
+
+    ladder: Any = None
+    level: str | None = None
+    max_level: str = "reference"
+    correct: bool = True
+
+
+def _judge(ctx: PlanningContext, plan: InsertionPlan, sim: Any, tip_bound: float,
+           clearance_bound: float, level: str, estimate: Any) -> BevelSummary:
+    """The verdict of one simulation of ``plan`` with its error bounds."""
+    lim = ctx.problem.limits
+    path, s, status, _ = as_arrays(sim)
+    tip_error = float(np.hypot(*(path[-1] - ctx.target)))
+    _, cmin = violation_integral(path, s, ctx.obstacles, ctx.eps_o, ctx.sample_step)
+    violated: list[str] = []
+    if status != "completed":
+        violated.append(f"insertion:{status}")
+    if math.isnan(tip_bound):
+        violated.append("no_error_estimate")
+    if not tip_error + (0.0 if math.isnan(tip_bound) else tip_bound) <= ctx.eps_t:
+        violated.append("target")
+    cl_bound = 0.0 if (math.isnan(clearance_bound) or not len(ctx.obstacles)) else clearance_bound
+    if not cmin - cl_bound >= ctx.eps_o:
+        violated.append("clearance")
+    in_limits = (lim.y_min <= plan.y0 <= lim.y_max and lim.theta_min <= plan.theta
+                 <= lim.theta_max and 0.0 <= plan.d <= lim.d_max)
+    if not in_limits:
+        violated.append("limits")
+    return BevelSummary(
+        bevel=plan.bevel, plan=plan, feasible=not violated, tip_error=tip_error,
+        min_clearance=cmin, violated=tuple(violated), path=path, s=s,
+        tip_error_bound=tip_bound, clearance_bound=clearance_bound, verified_fidelity=level,
+        error_estimate=estimate,
+    )
+
+
+def _plan_of(ctx: PlanningContext, cand: Candidate) -> InsertionPlan:
+    lim = ctx.problem.limits
+    return InsertionPlan(float(cand.y0), float(cand.theta), cand.bevel,
+                         float(min(cand.d, lim.d_max)))
+
+
+#: bisection probes per edge of the tip's plateau (each halves the uncertain interval)
+PLATEAU_PROBES = 2
+
+
+def _vertex_at(sim: Any, plan: InsertionPlan, depth: float, path: np.ndarray) -> int:
+    """Index of the deeper run's vertex the tip of ``plan`` inserted to ``depth`` sits on."""
+    tip = np.asarray(sim.simulate_path(plan.y0, plan.theta, plan.bevel, depth).path[-1])
+    return int(np.argmin(np.hypot(path[:, 0] - tip[0], path[:, 1] - tip[1])))
+
+
+def _placed(ctx: PlanningContext, ladder: Any, level: str, plan: InsertionPlan
+            ) -> tuple[InsertionPlan, Any]:
+    """``plan`` with its depth placed in the middle of the tip's plateau on ``level``.
+
+    The tissue simulation detects a cut at the end of a frame (insertion advance
+    ``f = speed * time_step``) and at the requested depth; the tip sits on vertex ``k`` for
+    depths between the crossing ``c_k`` of cut event ``k`` and the crossing ``c_{k+1}``.
+    The deeper run (two cut steps past the plan) gives the frame ends ``s_k`` at which each
+    event was detected, so ``c_k`` lies in ``(s_k - f, s_k]``; each edge is bisected with
+    :data:`PLATEAU_PROBES` simulations and the depth put half-way between the known upper
+    bound of ``c_k`` and the known lower bound of ``c_{k+1}`` (``k``: the vertex nearest
+    the target). A perturbation must then move a crossing by at least that half-plateau to
+    change the tip. The deeper run is causal, so its path up to ``k`` is the placed run's.
+    """
+    sim = ladder.simulator(level)
+    needle = sim.needle
+    cut = float(needle.cut_step)
+    frame = float(needle.insertion_speed * sim.integrator.time_step)
+    d_max = float(ctx.problem.limits.d_max)
+    deeper = min(plan.d + 4.0 * max(cut, frame), d_max)
+    before = ladder.simulations
+    run = ladder.simulate(level, replace(plan, depth=deeper))
+    ctx.simulations += ladder.simulations - before
+    path, s, status, _ = as_arrays(run)
+    if s.size < 3:
+        return plan, None
+    k, _ = closest_vertex(path, ctx.target)
+    if k + 1 >= s.size:
+        return plan, None  # still approaching where the run ended: keep the plan's depth
+    # c_k in (lo_k, hi_k], c_{k+1} in (lo_n, hi_n]
+    lo_k, hi_k = max(float(s[k]) - frame, float(s[k - 1])), float(s[k])
+    lo_n, hi_n = max(float(s[k + 1]) - frame, float(s[k])), float(s[k + 1])
+    for _ in range(PLATEAU_PROBES):
+        mid = 0.5 * (lo_k + hi_k)
+        ctx.simulations += 1
+        if _vertex_at(sim, plan, mid, path) >= k:
+            hi_k = mid
+        else:
+            lo_k = mid
+        mid = 0.5 * (lo_n + hi_n)
+        ctx.simulations += 1
+        if _vertex_at(sim, plan, mid, path) > k:
+            hi_n = mid
+        else:
+            lo_n = mid
+    d = 0.5 * (hi_k + lo_n)
+    placed = replace(plan, depth=float(min(d, d_max)))
+    return placed, None
+
+
+def _at_level(ctx: PlanningContext, ladder: Any, level: str, plan: InsertionPlan
+              ) -> BevelSummary:
+    """``plan`` simulated at a tissue level and judged with that level's estimate.
+
+    The depth is first re-placed on the level's own cut events (:func:`_placed`).
+    """
+    plan, _ = _placed(ctx, ladder, level, plan)
+    before = ladder.simulations
+    sim = ladder.simulate(level, plan)
+    est = ladder.estimate(level, plan, sim)
+    ctx.simulations += ladder.simulations - before
+    return _judge(ctx, plan, sim, est.tip_error_bound, est.path_error_bound, level, est)
+
+
+def _correct(ctx: PlanningContext, ladder: Any, level: str, seed: Any, summary: BevelSummary
+             ) -> InsertionPlan | None:
+    """Space-map the plan onto ``level`` (the default method's correction); the new plan."""
+    bound = summary.tip_error_bound
+    aim = min(default.FINE_AIM * ctx.eps_t, ctx.eps_t - bound) if math.isfinite(bound) else 0.0
+    if aim <= 0.0:
+        return None
+    saved = (ctx.simulator, ctx.exact_depth, ctx.best)
+    ctx.simulator = ladder.simulator(level)
+    ctx.exact_depth = bool(getattr(ctx.simulator, "tip_at_depth", False))
+    ctx.best = {}
+    plan = summary.plan
+    try:
+        default.space_map(ctx, seed, plan.bevel, (plan.y0, plan.theta, plan.d), aim=aim)
+    except StopPlanningError:
+        pass
+    finally:
+        best = ctx.best.get(plan.bevel)
+        ctx.simulator, ctx.exact_depth, ctx.best = saved
+    if best is None or best.source == "grid":
+        return None
+    return _plan_of(ctx, best)
+
+
+def verify_plan(ctx: PlanningContext, verifier: PathSimulator, verification: Verification,
+                cand: Candidate, *, method: str, seed: Any = None) -> BevelSummary:
+    """Verify (and, for the default method, correct up the ladder) one candidate plan.
+
+    Returns the first feasible verdict, climbing from ``verification.level`` to
+    ``verification.max_level``; when none is feasible, the verdict at the finest level tried.
+    """
+    plan = _plan_of(ctx, cand)
+    ladder, level = verification.ladder, verification.level
+    if ladder is None or level is None:
+        ctx.simulations += 1
+        sim = verifier.simulate_path(plan.y0, plan.theta, plan.bevel, plan.d)
+        exact = bool(getattr(verifier, "tip_at_depth", False))
+        declared = getattr(verifier, "tip_error_bound", None)
+        bound = float(declared) if declared is not None else (0.0 if exact else math.nan)
+        name = "kinematic" if exact else "given"
+        return _judge(ctx, plan, sim, bound, bound, name, None)
+    first = fidelity.ladder_index(level)
+    last = max(first, fidelity.ladder_index(verification.max_level))
+    summary = None
+    for i in range(first, last + 1):
+        name = fidelity.ladder_level(i).name
+        summary = _at_level(ctx, ladder, name, plan)
+        if summary.feasible:
+            return summary
+        can_correct = (verification.correct and method == "default" and seed is not None
+                       and "target" in summary.violated)
+        for _ in range(MAX_CORRECTIONS if can_correct else 0):
+            better = _correct(ctx, ladder, name, seed, summary)
+            if better is None or better == summary.plan:
+                break
+            again = _at_level(ctx, ladder, name, better)
+            if again.feasible or again.tip_error < summary.tip_error:
+                summary, plan = again, better
+            if summary.feasible:
+                return summary
+        if i < last and ctx.deadline < math.inf:
+            try:
+                ctx.check_time()
+            except StopPlanningError:
+                break
+    return summary
+
+
+def check_corners(ctx: PlanningContext, verifier: PathSimulator, verification: Verification,
+                  summary: BevelSummary) -> BevelSummary:
+    """``summary`` with ``robust`` and the worst tip error over the plan's four corners.
+
+    Each corner ``(y0 ± y0_precision, theta ± theta_precision)`` (same depth and bevel) is
+    simulated at the verification level and judged with the nominal plan's bounds (counted
+    in ``ctx.corner_simulations``, not in ``ctx.simulations``).
+    """
+    dy, dth = float(ctx.problem.y0_precision), float(ctx.problem.theta_precision)
+    plan = summary.plan
+    if plan is None or (dy == 0.0 and dth == 0.0):
+        return summary
+    ladder = verification.ladder
+    tip_bound = 0.0 if math.isnan(summary.tip_error_bound) else summary.tip_error_bound
+    cl_bound = 0.0 if math.isnan(summary.clearance_bound) else summary.clearance_bound
+    worst = 0.0
+    robust = summary.feasible
+    for sy in (-1.0, 1.0):
+        for st in (-1.0, 1.0):
+            corner = InsertionPlan(plan.y0 + sy * dy, plan.theta + st * dth, plan.bevel, plan.d)
+            ctx.corner_simulations += 1
+            if ladder is not None and summary.verified_fidelity in fidelity.TISSUE_LADDER:
+                sim = ladder.simulator(summary.verified_fidelity).simulate_path(
+                    corner.y0, corner.theta, corner.bevel, corner.d)
+            else:
+                sim = verifier.simulate_path(corner.y0, corner.theta, corner.bevel, corner.d)
+            path, s, status, _ = as_arrays(sim)
+            err = float(np.hypot(*(path[-1] - ctx.target)))
+            worst = max(worst, err)
+            _, cmin = violation_integral(path, s, ctx.obstacles, ctx.eps_o, ctx.sample_step)
+            cl = cl_bound if len(ctx.obstacles) else 0.0
+            ok = status == "completed" and err + tip_bound <= ctx.eps_t and cmin - cl >= ctx.eps_o
+            robust = robust and ok
+    return replace(summary, robust=bool(robust), worst_perturbed_tip_error=worst)

@@ -1,0 +1,172 @@
+"""Plans that hold (issue 13): verified with an error bound that a finer simulation respects.
+
+Small scenes and cheap levels keep the time modest: every returned plan is re-simulated at a
+finer discretization than the one it was verified at, and the finer tip must lie within the
+reported bound of the verified tip (the bound estimates the distance to the converged tip, of
+which the finer simulation is a closer approximation). The knife edge is gone: the depth rule
+places ``d`` half-way between cut events, so perturbing ``y0`` by 10 µm or E by 2 % moves
+the tip by much less than one cut step.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import numpy as np
+import pytest
+
+from needle_planner.core import fidelity
+from needle_planner.core.paths import InsertionPlan
+from needle_planner.core.planning import PlanStatus, ScenePlanner, Verification
+from needle_planner.core.scene import (
+    default_scene_path,
+    load_scene,
+    scene_from_dict,
+    scene_to_dict,
+)
+
+#: a 60 x 60 mm slice, coarse mesh (fast to simulate at every level), target reachable by arcs
+SMALL = {
+    "name": "plans_hold_square",
+    "tissue": {
+        "boundary": [[-0.03, 0.0], [0.03, 0.0], [0.03, 0.06], [-0.03, 0.06]],
+        "material": {"youngs_modulus": 50.0e3, "poisson_ratio": 0.45, "density": 1000.0},
+        "fixed_edges": [1, 2, 3],
+        "plane": "strain",
+        "thickness": 0.01,
+    },
+    "mesh": {"kind": "triangle", "max_element_area": 1.6e-5, "min_angle": 28.0},
+    "needle": {
+        "insertion_speed": 0.05, "time_step": 0.01, "cut_step": 1.0e-3, "curvature": 10.0,
+        "cut_force": 0.2, "slip_force": 0.05, "kinetic_friction": 1.0,
+        "contact_radius": 6.0e-4, "shaft_node_spacing": 2.0e-3,
+    },
+    "simulation": {"integrator": "quasi_static"},
+    "insertion": {"z0": -0.005, "y_min": -0.01, "y_max": 0.01, "theta_min": -0.4,
+                  "theta_max": 0.4, "d_max": 0.055},
+    "target": [0.004, 0.035],
+    "tolerances": {"target": 2.0e-3, "clearance": 5.0e-4},
+}
+
+
+def small_scene(**changes):
+    """The small scene with top-level blocks replaced (e.g. ``target=[y, z]``)."""
+    d = copy.deepcopy(SMALL)
+    d.update(changes)
+    return scene_from_dict(d)
+
+
+def finer_tip(scene, level: str, plan: InsertionPlan) -> np.ndarray:
+    """The tip of ``plan`` one refinement beyond ``level`` (all parameters halved)."""
+    finer = fidelity.ladder_level(fidelity.ladder_index(level) + 1)
+    sim = fidelity.level_simulator(scene, finer)
+    return np.asarray(sim.simulate_path(plan.y0, plan.theta, plan.bevel, plan.d).path[-1])
+
+
+CASES = [
+    ("default", "fast", {}),
+    ("paper", "fast", {}),
+    ("default", "balanced", {}),
+    ("default", "fast", {"target": [-0.006, 0.04]}),
+]
+
+
+@pytest.mark.parametrize("method,level,changes", CASES)
+def test_returned_plans_hold_at_a_finer_discretization(method, level, changes) -> None:
+    scene = small_scene(**changes)
+    ladder = fidelity.LevelLadder(scene)
+    planner = ScenePlanner.from_scene(scene, level, method=method)
+    planner.verification = Verification(ladder, level, max_level="accurate")
+    res = planner.plan(planner.problem(bevel="right"))
+    assert res.plan is not None and res.verified_fidelity in fidelity.TISSUE_LADDER
+    assert math.isfinite(res.tip_error_bound) and res.tip_error_bound > 0.0
+    est = res.error_estimate
+    assert est.level == res.verified_fidelity
+    # the verdict is the bound-aware one
+    assert res.feasible == (res.tip_error + res.tip_error_bound <= 2e-3
+                            and res.min_clearance - res.clearance_bound >= 5e-4
+                            and "insertion" not in " ".join(res.violated))
+    tip = res.path[-1]
+    check = finer_tip(scene, res.verified_fidelity, res.plan)
+    moved = float(np.hypot(*(check - tip)))
+    assert moved <= res.tip_error_bound, (moved, res.tip_error_bound, est)
+    # and the robustness check ran at the verification level
+    assert res.robust is not None and math.isfinite(res.worst_perturbed_tip_error)
+    assert res.corner_simulations == 4
+
+
+def test_error_estimate_formula_on_the_ladder() -> None:
+    """The estimate is the Richardson arithmetic on the plan at three successive levels."""
+    scene = small_scene()
+    plan = InsertionPlan(0.0, 0.1, "left", 0.04)
+    ladder = fidelity.LevelLadder(scene)
+    est = ladder.estimate("balanced", plan)
+    assert est.coarser == ("fast*2", "fast")
+    tips = [np.asarray(ladder.simulate(fidelity.ladder_level(i), plan).path[-1])
+            for i in (-1, 0, 1)]
+    e1, e2 = (float(np.hypot(*(tips[1] - tips[0]))), float(np.hypot(*(tips[2] - tips[1]))))
+    assert est.tip_changes == pytest.approx((e1, e2), rel=1e-12)
+    if est.order_trusted:
+        p = math.log(e1 / e2) / math.log(2.0)
+        assert est.observed_order == pytest.approx(p, rel=1e-9)
+        q = min(p, fidelity.FORMAL_ORDER)
+        expect = fidelity.ESTIMATE_SAFETY_OBSERVED * e2 / (2.0 ** q - 1.0)
+    else:
+        expect = fidelity.ESTIMATE_SAFETY_UNOBSERVED * e2
+    assert est.tip_error_bound == pytest.approx(expect, rel=1e-9)
+    assert est.path_error_bound >= est.tip_error_bound
+    np.testing.assert_array_equal(est.tip, tips[2])
+
+
+def test_levels_change_only_the_discretization() -> None:
+    """Every level keeps the scene's integrator; each refinement halves size and steps."""
+    scene = load_scene(default_scene_path())
+    for i in range(-1, 5):
+        lv = fidelity.ladder_level(i)
+        scaled = fidelity.scene_at_level(scene, lv)
+        assert scaled.simulation.integrator == scene.simulation.integrator, lv.name
+        assert scaled.needle.curvature == pytest.approx(scene.needle.curvature)
+        assert fidelity.ladder_index(lv) == i
+        nxt = fidelity.ladder_level(i + 1)
+        assert nxt.mesh_area_factor == pytest.approx(lv.mesh_area_factor / 4)
+        assert nxt.cut_step_factor == pytest.approx(lv.cut_step_factor / 2)
+        assert nxt.time_step_factor == pytest.approx(lv.time_step_factor / 2)
+
+
+def _scaled_moduli(scene, factor: float):
+    d = scene_to_dict(scene)
+
+    def walk(node):
+        if isinstance(node, dict):
+            for k, v in node.items():
+                if k == "youngs_modulus" and isinstance(v, (int, float)):
+                    node[k] = v * factor
+                else:
+                    walk(v)
+        elif isinstance(node, list):
+            for v in node:
+                walk(v)
+
+    walk(d)
+    return scene_from_dict(d)
+
+
+def test_the_knife_edge_is_gone_on_the_default_scene() -> None:
+    """Perturbing y0 by 10 µm or E by 2 % moves the planned tip by << one cut step."""
+    scene = load_scene(default_scene_path())
+    ladder = fidelity.LevelLadder(scene)
+    planner = ScenePlanner.from_scene(scene, "balanced")
+    planner.verification = Verification(ladder, "balanced", max_level="balanced")
+    res = planner.plan()
+    assert res.status in (PlanStatus.SUCCESS, PlanStatus.INFEASIBLE)
+    plan = res.plan
+    cut = fidelity.scene_at_level(scene, "balanced").needle.cut_step
+    sim = ladder.simulator("balanced")
+    tip = np.asarray(sim.simulate_path(plan.y0, plan.theta, plan.bevel, plan.d).path[-1])
+    np.testing.assert_allclose(tip, res.path[-1], atol=1e-12)
+    moved_y = sim.simulate_path(plan.y0 + 1e-5, plan.theta, plan.bevel, plan.d).path[-1]
+    softer = fidelity.level_simulator(_scaled_moduli(scene, 0.98), "balanced")
+    moved_e = softer.simulate_path(plan.y0, plan.theta, plan.bevel, plan.d).path[-1]
+    for moved in (moved_y, moved_e):
+        assert float(np.hypot(*(np.asarray(moved) - tip))) < 0.1 * cut
