@@ -285,10 +285,10 @@ def test_default_scene_both_methods_both_bevels() -> None:
 
 
 @pytest.mark.xfail(strict=True, reason=(
-    "issue 12/13: verified with its error bound, no plan of the default scene is feasible while "
-    "the tissue simulation does not converge (tip changes balanced->accurate->reference 0.41, "
-    "0.37 mm, observed order 0.15-0.5: bound 1.0-4.1 mm > eps_t); strict, so it fails loudly "
-    "once convergence makes the bound small"))
+    "issue 12/13: judged with its error bound, the paper's method (no correction on the "
+    "verification level) gives no feasible plan of the default scene: at reference its tip "
+    "changes balanced->accurate->reference 0.16/0.48 -> 0.50/0.33 mm give bounds 0.9-1.5 mm; "
+    "the default method is feasible at balanced; strict: fails loudly once it passes"))
 def test_default_scene_both_methods_both_bevels_in_deforming_tissue() -> None:
     """Fig. 1 of the paper: plans for both bevels with the tissue simulation, verified."""
     scene = load_scene(default_scene_path())

@@ -170,3 +170,17 @@ def test_the_knife_edge_is_gone_on_the_default_scene() -> None:
     moved_e = softer.simulate_path(plan.y0, plan.theta, plan.bevel, plan.d).path[-1]
     for moved in (moved_y, moved_e):
         assert float(np.hypot(*(np.asarray(moved) - tip))) < 0.1 * cut
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "issue 12: on the default scene the balanced estimate (from fast*2 and fast, apparent "
+    "order 3.8 capped at 1) is 0.11 mm, but the plan's tip moves 0.18 mm at accurate and "
+    "0.31 mm at reference: the coarse levels are outside the asymptotic range, the estimate "
+    "is not a bound there; strict: fails loudly once the simulation converges"))
+def test_default_scene_plan_holds_at_a_finer_discretization() -> None:
+    scene = load_scene(default_scene_path())
+    planner = ScenePlanner.from_scene(scene, "balanced")
+    res = planner.plan(planner.problem(bevel="left"))
+    assert res.feasible and res.verified_fidelity in fidelity.TISSUE_LADDER
+    check = finer_tip(scene, res.verified_fidelity, res.plan)
+    assert float(np.hypot(*(check - res.path[-1]))) <= res.tip_error_bound

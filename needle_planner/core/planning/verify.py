@@ -179,15 +179,21 @@ def _at_level(ctx: PlanningContext, ladder: Any, level: str, plan: InsertionPlan
 
 def _correct(ctx: PlanningContext, ladder: Any, level: str, seed: Any, summary: BevelSummary
              ) -> InsertionPlan | None:
-    """Space-map the plan onto ``level`` (the default method's correction); the new plan."""
+    """Space-map the plan onto ``level`` (the default method's correction); the new plan.
+
+    The correction aims the tip within ``eps_t - tip_error_bound`` and keeps the clearance
+    ``eps_o + clearance_bound`` (the bounds of the plan being corrected, a nearby plan).
+    """
     bound = summary.tip_error_bound
     aim = min(default.FINE_AIM * ctx.eps_t, ctx.eps_t - bound) if math.isfinite(bound) else 0.0
     if aim <= 0.0:
         return None
-    saved = (ctx.simulator, ctx.exact_depth, ctx.best)
+    saved = (ctx.simulator, ctx.exact_depth, ctx.best, ctx.eps_o)
     ctx.simulator = ladder.simulator(level)
     ctx.exact_depth = bool(getattr(ctx.simulator, "tip_at_depth", False))
     ctx.best = {}
+    if len(ctx.obstacles) and math.isfinite(summary.clearance_bound):
+        ctx.eps_o = ctx.eps_o + summary.clearance_bound  # keep the clearance with its bound
     plan = summary.plan
     try:
         default.space_map(ctx, seed, plan.bevel, (plan.y0, plan.theta, plan.d), aim=aim)
@@ -195,7 +201,7 @@ def _correct(ctx: PlanningContext, ladder: Any, level: str, seed: Any, summary: 
         pass
     finally:
         best = ctx.best.get(plan.bevel)
-        ctx.simulator, ctx.exact_depth, ctx.best = saved
+        ctx.simulator, ctx.exact_depth, ctx.best, ctx.eps_o = saved
     if best is None or best.source == "grid":
         return None
     return _plan_of(ctx, best)
@@ -227,7 +233,8 @@ def verify_plan(ctx: PlanningContext, verifier: PathSimulator, verification: Ver
         if summary.feasible:
             return summary
         can_correct = (verification.correct and method == "default" and seed is not None
-                       and "target" in summary.violated)
+                       and ("target" in summary.violated
+                            or "clearance" in summary.violated))
         for _ in range(MAX_CORRECTIONS if can_correct else 0):
             better = _correct(ctx, ladder, name, seed, summary)
             if better is None or better == summary.plan:
