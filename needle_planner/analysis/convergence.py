@@ -268,14 +268,16 @@ def resample_path(path: np.ndarray, s: np.ndarray, depth: float,
                   stations: int = PATH_STATIONS) -> np.ndarray:
     """The path at ``stations`` equal insertion depths from 0 to ``depth`` [m].
 
-    Beyond the last simulated depth (a run that stopped early) the points are ``nan``, so a
-    comparison with it is ``nan`` rather than a small number.
+    Stations more than half a station spacing beyond the last simulated depth (a run that
+    stopped early) are ``nan``, so a comparison with it is ``nan`` rather than a small
+    number; a run ending a fraction of a frame short of ``depth`` keeps its last station.
     """
     path = np.asarray(path, dtype=float).reshape(-1, 2)
     s = np.asarray(s, dtype=float).reshape(-1)
     grid = np.linspace(0.0, float(depth), int(stations))
     out = np.column_stack([np.interp(grid, s, path[:, k]) for k in range(2)])
-    out[grid > s[-1] + 1e-12] = np.nan
+    spacing = float(depth) / max(int(stations) - 1, 1)
+    out[grid > s[-1] + 0.5 * spacing] = np.nan
     return out
 
 
