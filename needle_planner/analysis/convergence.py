@@ -543,23 +543,27 @@ def sensitivity_rows(study: ConvergenceStudy) -> list[dict]:
     return [dataclasses.asdict(s) for s in study.sensitivities]
 
 
-def _write(path, columns, rows) -> pathlib.Path:
+def write_rows(path, columns, rows) -> pathlib.Path:
+    """Write ``rows`` (dicts) as CSV with ``columns``; floats to 6 significant digits.
+
+    A key missing from a row is written empty. Returns the path.
+    """
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path, "w", newline="", encoding="utf-8") as fh:
         w = csv.DictWriter(fh, fieldnames=list(columns))
         w.writeheader()
         for row in rows:
-            w.writerow({k: (f"{row[k]:.6g}" if isinstance(row[k], float) else row[k])
-                        for k in columns})
+            w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v)
+                        for k, v in ((k, row.get(k, "")) for k in columns)})
     return path
 
 
 def write_csv(study: ConvergenceStudy, path, sensitivity_path=None) -> pathlib.Path:
     """Write the per-run table to ``path`` (and the sensitivities to ``sensitivity_path``)."""
-    out = _write(path, CSV_COLUMNS, run_rows(study))
+    out = write_rows(path, CSV_COLUMNS, run_rows(study))
     if sensitivity_path is not None and study.sensitivities:
-        _write(sensitivity_path, SENSITIVITY_COLUMNS, sensitivity_rows(study))
+        write_rows(sensitivity_path, SENSITIVITY_COLUMNS, sensitivity_rows(study))
     return out
 
 

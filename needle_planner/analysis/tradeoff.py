@@ -39,6 +39,7 @@ from needle_planner.analysis.convergence import (
     refined_level,
     representative_plans,
     resample_path,
+    write_rows,
 )
 from needle_planner.core import fidelity, render, richardson
 from needle_planner.core.errors import InvalidRequestError
@@ -888,22 +889,11 @@ def rule_rows(report: TradeoffReport) -> list[dict]:
     return rows
 
 
-def _write(path, columns, rows) -> pathlib.Path:
-    path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "w", newline="", encoding="utf-8") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(columns))
-        w.writeheader()
-        for row in rows:
-            w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
-    return path
-
-
 def write_csv(report: TradeoffReport, path, rules_path=None) -> pathlib.Path:
     """Write the level table to ``path`` (and the rule table to ``rules_path`` if given)."""
-    out = _write(path, CSV_COLUMNS, level_rows(report))
+    out = write_rows(path, CSV_COLUMNS, level_rows(report))
     if rules_path is not None and report.rules:
-        _write(rules_path, RULE_COLUMNS, rule_rows(report))
+        write_rows(rules_path, RULE_COLUMNS, rule_rows(report))
     return out
 
 

@@ -10,9 +10,6 @@ from typing import Any
 
 from needle_planner.analysis import convergence
 from needle_planner.cli import options
-from needle_planner.core.errors import InvalidRequestError
-from needle_planner.core.geometry import bevel_sign
-from needle_planner.core.paths import InsertionPlan
 from needle_planner.core.scene import load_scene, resolve_scene_path
 
 
@@ -39,22 +36,6 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--json", metavar="FILE", help="write the whole study as JSON")
     p.add_argument("--png", metavar="FILE", help="plot the errors and estimates per level")
     return p
-
-
-def parse_plan(text: str, option: str = "--plans") -> InsertionPlan:
-    """``"y0,theta,bevel,d"`` as an :class:`InsertionPlan` (refused by option name)."""
-    parts = [t.strip() for t in str(text).split(",")]
-    if len(parts) != 4:
-        raise InvalidRequestError(option, text, "must be Y0,THETA,BEVEL,D")
-    try:
-        y0, theta, d = float(parts[0]), float(parts[1]), float(parts[3])
-    except ValueError:
-        raise InvalidRequestError(option, text, "Y0, THETA and D must be numbers") from None
-    if not all(math.isfinite(v) for v in (y0, theta, d)) or d <= 0:
-        raise InvalidRequestError(option, text, "needs finite numbers and a depth > 0")
-    options.insertion_angle(theta, option)
-    bevel_sign(parts[2])
-    return InsertionPlan(y0, theta, parts[2], d)
 
 
 def _mm(x: float) -> str:
@@ -105,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
     options.output_file(args.csv, "--csv", (".csv",))
     options.output_file(args.json, "--json", (".json",))
     options.output_file(args.png, "--png", (".png",))
-    plans = tuple(parse_plan(t) for t in args.plans) if args.plans else None
+    plans = tuple(options.insertion_plan(t, "--plans") for t in args.plans) if args.plans else None
     path = resolve_scene_path(args.scene)
     scene = load_scene(path)
 

@@ -10,6 +10,7 @@ import math
 import pathlib
 
 from needle_planner.core.errors import InvalidRequestError
+from needle_planner.core.paths import BEVELS, InsertionPlan
 from needle_planner.core.planning import THETA_STABLE
 
 
@@ -57,3 +58,25 @@ def angle_precision(value: float, option: str = "--theta-precision") -> float:
     if not (math.isfinite(value) and value >= 0.0):
         raise InvalidRequestError(option, value, "must be a finite angle >= 0 [rad]")
     return value
+
+
+def insertion_plan(text: str, option: str = "--plan", *, degrees: bool = False) -> InsertionPlan:
+    """``"Y0,THETA,BEVEL,D"`` as a checked :class:`InsertionPlan` (refused by option name).
+
+    ``Y0`` and ``D`` in metres, ``THETA`` in radians (degrees with ``degrees``), within ±45°;
+    ``BEVEL`` ``left`` or ``right``; ``D > 0``.
+    """
+    parts = [t.strip() for t in str(text).split(",")]
+    if len(parts) != 4:
+        raise InvalidRequestError(option, text, "must be Y0,THETA,BEVEL,D (4 values)")
+    try:
+        y0, theta, depth = float(parts[0]), float(parts[1]), float(parts[3])
+    except ValueError:
+        raise InvalidRequestError(option, text, "Y0, THETA and D must be numbers") from None
+    if parts[2] not in BEVELS:
+        raise InvalidRequestError(option, text, f"the bevel must be one of {BEVELS}")
+    if not all(math.isfinite(v) for v in (y0, theta, depth)) or depth <= 0.0:
+        raise InvalidRequestError(option, text, "needs finite numbers and a depth D > 0 [m]")
+    theta = math.radians(theta) if degrees else theta
+    insertion_angle(theta, option)
+    return InsertionPlan(y0, theta, parts[2], depth)

@@ -19,7 +19,7 @@ from needle_planner.analysis.sampling import METHODS
 from needle_planner.cli import options
 from needle_planner.core.errors import InvalidRequestError, InvalidSceneError
 from needle_planner.core.fidelity import FIDELITY_NAMES
-from needle_planner.core.paths import BEVELS, InsertionPlan
+from needle_planner.core.paths import InsertionPlan
 from needle_planner.core.scene import (
     Scene,
     load_scene,
@@ -76,25 +76,6 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print JSON (per-sample data included)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     return p
-
-
-def parse_plan(text: str, degrees: bool = False) -> InsertionPlan:
-    """``Y0,THETA,BEVEL,D`` as a plan (``InvalidRequestError`` naming ``--plan``)."""
-    parts = [t.strip() for t in str(text).split(",")]
-    if len(parts) != 4:
-        raise InvalidRequestError("--plan", text, "must be Y0,THETA,BEVEL,D (4 values)")
-    try:
-        y0, theta, depth = float(parts[0]), float(parts[1]), float(parts[3])
-    except ValueError:
-        raise InvalidRequestError("--plan", text, "Y0, THETA and D must be numbers") from None
-    if parts[2] not in BEVELS:
-        raise InvalidRequestError("--plan", text, f"BEVEL must be one of {BEVELS}")
-    if not all(math.isfinite(v) for v in (y0, theta, depth)):
-        raise InvalidRequestError("--plan", text, "values must be finite")
-    theta = math.radians(theta) if degrees else theta
-    options.insertion_angle(theta, "--plan")
-    options.finite_length(depth, "--plan", positive=True)
-    return InsertionPlan(y0, theta, parts[2], depth)
 
 
 def with_uncertainty_file(scene: Scene, path: str) -> Scene:
@@ -197,7 +178,8 @@ def run(args: argparse.Namespace) -> int:
     png = options.output_file(args.png, "--png", (".png",))
     if args.samples < 1:
         raise InvalidRequestError("--samples", args.samples, "must be >= 1")
-    plan = parse_plan(args.plan, args.degrees) if args.plan is not None else None
+    plan = (options.insertion_plan(args.plan, degrees=args.degrees)
+            if args.plan is not None else None)
     scene = load_scene(resolve_scene_path(args.scene))
     if args.uncertainty is not None:
         scene = with_uncertainty_file(scene, args.uncertainty)

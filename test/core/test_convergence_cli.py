@@ -10,7 +10,7 @@ import pytest
 import yaml
 from insertion_scenes import scene_dict
 
-from needle_planner.cli import convergence_cmd
+from needle_planner.cli import convergence_cmd, options
 from needle_planner.core.errors import InvalidRequestError
 
 VERY_COARSE = {"mesh": {"kind": "triangle", "max_element_area": 1.0e-4, "min_angle": 28.0}}
@@ -24,13 +24,13 @@ def _parse(argv):
 
 
 def test_parse_plan_and_its_errors():
-    plan = convergence_cmd.parse_plan("0.001,-0.1,right,0.03")
+    plan = options.insertion_plan("0.001,-0.1,right,0.03", "--plans")
     assert (plan.y0, plan.theta, plan.bevel, plan.depth) == (0.001, -0.1, "right", 0.03)
     for bad, what in (("0,0,left", "Y0,THETA,BEVEL,D"), ("a,0,left,0.03", "numbers"),
                       ("0,0,left,-1", "depth"), ("0,2.0,left,0.03", "45"),
                       ("0,0,up,0.03", "bevel")):
         with pytest.raises(InvalidRequestError, match=what):
-            convergence_cmd.parse_plan(bad)
+            options.insertion_plan(bad, "--plans")
 
 
 def test_output_options_checked_before_any_simulation(tmp_path):
