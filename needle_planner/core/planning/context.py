@@ -116,9 +116,13 @@ class PlanningContext:
         """Seconds since the request started."""
         return time.perf_counter() - self.t0
 
+    def out_of_time(self) -> bool:
+        """True once the budget is spent (never without a budget)."""
+        return time.perf_counter() > self.deadline
+
     def check_time(self) -> None:
         """Raise :class:`StopPlanningError` (TIMEOUT) once the budget is spent."""
-        if time.perf_counter() > self.deadline:
+        if self.out_of_time():
             raise StopPlanningError(PlanStatus.TIMEOUT)
 
     def simulate(self, y0: float, theta: float, bevel: str, depth: float) -> Any:

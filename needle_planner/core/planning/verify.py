@@ -236,6 +236,8 @@ def verify_plan(ctx: PlanningContext, verifier: PathSimulator, verification: Ver
                        and ("target" in summary.violated
                             or "clearance" in summary.violated))
         for _ in range(MAX_CORRECTIONS if can_correct else 0):
+            if ctx.out_of_time():  # corrections are optional work: the budget comes first
+                break
             better = _correct(ctx, ladder, name, seed, summary)
             if better is None or better == summary.plan:
                 break
@@ -244,11 +246,8 @@ def verify_plan(ctx: PlanningContext, verifier: PathSimulator, verification: Ver
                 summary, plan = again, better
             if summary.feasible:
                 return summary
-        if i < last and ctx.deadline < math.inf:
-            try:
-                ctx.check_time()
-            except StopPlanningError:
-                break
+        if i < last and ctx.out_of_time():
+            break
     return summary
 
 
@@ -258,11 +257,12 @@ def check_corners(ctx: PlanningContext, verifier: PathSimulator, verification: V
 
     Each corner ``(y0 ± y0_precision, theta ± theta_precision)`` (same depth and bevel) is
     simulated at the verification level and judged with the nominal plan's bounds (counted
-    in ``ctx.corner_simulations``, not in ``ctx.simulations``).
+    in ``ctx.corner_simulations``, not in ``ctx.simulations``). Once the planning budget is
+    spent the corners are not simulated: ``robust`` stays None (not checked).
     """
     dy, dth = float(ctx.problem.y0_precision), float(ctx.problem.theta_precision)
     plan = summary.plan
-    if plan is None or (dy == 0.0 and dth == 0.0):
+    if plan is None or (dy == 0.0 and dth == 0.0) or ctx.out_of_time():
         return summary
     ladder = verification.ladder
     tip_bound = 0.0 if math.isnan(summary.tip_error_bound) else summary.tip_error_bound
