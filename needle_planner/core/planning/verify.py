@@ -167,9 +167,12 @@ def _at_level(ctx: PlanningContext, ladder: Any, level: str, plan: InsertionPlan
               ) -> BevelSummary:
     """``plan`` simulated at a tissue level and judged with that level's estimate.
 
-    The depth is first re-placed on the level's own cut events (:func:`_placed`).
+    The depth is first re-placed on the level's own cut events (:func:`_placed`), unless the
+    planning budget is spent: then the plan is judged at the depth the search gave it (the
+    verdict stays honest; only the margin from a cut event is not sought).
     """
-    plan, _ = _placed(ctx, ladder, level, plan)
+    if not ctx.out_of_time():
+        plan, _ = _placed(ctx, ladder, level, plan)
     before = ladder.simulations
     sim = ladder.simulate(level, plan)
     est = ladder.estimate(level, plan, sim)
