@@ -605,12 +605,6 @@ class LevelLadder:
             self.simulators[lv.name] = sim
         return sim
 
-    def built(self, level: str | FidelityLevel) -> bool:
-        """Whether the simulator of a tissue level exists already (no mesh or model to build)."""
-        name = level.name if isinstance(level, FidelityLevel) else str(level)
-        sim = self.simulators.get(name)
-        return sim is not None and not isinstance(sim, KinematicSimulator)
-
     def simulate(self, level: str | FidelityLevel, plan: InsertionPlan) -> Any:
         """The plan simulated at a level (cached per level and plan)."""
         name = level.name if isinstance(level, FidelityLevel) else level

@@ -8,9 +8,7 @@ coarser discretizations of the same model) and judged *with* that bound::
                    and  min_clearance - clearance_bound >= eps_o  and  within the limits
 
 Multi-fidelity: the verification starts at the level the search ran on and climbs the ladder
-(``balanced → accurate → reference``) while the plan is not feasible with its bound (a
-request with a planning budget climbs only to levels already built, and stops once the
-budget is spent); at each
+(``balanced → accurate → reference``) while the plan is not feasible with its bound; at each
 level the default method first corrects the plan on that level by space mapping (the
 simulated path of the level corrects the kinematic model, which is re-optimized), so a level
 costs a few simulations, not a search. The paper's method is only re-verified (it stays the
@@ -251,10 +249,7 @@ def verify_plan(ctx: PlanningContext, verifier: PathSimulator, verification: Ver
                 summary, plan = again, better
             if summary.feasible:
                 return summary
-        if i < last and (ctx.out_of_time() or (
-                ctx.deadline < math.inf and not ladder.built(fidelity.ladder_level(i + 1)))):
-            # a budgeted request does not pay for meshing a finer level: its verdict stays at
-            # the finest level already built (unbudgeted requests and the warm-up build it)
+        if i < last and ctx.out_of_time():
             break
     return summary
 
