@@ -305,8 +305,10 @@ class ScenePlanner:
         """Compile (or load from numba's cache) every kernel a plan uses; seconds taken.
 
         Plans the scene's own request once when the scene has a target (that touches every
-        kernel), else warms the simulators. A service calls this at start-up so that its first
-        request is not charged the compile time.
+        kernel), else warms the simulators; and builds the model of the first verification
+        level above the search level (a request whose verification climbs there, often a
+        budgeted one, is not charged its meshing and factorization). A service calls this at
+        start-up so that its first request is not charged the compile time.
         """
         t0 = time.perf_counter()
         if self.scene.target is not None:
@@ -316,6 +318,11 @@ class ScenePlanner:
                 fn = getattr(sim, "warm_up", None)
                 if fn is not None:
                     fn()
+        v = self.verification
+        if v is not None and v.ladder is not None and v.level is not None:
+            nxt = fidelity_factory.ladder_index(v.level) + 1
+            if nxt <= fidelity_factory.ladder_index(v.max_level):
+                v.ladder.simulator(fidelity_factory.ladder_level(nxt))
         return time.perf_counter() - t0
 
     def plan(
