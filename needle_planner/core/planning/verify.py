@@ -24,6 +24,7 @@ kinematic model), else an unknown bound (nan: the plan is not feasible, ``violat
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -44,6 +45,9 @@ from needle_planner.core.planning.problem import BevelSummary
 
 #: space-mapping corrections tried per verification level (default method)
 MAX_CORRECTIONS = 2
+#: cost of one simulation on the next finer level, in simulations of the current level
+#: (a level quarters the element area and halves the cut and time steps: ~4 x 2)
+NEXT_LEVEL_COST = 8.0
 
 
 @dataclass(frozen=True)
@@ -232,7 +236,9 @@ def verify_plan(ctx: PlanningContext, verifier: PathSimulator, verification: Ver
     summary = None
     for i in range(first, last + 1):
         name = fidelity.ladder_level(i).name
+        t_level, n_level = time.perf_counter(), ctx.simulations
         summary = _at_level(ctx, ladder, name, plan)
+        per_simulation = (time.perf_counter() - t_level) / max(ctx.simulations - n_level, 1)
         if summary.feasible:
             return summary
         can_correct = (verification.correct and method == "default" and seed is not None
@@ -249,8 +255,9 @@ def verify_plan(ctx: PlanningContext, verifier: PathSimulator, verification: Ver
                 summary, plan = again, better
             if summary.feasible:
                 return summary
-        if i < last and ctx.out_of_time():
-            break
+        remaining = ctx.deadline - time.perf_counter()
+        if i < last and remaining < NEXT_LEVEL_COST * per_simulation:
+            break  # the budget cannot pay for one simulation on the next level
     return summary
 
 
