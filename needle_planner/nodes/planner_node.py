@@ -134,9 +134,9 @@ class PlannerNode(ManagedSceneNode):
         self._goal_queue.accept(goal, self._prepare(goal.request, result), result)
 
     def destroy_node(self) -> None:
-        """Stop the planning thread and the action server with the node."""
+        """Stop the planning thread and the action server (if it was made) with the node."""
         self._worker.stop(timeout=1.0)
-        self._action.destroy()
+        getattr(self, "_action", None) and self._action.destroy()  # none before activation
         super().destroy_node()
 
 
