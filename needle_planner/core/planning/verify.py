@@ -175,7 +175,9 @@ def _at_level(ctx: PlanningContext, ladder: Any, level: str, plan: InsertionPlan
     planning budget is spent: then the plan is judged at the depth the search gave it (the
     verdict stays honest; only the margin from a cut event is not sought).
     """
-    if not ctx.out_of_time():
+    remaining = ctx.deadline - time.perf_counter()
+    per_simulation = ctx.elapsed() / max(ctx.simulations, 1)  # the search's mean cost
+    if remaining > (2 * PLATEAU_PROBES + 2) * per_simulation:  # the probes fit the budget
         plan, _ = _placed(ctx, ladder, level, plan)
     before = ladder.simulations
     sim = ladder.simulate(level, plan)
