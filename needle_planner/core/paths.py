@@ -95,21 +95,57 @@ class InsertionPlan:
     theta : float
         Insertion angle [rad] from +z toward +y.
     bevel : str
-        ``"left"`` (180°, curves toward increasing angle) or ``"right"`` (0°).
+        ``"left"`` (180°, curves toward increasing angle) or ``"right"`` (0°): the bevel the
+        insertion starts with.
     depth : float
         Insertion distance ``d`` [m]: needle length pushed past the base point ``p0``
         (also readable as :attr:`d`, the paper's name).
+    flip_depths : tuple of float
+        Insertion depths [m] at which the bevel is rotated by 180°, strictly increasing and
+        inside ``(0, d)``; empty (the default) for the paper's fixed-bevel plan. Between
+        ``flip_depths[i-1]`` and ``flip_depths[i]`` the bevel is the starting one flipped
+        ``i`` times (:meth:`bevel_at`, :meth:`bevel_segments`).
     """
 
     y0: float
     theta: float
     bevel: str
     depth: float
+    flip_depths: tuple[float, ...] = ()
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.flip_depths, tuple):
+            try:
+                object.__setattr__(self, "flip_depths", tuple(self.flip_depths))
+            except TypeError:  # not iterable: validate() names it
+                pass
 
     @property
     def d(self) -> float:
         """The insertion distance ``d`` [m] (= :attr:`depth`)."""
         return self.depth
+
+    @property
+    def flips(self) -> int:
+        """Number of bevel rotations of the plan."""
+        return len(self.flip_depths)
+
+    def bevel_at(self, s: float) -> str:
+        """The bevel side while the needle is pushed from depth ``s`` [m] on.
+
+        A flip at depth ``f`` acts on the insertion beyond ``f`` (``s >= f``).
+        """
+        flips = sum(1 for f in self.flip_depths if f <= s)
+        return self.bevel if flips % 2 == 0 else _OTHER_BEVEL[self.bevel]
+
+    def bevel_segments(self) -> tuple[tuple[float, float, str], ...]:
+        """``(start, end, bevel)`` depth intervals [m] of constant bevel, from 0 to ``d``."""
+        cuts = (0.0, *map(float, self.flip_depths), float(self.depth))
+        side, out = self.bevel, []
+        for start, end in zip(cuts[:-1], cuts[1:], strict=True):
+            out.append((start, end, side))
+            side = _OTHER_BEVEL[side]
+        return tuple(out)
 
     def validate(self, key_path: str = "plan") -> None:
         """Raise :class:`InvalidRequestError` naming the bad field."""
@@ -120,6 +156,24 @@ class InsertionPlan:
         bevel_sign(self.bevel)
         if self.depth < 0:
             raise InvalidRequestError(f"{key_path}.depth", self.depth, "must be >= 0")
+        flips = self.flip_depths
+        if not isinstance(flips, tuple):
+            raise InvalidRequestError(f"{key_path}.flip_depths", flips,
+                                      "must be a sequence of depths [m]")
+        for i, value in enumerate(flips):
+            if not _finite_number(value):
+                raise InvalidRequestError(f"{key_path}.flip_depths[{i}]", value,
+                                          "must be a finite number")
+            if not 0.0 < value < self.depth:
+                raise InvalidRequestError(f"{key_path}.flip_depths[{i}]", value,
+                                          f"must be inside (0, d) = (0, {self.depth:g}) m")
+            if i and not value > flips[i - 1]:
+                raise InvalidRequestError(f"{key_path}.flip_depths[{i}]", value,
+                                          "must be greater than the flip before it "
+                                          "(strictly increasing)")
+
+
+_OTHER_BEVEL: dict[str, str] = {"left": "right", "right": "left"}
 
 
 @dataclass(frozen=True, eq=False)
