@@ -24,6 +24,10 @@ from needle_planner.core.work_bounds import check_polygon_set
 
 #: simulation stability range of the insertion angle (paper §III-C) [rad]
 THETA_STABLE = math.radians(45.0)
+#: most bevel flips a request may ask for (``PlanningProblem.max_bevel_flips``)
+MAX_BEVEL_FLIPS = 10
+#: default depth [m] charged per bevel flip (``PlanningProblem.flip_cost``)
+DEFAULT_FLIP_COST = 2.0e-3
 
 
 # --------------------------------------------------------------------------------------------
@@ -88,6 +92,18 @@ class PlanningProblem:
         simulated at ``y0 ± y0_precision`` (its corners) to report ``robust``.
     theta_precision : float
         The robot's precision [rad] in ``theta`` (>= 0, default 0.1°).
+    max_bevel_flips : int
+        Most bevel rotations by 180° the plan may use (integer ``0..MAX_BEVEL_FLIPS``;
+        default 0: the paper's fixed-bevel plan, planned exactly as without flips). With
+        ``K > 0`` the flip search of :mod:`.flips` runs after the single-bevel search.
+    flip_cost : float
+        Insertion depth [m] charged per flip (finite, >= 0; default
+        :data:`DEFAULT_FLIP_COST` = 2 mm): the objective is ``d + flip_cost * flips``. A
+        rotation twists the shaft (torsional wind-up that the models here ignore) and stops
+        the insertion for about a second (~2 mm at 2 mm/s), so a flip must save more than
+        that; the charge also exceeds a 1 mm tolerance, so a flip plan wins only by a
+        margin larger than the target's size and a feasible 0-flip plan is returned unless
+        the flip plan is shorter by more than ``flip_cost`` per flip.
     """
 
     target: Any
@@ -99,6 +115,8 @@ class PlanningProblem:
     max_planning_time: float = math.inf
     y0_precision: float = 1.0e-4
     theta_precision: float = math.radians(0.1)
+    max_bevel_flips: int = 0
+    flip_cost: float = DEFAULT_FLIP_COST
 
     @classmethod
     def from_scene(cls, scene: Any, **overrides: Any) -> "PlanningProblem":
@@ -291,6 +309,9 @@ def validate_problem(
             and p.y0_precision >= 0 and p.theta_precision >= 0):
         shown = bounded_repr((p.y0_precision, p.theta_precision))
         return PlanStatus.INVALID_REQUEST, f"y0/theta precisions must be finite >= 0: {shown}"
+    flips_error = flip_request_error(p)
+    if flips_error is not None:
+        return PlanStatus.INVALID_REQUEST, flips_error
     if p.target is None:
         return PlanStatus.INVALID_REQUEST, "no target given"
     try:
@@ -359,6 +380,24 @@ def validate_problem(
     for i, o in enumerate(obstacles):
         if bool(point_in_polygon(target, o, tol=0.0)):
             return PlanStatus.INVALID_TARGET_IN_OBSTACLE, f"target is inside obstacles[{i}]"
+    return None
+
+
+def flip_request_error(problem: PlanningProblem) -> str | None:
+    """Message of a bad ``max_bevel_flips`` / ``flip_cost`` (None when both are valid).
+
+    ``max_bevel_flips`` must be an integer (not a bool) in ``0..MAX_BEVEL_FLIPS`` and
+    ``flip_cost`` a finite number ``>= 0`` [m]; the message names the field
+    (:class:`~needle_planner.core.errors.InvalidRequestError`'s text).
+    """
+    k = problem.max_bevel_flips
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not (
+            0 <= int(k) <= MAX_BEVEL_FLIPS):
+        return str(InvalidRequestError(
+            "max_bevel_flips", k, f"must be an integer in 0..{MAX_BEVEL_FLIPS}"))
+    c = problem.flip_cost
+    if isinstance(c, bool) or not _finite(c) or float(c) < 0.0:
+        return str(InvalidRequestError("flip_cost", c, "must be a finite depth >= 0 [m]"))
     return None
 
 
