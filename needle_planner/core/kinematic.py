@@ -11,6 +11,17 @@ at every cut step ``d_cut``. The channel is then the polygon whose vertices are
 direction turned by ``b * theta_d / 2`` (the discrete rule cuts its first chord already
 deflected), which tends to the insertion direction as ``d_cut -> 0``.
 
+Bevel flips (``InsertionPlan.flip_depths``): the chord ``j`` is cut when the tip reaches its
+start vertex, at insertion depth ``s_j = s_entry + (j - 1) d_cut``, and turns toward the bevel
+side current there, ``b_j = b * (-1)^(number of flip depths <= s_j)``:
+
+    v_j = v_{j-1} + d_cut * direction(theta + theta_d * (b_1 + ... + b_j)).
+
+The channel is then a chain of polygons inscribed in circles of radius ``R`` whose sides
+alternate; every vertex, a flip vertex included, turns the channel by ``theta_d``, and as
+``d_cut -> 0`` the chain tends to tangent arcs of radius ``R`` joined at the flip depths (a
+flip acts from the first cut step starting at or after its depth).
+
 Before the tip touches the tissue the needle is supported and moves straight from the base
 ``p0 = (y0, z0)`` along ``direction(theta)``. The insertion stops where the path enters a rigid
 region (``"hit_rigid"``) or leaves the tissue (``"left_tissue"``, or ``"hit_fixed_boundary"``
@@ -77,6 +88,37 @@ def _finite_array(values: Any, name: str) -> np.ndarray:
     if arr.ndim != 1 or not np.all(np.isfinite(arr)):
         raise InvalidRequestError(name, values, "must be finite numbers")
     return arr
+
+
+def flip_array(flip_depths: Any, depth: float, name: str = "flip_depths") -> np.ndarray:
+    """``flip_depths`` [m] as a float array, refused by name unless valid for ``depth`` [m].
+
+    Valid: finite, strictly increasing and inside ``(0, depth)`` (the rule of
+    :meth:`~needle_planner.core.paths.InsertionPlan.validate`); ``()`` gives an empty array.
+    """
+    if flip_depths is None:
+        return np.zeros(0)
+    try:
+        if np.iscomplexobj(flip_depths):
+            raise TypeError("complex")
+        arr = np.asarray(flip_depths, dtype=np.float64)
+    except (OverflowError, TypeError, ValueError):
+        raise InvalidRequestError(name, flip_depths, "must be a sequence of depths [m]") from None
+    if arr.size == 0:
+        return np.zeros(0)
+    if arr.ndim != 1:
+        raise InvalidRequestError(name, flip_depths, "must be a 1-D sequence of depths [m]")
+    for i, value in enumerate(arr):
+        if not math.isfinite(value):
+            raise InvalidRequestError(f"{name}[{i}]", value, "must be a finite number")
+        if not 0.0 < value < depth:
+            raise InvalidRequestError(f"{name}[{i}]", value,
+                                      f"must be inside (0, d) = (0, {depth:g}) m")
+        if i and not value > arr[i - 1]:
+            raise InvalidRequestError(f"{name}[{i}]", value,
+                                      "must be greater than the flip before it "
+                                      "(strictly increasing)")
+    return np.ascontiguousarray(arr)
 
 
 def radius_of_curvature(cut_step: float, deflection_angle: float) -> float:
@@ -214,13 +256,17 @@ class KinematicSimulator:
         )
 
     # ----------------------------------------------------------------------------------------
-    def simulate_path(self, y0: float, theta: float, bevel: str, depth: float) -> Any:
+    def simulate_path(self, y0: float, theta: float, bevel: str, depth: float,
+                      flip_depths: Sequence[float] = ()) -> Any:
         """Simulate one insertion to ``depth`` [m] of arc length from the base.
 
+        ``flip_depths`` [m] are the insertion depths of the plan's bevel rotations
+        (strictly increasing inside ``(0, depth)``; ``bevel`` is the starting side).
         Returns a :class:`.paths.SimulatedPath` (path from the base through the entry point to
         the tip, arc lengths, status).
         """
-        batch = self.simulate_batch(np.array([y0]), np.array([theta]), bevel, depth)
+        batch = self.simulate_batch(np.array([y0]), np.array([theta]), bevel, depth,
+                                    flip_depths=flip_depths)
         n = int(batch.n_valid[0])
         status = InsertionStatus.from_code(int(batch.status[0]))
         path = batch.points[0, :n].copy()
@@ -246,7 +292,7 @@ class KinematicSimulator:
         Parameters
         ----------
         plan : InsertionPlan
-            ``(y0, theta, bevel, depth)``.
+            ``(y0, theta, bevel, depth)`` and its ``flip_depths``.
         frame_every : int, optional
             Keep a snapshot every this many frames (and always the last one).
         callback : callable, optional
@@ -263,7 +309,8 @@ class KinematicSimulator:
         if frame_every is not None and (isinstance(frame_every, bool)
                                         or not isinstance(frame_every, int) or frame_every < 1):
             raise InvalidRequestError("frame_every", frame_every, "must be an integer >= 1")
-        out = self.simulate_path(plan.y0, plan.theta, plan.bevel, plan.depth)
+        out = self.simulate_path(plan.y0, plan.theta, plan.bevel, plan.depth,
+                                 flip_depths=plan.flip_depths)
         path, s = out.path, out.s
         status = InsertionStatus(out.status)
         entered = status is not InsertionStatus.MISSED_TISSUE and path.shape[0] > 1
@@ -332,11 +379,16 @@ class KinematicSimulator:
         bevel: str,
         depth: float,
         use_numba: bool = True,
+        *,
+        flip_depths: Any = (),
     ) -> KinematicBatch:
         """Simulate many insertions ``(y0[i], theta[i])`` with one bevel to one ``depth`` [m].
 
         See :class:`KinematicBatch` for the padded layout. ``use_numba=False`` runs the
         vectorized plain-numpy twin of the compiled kernel (same results to rounding).
+        ``flip_depths`` [m] (1-D, strictly increasing inside ``(0, depth)``, shared by the
+        batch) are insertion depths at which the bevel rotates by 180°; ``bevel`` is the
+        starting side (see the module docstring for the rule).
         """
         y0 = _finite_array(y0, "y0")
         theta = _finite_array(theta, "theta")
@@ -348,6 +400,7 @@ class KinematicSimulator:
             raise InvalidRequestError("depth", depth, "must be a finite length >= 0") from None
         if not (depth >= 0.0 and math.isfinite(depth)):
             raise InvalidRequestError("depth", depth, "must be a finite length >= 0")
+        flips = flip_array(flip_depths, depth)
         n = y0.shape[0]
         q = np.stack([np.sin(theta), np.cos(theta)], axis=-1)
         p0 = np.stack([y0, np.full(n, self.z0)], axis=-1)
@@ -375,14 +428,14 @@ class KinematicSimulator:
             _march_kernel(
                 p0, theta, float(sign), self.deflection_angle, self.cut_step, depth,
                 self.boundary, self._edge_a, self._edge_b, self._edge_kind, self._rigid_start,
-                k_max, points, s_all, status, n_valid, s_entry,
+                k_max, points, s_all, status, n_valid, s_entry, flips,
             )
             return KinematicBatch(points=points, s=s_all, status=status, n_valid=n_valid)
         for lo in range(0, n, _CHUNK):
             hi = min(n, lo + _CHUNK)
             self._chunk(
                 p0[lo:hi], q[lo:hi], theta[lo:hi], s_entry[lo:hi], sign, depth, k_max,
-                points[lo:hi], s_all[lo:hi], status[lo:hi], n_valid[lo:hi],
+                points[lo:hi], s_all[lo:hi], status[lo:hi], n_valid[lo:hi], flips,
             )
         return KinematicBatch(points=points, s=s_all, status=status, n_valid=n_valid)
 
@@ -416,6 +469,7 @@ class KinematicSimulator:
         s_out: np.ndarray,
         status: np.ndarray,
         n_valid: np.ndarray,
+        flips: np.ndarray,
     ) -> None:
         n = p0.shape[0]
         c = self.cut_step
@@ -425,7 +479,14 @@ class KinematicSimulator:
         j = np.arange(1, k_max + 1, dtype=np.float64)
         # chord lengths: full cut steps, the last one truncated so the tip sits at s = depth
         lengths = np.clip(depth - s_e[:, None] - (j[None, :] - 1.0) * c, 0.0, c)
-        phi = theta[:, None] + sign * self.deflection_angle * j[None, :]
+        if flips.size == 0:
+            phi = theta[:, None] + sign * self.deflection_angle * j[None, :]
+        else:
+            # chord j turns to the bevel side current where it starts, s_e + (j - 1) c
+            s_start = s_e[:, None] + (j[None, :] - 1.0) * c
+            n_flips = np.searchsorted(flips, s_start, side="right")
+            turns = np.cumsum(np.where(n_flips % 2 == 0, sign, -sign), axis=1)
+            phi = theta[:, None] + self.deflection_angle * turns.astype(np.float64)
         chords = lengths[..., None] * np.stack([np.sin(phi), np.cos(phi)], axis=-1)
         verts = entry[:, None, :] + np.cumsum(chords, axis=1)
         points[:, 0] = p0
@@ -513,10 +574,16 @@ def _march_kernel(
     status: np.ndarray,
     n_valid: np.ndarray,
     s_entry: np.ndarray,
+    flips: np.ndarray,
 ) -> None:
-    """Entry and cut-step march of each insertion; same arithmetic as the numpy twin."""
+    """Entry and cut-step march of each insertion; same arithmetic as the numpy twin.
+
+    ``flips`` (sorted insertion depths [m], may be empty): chord ``j`` turns toward the bevel
+    side current at its start depth ``s_entry + (j - 1) cut``.
+    """
     n = p0.shape[0]
     ne = edge_a.shape[0]
+    nf = flips.shape[0]
     for i in range(n):
         py = p0[i, 0]
         pz = p0[i, 1]
@@ -542,6 +609,8 @@ def _march_kernel(
         sc = se
         nv = 2
         stopped = False
+        fi = 0
+        turns = 0.0
         for j in range(1, k_max + 1):
             length = depth - se - (j - 1.0) * cut
             if length > cut:
@@ -553,7 +622,14 @@ def _march_kernel(
                 points[i, 1 + j, 1] = cz
                 s_out[i, 1 + j] = sc
                 continue
-            phi = theta[i] + sign * theta_d * j
+            if nf == 0:
+                phi = theta[i] + sign * theta_d * j
+            else:
+                s_start = se + (j - 1.0) * cut
+                while fi < nf and flips[fi] <= s_start:
+                    fi += 1
+                turns += sign if fi % 2 == 0 else -sign
+                phi = theta[i] + theta_d * turns
             dy = length * math.sin(phi)
             dz = length * math.cos(phi)
             if j == 1 and rigid_start.shape[0] > 1:
