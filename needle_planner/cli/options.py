@@ -60,6 +60,38 @@ def angle_precision(value: float, option: str = "--theta-precision") -> float:
     return value
 
 
+def checked_plan(plan: InsertionPlan, flip_option: str = "--flip-at") -> InsertionPlan:
+    """``plan`` after the core's :meth:`InsertionPlan.validate`, flip errors named by option.
+
+    A bad flip list (not strictly increasing, outside ``(0, d)``, NaN) is refused as
+    ``<flip_option>[i]`` (the core's ``plan.flip_depths[i]``), with the core's reason.
+    """
+    try:
+        plan.validate("plan")
+    except InvalidRequestError as exc:
+        prefix = "plan.flip_depths"
+        if not exc.key_path.startswith(prefix):
+            raise
+        raise InvalidRequestError(flip_option + exc.key_path[len(prefix):], exc.value,
+                                  exc.reason) from None
+    return plan
+
+
+def plan_dict(plan: InsertionPlan | None) -> dict[str, object] | None:
+    """JSON-ready ``{y0, theta, bevel, d}`` of a plan (None stays None).
+
+    ``flip_depths`` [m] is added only for a plan with bevel flips, so a fixed-bevel plan's
+    JSON is what it was before flips existed.
+    """
+    if plan is None:
+        return None
+    out: dict[str, object] = {"y0": plan.y0, "theta": plan.theta, "bevel": plan.bevel,
+                              "d": plan.depth}
+    if plan.flip_depths:
+        out["flip_depths"] = [float(f) for f in plan.flip_depths]
+    return out
+
+
 def insertion_plan(text: str, option: str = "--plan", *, degrees: bool = False) -> InsertionPlan:
     """``"Y0,THETA,BEVEL,D"`` as a checked :class:`InsertionPlan` (refused by option name).
 

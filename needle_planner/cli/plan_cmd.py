@@ -1,4 +1,10 @@
-"""``needle-planner plan``: plan an insertion for a scene, report text/JSON and draw a PNG."""
+"""``needle-planner plan``: plan an insertion for a scene, report text/JSON and draw a PNG.
+
+``--max-flips K`` lets the planner rotate the bevel up to K times; ``--min-success P`` plans
+under the scene's ``uncertainty:`` block instead (:func:`~needle_planner.analysis.
+uncertainty.plan_robust`, the function the planner node calls for a robust request) and
+reports the success probability with its confidence interval.
+"""
 
 from __future__ import annotations
 
@@ -11,10 +17,11 @@ from typing import Any
 
 import numpy as np
 
-from needle_planner.cli import options
+from needle_planner.analysis import uncertainty
+from needle_planner.cli import options, robustness_cmd
 from needle_planner.core import render
+from needle_planner.core.errors import InvalidRequestError
 from needle_planner.core.fidelity import FIDELITY_NAMES
-from needle_planner.core.paths import InsertionPlan
 from needle_planner.core.planning import (
     IterationInfo,
     PlanResult,
@@ -53,6 +60,18 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                    "to report robust (default: 1e-4)")
     p.add_argument("--theta-precision", type=float, default=math.radians(0.1), metavar="RAD",
                    help="robot precision in theta [rad] (default: 0.1 deg)")
+    p.add_argument("--max-flips", type=int, default=0, metavar="K",
+                   help="most 180-deg bevel rotations the plan may use (each charged the "
+                   "planner's flip cost in depth; default 0: a fixed bevel)")
+    p.add_argument("--min-success", type=float, default=None, metavar="P",
+                   help="robust planning: the shortest plan whose estimated success "
+                   "probability under the scene's uncertainty: block reaches P, in (0, 1) "
+                   "(both bevels, no flips, the default method)")
+    p.add_argument("--samples", type=int, default=1000, metavar="N",
+                   help="--min-success: samples of the confirming estimate (default 1000)")
+    p.add_argument("--scheduler", metavar="ADDRESS",
+                   help="--min-success: address of an existing Dask scheduler running the "
+                   "samples (tcp://host:8786; default: in this process)")
     p.add_argument("--json", action="store_true", help="print JSON instead of text")
     p.add_argument("--png", metavar="FILE", help="draw the tissue, plan(s), target, obstacles")
     return p
@@ -69,11 +88,7 @@ def _order(estimate: Any) -> float | None:
 
 def result_to_dict(result: PlanResult, fidelity: str) -> dict[str, Any]:
     """JSON-ready form of a plan result (non-finite numbers become null)."""
-    def plan_dict(plan):
-        if plan is None:
-            return None
-        return {"y0": plan.y0, "theta": plan.theta, "bevel": plan.bevel, "d": plan.d}
-
+    plan_dict = options.plan_dict
     return {
         "status": result.status.name,
         "status_code": int(result.status),
@@ -125,6 +140,8 @@ def _progress(info: IterationInfo) -> None:
 def run(args: argparse.Namespace) -> int:
     """Plan and report; 0 = verified feasible, 1 = infeasible/timeout, 2 = invalid request."""
     options.output_file(args.png, "--png", (".png",))
+    if args.min_success is not None:
+        return run_robust(args)
     scene = load_scene(resolve_scene_path(args.scene))
     budget = args.max_time if math.isfinite(args.max_time) and args.max_time > 0 else None
     planner = ScenePlanner.from_scene(scene, args.fidelity, method=args.method, budget_s=budget)
@@ -132,6 +149,7 @@ def run(args: argparse.Namespace) -> int:
         "bevel": args.bevel, "max_planning_time": args.max_time,
         "y0_precision": options.finite_length(args.y0_precision, "--y0-precision"),
         "theta_precision": options.angle_precision(args.theta_precision),
+        "max_bevel_flips": args.max_flips,
     }
     if args.target is not None:
         overrides["target"] = np.array(args.target, dtype=float)
@@ -155,12 +173,60 @@ def run(args: argparse.Namespace) -> int:
     return 0 if result.feasible else 1
 
 
+def run_robust(args: argparse.Namespace) -> int:
+    """``plan --min-success P``: ``plan_robust``; 0 = P reached, 1 = not reached, 2 = invalid.
+
+    The request is the scene's (``--target`` replacing its target); what ``plan_robust``
+    cannot honour is refused by option name.
+    """
+    for option, ok in (("--bevel", args.bevel == "either"), ("--max-flips", args.max_flips == 0),
+                       ("--method", args.method == "default")):
+        if not ok:
+            raise InvalidRequestError(option, getattr(args, option[2:].replace("-", "_")),
+                                      "--min-success plans with both bevels, no bevel flips "
+                                      "and the default method only")
+    if args.samples < 1:
+        raise InvalidRequestError("--samples", args.samples, "must be >= 1")
+    scene = load_scene(resolve_scene_path(args.scene))
+    if args.target is not None:
+        scene = replace(scene, target=np.array(args.target, dtype=float))
+    if scene.uncertainty is None and not args.json:
+        print("note: the scene has no uncertainty: block; one deterministic simulation",
+              file=sys.stderr)
+    bar = robustness_cmd.ProgressBar(sys.stderr.isatty() or not args.json)
+    budget = args.max_time if math.isfinite(args.max_time) and args.max_time > 0 else None
+    res = uncertainty.plan_robust(
+        scene, args.min_success, samples=args.samples, fidelity_name=args.fidelity,
+        planning_time=budget, scheduler_address=args.scheduler,
+        progress=lambda phase, done, total: bar(done, total, phase))
+    if args.json:
+        out = robustness_cmd.robust_to_dict(res)
+        low, high = (math.nan, math.nan) if res.estimate is None else res.estimate.interval
+        out.update(success_probability_low=_finite_or_none(low),
+                   success_probability_high=_finite_or_none(high),
+                   success_samples=0 if res.estimate is None else res.estimate.samples,
+                   success_probability=_finite_or_none(res.success_probability))
+        print(json.dumps(out))
+    else:
+        print(f"status: {res.status.name} ({res.message})")
+        if res.estimate is not None:
+            print(robustness_cmd.estimate_text(res.estimate))
+        if math.isfinite(res.extra_depth):
+            print(f"extra depth over the nominal plan: {res.extra_depth * 1e3:.3f} mm")
+    if args.png and res.estimate is not None:
+        uncertainty.plot_estimate(res.estimate, scene, args.png)
+    return 0 if res.status is PlanStatus.SUCCESS else 1
+
+
 def _print_text(result: PlanResult) -> None:
     print(f"status: {result.status.name} ({result.message})")
     if result.plan is not None:
         p = result.plan
         print(f"plan: y0 = {p.y0 * 1e3:.3f} mm, theta = {math.degrees(p.theta):.3f} deg, "
               f"bevel = {p.bevel}, d = {p.d * 1e3:.3f} mm")
+        if p.flip_depths:
+            print(f"bevel flips ({p.flips}) at depths " + ", ".join(
+                f"{f * 1e3:.3f}" for f in p.flip_depths) + " mm")
         print(f"verified at {result.verified_fidelity}: tip error "
               f"{result.tip_error * 1e3:.3f} ± {result.tip_error_bound * 1e3:.3f} mm, min "
               f"clearance {result.min_clearance * 1e3:.3f} ± {result.clearance_bound * 1e3:.3f}"
@@ -202,8 +268,7 @@ def write_png(
     sim = planner.simulator
     mesh, displacement, needle_world = None, None, None
     if result.plan is not None and hasattr(sim, "simulate") and hasattr(sim, "mesh"):
-        p = result.plan
-        full = sim.simulate(InsertionPlan(p.y0, p.theta, p.bevel, p.d))
+        full = sim.simulate(result.plan)
         mesh, displacement, needle_world = sim.mesh, full.displacement, full.needle_world
     render.draw_scene(ax, shown, mesh=mesh, displacement=displacement,
                       color_by="displacement" if mesh is not None else "region", legend=False)

@@ -32,6 +32,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--degrees", action="store_true", help="--theta is in degrees")
     p.add_argument("--bevel", choices=("left", "right"), required=True)
     p.add_argument("--depth", type=float, required=True, help="insertion distance d [m]")
+    p.add_argument("--flip-at", type=float, nargs="+", default=(), metavar="S",
+                   help="insertion depths [m] at which the bevel is rotated by 180 deg, "
+                   "strictly increasing inside (0, depth); --bevel is the starting bevel")
     p.add_argument("--fidelity", default=None, choices=FIDELITY_NAMES, metavar="LEVEL",
                    help=f"fidelity, one of {', '.join(FIDELITY_NAMES)} (auto: the cheapest "
                    "level meeting the scene's target tolerance); default: the scene's own "
@@ -60,8 +63,7 @@ def result_to_dict(result: InsertionResult, sim: Any) -> dict[str, Any]:
     return {
         "status": str(result.status),
         "message": result.message,
-        "plan": {"y0": result.plan.y0, "theta": result.plan.theta, "bevel": result.plan.bevel,
-                 "d": result.plan.depth},
+        "plan": options.plan_dict(result.plan),
         "base": result.path[0].tolist(),
         "path": result.path[k:].tolist(),
         "s": result.s[k:].tolist(),
@@ -107,8 +109,8 @@ def run(args: argparse.Namespace) -> int:
     theta = math.radians(args.theta) if args.degrees else args.theta
     options.insertion_angle(theta)
     scene = load_scene(resolve_scene_path(args.scene))
-    plan = InsertionPlan(args.y0, theta, args.bevel, args.depth)
-    plan.validate()
+    plan = options.checked_plan(
+        InsertionPlan(args.y0, theta, args.bevel, args.depth, tuple(args.flip_at)))
     choice, sim = fidelity.resolve(scene, args.fidelity, integrator=args.integrator)
     level_rules = choice.rules
     if args.error_estimate and (choice.level.kinematic or args.integrator is not None):
@@ -142,6 +144,9 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(summary))
     else:
         print(f"status: {summary['status']} ({summary['message']})")
+        if plan.flip_depths:
+            print(f"bevel {plan.bevel} flipped at " + ", ".join(
+                f"{f * 1e3:.2f}" for f in plan.flip_depths) + " mm")
         print(f"tip (material) [m]: y = {result.tip_material[0]:.5f}, "
               f"z = {result.tip_material[1]:.5f}; depth reached {result.depth * 1e3:.2f} mm")
         print(f"max displacement: {result.max_displacement * 1e3:.3f} mm; cuts: {result.cuts}; "
