@@ -1,4 +1,4 @@
-"""Linear-elastic finite element model of a tissue slice with constant-strain triangles (CST).
+"""Linear-elastic finite element model of a tissue slice: CST (default) or 6-node P2 triangles.
 
 Formulation (see ``docs/fem.md``): small-strain linear elasticity in the y-z plane, plane strain
 or plane stress, engineering shear strain ``gamma_yz = du_y/dz + du_z/dy``, strain vector
@@ -10,6 +10,10 @@ or plane stress, engineering shear strain ``gamma_yz = du_y/dz + du_z/dy``, stra
 Rigid elements (bone) are removed from the system; their nodes are fixed by the mesh. A node that
 belongs to no deformable element is fixed too (it has neither mass nor stiffness). A model whose
 supports leave a rigid-body motion free is refused with :class:`SingularModelError`.
+
+:class:`P2TissueModel` is the same model with quadratic 6-node triangles (shape functions and
+quadrature in :mod:`needle_planner.core.elements`), which does not lock as nu -> 0.5 in plane
+strain where CST does; its mass is HRZ-lumped (``docs/fem.md``).
 """
 
 from __future__ import annotations
@@ -25,8 +29,9 @@ import scipy.sparse
 import scipy.sparse.csgraph
 import scipy.sparse.linalg
 
+from needle_planner.core import elements as el
 from needle_planner.core.errors import InvalidSceneError, NeedlePlannerError
-from needle_planner.core.mesh import TissueMesh
+from needle_planner.core.mesh import QuadraticMesh, TissueMesh, quadratic_mesh
 
 logger = logging.getLogger(__name__)
 
@@ -323,14 +328,17 @@ def _validate_thickness(thickness: float) -> float:
 
 
 def _element_dofs(elements: np.ndarray) -> np.ndarray:
-    dofs = np.empty((elements.shape[0], 6), dtype=np.int64)
+    dofs = np.empty((elements.shape[0], 2 * elements.shape[1]), dtype=np.int64)
     dofs[:, 0::2] = 2 * elements
     dofs[:, 1::2] = 2 * elements + 1
     return dofs
 
 
 def assemble_matrix(element_matrices: np.ndarray, elements: np.ndarray, n_nodes: int):
-    """Assemble (m, 6, 6) element matrices into a (2n, 2n) csr matrix (COO -> CSR, summed)."""
+    """Assemble (m, 2k, 2k) element matrices of k-node elements (m, k) into a (2n, 2n) csr.
+
+    COO -> CSR with duplicates summed (k = 3 for CST, 6 for P2).
+    """
     dofs = _element_dofs(np.asarray(elements, dtype=np.int64))
     rows = np.broadcast_to(dofs[:, :, None], element_matrices.shape).ravel()
     cols = np.broadcast_to(dofs[:, None, :], element_matrices.shape).ravel()
@@ -379,6 +387,52 @@ def rigid_body_modes(nodes: np.ndarray) -> np.ndarray:
     r[0::2, 2] = -nodes[:, 1]
     r[1::2, 2] = nodes[:, 0]
     return r
+
+
+def check_rigid_supports(nodes: np.ndarray, elements: np.ndarray, fixed_dofs: np.ndarray) -> None:
+    """Refuse supports that leave a rigid-body motion of a piece of tissue free.
+
+    Parameters
+    ----------
+    nodes : (n, 2) array
+        Node coordinates [m].
+    elements : (a, k) int array
+        The deformable elements (k = 3 corner nodes, or 6 for P2).
+    fixed_dofs : int array
+        DOFs held at zero.
+
+    Raises
+    ------
+    SingularModelError
+        If, for a connected piece of the elements, the rigid modes restricted to its fixed DOFs
+        have rank < 3.
+    """
+    elements = np.asarray(elements, dtype=np.int64)
+    nodes = np.asarray(nodes, dtype=np.float64)
+    n, k = nodes.shape[0], elements.shape[1]
+    rows = np.repeat(elements, k, axis=1).ravel()
+    cols = np.tile(elements, (1, k)).ravel()
+    graph = scipy.sparse.coo_matrix((np.ones(rows.size), (rows, cols)), shape=(n, n))
+    n_comp, label = scipy.sparse.csgraph.connected_components(graph, directed=False)
+    used = np.zeros(n, dtype=bool)
+    used[elements.ravel()] = True
+    modes = rigid_body_modes(nodes)
+    fixed = np.zeros(2 * n, dtype=bool)
+    fixed[fixed_dofs] = True
+    for comp in np.unique(label[used]):
+        in_comp = np.repeat(label == comp, 2)
+        nodes_c = nodes[label == comp]
+        scale = max(float(np.ptp(nodes_c, axis=0).max()), 1e-300)
+        r = modes[in_comp & fixed].copy()
+        r[:, 2] /= scale
+        rank = np.linalg.matrix_rank(r, tol=1e-9) if r.size else 0
+        if rank < 3:
+            raise SingularModelError(
+                "mesh.fixed_nodes", int(fixed[in_comp].sum()),
+                f"the fixed DOFs leave {3 - rank} rigid-body motion(s) of a tissue piece of "
+                f"{int((label == comp).sum())} nodes free (stiffness matrix singular); fix "
+                "an edge or at least two non-coincident nodes",
+            )
 
 
 # ----------------------------------------------------------------------------- solvers
@@ -474,6 +528,8 @@ class TissueModel:
     # Cached factorizations; init=False so dataclasses.replace() never carries a stale one.
     _cache: dict = field(default_factory=dict, repr=False, init=False)
 
+    element = "cst"  # the element kind (class constant; see P2TissueModel for "p2")
+
     # ------------------------------------------------------------------ construction
     @classmethod
     def from_mesh(
@@ -565,31 +621,8 @@ class TissueModel:
 
     def _check_supports(self) -> None:
         """Each connected piece of deformable tissue must have its 3 rigid motions blocked."""
-        elements = np.asarray(self.mesh.elements)[self.active_elements]
-        n = self.mesh.n_nodes
-        rows = np.repeat(elements, 3, axis=1).ravel()
-        cols = np.tile(elements, (1, 3)).ravel()
-        graph = scipy.sparse.coo_matrix((np.ones(rows.size), (rows, cols)), shape=(n, n))
-        n_comp, label = scipy.sparse.csgraph.connected_components(graph, directed=False)
-        used = np.zeros(n, dtype=bool)
-        used[elements.ravel()] = True
-        modes = rigid_body_modes(self.mesh.nodes)
-        fixed = np.zeros(2 * n, dtype=bool)
-        fixed[self.fixed_dofs] = True
-        for comp in np.unique(label[used]):
-            in_comp = np.repeat(label == comp, 2)
-            nodes_c = self.mesh.nodes[label == comp]
-            scale = max(float(np.ptp(nodes_c, axis=0).max()), 1e-300)
-            r = modes[in_comp & fixed].copy()
-            r[:, 2] /= scale
-            rank = np.linalg.matrix_rank(r, tol=1e-9) if r.size else 0
-            if rank < 3:
-                raise SingularModelError(
-                    "mesh.fixed_nodes", int(fixed[in_comp].sum()),
-                    f"the fixed DOFs leave {3 - rank} rigid-body motion(s) of a tissue piece of "
-                    f"{int((label == comp).sum())} nodes free (stiffness matrix singular); fix "
-                    "an edge or at least two non-coincident nodes",
-                )
+        check_rigid_supports(self.mesh.nodes, np.asarray(self.mesh.elements)[self.active_elements],
+                             self.fixed_dofs)
 
     # ------------------------------------------------------------------ vectors
     @property
@@ -747,3 +780,298 @@ def moved_node(model: TissueModel, node: int, new_position) -> TissueModel:
     elif solver is not None:
         out._cache["static"] = solver
     return out
+
+
+# ----------------------------------------------------------------------------- quadratic (P2)
+
+
+def _corners(nodes: np.ndarray, elements: np.ndarray, key: str) -> np.ndarray:
+    nodes = np.asarray(nodes, dtype=np.float64)
+    corners = np.asarray(elements, dtype=np.int64)[:, :3]
+    _check_areas(nodes, corners, _signed_areas(nodes, corners), key)
+    return np.ascontiguousarray(nodes[corners])
+
+
+def element_stiffness_p2(
+    nodes: np.ndarray,
+    elements: np.ndarray,
+    youngs_modulus,
+    poisson_ratio,
+    plane: Plane,
+    thickness: float,
+    *,
+    quadrature_points: int = 3,
+) -> np.ndarray:
+    """Element stiffness matrices ``t * integral of B^T D B`` of 6-node (P2) triangles.
+
+    Parameters
+    ----------
+    nodes : (N, 2) array
+        Node coordinates (corners and mid-edge nodes) [m].
+    elements : (m, 6) int array
+        Counter-clockwise corners, then the midpoints of edges (0, 1), (1, 2), (2, 0)
+        (see :mod:`needle_planner.core.elements`); the map uses the corners (straight sides).
+    youngs_modulus, poisson_ratio : float or (m,) arrays
+        Material of each element [Pa], [-].
+    plane : {"strain", "stress"}
+    thickness : float
+        Slice thickness t [m].
+    quadrature_points : {3, 6, 7}
+        Gauss rule; all are exact for straight-sided P2 (integrand of degree 2).
+
+    Returns
+    -------
+    (m, 12, 12) array [N/m], DOFs ``[y0, z0, ..., y5, z5]``.
+    """
+    thickness = _validate_thickness(thickness)
+    elements = np.asarray(elements, dtype=np.int64)
+    m = elements.shape[0]
+    dmat = constitutive_matrix(
+        np.broadcast_to(np.asarray(youngs_modulus, float), (m,)),
+        np.broadcast_to(np.asarray(poisson_ratio, float), (m,)), plane,
+    ).reshape(m, 3, 3)
+    corners = _corners(nodes, elements, "mesh.elements")
+    return el.p2_element_stiffness(corners, dmat, thickness, quadrature_points)
+
+
+def assemble_stiffness_p2(
+    nodes, elements, youngs_modulus, poisson_ratio, plane: Plane, thickness: float
+):
+    """Global stiffness matrix (2N, 2N) csr [N/m] of a P2 mesh (no supports applied)."""
+    ke = element_stiffness_p2(nodes, elements, youngs_modulus, poisson_ratio, plane, thickness)
+    return assemble_matrix(ke, elements, np.asarray(nodes).shape[0])
+
+
+def element_lumped_mass_p2(nodes, elements, density, thickness: float) -> np.ndarray:
+    """HRZ-lumped mass of each P2 element per DOF (m, 12) [kg], all entries > 0.
+
+    ``rho A t * 3/57`` on both DOFs of each corner, ``rho A t * 16/57`` on each mid-edge node
+    (the consistent diagonal scaled to the element mass; the row sum would give the corners 0).
+    """
+    thickness = _validate_thickness(thickness)
+    elements = np.asarray(elements, dtype=np.int64)
+    rho = np.broadcast_to(np.asarray(density, dtype=np.float64), (elements.shape[0],))
+    bad = ~np.isfinite(rho) | (rho <= 0.0)
+    if np.any(bad):
+        raise InvalidMaterialError("material.density", float(rho[bad][0]), "density must be > 0")
+    area = np.abs(_signed_areas(np.asarray(nodes, np.float64), elements[:, :3]))
+    node_mass = (rho * area * thickness)[:, None] * el.P2_HRZ_FRACTIONS[None, :]
+    if np.any(node_mass <= 0.0) or not np.all(np.isfinite(node_mass)):
+        i = int(np.flatnonzero(np.any((node_mass <= 0.0) | ~np.isfinite(node_mass), axis=1))[0])
+        raise InvalidMaterialError("material.density", float(rho[i]), "density gives element "
+                                   "masses that underflow or overflow in floating point "
+                                   "[kg/m^3]")
+    return np.repeat(node_mass, 2, axis=1)
+
+
+def lumped_mass_p2(nodes, elements, density, thickness: float) -> np.ndarray:
+    """HRZ-lumped nodal mass (2N,) [kg] of a P2 mesh; total ``sum rho A t``, every entry > 0.
+
+    Nodes that belong to no element get 0 (the model fixes them).
+    """
+    me = element_lumped_mass_p2(nodes, elements, density, thickness)
+    dofs = _element_dofs(np.asarray(elements, dtype=np.int64))
+    return np.bincount(dofs.ravel(), weights=me.ravel(), minlength=2 * np.asarray(nodes).shape[0])
+
+
+@dataclass(frozen=True, eq=False)
+class P2TissueModel:
+    """Linear-elastic model of a tissue mesh with 6-node quadratic triangles (P2).
+
+    Same model, supports and damping as :class:`TissueModel` (CST, the default element), with
+    the DOFs of :class:`~needle_planner.core.mesh.QuadraticMesh`: node ``i`` of ``quadratic``
+    owns DOFs ``2 i``, ``2 i + 1``; the first ``mesh.n_nodes`` nodes are the corner nodes of
+    ``mesh``. The mass is HRZ-lumped (positive). Vectors are full-length (2N) unless named
+    ``*_free``; use :meth:`from_mesh`.
+    """
+
+    mesh: TissueMesh  # the 3-node mesh (materials, regions, boundary)
+    quadratic: QuadraticMesh  # its 6-node connectivity
+    plane: str  # "strain" or "stress"
+    thickness: float  # slice thickness [m]
+    K: scipy.sparse.csr_matrix  # (2N, 2N) full stiffness of the deformable elements [N/m]
+    mass: np.ndarray  # (2N,) HRZ-lumped nodal masses [kg]
+    free_dofs: np.ndarray  # (f,) int64, DOFs that move
+    fixed_dofs: np.ndarray  # (2N - f,) int64, DOFs held at zero
+    K_ff: scipy.sparse.csr_matrix  # (f, f) stiffness restricted to free DOFs [N/m]
+    rayleigh_alpha: float  # mass-proportional damping [1/s]
+    rayleigh_beta: float  # stiffness-proportional damping [s]
+    active_elements: np.ndarray  # (a,) int64, indices of the deformable (non-rigid) elements
+    element_matrices: np.ndarray  # (a, 12, 12) stiffness of each active element [N/m]
+    element_mass: np.ndarray  # (a, 12) HRZ-lumped mass of each active element per DOF [kg]
+    element_D: np.ndarray  # (m, 3, 3) elasticity matrix per element (zeros if rigid) [Pa]
+    area: np.ndarray  # (m,) reference element areas [m^2]
+    _cache: dict = field(default_factory=dict, repr=False, init=False)
+
+    element = "p2"
+
+    @classmethod
+    def from_mesh(
+        cls,
+        mesh: TissueMesh,
+        plane: Plane = "strain",
+        thickness: float = 0.01,
+        *,
+        rayleigh_alpha: float = 10.0,
+        rayleigh_beta: float = 0.0,
+        fixed_dofs: np.ndarray | None = None,
+        quadrature_points: int = 3,
+    ) -> P2TissueModel:
+        """Assemble the P2 model of ``mesh`` (arguments as :meth:`TissueModel.from_mesh`).
+
+        ``fixed_dofs`` are DOF indices of the quadratic mesh (2N); by default both DOFs of
+        ``quadratic_mesh(mesh).fixed_nodes`` (fixed corners, mid-edge nodes of fixed boundary
+        edges and of rigid elements). ``quadrature_points`` picks the Gauss rule (3, 6 or 7;
+        all exact for the stiffness).
+
+        Raises
+        ------
+        InvalidMaterialError, DegenerateElementError, SingularModelError
+        """
+        _validate_plane(plane)
+        thickness = _validate_thickness(thickness)
+        for key, val in (("simulation.rayleigh_alpha", rayleigh_alpha),
+                         ("simulation.rayleigh_beta", rayleigh_beta)):
+            if as_finite_float(val, key) < 0.0:
+                raise InvalidSceneError(key, val, "Rayleigh coefficients must be finite, >= 0")
+        quad = quadratic_mesh(mesh)
+        nodes, elements = quad.nodes, quad.elements
+        n = quad.n_nodes
+        rigid = np.asarray(mesh.rigid_elements, dtype=bool)
+        active = np.flatnonzero(~rigid)
+        if active.size == 0:
+            raise SingularModelError("mesh.rigid_elements", int(rigid.sum()),
+                                     "every element is rigid: nothing can deform")
+        _, area = shape_gradients(mesh.nodes, mesh.elements)
+        e_act, nu_act = _validate_material(
+            mesh.youngs_modulus[active], mesh.poisson_ratio[active], "tissue.material")
+        d_all = np.zeros((elements.shape[0], 3, 3))
+        d_all[active] = constitutive_matrix(e_act, nu_act, plane).reshape(-1, 3, 3)
+        ke = el.p2_element_stiffness(np.ascontiguousarray(nodes[elements[active, :3]]),
+                                     d_all[active], thickness, quadrature_points)
+        k_full = assemble_matrix(ke, elements[active], n)
+        me = element_lumped_mass_p2(nodes, elements[active], mesh.density[active], thickness)
+        dofs = _element_dofs(elements[active])
+        mass = np.bincount(dofs.ravel(), weights=me.ravel(), minlength=2 * n)
+
+        used = np.zeros(n, dtype=bool)
+        used[elements[active].ravel()] = True
+        if fixed_dofs is None:
+            fixed = np.repeat(quad.fixed_nodes, 2)
+        else:
+            try:
+                idx = np.asarray(fixed_dofs, dtype=np.int64).ravel()
+            except (TypeError, ValueError):
+                raise NeedlePlannerError("fixed_dofs", fixed_dofs, "need DOF indices") from None
+            if idx.size and (idx.min() < 0 or idx.max() >= 2 * n):
+                raise NeedlePlannerError("fixed_dofs", fixed_dofs,
+                                         f"DOF indices must lie in [0, {2 * n})")
+            fixed = np.zeros(2 * n, dtype=bool)
+            fixed[idx] = True
+        fixed |= np.repeat(~used, 2)
+        free = np.flatnonzero(~fixed)
+        model = cls(mesh=mesh, quadratic=quad, plane=plane, thickness=thickness, K=k_full,
+                    mass=mass, free_dofs=free, fixed_dofs=np.flatnonzero(fixed),
+                    K_ff=k_full[free][:, free].tocsr(), rayleigh_alpha=float(rayleigh_alpha),
+                    rayleigh_beta=float(rayleigh_beta), active_elements=active,
+                    element_matrices=ke, element_mass=me, element_D=d_all, area=area)
+        check_rigid_supports(nodes, elements[active], model.fixed_dofs)
+        logger.debug("P2TissueModel: %d nodes, %d active elements, %d free DOFs",
+                     n, active.size, free.size)
+        return model
+
+    # ------------------------------------------------------------------ vectors
+    @property
+    def n_dofs(self) -> int:
+        """Number of DOFs 2N (corner and mid-edge nodes)."""
+        return int(self.K.shape[0])
+
+    def expand(self, u_free: np.ndarray) -> np.ndarray:
+        """Full-length (2N, ...) array from free-DOF values (zeros on fixed DOFs)."""
+        u_free = np.asarray(u_free, dtype=np.float64)
+        out = np.zeros((self.n_dofs,) + u_free.shape[1:])
+        out[self.free_dofs] = u_free
+        return out
+
+    def restrict(self, u: np.ndarray) -> np.ndarray:
+        """Free-DOF part of a full-length array."""
+        u = np.asarray(u, dtype=np.float64)
+        if u.shape[0] != self.n_dofs:
+            raise NeedlePlannerError("u", u.shape, f"expected leading size {self.n_dofs}")
+        return u[self.free_dofs]
+
+    @property
+    def mass_free(self) -> np.ndarray:
+        """Lumped masses of the free DOFs [kg]."""
+        return self.mass[self.free_dofs]
+
+    def corner_displacement(self, u: np.ndarray) -> np.ndarray:
+        """The (2n,) part of a full displacement on the corner nodes of ``mesh``."""
+        return np.asarray(u, dtype=np.float64)[: 2 * self.mesh.n_nodes]
+
+    # ------------------------------------------------------------------ energies, fields
+    def strain_energy(self, u: np.ndarray) -> float:
+        """``0.5 u^T K u`` [J] (fixed DOFs count as zero)."""
+        uf = self.restrict(u)
+        return 0.5 * float(uf @ (self.K_ff @ uf))
+
+    def kinetic_energy(self, v: np.ndarray) -> float:
+        """``0.5 v^T M v`` [J] over the free DOFs."""
+        vf = self.restrict(v)
+        return 0.5 * float(np.sum(self.mass_free * vf * vf))
+
+    def internal_force(self, u: np.ndarray) -> np.ndarray:
+        """Elastic nodal force ``K u`` (2N,) [N] of a full displacement."""
+        return self.K @ np.asarray(u, dtype=np.float64)
+
+    def displacement_at(self, u: np.ndarray, bary: np.ndarray) -> np.ndarray:
+        """Displacement (m, q, 2) [m] at barycentric points (q, 3) of every element."""
+        ue = np.asarray(u, dtype=np.float64).reshape(-1, 2)[self.quadratic.elements]
+        return el.p2_interpolate(ue, bary)
+
+    def strain_at(self, u: np.ndarray, bary: np.ndarray) -> np.ndarray:
+        """Strain ``[eps_yy, eps_zz, gamma_yz]`` (m, q, 3) [-] at barycentric points (q, 3)."""
+        corners = self.quadratic.nodes[self.quadratic.elements[:, :3]]
+        bmat, _ = el.p2_strain_matrices(corners, bary)
+        ue = np.asarray(u, dtype=np.float64).reshape(-1, 2)[self.quadratic.elements]
+        return np.einsum("eqkj,ej->eqk", bmat, ue.reshape(ue.shape[0], 12))
+
+    def stress_at(self, u: np.ndarray, bary: np.ndarray) -> np.ndarray:
+        """In-plane stress ``[s_yy, s_zz, s_yz]`` (m, q, 3) [Pa]; zero in rigid elements."""
+        return np.einsum("eij,eqj->eqi", self.element_D, self.strain_at(u, bary))
+
+    def element_frequency_bound(self) -> float:
+        """Upper bound [rad/s] of the highest eigenfrequency of the lumped-mass P2 model.
+
+        Max over deformable elements of ``sqrt(lambda_max(K_e, M_e))`` with the element's HRZ
+        mass ``M_e`` (Irons-Treharne: the global M is the sum of the element M_e).
+        """
+        s = 1.0 / np.sqrt(self.element_mass)
+        lam = np.linalg.eigvalsh(s[:, :, None] * self.element_matrices * s[:, None, :])[:, -1]
+        return float(np.sqrt(max(lam.max(), 0.0)))
+
+    # ------------------------------------------------------------------ static solves
+    def solve_static(self, force: np.ndarray) -> np.ndarray:
+        """Equilibrium displacement ``u`` (2N,) or (2N, k) of ``K u = f`` [m] (cached splu)."""
+        f = np.asarray(force, dtype=np.float64)
+        if f.shape[0] != self.n_dofs or not np.all(np.isfinite(f)):
+            raise NeedlePlannerError("force", f.shape, f"need finite ({self.n_dofs}, ...) force")
+        solver = self._cache.get("static")
+        if solver is None:
+            solver = _FactorizedSolver(self.K_ff)
+            self._cache["static"] = solver
+        return self.expand(solver.solve(f[self.free_dofs]))
+
+
+def tissue_model(mesh: TissueMesh, element: str = "cst", plane: Plane = "strain",
+                 thickness: float = 0.01, **options) -> TissueModel | P2TissueModel:
+    """The tissue model of ``mesh`` with ``element`` ``"cst"`` (default) or ``"p2"``.
+
+    ``options`` are passed to :meth:`TissueModel.from_mesh` / :meth:`P2TissueModel.from_mesh`.
+    """
+    if element == "cst":
+        return TissueModel.from_mesh(mesh, plane, thickness, **options)
+    if element == "p2":
+        return P2TissueModel.from_mesh(mesh, plane, thickness, **options)
+    raise InvalidSceneError("mesh.element", element,
+                            f"element must be one of {list(el.ELEMENTS)}")

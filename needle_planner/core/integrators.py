@@ -22,7 +22,7 @@ import scipy.sparse
 import scipy.sparse.linalg
 
 from needle_planner.core.errors import InvalidRequestError, ModelTooLargeError
-from needle_planner.core.fem import TissueModel, as_finite_float, spd_splu
+from needle_planner.core.fem import P2TissueModel, TissueModel, as_finite_float, spd_splu
 
 logger = logging.getLogger(__name__)
 
@@ -138,8 +138,11 @@ def element_frequency_bound(model: TissueModel) -> float:
     """Upper bound of the highest eigenfrequency [rad/s] of the lumped-mass model.
 
     The max over deformable elements of the element generalized eigenvalue of (K_e, M_e) with
-    the lumped element mass bounds the global one (Irons-Treharne).
+    the lumped element mass bounds the global one (Irons-Treharne). A P2 model uses its HRZ
+    element masses (:meth:`~needle_planner.core.fem.P2TissueModel.element_frequency_bound`).
     """
+    if isinstance(model, P2TissueModel):
+        return model.element_frequency_bound()
     act = model.active_elements
     rho = model.mesh.density[act]
     m_node = rho * model.area[act] * model.thickness / 3.0

@@ -909,3 +909,68 @@ def _check_size(nodes: int, max_nodes: int, which: str) -> None:
             f"the {which} mesh has {nodes} nodes, more than mesh.max_nodes; raise "
             "mesh.max_element_area / needle_corridor_area or mesh.max_nodes",
         )
+
+
+# --------------------------------------------------------------------------------------------
+# quadratic (6-node) connectivity
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class QuadraticMesh:
+    """6-node (P2) connectivity of a :class:`TissueMesh`: its nodes plus one per edge.
+
+    Nodes ``0 .. n-1`` are the corner nodes of ``mesh`` (same indices), node ``n + k`` is the
+    midpoint of ``edges[k]``. Local element nodes: corners 0, 1, 2 (as in ``mesh.elements``),
+    then the midpoints of edges (0, 1), (1, 2), (2, 0). Node ``i`` owns DOFs ``2 i``, ``2 i + 1``.
+    """
+
+    mesh: TissueMesh  # the 3-node mesh (materials, regions, boundary)
+    nodes: np.ndarray  # (n + e, 2) float64, corner nodes then mid-edge nodes [y, z] [m]
+    elements: np.ndarray  # (m, 6) int64, corners then mid-edge nodes of each triangle
+    edges: np.ndarray  # (e, 2) int64, corner nodes of each edge, lower index first
+    fixed_nodes: np.ndarray  # (n + e,) bool, corner fixed nodes; mid-edge nodes of fixed edges
+
+    @property
+    def n_nodes(self) -> int:
+        """Number of nodes (corners and mid-edge nodes)."""
+        return int(self.nodes.shape[0])
+
+    @property
+    def n_corner_nodes(self) -> int:
+        """Number of corner nodes (those of the 3-node mesh)."""
+        return self.mesh.n_nodes
+
+    @property
+    def n_dofs(self) -> int:
+        """Number of displacement degrees of freedom (2 per node)."""
+        return 2 * self.n_nodes
+
+
+def quadratic_mesh(mesh: TissueMesh) -> QuadraticMesh:
+    """Add a node at the midpoint of every edge of ``mesh`` (straight-sided P2 triangles).
+
+    A mid-edge node is fixed when its edge is a fixed boundary edge (``boundary_edge_fixed``) or
+    an edge of a rigid element (whose corners the mesh fixes); the existing nodes keep their
+    indices, coordinates and fixed flags, so the 3-node model of ``mesh`` is unchanged.
+    Edges are numbered in lexicographic order of their (lower, higher) corner indices.
+    """
+    elements = np.asarray(mesh.elements, dtype=np.int64)
+    m, n = elements.shape[0], mesh.n_nodes
+    local = np.array([[0, 1], [1, 2], [2, 0]])
+    pairs = np.sort(elements[:, local].reshape(-1, 2), axis=1)  # (3 m, 2)
+    edges, inverse = np.unique(pairs, axis=0, return_inverse=True)
+    inverse = inverse.reshape(m, 3)
+    nodes = np.vstack([mesh.nodes, 0.5 * (mesh.nodes[edges[:, 0]] + mesh.nodes[edges[:, 1]])])
+    elements6 = np.hstack([elements, n + inverse])
+
+    fixed_edge = np.zeros(edges.shape[0], dtype=bool)
+    rigid = np.asarray(mesh.rigid_elements, dtype=bool)
+    fixed_edge[inverse[rigid].ravel()] = True
+    bedges = np.asarray(mesh.boundary_edges, dtype=np.int64).reshape(-1, 2)
+    bfixed = np.asarray(mesh.boundary_edge_fixed, dtype=bool)
+    if np.any(bfixed):
+        key = np.sort(bedges[bfixed], axis=1)
+        pos = np.searchsorted(edges[:, 0] * n + edges[:, 1], key[:, 0] * n + key[:, 1])
+        fixed_edge[pos] = True
+    fixed = np.concatenate([np.asarray(mesh.fixed_nodes, dtype=bool), fixed_edge])
+    return QuadraticMesh(mesh=mesh, nodes=nodes, elements=elements6, edges=edges,
+                         fixed_nodes=fixed)
