@@ -1,5 +1,6 @@
-# One needle insertion plan (y0, theta, bevel, d) in the tissue slice, with the problem it was
-# planned for (target, obstacles, tolerances) so that whoever executes it can check it.
+# One needle insertion plan (y0, theta, bevel, d, flip_depths) in the tissue slice, with the
+# problem it was planned for (target, obstacles, tolerances) so that whoever executes it can
+# check it.
 #
 # Frame "tissue" (header.frame_id; the slice is the y-z plane, x = 0; material/reference
 # configuration). The needle enters at (y = y0, z = the scene's entry line z0), initially
@@ -29,10 +30,16 @@ std_msgs/Header header
 float64 y0
 # Insertion angle [rad], measured from +z toward +y.
 float64 theta
-# Bevel orientation: BEVEL_RIGHT or BEVEL_LEFT.
+# Bevel orientation at the start of the insertion: BEVEL_RIGHT or BEVEL_LEFT.
 uint8 bevel
 # Insertion depth: length of needle pushed into the tissue [m].
 float64 d
+# Insertion depths [m] at which the bevel is rotated by 180 deg, strictly increasing and
+# inside (0, d); empty = the bevel is held all the way (the paper's plan). Between
+# flip_depths[i-1] and flip_depths[i] the bevel is the starting one flipped i times. A list
+# that is not strictly increasing, leaves (0, d) or holds NaN is refused (INVALID_PLAN /
+# INVALID_REQUEST, naming plan.flip_depths[i]).
+float64[] flip_depths
 
 # ---- The problem the plan was made for (all zero/empty on a bare plan: then an executor
 # ---- uses its scene's target and obstacles).

@@ -6,7 +6,10 @@ sees a message. The RViz marker model is in :mod:`.markers`.
 Conventions (see ``docs/ros_interfaces.md``): a slice point ``[y, z]`` [m] is
 ``geometry_msgs/Point(x=0, y=y, z=z)`` in frame ``tissue``; angles are radians from +z toward
 +y (a rotation of ``-theta`` about +x in REP 103 terms); bevels ``right``/``left`` are
-``BEVEL_RIGHT`` (1) / ``BEVEL_LEFT`` (2) in both the request and the plan, 0 = either/unset.
+``BEVEL_RIGHT`` (1) / ``BEVEL_LEFT`` (2) in both the request and the plan, 0 = either/unset; a
+plan's ``bevel`` is its starting bevel and ``flip_depths`` [m] the depths of its rotations.
+Numbers the core leaves NaN (an error bound it has no estimate for, a check not made) travel
+as NaN; an infinite distance as :data:`INFINITE_DISTANCE`.
 """
 
 from __future__ import annotations
@@ -26,7 +29,7 @@ from needle_planner_msgs.srv import PlanInsertion
 
 from needle_planner.core.errors import InvalidRequestError
 from needle_planner.core.paths import InsertionPlan
-from needle_planner.core.planning import PlanningProblem
+from needle_planner.core.planning import PlanningProblem, PlanResult
 from needle_planner.core.scene import InsertionLimits
 from needle_planner.nodes.markers import FRAME_ID
 
@@ -34,6 +37,7 @@ from needle_planner.nodes.markers import FRAME_ID
 INFINITE_DISTANCE = 1.0e9
 
 _Request = PlanInsertion.Request
+_Response = PlanInsertion.Response
 
 
 def _constants(prefix: str, skip: str) -> dict[int, str]:
@@ -147,7 +151,8 @@ def plan_to_msg(
     """Core plan → ``InsertionPlan`` message, with the problem it was planned for if given."""
     msg = InsertionPlanMsg(
         y0=float(plan.y0), theta=float(plan.theta), bevel=bevel_to_msg(plan.bevel),
-        d=float(plan.depth), fidelity=fidelity_to_msg(fidelity),
+        d=float(plan.depth), flip_depths=[float(f) for f in plan.flip_depths],
+        fidelity=fidelity_to_msg(fidelity),
     )
     msg.header.frame_id = FRAME_ID
     if stamp is not None:
@@ -166,13 +171,16 @@ def plan_from_msg(msg: InsertionPlanMsg, key_path: str = "plan") -> InsertionPla
     Raises
     ------
     InvalidRequestError
-        A non-finite number, a negative depth or a bevel other than BEVEL_RIGHT (1) /
-        BEVEL_LEFT (2) (the key path names the field).
+        A non-finite number, a negative depth, a bevel other than BEVEL_RIGHT (1) /
+        BEVEL_LEFT (2), or flip depths not strictly increasing inside ``(0, d)`` (the key path
+        names the field, e.g. ``plan.flip_depths[1]``: the core's
+        :meth:`~needle_planner.core.paths.InsertionPlan.validate`).
     """
     if msg.bevel not in BEVEL_BY_CODE:
         raise InvalidRequestError(
             f"{key_path}.bevel", msg.bevel, "must be BEVEL_RIGHT (1) or BEVEL_LEFT (2)")
-    plan = InsertionPlan(float(msg.y0), float(msg.theta), BEVEL_BY_CODE[msg.bevel], float(msg.d))
+    plan = InsertionPlan(float(msg.y0), float(msg.theta), BEVEL_BY_CODE[msg.bevel], float(msg.d),
+                         tuple(float(f) for f in msg.flip_depths))
     plan.validate(key_path)
     return plan
 
@@ -194,6 +202,9 @@ class PlanRequest:
     problem: PlanningProblem
     fidelity: str  # core fidelity name (``auto`` included)
     method: str  # core planner method name
+    min_success_probability: float = 0.0  # robust planning when > 0 (in (0, 1))
+    uncertainty_samples: int = 0  # samples of the confirming estimate (robust planning)
+    scheduler_address: str | None = None  # Dask scheduler of the samples; None = in-process
 
 
 @dataclass(frozen=True)
@@ -204,6 +215,9 @@ class NodeDefaults:
     method: str
     target_tolerance: float  # [m]; 0 = the scene's
     max_planning_time: float  # [s]; 0 = no budget
+    max_bevel_flips: int = 0  # bevel rotations a request may use by default
+    uncertainty_samples: int = 1000  # samples of a robust request's confirming estimate
+    scheduler_address: str = ""  # Dask scheduler of robust requests; empty = in-process
 
 
 def _number(key: str, value: float, ok: bool, reason: str, status: str | None = None) -> None:
@@ -219,7 +233,11 @@ def request_to_plan_request(request: Any, scene: Any, defaults: NodeDefaults) ->
     ``limits`` → the scene's; ``target_tolerance`` 0 → the node's, then the scene's, negative
     → error; ``obstacle_clearance`` 0 → the scene's, negative (``OBSTACLE_CLEARANCE_NONE``) →
     0 m; ``bevel_choice``/``fidelity``/``method`` 0 → either / the node's; ``max_planning_time``
-    0 → the node's (itself 0 = no budget).
+    0 → the node's (itself 0 = no budget); ``y0_precision``/``theta_precision`` 0 → the core's
+    defaults, negative → error; ``max_bevel_flips`` 0 → the node's, negative
+    (``BEVEL_FLIPS_NONE``) → 0, above the core's maximum → error (the core's validation);
+    ``min_success_probability`` 0 → nominal planning, else in (0, 1);
+    ``uncertainty_samples`` 0 and ``scheduler_address`` empty → the node's.
 
     Raises
     ------
@@ -263,10 +281,35 @@ def request_to_plan_request(request: Any, scene: Any, defaults: NodeDefaults) ->
     if request.method != 0 and request.method not in METHOD_BY_CODE:
         raise InvalidRequestError("request.method", request.method,
                                   "must be one of the METHOD_* constants")
+    for name, unit in (("y0_precision", "m"), ("theta_precision", "rad")):
+        value = float(getattr(request, name))
+        _number(name, value, math.isfinite(value) and value >= 0.0,
+                f"must be >= 0 {unit} (0 = the planner's default)")
+        if value > 0.0:
+            overrides[name] = value
+    flips = int(request.max_bevel_flips)
+    overrides["max_bevel_flips"] = (int(defaults.max_bevel_flips) if flips == 0
+                                    else max(flips, 0))
+    p_min = float(request.min_success_probability)
+    _number("min_success_probability", p_min, p_min == 0.0 or 0.0 < p_min < 1.0,
+            "must be 0 (nominal planning) or inside (0, 1)")
+    method = METHOD_BY_CODE.get(request.method, defaults.method)
+    if p_min > 0.0:  # what analysis.uncertainty.plan_robust plans: both bevels, no flips
+        for key, value, ok in (
+                ("bevel_choice", request.bevel_choice, overrides["bevel"] == "either"),
+                ("max_bevel_flips", overrides["max_bevel_flips"],
+                 overrides["max_bevel_flips"] == 0),
+                ("method", method, method == "default")):
+            _number(key, value, ok, "robust planning (min_success_probability > 0) plans "
+                    "with both bevels, no bevel flips and the default method only")
+    address = str(request.scheduler_address).strip() or str(defaults.scheduler_address).strip()
     return PlanRequest(
         problem=PlanningProblem.from_scene(scene, **overrides),
         fidelity=FIDELITY_BY_CODE.get(request.fidelity, defaults.fidelity),
-        method=METHOD_BY_CODE.get(request.method, defaults.method),
+        method=method,
+        min_success_probability=p_min,
+        uncertainty_samples=int(request.uncertainty_samples or defaults.uncertainty_samples),
+        scheduler_address=address or None,
     )
 
 
@@ -277,7 +320,9 @@ def fill_plan_response(
 
     The plan (with the problem it was planned for and the fidelity that verified it), path and
     numbers are copied for every status (the best plan so far when the status is not
-    SUCCESS); non-finite distances are sent as large finite values.
+    SUCCESS); an infinite ``tip_error``/``min_clearance`` is sent as a large finite value,
+    the verification's NaN (no estimate, no corner check) as NaN. The success-probability
+    fields are left "not asked" (:func:`fill_success_fields` sets them).
     """
     response.error_code = int(result.status)
     response.error_msg = str(result.message)
@@ -291,6 +336,60 @@ def fill_plan_response(
     response.simulations = int(result.simulations)
     response.planning_time = finite_or(result.wall_time_s, 0.0)
     response.straight_reachable = bool(result.straight_reachable)
+    fill_verification_fields(response, result)
+    fill_success_fields(response, None)
+    return response
+
+
+def robust_check_to_msg(robust: bool | None) -> int:
+    """The core's ``PlanResult.robust`` (None = not checked) → ``ROBUST_*`` constant."""
+    if robust is None:
+        return int(_Response.ROBUST_NOT_CHECKED)
+    return int(_Response.ROBUST_YES if robust else _Response.ROBUST_NO)
+
+
+def robust_check_from_msg(code: int) -> bool | None:
+    """``ROBUST_*`` constant → ``True``/``False``/None (not checked)."""
+    return {int(_Response.ROBUST_YES): True, int(_Response.ROBUST_NO): False}.get(int(code))
+
+
+def fill_verification_fields(response: Any, result: PlanResult | None) -> Any:
+    """The verification fields of a response from a ``PlanResult`` (None: nothing verified).
+
+    ``tip_error_bound``, ``clearance_bound`` and ``worst_perturbed_tip_error`` [m] keep the
+    core's NaN; ``robust_check`` is ``ROBUST_NOT_CHECKED`` when the core's ``robust`` is None.
+    """
+    if result is None:
+        response.tip_error_bound = response.clearance_bound = math.nan
+        response.verified_fidelity = ""
+        response.robust_check, response.robust = robust_check_to_msg(None), False
+        response.worst_perturbed_tip_error = math.nan
+        response.corner_simulations = 0
+        return response
+    response.tip_error_bound = float(result.tip_error_bound)
+    response.clearance_bound = float(result.clearance_bound)
+    response.verified_fidelity = str(result.verified_fidelity)
+    response.robust_check = robust_check_to_msg(result.robust)
+    response.robust = result.robust is True
+    response.worst_perturbed_tip_error = float(result.worst_perturbed_tip_error)
+    response.corner_simulations = int(result.corner_simulations)
+    return response
+
+
+def fill_success_fields(response: Any, estimate: Any) -> Any:
+    """The success-probability fields from an ``analysis.uncertainty.SuccessEstimate``.
+
+    None (not asked, or no plan estimated): NaN probability and interval, 0 samples.
+    """
+    if estimate is None:
+        response.success_probability = math.nan
+        response.success_probability_low = response.success_probability_high = math.nan
+        response.success_samples = 0
+        return response
+    low, high = estimate.interval
+    response.success_probability = float(estimate.probability)
+    response.success_probability_low, response.success_probability_high = float(low), float(high)
+    response.success_samples = int(estimate.samples)
     return response
 
 
@@ -308,6 +407,8 @@ def fill_error_response(
     response.simulations = 0
     response.planning_time = 0.0
     response.straight_reachable = False
+    fill_verification_fields(response, None)
+    fill_success_fields(response, None)
     return response
 
 

@@ -25,7 +25,7 @@ from needle_planner_msgs.action import PlanInsertion as PlanAction
 from rclpy.action import CancelResponse
 
 from needle_planner.nodes import conversions as conv
-from needle_planner.nodes.plan_requests import Codes
+from needle_planner.nodes.plan_requests import Codes, SampleProgress
 from needle_planner.nodes.serial_worker import SerialWorker
 
 #: how long a cancel of a queued goal waits for rclpy to mark the goal CANCELING [s]
@@ -41,7 +41,9 @@ class GoalQueue:
         The node's planning thread.
     run : callable
         ``run(prepared, result, feedback)`` plans into ``result``; ``feedback(info)`` is called
-        per planner iteration and returns True to stop.
+        per planner iteration (``info`` an ``IterationInfo``), per batch of uncertainty
+        samples (a ``plan_requests.SampleProgress``) or to poll (None; nothing is published),
+        and returns True to stop.
     publish : callable
         ``publish(result)`` publishes a feasible plan.
     """
@@ -53,6 +55,7 @@ class GoalQueue:
         self._publish = publish
         self._lock = threading.Lock()
         self._goals: dict[bytes, tuple[str, Any]] = {}  # goal id -> (state, result)
+        self._started: dict[bytes, float] = {}  # goal id -> time.monotonic() planning began
 
     def accept(self, goal: Any, prepared: conv.PlanRequest | None, result: Any) -> None:
         """An accepted goal: finished now when refused (``prepared`` None), else queued."""
@@ -73,21 +76,29 @@ class GoalQueue:
             if self._goals.get(key, ("",))[0] != "queued":
                 return  # cancelled while queued: already finished by cancel()
             self._goals[key] = ("running", result)
+            self._started[key] = time.monotonic()
         done = threading.Event()
         goal.execute(lambda g: done.wait() and self.finish(g, result))
         try:
             self._run(prepared, result, lambda info: self._feedback(goal, info))
         finally:
+            self._started.pop(key, None)
             done.set()
 
-    @staticmethod
-    def _feedback(goal: Any, info: Any) -> bool:
-        feedback = PlanAction.Feedback(
-            iteration=int(info.iteration), best_cost=conv.finite_or(info.best_cost),
-            elapsed=float(info.elapsed_s), simulations=int(info.simulations))
-        if info.best_plan is not None:
-            feedback.best_plan = conv.plan_to_msg(info.best_plan)
-        goal.publish_feedback(feedback)
+    def _feedback(self, goal: Any, info: Any) -> bool:
+        if isinstance(info, SampleProgress):
+            goal.publish_feedback(PlanAction.Feedback(
+                phase=info.phase, samples_done=info.done, samples_total=info.total,
+                elapsed=time.monotonic() - self._started.get(bytes(goal.goal_id.uuid), 0.0),
+                best_cost=conv.INFINITE_DISTANCE))
+        elif info is not None:
+            feedback = PlanAction.Feedback(
+                iteration=int(info.iteration), best_cost=conv.finite_or(info.best_cost),
+                elapsed=float(info.elapsed_s), simulations=int(info.simulations),
+                phase="plan")
+            if info.best_plan is not None:
+                feedback.best_plan = conv.plan_to_msg(info.best_plan)
+            goal.publish_feedback(feedback)
         return bool(goal.is_cancel_requested)
 
     def cancel(self, goal: Any) -> CancelResponse:

@@ -29,15 +29,30 @@ class ManagedSceneNode(LifecycleNodeMixin, SceneNode):
                                bool_param("configure and activate at start-up", read_only=True))
 
     def autostart(self) -> None:
-        """Configure and activate now when the ``autostart`` parameter says so."""
-        if not self.get_parameter("autostart").value:
-            return
-        if self.trigger_configure() == TransitionCallbackReturn.SUCCESS:
-            self.trigger_activate()
-        else:  # stays unconfigured; the reason is kept and answered as SCENE_ERROR
+        """Configure and activate now when the ``autostart`` parameter says so.
+
+        Call it before creating the endpoints (they appear once the node can serve) and
+        :meth:`announce_ready` after them: the "ready" line means every endpoint exists.
+        """
+        self._announce_on_activate = False
+        try:
+            if self.get_parameter("autostart").value and (
+                    self.trigger_configure() == TransitionCallbackReturn.SUCCESS):
+                self.trigger_activate()
+        finally:
+            self._announce_on_activate = True
+
+    def announce_ready(self) -> None:
+        """Log the node's "ready" line for its state after start-up."""
+        if self.active:
+            self.get_logger().info(f"{self.get_name()} ready (active)")
+        elif self._scene_error is not None:
             self.get_logger().info(
                 f"{self.get_name()} ready: configure failed, every request is answered with "
                 "SCENE_ERROR")
+        else:
+            self.get_logger().info(
+                f"{self.get_name()} ready (unconfigured: configure, then activate)")
 
     def not_ready_reason(self) -> str | None:
         """Why requests cannot be served now (None: active)."""
@@ -54,7 +69,8 @@ class ManagedSceneNode(LifecycleNodeMixin, SceneNode):
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
         """Serve requests."""
         self.active = True
-        self.get_logger().info(f"{self.get_name()} ready (active)")
+        if getattr(self, "_announce_on_activate", True):  # a later (manual) activation
+            self.get_logger().info(f"{self.get_name()} ready (active)")
         return super().on_activate(state)
 
     def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:

@@ -2,10 +2,12 @@
 
 - ``~/scene_markers`` (transient local): boundary, obstacles, target and its tolerance ring,
   republished only when they change (a plan with its own target and obstacles);
-- ``~/markers`` (transient local, last array kept): the needle (LINE_STRIP) and the tip every
-  frame, the deformed mesh (TRIANGLE_LIST ns ``tissue``, its edges LINE_LIST ns
-  ``tissue_edges``) at most ``mesh_rate`` times a second and with the last frame (the mesh is
-  nearly all the bytes: 276 KB of a 277 KB frame on the default scene); a ``DELETEALL``
+- ``~/markers`` (transient local, last array kept): the needle (LINE_STRIP), the tip and the
+  bevel side (an ARROW from the tip toward the side the bevel turns the needle, blue = left,
+  red = right; it switches at each flip of the plan) every frame, the deformed mesh
+  (TRIANGLE_LIST ns ``tissue``, its edges LINE_LIST ns ``tissue_edges``) at most
+  ``mesh_rate`` times a second and with the last frame (the mesh is nearly all the bytes:
+  276 KB of a 277 KB frame on the default scene); a ``DELETEALL``
   starts the array after a reset;
 - ``~/needle_path`` (``nav_msgs/Path``): the needle of the last frame.
 
@@ -90,13 +92,14 @@ class MarkerStream:
         self._publish([mk.delete_all_marker()] + self._tissue(mesh, None), self._stamp())
 
     def frame(self, mesh: Any, displacement: np.ndarray | None, needle: np.ndarray,
-              tip: np.ndarray) -> None:
+              tip: np.ndarray, bevel: str | None = None) -> None:
         """One playback frame: the needle, and the deformed mesh unless ``mesh`` is None.
 
-        ``displacement`` None shows the mesh at rest. A frame without the mesh leaves the last
-        mesh shown in RViz (markers are replaced by namespace and id).
+        ``bevel`` (the side at the tip's depth) adds the bevel-side arrow. ``displacement``
+        None shows the mesh at rest. A frame without the mesh leaves the last mesh shown in
+        RViz (markers are replaced by namespace and id).
         """
         stamp = self._stamp()
         tissue = [] if mesh is None else self._tissue(mesh, displacement)
-        self._publish(tissue + mk.needle_markers(needle, tip), stamp)
+        self._publish(tissue + mk.needle_markers(needle, tip, bevel), stamp)
         self._path.publish(conv.path_to_msg(needle, stamp))

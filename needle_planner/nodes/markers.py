@@ -42,6 +42,13 @@ TARGET_COLOR = (0.1, 0.7, 0.1, 1.0)
 OBSTACLE_COLOR = (0.85, 0.1, 0.6, 1.0)
 BOUNDARY_COLOR = (0.3, 0.3, 0.3, 1.0)
 EDGE_COLOR = (0.35, 0.2, 0.2, 0.6)
+#: colour of the bevel-side arrow per side (as the CLI's PNG: left blue, right red)
+BEVEL_COLORS: dict[str, tuple[float, float, float, float]] = {
+    "left": (0.12, 0.47, 0.71, 1.0),
+    "right": (0.84, 0.15, 0.16, 1.0),
+}
+#: length of the bevel-side arrow [m]
+BEVEL_ARROW_LENGTH = 3.0e-3
 WHITE = (1.0, 1.0, 1.0, 1.0)
 
 
@@ -140,20 +147,53 @@ def tissue_markers(
     return out
 
 
-def needle_markers(needle_world: np.ndarray, tip_world: np.ndarray) -> list[MarkerData]:
-    """The needle as a LINE_STRIP (ns ``needle``) and its tip as a SPHERE (ns ``tip``)."""
+def bevel_direction(needle_world: np.ndarray, bevel: str) -> np.ndarray | None:
+    """Unit ``[y, z]`` normal at the needle's tip toward the side the bevel turns it.
+
+    The tip direction ``q`` is that of the needle's last segment; a ``left`` bevel turns the
+    needle toward increasing angle (``dq/dtheta = (q_z, -q_y)``), a ``right`` one the other
+    way. None when the needle has no segment of non-zero length.
+    """
+    pts = _finite_points(needle_world)
+    sign = {"left": 1.0, "right": -1.0}.get(bevel)
+    if sign is None:
+        raise InvalidRequestError("bevel", bevel, "must be 'left' or 'right'")
+    if len(pts) < 2:
+        return None
+    q = pts[-1] - pts[-2]
+    norm = float(np.hypot(q[0], q[1]))
+    if not norm > 0.0:
+        return None
+    return sign * np.array([q[1], -q[0]]) / norm
+
+
+def needle_markers(needle_world: np.ndarray, tip_world: np.ndarray,
+                   bevel: str | None = None) -> list[MarkerData]:
+    """The needle as a LINE_STRIP (ns ``needle``) and its tip as a SPHERE (ns ``tip``).
+
+    With ``bevel`` (the side at the tip's depth, ``InsertionPlan.bevel_at``), an ARROW (ns
+    ``bevel``) from the tip toward the side the bevel turns the needle, coloured per side
+    (:data:`BEVEL_COLORS`), :data:`BEVEL_ARROW_LENGTH` long.
+    """
     pts = _finite_points(needle_world)
     tip_yz = np.asarray(tip_world, dtype=float)
     if not np.isfinite(tip_yz).all():
         tip_yz = pts[-1] if len(pts) else np.zeros(2)
+    normal = None if bevel is None else bevel_direction(pts, bevel)
     if len(pts) == 1:  # a LINE_STRIP needs two points
         pts = np.vstack([pts, pts])
-    return [
+    out = [
         MarkerData("needle", 0, Marker.LINE_STRIP, pts, color=NEEDLE_COLOR,
                    scale=(8.0e-4, 8.0e-4, 8.0e-4)),
         MarkerData("tip", 0, Marker.SPHERE, np.zeros((0, 2)), color=TIP_COLOR,
                    scale=(1.2e-3, 1.2e-3, 1.2e-3), position=(float(tip_yz[0]), float(tip_yz[1]))),
     ]
+    if normal is not None:
+        # ARROW from points: scale = (shaft diameter, head diameter, head length) [m]
+        arrow = np.vstack([tip_yz, tip_yz + BEVEL_ARROW_LENGTH * normal])
+        out.append(MarkerData("bevel", 0, Marker.ARROW, arrow, color=BEVEL_COLORS[bevel],
+                              scale=(4.0e-4, 9.0e-4, 1.0e-3)))
+    return out
 
 
 def _closed(poly: np.ndarray) -> np.ndarray:

@@ -120,7 +120,8 @@ class PlanExecution:
     def _play(self, sim: Any, plan: Any) -> tuple[Any, int]:
         """Simulate with paced frame publication; the result and the frames published.
 
-        Every frame carries the needle; the deformed mesh (most of the bytes) goes at most
+        Every frame carries the needle and its bevel side at the frame's depth (flips played
+        back as the tip passes them); the deformed mesh (most of the bytes) goes at most
         ``mesh_rate`` times per wall second, and always with the last frame.
         """
         kinematic = isinstance(sim, KinematicSimulator)
@@ -138,7 +139,7 @@ class PlanExecution:
             with_mesh = now - mesh_wall[0] >= mesh_period
             shown = None if kinematic else frame.displacement
             self._stream.frame(mesh if with_mesh else None, shown, frame.needle_world,
-                               frame.tip_world)
+                               frame.tip_world, plan.bevel_at(float(frame.depth)))
             mesh_wall[0] = now if with_mesh else mesh_wall[0]
             count[0] += 1
 
@@ -146,5 +147,6 @@ class PlanExecution:
                               callback=on_frame)
         # the last frame as the simulation ended, mesh included (what stays on the topic)
         shown = None if kinematic else result.displacement
-        self._stream.frame(mesh, shown, result.needle_world, result.tip_world)
+        self._stream.frame(mesh, shown, result.needle_world, result.tip_world,
+                           plan.bevel_at(result.depth))
         return result, count[0] + 1

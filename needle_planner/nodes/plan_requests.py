@@ -6,6 +6,12 @@ once, never behind queued plans); :meth:`PlanRequests.run` plans a prepared requ
 node's one planning thread). Error codes come from the core: every core error carries its
 planner status (``planning.status_for_error``). Invalid requests are logged at WARN, internal
 errors at ERROR with the request.
+
+A robust request (``min_success_probability > 0``) is planned by the function the CLI's
+``plan --min-success`` calls, :func:`needle_planner.analysis.uncertainty.plan_robust`, on the
+scene with the request's problem (:func:`request_scene`); the returned plan's verified
+numbers come from planning its rung once more with the node's planner (the planner is
+deterministic, and ``plan_robust`` does not return its ``PlanResult``).
 """
 
 from __future__ import annotations
@@ -14,26 +20,56 @@ import math
 import time
 import traceback
 from collections.abc import Callable
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
 from builtin_interfaces.msg import Time
 from needle_planner_msgs.srv import PlanInsertion
 
+from needle_planner.analysis import uncertainty
 from needle_planner.core.errors import NeedlePlannerError
 from needle_planner.core.fidelity import FIDELITY_NAMES
 from needle_planner.core.planning import (
+    PlanningProblem,
+    PlanResult,
+    PlanStatus,
     ScenePlanner,
     scene_rigid_polygons,
     status_for_error,
     validate_problem,
 )
+from needle_planner.core.scene import Scene, Tolerances
 from needle_planner.nodes import conversions as conv
 
 Codes = PlanInsertion.Response
 
 #: planners kept for ``auto`` (one per distinct tolerance asked for), oldest dropped first
 MAX_AUTO_PLANNERS = 4
+
+
+@dataclass(frozen=True)
+class SampleProgress:
+    """Progress of a robust request: ``done`` of ``total`` samples of one ``phase``.
+
+    ``phase`` is ``"screen"`` or ``"confirm"`` (``analysis.uncertainty.plan_robust``).
+    """
+
+    phase: str
+    done: int
+    total: int
+
+
+def request_scene(scene: Scene, problem: PlanningProblem) -> Scene:
+    """The scene with a request's target, obstacles, limits and tolerances (robust planning).
+
+    ``plan_robust`` plans the scene's own request; this is how a request's problem reaches
+    it. The tissue, needle, simulation and ``uncertainty:`` block stay the scene's.
+    """
+    return replace(scene, target=problem.target, obstacles=tuple(problem.obstacles),
+                   insertion=problem.limits,
+                   tolerances=Tolerances(float(problem.target_tolerance),
+                                         float(problem.obstacle_clearance)))
 
 
 class PlanRequests:
@@ -99,7 +135,14 @@ class PlanRequests:
         stamp: Time,
         callback: Callable[[Any], Any] | None = None,
     ) -> Any:
-        """Plan a prepared request into ``response``; never raises."""
+        """Plan a prepared request into ``response``; never raises.
+
+        ``callback(info)`` gets each planner iteration (an ``IterationInfo``) and, for a
+        robust request, each batch of samples (a :class:`SampleProgress`), and is polled with
+        None; it returns True to cancel.
+        """
+        if prepared.min_success_probability > 0.0:
+            return self._run_robust(prepared, response, stamp, callback)
         t0 = time.perf_counter()
         problem = prepared.problem
         try:
@@ -111,14 +154,67 @@ class PlanRequests:
             return self.refuse(response, int(status_for_error(exc)), str(exc), stamp)
         except Exception as exc:  # noqa: BLE001 - every failure becomes an error code
             return self.internal_error(response, exc, prepared, stamp)
-        verified = str(result.verified_fidelity)  # the ladder may climb above the search's
-        if verified not in FIDELITY_NAMES:  # "given": a simulator without a ladder
-            verified = planner.fidelity.level.name if planner.fidelity else prepared.fidelity
+        verified = _verified_level(result, planner, prepared.fidelity)
         conv.fill_plan_response(response, result, prepared, verified, stamp)
         self._log.info(
             f"plan: {result.status.name} at {verified} fidelity in "
             f"{time.perf_counter() - t0:.2f} s, {result.simulations} simulations")
         return response
+
+    def _run_robust(self, prepared: conv.PlanRequest, response: Any, stamp: Time,
+                    callback: Callable[[Any], Any] | None) -> Any:
+        """Plan a robust request (``plan_robust``) into ``response``; never raises."""
+        t0 = time.perf_counter()
+        problem = prepared.problem
+        budget = float(problem.max_planning_time)
+
+        def progress(phase: str, done: int, total: int) -> None:
+            if callback is not None:
+                callback(SampleProgress(phase, int(done), int(total)))
+
+        def cancelled() -> bool:
+            return callback is not None and bool(callback(None))
+
+        try:
+            res = uncertainty.plan_robust(
+                request_scene(self.scene, problem), prepared.min_success_probability,
+                samples=prepared.uncertainty_samples, fidelity_name=prepared.fidelity,
+                planning_time=budget if math.isfinite(budget) else None,
+                scheduler_address=prepared.scheduler_address, progress=progress,
+                cancel=cancelled)
+            verified = self._robust_verification(prepared, res)
+        except NeedlePlannerError as exc:
+            return self.refuse(response, int(status_for_error(exc)), str(exc), stamp)
+        except Exception as exc:  # noqa: BLE001 - every failure becomes an error code
+            return self.internal_error(response, exc, prepared, stamp)
+        fill_robust_response(response, res, verified, prepared, stamp)
+        self._log.info(
+            f"robust plan: {res.status.name}, P = {res.success_probability:.3f} "
+            f"(min {prepared.min_success_probability:g}) in {time.perf_counter() - t0:.2f} s")
+        return response
+
+    def _robust_verification(self, prepared: conv.PlanRequest,
+                             res: uncertainty.RobustPlanResult) -> tuple[PlanResult, str] | None:
+        """The verified ``PlanResult`` (and level) of ``res.plan``: its rung planned again.
+
+        None when there is no plan, or when the re-planned plan differs from ``res.plan``
+        (then the verification fields are sent as not verified).
+        """
+        if res.plan is None:
+            return None
+        rung = next((c for c in res.candidates if c.plan == res.plan), None)
+        if rung is None:
+            return None
+        p = prepared.problem
+        tightened = replace(p, target_tolerance=rung.target_factor * p.target_tolerance,
+                            obstacle_clearance=p.obstacle_clearance + rung.clearance_margin)
+        planner = self.planner(prepared.fidelity, float(p.target_tolerance))
+        result = planner.plan(tightened, method=prepared.method)
+        if result.plan != res.plan:
+            self._log.warning(f"robust plan {res.plan} re-planned as {result.plan}: "
+                              "verification fields not sent")
+            return None
+        return result, _verified_level(result, planner, prepared.fidelity)
 
     def internal_error(self, response: Any, exc: BaseException, request: Any,
                        stamp: Time) -> None:
@@ -127,6 +223,38 @@ class PlanRequests:
                         f"{traceback.format_exc()}")
         conv.fill_error_response(
             response, Codes.INTERNAL_ERROR, f"internal error ({type(exc).__name__})", stamp)
+
+
+def _verified_level(result: PlanResult, planner: ScenePlanner, fidelity: str) -> str:
+    """The fidelity name a plan was verified at (the ladder may climb above the search's)."""
+    verified = str(result.verified_fidelity)
+    if verified not in FIDELITY_NAMES:  # "given": a simulator without a ladder
+        verified = planner.fidelity.level.name if planner.fidelity else fidelity
+    return verified
+
+
+def fill_robust_response(response: Any, res: uncertainty.RobustPlanResult,
+                         verified: tuple[PlanResult, str] | None, prepared: conv.PlanRequest,
+                         stamp: Time) -> Any:
+    """A ``PlanInsertion`` response of a robust request.
+
+    The status, message and plan are ``plan_robust``'s; the path, tip error, clearance and
+    verification fields the re-planned rung's (``verified``; without it: empty path, NaN);
+    ``feasible`` requires SUCCESS (``P >= min_success_probability``) and the verification's
+    feasibility (at the rung's tightened tolerances, so also at the request's).
+    """
+    if verified is None:
+        conv.fill_error_response(response, int(res.status), res.message, stamp)
+        if res.plan is not None:
+            response.plan = conv.plan_to_msg(res.plan, prepared.problem, None, stamp)
+    else:
+        result, level = verified
+        conv.fill_plan_response(response, result, prepared, level, stamp)
+        response.error_code, response.error_msg = int(res.status), str(res.message)
+        response.feasible = bool(res.status is PlanStatus.SUCCESS and result.feasible)
+    response.planning_time = float(res.wall_time_s)
+    conv.fill_success_fields(response, res.estimate)
+    return response
 
 
 def code_name(code: int) -> str:

@@ -29,6 +29,7 @@ from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallb
 
 from needle_planner.core.fidelity import FIDELITY_NAMES
 from needle_planner.core.planning import METHODS
+from needle_planner.core.planning.problem import MAX_BEVEL_FLIPS
 from needle_planner.nodes import conversions as conv
 from needle_planner.nodes.goal_queue import GoalQueue
 from needle_planner.nodes.managed_node import ManagedSceneNode
@@ -38,6 +39,7 @@ from needle_planner.nodes.scene_node import (
     LATCHED_QOS,
     SERVICE_QOS,
     float_param,
+    int_param,
     string_param,
 )
 from needle_planner.nodes.serial_worker import SerialWorker
@@ -52,10 +54,16 @@ class PlannerNode(ManagedSceneNode):
     Parameters (``config/planner.yaml``): ``scene_file`` (read-only; empty = the installed
     default scene), ``method`` (``default``/``paper``), ``fidelity`` (a core fidelity name,
     ``auto`` included), ``target_tolerance`` [m] (0 = the scene's), ``max_planning_time`` [s]
-    (0 = no budget), ``autostart`` (read-only; configure and activate at start-up).
+    (0 = no budget), ``max_bevel_flips`` (bevel rotations a request may use by default, 0 =
+    fixed bevel), ``uncertainty_samples`` and ``scheduler_address`` (robust requests: samples
+    of the confirming estimate, Dask scheduler; empty = in-process), ``autostart``
+    (read-only; configure and activate at start-up).
     """
 
     STARTUP_PARAMETERS = ("method", "fidelity", "target_tolerance", "max_planning_time")
+    #: the parameters a request's zero fields fall back to (``conversions.NodeDefaults``)
+    DEFAULT_PARAMETERS = ("fidelity", "method", "target_tolerance", "max_planning_time",
+                          "max_bevel_flips", "uncertainty_samples", "scheduler_address")
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__("planner_node", **kwargs)
@@ -66,6 +74,12 @@ class PlannerNode(ManagedSceneNode):
                                float_param("default target tolerance [m]; 0 = scene's", 0, 0.05))
         self.declare_parameter("max_planning_time", 60.0,
                                float_param("default planning budget [s]; 0 = none", 0, 3600))
+        self.declare_parameter("max_bevel_flips", 0, int_param(
+            "default bevel rotations a plan may use; 0 = fixed bevel", 0, MAX_BEVEL_FLIPS))
+        self.declare_parameter("uncertainty_samples", 1000, int_param(
+            "default samples of a robust request's success estimate", 1, 1_000_000))
+        self.declare_parameter("scheduler_address", "", string_param(
+            "Dask scheduler of robust requests (tcp://host:8786); empty = in-process"))
         self._worker = SerialWorker("planner")
         self.autostart()  # before the endpoints: they appear once the node can serve
         self._plan_pub = self.create_publisher(InsertionPlanMsg, "~/plan", LATCHED_QOS)
@@ -81,6 +95,7 @@ class PlannerNode(ManagedSceneNode):
             callback_group=ReentrantCallbackGroup(), goal_service_qos_profile=SERVICE_QOS,
             result_service_qos_profile=SERVICE_QOS, cancel_service_qos_profile=SERVICE_QOS,
             result_timeout=RESULT_TIMEOUT_S)
+        self.announce_ready()
 
     def _check_parameters(self, values: dict[str, Any]) -> str | None:
         for name, allowed in (("method", tuple(METHODS)), ("fidelity", FIDELITY_NAMES)):
@@ -95,10 +110,11 @@ class PlannerNode(ManagedSceneNode):
         return f"{fidelity} planner built ({warm:.2f} s of it warm-up)"
 
     def _defaults(self) -> conv.NodeDefaults:
-        p = {n: self.get_parameter(n).value for n in
-             ("fidelity", "method", "target_tolerance", "max_planning_time")}
-        return conv.NodeDefaults(str(p["fidelity"]), str(p["method"]),
-                                 float(p["target_tolerance"]), float(p["max_planning_time"]))
+        p = {n: self.get_parameter(n).value for n in self.DEFAULT_PARAMETERS}
+        return conv.NodeDefaults(
+            str(p["fidelity"]), str(p["method"]), float(p["target_tolerance"]),
+            float(p["max_planning_time"]), int(p["max_bevel_flips"]),
+            int(p["uncertainty_samples"]), str(p["scheduler_address"]))
 
     def _prepare(self, request: Any, response: Any) -> conv.PlanRequest | None:
         """The checked request, or None after filling ``response`` (refusal, SCENE_ERROR)."""

@@ -24,7 +24,22 @@ def run_node(make_node: Callable[[], Node], num_threads: int, args: list[str] | 
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except Exception:
+        if rclpy.ok():
+            raise
+        # Ctrl-C while the node was being made: its context is gone, the error is only that
     finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+        _shut_down(node)
+
+
+def _shut_down(node: Node | None) -> None:
+    """Destroy the node and shut the context down, even if a second Ctrl-C arrives meanwhile."""
+    for _ in range(2):
+        try:
+            if node is not None:
+                node.destroy_node()
+                node = None
+            rclpy.try_shutdown()
+            return
+        except KeyboardInterrupt:
+            continue

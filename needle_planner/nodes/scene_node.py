@@ -19,6 +19,7 @@ from typing import Any
 from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
 from rcl_interfaces.msg import (
     FloatingPointRange,
+    IntegerRange,
     ParameterDescriptor,
     ParameterType,
     SetParametersResult,
@@ -47,6 +48,17 @@ def float_param(description: str, low: float, high: float,
         type=ParameterType.PARAMETER_DOUBLE,
         description=description,
         floating_point_range=[FloatingPointRange(from_value=low, to_value=high, step=0.0)],
+        read_only=read_only,
+    )
+
+
+def int_param(description: str, low: int, high: int,
+              read_only: bool = False) -> ParameterDescriptor:
+    """Descriptor of an integer parameter limited to ``[low, high]``."""
+    return ParameterDescriptor(
+        type=ParameterType.PARAMETER_INTEGER,
+        description=description,
+        integer_range=[IntegerRange(from_value=low, to_value=high, step=1)],
         read_only=read_only,
     )
 
