@@ -11,6 +11,8 @@ The package, one concept per module (as ``scipy.optimize.minimize(method=)`` dis
 - :mod:`.context`: the state a request shares (budget, counters, candidates, verification);
 - :mod:`.paper`: ``method="paper"``, the paper's penalty method;
 - :mod:`.default`: ``method="default"``, kinematic seeding, refinement and space mapping;
+- :mod:`.flips`: plans with bevel flips (``PlanningProblem.max_bevel_flips > 0``): a lattice
+  search over arcs in the kinematic model, refinement, and the same verification;
 - this facade: :func:`plan_insertion` (dispatch on ``method``) and :class:`ScenePlanner`.
 
 Whatever the method, the returned plan is re-simulated with ``verify_simulator`` and the tip
@@ -28,9 +30,10 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from needle_planner.core import fidelity as fidelity_factory
+from needle_planner.core.errors import InvalidRequestError
 from needle_planner.core.paths import BEVELS, InsertionPlan, PathSimulator
 from needle_planner.core.penalty import ObstacleSet
-from needle_planner.core.planning import default, paper
+from needle_planner.core.planning import default, flips, paper
 from needle_planner.core.planning.context import PlanningContext, StopPlanningError
 from needle_planner.core.planning.problem import (
     STATUS_MESSAGES,
@@ -47,7 +50,7 @@ from needle_planner.core.planning.problem import (
     straight_reachable,
     validate_problem,
 )
-from needle_planner.core.planning.verify import Verification, check_corners, verify_plan
+from needle_planner.core.planning.verify import Verification, verify_plan
 
 __all__ = [
     "METHODS",
@@ -115,6 +118,11 @@ def plan_insertion(
         The scene's level ladder and the level verification starts at
         (:mod:`.verify`); None: ``verify_simulator`` alone (bound 0 if it is exact at any
         depth, else unknown and the plan not feasible).
+
+    With ``problem.max_bevel_flips > 0`` the flip search (:func:`.flips.plan_flips`, which
+    needs ``seed_simulator``) runs after the single-bevel search and its verification; its
+    verified plan replaces the single-arc plan only when it is feasible and cheaper
+    (``d + flip_cost * flips``), or when neither is feasible and it misses by less.
     """
     t0 = time.perf_counter()
     if method not in METHODS:
@@ -166,7 +174,11 @@ def plan_insertion(
         return (1, excess + max(ctx.eps_o - summary.min_clearance, 0.0))
 
     best = min(per_bevel.values(), key=key)
-    best = check_corners(ctx, verifier, verification, best)
+    flip_note = ""
+    if problem.max_bevel_flips > 0 and stop_status is None:
+        best, flip_note, stop_status = _with_flip_search(
+            ctx, problem, bevels, best, per_bevel, seed_simulator, verifier, verification)
+    best = flips.check_flip_corners(ctx, verifier, verification, best)
     per_bevel[best.bevel] = best
     if stop_status is not None:
         status = stop_status
@@ -175,6 +187,7 @@ def plan_insertion(
     message = STATUS_MESSAGES[status]
     if best.violated:
         message += f"; violated: {', '.join(best.violated)}"
+    message += flip_note
     if not reachable:
         message += "; no straight needle within the limits reaches the target"
     return PlanResult(
@@ -203,6 +216,30 @@ def plan_insertion(
         corner_simulations=ctx.corner_simulations,
     )
 
+
+
+def _with_flip_search(ctx: PlanningContext, problem: PlanningProblem, bevels: Sequence[str],
+                      best: BevelSummary, per_bevel: dict[str, BevelSummary], seed: Any,
+                      verifier: PathSimulator, verification: Verification
+                      ) -> tuple[BevelSummary, str, PlanStatus | None]:
+    """The flip search of a request: ``(best summary, message note, stop status)``."""
+    if seed is None:
+        return best, "; bevel flips not searched (no kinematic seed model)", None
+    cost = float(problem.flip_cost)
+    bound = best.plan.d if (best.feasible and best.plan is not None) else math.inf
+    try:
+        flipped = flips.plan_flips(ctx, bevels, seed, verifier, verification,
+                                   max_flips=int(problem.max_bevel_flips), flip_cost=cost,
+                                   bound=bound)
+    except StopPlanningError as stop:
+        return best, "", stop.status
+    except InvalidRequestError as exc:  # a verifier that cannot simulate flips
+        return best, f"; flip plan not verified: {exc}", None
+    if flipped is None:
+        return best, "; no plan with bevel flips is cheaper", None
+    if not flips.flip_plan_wins(flipped, best, cost, ctx.eps_t, ctx.eps_o):
+        return best, f"; the plan with {flipped.plan.flips} flip(s) is not better", None
+    return flipped, f"; plan with {flipped.plan.flips} bevel flip(s)", None
 
 
 class ScenePlanner:
@@ -332,10 +369,17 @@ class ScenePlanner:
         method: str | None = None,
         callback: Callable[[IterationInfo], Any] | None = None,
         verify_simulator: PathSimulator | None = None,
+        max_bevel_flips: int | None = None,
     ) -> PlanResult:
-        """Plan ``problem`` (default: the scene's request)."""
+        """Plan ``problem`` (default: the scene's request).
+
+        ``max_bevel_flips`` (optional) overrides ``problem.max_bevel_flips``.
+        """
+        problem = problem if problem is not None else self.problem()
+        if max_bevel_flips is not None:
+            problem = replace(problem, max_bevel_flips=max_bevel_flips)
         return plan_insertion(
-            problem if problem is not None else self.problem(),
+            problem,
             self.simulator,
             tissue_boundary=self.tissue_boundary,
             rigid_polygons=self.rigid_polygons,
