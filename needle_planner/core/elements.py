@@ -180,7 +180,11 @@ def p2_element_stiffness(corners: np.ndarray, dmat: np.ndarray, thickness: float
     rule = quadrature(points)
     bmat, area = p2_strain_matrices(corners, rule.points)
     w = thickness * area[:, None] * rule.weights[None, :]  # (m, q)
-    return np.einsum("eq,eqki,ekl,eqlj->eij", w, bmat, np.asarray(dmat, float), bmat)
+    db = np.matmul(np.asarray(dmat, float)[:, None], bmat)  # (m, q, 3, 12)
+    wb = bmat * w[:, :, None, None]
+    m = bmat.shape[0]
+    # sum over points and strain components as one batched (12 x 3q) @ (3q x 12) product
+    return np.matmul(wb.reshape(m, -1, 12).transpose(0, 2, 1), db.reshape(m, -1, 12))
 
 
 def p2_scalar_mass(area: np.ndarray) -> np.ndarray:

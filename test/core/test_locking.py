@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import scipy.sparse.linalg
 import triangle
+from test_p2_element import _mms_errors  # the manufactured-solution study
 
 from needle_planner.core import fem
 from needle_planner.core.mesh import assemble_mesh, regular_mesh
@@ -138,3 +139,20 @@ def test_cantilever_on_triangle_meshes_p2_within_two_percent_at_0_4999(record_pr
         assert abs(ratios[("p2", n)] - 1.0) < 0.02
         assert abs(ratios[("p2", n)] - 1.0) < 1e-3  # measured < 5e-5
         assert ratios[("cst", n)] < 0.85  # measured 0.50 and 0.75: CST locked, slowly converging
+
+
+def test_p2_locks_mildly_on_uniform_diagonal_meshes_not_on_triangle_meshes(record_property):
+    """Plain P2 is not locking-free on every mesh: measured, a known limit.
+
+    On the regular mesh with all diagonals one way, at nu = 0.4999 the L2 error of a
+    divergence-free field is ~30x the compressible one (pre-asymptotic rate ~2.4), while on
+    Triangle (quality Delaunay) meshes, which the scenes use, it is ~4x at rate 3.
+    """
+    err = {(mesher, nu): _mms_errors("p2", 32, nu, kind="solenoidal", mesher=mesher)[0]
+           for mesher in ("right", "triangle") for nu in (0.3, 0.4999)}
+    ratio = {m: err[(m, 0.4999)] / err[(m, 0.3)] for m in ("right", "triangle")}
+    print(f"P2 L2 error nu=0.4999 / nu=0.3 at 32 cells: {ratio}")
+    for m, r in ratio.items():
+        record_property(f"p2_incompressible_error_ratio_{m}", r)
+    assert ratio["triangle"] < 6.0
+    assert ratio["right"] > 10.0

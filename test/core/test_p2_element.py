@@ -330,7 +330,7 @@ def _mms_errors(element: str, cells: int, nu: float, plane: str = "strain",
         lam = 2 * lam * mu / (lam + 2 * mu)
     u_fn, eps_fn, body_fn = _mms_fields(lam, mu, kind)
     rule = el.GAUSS_7
-    if element == "p2":
+    if element != "cst":
         quad = quadratic_mesh(mesh)
         nodes, elements = quad.nodes, quad.elements
         shp = el.p2_shape_functions(rule.points)  # (q, 6)
@@ -352,7 +352,7 @@ def _mms_errors(element: str, cells: int, nu: float, plane: str = "strain",
     u = solve_dirichlet(model, f, dofs, u_ex[dofs])
     ue = u.reshape(-1, 2)[elements]  # (m, k, 2)
     uh_q = np.einsum("qi,eid->eqd", shp, ue)
-    if element == "p2":
+    if element != "cst":
         eps_h = model.strain_at(u, rule.points)
     else:
         eps_h = np.repeat(model.element_strain(u)[:, None, :], rule.points.shape[0], axis=1)
