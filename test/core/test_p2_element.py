@@ -515,3 +515,81 @@ def test_p2_explicit_stability_limit_bound_exact_and_energy():
     for _ in range(400):
         s = imp.step(s, f)
     assert np.allclose(s.u, qs.u, rtol=0, atol=1e-6 * np.abs(qs.u).max())
+
+
+def _lowest_frequencies(model, k=3):
+    s = scipy.sparse.diags(1.0 / np.sqrt(model.mass_free))
+    a = (s @ model.K_ff @ s).tocsc()
+    lam = scipy.sparse.linalg.eigsh(a, k=k, sigma=0, which="LM", return_eigenvectors=False)
+    return np.sqrt(np.sort(lam))
+
+
+@pytest.mark.parametrize("nu", [0.45, 0.4999])
+def test_hrz_lumped_p2_frequencies_converge_faster_than_cst(nu, record_property):
+    """Lowest 3 eigenfrequencies of the 5 cm square fixed on 3 sides (the docs' 80 Hz mode)."""
+    def square(h):
+        return regular_mesh(0.0, W, 0.0, W, h, material=Material(E0, nu, RHO0),
+                            fixed_sides=("bottom", "left", "right"))
+
+    ref = _lowest_frequencies(fem.P2TissueModel.from_mesh(square(W / 40), "strain", T0))
+    p2 = _lowest_frequencies(fem.P2TissueModel.from_mesh(square(W / 10), "strain", T0))
+    cst = _lowest_frequencies(fem.TissueModel.from_mesh(square(W / 10), "strain", T0))
+    cst_fine = _lowest_frequencies(fem.TissueModel.from_mesh(square(W / 40), "strain", T0))
+    err_p2, err_cst = np.abs(p2 / ref - 1), np.abs(cst / ref - 1)
+    print(f"nu={nu} omega [rad/s]: ref P2 40x40 {np.round(ref, 2)}, P2 10x10 {np.round(p2, 2)}, "
+          f"CST 10x10 {np.round(cst, 2)}, CST 40x40 {np.round(cst_fine, 2)}")
+    record_property(f"p2_frequency_error_{nu}", float(err_p2.max()))
+    assert 490.0 < ref[0] < 560.0  # the ~80 Hz fundamental of docs/fem.md
+    assert err_p2.max() < 5e-3  # measured 1.8e-3 (0.45) and 2.8e-3 (0.4999)
+    assert err_p2.max() < 0.5 * err_cst.max()
+    # the CST fine mesh agrees with the P2 reference: both approximate one model
+    assert np.abs(cst_fine / ref - 1).max() < 1e-2
+
+
+def test_linear_field_energy_and_forces_agree_between_cst_and_p2():
+    """Both elements are exact for linear fields: same strain energy, same resultant forces."""
+    mesh = triangle_mesh(5e-5, nu=0.49, fixed=(0,))
+    cst = fem.TissueModel.from_mesh(mesh, "strain", T0)
+    p2 = fem.P2TissueModel.from_mesh(mesh, "strain", T0)
+    a = np.array([[2e-3, 1e-3], [-0.5e-3, -1e-3]])
+    u1 = (mesh.nodes @ a.T).ravel()
+    u2 = (p2.quadratic.nodes @ a.T).ravel()
+    e1 = 0.5 * u1 @ (cst.K @ u1)
+    e2 = 0.5 * u2 @ (p2.K @ u2)
+    eps = np.array([a[0, 0], a[1, 1], a[0, 1] + a[1, 0]])
+    exact = 0.5 * eps @ fem.constitutive_matrix(E0, 0.49, "strain") @ eps * W * W * T0
+    assert e1 == pytest.approx(exact, rel=1e-12)
+    assert e2 == pytest.approx(exact, rel=1e-12)
+    f1, f2 = cst.K @ u1, p2.K @ u2
+    assert np.allclose(f1.reshape(-1, 2).sum(axis=0), 0.0, atol=1e-12 * np.abs(f1).max())
+    assert np.allclose(f2.reshape(-1, 2).sum(axis=0), 0.0, atol=1e-12 * np.abs(f2).max())
+    # the P2 interpolant of a quadratic field is the field itself
+    q = np.column_stack([p2.quadratic.nodes[:, 0] ** 2, p2.quadratic.nodes[:, 0]
+                         * p2.quadratic.nodes[:, 1]]).ravel()
+    pts = el.barycentric_to_points(p2.quadratic.nodes[p2.quadratic.elements[:, :3]],
+                                   el.GAUSS_7.points)
+    want = np.stack([pts[..., 0] ** 2, pts[..., 0] * pts[..., 1]], axis=-1)
+    assert np.allclose(p2.displacement_at(q, el.GAUSS_7.points), want, rtol=0, atol=1e-16)
+
+
+def test_p2_model_refuses_bad_input_with_named_errors():
+    mesh = triangle_mesh(2e-4, fixed=())
+    with pytest.raises(fem.SingularModelError, match="rigid-body"):
+        fem.P2TissueModel.from_mesh(mesh, "strain", T0)
+    fixed_mesh = triangle_mesh(2e-4)
+    with pytest.raises(fem.InvalidSceneError, match="mesh.element"):
+        fem.tissue_model(fixed_mesh, "p3")
+    with pytest.raises(fem.InvalidSceneError, match="tissue.thickness"):
+        fem.P2TissueModel.from_mesh(fixed_mesh, "strain", -1.0)
+    with pytest.raises(fem.NeedlePlannerError, match="fixed_dofs"):
+        fem.P2TissueModel.from_mesh(fixed_mesh, "strain", T0, fixed_dofs=[10**9])
+    bad = type(fixed_mesh)(**{**fixed_mesh.__dict__,
+                              "poisson_ratio": np.full(fixed_mesh.n_elements, 0.5)})
+    with pytest.raises(fem.InvalidMaterialError, match="poisson_ratio"):
+        fem.P2TissueModel.from_mesh(bad, "strain", T0)
+    flipped = type(fixed_mesh)(**{**fixed_mesh.__dict__,
+                                  "elements": fixed_mesh.elements[:, [0, 2, 1]]})
+    with pytest.raises(fem.DegenerateElementError, match="mesh.elements"):
+        fem.P2TissueModel.from_mesh(flipped, "strain", T0)
+    with pytest.raises(ValueError, match="quadrature points"):
+        el.quadrature(4)
