@@ -949,9 +949,11 @@ def quadratic_mesh(mesh: TissueMesh) -> QuadraticMesh:
     """Add a node at the midpoint of every edge of ``mesh`` (straight-sided P2 triangles).
 
     A mid-edge node is fixed when its edge is a fixed boundary edge (``boundary_edge_fixed``) or
-    an edge of a rigid element (whose corners the mesh fixes); the existing nodes keep their
-    indices, coordinates and fixed flags, so the 3-node model of ``mesh`` is unchanged.
-    Edges are numbered in lexicographic order of their (lower, higher) corner indices.
+    an edge of a rigid element (whose corners the mesh fixes); a mesh without boundary edges
+    (hand-made, ``boundary_edges`` empty) fixes instead each edge of a single element whose two
+    corners are fixed. The existing nodes keep their indices, coordinates and fixed flags, so
+    the 3-node model of ``mesh`` is unchanged. Edges are numbered in lexicographic order of
+    their (lower, higher) corner indices.
     """
     elements = np.asarray(mesh.elements, dtype=np.int64)
     m, n = elements.shape[0], mesh.n_nodes
@@ -971,6 +973,10 @@ def quadratic_mesh(mesh: TissueMesh) -> QuadraticMesh:
         key = np.sort(bedges[bfixed], axis=1)
         pos = np.searchsorted(edges[:, 0] * n + edges[:, 1], key[:, 0] * n + key[:, 1])
         fixed_edge[pos] = True
+    elif bedges.shape[0] == 0:
+        on_boundary = np.bincount(inverse.ravel(), minlength=edges.shape[0]) == 1
+        corner_fixed = np.asarray(mesh.fixed_nodes, dtype=bool)[edges]
+        fixed_edge |= on_boundary & corner_fixed.all(axis=1)
     fixed = np.concatenate([np.asarray(mesh.fixed_nodes, dtype=bool), fixed_edge])
     return QuadraticMesh(mesh=mesh, nodes=nodes, elements=elements6, edges=edges,
                          fixed_nodes=fixed)

@@ -593,3 +593,14 @@ def test_p2_model_refuses_bad_input_with_named_errors():
         fem.P2TissueModel.from_mesh(flipped, "strain", T0)
     with pytest.raises(ValueError, match="quadrature points"):
         el.quadrature(4)
+
+
+def test_hand_made_mesh_without_boundary_edges_fixes_mid_nodes_between_fixed_corners():
+    """The round-1 helper meshes carry no boundary edges: the clamp must hold the mid nodes."""
+    ref = regular_mesh(0.0, 0.04, 0.0, 0.01, 0.005, fixed_sides=("left",), diagonal="right")
+    bare = type(ref)(**{**ref.__dict__, "boundary_edges": np.zeros((0, 2), np.int64),
+                        "boundary_edge_fixed": np.zeros(0, bool)})
+    q_ref, q_bare = quadratic_mesh(ref), quadratic_mesh(bare)
+    assert np.array_equal(q_ref.fixed_nodes, q_bare.fixed_nodes)
+    assert np.array_equal(np.flatnonzero(q_bare.fixed_nodes),
+                          np.flatnonzero(np.isclose(q_bare.nodes[:, 0], 0.0)))
