@@ -70,7 +70,8 @@ class NodeProcess:
 
     def log(self) -> str:
         """Everything the node printed so far."""
-        self._log.flush()
+        if not self._log.closed:
+            self._log.flush()
         return self.log_path.read_text(encoding="utf-8", errors="replace")
 
     def alive(self) -> bool:
@@ -127,9 +128,51 @@ def start_node(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Callable[..
         started.append(node)
         return node
 
+    start.started = started  # type: ignore[attr-defined]
     yield start
     for node in started:
         node.stop()
+
+
+#: what rclpy logs when the middleware drops a reply: Fast DDS waits 100 ms for the client's
+#: response reader to match the service's response writer and then drops the response
+#: (ros2/rmw_fastrtps#390, #467). It happens to an immediate reply (a refused request, a
+#: scene error) sent right after a client has discovered the service on a loaded machine.
+DROPPED_REPLY = "failed to send response (timeout)"
+
+
+def dropped_replies(nodes: list[NodeProcess]) -> int:
+    """How many replies the middleware of these node processes dropped so far."""
+    return sum(node.log().count(DROPPED_REPLY) for node in nodes)
+
+
+@pytest.fixture(scope="session")
+def call(spin: Callable[..., Any], start_node: Any) -> Callable[..., Any]:
+    """``call(client, request, timeout)``: one service call and its response.
+
+    Like a careful client, the request is sent again when a node's log shows that the
+    middleware dropped a reply (:data:`DROPPED_REPLY`) while this call waited, at most three
+    times; any other missing answer fails after ``timeout`` seconds.
+    """
+
+    def run(client: Any, request: Any, timeout: float = 60.0) -> Any:
+        nodes = start_node.started
+        deadline = time.monotonic() + timeout
+        for _ in range(4):
+            dropped = dropped_replies(nodes)
+            future = client.call_async(request)
+            while time.monotonic() < deadline:
+                spin.executor.spin_until_future_complete(future, timeout_sec=0.5)
+                if future.done():
+                    return future.result()
+                if dropped_replies(nodes) > dropped:
+                    client.remove_pending_request(future)
+                    break
+            else:
+                break
+        raise AssertionError(f"no answer from {client.srv_name} within {timeout} s")
+
+    return run
 
 
 def wait_for_service(client: Any, node: NodeProcess, timeout: float = 120.0) -> None:

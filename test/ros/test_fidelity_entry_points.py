@@ -66,7 +66,7 @@ def test_every_name_has_one_message_constant():
 
 
 @pytest.mark.parametrize("name", fidelity.FIDELITY_NAMES)
-def test_simulation_is_the_same_at_every_entry_point(name, nodes, spin, capsys):
+def test_simulation_is_the_same_at_every_entry_point(name, nodes, call, capsys):
     _, exec_client = nodes
     _, sim = fidelity.resolve(SCENE, name)
     core = sim.simulate(PLAN)
@@ -77,15 +77,15 @@ def test_simulation_is_the_same_at_every_entry_point(name, nodes, spin, capsys):
     np.testing.assert_allclose(cli["tip_world"], core.tip_world, rtol=0, atol=1e-12)
     msg = InsertionPlanMsg(y0=PLAN.y0, theta=PLAN.theta, bevel=conv.bevel_to_msg(PLAN.bevel),
                            d=PLAN.depth)
-    done = spin(exec_client.call_async(
-        ExecutePlan.Request(plan=msg, fidelity=conv.fidelity_to_msg(name))), 240.0)
+    done = call(exec_client,
+        ExecutePlan.Request(plan=msg, fidelity=conv.fidelity_to_msg(name)), 240.0)
     assert done.success, done.message
     # the node reports the tip where it is, in the deformed tissue (world frame)
     np.testing.assert_allclose([done.tip.y, done.tip.z], core.tip_world, rtol=0, atol=1e-12)
 
 
 @pytest.mark.parametrize("name", PLANNED_NAMES)
-def test_planning_is_the_same_at_every_entry_point(name, nodes, spin, capsys):
+def test_planning_is_the_same_at_every_entry_point(name, nodes, call, capsys):
     plan_client, _ = nodes
     problem = PlanningProblem.from_scene(SCENE, max_planning_time=120.0)
     core = ScenePlanner.from_scene(SCENE, name, tolerance=problem.target_tolerance).plan(problem)
@@ -97,8 +97,8 @@ def test_planning_is_the_same_at_every_entry_point(name, nodes, spin, capsys):
     np.testing.assert_allclose([cli["plan"][k] for k in ("y0", "theta", "d")], expected,
                                rtol=1e-9, atol=1e-12)
     # unset request fields (tolerances, limits, obstacles) default to the scene's
-    res = spin(plan_client.call_async(PlanInsertion.Request(
-        target=conv.yz_to_point(SCENE.target), fidelity=conv.fidelity_to_msg(name))), 240.0)
+    res = call(plan_client, PlanInsertion.Request(
+        target=conv.yz_to_point(SCENE.target), fidelity=conv.fidelity_to_msg(name)), 240.0)
     assert res.error_code == int(core.status), res.error_msg
     np.testing.assert_allclose([res.plan.y0, res.plan.theta, res.plan.d], expected,
                                rtol=1e-9, atol=1e-12)

@@ -37,12 +37,12 @@ def both(start_node, ros):
     ros.destroy_client(exec_client)
 
 
-def test_simulation_tip_error_equals_the_planners_for_a_custom_problem(both, spin):
+def test_simulation_tip_error_equals_the_planners_for_a_custom_problem(both, call):
     plan_client, exec_client = both
     req = PlanInsertion.Request(target=conv.yz_to_point(TARGET),
                                 obstacles=[conv.array_to_polygon(OBSTACLE)],
                                 target_tolerance=2e-3)
-    res = spin(plan_client.call_async(req), 180.0)
+    res = call(plan_client, req, 180.0)
     assert res.error_code == PlanInsertion.Response.SUCCESS, res.error_msg
     plan = res.plan
     # verified at the search's tissue level or above (the verification may climb the ladder)
@@ -50,7 +50,7 @@ def test_simulation_tip_error_equals_the_planners_for_a_custom_problem(both, spi
                              InsertionPlan.FIDELITY_REFERENCE)
     assert (plan.target.y, plan.target.z) == tuple(TARGET)
     assert len(plan.obstacles) == 1 and plan.target_tolerance == 2e-3
-    done = spin(exec_client.call_async(ExecutePlan.Request(plan=plan)), 180.0)
+    done = call(exec_client, ExecutePlan.Request(plan=plan), 180.0)
     assert done.success, done.message
     # the same problem and model: the planner's tip error, not one to the scene's target
     assert done.tip_error == pytest.approx(res.tip_error, rel=1e-6, abs=1e-9)
@@ -59,7 +59,7 @@ def test_simulation_tip_error_equals_the_planners_for_a_custom_problem(both, spi
     assert abs(done.tip_error - scene_error) > 1e-3  # it would differ by millimetres
     # a bare plan (no problem attached) is judged against the scene at the node's fidelity
     bare = InsertionPlan(y0=plan.y0, theta=plan.theta, bevel=plan.bevel, d=plan.d)
-    done = spin(exec_client.call_async(ExecutePlan.Request(plan=bare)), 180.0)
+    done = call(exec_client, ExecutePlan.Request(plan=bare), 180.0)
     assert done.success, done.message
     tip = np.array([done.tip.y, done.tip.z])
     assert done.tip_error == pytest.approx(np.hypot(*(tip - SCENE.target)), rel=1e-9)

@@ -44,9 +44,9 @@ def _request(target=TARGET, **fields) -> PlanInsertion.Request:
     return req
 
 
-def test_service_plan_matches_core_plan_for_the_same_request(planner, spin):
+def test_service_plan_matches_core_plan_for_the_same_request(planner, call):
     _, client = planner
-    res = spin(client.call_async(_request()), 180.0)
+    res = call(client, _request(), 180.0)
     assert res.error_code == Codes.SUCCESS, res.error_msg
     assert res.feasible
 
@@ -122,31 +122,31 @@ BAD_REQUESTS = {
 
 
 @pytest.mark.parametrize("case", sorted(BAD_REQUESTS))
-def test_bad_request_gets_its_error_code(planner, spin, case):
+def test_bad_request_gets_its_error_code(planner, call, case):
     node, client = planner
     request, expected = BAD_REQUESTS[case]
-    res = spin(client.call_async(request), 60.0)
+    res = call(client, request, 60.0)
     assert res.error_code == expected, f"{case}: {res.error_code} {res.error_msg}"
     assert res.error_msg
     assert not res.feasible
     assert node.alive()
 
 
-def test_node_keeps_serving_after_bad_requests(planner, spin):
+def test_node_keeps_serving_after_bad_requests(planner, call):
     _, client = planner
     for request, _ in BAD_REQUESTS.values():
-        spin(client.call_async(request), 60.0)
-    res = spin(client.call_async(_request()), 180.0)
+        call(client, request, 60.0)
+    res = call(client, _request(), 180.0)
     assert res.error_code == Codes.SUCCESS, res.error_msg
 
 
-def test_explicit_fields_override_scene_defaults(planner, spin):
+def test_explicit_fields_override_scene_defaults(planner, call):
     """A right-only request returns a right bevel; a tighter budget is honoured as TIMEOUT."""
     _, client = planner
-    res = spin(client.call_async(_request(bevel_choice=PlanInsertion.Request.BEVEL_LEFT)))
+    res = call(client, _request(bevel_choice=PlanInsertion.Request.BEVEL_LEFT))
     assert res.plan.bevel == InsertionPlan.BEVEL_LEFT
     assert res.error_code in (Codes.SUCCESS, Codes.INFEASIBLE), res.error_msg
-    res = spin(client.call_async(_request(max_planning_time=1e-6)))
+    res = call(client, _request(max_planning_time=1e-6))
     assert res.error_code == Codes.TIMEOUT, res.error_msg
 
 
@@ -193,7 +193,7 @@ def test_action_reports_feedback_and_honours_cancel(planner, ros, spin):
     action.destroy()
 
 
-def _set(ros, spin, node_name, name, value, kind):
+def _set(ros, call, node_name, name, value, kind):
     client = ros.create_client(SetParameters, f"/{node_name}/set_parameters")
     assert client.wait_for_service(timeout_sec=30.0)
     field = {ParameterType.PARAMETER_DOUBLE: "double_value",
@@ -201,15 +201,15 @@ def _set(ros, spin, node_name, name, value, kind):
              ParameterType.PARAMETER_BOOL: "bool_value"}[kind]
     value_msg = ParameterValue(type=kind, **{field: value})
     req = SetParameters.Request(parameters=[Parameter(name=name, value=value_msg)])
-    res = spin(client.call_async(req), 30.0).results[0]
+    res = call(client, req, 30.0).results[0]
     ros.destroy_client(client)
     return res
 
 
-def _get(ros, spin, node_name, name):
+def _get(ros, call, node_name, name):
     client = ros.create_client(GetParameters, f"/{node_name}/get_parameters")
     assert client.wait_for_service(timeout_sec=30.0)
-    res = spin(client.call_async(GetParameters.Request(names=[name])), 30.0)
+    res = call(client, GetParameters.Request(names=[name]), 30.0)
     ros.destroy_client(client)
     return res.values[0]
 
@@ -225,23 +225,23 @@ def _get(ros, spin, node_name, name):
     ],
 )
 def test_out_of_range_parameters_are_rejected_with_a_reason(
-    planner, ros, spin, name, value, kind, words
+    planner, ros, call, name, value, kind, words
 ):
-    before = _get(ros, spin, "planner_node", name)
-    res = _set(ros, spin, "planner_node", name, value, kind)
+    before = _get(ros, call, "planner_node", name)
+    res = _set(ros, call, "planner_node", name, value, kind)
     assert not res.successful
     assert words in res.reason or "read-only" in res.reason or "range" in res.reason, res.reason
-    assert _get(ros, spin, "planner_node", name) == before
+    assert _get(ros, call, "planner_node", name) == before
 
 
-def test_valid_parameter_change_is_applied(planner, ros, spin):
-    res = _set(ros, spin, "planner_node", "max_planning_time", 90.0,
+def test_valid_parameter_change_is_applied(planner, ros, call):
+    res = _set(ros, call, "planner_node", "max_planning_time", 90.0,
                ParameterType.PARAMETER_DOUBLE)
     assert res.successful, res.reason
-    assert _get(ros, spin, "planner_node", "max_planning_time").double_value == 90.0
+    assert _get(ros, call, "planner_node", "max_planning_time").double_value == 90.0
 
 
-def test_parameter_services_answer_while_a_plan_runs(planner, ros, spin):
+def test_parameter_services_answer_while_a_plan_runs(planner, ros, spin, call):
     action = ActionClient(ros, PlanInsertionAction, "/planner_node/plan_insertion_with_feedback")
     assert action.wait_for_server(timeout_sec=30.0)
     goal = PlanInsertionAction.Goal()
@@ -254,20 +254,20 @@ def test_parameter_services_answer_while_a_plan_runs(planner, ros, spin):
     while not feedback and time.monotonic() < deadline:
         spin.executor.spin_once(timeout_sec=0.05)
     assert feedback, "no feedback"
-    value = _get(ros, spin, "planner_node", "method")
+    value = _get(ros, call, "planner_node", "method")
     assert value.string_value == "default"
     assert not result_future.done(), "the plan finished before the parameter answer"
     spin(result_future, 180.0)
     action.destroy()
 
 
-def test_missing_scene_answers_scene_error(start_node, ros, spin):
+def test_missing_scene_answers_scene_error(start_node, ros, call):
     node = start_node("planner_node", name="planner_bad_scene",
                       scene_file="/nonexistent/scene.yaml")
     client = ros.create_client(PlanInsertion, "/planner_bad_scene/plan_insertion")
     wait_for_service(client, node)
     for _ in range(2):  # every call, not just the first
-        res = spin(client.call_async(_request()), 30.0)
+        res = call(client, _request(), 30.0)
         assert res.error_code == Codes.SCENE_ERROR
         assert "/nonexistent/scene.yaml" in res.error_msg
         assert "InvalidSceneError" in res.error_msg  # the kind of error, not its detail
@@ -276,10 +276,10 @@ def test_missing_scene_answers_scene_error(start_node, ros, spin):
     assert node.stop() == 0
 
 
-def test_requested_fidelity_level_is_the_one_planned_with(planner, spin):
+def test_requested_fidelity_level_is_the_one_planned_with(planner, call):
     """FIDELITY_KINEMATIC plans on the constant-curvature model: same plan as the core's."""
     _, client = planner
-    res = spin(client.call_async(_request(fidelity=PlanInsertion.Request.FIDELITY_KINEMATIC)))
+    res = call(client, _request(fidelity=PlanInsertion.Request.FIDELITY_KINEMATIC))
     core = ScenePlanner.from_scene(SCENE, "kinematic").plan(
         PlanningProblem.from_scene(SCENE, target=TARGET, max_planning_time=120.0)
     )
@@ -325,7 +325,7 @@ def test_action_aborts_with_the_code_when_no_feasible_plan(planner, ros, spin, f
     action.destroy()
 
 
-def test_lifecycle_transitions_and_not_ready_until_active(start_node, ros, spin):
+def test_lifecycle_transitions_and_not_ready_until_active(start_node, ros, call):
     """Autostart false: NOT_READY at once until configured and activated; transitions work."""
     node = start_node("planner_node", name="planner_managed", scene_file=SMALL_SCENE,
                       fidelity="kinematic", autostart=False)
@@ -336,15 +336,15 @@ def test_lifecycle_transitions_and_not_ready_until_active(start_node, ros, spin)
     assert change.wait_for_service(timeout_sec=30.0) and get.wait_for_service(timeout_sec=30.0)
 
     def state() -> int:
-        return spin(get.call_async(GetState.Request()), 30.0).current_state.id
+        return call(get, GetState.Request(), 30.0).current_state.id
 
     def go(transition: int) -> None:
         req = ChangeState.Request(transition=Transition(id=transition))
-        assert spin(change.call_async(req), 120.0).success
+        assert call(change, req, 120.0).success
 
     def answer() -> tuple[int, float]:
         t0 = time.monotonic()
-        res = spin(client.call_async(_request()), 60.0)
+        res = call(client, _request(), 60.0)
         return res.error_code, time.monotonic() - t0
 
     assert state() == State.PRIMARY_STATE_UNCONFIGURED
@@ -368,9 +368,9 @@ def test_lifecycle_transitions_and_not_ready_until_active(start_node, ros, spin)
     assert node.stop() == 0, node.log()
 
 
-def test_autostart_node_is_active_when_its_service_answers(planner, ros, spin):
+def test_autostart_node_is_active_when_its_service_answers(planner, ros, call):
     get = ros.create_client(GetState, "/planner_node/get_state")
     assert get.wait_for_service(timeout_sec=30.0)
-    res = spin(get.call_async(GetState.Request()), 30.0)
+    res = call(get, GetState.Request(), 30.0)
     assert res.current_state.id == State.PRIMARY_STATE_ACTIVE
     ros.destroy_client(get)

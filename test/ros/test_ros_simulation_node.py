@@ -56,11 +56,25 @@ def _settle(spin, seconds=0.5):
         spin.executor.spin_once(timeout_sec=0.02)
 
 
-def test_executed_plan_gives_valid_markers_ending_at_the_simulated_tip(simulation, spin):
+def _drain(spin, recorder, quiet=1.0, timeout=15.0):
+    """Spin until ``recorder`` got nothing new for ``quiet`` s.
+
+    An array of the node's start, delivered late on a loaded machine, must not count as a
+    frame of the next execution.
+    """
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        count = len(recorder.arrays)
+        _settle(spin, quiet)
+        if len(recorder.arrays) == count:
+            return
+
+
+def test_executed_plan_gives_valid_markers_ending_at_the_simulated_tip(simulation, spin, call):
     node, client, markers, scene_markers = simulation
-    _settle(spin)
+    _drain(spin, markers)
     markers.arrays.clear()
-    res = spin(client.call_async(ExecutePlan.Request(plan=PLAN)), 120.0)
+    res = call(client, ExecutePlan.Request(plan=PLAN), 120.0)
     assert res.status == Status.SUCCESS and res.success, res.message
     _settle(spin)
     # ~/markers keeps the last array only (depth 1, like RViz needs): a busy subscriber may
@@ -108,14 +122,14 @@ def test_executed_plan_gives_valid_markers_ending_at_the_simulated_tip(simulatio
     assert mk.marker_problems(MarkerArray(markers=list(scene.values()))) == []
 
 
-def test_reset_deletes_all_and_restores_the_undeformed_tissue(simulation, ros, spin):
+def test_reset_deletes_all_and_restores_the_undeformed_tissue(simulation, ros, spin, call):
     _, client, markers, _ = simulation
-    spin(client.call_async(ExecutePlan.Request(plan=PLAN)), 120.0)
+    call(client, ExecutePlan.Request(plan=PLAN), 120.0)
     _settle(spin)
     markers.arrays.clear()
     reset = ros.create_client(Trigger, "/simulation_node/reset")
     assert reset.wait_for_service(timeout_sec=30.0)
-    res = spin(reset.call_async(Trigger.Request()), 30.0)
+    res = call(reset, Trigger.Request(), 30.0)
     assert res.success, res.message
     _settle(spin)
     assert markers.arrays, "no markers after reset"
@@ -164,19 +178,19 @@ def test_plan_from_the_plan_topic_is_executed(simulation, ros, spin):
         (InsertionPlan(y0=0.0, theta=0.0, bevel=1, d=0.03), 99),
     ],
 )
-def test_invalid_plan_is_refused_and_node_keeps_serving(simulation, spin, plan, fidelity):
+def test_invalid_plan_is_refused_and_node_keeps_serving(simulation, call, plan, fidelity):
     node, client, _, _ = simulation
-    res = spin(client.call_async(ExecutePlan.Request(plan=plan, fidelity=fidelity)), 30.0)
+    res = call(client, ExecutePlan.Request(plan=plan, fidelity=fidelity), 30.0)
     assert res.status == Status.INVALID_PLAN, res.message
     assert not res.success and res.message
     assert node.alive()
 
 
-def test_kinematic_execution_follows_the_constant_curvature_arc(simulation, spin):
+def test_kinematic_execution_follows_the_constant_curvature_arc(simulation, spin, call):
     _, client, markers, _ = simulation
     markers.arrays.clear()
     req = ExecutePlan.Request(plan=PLAN, fidelity=ExecutePlan.Request.FIDELITY_KINEMATIC)
-    res = spin(client.call_async(req), 60.0)
+    res = call(client, req, 60.0)
     assert res.success, res.message
     _settle(spin)
     needle = latest_markers(markers.arrays)[("needle", 0)]
@@ -205,21 +219,21 @@ def test_kinematic_execution_follows_the_constant_curvature_arc(simulation, spin
         ("fidelity", "ultra", ParameterType.PARAMETER_STRING),
     ],
 )
-def test_simulation_parameters_out_of_range_are_rejected(simulation, ros, spin, name, value,
+def test_simulation_parameters_out_of_range_are_rejected(simulation, ros, call, name, value,
                                                          kind):
-    before = _get(ros, spin, "simulation_node", name)
-    res = _set(ros, spin, "simulation_node", name, value, kind)
+    before = _get(ros, call, "simulation_node", name)
+    res = _set(ros, call, "simulation_node", name, value, kind)
     assert not res.successful and res.reason
-    assert _get(ros, spin, "simulation_node", name) == before
+    assert _get(ros, call, "simulation_node", name) == before
 
 
-def test_displacement_colouring_is_applied(simulation, ros, spin):
+def test_displacement_colouring_is_applied(simulation, ros, spin, call):
     _, client, markers, _ = simulation
-    res = _set(ros, spin, "simulation_node", "color_by", "displacement",
+    res = _set(ros, call, "simulation_node", "color_by", "displacement",
                ParameterType.PARAMETER_STRING)
     assert res.successful, res.reason
     markers.arrays.clear()
-    assert spin(client.call_async(ExecutePlan.Request(plan=PLAN)), 120.0).success
+    assert call(client, ExecutePlan.Request(plan=PLAN), 120.0).success
     _settle(spin)
     tissue = latest_markers(markers.arrays)[("tissue", 0)]
     colours = np.array([[c.r, c.b] for c in tissue.colors])
@@ -227,14 +241,14 @@ def test_displacement_colouring_is_applied(simulation, ros, spin):
     np.testing.assert_allclose(colours.sum(axis=1), 1.0, atol=1e-6)
     assert colours[:, 0].max() == pytest.approx(1.0, abs=1e-6)
     assert colours[:, 0].min() < 0.05
-    _set(ros, spin, "simulation_node", "color_by", "tissue", ParameterType.PARAMETER_STRING)
+    _set(ros, call, "simulation_node", "color_by", "tissue", ParameterType.PARAMETER_STRING)
 
 
-def test_fast_fidelity_executes_on_the_coarse_level_mesh(simulation, spin):
+def test_fast_fidelity_executes_on_the_coarse_level_mesh(simulation, spin, call):
     _, client, markers, _ = simulation
     markers.arrays.clear()
     req = ExecutePlan.Request(plan=PLAN, fidelity=ExecutePlan.Request.FIDELITY_FAST)
-    res = spin(client.call_async(req), 120.0)
+    res = call(client, req, 120.0)
     assert res.success, res.message
     fast = simulator_for(SCENE, "fast")
     every = int(4.0 / (30.0 * fast.integrator.time_step))
@@ -246,7 +260,8 @@ def test_fast_fidelity_executes_on_the_coarse_level_mesh(simulation, spin):
     assert fast.mesh.n_elements < NeedleSimulator.from_scene(SCENE).mesh.n_elements
 
 
-def test_marker_traffic_sends_the_mesh_at_most_mesh_rate_times_a_second(simulation, ros, spin):
+def test_marker_traffic_sends_the_mesh_at_most_mesh_rate_times_a_second(
+        simulation, ros, spin, call):
     """Needle every frame, the mesh (nearly all the bytes) at <= mesh_rate Hz and at the end."""
     _, client, _, _ = simulation
     arrays: list[tuple[float, int]] = []
@@ -256,7 +271,7 @@ def test_marker_traffic_sends_the_mesh_at_most_mesh_rate_times_a_second(simulati
                                   raw=True)
     _settle(spin)
     arrays.clear()
-    res = spin(client.call_async(ExecutePlan.Request(plan=PLAN)), 120.0)
+    res = call(client, ExecutePlan.Request(plan=PLAN), 120.0)
     assert res.success, res.message
     _settle(spin)
     ros.destroy_subscription(sub)

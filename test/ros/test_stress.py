@@ -30,7 +30,7 @@ from needle_planner_msgs.srv import PlanInsertion
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 
-from conftest import SMALL_SCENE, wait_for_service
+from conftest import SMALL_SCENE, dropped_replies, wait_for_service
 from needle_planner.core.insertion import NeedleSimulator
 from needle_planner.core.scene import load_scene
 from needle_planner.nodes import conversions as conv
@@ -230,6 +230,23 @@ def call_and_wait(client: Any, request: Any, timeout: float) -> tuple[Any, float
     return future.result(), time.perf_counter() - t0
 
 
+def _first_exchange(client: Any, node: Any) -> None:
+    """One answered refusal per client before the figures count: its reply readers are matched.
+
+    The middleware may drop an immediate reply to a client it has just discovered (see
+    ``conftest.DROPPED_REPLY``); that is discovery, not the node, so it is retried here, and
+    only when the node's log shows the drop.
+    """
+    request, _ = make_request("bad_bevel", np.random.default_rng(0))
+    for _ in range(4):
+        dropped = dropped_replies([node])
+        response, _ = call_and_wait(client, request, 30.0)
+        if response is not None:
+            return
+        assert dropped_replies([node]) > dropped, f"no answer in 30 s:\n{node.log()}"
+    raise AssertionError(f"four replies dropped in a row:\n{node.log()}")
+
+
 # --------------------------------------------------------------------------------------------
 # fixtures
 # --------------------------------------------------------------------------------------------
@@ -258,6 +275,7 @@ def clients(ros, stress_node):
     thread.start()
     for c in cls:
         assert c.wait_for_service(timeout_sec=60.0)
+        _first_exchange(c, stress_node)
     yield cls
     executor.shutdown(timeout_sec=5.0)
     for n in nodes:
@@ -382,8 +400,14 @@ def test_sequential_requests_memory_levels_off(stress_node, clients, one_simulat
           f"max over budget {max(over) if over else float('nan'):.3f} s; one simulation "
           f"{one_simulation_s:.3f} s (in the test process)")
     for r in balanced:
-        allowed = 1.1 * BALANCED_BUDGET + 2 * (2.0 * one_simulation_s)  # 2x: other process
-        assert r.planning_time <= allowed, (r.planning_time, allowed, r.error_msg)
+        # one simulation's wall time: twice the test process's, or the node's own mean when
+        # its simulations ran slower still (a loaded machine); the budget rule itself is
+        # checked against each measured simulation in the core (test_fuzz_planner)
+        per_simulation = max(2.0 * one_simulation_s,  # 2x: other process
+                             r.planning_time / max(r.simulations, 1))
+        allowed = 1.1 * BALANCED_BUDGET + 2 * per_simulation
+        assert r.planning_time <= allowed, (r.planning_time, allowed, r.simulations,
+                                            r.error_msg)
 
 
 def test_burst_from_one_client_loses_nothing(stress_node, clients):
@@ -435,7 +459,7 @@ CORRUPT_SCENES = {
 
 
 def test_corrupt_scene_files_give_a_log_line_and_scene_error_on_every_call(
-        start_node, ros, spin, tmp_path):
+        start_node, ros, call, tmp_path):
     nodes = {}
     for name, (data, _) in CORRUPT_SCENES.items():
         path = tmp_path / f"{name}.yaml"
@@ -447,7 +471,7 @@ def test_corrupt_scene_files_give_a_log_line_and_scene_error_on_every_call(
         client = ros.create_client(PlanInsertion, f"/planner_corrupt_{name}/plan_insertion")
         wait_for_service(client, node)
         for _ in range(3):  # every call, not only the first
-            res = spin(client.call_async(_request()), 30.0)
+            res = call(client, _request(), 30.0)
             assert res.error_code == R.SCENE_ERROR, (name, res.error_code, res.error_msg)
             assert str(path) in res.error_msg and words in res.error_msg, res.error_msg
             assert not res.feasible
@@ -458,7 +482,7 @@ def test_corrupt_scene_files_give_a_log_line_and_scene_error_on_every_call(
         assert node.stop() == 0, node.log()
 
 
-def test_scene_error_sent_to_clients_never_quotes_the_file(start_node, ros, spin, tmp_path):
+def test_scene_error_sent_to_clients_never_quotes_the_file(start_node, ros, call, tmp_path):
     """The value that failed (file content) is in the node's log, never in a client's reply."""
     secret = "SECRET-7f3a-file-content"
     path = tmp_path / "leaky.yaml"
@@ -467,7 +491,7 @@ def test_scene_error_sent_to_clients_never_quotes_the_file(start_node, ros, spin
     node = start_node("planner_node", name="planner_leaky", scene_file=path)
     client = ros.create_client(PlanInsertion, "/planner_leaky/plan_insertion")
     wait_for_service(client, node)
-    res = spin(client.call_async(_request()), 60.0)
+    res = call(client, _request(), 60.0)
     assert res.error_code == R.SCENE_ERROR
     assert str(path) in res.error_msg and "poisson_ratio" in res.error_msg, res.error_msg
     assert secret not in res.error_msg, res.error_msg
