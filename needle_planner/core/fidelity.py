@@ -574,6 +574,11 @@ def _bound(values: list[np.ndarray]) -> tuple[float, float, bool]:
     return ESTIMATE_SAFETY_UNOBSERVED * change, float("nan"), False
 
 
+#: cost of one simulation (or of building the model) on the next finer level, in units of the
+#: current level's (a level quarters the element area and halves the cut and time steps)
+NEXT_LEVEL_COST = 8.0
+
+
 class LevelLadder:
     """One scene's tissue levels: cached simulators and per-plan error estimates.
 
@@ -594,6 +599,9 @@ class LevelLadder:
         self.simulators = {} if simulators is None else simulators
         self.simulations = 0
         self._runs: dict[tuple, Any] = {}
+        #: wall time [s] of the first simulation at each level, by ladder index: it includes
+        #: what a level builds lazily (factorization, the response columns along the path)
+        self.first_s: dict[int, float] = {}
 
     def simulator(self, level: str | FidelityLevel) -> PathSimulator:
         """The (cached) simulator of a tissue level of the ladder."""
@@ -614,9 +622,30 @@ class LevelLadder:
             if len(self._runs) > 64:
                 self._runs.clear()
             self.simulations += 1
+            index = ladder_index(level)
+            t0 = time.perf_counter()
             hit = self.simulator(level).simulate_path(plan.y0, plan.theta, plan.bevel, plan.d)
+            self.first_s.setdefault(index, time.perf_counter() - t0)
             self._runs[key] = hit
         return hit
+
+    def opening_cost_s(self, level: str | FidelityLevel) -> float:
+        """Estimated wall time [s] of the first simulation at ``level`` beyond a usual one.
+
+        0 once this ladder has simulated there; else :data:`NEXT_LEVEL_COST` per level in
+        between times the first simulation at the finest level it has simulated (a first
+        simulation builds the level's model lazily; a level has ~4x the nodes and the
+        factorization grows faster than linearly); ``inf`` when it has simulated none (a
+        budgeted request then does not open a level blindly).
+        """
+        i = ladder_index(level)
+        if i in self.first_s:
+            return 0.0
+        timed = [(j, t) for j, t in self.first_s.items() if j < i]
+        if not timed:
+            return math.inf
+        j, t = max(timed)
+        return t * NEXT_LEVEL_COST ** (i - j)
 
     def estimate(self, level: str | FidelityLevel, plan: InsertionPlan,
                  result: Any = None) -> ErrorEstimate:

@@ -119,6 +119,43 @@ def test_error_estimate_formula_on_the_ladder() -> None:
     np.testing.assert_array_equal(est.tip, tips[2])
 
 
+def test_opening_cost_of_a_level_is_extrapolated_from_the_finest_first_simulation() -> None:
+    """A budgeted verification opens a finer level only when it can pay its first run."""
+    scene = small_scene()
+    ladder = fidelity.LevelLadder(scene)
+    assert ladder.opening_cost_s("accurate") == math.inf  # nothing timed: not blindly
+    plan = InsertionPlan(0.0, 0.1, "left", 0.04)
+    ladder.simulate("balanced", plan)
+    first = ladder.first_s[fidelity.ladder_index("balanced")]
+    assert first > 0.0
+    assert ladder.opening_cost_s("balanced") == 0.0
+    k = fidelity.NEXT_LEVEL_COST
+    assert ladder.opening_cost_s("accurate") == pytest.approx(k * first, rel=1e-12)
+    assert ladder.opening_cost_s("reference") == pytest.approx(k * k * first, rel=1e-12)
+    ladder.simulate("balanced", InsertionPlan(0.001, 0.1, "left", 0.04))  # a cheaper rerun
+    assert ladder.first_s[fidelity.ladder_index("balanced")] == first  # the first one counts
+    ladder.simulate("accurate", plan)
+    assert ladder.opening_cost_s("accurate") == 0.0
+    first_accurate = ladder.first_s[fidelity.ladder_index("accurate")]
+    assert ladder.opening_cost_s("reference") == pytest.approx(k * first_accurate, rel=1e-12)
+
+
+def test_budgeted_verification_does_not_open_a_level_it_cannot_pay_for() -> None:
+    """The climb stops before a level whose estimated first run exceeds the budget left."""
+    scene = small_scene(target=[0.004, 0.035])
+    accurate = fidelity.ladder_index("accurate")
+    for first_balanced_s, opens in ((1e3, False), (1e-6, True)):
+        planner = ScenePlanner.from_scene(scene, "balanced")
+        ladder = planner.verification.ladder
+        ladder.first_s.clear()
+        ladder.simulate("balanced", InsertionPlan(0.0, 0.0, "left", 0.04))
+        ladder.first_s[fidelity.ladder_index("balanced")] = first_balanced_s  # as if measured
+        ladder.first_s.pop(accurate, None)
+        res = planner.plan(planner.problem(bevel="left", max_planning_time=20.0,
+                                           target_tolerance=1e-6))  # never feasible: climbs
+        assert (accurate in ladder.first_s) is opens, (first_balanced_s, res.verified_fidelity)
+
+
 def test_levels_change_only_the_discretization() -> None:
     """Every level keeps the scene's integrator; each refinement halves size and steps."""
     scene = load_scene(default_scene_path())

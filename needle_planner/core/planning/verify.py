@@ -47,7 +47,7 @@ from needle_planner.core.planning.problem import BevelSummary
 MAX_CORRECTIONS = 2
 #: cost of one simulation on the next finer level, in simulations of the current level
 #: (a level quarters the element area and halves the cut and time steps: ~4 x 2)
-NEXT_LEVEL_COST = 8.0
+NEXT_LEVEL_COST = fidelity.NEXT_LEVEL_COST
 
 
 @dataclass(frozen=True)
@@ -258,8 +258,9 @@ def verify_plan(ctx: PlanningContext, verifier: PathSimulator, verification: Ver
             if summary.feasible:
                 return summary
         remaining = ctx.deadline - time.perf_counter()
-        if i < last and remaining < NEXT_LEVEL_COST * per_simulation:
-            break  # the budget cannot pay for one simulation on the next level
+        if i < last and remaining < NEXT_LEVEL_COST * per_simulation + ladder.opening_cost_s(
+                fidelity.ladder_level(i + 1)):
+            break  # the budget cannot pay for building the next level and one simulation there
     return summary
 
 
