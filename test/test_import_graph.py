@@ -40,6 +40,7 @@ LAYERS: dict[str, int] = {
     "needle_planner.core.scene": 1,
     "needle_planner.core.mesh": 1,
     "needle_planner.core.locate": 1,
+    "needle_planner.core.elements": 1,  # element shape functions and quadrature, numpy only
     "needle_planner.core.fem": 1,
     "needle_planner.core.integrators": 1,
     # needle model
