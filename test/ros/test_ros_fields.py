@@ -5,18 +5,23 @@ success-probability fields of ``PlanInsertion``, the request's precisions, flips
 fields. Then a few calls over DDS on the small scene at kinematic fidelity (cheap): the
 planner node's new fields equal the core's, a ``max_bevel_flips`` of 0 gives the plan of a
 request without it, a robust request answers with its probability, and the simulation node
-refuses a bad flip list by name and executes a flipped plan as the core does.
+refuses a bad flip list by name and executes a flipped plan as the core does; a robust
+action goal reports its sample batches and can be cancelled.
 """
 
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import fields, replace
 
 import numpy as np
 import pytest
+from action_msgs.msg import GoalStatus
+from needle_planner_msgs.action import PlanInsertion as PlanAction
 from needle_planner_msgs.msg import InsertionPlan as PlanMsg
 from needle_planner_msgs.srv import ExecutePlan, PlanInsertion
+from rclpy.action import ActionClient
 from rclpy.serialization import deserialize_message, serialize_message
 from visualization_msgs.msg import Marker
 
@@ -32,7 +37,7 @@ from needle_planner.core.planning import (
     status_for_error,
     validate_problem,
 )
-from needle_planner.core.scene import load_scene, scene_from_dict, scene_to_dict
+from needle_planner.core.scene import load_scene, save_scene, scene_from_dict, scene_to_dict
 from needle_planner.nodes import conversions as conv
 from needle_planner.nodes import markers as mk
 from needle_planner.nodes.plan_requests import fill_robust_response
@@ -331,3 +336,59 @@ def test_simulation_node_refuses_a_bad_flip_list_and_plays_a_good_one(simulation
     np.testing.assert_allclose(conv.point_to_yz(res.tip), core.tip_world, rtol=0, atol=1e-12)
     unflipped = KinematicSimulator.from_scene(SCENE).simulate(replace(plan, flip_depths=()))
     assert np.hypot(*(core.tip_world - unflipped.tip_world)) > 1e-3  # the flips were played
+
+
+@pytest.fixture(scope="module")
+def robust_action(start_node, ros, tmp_path_factory):
+    path = tmp_path_factory.mktemp("uncertain") / "small_uncertain.yaml"
+    save_scene(_uncertain_scene(), path)
+    node = start_node("planner_node", name="fields_robust", scene_file=path,
+                      fidelity="kinematic", max_planning_time=0.0)
+    action = ActionClient(ros, PlanAction, "/fields_robust/plan_insertion_with_feedback")
+    deadline = time.monotonic() + 120.0
+    while not action.wait_for_server(timeout_sec=0.5):
+        assert node.alive() and time.monotonic() < deadline, node.log()
+    yield action
+    action.destroy()
+
+
+def _robust_goal(samples: int) -> PlanAction.Goal:
+    goal = PlanAction.Goal()
+    goal.target = conv.yz_to_point(TARGET)
+    goal.min_success_probability, goal.uncertainty_samples = 0.6, samples
+    return goal
+
+
+def test_robust_goal_reports_sample_batches_and_the_cores_probability(robust_action, spin):
+    feedback = []
+    handle = spin(robust_action.send_goal_async(
+        _robust_goal(64), feedback_callback=lambda f: feedback.append(f.feedback)))
+    assert handle.accepted
+    wrapped = spin(handle.get_result_async(), 300.0)
+    result = wrapped.result
+    core = uncertainty.plan_robust(_uncertain_scene(), 0.6, samples=64,
+                                   fidelity_name="kinematic")
+    assert result.error_code == int(core.status), result.error_msg
+    assert result.success_probability == core.success_probability
+    assert result.success_samples == 64
+    assert conv.plan_from_msg(result.plan) == core.plan
+    assert wrapped.status == (GoalStatus.STATUS_SUCCEEDED if result.error_code == Res.SUCCESS
+                              else GoalStatus.STATUS_ABORTED)
+    batches = [f for f in feedback if f.phase in ("screen", "confirm")]
+    assert {f.phase for f in batches} == {"screen", "confirm"}  # 32 screen, 64 confirm
+    assert all(0 < f.samples_done <= f.samples_total for f in batches)
+    assert max(f.samples_total for f in batches if f.phase == "confirm") == 64
+
+
+def test_cancelled_robust_goal_ends_cancelled(robust_action, spin):
+    feedback = []
+    handle = spin(robust_action.send_goal_async(
+        _robust_goal(20000), feedback_callback=lambda f: feedback.append(f.feedback)))
+    deadline = time.monotonic() + 120.0
+    while not any(f.phase == "screen" for f in feedback) and time.monotonic() < deadline:
+        spin.executor.spin_once(timeout_sec=0.05)
+    assert feedback, "no feedback before the deadline"
+    spin(handle.cancel_goal_async(), 30.0)
+    wrapped = spin(handle.get_result_async(), 120.0)
+    assert wrapped.status == GoalStatus.STATUS_CANCELED
+    assert wrapped.result.error_code == Res.CANCELLED and not wrapped.result.feasible
