@@ -273,7 +273,8 @@ def describe(request: Any) -> str:
                 f"obstacles={len(p.obstacles)} tolerance={p.target_tolerance!r} m "
                 f"clearance={p.obstacle_clearance!r} m bevel={p.bevel} "
                 f"budget={p.max_planning_time!r} s fidelity={request.fidelity} "
-                f"method={request.method}")
+                f"method={request.method} max_bevel_flips={p.max_bevel_flips} "
+                f"min_success={request.min_success_probability!r}")
     else:
         text = repr(request)
     return " ".join(text.split())[:300]
