@@ -53,14 +53,16 @@ from needle_planner.core.planning.verify import Verification, check_corners, ver
 FLIP_STEP = 2.5e-3
 #: lattice cell size in position [m] and heading [rad] (states of one cell are merged)
 POSITION_BIN = 0.5e-3
-HEADING_BIN = math.radians(1.0)
+HEADING_BIN = math.radians(0.25)
+#: raster step [m] of the obstacle clearance the lattice checks its chords against
+CLEARANCE_RASTER = 0.5e-3
 #: most lattice states kept per step (the lowest lower bounds)
-BEAM = 6000
+BEAM = 3000
 #: starts of the lattice per bevel (locations x angles)
 START_Y = 41
 START_THETA = 41
 #: lattice plans refined on the kinematic model (distinct flip lists, cheapest first)
-MAX_REFINED = 4
+MAX_REFINED = 2
 #: lattice plans up to this much [m] costlier than the cheapest found are kept (alternatives)
 PRUNE_SLACK = FLIP_STEP
 #: coordinate-search steps of the flip depths, in units of FLIP_STEP
@@ -223,6 +225,7 @@ def lattice_search(ctx: PlanningContext, seed: Any, bevels: Sequence[str], max_f
     need = ctx.eps_o + 0.25 * c + max(0.02 * ctx.eps_o, 1e-5)
     obstacles = ctx.obstacles
     free = _free_region(seed)
+    field = _ClearanceField(obstacles, seed.boundary) if len(obstacles) else None
     st = _start_states(ctx, seed, bevels)
     if st["y0"].size == 0:
         return []
@@ -251,12 +254,10 @@ def lattice_search(ctx: PlanningContext, seed: Any, bevels: Sequence[str], max_f
         s0 = level.s[par]
         flat = verts.reshape(-1, 2)
         ok = shapely.contains_xy(free, flat[:, 0], flat[:, 1]).reshape(verts.shape[:2])
-        if len(obstacles):
+        if field is not None:
             prev = np.concatenate([level.p[par][:, None, :], verts[:, :-1]], axis=1)
             mid = (0.5 * (prev + verts)).reshape(-1, 2)
-            clear = np.minimum(obstacles.signed_clearance_fast(flat),
-                               obstacles.signed_clearance_fast(mid))
-            ok &= (clear >= need).reshape(ok.shape)
+            ok &= (field.clear(flat, need) & field.clear(mid, need)).reshape(ok.shape)
         ok &= (s0[:, None] + c * k[None, :]) <= d_max
         prefix = np.cumprod(ok, axis=1).astype(bool)  # vertices 1..j all valid
         # target: first chord entering the disk (segment/disk quadratic, as path_first_within)
@@ -296,25 +297,83 @@ def lattice_search(ctx: PlanningContext, seed: Any, bevels: Sequence[str], max_f
     return _backtrack(found, history, st, c, flip_cost)
 
 
+class _ClearanceField:
+    """Obstacle clearance on a raster of the tissue, to decide most points without the polygons.
+
+    The signed clearance is 1-Lipschitz, so at a point within ``r`` of a raster node it lies
+    within ``r`` of the node's value: :meth:`clear` answers from the nearest node where that
+    decides, and evaluates the polygons (``ObstacleSet.signed_clearance_fast``) only for the
+    points within ``r`` of the threshold.
+    """
+
+    def __init__(self, obstacles: Any, boundary: np.ndarray) -> None:
+        self.obstacles = obstacles
+        lo = np.asarray(boundary, dtype=float).min(axis=0)
+        hi = np.asarray(boundary, dtype=float).max(axis=0)
+        self.step = CLEARANCE_RASTER
+        self.lo = lo
+        self.shape = (np.ceil((hi - lo) / self.step).astype(np.int64) + 1)
+        ys = lo[0] + self.step * np.arange(self.shape[0])
+        zs = lo[1] + self.step * np.arange(self.shape[1])
+        nodes = np.stack(np.meshgrid(ys, zs, indexing="ij"), axis=-1).reshape(-1, 2)
+        self.values = obstacles.signed_clearance_fast(nodes).reshape(tuple(self.shape))
+        self.radius = self.step * math.sqrt(0.5)  # farthest a point is from its nearest node
+
+    def clear(self, points: np.ndarray, need: float) -> np.ndarray:
+        """Whether the signed clearance of each point is ``>= need`` [m] (exact answer)."""
+        idx = np.rint((points - self.lo) / self.step).astype(np.int64)
+        iy = np.clip(idx[:, 0], 0, self.shape[0] - 1)
+        iz = np.clip(idx[:, 1], 0, self.shape[1] - 1)
+        node = self.lo + self.step * np.stack([iy, iz], axis=1)
+        r = np.hypot(*(points - node).T)  # distance to the node (outside the raster: larger)
+        v = self.values[iy, iz]
+        out = v - r >= need
+        unsure = ~out & (v + r >= need)
+        if np.any(unsure):
+            out[unsure] = self.obstacles.signed_clearance_fast(points[unsure]) >= need
+        return out
+
+
 def _merge(tip: np.ndarray, phi: np.ndarray, sign: np.ndarray, n: np.ndarray, s: np.ndarray,
            lower: np.ndarray, idx: np.ndarray) -> np.ndarray:
-    """Indices kept: per lattice cell and side, states shallower than any with fewer flips."""
-    iy = np.floor(tip[:, 0] / POSITION_BIN).astype(np.int64)
-    iz = np.floor(tip[:, 1] / POSITION_BIN).astype(np.int64)
-    ip = np.floor(phi / HEADING_BIN).astype(np.int64)
-    cell = np.stack([iy, iz, ip, (sign > 0).astype(np.int64)], axis=1)
-    _, group = np.unique(cell, axis=0, return_inverse=True)
-    group = group.reshape(-1)
+    """Indices kept: per lattice cell and side, states shallower than any with fewer flips.
+
+    When more than :data:`BEAM` states remain, half the beam keeps the lowest lower bounds
+    (the states nearest the target) and the other half the rest spread out: their cells are
+    coarsened (doubled) until they fit, so a detour that starts away from the target (around
+    an obstacle) and the flip counts a dear flip cost ranks last keep representatives.
+    """
+    keep = _cells_best(tip, phi, sign, n, s, 1.0)
+    if keep.size <= BEAM:
+        return idx[keep]
+    half = BEAM // 2
+    part = np.argpartition(lower[keep], half)
+    near, rest = keep[part[:half]], keep[part[half:]]
+    factor = 1.0
+    while rest.size > BEAM - half and factor < 64.0:
+        factor *= 2.0
+        rest = rest[_cells_best(tip[rest], phi[rest], sign[rest], n[rest], s[rest], factor)]
+    if rest.size > BEAM - half:
+        rest = rest[np.argpartition(lower[rest], BEAM - half)[:BEAM - half]]
+    return idx[np.concatenate([near, rest])]
+
+
+def _cells_best(tip: np.ndarray, phi: np.ndarray, sign: np.ndarray, n: np.ndarray,
+                s: np.ndarray, factor: float) -> np.ndarray:
+    """Per cell (bins times ``factor``) and side: states shallower than all with fewer flips."""
+    iy = np.floor(tip[:, 0] / (POSITION_BIN * factor)).astype(np.int64)
+    iz = np.floor(tip[:, 1] / (POSITION_BIN * factor)).astype(np.int64)
+    ip = np.floor(phi / (HEADING_BIN * factor)).astype(np.int64)
+    iy, iz, ip = iy - iy.min(), iz - iz.min(), ip - ip.min()
+    key = ((iy * (iz.max() + 1) + iz) * (ip.max() + 1) + ip) * 2 + (sign > 0)
+    _, group = np.unique(key, return_inverse=True)
     order = np.lexsort((s, n, group))
     g, sv = group[order], s[order]
     v = sv - 10.0 * g  # groups in increasing order: a running minimum restarts per group
     run = np.minimum.accumulate(v)
     prev = np.concatenate([[np.inf], run[:-1]])
     first = np.concatenate([[True], g[1:] != g[:-1]])
-    keep = order[first | (v < prev - 1e-12)]
-    if keep.size > BEAM:
-        keep = keep[np.argpartition(lower[keep], BEAM)[:BEAM]]
-    return idx[keep]
+    return order[first | (v < prev - 1e-12)]
 
 
 def _backtrack(found: list, history: list[_Level], st: dict[str, np.ndarray], c: float,
@@ -441,13 +500,6 @@ def refine(ctx: PlanningContext, seed: Any, lp: LatticePlan, flip_cost: float
                 if c_new < cost - 1e-9:
                     flips, x, cost, improved = kept, got, c_new, True
                     break
-    flips = tuple(f for f in flips if f < x[2])
-    if flips:
-        model = default._CorrectedModel(ctx, FlipBound(seed, flips), lp.bevel)
-        xr = default._refine_on_model(ctx, model, x, ctx.grid_dtheta)
-        if xr is not None and _cost(flips, xr[2], flip_cost) < _cost(flips, x[2], flip_cost):
-            x = xr
-            flips = tuple(f for f in flips if f < x[2])
     return evaluate(ctx, seed, lp.bevel, x[0], x[1], x[2], flips, flip_cost)
 
 

@@ -1,0 +1,239 @@
+"""Planning with bevel flips (issue 15): S-curves, the single-arc plan kept, requests refused."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from needle_planner.core.errors import InvalidRequestError
+from needle_planner.core.kinematic import KinematicSimulator
+from needle_planner.core.penalty import ObstacleSet, path_first_within
+from needle_planner.core.planning import (
+    PlanningProblem,
+    PlanStatus,
+    ScenePlanner,
+    plan_insertion,
+    validate_problem,
+)
+from needle_planner.core.planning.flips import FlipBound
+from needle_planner.core.scene import InsertionLimits, default_scene_path, load_scene
+
+BOX = np.array([[-0.05, 0.0], [0.05, 0.0], [0.05, 0.1], [-0.05, 0.1]])
+CUT = 5e-4
+RADIUS = 0.05  # [m]: the peers' needle
+KS = KinematicSimulator(BOX, CUT / RADIUS, CUT, -0.005)
+#: nearly straight starts: y0 within ±2 mm, theta within ±3°
+LIMITS = InsertionLimits(z0=-0.005, y_min=-0.002, y_max=0.002, theta_min=-math.radians(3.0),
+                         theta_max=math.radians(3.0), d_max=0.12)
+TARGET = np.array([0.0, 0.075])
+
+
+def rect(y0: float, y1: float, z0: float, z1: float) -> np.ndarray:
+    return np.array([[y0, z0], [y1, z0], [y1, z1], [y0, z1]])
+
+
+#: a block right ahead of the starts (z 25-35 mm) and a 5 mm wide channel (z 55-80 mm) leading
+#: to the target: the needle must swing around the block and enter the channel nearly straight
+#: (L-R-L or R-L-R); a single arc cannot do both
+S_CURVE = (rect(-0.005, 0.005, 0.025, 0.035), rect(-0.008, -0.0025, 0.055, 0.08),
+           rect(0.0025, 0.008, 0.055, 0.08))
+
+
+def s_curve_problem(**kw) -> PlanningProblem:
+    args = dict(target=TARGET, obstacles=S_CURVE, limits=LIMITS, target_tolerance=1e-3,
+                obstacle_clearance=1e-3)
+    args.update(kw)
+    return PlanningProblem(**args)
+
+
+def plan(pr: PlanningProblem):
+    return plan_insertion(pr, KS, tissue_boundary=BOX, seed_simulator=KS)
+
+
+def independent_check(pr: PlanningProblem, p) -> tuple[float, float, str]:
+    """Tip error [m], exact polyline clearance [m] and status of the plan's own simulation."""
+    res = KS.simulate(p)
+    clearance = ObstacleSet(pr.obstacles).polyline_clearance(res.path)
+    return float(np.hypot(*(res.path[-1] - pr.target))), clearance, str(res.status)
+
+
+def test_no_single_arc_reaches_the_s_curve_target() -> None:
+    """Dense brute force over (y0, theta), both bevels: no single arc is feasible.
+
+    With R = 50 mm and nearly straight starts no arc even comes within eps_t of the target
+    (its lateral drift at 75 mm depth is tens of mm), obstacles or not.
+    """
+    ys = np.linspace(LIMITS.y_min, LIMITS.y_max, 81)
+    ts = np.linspace(LIMITS.theta_min, LIMITS.theta_max, 121)
+    yy, tt = (a.ravel() for a in np.meshgrid(ys, ts, indexing="ij"))
+    obs = ObstacleSet(S_CURVE)
+    reached = 0
+    for bevel in ("left", "right"):
+        batch = KS.simulate_batch(yy, tt, bevel, LIMITS.d_max)
+        for i in range(yy.size):
+            k = int(batch.n_valid[i])
+            path, s = batch.points[i, :k], batch.s[i, :k]
+            hit = path_first_within(path, s, TARGET, 1e-3)
+            if hit is None:
+                continue
+            inside = path[s <= hit[0]]
+            if obs.polyline_clearance(np.vstack([inside, hit[1]])) >= 1e-3:
+                reached += 1
+    assert reached == 0
+
+
+def test_s_curve_is_infeasible_without_flips_and_feasible_with_two() -> None:
+    zero = plan(s_curve_problem())
+    assert zero.status is PlanStatus.INFEASIBLE and not zero.feasible
+    assert zero.plan.flips == 0
+
+    res = plan(s_curve_problem(max_bevel_flips=2))
+    assert res.status is PlanStatus.SUCCESS and res.feasible
+    p = res.plan
+    assert 1 <= p.flips <= 2
+    p.validate()  # strictly increasing, inside (0, d)
+    assert all(0.0 < f < p.d for f in p.flip_depths)
+    # independent check: the simulator's own path and the exact polyline clearance
+    err, clearance, status = independent_check(s_curve_problem(), p)
+    assert status == "completed"
+    assert err <= 1e-3
+    assert clearance >= 1e-3
+    assert res.tip_error == pytest.approx(err, abs=1e-12)
+    assert res.min_clearance == pytest.approx(clearance, abs=1e-9)
+    # an S: the bevel side alternates from segment to segment
+    sides = [seg[2] for seg in p.bevel_segments()]
+    assert all(a != b for a, b in zip(sides, sides[1:]))
+    assert res.robust is not None  # corners checked with the flips
+
+
+def test_zero_flips_reproduce_the_plans_of_the_single_bevel_planner() -> None:
+    """``max_bevel_flips = 0``: the plan and numbers of the planner before flips existed.
+
+    Numbers recorded from commit 61f70db (before ``max_bevel_flips``) on the default scene.
+    """
+    scene = load_scene(default_scene_path())
+    golden = {
+        "kinematic": ((-0.0054048565590092, -0.2187417221069336, "left", 0.055574953357971434),
+                      0.000749999999999954, 0.0010200007481283582, 6, 3974),
+        "fast": ((-0.0054048565590092, -0.2187417221069336, "left", 0.05736132079714848),
+                 0.0007974582031427282, 0.001295521947102674, 36, 3974),
+    }
+    for fid, (x, tip, clearance, sims, seeds) in golden.items():
+        planner = ScenePlanner.from_scene(scene, fid)
+        runs = (planner.plan(planner.problem(max_bevel_flips=0)),
+                planner.plan(max_bevel_flips=0))
+        # a fresh planner's first request simulates as many times (the ladder caches runs)
+        assert (runs[0].simulations, runs[0].seed_evaluations) == (sims, seeds)
+        for res in runs:
+            p = res.plan
+            assert res.status is PlanStatus.SUCCESS
+            assert (p.y0, p.theta, p.depth) == pytest.approx((x[0], x[1], x[3]), rel=1e-12)
+            assert p.bevel == x[2] and p.flip_depths == ()
+            assert res.tip_error == pytest.approx(tip, rel=1e-9)
+            assert res.min_clearance == pytest.approx(clearance, rel=1e-9)
+
+
+def test_feasible_single_arc_plan_is_kept_unless_a_flip_plan_is_cheaper() -> None:
+    scene = load_scene(default_scene_path())
+    planner = ScenePlanner.from_scene(scene, "kinematic")
+    zero = planner.plan()
+    res = planner.plan(max_bevel_flips=3)
+    assert res.feasible
+    cost = res.plan.d + planner.problem().flip_cost * res.plan.flips
+    assert cost <= zero.plan.d + 1e-12  # never worse than the single arc
+    if res.plan.flips == 0:
+        assert res.plan == zero.plan
+    # a prohibitive flip cost: exactly the single-arc plan
+    dear = planner.plan(planner.problem(max_bevel_flips=3, flip_cost=1.0))
+    assert dear.plan == zero.plan and dear.tip_error == zero.tip_error
+
+
+def test_a_dearer_flip_never_buys_more_flips() -> None:
+    """The objective ``d + flip_cost * flips`` trades depth for flips.
+
+    With flips free (cost 0) the plan may use more of them; a prohibitive cost (1 m per flip)
+    keeps the fewest that reach the target (the single arc is infeasible here, so a flip plan
+    still beats it).
+    """
+    free = plan(s_curve_problem(max_bevel_flips=3, flip_cost=0.0))
+    dear = plan(s_curve_problem(max_bevel_flips=3, flip_cost=1.0))
+    assert free.feasible and dear.feasible
+    assert 1 <= dear.plan.flips <= free.plan.flips
+    assert free.plan.d <= dear.plan.d + 2.5e-3  # free flips: not longer (one flip-grid step)
+
+
+def test_the_requested_bevel_is_the_starting_bevel() -> None:
+    for bevel in ("left", "right"):
+        res = plan(s_curve_problem(max_bevel_flips=2, bevel=bevel))
+        assert res.feasible
+        assert res.plan.bevel == bevel
+        assert set(res.per_bevel) == {bevel}
+
+
+@pytest.mark.parametrize("changes, field", [
+    ({"max_bevel_flips": 11}, "max_bevel_flips"),
+    ({"max_bevel_flips": -1}, "max_bevel_flips"),
+    ({"max_bevel_flips": True}, "max_bevel_flips"),
+    ({"max_bevel_flips": 2.0}, "max_bevel_flips"),
+    ({"flip_cost": math.nan}, "flip_cost"),
+    ({"flip_cost": -1e-3}, "flip_cost"),
+    ({"flip_cost": math.inf}, "flip_cost"),
+])
+def test_bad_flip_requests_are_refused_by_name(changes: dict, field: str) -> None:
+    pr = s_curve_problem(**changes)
+    status, message = validate_problem(pr, BOX)
+    assert status is PlanStatus.INVALID_REQUEST
+    assert message.startswith(f"{field}:")
+    res = plan(pr)
+    assert res.status is PlanStatus.INVALID_REQUEST and res.plan is None
+    assert field in res.message
+
+
+def test_max_flips_bounds_are_accepted() -> None:
+    for k in (0, 10):
+        assert validate_problem(s_curve_problem(max_bevel_flips=k), BOX) is None
+    assert validate_problem(s_curve_problem(max_bevel_flips=np.int64(3), flip_cost=0), BOX) \
+        is None
+
+
+def test_a_simulator_that_cannot_flip_refuses_rather_than_ignores() -> None:
+    class OneArc:
+        tip_at_depth = True
+
+        def simulate_path(self, y0, theta, bevel, depth):
+            return KS.simulate_path(y0, theta, bevel, depth)
+
+    bound = FlipBound(OneArc(), (0.02,))
+    assert bound.tip_at_depth is True
+    bound.simulate_path(0.0, 0.0, "left", 0.015)  # no flip before 15 mm: simulated
+    with pytest.raises(InvalidRequestError, match="flip_depths"):
+        bound.simulate_path(0.0, 0.0, "left", 0.05)
+    # with a simulator that can: the flips shallower than the depth only
+    run = FlipBound(KS, (0.02, 0.06)).simulate_path(0.0, 0.0, "left", 0.05)
+    ref = KS.simulate_path(0.0, 0.0, "left", 0.05, flip_depths=(0.02,))
+    np.testing.assert_array_equal(run.path, ref.path)
+
+
+def test_flip_plans_on_the_tissue_simulation_are_verified_with_their_flips() -> None:
+    """A verifier that cannot simulate flips: the single-arc plan, with the reason."""
+    class NoFlips:
+        tip_at_depth = True
+
+        def simulate_path(self, y0, theta, bevel, depth):
+            return KS.simulate_path(y0, theta, bevel, depth)
+
+    pr = s_curve_problem(max_bevel_flips=2)
+    res = plan_insertion(pr, KS, tissue_boundary=BOX, seed_simulator=KS,
+                         verify_simulator=NoFlips())
+    assert res.plan.flips == 0 and not res.feasible
+    assert "cannot simulate bevel flips" in res.message
+
+
+def test_a_tiny_budget_returns_a_verified_plan() -> None:
+    pr = replace(s_curve_problem(max_bevel_flips=2), max_planning_time=1e-9)
+    res = plan(pr)
+    assert res.status is PlanStatus.TIMEOUT
+    assert res.plan is not None and math.isfinite(res.tip_error)
