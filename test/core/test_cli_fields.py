@@ -18,11 +18,36 @@ from needle_planner.analysis import uncertainty
 from needle_planner.cli.main import main
 from needle_planner.core.kinematic import KinematicSimulator
 from needle_planner.core.paths import InsertionPlan
-from needle_planner.core.scene import default_scene_path, load_scene, save_scene
+from needle_planner.core.planning import ScenePlanner
+from needle_planner.core.scene import default_scene_path, load_scene, save_scene, scene_from_dict
 
 SCENE = str(default_scene_path())
 PLAN = ["--y0", "0.0", "--theta", "0.1", "--bevel", "right", "--depth", "0.05"]
 BLOCK = {"entry": {"theta": {"distribution": "normal", "std": 0.01}}}
+
+
+def rect(y0: float, y1: float, z0: float, z1: float) -> list:
+    return [[y0, z0], [y1, z0], [y1, z1], [y0, z1]]
+
+
+#: the S-curve of test_flip_planning as a scene: a block ahead of nearly straight starts and a
+#: 5 mm channel to the target; no single arc is feasible, two flips are. The curvature gives
+#: that test's deflection angle per cut, 0.01 rad (2 asin(kappa c / 2) = 0.01)
+S_CURVE_SCENE = {
+    "name": "s_curve",
+    "tissue": {"boundary": [[-0.05, 0.0], [0.05, 0.0], [0.05, 0.1], [-0.05, 0.1]],
+               "material": {"youngs_modulus": 50.0e3, "poisson_ratio": 0.45},
+               "fixed_edges": [1, 2, 3]},
+    "mesh": {"kind": "triangle", "max_element_area": 4.0e-5},
+    "needle": {"curvature": 2.0 * math.sin(0.005) / 5.0e-4, "cut_step": 5.0e-4},
+    "insertion": {"z0": -0.005, "y_min": -0.002, "y_max": 0.002,
+                  "theta_min": -math.radians(3.0), "theta_max": math.radians(3.0),
+                  "d_max": 0.12},
+    "target": [0.0, 0.075],
+    "obstacles": [rect(-0.005, 0.005, 0.025, 0.035), rect(-0.008, -0.0025, 0.055, 0.08),
+                  rect(0.0025, 0.008, 0.055, 0.08)],
+    "tolerances": {"target": 1.0e-3, "clearance": 1.0e-3},
+}
 
 
 def simulate_json(capsys, *extra: str) -> tuple[int, dict]:
@@ -82,6 +107,30 @@ def test_plan_max_flips_zero_is_todays_plan(capsys) -> None:
                 "robust", "worst_perturbed_tip_error", "verified_fidelity"):
         assert after[key] == before[key], key
     assert "flip_depths" not in after["plan"]
+
+
+@pytest.fixture(scope="module")
+def s_curve_file(tmp_path_factory):
+    path = tmp_path_factory.mktemp("s_curve") / "s_curve.yaml"
+    save_scene(scene_from_dict(S_CURVE_SCENE), path)
+    return path
+
+
+def test_plan_max_flips_returns_the_cores_flip_plan(s_curve_file, tmp_path, capsys) -> None:
+    base = ["plan", str(s_curve_file), "--fidelity", "kinematic", "--json"]
+    assert main(base) == 1  # no single arc is feasible
+    assert json.loads(capsys.readouterr().out)["status"] == "INFEASIBLE"
+    png = tmp_path / "flips.png"
+    assert main([*base, "--max-flips", "2", "--png", str(png)]) == 0
+    out = json.loads(capsys.readouterr().out)
+    planner = ScenePlanner.from_scene(load_scene(s_curve_file), "kinematic")
+    core = planner.plan(planner.problem(max_bevel_flips=2))
+    assert out["status"] == "SUCCESS" and core.feasible
+    flips = out["plan"]["flip_depths"]
+    assert flips == list(core.plan.flip_depths) and 1 <= len(flips) <= 2
+    assert out["plan"]["d"] == core.plan.depth and out["tip_error"] == core.tip_error
+    assert out["tip_error"] + out["tip_error_bound"] <= 1.0e-3
+    assert png.stat().st_size > 0
 
 
 def test_plan_refuses_more_flips_than_the_core_allows(capsys) -> None:

@@ -392,3 +392,55 @@ def test_cancelled_robust_goal_ends_cancelled(robust_action, spin):
     wrapped = spin(handle.get_result_async(), 120.0)
     assert wrapped.status == GoalStatus.STATUS_CANCELED
     assert wrapped.result.error_code == Res.CANCELLED and not wrapped.result.feasible
+
+
+def _rect(y0: float, y1: float, z0: float, z1: float) -> list:
+    return [[y0, z0], [y1, z0], [y1, z1], [y0, z1]]
+
+
+#: test_flip_planning's S-curve as a scene (as in test/core/test_cli_fields.py): no single arc
+#: is feasible, two flips are
+S_CURVE_SCENE = {
+    "name": "s_curve",
+    "tissue": {"boundary": [[-0.05, 0.0], [0.05, 0.0], [0.05, 0.1], [-0.05, 0.1]],
+               "material": {"youngs_modulus": 50.0e3, "poisson_ratio": 0.45},
+               "fixed_edges": [1, 2, 3]},
+    "mesh": {"kind": "triangle", "max_element_area": 4.0e-5},
+    "needle": {"curvature": 2.0 * math.sin(0.005) / 5.0e-4, "cut_step": 5.0e-4},
+    "insertion": {"z0": -0.005, "y_min": -0.002, "y_max": 0.002,
+                  "theta_min": -math.radians(3.0), "theta_max": math.radians(3.0),
+                  "d_max": 0.12},
+    "target": [0.0, 0.075],
+    "obstacles": [_rect(-0.005, 0.005, 0.025, 0.035), _rect(-0.008, -0.0025, 0.055, 0.08),
+                  _rect(0.0025, 0.008, 0.055, 0.08)],
+    "tolerances": {"target": 1.0e-3, "clearance": 1.0e-3},
+}
+
+
+@pytest.fixture(scope="module")
+def flip_planner(start_node, ros, tmp_path_factory):
+    path = tmp_path_factory.mktemp("s_curve") / "s_curve.yaml"
+    save_scene(scene_from_dict(S_CURVE_SCENE), path)
+    node = start_node("planner_node", name="fields_flips", scene_file=path,
+                      fidelity="kinematic", max_planning_time=0.0, max_bevel_flips=2)
+    client = ros.create_client(PlanInsertion, "/fields_flips/plan_insertion")
+    wait_for_service(client, node)
+    yield client, load_scene(path)
+    ros.destroy_client(client)
+
+
+def test_node_flip_plan_is_the_cores_and_the_parameter_is_the_default(flip_planner, call):
+    client, scene = flip_planner
+    target = np.asarray(scene.target, dtype=float)
+    req = Req(target=conv.yz_to_point(target))  # max_bevel_flips 0: the node's 2
+    res = call(client, req, 120.0)
+    planner = ScenePlanner.from_scene(scene, "kinematic")
+    core = planner.plan(planner.problem(max_bevel_flips=2))
+    assert core.feasible and core.plan.flips >= 1
+    assert res.error_code == Res.SUCCESS, res.error_msg
+    assert list(res.plan.flip_depths) == list(core.plan.flip_depths)
+    assert conv.plan_from_msg(res.plan) == core.plan
+    assert res.tip_error == pytest.approx(core.tip_error, rel=1e-12)
+    req.max_bevel_flips = Req.BEVEL_FLIPS_NONE  # a fixed bevel cannot reach it
+    res = call(client, req, 120.0)
+    assert res.error_code == Res.INFEASIBLE and len(res.plan.flip_depths) == 0
