@@ -101,6 +101,15 @@ def test_bad_flip_lists_are_refused_naming_the_entry(flips, key):
 # ---------------------------------------------------------------------------------------------
 # request fields
 # ---------------------------------------------------------------------------------------------
+def test_action_goal_and_result_have_the_services_fields_and_constants():
+    assert PlanAction.Goal.get_fields_and_field_types() == Req.get_fields_and_field_types()
+    assert PlanAction.Result.get_fields_and_field_types() == Res.get_fields_and_field_types()
+    for ours, theirs in ((PlanAction.Goal, Req), (PlanAction.Result, Res)):
+        names = {n for n in dir(theirs) if n.isupper()}
+        assert names == {n for n in dir(ours) if n.isupper()}
+        assert all(getattr(ours, n) == getattr(theirs, n) for n in names)
+
+
 def test_precisions_zero_means_the_cores_default_else_kept():
     p = conv.request_to_plan_request(_req(), SCENE, DEFAULTS).problem
     assert (p.y0_precision, p.theta_precision) == (PlanningProblem.y0_precision,
