@@ -10,6 +10,12 @@ In rigid tissue (``F = I``) with ``f_cut = 0`` every cut turns the channel by ``
 a chord of length ``cut_step``: the channel vertices lie on a circle of radius
 ``cut_step / (2 sin(theta_d / 2))``.
 
+Bevel flips: a plan may rotate the bevel by 180° at given insertion depths. A cut turns toward
+the bevel side current at the *tip's depth* when the cut starts, the insertion depth at which
+the tip reached the channel end it cuts from (:func:`bevel_sign_at`); in rigid tissue that is
+``s_entry + (j - 1) cut_step`` for the ``j``-th cut, the rule of the kinematic chain of arcs
+(:mod:`.kinematic`).
+
 The rule is a handful of compiled scalar functions (:func:`cut_threshold`,
 :func:`cut_direction_yz`, :func:`material_cut_step_yz` and their composition
 :func:`material_cut`), called by the compiled insertion kernel and, being ``numba.njit``
@@ -33,6 +39,23 @@ def cut_threshold(cut_force: float, deflection_angle: float) -> float:
     tissue is cut when the axial force exceeds ``cut_force / cos(theta_d)``.
     """
     return cut_force / math.cos(deflection_angle)
+
+
+@numba.njit(cache=True)
+def bevel_sign_at(start_sign: float, flip_depths: np.ndarray, depth: float) -> float:
+    """Bevel sign (+1 left, -1 right) of a cut made with the tip at insertion ``depth`` [m].
+
+    ``start_sign`` is the plan's starting bevel, ``flip_depths`` its sorted flip depths [m]
+    (may be empty): a flip at ``f`` acts on the cuts from ``depth >= f`` on (the rule of
+    :meth:`.paths.InsertionPlan.bevel_at`).
+    """
+    flips = 0
+    for f in flip_depths:
+        if f <= depth:
+            flips += 1
+        else:
+            break
+    return start_sign if flips % 2 == 0 else -start_sign
 
 
 @numba.njit(cache=True)

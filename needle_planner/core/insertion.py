@@ -29,6 +29,10 @@ Per frame, with ``h`` the frame time step and ``v`` the insertion speed:
 * when the tip force along the cutting direction exceeds ``cut_force`` the channel end advances
   ``cut_step`` (see :mod:`.cutting`); several cuts per frame are allowed, so the rigid-tissue
   limit reproduces the constant-curvature circle exactly;
+* a plan's bevel flips (``plan.flip_depths``) act on the cuts: each cut turns toward the bevel
+  side current at the tip's depth, the insertion depth at which the tip reached the channel
+  end it cuts from (the needle depth plus the contact gap, :func:`.cutting.bevel_sign_at`),
+  so the rigid-tissue limit is the kinematic chain of arcs (:mod:`.kinematic`);
 * reaching a rigid region, crossing a fixed boundary edge or leaving the tissue through a free
   edge ends the insertion with the matching status. Non-finite forces, an inverted element or a
   runaway displacement end it with ``diverged``.
@@ -53,12 +57,12 @@ from __future__ import annotations
 import logging
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import numpy as np
 import scipy.spatial
 
-from needle_planner.core.cutting import cut_threshold, material_cut
+from needle_planner.core.cutting import bevel_sign_at, cut_threshold, material_cut
 from needle_planner.core.fem import TissueModel
 from needle_planner.core.friction import FrictionState, is_new_shaft_node, update_friction_states
 from needle_planner.core.geometry import bevel_sign, direction, ray_polygon_entry
@@ -463,9 +467,15 @@ class NeedleSimulator:
                                           self.kernel_mesh, float(self.needle.contact_radius))
 
     # -- the simulation ---------------------------------------------------------------------
-    def simulate_path(self, y0: float, theta: float, bevel: str, depth: float) -> InsertionResult:
-        """Planner entry point: simulate ``(y0, theta, bevel)`` to ``depth`` [m], no frames."""
-        return self.simulate(InsertionPlan(float(y0), float(theta), bevel, float(depth)))
+    def simulate_path(self, y0: float, theta: float, bevel: str, depth: float,
+                      flip_depths: Sequence[float] = ()) -> InsertionResult:
+        """Planner entry point: simulate ``(y0, theta, bevel)`` to ``depth`` [m], no frames.
+
+        ``flip_depths`` [m]: the insertion depths of the plan's bevel rotations (strictly
+        increasing inside ``(0, depth)``; ``bevel`` is the starting side).
+        """
+        return self.simulate(InsertionPlan(float(y0), float(theta), bevel, float(depth),
+                                           flip_depths))
 
     def simulate(
         self,
@@ -479,7 +489,8 @@ class NeedleSimulator:
         Parameters
         ----------
         plan : InsertionPlan
-            ``(y0, theta, bevel, depth)``.
+            ``(y0, theta, bevel, depth)`` and its ``flip_depths`` (bevel rotations, honoured
+            by every integrator and by the compiled run).
         frame_every : int, optional
             Keep a snapshot every this many frames (and always the last one).
         callback : callable, optional
@@ -615,17 +626,25 @@ class NeedleSimulator:
         nodes = np.unique(np.concatenate([nodes.astype(np.int64), *near]))
         return nodes[~self.mesh.fixed_nodes[nodes]]
 
-    def rigid_arc(self, theta: float, sign: int, start: np.ndarray, length: float) -> np.ndarray:
+    def rigid_arc(self, theta: float, sign: int, start: np.ndarray, length: float,
+                  flip_depths: Sequence[float] = (), s_start: float = 0.0) -> np.ndarray:
         """The rigid-tissue channel (k, 2) [m] cut from ``start`` along ``direction(theta)``.
 
         Each cut turns the channel by the deflection angle toward the bevel (``sign`` +1
-        left, -1 right) and adds one cut step, for ``length`` [m]: where a needle in
+        left, -1 right, flipped at each of ``flip_depths`` [m] when ``start`` is at insertion
+        depth ``s_start`` [m]) and adds one cut step, for ``length`` [m]: where a needle in
         undeformed tissue would go (used to pick the columns a large model computes before a
         compiled run).
         """
         needle = self.needle
         n_cuts = max(int(math.ceil(length / needle.cut_step)), 0)
-        angles = sign * needle.deflection_angle * np.arange(1, n_cuts + 1)
+        if len(flip_depths):
+            starts = s_start + needle.cut_step * np.arange(n_cuts)
+            flips = np.searchsorted(np.asarray(flip_depths, dtype=float), starts, side="right")
+            turns = np.cumsum(np.where(flips % 2 == 0, sign, -sign))
+            angles = needle.deflection_angle * turns
+        else:
+            angles = sign * needle.deflection_angle * np.arange(1, n_cuts + 1)
         q = direction(theta)
         c, s = np.cos(angles), np.sin(angles)
         steps = needle.cut_step * np.column_stack([q[0] * c + q[1] * s, q[1] * c - q[0] * s])
@@ -656,7 +675,8 @@ class _InsertionRun:
         needle = sim.needle
         self.needle = needle
         self.mesh = sim.mesh
-        self.sign = bevel_sign(plan.bevel)
+        self.sign = bevel_sign(plan.bevel)  # the starting bevel
+        self.flips = np.asarray(plan.flip_depths, dtype=np.float64).reshape(-1)
         self.h = float(sim.integrator.time_step)
         self.v = float(needle.insertion_speed)
         self.theta_d = float(needle.deflection_angle)
@@ -843,12 +863,14 @@ class _InsertionRun:
         dense = sim.dense_compliance() is not None
         reach = float(self.needle.contact_radius) + sim.corridor_margin
         if not dense:
-            arc = sim.rigid_arc(self.plan.theta, self.sign, entry, self.plan.depth - self.s_entry)
+            arc = sim.rigid_arc(self.plan.theta, self.sign, entry, self.plan.depth - self.s_entry,
+                                self.flips, self.s_entry)
             if not sim._ensure_rows(sim.corridor_nodes(arc, reach)):
                 return None
         params = self.kernel_params()
         start = KernelStart(p0=self.p0, q0=self.q0, entry=entry, entry_in=self.entry_in,
-                            s_entry=float(self.s_entry), depth=float(self.plan.depth))
+                            s_entry=float(self.s_entry), depth=float(self.plan.depth),
+                            flip_depths=np.ascontiguousarray(self.flips))
         sim.last_passes = 0
         while True:
             sim.last_passes += 1
@@ -870,7 +892,8 @@ class _InsertionRun:
             else:
                 dy, dz = self.q0
             ahead = sim.rigid_arc(math.atan2(dy, dz), self.sign, tip,
-                                  max(self.plan.depth - float(out.s[-1]), 0.0))
+                                  max(self.plan.depth - float(out.s[-1]), 0.0),
+                                  self.flips, float(out.s[-1]))
             need = np.concatenate([sim.corridor_nodes(sim.mesh.nodes[out.missing],
                                                       sim.fetch_radius),
                                    sim.corridor_nodes(ahead, reach), out.missing])
@@ -1019,8 +1042,12 @@ class _InsertionRun:
         u_background = free_u + nd.du @ F2
         u_now = u_background + nd.du[:, 2 * self.tip : 2 * self.tip + 2] @ tip_cols
         Fg = sim._deformation_gradient(x_tip, u_background)
+        # the bevel side current at the tip's depth: where it reached the channel end
+        sign = float(self.sign)
+        if self.flips.size:
+            sign = bevel_sign_at(sign, self.flips, self.depth + min(self.gap_now, 0.0))
         dX = np.array(material_cut(Fg, float(self.tip_dir_m[0]), float(self.tip_dir_m[1]),
-                                   float(self.sign), self.theta_d, float(needle.cut_step)))
+                                   sign, self.theta_d, float(needle.cut_step)))
         x_new = x_tip + dX
         code, has_stop, sy, sz = cut_segment_end(float(x_tip[0]), float(x_tip[1]),
                                                  float(dX[0]), float(dX[1]), sim.kernel_mesh)

@@ -41,7 +41,7 @@ from typing import NamedTuple
 import numba
 import numpy as np
 
-from needle_planner.core.cutting import material_cut
+from needle_planner.core.cutting import bevel_sign_at, material_cut
 from needle_planner.core.friction import is_new_shaft_node, next_slipping
 from needle_planner.core.locate import LocatorArrays, _first_crossing_kernel, locate_point
 from needle_planner.core.needle_coupling import solve_frame_forces
@@ -89,7 +89,7 @@ class KernelParams(NamedTuple):
     max_passes: int
     max_cuts: int
     check_every: int
-    sign: float  # +1 bevel left, -1 bevel right
+    sign: float  # +1 bevel left, -1 bevel right: the starting bevel (see KernelStart.flip_depths)
     with_friction: bool
 
 
@@ -102,6 +102,7 @@ class KernelStart(NamedTuple):
     entry_in: np.ndarray  # (2,) entry point nudged inside [m]
     s_entry: float  # insertion depth at the entry [m]
     depth: float  # insertion depth to reach [m]
+    flip_depths: np.ndarray  # (k,) sorted bevel-flip depths [m] (empty: fixed bevel)
 
 
 class KernelResult(NamedTuple):
@@ -775,7 +776,11 @@ def run_quasi_static(mesh, params, start, store, store_slot, n_rows):  # noqa: C
                                            store_slot, miss)
             if miss[0] >= 0:
                 break
-            dXy, dXz = material_cut(F, tip_dir_y, tip_dir_z, p.sign, p.theta_d, p.cut_step)
+            # the bevel side current at the tip's depth: where it reached the channel end
+            sgn = p.sign
+            if start.flip_depths.shape[0]:
+                sgn = bevel_sign_at(p.sign, start.flip_depths, depth + min(gap, 0.0))
+            dXy, dXz = material_cut(F, tip_dir_y, tip_dir_z, sgn, p.theta_d, p.cut_step)
             xn_y, xn_z = xt_y + dXy, xt_z + dXz
             dl = math.sqrt(dXy * dXy + dXz * dXz)
             ended, has_stop, stop_y, stop_z = cut_segment_end(xt_y, xt_z, dXy, dXz, mesh)

@@ -225,3 +225,42 @@ def draw_scene(
         ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.02, 1.0),
                   fontsize="small", frameon=False)
     return ax
+
+
+#: colour of the bevel-flip markers
+FLIP_COLOUR = "#9467bd"
+
+
+def flip_points(path: np.ndarray, s: np.ndarray, flip_depths: Any) -> np.ndarray:
+    """Points ``(k, 2)`` [m] of a path at each flip depth the insertion reached.
+
+    ``path`` ``(m, 2)`` [m] and ``s`` ``(m,)`` [m] are a simulated material path and the
+    insertion depth of each of its points (``InsertionResult.path`` / ``.s`` or a
+    ``SimulatedPath``); a flip depth beyond ``s[-1]`` (an insertion that stopped before it) has
+    no point.
+    """
+    p = np.asarray(path, dtype=np.float64).reshape(-1, 2)
+    sv = np.asarray(s, dtype=np.float64).reshape(-1)
+    flips = np.asarray(flip_depths, dtype=np.float64).reshape(-1)
+    if p.shape[0] == 0 or sv.shape[0] != p.shape[0]:
+        return np.zeros((0, 2))
+    flips = flips[(flips >= sv[0]) & (flips <= sv[-1])]
+    return np.column_stack([np.interp(flips, sv, p[:, 0]), np.interp(flips, sv, p[:, 1])])
+
+
+def draw_flips(ax: Any, path: np.ndarray, s: np.ndarray, flip_depths: Any,
+               *, label: str = "bevel flip") -> list[Any]:
+    """Mark each bevel flip on a drawn path (a diamond at the path's point at each flip depth).
+
+    See :func:`flip_points` for ``path``, ``s`` and ``flip_depths`` [m]. Each marker is
+    numbered in insertion order. Returns the legend handles (empty when no flip is on the path).
+    """
+    pts = flip_points(path, s, flip_depths)
+    if pts.shape[0] == 0:
+        return []
+    handles = ax.plot(pts[:, 0], pts[:, 1], "D", color=FLIP_COLOUR, ms=6, mec="white",
+                      mew=0.8, ls="none", label=label, zorder=5)
+    for i, (y, z) in enumerate(pts, start=1):
+        ax.annotate(str(i), (y, z), xytext=(4, 4), textcoords="offset points",
+                    fontsize="x-small", color=FLIP_COLOUR)
+    return list(handles)

@@ -6,7 +6,9 @@ import math
 
 import numpy as np
 import pytest
+from insertion_scenes import make_scene, mirror_mesh, model_simulator, rigid_changes, simulator
 
+from needle_planner.core import render
 from needle_planner.core.errors import InvalidRequestError
 from needle_planner.core.geometry import direction
 from needle_planner.core.kinematic import KinematicSimulator, radius_of_curvature
@@ -182,7 +184,7 @@ def test_flips_before_the_entry_are_bit_identical_to_the_fixed_bevel(bevel: str)
     np.testing.assert_array_equal(ks.simulate(plan).path, ref.path)
 
 
-def test_mirror_symmetry_with_flips() -> None:
+def test_kinematic_mirror_symmetry_with_flips() -> None:
     ks = kin()
     flips = FLIP_SETS["three"]
     left = ks.simulate_path(Y0, THETA, "left", DEPTH, flip_depths=flips)
@@ -274,3 +276,195 @@ def test_simulate_result_carries_the_flipped_path() -> None:
     assert res.status is InsertionStatus.COMPLETED and res.plan == plan
     np.testing.assert_array_equal(res.path, ref.path)
     assert radius_of_curvature(CUT, THETA_D) == pytest.approx(ks.radius)
+
+
+# ---------------------------------------------------------------------------------------------
+# tissue simulation with flips
+# ---------------------------------------------------------------------------------------------
+TISSUE_FLIPS = (0.015, 0.03)  # the square test scene: entry at s = 5 mm, d = 45 mm
+TISSUE_PLAN = InsertionPlan(0.0, 0.1, "left", 0.045, TISSUE_FLIPS)
+
+
+def channel(res) -> np.ndarray:
+    return res.path[res.entry_index:]
+
+
+@pytest.fixture(scope="module")
+def square_sim():
+    return simulator(make_scene())
+
+
+def stiff_changes(youngs_modulus: float) -> dict:
+    """Stiff tissue with the square scene's cut force and friction."""
+    return {"tissue__material": {"youngs_modulus": youngs_modulus, "poisson_ratio": 0.45,
+                                 "density": 1000.0}}
+
+
+@pytest.mark.parametrize("bevel", ["left", "right"])
+def test_rigid_tissue_cuts_the_kinematic_chain_exactly(bevel: str) -> None:
+    """E = 1 GPa, no cut force, no friction: the channel points are the chain's vertices."""
+    scene = make_scene(**rigid_changes())
+    plan = InsertionPlan(0.0, 0.1, bevel, 0.045, TISSUE_FLIPS)
+    res = simulator(scene).simulate(plan)
+    assert res.status is InsertionStatus.COMPLETED
+    kin_res = KinematicSimulator.from_scene(scene).simulate_path(
+        plan.y0, plan.theta, bevel, plan.depth, flip_depths=plan.flip_depths)
+    fem, ref = channel(res), kin_res.path[1:]
+    assert fem.shape[0] == ref.shape[0] > 80
+    # every vertex but the kinematic tip (which stops at s = d inside its last cut step)
+    np.testing.assert_allclose(fem[:-1], ref[:-1], rtol=0, atol=1e-12)
+    # the two flips inside the tissue are both seen: the turn changes side twice
+    chords = np.diff(fem, axis=0)
+    turn = np.diff(np.arctan2(chords[:, 0], chords[:, 1]))
+    assert int(np.count_nonzero(np.diff(np.sign(turn)))) == 2
+
+
+def test_stiff_tissue_approaches_the_kinematic_chain_as_one_over_e() -> None:
+    """With cut force and friction the channel departs from the chain by ~ 1 / E.
+
+    Measured (square scene, plan ``TISSUE_PLAN``): the largest vertex departure is 6.30e-7 m
+    at E = 1e8 Pa, 6.28e-6 m at 1e7 Pa and 6.14e-5 m at 1e6 Pa (5.5e-4 m at 1e5 Pa): linear
+    in 1 / E. The bound is the measured constant at 1e8 Pa plus 10 %.
+    """
+    departures = []
+    moduli = (1.0e8, 1.0e7, 1.0e6)
+    for E in moduli:
+        scene = make_scene(**stiff_changes(E))
+        res = simulator(scene).simulate(TISSUE_PLAN)
+        assert res.status is InsertionStatus.COMPLETED
+        ref = KinematicSimulator.from_scene(scene).simulate_path(
+            TISSUE_PLAN.y0, TISSUE_PLAN.theta, "left", TISSUE_PLAN.depth,
+            flip_depths=TISSUE_FLIPS).path[1:]
+        fem = channel(res)
+        n = min(fem.shape[0], ref.shape[0]) - 1
+        departures.append(float(np.max(np.hypot(*(fem[:n] - ref[:n]).T))))
+    for E, dep in zip(moduli, departures, strict=True):
+        assert dep < 1.1 * 6.3e-7 * (1.0e8 / E)
+    ratios = np.array(departures[1:]) / np.array(departures[:-1])
+    np.testing.assert_allclose(ratios, 10.0, rtol=0.05)
+
+
+def test_tissue_mirror_symmetry_with_flips() -> None:
+    """Left start with flips at f == mirror image of the right start with flips at f."""
+    scene = make_scene(needle__cut_force=0.1)
+    mesh = mirror_mesh(scene, 2 * 0.03 / 21)
+    sim = model_simulator(scene, mesh)
+    flips = (0.012, 0.025)
+    left = sim.simulate(InsertionPlan(0.0, 0.0, "left", 0.04, flips))
+    right = sim.simulate(InsertionPlan(0.0, 0.0, "right", 0.04, flips))
+    assert left.status is InsertionStatus.COMPLETED and right.status is InsertionStatus.COMPLETED
+    assert left.path.shape == right.path.shape
+    assert np.max(np.abs(left.path[:, 0])) > 2e-4  # the S-curve does leave the axis
+    np.testing.assert_allclose(left.path, right.path * np.array([-1.0, 1.0]), rtol=0, atol=1e-12)
+    assert left.max_displacement == pytest.approx(right.max_displacement, rel=1e-9)
+    # and the flipped path is not the fixed-bevel one
+    fixed = sim.simulate(InsertionPlan(0.0, 0.0, "left", 0.04))
+    assert np.hypot(*(fixed.tip_material - left.tip_material)) > 1e-3
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+def test_flips_outside_the_tissue_are_bit_identical_to_the_fixed_bevel(square_sim, compiled):
+    """The flip code path with no flip in the tissue gives today's result bit for bit."""
+    sim = square_sim
+    sim.use_compiled = compiled
+    try:
+        ref = sim.simulate(InsertionPlan(0.001, 0.1, "left", 0.03))
+        other = sim.simulate(InsertionPlan(0.001, 0.1, "right", 0.03))
+        two = sim.simulate(InsertionPlan(0.001, 0.1, "left", 0.03, (1e-3, 2e-3)))
+        one = sim.simulate(InsertionPlan(0.001, 0.1, "left", 0.03, (1e-3,)))
+        empty = sim.simulate_path(0.001, 0.1, "left", 0.03, flip_depths=())
+    finally:
+        sim.use_compiled = True
+    for a, b in ((two, ref), (one, other), (empty, ref)):
+        assert a.status is b.status and a.cuts == b.cuts
+        np.testing.assert_array_equal(a.path, b.path)
+        np.testing.assert_array_equal(a.s, b.s)
+        np.testing.assert_array_equal(a.displacement, b.displacement)
+        np.testing.assert_array_equal(a.tip_force, b.tip_force)
+
+
+FLIP_CASES = {
+    "default friction": ({}, InsertionPlan(0.0, 0.1, "left", 0.045, (0.015, 0.03))),
+    "frictionless": ({"needle__slip_force": 0.0, "needle__kinetic_friction": 0.0},
+                     InsertionPlan(0.002, -0.2, "right", 0.045, (0.0101, 0.02, 0.0433))),
+    "soft, three flips": ({"tissue__material": {"youngs_modulus": 1.0e4, "poisson_ratio": 0.45,
+                                                 "density": 1000.0}},
+                          InsertionPlan(-0.003, 0.2, "right", 0.045, (0.012, 0.024, 0.036))),
+}
+
+
+@pytest.mark.parametrize("large_model", [False, True])
+@pytest.mark.parametrize("name", list(FLIP_CASES))
+def test_compiled_and_interpreted_runs_agree_with_flips(name, large_model):
+    changes, plan = FLIP_CASES[name]
+    sim = simulator(make_scene(**changes))
+    if large_model:
+        sim.dense_max_dofs = 10  # columns on demand along the chained corridor
+    fast = sim.simulate(plan)
+    assert (sim.dense_compliance() is None) == large_model
+    sim.use_compiled = False
+    ref = sim.simulate(plan)
+    assert fast.status is ref.status is InsertionStatus.COMPLETED, (fast.message, ref.message)
+    assert fast.cuts == ref.cuts and fast.steps == ref.steps
+    np.testing.assert_allclose(fast.path, ref.path, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(fast.s, ref.s, rtol=0, atol=1e-12)
+    scale = max(float(np.abs(ref.displacement).max()), 1e-12)
+    np.testing.assert_allclose(fast.displacement, ref.displacement, rtol=0, atol=1e-9 * scale)
+    np.testing.assert_allclose(fast.tip_force, ref.tip_force, rtol=1e-9, atol=1e-12)
+    # the flips do act: the fixed-bevel insertion ends elsewhere
+    fixed = sim.simulate(InsertionPlan(plan.y0, plan.theta, plan.bevel, plan.depth))
+    assert np.hypot(*(fixed.tip_material - fast.tip_material)) > 5e-4
+
+
+def test_dynamic_integrator_honours_flips():
+    """The implicit (interpreted) run follows the flips as the quasi-static one does."""
+    scene = make_scene(needle__insertion_speed=0.01, needle__time_step=0.05,
+                       mesh={"kind": "triangle", "max_element_area": 1.6e-5, "min_angle": 28.0},
+                       simulation={"integrator": "quasi_static", "rayleigh_alpha": 50.0})
+    plan = InsertionPlan(0.0, 0.0, "left", 0.03, (0.015,))
+    qs = simulator(scene).simulate(plan)
+    im = simulator(scene, integrator="implicit").simulate(plan)
+    fixed = simulator(scene, integrator="implicit").simulate(
+        InsertionPlan(0.0, 0.0, "left", 0.03))
+    for res in (qs, im, fixed):
+        assert res.status is InsertionStatus.COMPLETED
+    assert np.hypot(*(fixed.tip_material - im.tip_material)) > 5e-4
+    assert np.hypot(*(qs.tip_material - im.tip_material)) < 1e-5
+
+
+def test_simulate_path_takes_flip_depths_and_refuses_bad_ones(square_sim):
+    res = square_sim.simulate_path(0.0, 0.1, "left", 0.045, flip_depths=TISSUE_FLIPS)
+    assert res.plan == TISSUE_PLAN
+    for bad, key in (((0.03, 0.015), "plan.flip_depths[1]"), ((0.05,), "plan.flip_depths[0]"),
+                     ((float("nan"),), "plan.flip_depths[0]")):
+        with pytest.raises(InvalidRequestError) as err:
+            square_sim.simulate_path(0.0, 0.1, "left", 0.045, flip_depths=bad)
+        assert key in str(err.value)
+
+
+# ---------------------------------------------------------------------------------------------
+# the PNG marks each flip
+# ---------------------------------------------------------------------------------------------
+def test_flip_markers_sit_on_the_path_at_each_flip_depth(tmp_path) -> None:
+    flips = FLIP_SETS["three"]
+    res = kin().simulate_path(Y0, THETA, "left", DEPTH, flip_depths=flips)
+    pts = render.flip_points(res.path, res.s, flips)
+    assert pts.shape == (3, 2)
+    # a chord-interior point at depth f: the chain at f, found from the closed form
+    verts, _, _ = closed_form_chain(ENTRY, S_ENTRY, THETA, 1, flips, DEPTH, CUT, THETA_D)
+    for f, p in zip(flips, pts, strict=True):
+        j = int((f - S_ENTRY) // CUT)
+        frac = (f - S_ENTRY - j * CUT) / CUT
+        np.testing.assert_allclose(p, verts[j] + frac * (verts[j + 1] - verts[j]), atol=1e-13)
+    # a stopped insertion marks only the flips it reached
+    assert render.flip_points(res.path[:50], res.s[:50], flips).shape == (0, 2)
+    assert render.flip_points(res.path[:100], res.s[:100], flips).shape == (1, 2)
+    fig, ax = render.new_figure()
+    ax.plot(res.path[:, 0], res.path[:, 1], "-")
+    handles = render.draw_flips(ax, res.path, res.s, flips)
+    assert len(handles) == 1
+    np.testing.assert_allclose(np.column_stack(handles[0].get_data()), pts)
+    assert [t.get_text() for t in ax.texts] == ["1", "2", "3"]
+    assert render.draw_flips(ax, res.path, res.s, ()) == []
+    out = render.save_figure(fig, tmp_path / "flips.png")
+    assert out.stat().st_size > 1000
