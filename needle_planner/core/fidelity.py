@@ -614,17 +614,19 @@ class LevelLadder:
         return sim
 
     def simulate(self, level: str | FidelityLevel, plan: InsertionPlan) -> Any:
-        """The plan simulated at a level (cached per level and plan)."""
+        """The plan simulated at a level (cached per level and plan, bevel flips included)."""
         name = level.name if isinstance(level, FidelityLevel) else level
-        key = (name, plan.y0, plan.theta, plan.bevel, plan.d)
+        key = (name, plan.y0, plan.theta, plan.bevel, plan.d, plan.flip_depths)
         hit = self._runs.get(key)
         if hit is None:
             if len(self._runs) > 64:
                 self._runs.clear()
             self.simulations += 1
             index = ladder_index(level)
+            sim = self.simulator(level)
+            flips = {"flip_depths": plan.flip_depths} if plan.flip_depths else {}
             t0 = time.perf_counter()
-            hit = self.simulator(level).simulate_path(plan.y0, plan.theta, plan.bevel, plan.d)
+            hit = sim.simulate_path(plan.y0, plan.theta, plan.bevel, plan.d, **flips)
             self.first_s.setdefault(index, time.perf_counter() - t0)
             self._runs[key] = hit
         return hit

@@ -263,5 +263,10 @@ class PathSimulator(Protocol):
     """
 
     def simulate_path(self, y0: float, theta: float, bevel: str, depth: float) -> Any:
-        """Simulate ``(y0, theta, bevel)`` to ``depth`` [m]; ``.path``, ``.s``, ``.status``."""
+        """Simulate ``(y0, theta, bevel)`` to ``depth`` [m]; ``.path``, ``.s``, ``.status``.
+
+        A simulator that models bevel rotation also takes ``flip_depths=`` (the
+        :attr:`InsertionPlan.flip_depths` of the plan; both of the core's simulators do) and
+        refuses a flip list it cannot honour with :class:`InvalidRequestError`.
+        """
         ...

@@ -221,3 +221,17 @@ def test_default_scene_plan_holds_at_a_finer_discretization() -> None:
     assert res.feasible and res.verified_fidelity in fidelity.TISSUE_LADDER
     check = finer_tip(scene, res.verified_fidelity, res.plan)
     assert float(np.hypot(*(check - res.path[-1]))) <= res.tip_error_bound
+
+
+def test_level_ladder_simulates_a_plan_with_its_bevel_flips() -> None:
+    """The ladder's cache tells a flipped plan from the same plan without flips."""
+    ladder = fidelity.LevelLadder(small_scene())
+    plain = InsertionPlan(0.0, 0.0, "left", 0.045)
+    flipped = InsertionPlan(0.0, 0.0, "left", 0.045, (0.025,))
+    a = np.asarray(ladder.simulate("fast", plain).path[-1])
+    b = np.asarray(ladder.simulate("fast", flipped).path[-1])
+    direct = fidelity.level_simulator(small_scene(), "fast").simulate_path(
+        0.0, 0.0, "left", 0.045, flip_depths=(0.025,))
+    np.testing.assert_array_equal(b, np.asarray(direct.path[-1]))
+    assert np.hypot(*(a - b)) > 1e-3  # a flip 20 mm before the tip bends it the other way
+    assert ladder.simulations == 2
