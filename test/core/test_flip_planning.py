@@ -8,6 +8,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from needle_planner.core import fidelity
 from needle_planner.core.errors import InvalidRequestError
 from needle_planner.core.kinematic import KinematicSimulator
 from needle_planner.core.penalty import ObstacleSet, path_first_within
@@ -19,8 +20,15 @@ from needle_planner.core.planning import (
     validate_problem,
 )
 from needle_planner.core.planning.flips import FlipBound
-from needle_planner.core.scene import InsertionLimits, default_scene_path, load_scene
+from needle_planner.core.scene import (
+    InsertionLimits,
+    default_scene_path,
+    load_scene,
+    scene_from_dict,
+    scene_to_dict,
+)
 
+SQUARE_SCENE = default_scene_path().parent / "square_three_fixed_sides.yaml"
 BOX = np.array([[-0.05, 0.0], [0.05, 0.0], [0.05, 0.1], [-0.05, 0.1]])
 CUT = 5e-4
 RADIUS = 0.05  # [m]: the peers' needle
@@ -237,3 +245,48 @@ def test_a_tiny_budget_returns_a_verified_plan() -> None:
     res = plan(pr)
     assert res.status is PlanStatus.TIMEOUT
     assert res.plan is not None and math.isfinite(res.tip_error)
+
+
+def s_curve_scene():
+    """The S-curve problem as a scene of soft tissue (the square scene's material, R = 50 mm)."""
+    d = scene_to_dict(load_scene(SQUARE_SCENE))
+    d["name"] = "s_curve"
+    d["tissue"]["boundary"] = BOX.tolist()
+    d["tissue"]["fixed_edges"] = [1, 2, 3]
+    d["mesh"] = {"kind": "triangle", "max_element_area": 2.0e-5, "min_angle": 28.0,
+                 "max_nodes": 200000, "diagonal": "alternate"}
+    needle = {k: v for k, v in d["needle"].items() if k != "deflection_angle"}
+    d["needle"] = {**needle, "cut_step": CUT, "curvature": 1.0 / RADIUS}
+    d["insertion"] = {"z0": LIMITS.z0, "y_min": LIMITS.y_min, "y_max": LIMITS.y_max,
+                      "theta_min": LIMITS.theta_min, "theta_max": LIMITS.theta_max,
+                      "d_max": LIMITS.d_max}
+    d["obstacles"] = [o.tolist() for o in S_CURVE]
+    d["target"] = TARGET.tolist()
+    d["tolerances"] = {"target": 1e-3, "clearance": 1e-3}
+    return scene_from_dict(d, source="s_curve")
+
+
+def test_flip_plan_verified_on_the_tissue_simulation_with_its_flips() -> None:
+    """At a tissue fidelity the flip plan is verified on the deforming tissue with its flips.
+
+    Every simulation of the verification carries the flips (its error bound too):
+    re-simulating the returned plan at the verified level reproduces the reported tip error.
+    """
+    scene = s_curve_scene()
+    planner = ScenePlanner.from_scene(scene, "fast")
+    zero = planner.plan()
+    assert not zero.feasible
+    res = planner.plan(max_bevel_flips=2)
+    p = res.plan
+    assert p.flips >= 1
+    p.validate()
+    assert res.verified_fidelity in fidelity.TISSUE_LADDER
+    sim = fidelity.level_simulator(scene, res.verified_fidelity)
+    again = sim.simulate_path(p.y0, p.theta, p.bevel, p.d, flip_depths=p.flip_depths)
+    assert float(np.hypot(*(np.asarray(again.path)[-1] - TARGET))) == pytest.approx(
+        res.tip_error, abs=1e-12)
+    if res.feasible:
+        assert res.tip_error + res.tip_error_bound <= 1e-3
+        assert res.min_clearance - res.clearance_bound >= 1e-3
+    else:  # the verdict names what failed, never an unverified success
+        assert res.status is PlanStatus.INFEASIBLE and res.violated

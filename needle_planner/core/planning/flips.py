@@ -52,12 +52,12 @@ from needle_planner.core.planning.verify import Verification, check_corners, ver
 #: depth between two possible flips of the lattice [m] (rounded to whole cut steps)
 FLIP_STEP = 2.5e-3
 #: lattice cell size in position [m] and heading [rad] (states of one cell are merged)
-POSITION_BIN = 0.5e-3
+POSITION_BIN = 0.25e-3
 HEADING_BIN = math.radians(0.25)
 #: raster step [m] of the obstacle clearance the lattice checks its chords against
 CLEARANCE_RASTER = 0.5e-3
 #: most lattice states kept per step (the lowest lower bounds)
-BEAM = 3000
+BEAM = 4000
 #: starts of the lattice per bevel (locations x angles)
 START_Y = 41
 START_THETA = 41
@@ -352,20 +352,27 @@ def _merge(tip: np.ndarray, phi: np.ndarray, sign: np.ndarray, n: np.ndarray, s:
     factor = 1.0
     while rest.size > BEAM - half and factor < 64.0:
         factor *= 2.0
-        rest = rest[_cells_best(tip[rest], phi[rest], sign[rest], n[rest], s[rest], factor)]
+        rest = rest[_cells_best(tip[rest], phi[rest], sign[rest], n[rest], s[rest], factor,
+                                per_flip_count=True)]
     if rest.size > BEAM - half:
         rest = rest[np.argpartition(lower[rest], BEAM - half)[:BEAM - half]]
     return idx[np.concatenate([near, rest])]
 
 
 def _cells_best(tip: np.ndarray, phi: np.ndarray, sign: np.ndarray, n: np.ndarray,
-                s: np.ndarray, factor: float) -> np.ndarray:
-    """Per cell (bins times ``factor``) and side: states shallower than all with fewer flips."""
+                s: np.ndarray, factor: float, per_flip_count: bool = False) -> np.ndarray:
+    """Per cell (bins times ``factor``) and side: states shallower than all with fewer flips.
+
+    With ``per_flip_count`` the flip count is part of the cell (the shallowest state of each
+    count is kept: a coarse cell holds states too different for one to dominate another).
+    """
     iy = np.floor(tip[:, 0] / (POSITION_BIN * factor)).astype(np.int64)
     iz = np.floor(tip[:, 1] / (POSITION_BIN * factor)).astype(np.int64)
     ip = np.floor(phi / (HEADING_BIN * factor)).astype(np.int64)
     iy, iz, ip = iy - iy.min(), iz - iz.min(), ip - ip.min()
     key = ((iy * (iz.max() + 1) + iz) * (ip.max() + 1) + ip) * 2 + (sign > 0)
+    if per_flip_count:
+        key = key * (int(n.max()) + 1) + n
     _, group = np.unique(key, return_inverse=True)
     order = np.lexsort((s, n, group))
     g, sv = group[order], s[order]
