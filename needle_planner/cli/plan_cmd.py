@@ -254,7 +254,8 @@ def write_png(
 
     The tissue is drawn deformed by the best plan when the simulator is the tissue simulation
     (the plan is simulated once more for its displacement field and world-frame needle);
-    every bevel's verified path is drawn in the material frame (dotted when infeasible).
+    every bevel's verified path is drawn in the material frame (dotted when infeasible), with
+    a numbered marker at each bevel flip (``render.draw_flips``).
     """
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
@@ -283,6 +284,8 @@ def write_png(
         handles += ax.plot(v.path[:, 0], v.path[:, 1], "-" if v.feasible else ":",
                            color=BEVEL_COLORS[b], lw=1.4,
                            label=f"{b} bevel plan, d = {v.plan.d * 1e3:.1f} mm{note}")
+        handles += render.draw_flips(ax, v.path, v.s, v.plan.flip_depths,
+                                     label=f"bevel flips of the {b} plan")
     handles.append(Patch(facecolor=render.OBSTACLE_COLOUR, alpha=0.35,
                          edgecolor=render.OBSTACLE_COLOUR, label="obstacles"))
     handles.append(Line2D([], [], color=render.INSERTION_COLOUR, lw=4.0,

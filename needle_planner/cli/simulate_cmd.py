@@ -86,8 +86,12 @@ def result_to_dict(result: InsertionResult, sim: Any) -> dict[str, Any]:
 
 
 def draw_insertion(ax, scene, sim: Any, displacement: np.ndarray,
-                   needle_world: np.ndarray, path: np.ndarray | None = None) -> None:
-    """Deformed mesh (the tissue alone for the kinematic model), needle and material path."""
+                   needle_world: np.ndarray, path: np.ndarray | None = None,
+                   s: np.ndarray | None = None, flip_depths: Any = ()) -> None:
+    """Deformed mesh (the tissue alone for the kinematic model), needle and material path.
+
+    With the path's depths ``s`` [m], each of ``flip_depths`` [m] is marked on the path.
+    """
     mesh = getattr(sim, "mesh", None)
     render.draw_scene(ax, scene, mesh=None)
     if mesh is not None:
@@ -97,6 +101,8 @@ def draw_insertion(ax, scene, sim: Any, displacement: np.ndarray,
     if path is not None:
         ax.plot(path[:, 0], path[:, 1], "--", color="tab:orange", lw=1.0,
                 label="cut path (material frame)")
+        if s is not None:
+            render.draw_flips(ax, path, s, flip_depths)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -160,8 +166,9 @@ def run(args: argparse.Namespace) -> int:
                   f"{e['observed_order']}")
     if args.png:
         fig, ax = render.new_figure()
+        k = max(result.entry_index, 0)
         draw_insertion(ax, scene, sim, result.displacement, result.needle_world,
-                       result.path[max(result.entry_index, 0):])
+                       result.path[k:], result.s[k:], plan.flip_depths)
         ax.set_title(f"{scene.name}: {plan.bevel} bevel, y0 = {plan.y0 * 1e3:.1f} mm, "
                      f"theta = {math.degrees(plan.theta):.1f} deg, d = {plan.depth * 1e3:.1f} mm"
                      f" ({result.status})", fontsize=9)

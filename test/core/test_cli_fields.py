@@ -16,6 +16,7 @@ from test_uncertainty_scenes import box_scene
 
 from needle_planner.analysis import uncertainty
 from needle_planner.cli.main import main
+from needle_planner.core import fidelity
 from needle_planner.core.kinematic import KinematicSimulator
 from needle_planner.core.paths import InsertionPlan
 from needle_planner.core.planning import ScenePlanner
@@ -80,6 +81,21 @@ def test_simulate_flip_at_is_the_cores_chain_of_arcs(capsys) -> None:
     np.testing.assert_allclose(flipped["tip"], core.tip_material, rtol=0, atol=1e-15)
     # an S-curve ends nearer the straight line than one arc: |dy| shrinks
     assert abs(flipped["tip"][0] - 0.05 * math.sin(0.1)) < abs(straight["tip"][0])
+
+
+def test_simulate_flip_at_on_the_tissue_is_the_cores(capsys, tmp_path) -> None:
+    png = tmp_path / "flips.png"
+    code = main(["simulate", SCENE, *PLAN, "--fidelity", "fast", "--json", "--png", str(png),
+                 "--flip-at", "0.02", "0.035"])
+    out = json.loads(capsys.readouterr().out)
+    assert code == 0 and out["plan"]["flip_depths"] == [0.02, 0.035]
+    _, sim = fidelity.resolve(load_scene(SCENE), "fast")
+    plan = InsertionPlan(0.0, 0.1, "right", 0.05, (0.02, 0.035))
+    core = sim.simulate(plan)
+    np.testing.assert_allclose(out["tip"], core.tip_material, rtol=0, atol=1e-15)
+    fixed = sim.simulate(InsertionPlan(0.0, 0.1, "right", 0.05))
+    assert np.hypot(*(core.tip_material - fixed.tip_material)) > 1e-3  # the flips were made
+    assert png.stat().st_size > 0
 
 
 @pytest.mark.parametrize(("flips", "key", "reason"), [
