@@ -23,7 +23,7 @@ from needle_planner_msgs.msg import InsertionPlan as PlanMsg
 from needle_planner_msgs.srv import ExecutePlan, PlanInsertion
 from rclpy.action import ActionClient
 from rclpy.serialization import deserialize_message, serialize_message
-from visualization_msgs.msg import Marker
+from visualization_msgs.msg import Marker, MarkerArray
 
 from conftest import SMALL_SCENE, wait_for_service
 from needle_planner.analysis import uncertainty
@@ -325,7 +325,7 @@ def test_node_robust_request_on_a_deterministic_scene(planner, call):
 @pytest.fixture(scope="module")
 def simulation(start_node, ros):
     node = start_node("simulation_node", name="fields_sim", scene_file=SMALL_SCENE,
-                      fidelity="kinematic", plan_topic="''", time_scale=100.0)
+                      fidelity="kinematic", plan_topic="''", time_scale=1.0)
     client = ros.create_client(ExecutePlan, "/fields_sim/execute_plan")
     wait_for_service(client, node)
     yield client
@@ -345,6 +345,34 @@ def test_simulation_node_refuses_a_bad_flip_list_and_plays_a_good_one(simulation
     np.testing.assert_allclose(conv.point_to_yz(res.tip), core.tip_world, rtol=0, atol=1e-12)
     unflipped = KinematicSimulator.from_scene(SCENE).simulate(replace(plan, flip_depths=()))
     assert np.hypot(*(core.tip_world - unflipped.tip_world)) > 1e-3  # the flips were played
+
+
+def test_rviz_bevel_arrow_follows_the_flips(simulation, call, ros, spin):
+    arrays = []
+    sub = ros.create_subscription(MarkerArray, "/fields_sim/markers", arrays.append, 100)
+    plan = InsertionPlan(0.0, 0.05, "left", 0.04, (0.015, 0.03))
+    res = call(simulation, ExecutePlan.Request(plan=conv.plan_to_msg(plan)), 120.0)
+    assert res.status == ExecutePlan.Response.SUCCESS, res.message
+    end = time.monotonic() + 3.0
+    while time.monotonic() < end:
+        spin.executor.spin_once(timeout_sec=0.05)
+    ros.destroy_subscription(sub)
+    colours = []
+    for array in arrays:
+        by_ns = {m.ns: m for m in array.markers}
+        if "bevel" not in by_ns:
+            continue
+        arrow, needle = by_ns["bevel"], by_ns["needle"]
+        a = np.array([[p.y, p.z] for p in arrow.points])
+        n = np.array([[p.y, p.z] for p in needle.points[-2:]])
+        tangent = (n[1] - n[0]) / np.hypot(*(n[1] - n[0]))
+        assert abs((a[1] - a[0]) @ tangent) < 1e-9  # a normal at the tip
+        colours.append((arrow.color.r, arrow.color.g, arrow.color.b, arrow.color.a))
+    left, right = (pytest.approx(mk.BEVEL_COLORS[b], abs=1e-6) for b in ("left", "right"))
+    assert len(colours) >= 3, f"{len(arrays)} arrays"
+    assert all(c == left or c == right for c in colours)
+    assert colours[-1] == left  # bevel_at(d): left again after two flips
+    assert any(c == right for c in colours)  # the middle segment, 15 mm (~9 frames)
 
 
 @pytest.fixture(scope="module")
