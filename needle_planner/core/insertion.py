@@ -63,7 +63,7 @@ import numpy as np
 import scipy.spatial
 
 from needle_planner.core.cutting import bevel_sign_at, cut_threshold, material_cut
-from needle_planner.core.fem import TissueModel
+from needle_planner.core.fem import shape_gradients, tissue_model
 from needle_planner.core.friction import FrictionState, is_new_shaft_node, update_friction_states
 from needle_planner.core.geometry import bevel_sign, direction, ray_polygon_entry
 from needle_planner.core.insertion_fast import (
@@ -72,8 +72,8 @@ from needle_planner.core.insertion_fast import (
     KernelMesh,
     KernelParams,
     KernelStart,
+    check_field,
     cut_segment_end,
-    divergence_reason,
     embed_channel_point,
     embed_force_point,
     field_deformation_gradient,
@@ -245,9 +245,14 @@ class _NeedleNodes:
 class NeedleSimulator:
     """Simulate bevel-tip needle insertions in one tissue model (mesh and model built once).
 
+    The needle's points are embedded in the model's elements: with CST through the barycentric
+    coordinates of the point in its triangle, with P2 (``model.element == "p2"``) through the
+    six quadratic shape functions at those coordinates (the triangle's sides are straight, so
+    point location is the same); the needle forces are spread with the same weights.
+
     Parameters
     ----------
-    model : needle_planner.core.fem.TissueModel
+    model : needle_planner.core.fem.TissueModel or P2TissueModel
         Linear-elastic tissue model (its ``mesh`` is the material frame).
     needle : needle_planner.core.scene.NeedleParams
         Needle model N.
@@ -288,26 +293,44 @@ class NeedleSimulator:
         #: reaches a node outside the corridor
         self.fetch_radius = 3.0e-3
         self._dynamic = integrator.kind != "quasi_static"
-        self._store_slot = np.full(self.mesh.n_nodes, -1, dtype=np.int64)
+        #: the element (``"cst"`` or ``"p2"``) and its FE nodes: the nodes carrying the
+        #: displacement (corner nodes first, with the mesh's indices), their connectivity
+        #: (m, 3) or (m, 6) and which do not move
+        self.element = str(getattr(model, "element", "cst"))
+        if self.element == "p2":
+            self.fe_nodes = model.quadratic.nodes
+            self.fe_elements = model.quadratic.elements
+            fixed = np.zeros(model.n_dofs, dtype=bool)
+            fixed[model.fixed_dofs] = True
+            self.fe_fixed = fixed[0::2] & fixed[1::2]
+            grad = shape_gradients(self.mesh.nodes, self.mesh.elements)[0]
+        else:
+            self.fe_nodes = self.mesh.nodes
+            self.fe_elements = self.mesh.elements
+            self.fe_fixed = self.mesh.fixed_nodes
+            grad = model.grad
+        self.n_fe_nodes = int(self.fe_nodes.shape[0])
+        self.n_dofs = 2 * self.n_fe_nodes
+        self._store_slot = np.full(self.n_fe_nodes, -1, dtype=np.int64)
         self._store_used = 0
-        self._store_du = np.zeros((0, self.mesh.n_dofs, 2))
-        self._store_dv = np.zeros((0, self.mesh.n_dofs, 2))
+        self._store_du = np.zeros((0, self.n_dofs, 2))
+        self._store_dv = np.zeros((0, self.n_dofs, 2))
         self._node_tree: scipy.spatial.cKDTree | None = None
         # the compiled run's column store of a large model: columns restricted to the rows of
         # the nodes that have one (see :mod:`.insertion_fast`)
-        self._cslot = np.full(self.mesh.n_nodes, -1, dtype=np.int64)
+        self._cslot = np.full(self.n_fe_nodes, -1, dtype=np.int64)
         self._cnodes = np.zeros(0, dtype=np.int64)
         self._cstore = np.zeros((0, 0, 2))
-        self._all_rows = np.arange(self.mesh.n_nodes, dtype=np.int64)
+        self._all_rows = np.arange(self.n_fe_nodes, dtype=np.int64)
         lo, hi = self.mesh.nodes.min(axis=0), self.mesh.nodes.max(axis=0)
         self.scale = float(np.hypot(*(hi - lo)))
         loc = self.locator
         self.kernel_mesh = KernelMesh(
-            nodes=np.ascontiguousarray(self.mesh.nodes, dtype=np.float64),
+            nodes=np.ascontiguousarray(self.fe_nodes, dtype=np.float64),
             elements=np.ascontiguousarray(self.mesh.elements, dtype=np.int64),
             rigid=np.ascontiguousarray(self.mesh.rigid_elements, dtype=np.bool_),
-            fixed_nodes=np.ascontiguousarray(self.mesh.fixed_nodes, dtype=np.bool_),
-            grad=np.ascontiguousarray(model.grad, dtype=np.float64),
+            fixed_nodes=np.ascontiguousarray(self.fe_fixed, dtype=np.bool_),
+            grad=np.ascontiguousarray(grad, dtype=np.float64),
             loc=loc.arrays(),
             bnd_a=loc._ba,
             bnd_e=loc._be,
@@ -315,6 +338,8 @@ class NeedleSimulator:
             scale=float(loc._scale),
             disk_offsets=_DISK_OFFSETS,
             disk_weights=_DISK_WEIGHTS,
+            fe_elements=np.ascontiguousarray(self.fe_elements, dtype=np.int64),
+            order=2 if self.element == "p2" else 1,
         )
         #: number of compiled passes of the last compiled run (1 unless columns were missing)
         self.last_passes = 0
@@ -323,6 +348,9 @@ class NeedleSimulator:
     @classmethod
     def from_scene(cls, scene, *, integrator: str | None = None, mesh=None, needle=None):
         """Mesh the scene, build its tissue model and integrator, and wrap them.
+
+        The model's element is ``scene.mesh.element`` (``"cst"`` or ``"p2"``,
+        :func:`.fem.tissue_model`).
 
         Parameters
         ----------
@@ -337,8 +365,9 @@ class NeedleSimulator:
         """
         mesh = build_mesh(scene) if mesh is None else mesh
         sim = scene.simulation
-        model = TissueModel.from_mesh(
+        model = tissue_model(
             mesh,
+            getattr(scene.mesh, "element", "cst"),
             scene.tissue.plane,
             scene.tissue.thickness,
             rayleigh_alpha=sim.rayleigh_alpha,
@@ -362,7 +391,7 @@ class NeedleSimulator:
         See :func:`.insertion_fast.embed_force_point`; None if no disk sample carries force.
         """
         radius = float(self.needle.contact_radius) if spread else 0.0
-        width = 3 * (len(_DISK_WEIGHTS) if radius > 0 else 1)
+        width = self.fe_elements.shape[1] * (len(_DISK_WEIGHTS) if radius > 0 else 1)
         idx = np.zeros(width, dtype=np.int64)
         w = np.zeros(width)
         if not embed_force_point(float(point[0]), float(point[1]), self.kernel_mesh, radius,
@@ -377,7 +406,7 @@ class NeedleSimulator:
         the integrator's factorization in batches. When the store would exceed
         ``response_cache_bytes`` it starts afresh (with at least ``nodes``).
         """
-        n2 = self.mesh.n_dofs
+        n2 = self.n_dofs
         missing = nodes[self._store_slot[nodes] < 0]
         if missing.size == 0:
             return
@@ -424,10 +453,10 @@ class NeedleSimulator:
         planner's many insertions through the same region reuse them. For the quasi-static
         integrator ``dv = du / h``.
         """
-        n2 = self.mesh.n_dofs
+        n2 = self.n_dofs
         nodes, inverse = np.unique(idx, return_inverse=True)
         weights = np.bincount(inverse, weights=w, minlength=len(nodes))
-        keep = ~self.mesh.fixed_nodes[nodes] & (weights != 0)
+        keep = ~self.fe_fixed[nodes] & (weights != 0)
         nodes, weights = nodes[keep], weights[keep]
         if nodes.size == 0:
             return np.zeros((n2, 2)), np.zeros((n2, 2))
@@ -527,6 +556,14 @@ class NeedleSimulator:
             self.simulate(InsertionPlan(y0, 0.0, "left", s_entry + 3 * advance))
         return time.perf_counter() - t0
 
+    def nodal_displacement(self, u: np.ndarray) -> np.ndarray:
+        """The displacement (2n,) [m] of the mesh's nodes in a full field ``u`` (2N,).
+
+        The identity for CST; for P2 the corner nodes' part (they come first), which is what
+        :class:`.paths.InsertionResult` reports (``max_displacement`` counts every node).
+        """
+        return u if self.element == "cst" else u[: self.mesh.n_dofs]
+
     def response_store_bytes(self) -> int:
         """Bytes held in cached tissue responses (per-node column stores)."""
         return int(self._store_du.nbytes + self._store_dv.nbytes + self._cstore.nbytes)
@@ -541,7 +578,7 @@ class NeedleSimulator:
         ``nodes`` alone do not fit.
         """
         nodes = np.unique(np.asarray(nodes, dtype=np.int64))
-        new = nodes[(self._cslot[nodes] < 0) & ~self.mesh.fixed_nodes[nodes]]
+        new = nodes[(self._cslot[nodes] < 0) & ~self.fe_fixed[nodes]]
         if new.size == 0:
             return True
         m0 = self._cnodes.size
@@ -549,7 +586,7 @@ class NeedleSimulator:
         if m1 * 2 * m1 * 2 * 8 > self.response_cache_bytes:
             self._cslot[:] = -1
             self._cnodes = np.zeros(0, dtype=np.int64)
-            new = nodes[~self.mesh.fixed_nodes[nodes]]
+            new = nodes[~self.fe_fixed[nodes]]
             m0, m1 = 0, new.size
             if m1 * 2 * m1 * 2 * 8 > self.response_cache_bytes:
                 return False
@@ -565,7 +602,7 @@ class NeedleSimulator:
         dofs = np.empty(2 * m1, dtype=np.int64)
         dofs[0::2] = 2 * self._cnodes
         dofs[1::2] = 2 * self._cnodes + 1
-        n2 = self.mesh.n_dofs
+        n2 = self.n_dofs
         batch = 8
         for b0 in range(0, new.size, batch):
             part = new[b0 : b0 + batch]
@@ -590,13 +627,13 @@ class NeedleSimulator:
         multi-right-hand-side solve, it becomes the column store (row ``i`` is node ``i``).
         Larger models compute columns on demand (:meth:`_ensure_columns`).
         """
-        if self._dynamic or self.mesh.n_dofs > self.dense_max_dofs:
+        if self._dynamic or self.n_dofs > self.dense_max_dofs:
             return None
         if not self._dense:
-            n, n2 = self.mesh.n_nodes, self.mesh.n_dofs
+            n, n2 = self.n_fe_nodes, self.n_dofs
             du, _ = self.integrator.response(np.eye(n2))
             du = np.asarray(du)
-            du[:, np.repeat(self.mesh.fixed_nodes, 2)] = 0.0
+            du[:, np.repeat(self.fe_fixed, 2)] = 0.0
             self._store_du = np.ascontiguousarray(du.reshape(n2, n, 2).transpose(1, 0, 2))
             self._store_dv = np.zeros((0, n2, 2))
             self._store_slot = np.arange(n, dtype=np.int64)
@@ -618,13 +655,13 @@ class NeedleSimulator:
         offsets = radius * np.column_stack([gy[inside], gz[inside]])
         cloud = (pts[:, None, :] + offsets[None, :, :]).reshape(-1, 2)
         elem, _ = self.locator.locate(cloud)
-        nodes = self.mesh.elements[np.unique(elem[elem >= 0])].reshape(-1)
+        nodes = self.fe_elements[np.unique(elem[elem >= 0])].reshape(-1)
         if self._node_tree is None:
-            self._node_tree = scipy.spatial.cKDTree(self.mesh.nodes)
+            self._node_tree = scipy.spatial.cKDTree(self.fe_nodes)
         hits = self._node_tree.query_ball_point(pts, r=radius)
         near = [np.asarray(h, dtype=np.int64) for h in hits]
         nodes = np.unique(np.concatenate([nodes.astype(np.int64), *near]))
-        return nodes[~self.mesh.fixed_nodes[nodes]]
+        return nodes[~self.fe_fixed[nodes]]
 
     def rigid_arc(self, theta: float, sign: int, start: np.ndarray, length: float,
                   flip_depths: Sequence[float] = (), s_start: float = 0.0) -> np.ndarray:
@@ -696,11 +733,12 @@ class _InsertionRun:
         # coordinates, in arrays grown by doubling
         self.n_channel = 0
         self.last_elem = -1
-        self.channel_nodes = np.zeros((0, 3), dtype=np.int64)
-        self.channel_bary = np.zeros((0, 3))
+        # (interpolation weights: barycentric for CST, the P2 shape functions for P2)
+        self.channel_nodes = np.zeros((0, sim.fe_elements.shape[1]), dtype=np.int64)
+        self.channel_bary = np.zeros((0, sim.fe_elements.shape[1]))
         self.channel_x = np.zeros((0, 2))
         self.arc: list[float] = []  # material arc length of channel points from the entry
-        self.zero_u = np.zeros(self.mesh.n_dofs)
+        self.zero_u = np.zeros(sim.n_dofs)
         self.u_full = self.zero_u
         self.u_good = self.zero_u
         self.umax = 0.0
@@ -738,7 +776,7 @@ class _InsertionRun:
             tip_material=path[-1].copy(),
             tip_world=needle_w[-1].copy(),
             needle_world=needle_w,
-            displacement=self.u_full,
+            displacement=self.sim.nodal_displacement(self.u_full),
             max_displacement=float(self.umax),
             frames=tuple(self.frames),
             tip_force=np.asarray(self.tip_force_hist, dtype=float),
@@ -763,8 +801,9 @@ class _InsertionRun:
         k = self.n_channel
         if k == len(self.channel_nodes):
             grow = 2 * max(k, 16)
-            self.channel_nodes = np.resize(self.channel_nodes, (grow, 3))
-            self.channel_bary = np.resize(self.channel_bary, (grow, 3))
+            width = self.channel_nodes.shape[1]
+            self.channel_nodes = np.resize(self.channel_nodes, (grow, width))
+            self.channel_bary = np.resize(self.channel_bary, (grow, width))
             self.channel_x = np.resize(self.channel_x, (grow, 2))
         self.last_elem = int(embed_channel_point(
             float(look[0]), float(look[1]), float(x[0]), float(x[1]), self.sim.kernel_mesh,
@@ -816,8 +855,9 @@ class _InsertionRun:
         self.depth = self.s_entry
         if not create_nodes:
             return None
-        width = 3 * (len(_DISK_WEIGHTS) if self.needle.contact_radius > 0 else 1)
-        self.nodes = _NeedleNodes(self.mesh.n_dofs, width)
+        width = sim.fe_elements.shape[1] * (len(_DISK_WEIGHTS)
+                                            if self.needle.contact_radius > 0 else 1)
+        self.nodes = _NeedleNodes(sim.n_dofs, width)
         self.embed_path_point(entry_in)
         self.arc.append(0.0)
         tip = self.new_node(entry_in, q0, self.entry_index)
@@ -876,7 +916,7 @@ class _InsertionRun:
             sim.last_passes += 1
             if dense:
                 out = run_quasi_static(sim.kernel_mesh, params, start, sim._store_du,
-                                       sim._store_slot, 2 * sim.mesh.n_nodes)
+                                       sim._store_slot, sim.n_dofs)
             else:
                 out = run_quasi_static(sim.kernel_mesh, params, start, sim._cstore, sim._cslot,
                                        2 * sim._cnodes.size)
@@ -894,7 +934,7 @@ class _InsertionRun:
             ahead = sim.rigid_arc(math.atan2(dy, dz), self.sign, tip,
                                   max(self.plan.depth - float(out.s[-1]), 0.0),
                                   self.flips, float(out.s[-1]))
-            need = np.concatenate([sim.corridor_nodes(sim.mesh.nodes[out.missing],
+            need = np.concatenate([sim.corridor_nodes(sim.fe_nodes[out.missing],
                                                       sim.fetch_radius),
                                    sim.corridor_nodes(ahead, reach), out.missing])
             if not sim._ensure_rows(need):
@@ -904,9 +944,7 @@ class _InsertionRun:
         if not dense:
             # the whole field of the checked state, checked whole
             u = np.asarray(sim.model.solve_static(out.force))
-            km = sim.kernel_mesh
-            why, full_umax = divergence_reason(km.nodes, km.elements, u, sim._all_rows,
-                                               km.fixed_nodes, km.scale)
+            why, full_umax = check_field(sim.kernel_mesh, u, sim._all_rows)
             if why:
                 return None
             umax = max(umax, float(full_umax))
@@ -1113,10 +1151,8 @@ class _InsertionRun:
         self.u_full = u_full
         self.gap_now, _ = self.gap(u_full)
         if check:
-            km = sim.kernel_mesh
-            why, frame_umax = divergence_reason(km.nodes, km.elements,
-                                                np.ascontiguousarray(u_full), sim._all_rows,
-                                                km.fixed_nodes, km.scale)
+            why, frame_umax = check_field(sim.kernel_mesh, np.ascontiguousarray(u_full),
+                                          sim._all_rows)
             if why:
                 self.status, self.message = InsertionStatus.DIVERGED, DIVERGED_REASONS[int(why)]
             if self.status is InsertionStatus.DIVERGED:
@@ -1138,7 +1174,7 @@ class _InsertionRun:
             index=index,
             time=self.depth / self.v,
             depth=self.depth,
-            displacement=self.u_full.copy(),
+            displacement=self.sim.nodal_displacement(self.u_full).copy(),
             needle_world=shape,
             tip_world=shape[-1].copy(),
             tip_material=self.path[-1].copy(),

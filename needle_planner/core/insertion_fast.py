@@ -55,13 +55,19 @@ REASON_ENTRY_CANNOT_CARRY = 5
 
 
 class KernelMesh(NamedTuple):
-    """The tissue mesh and its locator as arrays (material frame, SI units)."""
+    """The tissue mesh and its locator as arrays (material frame, SI units).
 
-    nodes: np.ndarray  # (n, 2) [m]
-    elements: np.ndarray  # (m, 3) node indices
+    The element's *FE nodes* carry the displacement: its 3 corners (CST, ``order`` 1) or its 3
+    corners then the midpoints of edges (0, 1), (1, 2), (2, 0) (P2, ``order`` 2). The corner
+    nodes keep their indices, so ``elements`` (the corners: geometry, point location) indexes
+    ``nodes`` in both cases.
+    """
+
+    nodes: np.ndarray  # (N, 2) FE nodes: the corner nodes, then (P2) the mid-edge nodes [m]
+    elements: np.ndarray  # (m, 3) corner node indices
     rigid: np.ndarray  # (m,) bool
-    fixed_nodes: np.ndarray  # (n,) bool
-    grad: np.ndarray  # (m, 3, 2) shape-function gradients [1/m]
+    fixed_nodes: np.ndarray  # (N,) bool: the FE node does not move
+    grad: np.ndarray  # (m, 3, 2) barycentric-coordinate (CST shape-function) gradients [1/m]
     loc: LocatorArrays
     bnd_a: np.ndarray  # (b, 2) boundary edge starts [m]
     bnd_e: np.ndarray  # (b, 2) boundary edge vectors [m]
@@ -69,6 +75,8 @@ class KernelMesh(NamedTuple):
     scale: float  # mesh diagonal [m]
     disk_offsets: np.ndarray  # (q, 2) contact-disk sample offsets (unit disk)
     disk_weights: np.ndarray  # (q,) their weights (sum 1)
+    fe_elements: np.ndarray  # (m, K) FE nodes of each element (K = 3 CST, 6 P2)
+    order: int  # shape-function order: 1 (CST) or 2 (P2)
 
 
 class KernelParams(NamedTuple):
@@ -112,16 +120,16 @@ class KernelResult(NamedTuple):
     reason: int  # DIVERGED_REASONS key (or REASON_ENTRY_CANNOT_CARRY)
     path: np.ndarray  # (k, 2) channel points, entry to tip [m]
     s: np.ndarray  # (k,) insertion depth when each was reached [m]
-    channel_nodes: np.ndarray  # (k, 3)
-    channel_bary: np.ndarray  # (k, 3)
-    u: np.ndarray  # (2n,) last valid checked displacement [m]
+    channel_nodes: np.ndarray  # (k, K) FE nodes of each channel point's element
+    channel_bary: np.ndarray  # (k, K) their interpolation weights (CST: barycentric)
+    u: np.ndarray  # (2N,) last valid checked displacement [m]
     umax: float  # largest checked nodal displacement [m]
     tip_force: np.ndarray  # (steps,) [N]
     n_stuck: np.ndarray  # (steps,)
     n_slipping: np.ndarray  # (steps,)
     cuts: int
     missing: np.ndarray  # nodes whose response columns the store lacks (NEED_COLUMNS)
-    force: np.ndarray  # (2n,) nodal needle forces of the checked state ``u`` [N]
+    force: np.ndarray  # (2N,) nodal needle forces of the checked state ``u`` [N]
     n_rows_used: int  # rows of the store the run read (2 per node)
 
 
@@ -129,14 +137,66 @@ class KernelResult(NamedTuple):
 # the shared steps
 # ---------------------------------------------------------------------------------------------
 @numba.njit(cache=True)
+def shape_weights(mesh, e, b0, b1, b2, scale, out_idx, out_w, offset):
+    """Element ``e``'s FE nodes and ``scale`` times their shape functions at a point.
+
+    ``(b0, b1, b2)`` are the point's barycentric coordinates in the (straight-sided) corner
+    triangle. CST: the weights are the barycentric coordinates; P2: ``L_i (2 L_i - 1)`` at the
+    corners and ``4 L_i L_j`` at the mid-edge nodes (:func:`.elements.p2_shape_functions`),
+    which are also the consistent (work-conjugate) nodal shares of a point force there.
+    Written to ``out_idx[offset:offset + K]`` / ``out_w[offset:offset + K]``.
+    """
+    fe = mesh.fe_elements
+    K = fe.shape[1]
+    for a in range(K):
+        out_idx[offset + a] = fe[e, a]
+    if mesh.order == 2:
+        out_w[offset] = scale * (b0 * (2.0 * b0 - 1.0))
+        out_w[offset + 1] = scale * (b1 * (2.0 * b1 - 1.0))
+        out_w[offset + 2] = scale * (b2 * (2.0 * b2 - 1.0))
+        out_w[offset + 3] = scale * (4.0 * b0 * b1)
+        out_w[offset + 4] = scale * (4.0 * b1 * b2)
+        out_w[offset + 5] = scale * (4.0 * b2 * b0)
+    else:
+        out_w[offset] = scale * b0
+        out_w[offset + 1] = scale * b1
+        out_w[offset + 2] = scale * b2
+
+
+@numba.njit(cache=True)
+def sample_gradients(mesh, e, b0, b1, b2, g, q):
+    """Physical gradients ``g[q, i] = [dN_i/dy, dN_i/dz]`` [1/m] of element ``e``'s K shapes.
+
+    At barycentric ``(b0, b1, b2)``; CST: the constant ``mesh.grad[e]``; P2:
+    ``dN_i = (4 L_i - 1) dL_i`` at the corners, ``4 (L_j dL_i + L_i dL_j)`` at the mid-edge
+    node of edge ``(i, j)``.
+    """
+    gr = mesh.grad
+    if mesh.order == 2:
+        lam = (b0, b1, b2)
+        for d in range(2):
+            for i in range(3):
+                g[q, i, d] = (4.0 * lam[i] - 1.0) * gr[e, i, d]
+            g[q, 3, d] = 4.0 * (b1 * gr[e, 0, d] + b0 * gr[e, 1, d])
+            g[q, 4, d] = 4.0 * (b2 * gr[e, 1, d] + b1 * gr[e, 2, d])
+            g[q, 5, d] = 4.0 * (b0 * gr[e, 2, d] + b2 * gr[e, 0, d])
+    else:
+        for i in range(3):
+            for d in range(2):
+                g[q, i, d] = gr[e, i, d]
+
+
+@numba.njit(cache=True)
 def embed_force_point(py, pz, mesh, radius, out_idx, out_w):
     """Spread a point force at ``(py, pz)`` over the contact disk of ``radius`` [m].
 
-    Writes node indices and weights (3 per disk sample) into ``out_idx`` / ``out_w``; samples
+    Writes node indices and weights (K per disk sample: the sample's element's FE nodes and
+    their shape functions, :func:`shape_weights`) into ``out_idx`` / ``out_w``; samples
     outside the mesh or in rigid elements carry nothing and the others are renormalized.
     Returns False if no sample can carry the force.
     """
     offsets, weights = mesh.disk_offsets, mesh.disk_weights
+    K = mesh.fe_elements.shape[1]
     nq = offsets.shape[0] if radius > 0 else 1
     total = 0.0
     for q in range(nq):
@@ -148,32 +208,28 @@ def embed_force_point(py, pz, mesh, radius, out_idx, out_w):
             e, b0, b1, b2 = locate_point(py, pz, mesh.loc)
             wq = 1.0
         ok = e >= 0 and not mesh.rigid[e]
-        ee = e if ok else 0
-        for a in range(3):
-            out_idx[3 * q + a] = mesh.elements[ee, a]
         if ok:
-            out_w[3 * q] = wq * b0
-            out_w[3 * q + 1] = wq * b1
-            out_w[3 * q + 2] = wq * b2
+            shape_weights(mesh, e, b0, b1, b2, wq, out_idx, out_w, K * q)
             total += wq
         else:
-            out_w[3 * q] = 0.0
-            out_w[3 * q + 1] = 0.0
-            out_w[3 * q + 2] = 0.0
+            for a in range(K):
+                out_idx[K * q + a] = mesh.fe_elements[0, a]
+                out_w[K * q + a] = 0.0
     if total == 0.0:
         return False
-    for p in range(3 * nq):
+    for p in range(K * nq):
         out_w[p] /= total
     return True
 
 
 @numba.njit(cache=True)
 def embed_channel_point(ly, lz, xy, xz, mesh, last_elem, ch_nodes, ch_bary, c):
-    """Element nodes and barycentric coordinates of channel point ``c`` (row of the arrays).
+    """Element FE nodes and interpolation weights of channel point ``c`` (row of the arrays).
 
-    The element is looked up at ``(ly, lz)``; if that lies outside the mesh (a point on the
-    boundary within round-off), the coordinates of ``(xy, xz)`` are extrapolated from
-    ``last_elem``. Returns the element used.
+    The weights are the shape functions at the point (:func:`shape_weights`; CST: its
+    barycentric coordinates). The element is looked up at ``(ly, lz)``; if that lies outside
+    the mesh (a point on the boundary within round-off), the coordinates of ``(xy, xz)`` are
+    extrapolated from ``last_elem``. Returns the element used.
     """
     nodes, elements = mesh.nodes, mesh.elements
     e, b0, b1, b2 = locate_point(ly, lz, mesh.loc)
@@ -187,16 +243,15 @@ def embed_channel_point(ly, lz, xy, xz, mesh, last_elem, ch_nodes, ch_bary, c):
         b1 = (e2z * dy - e2y * dz) / det
         b2 = (-e1z * dy + e1y * dz) / det
         b0 = 1.0 - b1 - b2
-    for a in range(3):
-        ch_nodes[c, a] = elements[e, a]
-    ch_bary[c, 0], ch_bary[c, 1], ch_bary[c, 2] = b0, b1, b2
+    shape_weights(mesh, e, b0, b1, b2, 1.0, ch_nodes[c], ch_bary[c], 0)
     return e
 
 
 @numba.njit(cache=True)
-def disk_elements(py, pz, mesh, radius, out_elem, out_w):
+def disk_elements(py, pz, mesh, radius, out_elem, out_w, out_g):
     """Elements under the contact disk's samples (-1 outside) and the samples' weights.
 
+    Also the shape-function gradients there (``out_g[q]``, (K, 2), :func:`sample_gradients`).
     Returns the total weight of the samples inside the mesh (rigid elements included).
     """
     offsets, weights = mesh.disk_offsets, mesh.disk_weights
@@ -204,25 +259,27 @@ def disk_elements(py, pz, mesh, radius, out_elem, out_w):
     total = 0.0
     for q in range(nq):
         if radius > 0:
-            e, _, _, _ = locate_point(py + radius * offsets[q, 0], pz + radius * offsets[q, 1],
-                                      mesh.loc)
+            e, b0, b1, b2 = locate_point(py + radius * offsets[q, 0],
+                                         pz + radius * offsets[q, 1], mesh.loc)
             wq = weights[q]
         else:
-            e, _, _, _ = locate_point(py, pz, mesh.loc)
+            e, b0, b1, b2 = locate_point(py, pz, mesh.loc)
             wq = 1.0
         out_elem[q] = e
         out_w[q] = wq
         if e >= 0:
             total += wq
+            sample_gradients(mesh, e, b0, b1, b2, out_g, q)
     return total
 
 
 @numba.njit(cache=True)
-def disk_gradient(elem, wq, total, u_disk, grad):
+def disk_gradient(elem, wq, total, u_disk, g):
     """Deformation gradient ``I + grad u`` averaged over the disk samples.
 
-    ``elem``/``wq``/``total`` from :func:`disk_elements`; ``u_disk[q, i, :]`` the displacement
-    of node ``i`` of sample ``q``'s element [m]. Identity when no sample is in the mesh.
+    ``elem``/``wq``/``total``/``g`` from :func:`disk_elements`; ``u_disk[q, i, :]`` the
+    displacement of FE node ``i`` of sample ``q``'s element [m]. Identity when no sample is in
+    the mesh.
     """
     F = np.zeros((2, 2))
     if total == 0.0:
@@ -231,10 +288,10 @@ def disk_gradient(elem, wq, total, u_disk, grad):
         e = elem[q]
         if e < 0:
             continue
-        for i in range(3):
+        for i in range(u_disk.shape[1]):
             for b in range(2):
-                F[0, b] += wq[q] * u_disk[q, i, 0] * grad[e, i, b]
-                F[1, b] += wq[q] * u_disk[q, i, 1] * grad[e, i, b]
+                F[0, b] += wq[q] * u_disk[q, i, 0] * g[q, i, b]
+                F[1, b] += wq[q] * u_disk[q, i, 1] * g[q, i, b]
     F /= total
     F[0, 0] += 1.0
     F[1, 1] += 1.0
@@ -243,19 +300,21 @@ def disk_gradient(elem, wq, total, u_disk, grad):
 
 @numba.njit(cache=True)
 def field_deformation_gradient(py, pz, u, mesh, radius):
-    """:func:`disk_gradient` at ``(py, pz)`` for a full displacement field ``u`` (2n,) [m]."""
+    """:func:`disk_gradient` at ``(py, pz)`` for a full displacement field ``u`` (2N,) [m]."""
     nq = mesh.disk_offsets.shape[0] if radius > 0 else 1
+    K = mesh.fe_elements.shape[1]
     elem = np.empty(nq, dtype=np.int64)
     wq = np.empty(nq)
-    total = disk_elements(py, pz, mesh, radius, elem, wq)
-    u_disk = np.zeros((nq, 3, 2))
+    g = np.zeros((nq, K, 2))
+    total = disk_elements(py, pz, mesh, radius, elem, wq, g)
+    u_disk = np.zeros((nq, K, 2))
     for q in range(nq):
         if elem[q] >= 0:
-            for i in range(3):
-                node = mesh.elements[elem[q], i]
+            for i in range(K):
+                node = mesh.fe_elements[elem[q], i]
                 u_disk[q, i, 0] = u[2 * node]
                 u_disk[q, i, 1] = u[2 * node + 1]
-    return disk_gradient(elem, wq, total, u_disk, mesh.grad)
+    return disk_gradient(elem, wq, total, u_disk, g)
 
 
 @numba.njit(cache=True)
@@ -331,6 +390,72 @@ def divergence_reason(nodes, elements, u, rows, fixed_nodes, scale):
         if 0.5 * (by * cz - bz * cy) <= 0.0:
             return 2, umax
     return 0, umax
+
+
+#: barycentric coordinates of the 6 P2 nodes (corners, then the mid-edge nodes)
+_P2_NODE_BARY = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0],
+                          [0.5, 0.5, 0.0], [0.0, 0.5, 0.5], [0.5, 0.0, 0.5]])
+
+
+@numba.njit(cache=True)
+def curved_inversion(mesh, u, rows):
+    """Whether a deformed P2 element folds: ``det(I + grad u) <= 0`` at one of its 6 nodes.
+
+    The deformed P2 element is curved: its corner triangle can keep its orientation while the
+    map folds inside, so the Jacobian determinant of the deformed map, ``det(I + grad u)``
+    times the reference one, is checked at the element's nodes. Node values as in
+    :func:`divergence_reason` (elements touching a free node without a row are skipped).
+    """
+    fe = mesh.fe_elements
+    K = fe.shape[1]
+    g = np.zeros((1, K, 2))
+    ue = np.zeros((K, 2))
+    for e in range(fe.shape[0]):
+        if mesh.rigid[e]:
+            continue
+        known = True
+        for a in range(K):
+            node = fe[e, a]
+            r = rows[node]
+            if r >= 0:
+                ue[a, 0] = u[2 * r]
+                ue[a, 1] = u[2 * r + 1]
+            elif mesh.fixed_nodes[node]:
+                ue[a, 0] = 0.0
+                ue[a, 1] = 0.0
+            else:
+                known = False
+        if not known:
+            continue
+        for p in range(_P2_NODE_BARY.shape[0]):
+            sample_gradients(mesh, e, _P2_NODE_BARY[p, 0], _P2_NODE_BARY[p, 1],
+                             _P2_NODE_BARY[p, 2], g, 0)
+            f00 = 1.0
+            f01 = 0.0
+            f10 = 0.0
+            f11 = 1.0
+            for a in range(K):
+                f00 += ue[a, 0] * g[0, a, 0]
+                f01 += ue[a, 0] * g[0, a, 1]
+                f10 += ue[a, 1] * g[0, a, 0]
+                f11 += ue[a, 1] * g[0, a, 1]
+            if f00 * f11 - f01 * f10 <= 0.0:
+                return True
+    return False
+
+
+@numba.njit(cache=True)
+def check_field(mesh, u, rows):
+    """The divergence checks of a displacement ``u`` held on ``rows`` for the mesh's element.
+
+    :func:`divergence_reason` on the corner triangles; for P2 also :func:`curved_inversion`
+    (reason 2). Returns ``(reason, umax)``.
+    """
+    why, umax = divergence_reason(mesh.nodes, mesh.elements, u, rows, mesh.fixed_nodes,
+                                  mesh.scale)
+    if why == 0 and mesh.order == 2 and curved_inversion(mesh, u, rows):
+        why = 2
+    return why, umax
 
 
 @numba.njit(cache=True)
@@ -479,17 +604,19 @@ def _row_u(row, act, Fy, Fz, s_du):
 def _slot_deformation_gradient(py, pz, act, Fy, Fz, s_du, mesh, radius, store_slot, miss):
     """:func:`disk_gradient` at ``(py, pz)`` under the slot forces (nodal values only)."""
     nq = mesh.disk_offsets.shape[0] if radius > 0 else 1
+    K = mesh.fe_elements.shape[1]
     elem = np.empty(nq, dtype=np.int64)
     wq = np.empty(nq)
-    total = disk_elements(py, pz, mesh, radius, elem, wq)
-    u_disk = np.zeros((nq, 3, 2))
+    g = np.zeros((nq, K, 2))
+    total = disk_elements(py, pz, mesh, radius, elem, wq, g)
+    u_disk = np.zeros((nq, K, 2))
     for q in range(nq):
         if elem[q] >= 0:
-            for i in range(3):
+            for i in range(K):
                 u_disk[q, i, 0], u_disk[q, i, 1] = _nodal_u(
-                    mesh.elements[elem[q], i], act, Fy, Fz, s_du, store_slot, mesh.fixed_nodes,
-                    miss)
-    return disk_gradient(elem, wq, total, u_disk, mesh.grad)
+                    mesh.fe_elements[elem[q], i], act, Fy, Fz, s_du, store_slot,
+                    mesh.fixed_nodes, miss)
+    return disk_gradient(elem, wq, total, u_disk, g)
 
 
 @numba.njit(cache=True)
@@ -518,7 +645,7 @@ def _gap_forces(ch_x, ch_rows, ch_bary, n_ch, act, Fy, Fz, s_du, p0):
     for c in range(n_ch):
         y = ch_x[c, 0]
         z = ch_x[c, 1]
-        for a in range(3):
+        for a in range(ch_rows.shape[1]):
             row = ch_rows[c, a]
             if row < 0:
                 continue
@@ -533,12 +660,13 @@ def _gap_forces(ch_x, ch_rows, ch_bary, n_ch, act, Fy, Fz, s_du, p0):
 @numba.njit(cache=True)
 def _grow_channel(ch_x, ch_s, ch_arc, ch_nodes, ch_bary, ch_rows):
     n = ch_x.shape[0]
+    K = ch_nodes.shape[1]
     x = np.zeros((2 * n, 2))
     s = np.zeros(2 * n)
     arc = np.zeros(2 * n)
-    nd = np.zeros((2 * n, 3), dtype=np.int64)
-    ba = np.zeros((2 * n, 3))
-    rows = np.zeros((2 * n, 3), dtype=np.int64)
+    nd = np.zeros((2 * n, K), dtype=np.int64)
+    ba = np.zeros((2 * n, K))
+    rows = np.zeros((2 * n, K), dtype=np.int64)
     rows[:n] = ch_rows
     x[:n] = ch_x
     s[:n] = ch_s
@@ -608,11 +736,12 @@ def run_quasi_static(mesh, params, start, store, store_slot, n_rows):  # noqa: C
     KernelResult
     """
     p = params
-    nodes, elements, fixed = mesh.nodes, mesh.elements, mesh.fixed_nodes
+    nodes, fixed = mesh.nodes, mesh.fixed_nodes
     n2 = n_rows
     n2_full = 2 * nodes.shape[0]
     radius = p.contact_radius
-    W = 3 * (mesh.disk_offsets.shape[0] if radius > 0 else 1)
+    K = mesh.fe_elements.shape[1]
+    W = K * (mesh.disk_offsets.shape[0] if radius > 0 else 1)
     p0 = start.p0
     q0y, q0z = start.q0[0], start.q0[1]
     entry, entry_in = start.entry, start.entry_in
@@ -621,9 +750,9 @@ def run_quasi_static(mesh, params, start, store, store_slot, n_rows):  # noqa: C
     ch_x = np.zeros((cap_c, 2))
     ch_s = np.zeros(cap_c)
     ch_arc = np.zeros(cap_c)
-    ch_nodes = np.zeros((cap_c, 3), dtype=np.int64)
-    ch_bary = np.zeros((cap_c, 3))
-    ch_rows = np.zeros((cap_c, 3), dtype=np.int64)  # row slots of the channel points' nodes
+    ch_nodes = np.zeros((cap_c, K), dtype=np.int64)
+    ch_bary = np.zeros((cap_c, K))
+    ch_rows = np.zeros((cap_c, K), dtype=np.int64)  # row slots of the channel points' nodes
     # ---- force slots ----------------------------------------------------------------------------
     cap = 16
     s_idx = np.zeros((cap, W), dtype=np.int64)
@@ -662,10 +791,8 @@ def run_quasi_static(mesh, params, start, store, store_slot, n_rows):  # noqa: C
     ch_x[0, 0], ch_x[0, 1] = entry[0], entry[1]
     ch_s[0] = start.s_entry
     ch_arc[0] = 0.0
-    for a in range(3):
-        ch_nodes[0, a] = elements[e0, a]
-    ch_bary[0, 0], ch_bary[0, 1], ch_bary[0, 2] = b0, b1, b2
-    for a in range(3):
+    shape_weights(mesh, e0, b0, b1, b2, 1.0, ch_nodes[0], ch_bary[0], 0)
+    for a in range(K):
         ch_rows[0, a] = _row_of(ch_nodes[0, a], store_slot, fixed, miss)
     last_elem = e0
     n_ch = 1
@@ -797,7 +924,7 @@ def run_quasi_static(mesh, params, start, store, store_slot, n_rows):  # noqa: C
                                                     stop_z - p.nudge * dXz / dl, stop_y,
                                                     stop_z, mesh, last_elem, ch_nodes, ch_bary,
                                                     n_ch)
-                    for a in range(3):
+                    for a in range(K):
                         ch_rows[n_ch, a] = _row_of(ch_nodes[n_ch, a], store_slot, fixed, miss)
                     n_ch += 1
                 stop = True
@@ -819,7 +946,7 @@ def run_quasi_static(mesh, params, start, store, store_slot, n_rows):  # noqa: C
             ch_arc[n_ch] = ch_arc[n_ch - 1] + dl
             last_elem = embed_channel_point(xn_y, xn_z, xn_y, xn_z, mesh, last_elem, ch_nodes,
                                             ch_bary, n_ch)
-            for a in range(3):
+            for a in range(K):
                 ch_rows[n_ch, a] = _row_of(ch_nodes[n_ch, a], store_slot, fixed, miss)
             n_ch += 1
             old = tip
@@ -913,8 +1040,7 @@ def run_quasi_static(mesh, params, start, store, store_slot, n_rows):  # noqa: C
                 a_ = act[r]
                 for i in range(n2):
                     u_new[i] += s_du[a_, i, 0] * Fy[r] + s_du[a_, i, 1] * Fz[r]
-            why, frame_umax = divergence_reason(nodes, elements, u_new, store_slot, fixed,
-                                                mesh.scale)
+            why, frame_umax = check_field(mesh, u_new, store_slot)
             if why:
                 status, reason = _DIVERGED, why
             if status == _DIVERGED:

@@ -23,6 +23,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from needle_planner.core.elements import ELEMENTS
 from needle_planner.core.errors import InvalidSceneError
 from needle_planner.core.geometry import (
     normalize_polygon_with_index,
@@ -114,6 +115,7 @@ class MeshSpec:
     refine: tuple[RefineZone, ...]  # refinement zones (triangle)
     max_nodes: int  # refuse meshes estimated larger than this
     diagonal: str = "alternate"  # regular: "alternate" (checkerboard), "right" or "left"
+    element: str = "cst"  # finite element: "cst" (3-node) or "p2" (6-node quadratic)
 
 
 @dataclass(frozen=True)
@@ -321,6 +323,7 @@ MESH_DEFAULTS: dict[str, Any] = {
     "min_angle": 28.0,
     "max_nodes": 200000,
     "diagonal": "alternate",
+    "element": "cst",
 }
 TOLERANCE_DEFAULTS: dict[str, float] = {"target": 1.0e-3, "clearance": 0.0}
 TISSUE_DEFAULTS: dict[str, Any] = {"plane": "strain", "thickness": 0.01}
@@ -555,7 +558,7 @@ def _parse_mesh(d: Any, boundary: np.ndarray, path: str = "mesh") -> MeshSpec:
         d,
         path,
         {"kind", "max_element_area", "min_angle", "spacing", "needle_corridor_area", "refine",
-         "max_nodes", "diagonal"},
+         "max_nodes", "diagonal", "element"},
         set(),
     )
     kind = _string(d.get("kind", MESH_DEFAULTS["kind"]), f"{path}.kind", MESH_KINDS)
@@ -603,6 +606,7 @@ def _parse_mesh(d: Any, boundary: np.ndarray, path: str = "mesh") -> MeshSpec:
                                  f"must be <= {MAX_MESH_NODES} (the mesh-node work limit)")
     diagonal = _string(d.get("diagonal", MESH_DEFAULTS["diagonal"]), f"{path}.diagonal",
                        DIAGONALS)
+    element = _string(d.get("element", MESH_DEFAULTS["element"]), f"{path}.element", ELEMENTS)
     if kind == "regular":
         if spacing is None:
             raise InvalidSceneError(f"{path}.spacing", None, "required for kind: regular")
@@ -618,7 +622,7 @@ def _parse_mesh(d: Any, boundary: np.ndarray, path: str = "mesh") -> MeshSpec:
             raise InvalidSceneError(f"{path}.spacing", spacing,
                                     "larger than the smaller side of the boundary rectangle")
     return MeshSpec(kind, max_area, min_angle, spacing, corridor, tuple(zones), max_nodes,
-                    diagonal)
+                    diagonal, element)
 
 
 def is_axis_aligned_rectangle(polygon: np.ndarray) -> bool:
@@ -974,6 +978,8 @@ def scene_to_dict(scene: Scene) -> dict[str, Any]:
         "max_nodes": m.max_nodes,
         "diagonal": m.diagonal,
     }
+    if m.element != MESH_DEFAULTS["element"]:
+        mesh["element"] = m.element
     if m.spacing is not None:
         mesh["spacing"] = m.spacing
     if m.needle_corridor_area is not None:
