@@ -237,7 +237,7 @@ def request_to_plan_request(request: Any, scene: Any, defaults: NodeDefaults) ->
     defaults, negative → error; ``max_bevel_flips`` 0 → the node's, negative
     (``BEVEL_FLIPS_NONE``) → 0, above the core's maximum → error (the core's validation);
     ``min_success_probability`` 0 → nominal planning, else in (0, 1);
-    ``uncertainty_samples`` 0 and ``scheduler_address`` empty → the node's.
+    ``uncertainty_samples`` 0 → the node's; the Dask scheduler is the node's.
 
     Raises
     ------
@@ -302,7 +302,7 @@ def request_to_plan_request(request: Any, scene: Any, defaults: NodeDefaults) ->
                 ("method", method, method == "default")):
             _number(key, value, ok, "robust planning (min_success_probability > 0) plans "
                     "with both bevels, no bevel flips and the default method only")
-    address = str(request.scheduler_address).strip() or str(defaults.scheduler_address).strip()
+    address = str(defaults.scheduler_address).strip()
     return PlanRequest(
         problem=PlanningProblem.from_scene(scene, **overrides),
         fidelity=FIDELITY_BY_CODE.get(request.fidelity, defaults.fidelity),

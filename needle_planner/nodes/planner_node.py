@@ -79,7 +79,7 @@ class PlannerNode(ManagedSceneNode):
         self.declare_parameter("uncertainty_samples", 1000, int_param(
             "default samples of a robust request's success estimate", 1, 1_000_000))
         self.declare_parameter("scheduler_address", "", string_param(
-            "Dask scheduler of robust requests (tcp://host:8786); empty = in-process"))
+            "Dask scheduler of robust requests (tcp://host:8786); empty = in-process", True))
         self._worker = SerialWorker("planner")
         self.autostart()  # before the endpoints: they appear once the node can serve
         self._plan_pub = self.create_publisher(InsertionPlanMsg, "~/plan", LATCHED_QOS)

@@ -171,9 +171,9 @@ def test_robust_request_fields_and_their_node_defaults():
     assert (r.min_success_probability, r.uncertainty_samples) == (0.9, 250)
     assert r.scheduler_address == "tcp://a:8786"
     r = conv.request_to_plan_request(
-        _req(min_success_probability=0.5, uncertainty_samples=40,
-             scheduler_address=" tcp://b:1 "), SCENE, node)
-    assert (r.uncertainty_samples, r.scheduler_address) == (40, "tcp://b:1")
+        _req(min_success_probability=0.5, uncertainty_samples=40), SCENE, node)
+    assert (r.uncertainty_samples, r.scheduler_address) == (40, "tcp://a:8786")
+    assert "scheduler_address" not in PlanInsertion.Request.get_fields_and_field_types()
 
 
 # ---------------------------------------------------------------------------------------------
