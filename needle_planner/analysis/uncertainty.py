@@ -616,6 +616,8 @@ class RobustCandidate:
     screen: SuccessEstimate | None  # its estimate (screening fidelity and sample)
     plan: InsertionPlan | None = None  # planned at the confirming fidelity (if confirmed)
     confirm: SuccessEstimate | None = None  # its estimate (confirming fidelity, full sample)
+    #: the nominal planner's whole answer for ``plan`` (path, tip error, verification fields)
+    plan_result: Any = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -755,6 +757,8 @@ def plan_robust(
             return False
         return cancel.is_set() if hasattr(cancel, "is_set") else bool(cancel())
 
+    results: dict[tuple[str, float, float], Any] = {}
+
     def plan_at(name: str, k: float, m: float) -> InsertionPlan | None:
         if cancelled():
             raise _Cancelled
@@ -771,6 +775,7 @@ def plan_robust(
             raise _Cancelled
         logger.info("rung k=%g m=%g at %s: %s %s", k, m, name, result.status.name,
                     result.plan)
+        results[(name, k, m)] = result
         return result.plan
 
     def estimate(name: str, plan: InsertionPlan, n: int, phase: str,
@@ -815,7 +820,8 @@ def plan_robust(
                     continue
                 est = (cand.screen if screen_name == fidelity_name and n_screen >= samples
                        else estimate(fidelity_name, plan, samples, "confirm", run_client))
-                done = replace(cand, plan=plan, confirm=est)
+                done = replace(cand, plan=plan, confirm=est, plan_result=results.get(
+                    (fidelity_name, cand.target_factor, cand.clearance_margin)))
                 candidates[candidates.index(cand)] = done
                 confirmed.append(done)
                 if est.probability >= p_min:

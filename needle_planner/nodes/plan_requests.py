@@ -9,9 +9,9 @@ errors at ERROR with the request.
 
 A robust request (``min_success_probability > 0``) is planned by the function the CLI's
 ``plan --min-success`` calls, :func:`needle_planner.analysis.uncertainty.plan_robust`, on the
-scene with the request's problem (:func:`request_scene`); the returned plan's verified
-numbers come from planning its rung once more with the node's planner (the planner is
-deterministic, and ``plan_robust`` does not return its ``PlanResult``).
+scene with the request's problem (:func:`request_scene`); the returned plan's path and
+verified numbers are those of the ``PlanResult`` ``plan_robust`` planned it with
+(``RobustCandidate.plan_result``).
 """
 
 from __future__ import annotations
@@ -195,26 +195,16 @@ class PlanRequests:
 
     def _robust_verification(self, prepared: conv.PlanRequest,
                              res: uncertainty.RobustPlanResult) -> tuple[PlanResult, str] | None:
-        """The verified ``PlanResult`` (and level) of ``res.plan``: its rung planned again.
+        """The ``PlanResult`` (and verified level) ``plan_robust`` got for ``res.plan``.
 
-        None when there is no plan, or when the re-planned plan differs from ``res.plan``
-        (then the verification fields are sent as not verified).
+        None when there is no plan (the verification fields are then sent as not verified).
         """
-        if res.plan is None:
-            return None
-        rung = next((c for c in res.candidates if c.plan == res.plan), None)
+        rung = next((c for c in res.candidates if res.plan is not None and c.plan == res.plan
+                     and c.plan_result is not None), None)
         if rung is None:
             return None
-        p = prepared.problem
-        tightened = replace(p, target_tolerance=rung.target_factor * p.target_tolerance,
-                            obstacle_clearance=p.obstacle_clearance + rung.clearance_margin)
-        planner = self.planner(prepared.fidelity, float(p.target_tolerance))
-        result = planner.plan(tightened, method=prepared.method)
-        if result.plan != res.plan:
-            self._log.warning(f"robust plan {res.plan} re-planned as {result.plan}: "
-                              "verification fields not sent")
-            return None
-        return result, _verified_level(result, planner, prepared.fidelity)
+        planner = self.planner(prepared.fidelity, float(prepared.problem.target_tolerance))
+        return rung.plan_result, _verified_level(rung.plan_result, planner, prepared.fidelity)
 
     def internal_error(self, response: Any, exc: BaseException, request: Any,
                        stamp: Time) -> None:

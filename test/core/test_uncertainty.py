@@ -308,6 +308,11 @@ def test_robust_plan_buys_probability_with_depth() -> None:
     confirmed = [c for c in res.candidates if c.confirm is not None]
     winners = [c for c in confirmed if c.confirm.probability >= 0.9]
     assert res.plan == min(winners, key=lambda c: c.plan.depth).plan
+    # each confirmed rung keeps the nominal planner's answer its plan came from
+    for c in confirmed:
+        assert c.plan_result is not None and c.plan_result.plan == c.plan
+        assert c.plan_result.feasible  # planned to the rung's tightened tolerance
+        assert c.plan_result.tip_error <= c.target_factor * 1.5e-3 * (1 + 1e-9)
     # y0 noise only: P is the 1-D closed form 2 Phi(eps / sigma) - 1 at most (tip centred)
     assert res.estimate.probability <= location_noise_probability(1.5e-3, 0.8e-3) + 0.05
     # the estimate is reproducible
