@@ -65,6 +65,8 @@ START_THETA = 41
 MAX_REFINED = 2
 #: lattice plans up to this much [m] costlier than the cheapest found are kept (alternatives)
 PRUNE_SLACK = FLIP_STEP
+#: searches again with a larger clearance after a verification missed it (tissue levels)
+MARGIN_RETRIES = 1
 #: coordinate-search steps of the flip depths, in units of FLIP_STEP
 FLIP_SHIFTS = (0.5, 0.25, 0.125, 0.0625)
 
@@ -564,16 +566,9 @@ def check_flip_corners(ctx: PlanningContext, verifier: Any, verification: Verifi
                          _bound_verification(verification, flips), summary)
 
 
-def plan_flips(ctx: PlanningContext, bevels: Sequence[str], seed: Any, verifier: Any,
-               verification: Verification, *, max_flips: int, flip_cost: float,
-               bound: float = math.inf) -> BevelSummary | None:
-    """The verified best flip plan of a request cheaper than ``bound`` [m], or None.
-
-    Lattice search (:func:`lattice_search`), refinement of the cheapest lattice plans
-    (:func:`refine`), then verification of the cheapest refined one
-    (:func:`verify_flip_plan`). None when no plan with flips beats ``bound`` on the
-    kinematic model.
-    """
+def _search(ctx: PlanningContext, bevels: Sequence[str], seed: Any, max_flips: int,
+            flip_cost: float, bound: float) -> FlipCandidate | None:
+    """Lattice search and refinement: the cheapest kinematic flip plan (None: none found)."""
     lattice = lattice_search(ctx, seed, bevels, max_flips, flip_cost, bound)
     if lattice:
         ctx.iteration(lattice[0].bevel)
@@ -585,10 +580,56 @@ def plan_flips(ctx: PlanningContext, bevels: Sequence[str], seed: Any, verifier:
         if fc is not None and fc.cost < bound:
             refined.append(fc)
         ctx.iteration(lp.bevel)
-    if not refined:
-        return None
-    best = min(refined, key=lambda f: f.cost)
-    return verify_flip_plan(ctx, verifier, verification, best, seed)
+    return min(refined, key=lambda f: f.cost) if refined else None
+
+
+def plan_flips(ctx: PlanningContext, bevels: Sequence[str], seed: Any, verifier: Any,
+               verification: Verification, *, max_flips: int, flip_cost: float,
+               bound: float = math.inf) -> BevelSummary | None:
+    """The verified best flip plan of a request cheaper than ``bound`` [m], or None.
+
+    Lattice search (:func:`lattice_search`), refinement of the cheapest lattice plans
+    (:func:`refine`), then verification of the cheapest refined one
+    (:func:`verify_flip_plan`). None when no plan with flips beats ``bound`` on the
+    kinematic model.
+
+    A plan that fails the verification on its clearance (the tissue's deformation moved the
+    path, or the clearance's error bound ate the margin) is searched again, up to
+    :data:`MARGIN_RETRIES` times, keeping ``eps_o`` plus the clearance it missed by (the
+    kinematic search's shortest plans graze the obstacles at ``eps_o``); the verification
+    always judges against the request's own ``eps_o``. The best verdict is returned
+    (feasible first, then the smaller excess).
+    """
+    eps_o = ctx.eps_o
+    extra = 0.0
+    best: BevelSummary | None = None
+    for _ in range(1 + MARGIN_RETRIES):
+        ctx.eps_o = eps_o + extra
+        try:
+            fc = _search(ctx, bevels, seed, max_flips, flip_cost, bound)
+        finally:
+            ctx.eps_o = eps_o
+        if fc is None:
+            break
+        summary = verify_flip_plan(ctx, verifier, verification, fc, seed)
+        if best is None or _verdict_key(summary, ctx) < _verdict_key(best, ctx):
+            best = summary
+        if best.feasible or "clearance" not in summary.violated or ctx.out_of_time():
+            break
+        bound_c = summary.clearance_bound if math.isfinite(summary.clearance_bound) else 0.0
+        missed = eps_o + bound_c - summary.min_clearance
+        if not missed > 0.0:
+            break
+        extra += missed + 0.1 * eps_o + 1e-5
+    return best
+
+
+def _verdict_key(summary: BevelSummary, ctx: PlanningContext) -> tuple[int, float]:
+    if summary.feasible:
+        return (0, summary.plan.d)
+    excess = max(summary.tip_error - ctx.eps_t, 0.0) + max(ctx.eps_o - summary.min_clearance,
+                                                             0.0)
+    return (1, excess)
 
 
 def flip_plan_wins(flipped: BevelSummary, single: BevelSummary, flip_cost: float,
