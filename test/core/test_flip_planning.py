@@ -224,6 +224,12 @@ def test_a_simulator_that_cannot_flip_refuses_rather_than_ignores() -> None:
     run = FlipBound(KS, (0.02, 0.06)).simulate_path(0.0, 0.0, "left", 0.05)
     ref = KS.simulate_path(0.0, 0.0, "left", 0.05, flip_depths=(0.02,))
     np.testing.assert_array_equal(run.path, ref.path)
+    assert not np.array_equal(run.path, KS.simulate_path(0.0, 0.0, "left", 0.05).path)
+    # a caller passing the plan's own flips (the level ladder) is obeyed as given
+    given = FlipBound(KS, (0.02, 0.06)).simulate_path(0.0, 0.0, "left", 0.05,
+                                                      flip_depths=(0.03,))
+    ref = KS.simulate_path(0.0, 0.0, "left", 0.05, flip_depths=(0.03,))
+    np.testing.assert_array_equal(given.path, ref.path)
 
 
 def test_flip_plans_on_the_tissue_simulation_are_verified_with_their_flips() -> None:

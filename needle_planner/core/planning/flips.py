@@ -107,9 +107,15 @@ class FlipBound:
         """The flips [m] a plan inserted to ``depth`` [m] uses (those ``< depth``)."""
         return tuple(f for f in self.flips if f < depth)
 
-    def simulate_path(self, y0: float, theta: float, bevel: str, depth: float) -> Any:
-        """The insertion ``(y0, theta, bevel)`` to ``depth`` [m] with the bound flips."""
-        flips = self.flips_before(float(depth))
+    def simulate_path(self, y0: float, theta: float, bevel: str, depth: float,
+                      flip_depths: Sequence[float] | None = None) -> Any:
+        """The insertion ``(y0, theta, bevel)`` to ``depth`` [m] with the bound flips.
+
+        An explicit ``flip_depths`` (a caller that passes the plan's own flips) is used as
+        given.
+        """
+        flips = (self.flips_before(float(depth)) if flip_depths is None
+                 else tuple(float(f) for f in flip_depths))
         if not flips:
             return self.simulator.simulate_path(y0, theta, bevel, depth)
         if not self._takes_flips:
