@@ -306,3 +306,36 @@ def test_p2_does_not_lock_at_nu_0_4999_where_cst_does():
     assert 0.7 * p2[0.45] < p2[0.4999] < p2[0.45]  # smooth, mildly stiffer in shear-volume
     assert cst[0.4999] < 0.8 * cst[0.499]
     assert cst[0.4999] < 0.5 * p2[0.4999]
+
+
+def _square_deflection(area: float, element: str, nu: float) -> float:
+    """Material-tip deflection [m] from the rigid arc on the square, contact disk of 3 mm."""
+    scene = make_scene(mesh={"kind": "triangle", "max_element_area": area, "min_angle": 28.0,
+                             "element": element},
+                       needle__contact_radius=3.0e-3,
+                       tissue__material={"youngs_modulus": 50.0e3, "poisson_ratio": nu,
+                                         "density": 1000.0})
+    plan = InsertionPlan(0.0, 0.1, "left", 0.045)
+    kin = KinematicSimulator.from_scene(scene).simulate(plan)
+    res = simulator(scene).simulate(plan)
+    assert res.status is InsertionStatus.COMPLETED
+    return float(np.hypot(*(res.tip_material - kin.tip_material)))
+
+
+def test_cst_and_p2_converge_to_one_deflection_at_nu_0_45():
+    """At nu = 0.45 both elements converge to the same cut path as the mesh is refined.
+
+    The needle's loads are resolved by a 3 mm contact disk; the material tip's deflection from
+    the rigid arc (measured 0.399, 0.397, 0.397 mm with P2 on 1.6e-5 / 4e-6 / 1e-6 m^2
+    elements; CST 0.459, 0.405, 0.398 mm): P2 is within 1 % on the coarsest mesh, CST is 15 %
+    off there and comes within 1 % of P2 on the mesh 16x finer.
+    """
+    p2_coarse = _square_deflection(1.6e-5, "p2", 0.45)
+    p2_fine = _square_deflection(4e-6, "p2", 0.45)
+    cst = [_square_deflection(a, "cst", 0.45) for a in (1.6e-5, 4e-6, 1e-6)]
+    assert p2_fine > 1e-4  # the tissue does bend the path
+    assert abs(p2_coarse - p2_fine) < 0.01 * p2_fine
+    errors = [abs(c - p2_fine) for c in cst]
+    assert errors[0] > 0.1 * p2_fine
+    assert errors[0] > errors[1] > errors[2]
+    assert errors[2] < 0.01 * p2_fine
