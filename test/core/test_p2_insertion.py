@@ -16,7 +16,7 @@ from insertion_scenes import make_scene, rigid_changes, simulator
 from needle_planner.core import elements as el
 from needle_planner.core.errors import InvalidSceneError
 from needle_planner.core.fem import P2TissueModel, TissueModel
-from needle_planner.core.fidelity import probe_plan
+from needle_planner.core.fidelity import probe_plan, scene_at_level
 from needle_planner.core.geometry import direction, rotate_direction
 from needle_planner.core.insertion_fast import (
     check_field,
@@ -59,6 +59,10 @@ def test_mesh_element_key_defaults_to_cst_and_round_trips():
     assert p2.mesh.element == "p2"
     again = scene_from_dict(scene_to_dict(p2))
     assert again.mesh.element == "p2" and scene_to_dict(again) == scene_to_dict(p2)
+    # every fidelity level keeps the element (a level changes the discretization's size only)
+    for level in ("fast", "accurate", "reference"):
+        assert scene_at_level(p2, level).mesh.element == "p2"
+        assert scene_at_level(cst, level).mesh.element == "cst"
     with pytest.raises(InvalidSceneError) as err:
         make_scene(mesh={"kind": "triangle", "max_element_area": 4.0e-6, "element": "q4"})
     assert err.value.key_path == "mesh.element" and "q4" in str(err.value)
