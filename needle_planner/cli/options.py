@@ -78,18 +78,15 @@ def checked_plan(plan: InsertionPlan, flip_option: str = "--flip-at") -> Inserti
 
 
 def plan_dict(plan: InsertionPlan | None) -> dict[str, object] | None:
-    """JSON-ready ``{y0, theta, bevel, d}`` of a plan (None stays None).
+    """JSON-ready ``{y0, theta, bevel, d, flip_depths}`` of a plan (None stays None).
 
-    ``flip_depths`` [m] is added only for a plan with bevel flips, so a fixed-bevel plan's
-    JSON is what it was before flips existed.
+    ``bevel`` is the starting bevel; ``flip_depths`` [m] lists the bevel rotations (empty for
+    a fixed-bevel plan), so every plan has the same keys.
     """
     if plan is None:
         return None
-    out: dict[str, object] = {"y0": plan.y0, "theta": plan.theta, "bevel": plan.bevel,
-                              "d": plan.depth}
-    if plan.flip_depths:
-        out["flip_depths"] = [float(f) for f in plan.flip_depths]
-    return out
+    return {"y0": plan.y0, "theta": plan.theta, "bevel": plan.bevel, "d": plan.depth,
+            "flip_depths": [float(f) for f in plan.flip_depths]}
 
 
 def insertion_plan(text: str, option: str = "--plan", *, degrees: bool = False) -> InsertionPlan:

@@ -19,7 +19,6 @@ from needle_planner.analysis.sampling import METHODS
 from needle_planner.cli import options
 from needle_planner.core.errors import InvalidRequestError, InvalidSceneError
 from needle_planner.core.fidelity import FIDELITY_NAMES
-from needle_planner.core.paths import InsertionPlan
 from needle_planner.core.scene import (
     Scene,
     load_scene,
@@ -147,10 +146,7 @@ def estimate_text(est: uncertainty.SuccessEstimate) -> str:
 
 def robust_to_dict(res: uncertainty.RobustPlanResult) -> dict[str, Any]:
     """JSON-ready summary of a robust plan."""
-    def plan_dict(p: InsertionPlan | None) -> Any:
-        return None if p is None else {"y0": p.y0, "theta": p.theta, "bevel": p.bevel,
-                                       "d": p.depth}
-
+    plan_dict = options.plan_dict
     return {
         "status": res.status.name,
         "message": res.message,

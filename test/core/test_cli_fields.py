@@ -64,7 +64,7 @@ def heading(path: list) -> float:
 
 def test_simulate_flip_at_is_the_cores_chain_of_arcs(capsys) -> None:
     code, straight = simulate_json(capsys)
-    assert code == 0 and "flip_depths" not in straight["plan"]  # JSON as before flips
+    assert code == 0 and straight["plan"]["flip_depths"] == []  # a fixed bevel
     entry = straight["s"][0]  # the needle turns from the tissue entry on
     chord = straight["s"][1] - straight["s"][0]  # the path's chord length [m]
     kappa = load_scene(SCENE).needle.curvature
@@ -122,7 +122,7 @@ def test_plan_max_flips_zero_is_todays_plan(capsys) -> None:
     for key in ("status", "plan", "tip_error", "tip_error_bound", "min_clearance", "path",
                 "robust", "worst_perturbed_tip_error", "verified_fidelity"):
         assert after[key] == before[key], key
-    assert "flip_depths" not in after["plan"]
+    assert after["plan"]["flip_depths"] == []
 
 
 @pytest.fixture(scope="module")

@@ -28,7 +28,8 @@ def test_json_has_the_contract_keys_and_a_verified_plan(capsys) -> None:
                 "simulations", "wall_time_s", "straight_reachable"):
         assert key in out
     assert out["status"] == "SUCCESS" and out["feasible"] is True
-    assert set(out["plan"]) == {"y0", "theta", "bevel", "d"}
+    assert set(out["plan"]) == {"y0", "theta", "bevel", "d", "flip_depths"}
+    assert out["plan"]["flip_depths"] == []  # the fixed-bevel plan (no --max-flips)
     scene = load_scene(SCENE)
     lim = scene.insertion
     p = out["plan"]
