@@ -35,6 +35,7 @@ from needle_planner.core.planning import (
     PlanResult,
     PlanStatus,
     ScenePlanner,
+    scene_rigid_names,
     scene_rigid_polygons,
     status_for_error,
     validate_problem,
@@ -87,6 +88,7 @@ class PlanRequests:
         self.scene = scene
         self._log = logger
         self._rigid_polygons = scene_rigid_polygons(scene)
+        self._rigid_names = scene_rigid_names(scene)
         self._planners: dict[tuple[str, float | None], ScenePlanner] = {}
 
     def planner(self, fidelity: str, tolerance: float | None = None,
@@ -117,7 +119,8 @@ class PlanRequests:
         try:
             prepared = conv.request_to_plan_request(request, self.scene, defaults)
             invalid = validate_problem(
-                prepared.problem, self.scene.tissue.boundary, self._rigid_polygons)
+                prepared.problem, self.scene.tissue.boundary, self._rigid_polygons,
+                self._rigid_names)
         except NeedlePlannerError as exc:
             self.refuse(response, int(status_for_error(exc)), str(exc), stamp)
             return None

@@ -445,3 +445,28 @@ def test_many_obstacles_are_validated_in_n_log_n_and_bounded_by_count() -> None:
     status, message = validate_problem(problem([0.0, 0.05], squares * 10), BOX)
     assert status is PlanStatus.INVALID_OBSTACLES and str(MAX_OBSTACLES) in message
     assert time.perf_counter() - t0 < 0.1  # refused before any polygon is built
+
+
+def test_refusals_are_one_line_in_mm_and_degrees_with_scene_names() -> None:
+    """Messages for people: units where the field is, the rigid region by its scene name."""
+    scene = load_scene(default_scene_path())
+    planner = ScenePlanner.from_scene(scene, "kinematic")
+    bone = next(r for r in scene.tissue.regions if r.material.rigid)
+    inside = np.asarray(bone.polygon, dtype=float).mean(axis=0)
+    cases = [
+        ({"target": inside}, PlanStatus.INVALID_TARGET_IN_RIGID,
+         [f"rigid region '{bone.name}'", f"y {1e3 * inside[0]:.4g} mm"]),
+        ({"target": [1.0, 1.0]}, PlanStatus.INVALID_TARGET_OUTSIDE_TISSUE,
+         ["target (y 1000 mm, z 1000 mm) is outside the tissue"]),
+        ({"limits": replace(scene.insertion, y_min=0.01, y_max=-0.01)},
+         PlanStatus.INVALID_LIMITS, ["y_min 10 mm > y_max -10 mm"]),
+        ({"limits": replace(scene.insertion, theta_min=0.2, theta_max=-0.2)},
+         PlanStatus.INVALID_LIMITS, [f"theta_min {math.degrees(0.2):.4g}°"]),
+        ({"target_tolerance": -1e-3}, PlanStatus.INVALID_TOLERANCE, ["got -1 mm"]),
+    ]
+    for changes, status, words in cases:
+        res = planner.plan(planner.problem(**changes))
+        assert res.status is status, (changes, res.message)
+        assert "\n" not in res.message
+        for w in words:
+            assert w in res.message, (w, res.message)

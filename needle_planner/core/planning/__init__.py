@@ -45,6 +45,7 @@ from needle_planner.core.planning.problem import (
     PlanResult,
     PlanStatus,
     normalized_obstacles,
+    scene_rigid_names,
     scene_rigid_polygons,
     status_for_error,
     straight_reachable,
@@ -67,6 +68,7 @@ __all__ = [
     "ScenePlanner",
     "normalized_obstacles",
     "plan_insertion",
+    "scene_rigid_names",
     "scene_rigid_polygons",
     "status_for_error",
     "straight_reachable",
@@ -83,6 +85,7 @@ def plan_insertion(
     *,
     tissue_boundary: np.ndarray,
     rigid_polygons: Sequence[np.ndarray] = (),
+    rigid_names: Sequence[str] = (),
     method: str = "default",
     seed_simulator: PathSimulator | None = None,
     verify_simulator: PathSimulator | None = None,
@@ -102,6 +105,8 @@ def plan_insertion(
         Tissue polygon [m] (for validation).
     rigid_polygons : sequence of ndarray
         Rigid regions [m] (validation and the straight-needle check).
+    rigid_names : sequence of str
+        Their scene names, for messages (default: by index).
     method : str
         ``"default"`` or ``"paper"``.
     seed_simulator : PathSimulator, optional
@@ -127,7 +132,7 @@ def plan_insertion(
     t0 = time.perf_counter()
     if method not in METHODS:
         raise ValueError(f"method must be one of {tuple(METHODS)} (got {method!r})")
-    invalid = validate_problem(problem, tissue_boundary, rigid_polygons)
+    invalid = validate_problem(problem, tissue_boundary, rigid_polygons, rigid_names)
     empty = np.zeros((0, 2))
     if invalid is not None:
         status, message = invalid
@@ -286,6 +291,7 @@ class ScenePlanner:
         self.verification = verification
         self.tissue_boundary = np.asarray(scene.tissue.boundary, dtype=float)
         self.rigid_polygons = scene_rigid_polygons(scene)
+        self.rigid_names = scene_rigid_names(scene)
 
     @classmethod
     def from_scene(
@@ -383,6 +389,7 @@ class ScenePlanner:
             self.simulator,
             tissue_boundary=self.tissue_boundary,
             rigid_polygons=self.rigid_polygons,
+            rigid_names=self.rigid_names,
             method=method or self.method,
             seed_simulator=self.seed_simulator,
             verify_simulator=verify_simulator or self.verify_simulator,

@@ -283,12 +283,26 @@ def _finite(*values: Any) -> bool:
         return False
 
 
+def _mm(value: float) -> str:
+    """A length [m] for people: in millimetres."""
+    return f"{1e3 * float(value):.4g} mm"
+
+
+def _deg(value: float) -> str:
+    """An angle [rad] for people: in degrees."""
+    return f"{math.degrees(float(value)):.4g}°"
+
+
 def validate_problem(
     problem: PlanningProblem,
     tissue_boundary: np.ndarray,
     rigid_polygons: Sequence[np.ndarray] = (),
+    rigid_names: Sequence[str] = (),
 ) -> tuple[PlanStatus, str] | None:
     """Check a request; None if valid, else ``(INVALID_* status, message)``.
+
+    Messages are one line, lengths in mm and angles in degrees, a rigid region by its scene
+    name (``rigid_names``, parallel to ``rigid_polygons``; else by its index).
 
     The checks, in order: bevel and budget, target given and finite, limits (``d_max``
     positive; finite, in order, theta within ±45°), tolerances, obstacles (valid simple
@@ -331,9 +345,9 @@ def validate_problem(
         msg = f"limits must be finite numbers (got {bounded_repr(lim)})"
         return PlanStatus.INVALID_LIMITS, msg
     if lim.y_min > lim.y_max:
-        return PlanStatus.INVALID_LIMITS, f"y_min {lim.y_min} > y_max {lim.y_max}"
+        return PlanStatus.INVALID_LIMITS, f"y_min {_mm(lim.y_min)} > y_max {_mm(lim.y_max)}"
     if lim.theta_min > lim.theta_max:
-        msg = f"theta_min {lim.theta_min} > theta_max {lim.theta_max}"
+        msg = f"theta_min {_deg(lim.theta_min)} > theta_max {_deg(lim.theta_max)}"
         return PlanStatus.INVALID_LIMITS, msg
     if lim.theta_min < -THETA_STABLE - 1e-12 or lim.theta_max > THETA_STABLE + 1e-12:
         return (
@@ -345,9 +359,11 @@ def validate_problem(
     if not _finite(p.target_tolerance, p.obstacle_clearance):
         return PlanStatus.INVALID_TOLERANCE, "tolerances must be finite numbers"
     if p.target_tolerance <= 0.0:
-        return PlanStatus.INVALID_TOLERANCE, f"eps_t must be > 0 (got {p.target_tolerance})"
+        msg = f"eps_t must be > 0 (got {_mm(p.target_tolerance)})"
+        return PlanStatus.INVALID_TOLERANCE, msg
     if p.obstacle_clearance < 0.0:
-        return PlanStatus.INVALID_TOLERANCE, f"eps_o must be >= 0 (got {p.obstacle_clearance})"
+        msg = f"eps_o must be >= 0 (got {_mm(p.obstacle_clearance)})"
+        return PlanStatus.INVALID_TOLERANCE, msg
     try:
         len(p.obstacles)
     except TypeError:
@@ -370,16 +386,18 @@ def validate_problem(
         i, j, area = overlaps[0]
         return (
             PlanStatus.INVALID_OBSTACLES,
-            f"obstacles[{i}] and obstacles[{j}] overlap (area {area:.3g} m^2)"
+            f"obstacles[{i}] and obstacles[{j}] overlap (area {area * 1e6:.3g} mm²)"
         )
+    where = f"target (y {_mm(target[0])}, z {_mm(target[1])})"
     if not bool(point_in_polygon(target, tissue_boundary)):
-        return PlanStatus.INVALID_TARGET_OUTSIDE_TISSUE, f"target {target.tolist()} is outside"
+        return PlanStatus.INVALID_TARGET_OUTSIDE_TISSUE, f"{where} is outside the tissue"
     for i, r in enumerate(rigid_polygons):
         if bool(point_in_polygon(target, r)):
-            return PlanStatus.INVALID_TARGET_IN_RIGID, f"target is inside rigid region {i}"
+            name = f"'{rigid_names[i]}'" if i < len(rigid_names) else str(i)
+            return PlanStatus.INVALID_TARGET_IN_RIGID, f"{where} is inside rigid region {name}"
     for i, o in enumerate(obstacles):
         if bool(point_in_polygon(target, o, tol=0.0)):
-            return PlanStatus.INVALID_TARGET_IN_OBSTACLE, f"target is inside obstacles[{i}]"
+            return PlanStatus.INVALID_TARGET_IN_OBSTACLE, f"{where} is inside obstacles[{i}]"
     return None
 
 
@@ -465,4 +483,9 @@ def straight_reachable(
 def scene_rigid_polygons(scene: Any) -> tuple[np.ndarray, ...]:
     """Polygons of the scene's rigid regions."""
     return tuple(r.polygon for r in scene.tissue.regions if getattr(r.material, "rigid", False))
+
+
+def scene_rigid_names(scene: Any) -> tuple[str, ...]:
+    """Names of the scene's rigid regions (parallel to :func:`scene_rigid_polygons`)."""
+    return tuple(r.name for r in scene.tissue.regions if getattr(r.material, "rigid", False))
 
