@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,35 +21,15 @@ from needle_planner.core import fidelity
 from needle_planner.core.kinematic import KinematicSimulator
 from needle_planner.core.paths import InsertionPlan
 from needle_planner.core.planning import ScenePlanner
-from needle_planner.core.scene import default_scene_path, load_scene, save_scene, scene_from_dict
+from needle_planner.core.scene import default_scene_path, load_scene, save_scene
 
 SCENE = str(default_scene_path())
 PLAN = ["--y0", "0.0", "--theta", "0.1", "--bevel", "right", "--depth", "0.05"]
 BLOCK = {"entry": {"theta": {"distribution": "normal", "std": 0.01}}}
 
 
-def rect(y0: float, y1: float, z0: float, z1: float) -> list:
-    return [[y0, z0], [y1, z0], [y1, z1], [y0, z1]]
-
-
-#: the S-curve of test_flip_planning as a scene: a block ahead of nearly straight starts and a
-#: 5 mm channel to the target; no single arc is feasible, two flips are. The curvature gives
-#: that test's deflection angle per cut, 0.01 rad (2 asin(kappa c / 2) = 0.01)
-S_CURVE_SCENE = {
-    "name": "s_curve",
-    "tissue": {"boundary": [[-0.05, 0.0], [0.05, 0.0], [0.05, 0.1], [-0.05, 0.1]],
-               "material": {"youngs_modulus": 50.0e3, "poisson_ratio": 0.45},
-               "fixed_edges": [1, 2, 3]},
-    "mesh": {"kind": "triangle", "max_element_area": 4.0e-5},
-    "needle": {"curvature": 2.0 * math.sin(0.005) / 5.0e-4, "cut_step": 5.0e-4},
-    "insertion": {"z0": -0.005, "y_min": -0.002, "y_max": 0.002,
-                  "theta_min": -math.radians(3.0), "theta_max": math.radians(3.0),
-                  "d_max": 0.12},
-    "target": [0.0, 0.075],
-    "obstacles": [rect(-0.005, 0.005, 0.025, 0.035), rect(-0.008, -0.0025, 0.055, 0.08),
-                  rect(0.0025, 0.008, 0.055, 0.08)],
-    "tolerances": {"target": 1.0e-3, "clearance": 1.0e-3},
-}
+#: test_flip_planning's S-curve as a scene: no single arc is feasible, two flips are
+S_CURVE_FILE = Path(__file__).resolve().parents[1] / "ros" / "scenes" / "s_curve.yaml"
 
 
 def simulate_json(capsys, *extra: str) -> tuple[int, dict]:
@@ -126,10 +107,8 @@ def test_plan_max_flips_zero_is_todays_plan(capsys) -> None:
 
 
 @pytest.fixture(scope="module")
-def s_curve_file(tmp_path_factory):
-    path = tmp_path_factory.mktemp("s_curve") / "s_curve.yaml"
-    save_scene(scene_from_dict(S_CURVE_SCENE), path)
-    return path
+def s_curve_file():
+    return S_CURVE_FILE
 
 
 def test_plan_max_flips_returns_the_cores_flip_plan(s_curve_file, tmp_path, capsys) -> None:

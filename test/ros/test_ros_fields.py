@@ -25,7 +25,7 @@ from rclpy.action import ActionClient
 from rclpy.serialization import deserialize_message, serialize_message
 from visualization_msgs.msg import Marker, MarkerArray
 
-from conftest import SMALL_SCENE, wait_for_service
+from conftest import SCENES, SMALL_SCENE, wait_for_service
 from needle_planner.analysis import uncertainty
 from needle_planner.core.errors import InvalidRequestError
 from needle_planner.core.kinematic import KinematicSimulator
@@ -431,33 +431,13 @@ def test_cancelled_robust_goal_ends_cancelled(robust_action, spin):
     assert wrapped.result.error_code == Res.CANCELLED and not wrapped.result.feasible
 
 
-def _rect(y0: float, y1: float, z0: float, z1: float) -> list:
-    return [[y0, z0], [y1, z0], [y1, z1], [y0, z1]]
-
-
-#: test_flip_planning's S-curve as a scene (as in test/core/test_cli_fields.py): no single arc
-#: is feasible, two flips are
-S_CURVE_SCENE = {
-    "name": "s_curve",
-    "tissue": {"boundary": [[-0.05, 0.0], [0.05, 0.0], [0.05, 0.1], [-0.05, 0.1]],
-               "material": {"youngs_modulus": 50.0e3, "poisson_ratio": 0.45},
-               "fixed_edges": [1, 2, 3]},
-    "mesh": {"kind": "triangle", "max_element_area": 4.0e-5},
-    "needle": {"curvature": 2.0 * math.sin(0.005) / 5.0e-4, "cut_step": 5.0e-4},
-    "insertion": {"z0": -0.005, "y_min": -0.002, "y_max": 0.002,
-                  "theta_min": -math.radians(3.0), "theta_max": math.radians(3.0),
-                  "d_max": 0.12},
-    "target": [0.0, 0.075],
-    "obstacles": [_rect(-0.005, 0.005, 0.025, 0.035), _rect(-0.008, -0.0025, 0.055, 0.08),
-                  _rect(0.0025, 0.008, 0.055, 0.08)],
-    "tolerances": {"target": 1.0e-3, "clearance": 1.0e-3},
-}
+#: test_flip_planning's S-curve as a scene: no single arc is feasible, two flips are
+S_CURVE_FILE = SCENES / "s_curve.yaml"
 
 
 @pytest.fixture(scope="module")
-def flip_planner(start_node, ros, tmp_path_factory):
-    path = tmp_path_factory.mktemp("s_curve") / "s_curve.yaml"
-    save_scene(scene_from_dict(S_CURVE_SCENE), path)
+def flip_planner(start_node, ros):
+    path = S_CURVE_FILE
     node = start_node("planner_node", name="fields_flips", scene_file=path,
                       fidelity="kinematic", max_planning_time=0.0, max_bevel_flips=2)
     client = ros.create_client(PlanInsertion, "/fields_flips/plan_insertion")
