@@ -58,6 +58,7 @@ from needle_planner.core.paths import (
     InsertionResult,
     InsertionStatus,
     SimulatedPath,
+    flip_array,
 )
 
 logger = logging.getLogger(__name__)
@@ -88,37 +89,6 @@ def _finite_array(values: Any, name: str) -> np.ndarray:
     if arr.ndim != 1 or not np.all(np.isfinite(arr)):
         raise InvalidRequestError(name, values, "must be finite numbers")
     return arr
-
-
-def flip_array(flip_depths: Any, depth: float, name: str = "flip_depths") -> np.ndarray:
-    """``flip_depths`` [m] as a float array, refused by name unless valid for ``depth`` [m].
-
-    Valid: finite, strictly increasing and inside ``(0, depth)`` (the rule of
-    :meth:`~needle_planner.core.paths.InsertionPlan.validate`); ``()`` gives an empty array.
-    """
-    if flip_depths is None:
-        return np.zeros(0)
-    try:
-        if np.iscomplexobj(flip_depths):
-            raise TypeError("complex")
-        arr = np.asarray(flip_depths, dtype=np.float64)
-    except (OverflowError, TypeError, ValueError):
-        raise InvalidRequestError(name, flip_depths, "must be a sequence of depths [m]") from None
-    if arr.size == 0:
-        return np.zeros(0)
-    if arr.ndim != 1:
-        raise InvalidRequestError(name, flip_depths, "must be a 1-D sequence of depths [m]")
-    for i, value in enumerate(arr):
-        if not math.isfinite(value):
-            raise InvalidRequestError(f"{name}[{i}]", value, "must be a finite number")
-        if not 0.0 < value < depth:
-            raise InvalidRequestError(f"{name}[{i}]", value,
-                                      f"must be inside (0, d) = (0, {depth:g}) m")
-        if i and not value > arr[i - 1]:
-            raise InvalidRequestError(f"{name}[{i}]", value,
-                                      "must be greater than the flip before it "
-                                      "(strictly increasing)")
-    return np.ascontiguousarray(arr)
 
 
 def radius_of_curvature(cut_step: float, deflection_angle: float) -> float:

@@ -164,16 +164,41 @@ class InsertionPlan:
             if not _finite_number(value):
                 raise InvalidRequestError(f"{key_path}.flip_depths[{i}]", value,
                                           "must be a finite number")
-            if not 0.0 < value < self.depth:
-                raise InvalidRequestError(f"{key_path}.flip_depths[{i}]", value,
-                                          f"must be inside (0, d) = (0, {self.depth:g}) m")
-            if i and not value > flips[i - 1]:
-                raise InvalidRequestError(f"{key_path}.flip_depths[{i}]", value,
-                                          "must be greater than the flip before it "
-                                          "(strictly increasing)")
+        flip_array(flips, self.depth, f"{key_path}.flip_depths")
 
 
 _OTHER_BEVEL: dict[str, str] = {"left": "right", "right": "left"}
+
+
+def flip_array(flip_depths: Any, depth: float, name: str = "flip_depths") -> np.ndarray:
+    """``flip_depths`` [m] as a float array, refused by name unless valid for ``depth`` [m].
+
+    Valid: finite, strictly increasing and inside ``(0, depth)`` (the one rule, also of
+    :meth:`InsertionPlan.validate`); ``()`` or None gives an empty array.
+    """
+    if flip_depths is None:
+        return np.zeros(0)
+    try:
+        if np.iscomplexobj(flip_depths):
+            raise TypeError("complex")
+        arr = np.asarray(flip_depths, dtype=np.float64)
+    except (OverflowError, TypeError, ValueError):
+        raise InvalidRequestError(name, flip_depths, "must be a sequence of depths [m]") from None
+    if arr.size == 0:
+        return np.zeros(0)
+    if arr.ndim != 1:
+        raise InvalidRequestError(name, flip_depths, "must be a 1-D sequence of depths [m]")
+    for i, value in enumerate(arr):
+        if not math.isfinite(value):
+            raise InvalidRequestError(f"{name}[{i}]", value, "must be a finite number")
+        if not 0.0 < value < depth:
+            raise InvalidRequestError(f"{name}[{i}]", value,
+                                      f"must be inside (0, d) = (0, {depth:g}) m")
+        if i and not value > arr[i - 1]:
+            raise InvalidRequestError(f"{name}[{i}]", value,
+                                      "must be greater than the flip before it "
+                                      "(strictly increasing)")
+    return np.ascontiguousarray(arr)
 
 
 @dataclass(frozen=True, eq=False)
