@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable
 
 import rclpy
@@ -15,6 +16,10 @@ def run_node(make_node: Callable[[], Node], num_threads: int, args: list[str] | 
     Ctrl-C and an external ``rclpy.shutdown`` end it quietly; the node is destroyed and the
     context shut down in every case.
     """
+    # every reply the middleware drops is one line in the log, not only the first (rclpy
+    # reports it as a RuntimeWarning, which Python shows once per place by default)
+    warnings.filterwarnings("always", message="failed to send response",
+                            category=RuntimeWarning)
     rclpy.init(args=args)
     node = None
     try:

@@ -7,6 +7,7 @@ The ROS environment comes from ``scripts/env.sh`` (``make test`` runs pytest ins
 
 from __future__ import annotations
 
+import math
 import os
 import signal
 import subprocess
@@ -87,7 +88,10 @@ class NodeProcess:
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait()
-        self._log.close()
+        if not self._log.closed:
+            self._log.write(f"\n[test] the node process ended with exit code "
+                            f"{self.proc.returncode}\n")
+            self._log.close()
         return self.proc.returncode
 
 
@@ -151,26 +155,31 @@ def call(spin: Callable[..., Any], start_node: Any) -> Callable[..., Any]:
     """``call(client, request, timeout)``: one service call and its response.
 
     Like a careful client, the request is sent again when a node's log shows that the
-    middleware dropped a reply (:data:`DROPPED_REPLY`) while this call waited, at most three
-    times; any other missing answer fails after ``timeout`` seconds.
+    middleware dropped a reply (:data:`DROPPED_REPLY`) while this call waited: 1, 2, 4, ... s
+    after the drop (discovery may still be under way), at most five times; any other missing
+    answer fails after ``timeout`` seconds.
     """
 
     def run(client: Any, request: Any, timeout: float = 60.0) -> Any:
         nodes = start_node.started
         deadline = time.monotonic() + timeout
-        for _ in range(4):
-            dropped = dropped_replies(nodes)
-            future = client.call_async(request)
-            while time.monotonic() < deadline:
-                spin.executor.spin_until_future_complete(future, timeout_sec=0.5)
-                if future.done():
-                    return future.result()
-                if dropped_replies(nodes) > dropped:
-                    client.remove_pending_request(future)
-                    break
-            else:
-                break
-        raise AssertionError(f"no answer from {client.srv_name} within {timeout} s")
+        dropped = dropped_replies(nodes)
+        future = client.call_async(request)
+        resend_at, backoff, sends = math.inf, 1.0, 1
+        while time.monotonic() < deadline:
+            spin.executor.spin_until_future_complete(future, timeout_sec=0.25)
+            if future.done():
+                return future.result()
+            now = time.monotonic()
+            if resend_at == math.inf and dropped_replies(nodes) > dropped:
+                resend_at = now + backoff  # discovery is still under way: give it time
+            if now >= resend_at and sends < 6:
+                client.remove_pending_request(future)
+                dropped = dropped_replies(nodes)
+                future = client.call_async(request)
+                resend_at, backoff, sends = math.inf, 2.0 * backoff, sends + 1
+        raise AssertionError(f"no answer from {client.srv_name} within {timeout} s "
+                             f"({sends} sends)")
 
     return run
 

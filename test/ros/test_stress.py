@@ -238,13 +238,14 @@ def _first_exchange(client: Any, node: Any) -> None:
     only when the node's log shows the drop.
     """
     request, _ = make_request("bad_bevel", np.random.default_rng(0))
-    for _ in range(4):
+    for attempt in range(5):
         dropped = dropped_replies([node])
         response, _ = call_and_wait(client, request, 30.0)
         if response is not None:
             return
         assert dropped_replies([node]) > dropped, f"no answer in 30 s:\n{node.log()}"
-    raise AssertionError(f"four replies dropped in a row:\n{node.log()}")
+        time.sleep(2.0 ** attempt)  # discovery is still under way: give it time
+    raise AssertionError(f"five replies dropped in a row:\n{node.log()}")
 
 
 # --------------------------------------------------------------------------------------------
