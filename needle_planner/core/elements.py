@@ -23,12 +23,36 @@ all positive.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
-#: Names of the available elements; ``cst`` is the default.
+#: Names of the available elements.
 ELEMENTS = ("cst", "p2")
+
+#: What a scene may ask for (``mesh.element``, default ``cst``): an element, or ``auto`` for
+#: the rule of :func:`element_for`.
+ELEMENT_CHOICES = ("auto", *ELEMENTS)
+
+#: Poisson ratio from which ``auto`` takes P2: where CST stops converging with the mesh
+#: (``docs/fem.md``: on the default plan's tissue-induced deflection, CST's balanced ->
+#: accurate -> reference changes are 35 % then 13 % at nu = 0.45 (converging, first order) but
+#: 60 % at 0.499 and 73 % then 41 % at 0.4999 (locked); P2 changes < 0.6 % from 0.499 to
+#: 0.4999 and converges at second order). 0.49 is where "nearly incompressible" begins.
+LOCKING_POISSON_RATIO = 0.49
+
+
+def element_for(choice: str, poisson_ratios: Sequence[float]) -> str:
+    """The element a model is built with: ``choice``, or for ``auto`` the locking rule.
+
+    ``auto`` gives ``p2`` when any deformable material has a Poisson ratio of at least
+    :data:`LOCKING_POISSON_RATIO` (CST locks there), else ``cst`` (moderate ratios: CST
+    converges, at a quarter of P2's cost per insertion at the same mesh).
+    """
+    if choice != "auto":
+        return choice
+    return "p2" if any(nu >= LOCKING_POISSON_RATIO for nu in poisson_ratios) else "cst"
 
 #: Corner pairs of the P2 mid-edge local nodes 3, 4, 5.
 P2_EDGES = np.array([[0, 1], [1, 2], [2, 0]], dtype=np.int64)

@@ -58,11 +58,13 @@ import logging
 import math
 import time
 from collections.abc import Callable, Sequence
+from typing import Any
 
 import numpy as np
 import scipy.spatial
 
 from needle_planner.core.cutting import bevel_sign_at, cut_threshold, material_cut
+from needle_planner.core.elements import element_for
 from needle_planner.core.fem import shape_gradients, tissue_model
 from needle_planner.core.friction import FrictionState, is_new_shaft_node, update_friction_states
 from needle_planner.core.geometry import bevel_sign, direction, ray_polygon_entry
@@ -242,6 +244,18 @@ class _NeedleNodes:
 # ---------------------------------------------------------------------------------------------
 # the simulator
 # ---------------------------------------------------------------------------------------------
+def scene_element(scene: Any) -> str:
+    """The finite element of a scene's tissue model (``mesh.element``, ``auto`` resolved).
+
+    ``auto`` applies :func:`.elements.element_for` to the Poisson ratios of the deformable
+    materials (the tissue's and its non-rigid regions').
+    """
+    tissue = scene.tissue
+    ratios = [tissue.material.poisson_ratio] + [
+        r.material.poisson_ratio for r in tissue.regions if not r.material.rigid]
+    return element_for(getattr(scene.mesh, "element", "auto"), ratios)
+
+
 class NeedleSimulator:
     """Simulate bevel-tip needle insertions in one tissue model (mesh and model built once).
 
@@ -350,7 +364,7 @@ class NeedleSimulator:
         """Mesh the scene, build its tissue model and integrator, and wrap them.
 
         The model's element is ``scene.mesh.element`` (``"cst"`` or ``"p2"``,
-        :func:`.fem.tissue_model`).
+        :func:`.fem.tissue_model`; ``"auto"`` by the Poisson ratio: :func:`scene_element`).
 
         Parameters
         ----------
@@ -367,7 +381,7 @@ class NeedleSimulator:
         sim = scene.simulation
         model = tissue_model(
             mesh,
-            getattr(scene.mesh, "element", "cst"),
+            scene_element(scene),
             scene.tissue.plane,
             scene.tissue.thickness,
             rayleigh_alpha=sim.rayleigh_alpha,

@@ -23,7 +23,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from needle_planner.core.elements import ELEMENTS
+from needle_planner.core.elements import ELEMENT_CHOICES
 from needle_planner.core.errors import InvalidSceneError
 from needle_planner.core.geometry import (
     normalize_polygon_with_index,
@@ -115,7 +115,7 @@ class MeshSpec:
     refine: tuple[RefineZone, ...]  # refinement zones (triangle)
     max_nodes: int  # refuse meshes estimated larger than this
     diagonal: str = "alternate"  # regular: "alternate" (checkerboard), "right" or "left"
-    element: str = "cst"  # finite element: "cst" (3-node) or "p2" (6-node quadratic)
+    element: str = "cst"  # "cst" (3-node), "p2" (6-node quadratic) or "auto" (by nu)
 
 
 @dataclass(frozen=True)
@@ -606,7 +606,8 @@ def _parse_mesh(d: Any, boundary: np.ndarray, path: str = "mesh") -> MeshSpec:
                                  f"must be <= {MAX_MESH_NODES} (the mesh-node work limit)")
     diagonal = _string(d.get("diagonal", MESH_DEFAULTS["diagonal"]), f"{path}.diagonal",
                        DIAGONALS)
-    element = _string(d.get("element", MESH_DEFAULTS["element"]), f"{path}.element", ELEMENTS)
+    element = _string(d.get("element", MESH_DEFAULTS["element"]), f"{path}.element",
+                      ELEMENT_CHOICES)
     if kind == "regular":
         if spacing is None:
             raise InvalidSceneError(f"{path}.spacing", None, "required for kind: regular")

@@ -18,6 +18,7 @@ from needle_planner.core.errors import InvalidSceneError
 from needle_planner.core.fem import P2TissueModel, TissueModel
 from needle_planner.core.fidelity import probe_plan, scene_at_level
 from needle_planner.core.geometry import direction, rotate_direction
+from needle_planner.core.insertion import scene_element
 from needle_planner.core.insertion_fast import (
     check_field,
     embed_force_point,
@@ -343,3 +344,26 @@ def test_cst_and_p2_converge_to_one_deflection_at_nu_0_45():
     assert errors[0] > 0.1 * p2_fine
     assert errors[0] > errors[1] > errors[2]
     assert errors[2] < 0.01 * p2_fine
+
+
+def test_auto_element_is_chosen_by_the_poisson_ratio():
+    """``mesh.element: auto`` builds P2 where CST locks (nu >= 0.49), else CST."""
+    def scene(nu, element="auto"):
+        return make_scene(mesh={"kind": "triangle", "max_element_area": 4.0e-6,
+                                "element": element},
+                          tissue__material={"youngs_modulus": 50.0e3, "poisson_ratio": nu,
+                                            "density": 1000.0})
+    for nu, expected in ((0.3, "cst"), (0.45, "cst"), (0.4899, "cst"), (0.49, "p2"),
+                         (0.4999, "p2")):
+        assert scene(nu).mesh.element == "auto"
+        assert scene_element(scene(nu)) == expected, nu
+        assert el.element_for("auto", [nu]) == expected
+    assert scene_from_dict(scene_to_dict(scene(0.3))).mesh.element == "auto"  # round trip
+    # an explicit element is kept whatever the material
+    assert scene_element(scene(0.4999, "cst")) == "cst"
+    assert scene_element(scene(0.3, "p2")) == "p2"
+    assert simulator(scene(0.4999)).element == "p2"
+    assert simulator(scene(0.45)).element == "cst"
+    # a region's material counts too
+    assert el.element_for("auto", [0.45, 0.495]) == "p2"
+    assert el.LOCKING_POISSON_RATIO == 0.49
