@@ -502,8 +502,62 @@ class _FactorizedSolver:
 # ----------------------------------------------------------------------------- the model
 
 
+class _FreeDofModel:
+    """The parts every tissue model (CST, P2) computes the same way.
+
+    From its ``K``, ``K_ff``, ``mass``, ``free_dofs`` and ``_cache``: the DOF vectors (2N
+    entries: N nodes of the model, corners and mid-edge nodes for P2), the energies and the
+    cached factorization.
+    """
+
+    @property
+    def n_dofs(self) -> int:
+        """Number of DOFs 2N."""
+        return int(self.K.shape[0])
+
+    def expand(self, u_free: np.ndarray) -> np.ndarray:
+        """Full-length (2N, ...) array from free-DOF values (zeros on fixed DOFs)."""
+        u_free = np.asarray(u_free, dtype=np.float64)
+        out = np.zeros((self.n_dofs,) + u_free.shape[1:])
+        out[self.free_dofs] = u_free
+        return out
+
+    def restrict(self, u: np.ndarray) -> np.ndarray:
+        """Free-DOF part of a full-length array."""
+        u = np.asarray(u, dtype=np.float64)
+        if u.shape[0] != self.n_dofs:
+            raise NeedlePlannerError("u", u.shape, f"expected leading size {self.n_dofs}")
+        return u[self.free_dofs]
+
+    @property
+    def mass_free(self) -> np.ndarray:
+        """Lumped masses of the free DOFs [kg]."""
+        return self.mass[self.free_dofs]
+
+    def strain_energy(self, u: np.ndarray) -> float:
+        """``0.5 u^T K u`` [J] (fixed DOFs count as zero)."""
+        uf = self.restrict(u)
+        return 0.5 * float(uf @ (self.K_ff @ uf))
+
+    def kinetic_energy(self, v: np.ndarray) -> float:
+        """``0.5 v^T M v`` [J] over the free DOFs."""
+        vf = self.restrict(v)
+        return 0.5 * float(np.sum(self.mass_free * vf * vf))
+
+    def internal_force(self, u: np.ndarray) -> np.ndarray:
+        """Elastic nodal force ``K u`` (2N,) [N] of a full displacement (fixed DOFs included)."""
+        return self.K @ np.asarray(u, dtype=np.float64)
+
+    def _static_solver(self) -> _FactorizedSolver:
+        solver = self._cache.get("static")
+        if solver is None:
+            solver = _FactorizedSolver(self.K_ff)
+            self._cache["static"] = solver
+        return solver
+
+
 @dataclass(frozen=True, eq=False)
-class TissueModel:
+class TissueModel(_FreeDofModel):
     """Linear-elastic CST model of a tissue mesh (material frame), with supports and damping.
 
     Use :meth:`from_mesh`. Vectors are full-length (2n) unless named ``*_free``; forces on fixed
@@ -626,49 +680,11 @@ class TissueModel:
 
     # ------------------------------------------------------------------ vectors
     @property
-    def n_dofs(self) -> int:
-        """Number of DOFs 2n."""
-        return int(self.K.shape[0])
-
-    def expand(self, u_free: np.ndarray) -> np.ndarray:
-        """Full-length (2n, ...) array from free-DOF values (zeros on fixed DOFs)."""
-        u_free = np.asarray(u_free, dtype=np.float64)
-        out = np.zeros((self.n_dofs,) + u_free.shape[1:])
-        out[self.free_dofs] = u_free
-        return out
-
-    def restrict(self, u: np.ndarray) -> np.ndarray:
-        """Free-DOF part of a full-length array."""
-        u = np.asarray(u, dtype=np.float64)
-        if u.shape[0] != self.n_dofs:
-            raise NeedlePlannerError("u", u.shape, f"expected leading size {self.n_dofs}")
-        return u[self.free_dofs]
-
-    @property
     def K_free(self) -> scipy.sparse.csr_matrix:  # noqa: N802 - math name, as K_ff
         """Alias of ``K_ff`` (the name used in ``docs/design.md``)."""
         return self.K_ff
 
-    @property
-    def mass_free(self) -> np.ndarray:
-        """Lumped masses of the free DOFs [kg]."""
-        return self.mass[self.free_dofs]
-
     # ------------------------------------------------------------------ energies, fields
-    def strain_energy(self, u: np.ndarray) -> float:
-        """``0.5 u^T K u`` [J] (fixed DOFs count as zero)."""
-        uf = self.restrict(u)
-        return 0.5 * float(uf @ (self.K_ff @ uf))
-
-    def kinetic_energy(self, v: np.ndarray) -> float:
-        """``0.5 v^T M v`` [J] over the free DOFs."""
-        vf = self.restrict(v)
-        return 0.5 * float(np.sum(self.mass_free * vf * vf))
-
-    def internal_force(self, u: np.ndarray) -> np.ndarray:
-        """Elastic nodal force ``K u`` (2n,) [N] of a full displacement (fixed DOFs included)."""
-        return self.K @ np.asarray(u, dtype=np.float64)
-
     def _grad_u(self, u: np.ndarray, elements: np.ndarray | None = None) -> np.ndarray:
         idx = slice(None) if elements is None else np.asarray(elements, dtype=np.int64)
         ue = np.asarray(u, dtype=np.float64).reshape(-1, 2)[self.mesh.elements[idx]]  # (k,3,2)
@@ -697,13 +713,6 @@ class TissueModel:
         return self.element_areas_deformed(u) <= 0.0
 
     # ------------------------------------------------------------------ static solves
-    def _static_solver(self) -> _FactorizedSolver:
-        solver = self._cache.get("static")
-        if solver is None:
-            solver = _FactorizedSolver(self.K_ff)
-            self._cache["static"] = solver
-        return solver
-
     def solve_static(self, force: np.ndarray) -> np.ndarray:
         """Equilibrium displacement ``u`` (2n,) or (2n, k) of ``K u = f`` [m].
 
@@ -875,7 +884,7 @@ def lumped_mass_p2(nodes, elements, density, thickness: float) -> np.ndarray:
 
 
 @dataclass(frozen=True, eq=False)
-class P2TissueModel:
+class P2TissueModel(_FreeDofModel):
     """Linear-elastic model of a tissue mesh with 6-node quadratic triangles (P2).
 
     Same model, supports and damping as :class:`TissueModel` (CST, the default element), with
@@ -981,49 +990,11 @@ class P2TissueModel:
         return model
 
     # ------------------------------------------------------------------ vectors
-    @property
-    def n_dofs(self) -> int:
-        """Number of DOFs 2N (corner and mid-edge nodes)."""
-        return int(self.K.shape[0])
-
-    def expand(self, u_free: np.ndarray) -> np.ndarray:
-        """Full-length (2N, ...) array from free-DOF values (zeros on fixed DOFs)."""
-        u_free = np.asarray(u_free, dtype=np.float64)
-        out = np.zeros((self.n_dofs,) + u_free.shape[1:])
-        out[self.free_dofs] = u_free
-        return out
-
-    def restrict(self, u: np.ndarray) -> np.ndarray:
-        """Free-DOF part of a full-length array."""
-        u = np.asarray(u, dtype=np.float64)
-        if u.shape[0] != self.n_dofs:
-            raise NeedlePlannerError("u", u.shape, f"expected leading size {self.n_dofs}")
-        return u[self.free_dofs]
-
-    @property
-    def mass_free(self) -> np.ndarray:
-        """Lumped masses of the free DOFs [kg]."""
-        return self.mass[self.free_dofs]
-
     def corner_displacement(self, u: np.ndarray) -> np.ndarray:
         """The (2n,) part of a full displacement on the corner nodes of ``mesh``."""
         return np.asarray(u, dtype=np.float64)[: 2 * self.mesh.n_nodes]
 
     # ------------------------------------------------------------------ energies, fields
-    def strain_energy(self, u: np.ndarray) -> float:
-        """``0.5 u^T K u`` [J] (fixed DOFs count as zero)."""
-        uf = self.restrict(u)
-        return 0.5 * float(uf @ (self.K_ff @ uf))
-
-    def kinetic_energy(self, v: np.ndarray) -> float:
-        """``0.5 v^T M v`` [J] over the free DOFs."""
-        vf = self.restrict(v)
-        return 0.5 * float(np.sum(self.mass_free * vf * vf))
-
-    def internal_force(self, u: np.ndarray) -> np.ndarray:
-        """Elastic nodal force ``K u`` (2N,) [N] of a full displacement."""
-        return self.K @ np.asarray(u, dtype=np.float64)
-
     def displacement_at(self, u: np.ndarray, bary: np.ndarray) -> np.ndarray:
         """Displacement (m, q, 2) [m] at barycentric points (q, 3) of every element."""
         ue = np.asarray(u, dtype=np.float64).reshape(-1, 2)[self.quadratic.elements]
@@ -1056,11 +1027,7 @@ class P2TissueModel:
         f = np.asarray(force, dtype=np.float64)
         if f.shape[0] != self.n_dofs or not np.all(np.isfinite(f)):
             raise NeedlePlannerError("force", f.shape, f"need finite ({self.n_dofs}, ...) force")
-        solver = self._cache.get("static")
-        if solver is None:
-            solver = _FactorizedSolver(self.K_ff)
-            self._cache["static"] = solver
-        return self.expand(solver.solve(f[self.free_dofs]))
+        return self.expand(self._static_solver().solve(f[self.free_dofs]))
 
 
 def tissue_model(mesh: TissueMesh, element: str = "cst", plane: Plane = "strain",
