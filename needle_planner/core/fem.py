@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field, replace
-from typing import Literal
+from typing import Any, Literal
 
 import numba
 import numpy as np
@@ -502,6 +502,31 @@ class _FactorizedSolver:
 # ----------------------------------------------------------------------------- the model
 
 
+def fixed_dof_mask(fixed_nodes: np.ndarray, active_elements: np.ndarray,
+                   fixed_dofs: Any = None) -> np.ndarray:
+    """Boolean (2n,) mask of the DOFs held at zero.
+
+    The DOFs of ``fixed_nodes`` (or the explicit ``fixed_dofs`` indices, checked by name),
+    plus every DOF of a node no active (deformable) element uses.
+    """
+    n = int(fixed_nodes.shape[0])
+    used = np.zeros(n, dtype=bool)
+    used[np.asarray(active_elements).ravel()] = True
+    if fixed_dofs is None:
+        fixed = np.repeat(fixed_nodes, 2)
+    else:
+        try:
+            idx = np.asarray(fixed_dofs, dtype=np.int64).ravel()
+        except (TypeError, ValueError):
+            raise NeedlePlannerError("fixed_dofs", fixed_dofs, "need DOF indices") from None
+        if idx.size and (idx.min() < 0 or idx.max() >= 2 * n):
+            raise NeedlePlannerError("fixed_dofs", fixed_dofs,
+                                     f"DOF indices must lie in [0, {2 * n})")
+        fixed = np.zeros(2 * n, dtype=bool)
+        fixed[idx] = True
+    return fixed | np.repeat(~used, 2)
+
+
 class _FreeDofModel:
     """The parts every tissue model (CST, P2) computes the same way.
 
@@ -640,21 +665,8 @@ class TissueModel(_FreeDofModel):
         k_full = assemble_matrix(ke, elements[active], n)
         mass = lumped_mass(nodes, elements[active], mesh.density[active], thickness)
 
-        used = np.zeros(n, dtype=bool)
-        used[elements[active].ravel()] = True
-        if fixed_dofs is None:
-            fixed = np.repeat(np.asarray(mesh.fixed_nodes, dtype=bool), 2)
-        else:
-            try:
-                idx = np.asarray(fixed_dofs, dtype=np.int64).ravel()
-            except (TypeError, ValueError):
-                raise NeedlePlannerError("fixed_dofs", fixed_dofs, "need DOF indices") from None
-            if idx.size and (idx.min() < 0 or idx.max() >= 2 * n):
-                raise NeedlePlannerError("fixed_dofs", fixed_dofs,
-                                         f"DOF indices must lie in [0, {2 * n})")
-            fixed = np.zeros(2 * n, dtype=bool)
-            fixed[idx] = True
-        fixed |= np.repeat(~used, 2)
+        fixed = fixed_dof_mask(np.asarray(mesh.fixed_nodes, dtype=bool), elements[active],
+                               fixed_dofs)
         model = cls._build(mesh, plane, thickness, k_full, mass, fixed, float(rayleigh_alpha),
                            float(rayleigh_beta), active, ke, d_all, grad, area)
         model._check_supports()
@@ -963,21 +975,8 @@ class P2TissueModel(_FreeDofModel):
         dofs = _element_dofs(elements[active])
         mass = np.bincount(dofs.ravel(), weights=me.ravel(), minlength=2 * n)
 
-        used = np.zeros(n, dtype=bool)
-        used[elements[active].ravel()] = True
-        if fixed_dofs is None:
-            fixed = np.repeat(quad.fixed_nodes, 2)
-        else:
-            try:
-                idx = np.asarray(fixed_dofs, dtype=np.int64).ravel()
-            except (TypeError, ValueError):
-                raise NeedlePlannerError("fixed_dofs", fixed_dofs, "need DOF indices") from None
-            if idx.size and (idx.min() < 0 or idx.max() >= 2 * n):
-                raise NeedlePlannerError("fixed_dofs", fixed_dofs,
-                                         f"DOF indices must lie in [0, {2 * n})")
-            fixed = np.zeros(2 * n, dtype=bool)
-            fixed[idx] = True
-        fixed |= np.repeat(~used, 2)
+        fixed = fixed_dof_mask(np.asarray(quad.fixed_nodes, dtype=bool), elements[active],
+                               fixed_dofs)
         free = np.flatnonzero(~fixed)
         model = cls(mesh=mesh, quadratic=quad, plane=plane, thickness=thickness, K=k_full,
                     mass=mass, free_dofs=free, fixed_dofs=np.flatnonzero(fixed),
