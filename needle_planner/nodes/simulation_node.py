@@ -64,6 +64,9 @@ class SimulationNode(SceneNode):
         self.declare_parameter("show_edges", True, bool_param("publish the mesh edges"))
         self._stream = MarkerStream(self)
         self._start_scene(("fidelity", "color_by", "publish_rate", "time_scale"))
+        if self._scene is not None:  # before the endpoints: once they appear, this is sent
+            self._execution.show_scene()
+            self._stream.rest(self._execution.rest_mesh)
         group = MutuallyExclusiveCallbackGroup()
         self.create_service(ExecutePlan, "~/execute_plan", self._on_execute,
                             qos_profile=SERVICE_QOS, callback_group=group)
@@ -72,9 +75,6 @@ class SimulationNode(SceneNode):
         if topic := str(self.get_parameter("plan_topic").value):
             self.create_subscription(InsertionPlanMsg, topic, self._on_plan_topic,
                                      LATCHED_QOS, callback_group=group)
-        if self._scene is not None:
-            self._execution.show_scene()
-            self._stream.rest(self._execution.rest_mesh)
         self.get_logger().info("simulation_node ready")
 
     def _check_parameters(self, values: dict[str, Any]) -> str | None:
