@@ -12,6 +12,7 @@ from bench.scene_generator import peer_like_scene
 from needle_planner.core import fidelity
 from needle_planner.core.errors import InvalidRequestError
 from needle_planner.core.kinematic import KinematicSimulator
+from needle_planner.core.paths import InsertionPlan
 from needle_planner.core.penalty import ObstacleSet, path_first_within
 from needle_planner.core.planning import (
     PlanningProblem,
@@ -301,3 +302,20 @@ def test_flip_plan_verified_on_the_tissue_simulation_with_its_flips() -> None:
     else:  # an honest verdict: what failed is named, never an unverified success
         assert res.status is PlanStatus.INFEASIBLE
         assert set(res.violated) & {"target", "clearance"}
+
+
+def test_robustness_corners_of_a_flip_plan_keep_its_flips() -> None:
+    """The four (y0, theta) corners are simulated with the plan's flips, not as single arcs."""
+    dy, dth = 1e-4, math.radians(0.1)
+    pr = s_curve_problem(max_bevel_flips=2, y0_precision=dy, theta_precision=dth)
+    res = plan(pr)
+    assert res.status is PlanStatus.SUCCESS and res.plan.flip_depths, res.message
+    p = res.plan
+    worst = max(
+        float(np.hypot(*(KS.simulate(InsertionPlan(p.y0 + sy * dy, p.theta + st * dth,
+                                                   p.bevel, p.d, p.flip_depths)).path[-1]
+                         - pr.target)))
+        for sy in (-1.0, 1.0) for st in (-1.0, 1.0))
+    assert res.corner_simulations == 4
+    assert res.worst_perturbed_tip_error == pytest.approx(worst, rel=1e-12)
+    assert worst < pr.target_tolerance  # a single-arc corner would miss by tens of mm

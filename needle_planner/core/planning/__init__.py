@@ -51,7 +51,7 @@ from needle_planner.core.planning.problem import (
     straight_reachable,
     validate_problem,
 )
-from needle_planner.core.planning.verify import Verification, verify_plan
+from needle_planner.core.planning.verify import Verification, check_corners, verify_plan
 
 __all__ = [
     "METHODS",
@@ -183,7 +183,7 @@ def plan_insertion(
     if problem.max_bevel_flips > 0 and stop_status is None:
         best, flip_note, stop_status = _with_flip_search(
             ctx, problem, bevels, best, per_bevel, seed_simulator, verifier, verification)
-    best = flips.check_flip_corners(ctx, verifier, verification, best)
+    best = check_corners(ctx, verifier, verification, best)
     per_bevel[best.bevel] = best
     if stop_status is not None:
         status = stop_status
@@ -220,7 +220,6 @@ def plan_insertion(
         error_estimate=best.error_estimate,
         corner_simulations=ctx.corner_simulations,
     )
-
 
 
 def _with_flip_search(ctx: PlanningContext, problem: PlanningProblem, bevels: Sequence[str],

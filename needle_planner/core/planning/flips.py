@@ -47,7 +47,7 @@ from needle_planner.core.penalty import violation_integral
 from needle_planner.core.planning import default
 from needle_planner.core.planning.context import Candidate, PlanningContext
 from needle_planner.core.planning.problem import BevelSummary
-from needle_planner.core.planning.verify import Verification, check_corners, verify_plan
+from needle_planner.core.planning.verify import Verification, verify_plan
 
 #: depth between two possible flips of the lattice [m] (rounded to whole cut steps)
 FLIP_STEP = 2.5e-3
@@ -560,16 +560,6 @@ def _with_flips(summary: BevelSummary, flips: Sequence[float]) -> BevelSummary:
     plan = summary.plan
     kept = tuple(f for f in flips if f < plan.d)
     return replace(summary, plan=replace(plan, flip_depths=kept))
-
-
-def check_flip_corners(ctx: PlanningContext, verifier: Any, verification: Verification,
-                       summary: BevelSummary) -> BevelSummary:
-    """:func:`~.verify.check_corners` of a plan, its flips bound (unchanged without flips)."""
-    flips = summary.plan.flip_depths if summary.plan is not None else ()
-    if not flips:
-        return check_corners(ctx, verifier, verification, summary)
-    return check_corners(ctx, FlipBound(verifier, flips),
-                         _bound_verification(verification, flips), summary)
 
 
 def _search(ctx: PlanningContext, bevels: Sequence[str], seed: Any, max_flips: int,

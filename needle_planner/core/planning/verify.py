@@ -268,10 +268,10 @@ def check_corners(ctx: PlanningContext, verifier: PathSimulator, verification: V
                   summary: BevelSummary) -> BevelSummary:
     """``summary`` with ``robust`` and the worst tip error over the plan's four corners.
 
-    Each corner ``(y0 ± y0_precision, theta ± theta_precision)`` (same depth and bevel) is
-    simulated at the verification level and judged with the nominal plan's bounds (counted
-    in ``ctx.corner_simulations``, not in ``ctx.simulations``). Once the planning budget is
-    spent the corners are not simulated: ``robust`` stays None (not checked).
+    Each corner ``(y0 ± y0_precision, theta ± theta_precision)`` (same depth, bevel and
+    bevel flips) is simulated at the verification level and judged with the nominal plan's
+    bounds (counted in ``ctx.corner_simulations``, not in ``ctx.simulations``). Once the
+    planning budget is spent the corners are not simulated: ``robust`` stays None.
     """
     dy, dth = float(ctx.problem.y0_precision), float(ctx.problem.theta_precision)
     plan = summary.plan
@@ -280,17 +280,20 @@ def check_corners(ctx: PlanningContext, verifier: PathSimulator, verification: V
     ladder = verification.ladder
     tip_bound = 0.0 if math.isnan(summary.tip_error_bound) else summary.tip_error_bound
     cl_bound = 0.0 if math.isnan(summary.clearance_bound) else summary.clearance_bound
+    flips = {"flip_depths": plan.flip_depths} if plan.flip_depths else {}  # kept at corners
     worst = 0.0
     robust = summary.feasible
     for sy in (-1.0, 1.0):
         for st in (-1.0, 1.0):
-            corner = InsertionPlan(plan.y0 + sy * dy, plan.theta + st * dth, plan.bevel, plan.d)
+            corner = InsertionPlan(plan.y0 + sy * dy, plan.theta + st * dth, plan.bevel, plan.d,
+                                   plan.flip_depths)
             ctx.corner_simulations += 1
             if ladder is not None and summary.verified_fidelity in fidelity.TISSUE_LADDER:
-                sim = ladder.simulator(summary.verified_fidelity).simulate_path(
-                    corner.y0, corner.theta, corner.bevel, corner.d)
+                simulator = ladder.simulator(summary.verified_fidelity)
             else:
-                sim = verifier.simulate_path(corner.y0, corner.theta, corner.bevel, corner.d)
+                simulator = verifier
+            sim = simulator.simulate_path(corner.y0, corner.theta, corner.bevel, corner.d,
+                                          **flips)
             path, s, status, _ = as_arrays(sim)
             err = float(np.hypot(*(path[-1] - ctx.target)))
             worst = max(worst, err)
