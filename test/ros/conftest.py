@@ -12,6 +12,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -148,6 +149,26 @@ DROPPED_REPLY = "failed to send response (timeout)"
 def dropped_replies(nodes: list[NodeProcess]) -> int:
     """How many replies the middleware of these node processes dropped so far."""
     return sum(node.log().count(DROPPED_REPLY) for node in nodes)
+
+
+def first_exchange(send: Callable[[], Any], node: NodeProcess, timeout: float = 30.0) -> Any:
+    """One answered request of a client spun in its own thread, before a test's figures count.
+
+    ``send()`` sends the request (a service call or an action goal) and returns its future.
+    The middleware may drop an immediate reply to a client it has just discovered
+    (:data:`DROPPED_REPLY`); that is discovery, not the node, so the request is sent again
+    1, 2, 4, ... s later, and only when the node's log shows the drop.
+    """
+    for attempt in range(5):
+        dropped = dropped_replies([node])
+        future = send()
+        done = threading.Event()
+        future.add_done_callback(lambda _f, done=done: done.set())
+        if done.wait(timeout):
+            return future.result()
+        assert dropped_replies([node]) > dropped, f"no answer in {timeout} s:\n{node.log()}"
+        time.sleep(2.0 ** attempt)  # discovery is still under way: give it time
+    raise AssertionError(f"five replies dropped in a row:\n{node.log()}")
 
 
 @pytest.fixture(scope="session")

@@ -26,7 +26,7 @@ from rclpy.executors import MultiThreadedExecutor
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from test_stress import rss_kib
 
-from conftest import SMALL_SCENE, wait_for_service
+from conftest import SMALL_SCENE, first_exchange, wait_for_service
 from needle_planner.core.scene import load_scene
 from needle_planner.nodes import conversions as conv
 
@@ -65,6 +65,10 @@ def planner(start_node, client_node):
                           goal_service_qos_profile=DEEP, result_service_qos_profile=DEEP,
                           cancel_service_qos_profile=DEEP)
     assert action.wait_for_server(timeout_sec=30.0)
+    # one answered refusal per endpoint before the figures count (discovery, see conftest)
+    first_exchange(lambda: service.call_async(Req(target=conv.yz_to_point([math.nan, 0.03]))),
+                   node)
+    first_exchange(lambda: action.send_goal_async(goal_for([math.nan, 0.03])), node)
     plans: list[Any] = []
     sub = client_node.create_subscription(InsertionPlan, "/planner_load/plan", plans.append,
                                           DEEP)

@@ -57,12 +57,15 @@ def _settle(spin, seconds=0.5):
 
 
 def _drain(spin, recorder, quiet=1.0, timeout=15.0):
-    """Spin until ``recorder`` got nothing new for ``quiet`` s.
+    """Spin until ``recorder`` has the latched array and then got nothing new for ``quiet`` s.
 
-    An array of the node's start, delivered late on a loaded machine, must not count as a
-    frame of the next execution.
+    ``~/markers`` is transient-local: the node's last array (at start, the rest mesh) reaches
+    a new subscriber whenever their match completes, which on a loaded machine can be during
+    the next execution; it must not count as one of that execution's frames.
     """
     end = time.monotonic() + timeout
+    while time.monotonic() < end and not recorder.arrays:
+        spin.executor.spin_once(timeout_sec=0.05)
     while time.monotonic() < end:
         count = len(recorder.arrays)
         _settle(spin, quiet)

@@ -30,7 +30,7 @@ from needle_planner_msgs.srv import PlanInsertion
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 
-from conftest import SMALL_SCENE, dropped_replies, wait_for_service
+from conftest import SMALL_SCENE, first_exchange, wait_for_service
 from needle_planner.core.insertion import NeedleSimulator
 from needle_planner.core.scene import load_scene
 from needle_planner.nodes import conversions as conv
@@ -230,24 +230,6 @@ def call_and_wait(client: Any, request: Any, timeout: float) -> tuple[Any, float
     return future.result(), time.perf_counter() - t0
 
 
-def _first_exchange(client: Any, node: Any) -> None:
-    """One answered refusal per client before the figures count: its reply readers are matched.
-
-    The middleware may drop an immediate reply to a client it has just discovered (see
-    ``conftest.DROPPED_REPLY``); that is discovery, not the node, so it is retried here, and
-    only when the node's log shows the drop.
-    """
-    request, _ = make_request("bad_bevel", np.random.default_rng(0))
-    for attempt in range(5):
-        dropped = dropped_replies([node])
-        response, _ = call_and_wait(client, request, 30.0)
-        if response is not None:
-            return
-        assert dropped_replies([node]) > dropped, f"no answer in 30 s:\n{node.log()}"
-        time.sleep(2.0 ** attempt)  # discovery is still under way: give it time
-    raise AssertionError(f"five replies dropped in a row:\n{node.log()}")
-
-
 # --------------------------------------------------------------------------------------------
 # fixtures
 # --------------------------------------------------------------------------------------------
@@ -276,7 +258,8 @@ def clients(ros, stress_node):
     thread.start()
     for c in cls:
         assert c.wait_for_service(timeout_sec=60.0)
-        _first_exchange(c, stress_node)
+        refusal, _ = make_request("bad_bevel", np.random.default_rng(0))
+        first_exchange(lambda c=c, r=refusal: c.call_async(r), stress_node)
     yield cls
     executor.shutdown(timeout_sec=5.0)
     for n in nodes:
