@@ -42,9 +42,11 @@ from needle_planner.analysis.convergence import (
     write_rows,
 )
 from needle_planner.core import fidelity, render, richardson
+from needle_planner.core.elements import LOCKING_POISSON_RATIO, MODERATE_POISSON_RULE
 from needle_planner.core.errors import InvalidRequestError
 from needle_planner.core.fem import TissueModel, assemble_matrix, element_stiffness
 from needle_planner.core.geometry import direction
+from needle_planner.core.insertion import scene_element_rules
 from needle_planner.core.kinematic import KinematicSimulator
 from needle_planner.core.mesh import build_mesh
 from needle_planner.core.planning import ScenePlanner
@@ -740,6 +742,33 @@ def _rule_far_field(scene, repeats: int) -> RuleMeasurement:
         f"{out['with'][2]} vs {out['without'][2]} nodes")
 
 
+def _rule_element(scene, repeats: int) -> RuleMeasurement:
+    what = ("probe insertion at balanced: CST (the rule, mesh.element auto at moderate "
+            "Poisson ratios) vs P2 on the same mesh (setup + probe time; error: path distance)")
+    auto = with_mesh(scene, element="auto")
+    if not scene_element_rules(auto):
+        return RuleMeasurement(MODERATE_POISSON_RULE, False, False, math.nan, math.nan,
+                               math.nan, what, "not applicable: a deformable Poisson ratio is "
+                               f">= {LOCKING_POISSON_RATIO} (auto takes P2)")
+    plan = fidelity.probe_plan(scene)
+    mesh = build_mesh(auto)
+    out = {}
+    for key, rules in (("with", fidelity.ALL_RULES),
+                       ("without", fidelity.ModelRules.without(MODERATE_POISSON_RULE))):
+        t0 = time.perf_counter()
+        sim = fidelity.level_simulator(auto, "balanced", mesh=mesh, rules=rules)
+        setup = time.perf_counter() - t0
+        t, res = _timed_probe(sim, plan, repeats)
+        out[key] = (setup + t, res, sim.n_dofs)
+    err = max(path_distance(*_arrays(out["with"][1]), *_arrays(out["without"][1])))
+    applies = scene.mesh.element == "auto"
+    return RuleMeasurement(
+        MODERATE_POISSON_RULE, applies, MODERATE_POISSON_RULE in out["with"][1].rules,
+        out["with"][0], out["without"][0], err, what,
+        f"{out['with'][2]} vs {out['without'][2]} DOFs" + (
+            "" if applies else f"; the scene asks for {scene.mesh.element}: measured as auto"))
+
+
 def decoy_obstacle(scene, plans=None) -> np.ndarray | None:
     """A small square inside deformable tissue, as far as possible from the given paths.
 
@@ -800,7 +829,8 @@ def _rule_no_obstacles(scene, repeats: int) -> RuleMeasurement:
 
 
 RULES: tuple[str, ...] = ("frictionless_shaft", "kinematic_stiff_tissue",
-                          "rigid_regions_removed", "coarse_far_field", "no_obstacles")
+                          "rigid_regions_removed", "coarse_far_field", "no_obstacles",
+                          MODERATE_POISSON_RULE)
 
 
 def measure_rules(scene, *, repeats: int = 3, tolerance: float | None = None,
@@ -819,6 +849,7 @@ def measure_rules(scene, *, repeats: int = 3, tolerance: float | None = None,
         "rigid_regions_removed": lambda: _rule_rigid(scene, repeats),
         "coarse_far_field": lambda: _rule_far_field(scene, repeats),
         "no_obstacles": lambda: _rule_no_obstacles(scene, repeats),
+        MODERATE_POISSON_RULE: lambda: _rule_element(scene, repeats),
     }
     out = []
     for name in rules:

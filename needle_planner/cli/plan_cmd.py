@@ -268,9 +268,9 @@ def write_png(
     fig, ax = render.new_figure()
     sim = planner.simulator
     mesh, displacement, needle_world = None, None, None
-    if result.plan is not None and hasattr(sim, "simulate") and hasattr(sim, "mesh"):
+    if result.plan is not None and hasattr(sim, "simulate") and hasattr(sim, "display_mesh"):
         full = sim.simulate(result.plan)
-        mesh, displacement, needle_world = sim.mesh, full.displacement, full.needle_world
+        mesh, displacement, needle_world = sim.display_mesh, full.displacement, full.needle_world
     render.draw_scene(ax, shown, mesh=mesh, displacement=displacement,
                       color_by="displacement" if mesh is not None else "region", legend=False)
     handles: list[Any] = []

@@ -56,7 +56,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 def result_to_dict(result: InsertionResult, sim: Any) -> dict[str, Any]:
     """JSON-ready summary of an insertion (material-frame path from entry to tip).
 
-    ``elements`` and ``nodes`` are 0 for the kinematic model (no mesh).
+    ``elements`` and ``nodes`` (the mesh's corner nodes) are 0 for the kinematic model (no
+    mesh); ``element`` is the tissue model's (``cst``, ``p2``; ``kinematic`` without one) and
+    ``dofs`` its displacement entries (2 per FE node, mid-edge nodes included).
     """
     k = max(result.entry_index, 0)
     mesh = getattr(sim, "mesh", None)
@@ -76,6 +78,8 @@ def result_to_dict(result: InsertionResult, sim: Any) -> dict[str, Any]:
         "cuts": result.cuts,
         "elements": 0 if mesh is None else mesh.n_elements,
         "nodes": 0 if mesh is None else mesh.n_nodes,
+        "element": getattr(sim, "element", "kinematic"),
+        "dofs": int(getattr(sim, "n_dofs", 0)),
         "integrator": result.integrator,
         "substeps": result.substeps,
         "frames": result.steps,
@@ -92,7 +96,7 @@ def draw_insertion(ax, scene, sim: Any, displacement: np.ndarray,
 
     With the path's depths ``s`` [m], each of ``flip_depths`` [m] is marked on the path.
     """
-    mesh = getattr(sim, "mesh", None)
+    mesh = getattr(sim, "display_mesh", None)
     render.draw_scene(ax, scene, mesh=None)
     if mesh is not None:
         render.draw_mesh(ax, mesh, displacement=displacement, color_by="displacement")
@@ -157,7 +161,8 @@ def run(args: argparse.Namespace) -> int:
               f"z = {result.tip_material[1]:.5f}; depth reached {result.depth * 1e3:.2f} mm")
         print(f"max displacement: {result.max_displacement * 1e3:.3f} mm; cuts: {result.cuts}; "
               f"frames: {result.steps} ({result.integrator}, {result.substeps} sub-steps)")
-        print(f"mesh: {summary['nodes']} nodes, {summary['elements']} elements; "
+        print(f"mesh: {summary['nodes']} nodes, {summary['elements']} {summary['element']} "
+              f"elements ({summary['dofs']} DOFs); "
               f"wall time {result.wall_time_s * 1e3:.1f} ms")
         if args.error_estimate:
             e = summary["error_estimate"]

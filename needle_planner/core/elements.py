@@ -31,7 +31,7 @@ import numpy as np
 #: Names of the available elements.
 ELEMENTS = ("cst", "p2")
 
-#: What a scene may ask for (``mesh.element``, default ``cst``): an element, or ``auto`` for
+#: What a scene may ask for (``mesh.element``, default ``auto``): an element, or ``auto`` for
 #: the rule of :func:`element_for`.
 ELEMENT_CHOICES = ("auto", *ELEMENTS)
 
@@ -54,8 +54,26 @@ def element_for(choice: str, poisson_ratios: Sequence[float]) -> str:
         return choice
     return "p2" if any(nu >= LOCKING_POISSON_RATIO for nu in poisson_ratios) else "cst"
 
+
+#: The model-reduction rule (reported by name in results) of ``auto`` taking CST: every
+#: deformable Poisson ratio is below :data:`LOCKING_POISSON_RATIO`.
+MODERATE_POISSON_RULE = "cst_moderate_poisson"
+
+
+def element_rules(choice: str, poisson_ratios: Sequence[float]) -> tuple[str, ...]:
+    """The rules that fired when :func:`element_for` resolved ``choice``.
+
+    ``(MODERATE_POISSON_RULE,)`` when ``auto`` took CST, else ``()`` (an element asked for by
+    name, or P2 for a nearly incompressible material, is not a reduction).
+    """
+    fired = choice == "auto" and element_for(choice, poisson_ratios) == "cst"
+    return (MODERATE_POISSON_RULE,) if fired else ()
+
 #: Corner pairs of the P2 mid-edge local nodes 3, 4, 5.
 P2_EDGES = np.array([[0, 1], [1, 2], [2, 0]], dtype=np.int64)
+#: barycentric coordinates of the 6 P2 nodes (corners, then the mid-edge nodes of P2_EDGES)
+P2_NODE_BARY = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0],
+                         [0.5, 0.5, 0.0], [0.0, 0.5, 0.5], [0.5, 0.0, 0.5]])
 
 #: HRZ lumped P2 mass fractions of ``rho A t`` (corners 0-2, mid-edge nodes 3-5); sum 1.
 P2_HRZ_FRACTIONS = np.array([3.0, 3.0, 3.0, 16.0, 16.0, 16.0]) / 57.0

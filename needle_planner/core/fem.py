@@ -1010,6 +1010,26 @@ class P2TissueModel(_FreeDofModel):
         """In-plane stress ``[s_yy, s_zz, s_yz]`` (m, q, 3) [Pa]; zero in rigid elements."""
         return np.einsum("eij,eqj->eqi", self.element_D, self.strain_at(u, bary))
 
+    def deformation_gradient_at(self, u: np.ndarray, bary: np.ndarray) -> np.ndarray:
+        """``F = I + du/dX`` (m, q, 2, 2) at barycentric points (q, 3) of every element."""
+        corners = self.quadratic.nodes[self.quadratic.elements[:, :3]]
+        grad, _ = el.p2_shape_gradients(corners, bary)  # (m, q, 6, 2)
+        ue = np.asarray(u, dtype=np.float64).reshape(-1, 2)[self.quadratic.elements]
+        return np.eye(2) + np.einsum("eia,eqib->eqab", ue, grad)
+
+    def inverted_elements(self, u: np.ndarray) -> np.ndarray:
+        """Boolean (m,) mask of elements whose deformed (curved) map folds.
+
+        A deformed P2 element is curved: its corner triangle can keep its orientation while
+        the map folds inside, so the mask is ``det F <= 0`` at one of the element's 6 nodes
+        (:data:`~.elements.P2_NODE_BARY`), the rule the compiled insertion checks too.
+        Rigid elements are never inverted (they do not move).
+        """
+        det = np.linalg.det(self.deformation_gradient_at(u, el.P2_NODE_BARY))
+        folded = (det <= 0.0).any(axis=1)
+        folded[np.asarray(self.mesh.rigid_elements, dtype=bool)] = False
+        return folded
+
     def element_frequency_bound(self) -> float:
         """Upper bound [rad/s] of the highest eigenfrequency of the lumped-mass P2 model.
 

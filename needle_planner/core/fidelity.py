@@ -16,11 +16,14 @@ simulator of a name, every rule applied; the CLI and both nodes call it),
 :func:`planner_simulators` (search, seed and verify simulators of a planner),
 :func:`choose_level` (the resolution alone), :func:`level_simulator` (one level, no rule).
 
-Model-reduction rules (each reported by name in results); the two decided here are switched
-by one :class:`ModelRules` flags object:
+Model-reduction rules (each reported by name in results); the three switched here are flags
+of one :class:`ModelRules` object:
 
 - ``frictionless_shaft`` (in :mod:`.insertion`): a needle without friction makes no shaft
   nodes; switched off here by carrying a negligible (1e-9 N) slip force;
+- ``cst_moderate_poisson`` (in :mod:`.elements`, applied by ``NeedleSimulator.from_scene``):
+  ``mesh.element: auto`` takes CST when no deformable Poisson ratio reaches 0.49, else P2;
+  switched off here by building P2;
 - ``kinematic_stiff_tissue``: tissue so stiff that the deformation the tip can cause (cut
   force times the measured tip compliance) is far below the target tolerance is simulated
   with the kinematic model, no FEM;
@@ -128,10 +131,14 @@ class ModelRules:
     kinematic_stiff_tissue : bool
         Tissue whose predicted tip deformation is below ``STIFF_TISSUE_FRACTION`` of the
         tolerance is simulated with the kinematic model.
+    cst_moderate_poisson : bool
+        A scene whose ``mesh.element`` is ``auto`` and whose deformable Poisson ratios are all
+        below ``elements.LOCKING_POISSON_RATIO`` is built with CST elements; off, with P2.
     """
 
     frictionless_shaft: bool = True
     kinematic_stiff_tissue: bool = True
+    cst_moderate_poisson: bool = True
 
     @classmethod
     def without(cls, *names: str) -> "ModelRules":
@@ -281,6 +288,8 @@ def level_simulator(scene: Any, level: str | FidelityLevel | None = None, *,
     needle = scaled.needle
     if not rules.frictionless_shaft and needle.slip_force == 0 and needle.kinetic_friction == 0:
         scaled = with_needle(scaled, slip_force=CARRIED_SLIP_FORCE)
+    if not rules.cst_moderate_poisson and scaled.mesh.element == "auto":
+        scaled = with_mesh(scaled, element="p2")
     return NeedleSimulator.from_scene(scaled, integrator=integrator, mesh=mesh)
 
 

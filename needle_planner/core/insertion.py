@@ -64,7 +64,7 @@ import numpy as np
 import scipy.spatial
 
 from needle_planner.core.cutting import bevel_sign_at, cut_threshold, material_cut
-from needle_planner.core.elements import element_for
+from needle_planner.core.elements import element_for, element_rules
 from needle_planner.core.fem import shape_gradients, tissue_model
 from needle_planner.core.friction import FrictionState, is_new_shaft_node, update_friction_states
 from needle_planner.core.geometry import bevel_sign, direction, ray_polygon_entry
@@ -84,7 +84,7 @@ from needle_planner.core.insertion_fast import (
 )
 from needle_planner.core.integrators import make_integrator
 from needle_planner.core.locate import PointLocator
-from needle_planner.core.mesh import build_mesh
+from needle_planner.core.mesh import DisplayMesh, build_mesh, display_mesh, quadratic_mesh
 from needle_planner.core.needle_coupling import solve_frame_forces
 from needle_planner.core.paths import (
     DIVERGED_REASONS,
@@ -250,10 +250,24 @@ def scene_element(scene: Any) -> str:
     ``auto`` applies :func:`.elements.element_for` to the Poisson ratios of the deformable
     materials (the tissue's and its non-rigid regions').
     """
+    return element_for(scene.mesh.element, _deformable_poisson_ratios(scene))
+
+
+def scene_element_rules(scene: Any) -> tuple[str, ...]:
+    """The element rule that fired for a scene (:func:`.elements.element_rules`), or ``()``."""
+    return element_rules(scene.mesh.element, _deformable_poisson_ratios(scene))
+
+
+def _deformable_poisson_ratios(scene: Any) -> list[float]:
     tissue = scene.tissue
-    ratios = [tissue.material.poisson_ratio] + [
+    return [tissue.material.poisson_ratio] + [
         r.material.poisson_ratio for r in tissue.regions if not r.material.rigid]
-    return element_for(getattr(scene.mesh, "element", "auto"), ratios)
+
+
+def scene_display_mesh(scene: Any) -> DisplayMesh:
+    """The scene's mesh at rest as pictures draw it (6-node elements for a P2 scene)."""
+    mesh = build_mesh(scene)
+    return display_mesh(mesh, quadratic_mesh(mesh) if scene_element(scene) == "p2" else None)
 
 
 class NeedleSimulator:
@@ -307,6 +321,9 @@ class NeedleSimulator:
         #: reaches a node outside the corridor
         self.fetch_radius = 3.0e-3
         self._dynamic = integrator.kind != "quasi_static"
+        #: model-reduction rules that built this model (reported in every result's ``rules``;
+        #: :meth:`from_scene` sets the element rule, :func:`.elements.element_rules`)
+        self.model_rules: tuple[str, ...] = ()
         #: the element (``"cst"`` or ``"p2"``) and its FE nodes: the nodes carrying the
         #: displacement (corner nodes first, with the mesh's indices), their connectivity
         #: (m, 3) or (m, 6) and which do not move
@@ -323,6 +340,9 @@ class NeedleSimulator:
             self.fe_elements = self.mesh.elements
             self.fe_fixed = self.mesh.fixed_nodes
             grad = model.grad
+        #: how pictures draw the (deformed) elements: the FE nodes, curved P2 edges
+        self.display_mesh = display_mesh(
+            self.mesh, model.quadratic if self.element == "p2" else None)
         self.n_fe_nodes = int(self.fe_nodes.shape[0])
         self.n_dofs = 2 * self.n_fe_nodes
         self._store_slot = np.full(self.n_fe_nodes, -1, dtype=np.int64)
@@ -396,7 +416,9 @@ class NeedleSimulator:
             explicit_safety=sim.explicit_safety,
             max_substeps=sim.max_substeps,
         )
-        return cls(model, needle, integ, scene.insertion.z0, scene.tissue.boundary)
+        out = cls(model, needle, integ, scene.insertion.z0, scene.tissue.boundary)
+        out.model_rules = scene_element_rules(scene)
+        return out
 
     # -- embedding --------------------------------------------------------------------------
     def _embed(self, point: np.ndarray, spread: bool) -> tuple[np.ndarray, np.ndarray] | None:
@@ -569,14 +591,6 @@ class NeedleSimulator:
             advance = self.needle.insertion_speed * self.integrator.time_step
             self.simulate(InsertionPlan(y0, 0.0, "left", s_entry + 3 * advance))
         return time.perf_counter() - t0
-
-    def nodal_displacement(self, u: np.ndarray) -> np.ndarray:
-        """The displacement (2n,) [m] of the mesh's nodes in a full field ``u`` (2N,).
-
-        The identity for CST; for P2 the corner nodes' part (they come first), which is what
-        :class:`.paths.InsertionResult` reports (``max_displacement`` counts every node).
-        """
-        return u if self.element == "cst" else u[: self.mesh.n_dofs]
 
     def response_store_bytes(self) -> int:
         """Bytes held in cached tissue responses (per-node column stores)."""
@@ -767,7 +781,8 @@ class _InsertionRun:
         # model only what the needle requires: without friction no shaft node can carry a
         # force, so none is made (the results are the same; see test_frictionless_rule)
         self.with_friction = needle.slip_force > 0 or needle.kinetic_friction > 0
-        self.rules: tuple[str, ...] = () if self.with_friction else ("frictionless_shaft",)
+        self.rules: tuple[str, ...] = sim.model_rules + (
+            () if self.with_friction else ("frictionless_shaft",))
 
     # -- result ----------------------------------------------------------------------------
     def result(self, status: InsertionStatus | None = None, message: str | None = None):
@@ -790,7 +805,7 @@ class _InsertionRun:
             tip_material=path[-1].copy(),
             tip_world=needle_w[-1].copy(),
             needle_world=needle_w,
-            displacement=self.sim.nodal_displacement(self.u_full),
+            displacement=self.u_full.copy(),
             max_displacement=float(self.umax),
             frames=tuple(self.frames),
             tip_force=np.asarray(self.tip_force_hist, dtype=float),
@@ -1188,7 +1203,7 @@ class _InsertionRun:
             index=index,
             time=self.depth / self.v,
             depth=self.depth,
-            displacement=self.sim.nodal_displacement(self.u_full).copy(),
+            displacement=self.u_full.copy(),
             needle_world=shape,
             tip_world=shape[-1].copy(),
             tip_material=self.path[-1].copy(),

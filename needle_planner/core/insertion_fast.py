@@ -42,6 +42,7 @@ import numba
 import numpy as np
 
 from needle_planner.core.cutting import bevel_sign_at, material_cut
+from needle_planner.core.elements import P2_NODE_BARY
 from needle_planner.core.friction import is_new_shaft_node, next_slipping
 from needle_planner.core.locate import LocatorArrays, _first_crossing_kernel, locate_point
 from needle_planner.core.needle_coupling import solve_frame_forces
@@ -392,9 +393,8 @@ def divergence_reason(nodes, elements, u, rows, fixed_nodes, scale):
     return 0, umax
 
 
-#: barycentric coordinates of the 6 P2 nodes (corners, then the mid-edge nodes)
-_P2_NODE_BARY = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0],
-                          [0.5, 0.5, 0.0], [0.0, 0.5, 0.5], [0.5, 0.0, 0.5]])
+#: barycentric coordinates of the 6 P2 nodes (a module global: numba freezes it)
+_P2_NODE_BARY = P2_NODE_BARY
 
 
 @numba.njit(cache=True)

@@ -980,3 +980,53 @@ def quadratic_mesh(mesh: TissueMesh) -> QuadraticMesh:
     fixed = np.concatenate([np.asarray(mesh.fixed_nodes, dtype=bool), fixed_edge])
     return QuadraticMesh(mesh=mesh, nodes=nodes, elements=elements6, edges=edges,
                          fixed_nodes=fixed)
+
+
+# --------------------------------------------------------------------------------------------
+# drawing
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class DisplayMesh:
+    """What a picture of a (deformed) mesh draws, for 3-node and 6-node elements alike.
+
+    ``nodes`` are the model's FE nodes (corners first), so a displacement field of the model
+    (2N entries) deforms them directly. A 6-node element is drawn as 4 flat triangles through
+    its mid-edge nodes and its edges as two segments each, so curved edges bend as the field
+    bends them; a 3-node element is itself.
+    """
+
+    mesh: TissueMesh  # the 3-node mesh (regions, rigid elements)
+    nodes: np.ndarray  # (N, 2) FE nodes [y, z] [m], the mesh's corner nodes first
+    triangles: np.ndarray  # (t, 3) int64 node indices of the filled triangles
+    triangle_element: np.ndarray  # (t,) int64, the mesh element each triangle belongs to
+    edge_pairs: np.ndarray  # (e, 2) int64 node pairs of the element edges (halves for P2)
+    outlines: np.ndarray  # (m, k) int64, each element's boundary nodes in order (k = 3 or 6)
+
+    @property
+    def n_dofs(self) -> int:
+        """Number of displacement entries (2 per FE node) a drawn field must have."""
+        return 2 * int(self.nodes.shape[0])
+
+
+#: the 4 flat triangles of a 6-node element (local nodes: corners 0-2, mid-edges 3-5)
+_P2_SUBTRIANGLES = np.array([[0, 3, 5], [3, 1, 4], [5, 4, 2], [3, 4, 5]], dtype=np.int64)
+
+
+def display_mesh(mesh: TissueMesh, quadratic: QuadraticMesh | None = None) -> DisplayMesh:
+    """The :class:`DisplayMesh` of ``mesh`` (3-node), or of its 6-node ``quadratic`` mesh."""
+    if quadratic is None:
+        elements = np.asarray(mesh.elements, dtype=np.int64)
+        pairs = np.concatenate([elements[:, [0, 1]], elements[:, [1, 2]], elements[:, [2, 0]]])
+        return DisplayMesh(mesh=mesh, nodes=np.asarray(mesh.nodes, dtype=np.float64),
+                           triangles=elements,
+                           triangle_element=np.arange(elements.shape[0], dtype=np.int64),
+                           edge_pairs=np.unique(np.sort(pairs, axis=1), axis=0),
+                           outlines=elements)
+    six = np.asarray(quadratic.elements, dtype=np.int64)
+    mid = quadratic.n_corner_nodes + np.arange(quadratic.edges.shape[0], dtype=np.int64)
+    halves = np.concatenate([np.column_stack([quadratic.edges[:, 0], mid]),
+                             np.column_stack([mid, quadratic.edges[:, 1]])])
+    return DisplayMesh(mesh=mesh, nodes=np.asarray(quadratic.nodes, dtype=np.float64),
+                       triangles=six[:, _P2_SUBTRIANGLES].reshape(-1, 3),
+                       triangle_element=np.repeat(np.arange(six.shape[0], dtype=np.int64), 4),
+                       edge_pairs=halves, outlines=six[:, [0, 3, 1, 4, 2, 5]])

@@ -208,7 +208,7 @@ class InsertionFrame:
     index: int  # frame number (0 = the frame the needle first touches the tissue)
     time: float  # simulated time since the start of the insertion [s]
     depth: float  # needle length past p0 [m]
-    displacement: np.ndarray  # (2n,) nodal displacement u [m]
+    displacement: np.ndarray  # (2N,) FE-node displacement u [m] (corner nodes first, N = n CST)
     needle_world: np.ndarray  # (k, 2) needle polyline, world frame, base to tip [m]
     tip_world: np.ndarray  # (2,) tip, world frame [m]
     tip_material: np.ndarray  # (2,) tip, material frame [m]
@@ -232,7 +232,7 @@ class InsertionResult:
     tip_material: np.ndarray  # (2,) final tip, material frame [m]
     tip_world: np.ndarray  # (2,) final tip, world frame [m]
     needle_world: np.ndarray  # (k, 2) final needle shape, world frame [m]
-    displacement: np.ndarray  # (2n,) final nodal displacement [m]
+    displacement: np.ndarray  # (2N,) final FE-node displacement [m] (corners first; N = n CST)
     max_displacement: float  # largest nodal displacement at the checked frame ends [m]
     frames: tuple[InsertionFrame, ...]  # requested snapshots
     tip_force: np.ndarray  # (steps,) peak axial tip force of each frame [N] (capped at the cut)

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from needle_planner.core.mesh import TissueMesh
+from needle_planner.core.mesh import DisplayMesh, TissueMesh, display_mesh
 from needle_planner.core.scene import Scene
 
 logger = logging.getLogger(__name__)
@@ -81,7 +81,7 @@ def _style_axes(ax: Any) -> None:
 
 def draw_mesh(
     ax: Any,
-    mesh: TissueMesh,
+    mesh: TissueMesh | DisplayMesh,
     *,
     displacement: np.ndarray | None = None,
     color_by: str = "region",
@@ -94,10 +94,13 @@ def draw_mesh(
     Parameters
     ----------
     ax : matplotlib Axes
-    mesh : TissueMesh
+    mesh : TissueMesh or DisplayMesh
+        A 3-node mesh, or the :class:`~.mesh.DisplayMesh` of a simulator
+        (``NeedleSimulator.display_mesh``: 6-node elements drawn through their mid-edge
+        nodes, so their edges bend with the field).
     displacement : ndarray, optional
-        Nodal displacement [m], ``(2 n,)`` DOF vector or ``(n, 2)``; nodes are drawn at
-        ``X + displacement_scale * u``.
+        Displacement [m] of the drawn nodes, ``(2 N,)`` DOF vector or ``(N, 2)`` (the FE nodes
+        of a DisplayMesh, corners first); nodes are drawn at ``X + displacement_scale * u``.
     color_by : str
         ``"region"`` (tissue type, with legend entries) or ``"displacement"`` (element mean
         of ``|u|`` [m], with a colour bar).
@@ -110,23 +113,24 @@ def draw_mesh(
     """
     from matplotlib.collections import PolyCollection
 
-    x = mesh.nodes
+    view = mesh if isinstance(mesh, DisplayMesh) else display_mesh(mesh)
+    x = view.nodes
     u = None
     if displacement is not None:
         u = np.asarray(displacement, dtype=np.float64).reshape(-1, 2)
-        x = mesh.nodes + displacement_scale * u
-    polys = x[mesh.elements]
+        x = view.nodes + displacement_scale * u
+    polys = x[view.outlines]
     edge_kw = {"edgecolors": "#555555", "linewidths": 0.3} if edges else {"edgecolors": "face",
                                                                           "linewidths": 0.0}
     if color_by == "region":
-        colours = region_colours(mesh)
-        faces = [colours[r] for r in mesh.element_region]
+        colours = region_colours(view.mesh)
+        faces = [colours[r] for r in view.mesh.element_region]
         coll = PolyCollection(polys, facecolors=faces, **edge_kw)
         ax.add_collection(coll)
     elif color_by == "displacement":
         if u is None:
-            u = np.zeros_like(mesh.nodes)
-        mag = np.hypot(u[:, 0], u[:, 1])[mesh.elements].mean(axis=1)
+            u = np.zeros_like(view.nodes)
+        mag = np.hypot(u[:, 0], u[:, 1])[view.outlines].mean(axis=1)
         coll = PolyCollection(polys, array=mag, cmap="viridis", **edge_kw)
         ax.add_collection(coll)
         if colorbar:
@@ -142,7 +146,7 @@ def draw_scene(
     ax: Any,
     scene: Scene,
     *,
-    mesh: TissueMesh | None = None,
+    mesh: TissueMesh | DisplayMesh | None = None,
     displacement: np.ndarray | None = None,
     color_by: str = "region",
     legend: bool = True,
@@ -166,7 +170,8 @@ def draw_scene(
     if mesh is not None:
         draw_mesh(ax, mesh, displacement=displacement, color_by=color_by)
         if color_by == "region":
-            handles.extend(region_legend_handles(mesh))
+            handles.extend(region_legend_handles(
+                mesh.mesh if isinstance(mesh, DisplayMesh) else mesh))
     t = scene.tissue
     b = t.boundary
     closed = np.vstack([b, b[:1]])

@@ -115,7 +115,7 @@ class MeshSpec:
     refine: tuple[RefineZone, ...]  # refinement zones (triangle)
     max_nodes: int  # refuse meshes estimated larger than this
     diagonal: str = "alternate"  # regular: "alternate" (checkerboard), "right" or "left"
-    element: str = "cst"  # "cst" (3-node), "p2" (6-node quadratic) or "auto" (by nu)
+    element: str = "auto"  # "cst" (3-node), "p2" (6-node quadratic) or "auto" (by nu)
 
 
 @dataclass(frozen=True)
@@ -323,7 +323,7 @@ MESH_DEFAULTS: dict[str, Any] = {
     "min_angle": 28.0,
     "max_nodes": 200000,
     "diagonal": "alternate",
-    "element": "cst",
+    "element": "auto",
 }
 TOLERANCE_DEFAULTS: dict[str, float] = {"target": 1.0e-3, "clearance": 0.0}
 TISSUE_DEFAULTS: dict[str, Any] = {"plane": "strain", "thickness": 0.01}

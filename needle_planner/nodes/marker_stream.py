@@ -45,7 +45,6 @@ class MarkerStream:
 
     def __init__(self, node: Any) -> None:
         self._node = node
-        self._edge_pairs: dict[int, np.ndarray] = {}  # id(mesh) -> its edges
         self._scene_shown: tuple | None = None
         self.fast_wire = wire_format_ok()
         if not self.fast_wire:
@@ -72,13 +71,10 @@ class MarkerStream:
         self._scene_shown = key
 
     def _tissue(self, mesh: Any, displacement: np.ndarray | None) -> list[mk.MarkerData]:
-        if id(mesh) not in self._edge_pairs:
-            self._edge_pairs[id(mesh)] = mk.mesh_edges(mesh.elements)
         return mk.tissue_markers(
             mesh, displacement,
             color_by=str(self._node.get_parameter("color_by").value),
             edges=bool(self._node.get_parameter("show_edges").value),
-            edge_pairs=self._edge_pairs[id(mesh)],
         )
 
     def _publish(self, markers: list[mk.MarkerData], stamp: Any) -> None:

@@ -14,7 +14,6 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 from builtin_interfaces.msg import Time
@@ -23,6 +22,7 @@ from std_msgs.msg import ColorRGBA
 from visualization_msgs.msg import Marker, MarkerArray
 
 from needle_planner.core.errors import InvalidRequestError
+from needle_planner.core.mesh import DisplayMesh, TissueMesh, display_mesh
 
 #: frame of every message of the suite (slice in the y-z plane, x = 0)
 FRAME_ID = "tissue"
@@ -85,63 +85,57 @@ def displacement_colors(magnitude: np.ndarray) -> np.ndarray:
     return np.column_stack([t, np.full_like(t, 0.2), 1.0 - t, np.full_like(t, 0.85)])
 
 
-def mesh_edges(elements: np.ndarray) -> np.ndarray:
-    """``(e, 2)`` unique node pairs of the edges of a triangle mesh."""
-    el = np.asarray(elements, dtype=np.int64)
-    pairs = np.concatenate([el[:, [0, 1]], el[:, [1, 2]], el[:, [2, 0]]], axis=0)
-    return np.unique(np.sort(pairs, axis=1), axis=0)
-
-
 def tissue_markers(
-    mesh: Any,
+    mesh: TissueMesh | DisplayMesh,
     displacement: np.ndarray | None = None,
     *,
     color_by: str = "tissue",
     edges: bool = True,
-    edge_pairs: np.ndarray | None = None,
 ) -> list[MarkerData]:
     """The (deformed) tissue mesh as a TRIANGLE_LIST (ns ``tissue``) and a LINE_LIST of edges.
 
     Parameters
     ----------
-    mesh : TissueMesh
-        Material-frame mesh (``nodes``, ``elements``, ``element_region``, ``rigid_elements``).
+    mesh : TissueMesh or DisplayMesh
+        A material-frame 3-node mesh, or the :class:`~needle_planner.core.mesh.DisplayMesh`
+        of a simulator (``NeedleSimulator.display_mesh``; pass it when drawing many frames: it
+        holds the edges, and draws 6-node elements through their mid-edge nodes so that their
+        edges bend with the field).
     displacement : numpy.ndarray, optional
-        ``(2n,)`` nodal displacement [m]; world positions are ``nodes + u``. Non-finite entries
-        are shown undeformed so the markers never carry NaN.
+        ``(2N,)`` displacement [m] of the drawn nodes (the FE nodes, corners first); world
+        positions are ``nodes + u``. Non-finite entries are shown undeformed so the markers
+        never carry NaN.
     color_by : str
         ``"tissue"`` (one colour per region, rigid regions white) or ``"displacement"``.
     edges : bool
         Also return the element edges (ns ``tissue_edges``).
-    edge_pairs : numpy.ndarray, optional
-        Precomputed :func:`mesh_edges` of the mesh (saves work per frame).
     """
-    nodes = np.asarray(mesh.nodes, dtype=float)
+    view = mesh if isinstance(mesh, DisplayMesh) else display_mesh(mesh)
+    nodes = view.nodes
     if displacement is not None:
         u = np.asarray(displacement, dtype=float).reshape(-1, 2)
         u = np.where(np.isfinite(u), u, 0.0)
     else:
         u = np.zeros_like(nodes)
     world = nodes + u
-    elements = np.asarray(mesh.elements, dtype=np.int64)
+    triangles = view.triangles
     if color_by == "displacement":
-        rgba = displacement_colors(np.hypot(u[:, 0], u[:, 1]))[elements.reshape(-1)]
+        rgba = displacement_colors(np.hypot(u[:, 0], u[:, 1]))[triangles.reshape(-1)]
     elif color_by == "tissue":
-        regions = np.asarray(mesh.element_region, dtype=np.int64)
+        regions = np.asarray(view.mesh.element_region, dtype=np.int64)
         palette = np.array(REGION_COLORS)
         elem_rgba = palette[regions % len(palette)]
-        rigid = np.asarray(getattr(mesh, "rigid_elements", np.zeros(len(elements), bool)))
+        rigid = np.asarray(view.mesh.rigid_elements, dtype=bool)
         elem_rgba[rigid] = RIGID_COLOR
-        rgba = np.repeat(elem_rgba, 3, axis=0)
+        rgba = np.repeat(elem_rgba[view.triangle_element], 3, axis=0)
     else:
         raise InvalidRequestError("color_by", color_by, "must be 'tissue' or 'displacement'")
     out = [
-        MarkerData("tissue", 0, Marker.TRIANGLE_LIST, world[elements.reshape(-1)], colors=rgba)
+        MarkerData("tissue", 0, Marker.TRIANGLE_LIST, world[triangles.reshape(-1)], colors=rgba)
     ]
     if edges:
-        pairs = mesh_edges(elements) if edge_pairs is None else edge_pairs
         out.append(
-            MarkerData("tissue_edges", 0, Marker.LINE_LIST, world[pairs.reshape(-1)],
+            MarkerData("tissue_edges", 0, Marker.LINE_LIST, world[view.edge_pairs.reshape(-1)],
                        color=EDGE_COLOR, scale=(2.0e-4, 2.0e-4, 2.0e-4))
         )
     return out

@@ -21,8 +21,8 @@ from needle_planner_msgs.srv import ExecutePlan
 
 from needle_planner.core import fidelity
 from needle_planner.core.errors import InvalidRequestError, NeedlePlannerError
+from needle_planner.core.insertion import scene_display_mesh
 from needle_planner.core.kinematic import KinematicSimulator
-from needle_planner.core.mesh import build_mesh
 from needle_planner.nodes import conversions as conv
 from needle_planner.nodes.marker_stream import MarkerStream
 from needle_planner.nodes.plan_requests import describe
@@ -53,7 +53,8 @@ class PlanExecution:
     def __init__(self, scene: Any, stream: MarkerStream, parameter: Callable[[str], Any],
                  logger: Any) -> None:
         self.scene = scene
-        self.rest_mesh = build_mesh(scene)
+        #: the tissue at rest as the markers draw it (6-node elements for a P2 scene)
+        self.rest_mesh = scene_display_mesh(scene)
         self.stop = threading.Event()
         self._stream = stream
         self._param = parameter
@@ -125,7 +126,7 @@ class PlanExecution:
         ``mesh_rate`` times per wall second, and always with the last frame.
         """
         kinematic = isinstance(sim, KinematicSimulator)
-        mesh = self.rest_mesh if kinematic else sim.mesh
+        mesh = self.rest_mesh if kinematic else sim.display_mesh
         h = float(sim.time_step if kinematic else sim.integrator.time_step)
         rate, scale = float(self._param("publish_rate")), float(self._param("time_scale"))
         mesh_period = 1.0 / float(self._param("mesh_rate"))

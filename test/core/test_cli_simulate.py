@@ -30,6 +30,8 @@ def test_json_matches_the_core_simulation(capsys):
     assert len(out["s"]) == len(out["path"])
     assert out["path"][0][1] == pytest.approx(scene.tissue.boundary[:, 1].min(), abs=1e-9)
     assert out["elements"] == 1250 and out["frames"] == res.steps
+    assert out["element"] == "cst" and out["dofs"] == 2 * out["nodes"]  # auto, nu = 0.45
+    assert "cst_moderate_poisson" in out["rules"]
     # the right bevel bends toward -y
     assert out["tip"][0] < 0.05 * 0.05
 

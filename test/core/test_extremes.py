@@ -97,13 +97,37 @@ def test_plane_strain_locks_as_nu_tends_to_half_plane_stress_does_not():
     umax = {}
     for plane in ("strain", "stress"):
         for nu in (0.3, 0.4999):
-            scene = scene_with(tissue__plane=plane,
+            scene = scene_with(tissue__plane=plane, mesh={**COARSE, "element": "cst"},
                                tissue__material={"youngs_modulus": 5.0e4, "poisson_ratio": nu,
                                                  "density": 1000.0})
             umax[plane, nu] = run(scene)[1].max_displacement
     print(umax)
     assert umax["strain", 0.4999] < 0.8 * umax["strain", 0.3]
     assert umax["stress", 0.4999] > 0.8 * umax["stress", 0.3]
+
+
+def test_p2_tissue_has_an_incompressible_limit_where_cst_locks():
+    """As nu -> 0.5 the bulk modulus grows without bound but the response has a limit.
+
+    Plane strain, nu = 0.499 and 0.4999 (bulk modulus 10x apart): the 6-node element's
+    insertion (every invariant of :func:`check_insertion` on its whole field, mid-edge nodes
+    included) changes by less than 3 %, as a discretization of the incompressible limit must;
+    the CST one loses more than half of its deformation (locking: its error grows like the
+    bulk modulus). Measured: P2 0.549 / 0.539 mm, CST 0.187 / 0.058 mm (issue 17).
+    """
+    umax = {}
+    for element in ("cst", "p2"):
+        for nu in (0.499, 0.4999):
+            scene = scene_with(mesh={**COARSE, "element": element},
+                               tissue__material={"youngs_modulus": 5.0e4, "poisson_ratio": nu,
+                                                 "density": 1000.0})
+            sim, res, _ = run(scene)
+            assert res.status is InsertionStatus.COMPLETED and sim.element == element
+            umax[element, nu] = res.max_displacement
+    print(umax)
+    assert umax["p2", 0.4999] == pytest.approx(umax["p2", 0.499], rel=0.03)
+    assert umax["cst", 0.4999] < 0.5 * umax["cst", 0.499]
+    assert umax["cst", 0.4999] < 0.2 * umax["p2", 0.4999]
 
 
 @pytest.mark.parametrize("youngs", [1.0e3, 1.0e4, 1.0e5, 1.0e7, 1.0e9],

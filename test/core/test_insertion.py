@@ -313,11 +313,11 @@ def test_frictionless_rule_skips_shaft_nodes_without_changing_the_result():
     sim = simulator(scene)
     plan = InsertionPlan(0.001, 0.05, "left", 0.045)
     fast = sim.simulate(plan)
-    assert fast.rules == ("frictionless_shaft",)
+    assert fast.rules == ("cst_moderate_poisson", "frictionless_shaft")  # (auto took CST)
     assert fast.n_stuck.max() == 0 and fast.n_slipping.max() == 0
     # the full model with a vanishing friction (so the rule does not fire) gives the same path
     tiny = simulator(make_scene(needle__slip_force=1e-15, needle__kinetic_friction=1e-15))
     full = tiny.simulate(plan)
-    assert full.rules == ()
+    assert full.rules == ("cst_moderate_poisson",)
     assert full.n_slipping.max() > 0
     np.testing.assert_allclose(full.path, fast.path, atol=1e-9)

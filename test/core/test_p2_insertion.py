@@ -14,6 +14,7 @@ import pytest
 from insertion_scenes import make_scene, rigid_changes, simulator
 
 from needle_planner.core import elements as el
+from needle_planner.core import fidelity
 from needle_planner.core.errors import InvalidSceneError
 from needle_planner.core.fem import P2TissueModel, TissueModel
 from needle_planner.core.fidelity import probe_plan, scene_at_level
@@ -52,10 +53,12 @@ def p2_sim():
 # ------------------------------------------------------------------------------- the scene key
 
 
-def test_mesh_element_key_defaults_to_cst_and_round_trips():
-    cst = make_scene()
-    assert cst.mesh.element == "cst"
-    assert "element" not in scene_to_dict(cst)["mesh"]  # the default is not written
+def test_mesh_element_key_defaults_to_auto_and_round_trips():
+    auto = make_scene()
+    assert auto.mesh.element == "auto" and scene_element(auto) == "cst"  # nu = 0.45
+    assert "element" not in scene_to_dict(auto)["mesh"]  # the default is not written
+    cst = make_scene(mesh={"kind": "triangle", "max_element_area": 4.0e-6, "element": "cst"})
+    assert scene_to_dict(cst)["mesh"]["element"] == "cst"
     p2 = p2_scene()
     assert p2.mesh.element == "p2"
     again = scene_from_dict(scene_to_dict(p2))
@@ -185,9 +188,69 @@ def test_a_folded_p2_element_is_diverged_although_its_corners_are_not(p2_sim):
     u[2 * mid: 2 * mid + 2] = 1.5 * (corners[2] - 0.5 * (corners[0] + corners[1]))
     why, umax = check_field(km, u, rows)
     assert why == 2 and umax == pytest.approx(float(np.hypot(*u[2 * mid: 2 * mid + 2])))
+    # the model's own check agrees: exactly this element folds, its corner triangle does not
+    folded = p2_sim.model.inverted_elements(u)
+    assert folded[e] and np.flatnonzero(folded).tolist() == [
+        f for f in np.flatnonzero(folded) if mid in p2_sim.fe_elements[f]]
+    assert not p2_sim.model.inverted_elements(np.zeros(p2_sim.n_dofs)).any()
+    corner_u = u[: 2 * p2_sim.mesh.n_nodes]
+    assert not TissueModel.from_mesh(p2_sim.mesh).inverted_elements(corner_u).any()
     # a small move of the same node keeps the element valid
     u *= 0.05
     assert check_field(km, u, rows)[0] == 0
+    assert not p2_sim.model.inverted_elements(u).any()
+
+
+def test_p2_deformation_gradient_is_exact_for_a_quadratic_field(p2_sim):
+    """P2 interpolates a quadratic field exactly, so F = I + grad u is exact at any point."""
+    x = p2_sim.fe_nodes
+    u = np.column_stack([1e-3 * x[:, 0] ** 2 / 0.03 + 0.01 * x[:, 1],
+                         -2e-3 * x[:, 0] * x[:, 1] / 0.03]).reshape(-1)
+    bary = el.GAUSS_7.points
+    F = p2_sim.model.deformation_gradient_at(u, bary)  # (m, q, 2, 2)
+    corners = p2_sim.fe_nodes[p2_sim.fe_elements[:, :3]]
+    pts = el.barycentric_to_points(corners, bary)  # (m, q, 2)
+    y, z = pts[..., 0], pts[..., 1]
+    exact = np.empty_like(F)
+    exact[..., 0, 0] = 1 + 2e-3 * y / 0.03
+    exact[..., 0, 1] = 0.01
+    exact[..., 1, 0] = -2e-3 * z / 0.03
+    exact[..., 1, 1] = 1 - 2e-3 * y / 0.03
+    np.testing.assert_allclose(F, exact, rtol=0, atol=1e-13)
+
+
+def test_display_mesh_draws_p2_elements_through_their_mid_edge_nodes(p2_sim):
+    """4 flat triangles per element cover it; each edge is drawn as its two halves."""
+    view, mesh = p2_sim.display_mesh, p2_sim.mesh
+    quad = p2_sim.model.quadratic
+    assert view.nodes.shape == quad.nodes.shape and view.n_dofs == p2_sim.n_dofs
+    assert view.triangles.shape == (4 * mesh.n_elements, 3)
+
+    def areas(x, tri):
+        a, b, c = x[tri[:, 0]], x[tri[:, 1]], x[tri[:, 2]]
+        return 0.5 * ((b - a)[:, 0] * (c - a)[:, 1] - (b - a)[:, 1] * (c - a)[:, 0])
+
+    sub = areas(view.nodes, view.triangles)
+    assert (sub > 0).all()  # counter-clockwise, as the elements
+    np.testing.assert_allclose(np.bincount(view.triangle_element, weights=sub),
+                               areas(mesh.nodes, mesh.elements), rtol=1e-12)
+    assert view.edge_pairs.shape == (2 * quad.edges.shape[0], 2)
+    half = np.linalg.norm(np.diff(view.nodes[view.edge_pairs], axis=1)[:, 0], axis=1)
+    full = np.linalg.norm(np.diff(mesh.nodes[quad.edges], axis=1)[:, 0], axis=1)
+    np.testing.assert_allclose(np.sort(half), np.sort(np.concatenate([full, full]) / 2),
+                               rtol=1e-12)
+    # the outline runs corner, mid, corner, ... around each element
+    assert view.outlines.shape == (mesh.n_elements, 6)
+    np.testing.assert_array_equal(view.outlines[:, 0::2], mesh.elements)
+    # deformed by a quadratic field, the drawn mid-edge points lie on the exact curved edges
+    x = view.nodes
+    u = np.column_stack([1e-3 * x[:, 1] ** 2 / 0.03, 2e-3 * x[:, 0] ** 2 / 0.03])
+    world = x + u
+    mids = world[view.outlines[:, 1::2]]
+    edge_mid = 0.5 * (mesh.nodes[mesh.elements] + np.roll(mesh.nodes[mesh.elements], -1, axis=1))
+    exact = edge_mid + np.stack([1e-3 * edge_mid[..., 1] ** 2 / 0.03,
+                                 2e-3 * edge_mid[..., 0] ** 2 / 0.03], axis=-1)
+    np.testing.assert_allclose(mids, exact, rtol=0, atol=1e-15)
 
 
 # ------------------------------------------------------------------ runs: compiled, corridor
@@ -223,8 +286,14 @@ def test_p2_compiled_run_equals_the_interpreted_run(changes, plan):
                                    atol=1e-9 * scale)
         np.testing.assert_allclose(run.tip_force, ref.tip_force, rtol=1e-9, atol=1e-12)
         assert run.max_displacement == pytest.approx(ref.max_displacement, rel=1e-9)
-    # the reported field is the corner nodes' (2n,), the part of the P2 field they own
-    assert ref.displacement.shape == (sim.mesh.n_dofs,)
+    # the reported field is the whole P2 field (corner nodes first, then the mid-edge nodes):
+    # the model's invariants apply to it as to a CST result
+    assert ref.displacement.shape == (sim.n_dofs,) == (sim.model.n_dofs,)
+    assert not sim.model.inverted_elements(ref.displacement).any()
+    moved = np.abs(ref.displacement).max() > 0.0  # (a frictionless needle leaves none)
+    assert (sim.model.strain_energy(ref.displacement) > 0.0) == moved
+    mid = ref.displacement[sim.mesh.n_dofs:]
+    assert (np.abs(mid).max() > 0.0) == moved  # mid-edge nodes carry their own displacement
 
 
 def test_p2_integrators_agree_in_slow_insertion():
@@ -306,7 +375,8 @@ def test_p2_does_not_lock_at_nu_0_4999_where_cst_does():
     kin_tip = KinematicSimulator.from_scene(base).simulate(plan).tip_world
     p2 = {nu: _tip_deflection(with_mesh(_with_nu(base, nu), element="p2"), plan, kin_tip)
           for nu in (0.45, 0.499, 0.4999)}
-    cst = {nu: _tip_deflection(_with_nu(base, nu), plan, kin_tip) for nu in (0.499, 0.4999)}
+    cst = {nu: _tip_deflection(with_mesh(_with_nu(base, nu), element="cst"), plan, kin_tip)
+           for nu in (0.499, 0.4999)}
     assert abs(p2[0.4999] - p2[0.499]) < 0.01 * p2[0.499]
     assert 0.7 * p2[0.45] < p2[0.4999] < p2[0.45]  # smooth, mildly stiffer in shear-volume
     assert cst[0.4999] < 0.8 * cst[0.499]
@@ -364,6 +434,15 @@ def test_auto_element_is_chosen_by_the_poisson_ratio():
     assert scene_element(scene(0.3, "p2")) == "p2"
     assert simulator(scene(0.4999)).element == "p2"
     assert simulator(scene(0.45)).element == "cst"
+    # the rule is reported in every result when auto took CST, and only then
+    plan = InsertionPlan(0.0, 0.0, "left", 0.02)
+    assert el.MODERATE_POISSON_RULE in simulator(scene(0.45)).simulate(plan).rules
+    for sc in (scene(0.4999), scene(0.45, "cst"), scene(0.45, "p2")):
+        assert el.MODERATE_POISSON_RULE not in simulator(sc).simulate(plan).rules
+    # switched off by its flag, the same auto scene is built with P2
+    off = fidelity.ModelRules.without(el.MODERATE_POISSON_RULE)
+    assert fidelity.level_simulator(scene(0.45), "fast", rules=off).element == "p2"
+    assert fidelity.level_simulator(scene(0.45), "fast").element == "cst"
     # a region's material counts too
     assert el.element_for("auto", [0.45, 0.495]) == "p2"
     assert el.LOCKING_POISSON_RATIO == 0.49

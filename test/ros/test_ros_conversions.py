@@ -15,7 +15,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 from conftest import SMALL_SCENE
 from needle_planner.core.errors import InvalidRequestError
 from needle_planner.core.fidelity import FIDELITY_NAMES
-from needle_planner.core.mesh import regular_mesh
+from needle_planner.core.mesh import display_mesh, quadratic_mesh, regular_mesh
 from needle_planner.core.paths import InsertionPlan as CorePlan
 from needle_planner.core.planning import PlanStatus, status_for_error
 from needle_planner.core.scene import InsertionLimits as InsertionLimits_core
@@ -176,6 +176,31 @@ def test_tissue_markers_are_valid_even_with_nan_displacement():
     # every interior edge is shared by two triangles: E = (3 T + boundary edges) / 2
     n_boundary = len(mesh.boundary_edges)
     assert len(array.markers[1].points) == 2 * (3 * mesh.n_elements + n_boundary) // 2
+
+
+def test_p2_tissue_markers_bend_the_edges_through_the_mid_edge_nodes():
+    """A 6-node mesh is drawn as 4 triangles per element and 2 segments per edge."""
+    mesh = _mesh()
+    view = display_mesh(mesh, quadratic_mesh(mesh))
+    x = view.nodes
+    u = np.column_stack([0.0 * x[:, 0], 0.5 * x[:, 0] ** 2 / 0.01]).reshape(-1)  # bends
+    array = mk.marker_array(mk.tissue_markers(view, u, color_by="displacement"))
+    assert mk.marker_problems(array) == []
+    tri, edges = array.markers
+    assert len(tri.points) == 3 * 4 * mesh.n_elements == 3 * len(view.triangles)
+    n_edges = (3 * mesh.n_elements + len(mesh.boundary_edges)) // 2
+    assert len(edges.points) == 2 * 2 * n_edges
+    # each edge is drawn through its mid-edge node where the field puts it, off the chord
+    drawn = {tuple(np.round((p.y, p.z), 12)) for p in edges.points}
+    uu = u.reshape(-1, 2)
+    mid = view.nodes[mesh.n_nodes:] + uu[mesh.n_nodes:]
+    assert all(tuple(np.round(m, 12)) in drawn for m in mid)
+    ends = quadratic_mesh(mesh).edges
+    chord = 0.5 * (view.nodes[ends[:, 0]] + uu[ends[:, 0]] + view.nodes[ends[:, 1]]
+                   + uu[ends[:, 1]])
+    assert np.abs(mid - chord).max() > 1e-4  # a 5 mm horizontal edge sags 0.5 (2.5 mm)^2 / 1 cm
+    tissue = mk.tissue_markers(view)  # at rest, coloured by region
+    assert len(tissue[0].colors) == len(tissue[0].points)
 
 
 def test_marker_validator_finds_what_rviz_rejects():
