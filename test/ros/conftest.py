@@ -171,36 +171,62 @@ def first_exchange(send: Callable[[], Any], node: NodeProcess, timeout: float = 
     raise AssertionError(f"five replies dropped in a row:\n{node.log()}")
 
 
+def _answered(spin: Callable[..., Any], nodes: list, send: Callable[[], Any],
+              forget: Callable[[Any], None], timeout: float, what: str) -> Any:
+    """Spin until the future of ``send()`` is done; send again after a logged dropped reply.
+
+    Like a careful client: when a node's log shows that the middleware dropped a reply
+    (:data:`DROPPED_REPLY`) while this request waited, it is sent again 1, 2, 4, ... s after
+    the drop (discovery may still be under way), at most five times (``forget(future)`` drops
+    the old one); any other missing answer fails after ``timeout`` seconds.
+    """
+    deadline = time.monotonic() + timeout
+    dropped = dropped_replies(nodes)
+    future = send()
+    resend_at, backoff, sends = math.inf, 1.0, 1
+    while time.monotonic() < deadline:
+        spin.executor.spin_until_future_complete(future, timeout_sec=0.25)
+        if future.done():
+            return future.result()
+        now = time.monotonic()
+        if resend_at == math.inf and dropped_replies(nodes) > dropped:
+            resend_at = now + backoff  # discovery is still under way: give it time
+        if now >= resend_at and sends < 6:
+            forget(future)
+            dropped = dropped_replies(nodes)
+            future = send()
+            resend_at, backoff, sends = math.inf, 2.0 * backoff, sends + 1
+    raise AssertionError(f"no answer from {what} within {timeout} s ({sends} sends)")
+
+
 @pytest.fixture(scope="session")
 def call(spin: Callable[..., Any], start_node: Any) -> Callable[..., Any]:
     """``call(client, request, timeout)``: one service call and its response.
 
-    Like a careful client, the request is sent again when a node's log shows that the
-    middleware dropped a reply (:data:`DROPPED_REPLY`) while this call waited: 1, 2, 4, ... s
-    after the drop (discovery may still be under way), at most five times; any other missing
-    answer fails after ``timeout`` seconds.
+    Re-sent after a logged dropped reply (:func:`_answered`).
     """
 
     def run(client: Any, request: Any, timeout: float = 60.0) -> Any:
-        nodes = start_node.started
-        deadline = time.monotonic() + timeout
-        dropped = dropped_replies(nodes)
-        future = client.call_async(request)
-        resend_at, backoff, sends = math.inf, 1.0, 1
-        while time.monotonic() < deadline:
-            spin.executor.spin_until_future_complete(future, timeout_sec=0.25)
-            if future.done():
-                return future.result()
-            now = time.monotonic()
-            if resend_at == math.inf and dropped_replies(nodes) > dropped:
-                resend_at = now + backoff  # discovery is still under way: give it time
-            if now >= resend_at and sends < 6:
-                client.remove_pending_request(future)
-                dropped = dropped_replies(nodes)
-                future = client.call_async(request)
-                resend_at, backoff, sends = math.inf, 2.0 * backoff, sends + 1
-        raise AssertionError(f"no answer from {client.srv_name} within {timeout} s "
-                             f"({sends} sends)")
+        return _answered(spin, start_node.started, lambda: client.call_async(request),
+                         client.remove_pending_request, timeout, client.srv_name)
+
+    return run
+
+
+@pytest.fixture(scope="session")
+def send_goal(spin: Callable[..., Any], start_node: Any) -> Callable[..., Any]:
+    """``send_goal(action_client, goal, timeout, feedback_callback=None)``: the goal handle.
+
+    Re-sent after a logged dropped goal response (:func:`_answered`); a goal whose response
+    was dropped may still run on the server, and its feedback and result are not this one's.
+    """
+
+    def run(action: Any, goal: Any, timeout: float = 60.0,
+            feedback_callback: Callable[[Any], None] | None = None) -> Any:
+        return _answered(
+            spin, start_node.started,
+            lambda: action.send_goal_async(goal, feedback_callback=feedback_callback),
+            lambda _future: None, timeout, action._action_name)
 
     return run
 

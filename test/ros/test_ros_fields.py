@@ -396,10 +396,11 @@ def _robust_goal(samples: int) -> PlanAction.Goal:
     return goal
 
 
-def test_robust_goal_reports_sample_batches_and_the_cores_probability(robust_action, spin):
+def test_robust_goal_reports_sample_batches_and_the_cores_probability(robust_action, spin,
+                                                                     send_goal):
     feedback = []
-    handle = spin(robust_action.send_goal_async(
-        _robust_goal(64), feedback_callback=lambda f: feedback.append(f.feedback)))
+    handle = send_goal(robust_action, _robust_goal(64),
+                       feedback_callback=lambda f: feedback.append(f.feedback))
     assert handle.accepted
     wrapped = spin(handle.get_result_async(), 300.0)
     result = wrapped.result
@@ -417,10 +418,10 @@ def test_robust_goal_reports_sample_batches_and_the_cores_probability(robust_act
     assert max(f.samples_total for f in batches if f.phase == "confirm") == 64
 
 
-def test_cancelled_robust_goal_ends_cancelled(robust_action, spin):
+def test_cancelled_robust_goal_ends_cancelled(robust_action, spin, send_goal):
     feedback = []
-    handle = spin(robust_action.send_goal_async(
-        _robust_goal(20000), feedback_callback=lambda f: feedback.append(f.feedback)))
+    handle = send_goal(robust_action, _robust_goal(20000),
+                       feedback_callback=lambda f: feedback.append(f.feedback))
     deadline = time.monotonic() + 120.0
     while not any(f.phase == "screen" for f in feedback) and time.monotonic() < deadline:
         spin.executor.spin_once(timeout_sec=0.05)

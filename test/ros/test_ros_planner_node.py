@@ -150,7 +150,7 @@ def test_explicit_fields_override_scene_defaults(planner, call):
     assert res.error_code == Codes.TIMEOUT, res.error_msg
 
 
-def test_action_reports_feedback_and_honours_cancel(planner, ros, spin):
+def test_action_reports_feedback_and_honours_cancel(planner, ros, spin, send_goal):
     _, _ = planner
     action = ActionClient(ros, PlanInsertionAction, "/planner_node/plan_insertion_with_feedback")
     assert action.wait_for_server(timeout_sec=30.0)
@@ -160,7 +160,7 @@ def test_action_reports_feedback_and_honours_cancel(planner, ros, spin):
     goal.method = PlanInsertion.Request.METHOD_PAPER
 
     # uncancelled: feedback with increasing iterations, then a result
-    handle = spin(action.send_goal_async(goal, feedback_callback=lambda f: feedback.append(f)))
+    handle = send_goal(action, goal, feedback_callback=feedback.append)
     assert handle.accepted
     wrapped = spin(handle.get_result_async(), 180.0)
     full = wrapped.result
@@ -177,7 +177,7 @@ def test_action_reports_feedback_and_honours_cancel(planner, ros, spin):
 
     # cancelled after the third feedback: CANCELLED with the best plan so far, stopped early
     feedback.clear()
-    handle = spin(action.send_goal_async(goal, feedback_callback=lambda f: feedback.append(f)))
+    handle = send_goal(action, goal, feedback_callback=feedback.append)
     deadline = time.monotonic() + 120.0
     while len(feedback) < 3 and time.monotonic() < deadline:
         spin.executor.spin_once(timeout_sec=0.05)
@@ -241,14 +241,14 @@ def test_valid_parameter_change_is_applied(planner, ros, call):
     assert _get(ros, call, "planner_node", "max_planning_time").double_value == 90.0
 
 
-def test_parameter_services_answer_while_a_plan_runs(planner, ros, spin, call):
+def test_parameter_services_answer_while_a_plan_runs(planner, ros, spin, call, send_goal):
     action = ActionClient(ros, PlanInsertionAction, "/planner_node/plan_insertion_with_feedback")
     assert action.wait_for_server(timeout_sec=30.0)
     goal = PlanInsertionAction.Goal()
     goal.target = conv.yz_to_point(TARGET)
     goal.method = PlanInsertion.Request.METHOD_PAPER
     feedback = []
-    handle = spin(action.send_goal_async(goal, feedback_callback=feedback.append))
+    handle = send_goal(action, goal, feedback_callback=feedback.append)
     result_future = handle.get_result_async()
     deadline = time.monotonic() + 120.0
     while not feedback and time.monotonic() < deadline:
@@ -304,7 +304,8 @@ _WALL = conv.array_to_polygon(
         ({"target": conv.yz_to_point([0.0, 0.2])}, Codes.INVALID_TARGET_OUTSIDE_TISSUE),
     ],
 )
-def test_action_aborts_with_the_code_when_no_feasible_plan(planner, ros, spin, fields, code):
+def test_action_aborts_with_the_code_when_no_feasible_plan(planner, ros, spin, send_goal,
+                                                          fields, code):
     action = ActionClient(ros, PlanInsertionAction, "/planner_node/plan_insertion_with_feedback")
     assert action.wait_for_server(timeout_sec=30.0)
     plans = []
@@ -313,7 +314,7 @@ def test_action_aborts_with_the_code_when_no_feasible_plan(planner, ros, spin, f
     goal.target = conv.yz_to_point(TARGET)
     for key, value in fields.items():
         setattr(goal, key, value)
-    handle = spin(action.send_goal_async(goal))
+    handle = send_goal(action, goal)
     assert handle.accepted
     wrapped = spin(handle.get_result_async(), 180.0)
     assert wrapped.result.error_code == code, wrapped.result.error_msg
