@@ -26,8 +26,6 @@ import time
 from dataclasses import dataclass
 from typing import Any, Callable, Iterator, Sequence
 
-from distributed import Client, LocalCluster
-
 from needle_planner.core.errors import InvalidRequestError
 
 logger = logging.getLogger(__name__)
@@ -92,6 +90,9 @@ def check_workers(workers: Any) -> int:
 
 def local_cluster(workers: int) -> Any:
     """A ``LocalCluster`` of ``workers`` processes (1 thread each) on 127.0.0.1, no dashboard."""
+    # Dask is imported by what uses it (~0.3 s, not charged to every CLI start or node)
+    from distributed import LocalCluster
+
     # no dashboard; the scheduler's bare HTTP server (health, metrics) is on 127.0.0.1 too,
     # at a free port (not 8787, which another cluster may hold)
     return LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
@@ -112,6 +113,8 @@ def cluster_client(workers: int | None = None, scheduler_address: str | None = N
     if client is not None:
         yield client, "client"
         return
+    from distributed import Client  # (see local_cluster)
+
     if scheduler_address is not None:
         if not isinstance(scheduler_address, str) or not scheduler_address.strip():
             raise InvalidRequestError("scheduler_address", scheduler_address,

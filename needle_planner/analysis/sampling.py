@@ -28,7 +28,6 @@ from typing import Any
 
 import numpy as np
 from scipy.special import ndtr, ndtri
-from scipy.stats import qmc
 
 from needle_planner.core.errors import InvalidRequestError
 from needle_planner.core.paths import InsertionPlan
@@ -87,6 +86,9 @@ def sobol_points(design: SampleDesign) -> np.ndarray:
     The balance properties of a Sobol sequence hold for ``n`` a power of two; other ``n``
     are accepted (the first ``n`` points).
     """
+    # scipy.stats takes ~0.5 s to import: only a Sobol design pays it (not every CLI start)
+    from scipy.stats import qmc
+
     d = max(design.dimension, 1)
     u = qmc.Sobol(d, scramble=True, seed=int(design.seed)).random(int(design.n))
     return np.clip(u[:, : design.dimension], U_MARGIN, 1.0 - U_MARGIN)

@@ -34,7 +34,7 @@ from dataclasses import dataclass, field, replace
 from typing import Any, Callable, Sequence
 
 import numpy as np
-from scipy.stats import beta, norm
+from scipy.special import betaincinv, ndtri
 
 from needle_planner.analysis import sampling
 from needle_planner.analysis.dask_runner import check_workers, cluster_client, run_batches
@@ -249,7 +249,7 @@ def wilson_interval(successes: int, n: int, confidence: float = 0.95) -> tuple[f
     """Wilson score interval of a binomial proportion (``(0, 1)`` for ``n = 0``)."""
     if n <= 0:
         return (0.0, 1.0)
-    z = float(norm.ppf(0.5 + 0.5 * confidence))
+    z = float(ndtri(0.5 + 0.5 * confidence))  # the standard normal quantile
     p = successes / n
     den = 1.0 + z * z / n
     centre = (p + z * z / (2 * n)) / den
@@ -263,8 +263,9 @@ def clopper_pearson_interval(successes: int, n: int,
     if n <= 0:
         return (0.0, 1.0)
     a = 1.0 - confidence
-    lo = 0.0 if successes == 0 else float(beta.ppf(a / 2, successes, n - successes + 1))
-    hi = 1.0 if successes == n else float(beta.ppf(1 - a / 2, successes + 1, n - successes))
+    # quantiles of Beta(successes, n - successes + 1) and Beta(successes + 1, n - successes)
+    lo = 0.0 if successes == 0 else float(betaincinv(successes, n - successes + 1, a / 2))
+    hi = 1.0 if successes == n else float(betaincinv(successes + 1, n - successes, 1 - a / 2))
     return (lo, hi)
 
 
