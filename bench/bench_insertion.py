@@ -6,7 +6,8 @@ time against the element count — each *cold* (a new simulator: the compliance 
 corridor needs are computed, after the model's factorization) and *warm* (columns cached, as in
 the planner's repeated insertions).
 
-Run from the repository root: ``.venv/bin/python -m bench.bench_insertion [--repeats N]``.
+Run from the repository root: ``scripts/run_in_env.sh python -m bench.bench_insertion
+[--repeats N] [--scene FILE] [--skip-basic] [--sizes ...] [--levels ...] [--budget S]``.
 Prints medians of N repeats
 (the machine is shared: medians, not means) and ratios against the paper's figures (about 100
 frames/s at 1250 elements on a 1.6 GHz Pentium M) and the project's goals (10,000 frames/s at
@@ -34,6 +35,8 @@ from needle_planner.core.scene import default_scene_path, load_scene, with_needl
 PAPER_FPS = 100.0  # frames/s, 1250 elements, Pentium M 1.6 GHz (paper §III-F)
 GOAL_FPS = 10_000.0
 GOAL_INSERTION_S = 0.050
+#: the FEM fidelity levels, cheapest first (``kinematic`` has no model to time)
+FEM_LEVELS = ("fast", "balanced", "accurate", "reference")
 
 
 def cpu_model() -> str:
@@ -47,14 +50,32 @@ def cpu_model() -> str:
     return platform.processor() or "unknown"
 
 
-def median_time(fn, repeats: int) -> tuple[float, object]:
-    """Median wall time [s] of ``fn()`` over ``repeats`` runs (after one warm-up) and a result."""
-    out = fn()
-    times = []
-    for _ in range(repeats):
+def load_average() -> str:
+    """The 1, 5 and 15 minute load averages, as ``uptime`` prints them."""
+    return ", ".join(f"{x:.2f}" for x in os.getloadavg())
+
+
+def timed_runs(fn, repeats: int, *, warm_up: bool = True,
+               budget_s: float | None = None) -> tuple[list[float], object]:
+    """Wall times [s] of up to ``repeats`` runs of ``fn()`` and the last result.
+
+    One untimed warm-up run first unless ``warm_up`` is False (the caller already ran it).
+    With ``budget_s`` the repeats stop once their total exceeds it (at least one timed run).
+    """
+    out = fn() if warm_up else None
+    times: list[float] = []
+    for _ in range(max(1, repeats)):
         t = time.perf_counter()
         out = fn()
         times.append(time.perf_counter() - t)
+        if budget_s is not None and sum(times) > budget_s:
+            break
+    return times, out
+
+
+def median_time(fn, repeats: int) -> tuple[float, object]:
+    """Median wall time [s] of ``fn()`` over ``repeats`` runs (after one warm-up) and a result."""
+    times, out = timed_runs(fn, repeats)
     return statistics.median(times), out
 
 
@@ -69,12 +90,14 @@ def default_plan(scene) -> InsertionPlan:
     )
 
 
-def cold_and_warm(scene, plan: InsertionPlan, repeats: int, mesh=None) -> dict:
+def cold_and_warm(scene, plan: InsertionPlan, repeats: int, mesh=None,
+                  budget_s: float | None = None) -> dict:
     """Build a quasi-static simulator of ``scene``; time its first and its repeated insertions.
 
-    Returns the element count, the build time [s] (mesh, model, factorization), the first
-    insertion [s] (compliance columns computed), the median repeated one [s], the result, the
-    compiled passes and the store's rows (nodes).
+    Returns the element count, the free DOFs, the build time [s] (mesh, model, factorization),
+    the first insertion [s] (compliance columns computed), the median of the repeated ones [s]
+    (the first run is their warm-up; at most ``budget_s`` of repeats), the number of timed
+    repeats, the result, the compiled passes and the store's rows (nodes).
     """
     t = time.perf_counter()
     sim = NeedleSimulator.from_scene(scene, integrator="quasi_static", mesh=mesh)
@@ -83,21 +106,23 @@ def cold_and_warm(scene, plan: InsertionPlan, repeats: int, mesh=None) -> dict:
     sim.simulate(plan)
     cold = time.perf_counter() - t
     passes = sim.last_passes
-    warm, res = median_time(lambda: sim.simulate(plan), repeats)
+    times, res = timed_runs(lambda: sim.simulate(plan), repeats, warm_up=False,
+                            budget_s=budget_s)
     rows = sim.mesh.n_nodes if sim.dense_compliance() is not None else int(sim._cnodes.size)
-    return dict(elements=sim.mesh.n_elements, build=build, cold=cold, warm=warm, result=res,
+    return dict(elements=sim.mesh.n_elements, dofs=int(sim.model.free_dofs.size), build=build,
+                cold=cold, warm=statistics.median(times), repeats=len(times), result=res,
                 passes=passes, rows=rows)
 
 
 def print_sweep(rows: list[dict]) -> None:
     """The level/size table and the fitted exponents of time vs elements."""
-    print(f"{'':<12}{'elements':>9}{'build [s]':>10}{'cold [ms]':>11}{'warm [ms]':>11}"
-          f"{'frames':>8}{'frames/s':>10}{'rows':>7}{'passes':>7}")
+    print(f"{'':<12}{'elements':>9}{'DOFs':>7}{'build [s]':>10}{'cold [ms]':>11}"
+          f"{'warm [ms]':>11}{'runs':>5}{'frames':>8}{'frames/s':>10}{'rows':>7}{'passes':>7}")
     for r in rows:
         res = r["result"]
-        print(f"{r['name']:<12}{r['elements']:>9d}{r['build']:>10.2f}{1e3 * r['cold']:>11.1f}"
-              f"{1e3 * r['warm']:>11.1f}{res.steps:>8d}{res.steps / r['warm']:>10.0f}"
-              f"{r['rows']:>7d}{r['passes']:>7d}")
+        print(f"{r['name']:<12}{r['elements']:>9d}{r['dofs']:>7d}{r['build']:>10.2f}"
+              f"{1e3 * r['cold']:>11.1f}{1e3 * r['warm']:>11.1f}{r['repeats']:>5d}"
+              f"{res.steps:>8d}{res.steps / r['warm']:>10.0f}{r['rows']:>7d}{r['passes']:>7d}")
     if len(rows) >= 2:
         n = np.log([r["elements"] for r in rows])
         for key in ("warm", "cold"):
@@ -113,9 +138,17 @@ def main() -> int:
                         help="element counts of the size sweep (quasi-static)")
     parser.add_argument("--skip-basic", action="store_true",
                         help="only the level and size sweeps")
+    parser.add_argument("--scene", type=Path, default=None,
+                        help="scene YAML of the level and size sweeps (default: the shipped "
+                             "default scene)")
+    parser.add_argument("--levels", nargs="*", default=list(FEM_LEVELS),
+                        choices=FEM_LEVELS, help="fidelity levels of the level sweep")
+    parser.add_argument("--budget", type=float, default=None,
+                        help="stop a row's warm repeats once they took this long [s]")
     args = parser.parse_args()
-    scene = load_scene(default_scene_path())
+    scene = load_scene(args.scene or default_scene_path())
     print(f"machine: {cpu_model()}, {os.cpu_count()} cores, Python {platform.python_version()}")
+    print(f"load average (1, 5, 15 min): {load_average()}")
     print(f"scene: {scene.name}")
 
     if not args.skip_basic:
@@ -126,9 +159,10 @@ def main() -> int:
     print("\n== fidelity levels of the default scene, quasi-static (full insertion, default "
           "plan)")
     rows = []
-    for level in ("fast", "balanced", "accurate", "reference"):
+    for level in args.levels:
         sc = scene_at_level(scene, level)
-        rows.append(dict(name=level, **cold_and_warm(sc, default_plan(sc), args.repeats)))
+        rows.append(dict(name=level, **cold_and_warm(sc, default_plan(sc), args.repeats,
+                                                     budget_s=args.budget)))
     print_sweep(rows)
 
     # 5. model size, quasi-static
@@ -137,8 +171,11 @@ def main() -> int:
     for target in args.sizes:
         sc, _ = scene_with_elements(scene, target)
         rows.append(dict(name=f"~{target}", **cold_and_warm(sc, default_plan(sc),
-                                                              max(1, args.repeats // 2))))
-    print_sweep(rows)
+                                                              max(1, args.repeats // 2),
+                                                              budget_s=args.budget)))
+    if rows:
+        print_sweep(rows)
+    print(f"load average at the end: {load_average()}")
     return 0
 
 
