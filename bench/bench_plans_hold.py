@@ -63,6 +63,8 @@ from needle_planner.core.scene import default_scene_path, load_scene
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 SCENES_DIR = ROOT / "config" / "scenes"
+#: bounds above this are drawn at it in the figure [m]
+BOUND_CLIP_M = 2.0e-3
 #: the fidelity every request is planned at (the default)
 PLAN_FIDELITY = "balanced"
 
@@ -226,6 +228,8 @@ def summarize(rows: list[HoldRow]) -> list[dict]:
                 group=group, verified_fidelity=level, plans=len(sel),
                 called_feasible=len(feas),
                 false_success=sum(r.false_success for r in sel),
+                robust=sum(r.robust is True for r in sel),
+                robust_false_success=sum(r.robust is True and r.false_success for r in sel),
                 check_feasible=sum(r.check_feasible for r in sel),
                 tip_outside_bound=sum(not r.tip_within_bound for r in with_plan),
                 tip_outside_bound_feasible=sum(not r.tip_within_bound for r in feas),
@@ -264,6 +268,13 @@ def load_rows(path: pathlib.Path) -> list[HoldRow]:
     return [HoldRow(**{k: _from_json(k, v) for k, v in r.items()}) for r in doc["rows"]]
 
 
+def earlier_runs(path: pathlib.Path) -> list[dict]:
+    """The invocations recorded in an earlier run's JSON (machine, command, load)."""
+    if not path.exists():
+        return []
+    return list(json.loads(path.read_text(encoding="utf-8")).get("runs", []))
+
+
 def _key(r: HoldRow) -> tuple:
     return (r.group, r.scene, r.case, r.bevel_request, round(r.target_y_m, 12),
             round(r.target_z_m, 12))
@@ -281,13 +292,14 @@ def markdown(rows: list[HoldRow]) -> str:
             f"{s['called_feasible']} | {s['false_success']} | {s['check_feasible']} | "
             f"{s['tip_outside_bound']} / {s['tip_outside_bound_feasible']} | "
             f"{s['clearance_outside_bound']} | {s['median_wall_time_s']:.2f} | "
-            f"{s['median_simulations']:.0f} | {s['median_tip_error_mm']:.3f} / "
+            f"{s['median_simulations']:.1f} | {s['median_tip_error_mm']:.3f} / "
             f"{s['median_check_tip_error_mm']:.3f} |")
     lines += ["", "| scene | case | bevel (asked → plan) | status | verified at | tip ± bound "
               "[mm] | tip at check [mm] | shift [mm] | clearance ± bound [mm] | clearance at "
               "check [mm] | feasible → at check | time [s] | sims |",
               "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    for r in rows:
+    order = sorted(rows, key=lambda r: (r.group != "scene", r.scene, r.case, r.bevel_request))
+    for r in order:
         def mm(x: float) -> str:
             return "–" if math.isnan(x) else ("∞" if math.isinf(x) else f"{x * 1e3:.3f}")
         verdict = ("yes" if r.feasible else "no") + " → " + ("yes" if r.check_feasible else "no")
@@ -304,6 +316,40 @@ def markdown(rows: list[HoldRow]) -> str:
     return "\n".join(lines)
 
 
+def plot(rows: list[HoldRow], path: pathlib.Path) -> pathlib.Path:
+    """Tip shift to the check against the reported bound, and the check's tip error (PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [r for r in rows if r.has_plan]
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(11, 4.6))
+    for level in sorted({r.verified_fidelity for r in rows}, key=_level_rank):
+        sel = [r for r in rows if r.verified_fidelity == level]
+        b = [min(r.tip_error_bound_m, BOUND_CLIP_M) * 1e3 for r in sel]
+        ax.scatter(b, [r.tip_shift_m * 1e3 for r in sel], s=18, label=f"verified at {level}")
+        bx.scatter([r.tip_error_m * 1e3 for r in sel], [r.check_tip_error_m * 1e3 for r in sel],
+                   s=18, label=f"verified at {level}")
+    hi = max([r.tip_shift_m * 1e3 for r in rows] + [1.0])
+    ax.plot([0, hi], [0, hi], "k--", lw=0.8, label="shift = bound")
+    ax.set_xlabel(f"reported tip_error_bound [mm] (above {BOUND_CLIP_M * 1e3:g} mm: drawn at "
+                  f"{BOUND_CLIP_M * 1e3:g})")
+    ax.set_ylabel("|tip at check - reported tip| [mm]")
+    ax.set_title(f"bound against the refined check ({len(rows)} plans)")
+    ax.legend(fontsize=8)
+    eps = max(r.eps_t_m for r in rows) * 1e3
+    bx.axhline(eps, color="r", lw=0.8, label="eps_t")
+    bx.plot([0, eps], [0, eps], "k--", lw=0.8)
+    bx.set_xlabel("reported tip error [mm]")
+    bx.set_ylabel("tip error at the refined check [mm]")
+    bx.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 class _Run:
     """The requests of one invocation, their planners and check simulators (built once)."""
 
@@ -316,14 +362,18 @@ class _Run:
         self.done = {_key(r) for r in self.rows}
         self.planners: dict[str, ScenePlanner] = {}
         self.checks: dict[str, object] = {}
-        self.meta = dict(
+        this_run = dict(
             machine=machine_info(),
             command=" ".join(["python -m bench.bench_plans_hold", *sys.argv[1:]]),
+            cases=args.cases, parts=list(args.parts), load_start=os.getloadavg()[0])
+        self.meta = dict(
             plan_fidelity=PLAN_FIDELITY, check_level=self.check.name,
             check_factors=dict(mesh_area=self.check.mesh_area_factor,
                                cut_step=self.check.cut_step_factor,
                                time_step=self.check.time_step_factor),
-            seed=args.seed, cases=args.cases, load_start=os.getloadavg()[0])
+            seed=args.seed,
+            runs=[*(earlier_runs(self.out_dir / f"{self.stem}.json") if args.resume else []),
+                  this_run])
 
     def planner(self, scene) -> ScenePlanner:
         p = self.planners.get(scene.name)
@@ -408,6 +458,8 @@ def main() -> None:
     ap.add_argument("--out-dir", default=str(ROOT / "docs" / "planner"))
     ap.add_argument("--markdown", action="store_true",
                     help="print the tables of the rows written so far and exit")
+    ap.add_argument("--plot", action="store_true",
+                    help="also draw the rows written so far (plans_hold*.png)")
     args = ap.parse_args()
     if args.quick:
         args.cases = min(args.cases, 2)
@@ -415,8 +467,11 @@ def main() -> None:
     if not args.markdown:
         for part in args.parts:
             getattr(run, part)()
-    print(markdown(run.rows if not args.markdown else
-                   load_rows(run.out_dir / f"{run.stem}.json")))
+        write(run.rows, run.out_dir, run.stem, run.meta)  # this invocation recorded too
+    rows = run.rows if not args.markdown else load_rows(run.out_dir / f"{run.stem}.json")
+    print(markdown(rows))
+    if args.plot and rows:
+        _log(f"wrote {plot(rows, run.out_dir / f'{run.stem}.png')}")
 
 
 if __name__ == "__main__":
