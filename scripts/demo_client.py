@@ -7,8 +7,10 @@
 3. prints the plan, asks the simulation node to execute it, and writes a PNG of the final
    markers it received on ``/simulation_node/markers`` (+ ``scene_markers``).
 
-Exit code 0 only if the plan succeeded, the execution completed, and the last needle marker
-ends at the tip the simulation node reported.
+Exit code 0 only if the planner answered with a plan (SUCCESS, or INFEASIBLE with its best
+plan: a plan whose tip or clearance cannot be guaranteed within the discretization error
+bound is INFEASIBLE, and the demo says so and shows it), the execution completed, and the
+last needle marker ends at the tip the simulation node reported.
 """
 
 from __future__ import annotations
@@ -85,8 +87,12 @@ def main(argv: list[str] | None = None) -> int:
     res = _wait(node, planner.call_async(request), args.timeout, "planner_node")
     print(f"demo: answer in {time.perf_counter() - t:.2f} s: error_code {res.error_code}"
           f" ({res.error_msg})")
-    if res.error_code != PlanInsertion.Response.SUCCESS:
+    codes = PlanInsertion.Response
+    if res.error_code not in (codes.SUCCESS, codes.INFEASIBLE) or res.plan.d <= 0.0:
         return 1
+    if res.error_code == codes.INFEASIBLE:
+        print(f"demo: NOT a verified plan (bound {res.tip_error_bound * 1e3:.3f} mm at "
+              f"{res.verified_fidelity}): the best plan found is shown, not for use")
     plan = res.plan
     print(
         f"demo: plan y0 = {plan.y0 * 1e3:.3f} mm, theta = {math.degrees(plan.theta):.3f} deg, "

@@ -133,6 +133,8 @@ def test_zero_flips_reproduce_the_plans_of_the_single_bevel_planner() -> None:
     }
     for fid, (x, tip, clearance, sims, seeds) in golden.items():
         planner = ScenePlanner.from_scene(scene, fid)
+        if planner.verification is not None:  # the verification of then: no trusted floor
+            planner.verification = replace(planner.verification, min_level=fid)
         runs = (planner.plan(planner.problem(max_bevel_flips=0)),
                 planner.plan(max_bevel_flips=0))
         # a fresh planner's first request simulates as many times (the ladder caches runs)

@@ -288,7 +288,9 @@ def test_default_scene_both_methods_both_bevels() -> None:
     "issue 12/13: judged with its error bound, the paper's method (no correction on the "
     "verification level) gives no feasible plan of the default scene: at reference its tip "
     "changes balanced->accurate->reference 0.16/0.48 -> 0.50/0.33 mm give bounds 0.9-1.5 mm; "
-    "the default method is feasible at balanced; strict: fails loudly once it passes"))
+    "the default method, verified at accurate or finer (verify.MIN_VERIFICATION_LEVEL), is "
+    "feasible with the left bevel but not the right one (clearance 1.05 +- 0.29 mm against "
+    "1 mm at reference); strict: fails loudly once it passes"))
 def test_default_scene_both_methods_both_bevels_in_deforming_tissue() -> None:
     """Fig. 1 of the paper: plans for both bevels with the tissue simulation, verified."""
     scene = load_scene(default_scene_path())

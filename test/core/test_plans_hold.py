@@ -11,6 +11,7 @@ the tip by much less than one cut step.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 
 import numpy as np
@@ -18,7 +19,7 @@ import pytest
 
 from needle_planner.core import fidelity
 from needle_planner.core.paths import InsertionPlan
-from needle_planner.core.planning import PlanStatus, ScenePlanner, Verification
+from needle_planner.core.planning import PlanStatus, ScenePlanner, Verification, verify
 from needle_planner.core.scene import (
     default_scene_path,
     load_scene,
@@ -156,6 +157,45 @@ def test_budgeted_verification_does_not_open_a_level_it_cannot_pay_for() -> None
         assert (accurate in ladder.first_s) is opens, (first_balanced_s, res.verified_fidelity)
 
 
+def test_a_feasible_verdict_comes_from_the_trusted_level_or_finer() -> None:
+    """A plan feasible at ``balanced`` is confirmed at ``accurate`` before it is a SUCCESS.
+
+    The balanced level's error bound did not hold where it was measured (issue 13,
+    ``bench/bench_plans_hold.py``: the refined tip within the bound for 3 of 33 plans, all
+    false successes verified there), so :data:`~.verify.MIN_VERIFICATION_LEVEL` is the
+    coarsest level a feasible verdict may come from; explicitly lowered, the verdict comes
+    from balanced again.
+    """
+    assert verify.MIN_VERIFICATION_LEVEL == "accurate"
+    scene = small_scene(target=[0.0, 0.03])
+    planner = ScenePlanner.from_scene(scene, "balanced")
+    assert planner.verification.min_level == "accurate"
+    loose = {"bevel": "left", "target_tolerance": 3e-3}  # feasible at balanced already
+    res = planner.plan(planner.problem(**loose))
+    assert res.status is PlanStatus.SUCCESS
+    assert fidelity.ladder_index(res.verified_fidelity) >= fidelity.ladder_index("accurate")
+    lowered = ScenePlanner.from_scene(scene, "balanced")
+    lowered.verification = dataclasses.replace(lowered.verification, min_level="balanced")
+    again = lowered.plan(lowered.problem(**loose))
+    assert again.status is PlanStatus.SUCCESS and again.verified_fidelity == "balanced"
+
+
+def test_a_budget_that_cannot_pay_the_trusted_level_gives_no_success() -> None:
+    """Feasible at balanced but no budget for accurate: returned unverified, not a SUCCESS."""
+    scene = small_scene(target=[0.0, 0.03])
+    planner = ScenePlanner.from_scene(scene, "balanced")
+    ladder = planner.verification.ladder
+    ladder.first_s.clear()
+    ladder.simulate("balanced", InsertionPlan(0.0, 0.0, "left", 0.04))
+    ladder.first_s[fidelity.ladder_index("balanced")] = 1e3  # as if measured: accurate unpaid
+    res = planner.plan(planner.problem(bevel="left", max_planning_time=20.0,
+                                       target_tolerance=3e-3))  # feasible at balanced
+    assert not res.feasible and res.status is not PlanStatus.SUCCESS
+    assert res.verified_fidelity == "balanced"
+    assert "unverified_below_accurate" in res.violated
+    assert fidelity.ladder_index("accurate") not in ladder.first_s  # never opened
+
+
 def test_levels_change_only_the_discretization() -> None:
     """Every level keeps the scene's integrator; each refinement halves size and steps."""
     scene = load_scene(default_scene_path())
@@ -209,12 +249,14 @@ def test_the_knife_edge_is_gone_on_the_default_scene() -> None:
         assert float(np.hypot(*(np.asarray(moved) - tip))) < 0.1 * cut
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "issue 12: on the default scene the balanced estimate (from fast*2 and fast, apparent "
-    "order 3.8 capped at 1) is 0.11 mm, but the plan's tip moves 0.18 mm at accurate and "
-    "0.31 mm at reference: the coarse levels are outside the asymptotic range, the estimate "
-    "is not a bound there; strict: fails loudly once the simulation converges"))
 def test_default_scene_plan_holds_at_a_finer_discretization() -> None:
+    """The default scene's plan, re-simulated one refinement beyond its level, is in bound.
+
+    Failed (strict xfail) while verdicts could come from ``balanced`` (bound 0.11 mm, the tip
+    moved 0.18 / 0.31 / 0.65 mm at accurate / reference / the refined check); with the
+    trusted-level floor (``verify.MIN_VERIFICATION_LEVEL``) the plan is corrected and
+    verified at ``reference`` (0.166 +- 0.159 mm; 0.136 mm from it at the refined check).
+    """
     scene = load_scene(default_scene_path())
     planner = ScenePlanner.from_scene(scene, "balanced")
     res = planner.plan(planner.problem(bevel="left"))

@@ -45,6 +45,13 @@ from needle_planner.core.planning.problem import BevelSummary
 
 #: space-mapping corrections tried per verification level (default method)
 MAX_CORRECTIONS = 2
+#: the coarsest tissue level whose error bound a verdict may rest on. Measured (issue 13,
+#: ``bench/bench_plans_hold.py``, 50 generated cases and the shipped scenes re-simulated one
+#: refinement beyond ``reference``): plans verified at ``balanced`` moved 0.25-1.1 mm (median
+#: 0.5 mm) against bounds of median 0.12 mm (4.4x, at most 68x: the bound held for 3 of 33)
+#: and all 4 false successes were verified there; at ``accurate`` and ``reference`` the shift
+#: was 0.18-1.2x and 0.01-2.8x the bound with no false success (9 and 14 plans).
+MIN_VERIFICATION_LEVEL = "accurate"
 #: cost of one simulation on the next finer level, in simulations of the current level
 #: (a level quarters the element area and halves the cut and time steps: ~4 x 2)
 NEXT_LEVEL_COST = fidelity.NEXT_LEVEL_COST
@@ -64,12 +71,18 @@ class Verification:
         The finest level the verification may climb to.
     correct : bool
         Whether the default method may correct a plan on a verification level.
+    min_level : str
+        The coarsest level a feasible verdict may come from (:data:`MIN_VERIFICATION_LEVEL`;
+        capped by ``max_level``): a plan feasible on a coarser level is verified further up
+        (and corrected there when it fails); when the budget cannot pay that, it is returned
+        not feasible, violated ``unverified_below_<min_level>``.
     """
 
     ladder: Any = None
     level: str | None = None
     max_level: str = "reference"
     correct: bool = True
+    min_level: str = MIN_VERIFICATION_LEVEL
 
 
 def _judge(ctx: PlanningContext, plan: InsertionPlan, sim: Any, tip_bound: float,
@@ -235,17 +248,16 @@ def verify_plan(ctx: PlanningContext, verifier: PathSimulator, verification: Ver
         return _judge(ctx, plan, sim, bound, bound, name, None)
     first = fidelity.ladder_index(level)
     last = max(first, fidelity.ladder_index(verification.max_level))
+    trusted = min(fidelity.ladder_index(verification.min_level), last)
     summary = None
     for i in range(first, last + 1):
         name = fidelity.ladder_level(i).name
         t_level, n_level = time.perf_counter(), ctx.simulations
         summary = _at_level(ctx, ladder, name, plan)
         per_simulation = (time.perf_counter() - t_level) / max(ctx.simulations - n_level, 1)
-        if summary.feasible:
-            return summary
-        can_correct = (verification.correct and method == "default" and seed is not None
-                       and ("target" in summary.violated
-                            or "clearance" in summary.violated))
+        can_correct = (not summary.feasible and verification.correct and method == "default"
+                       and seed is not None and ("target" in summary.violated
+                                                 or "clearance" in summary.violated))
         for _ in range(MAX_CORRECTIONS if can_correct else 0):
             if ctx.out_of_time():  # corrections are optional work: the budget comes first
                 break
@@ -256,12 +268,22 @@ def verify_plan(ctx: PlanningContext, verifier: PathSimulator, verification: Ver
             if again.feasible or again.tip_error < summary.tip_error:
                 summary, plan = again, better
             if summary.feasible:
-                return summary
+                break
+        if summary.feasible and i >= trusted:
+            return summary
         remaining = ctx.deadline - time.perf_counter()
         if i < last and remaining < NEXT_LEVEL_COST * per_simulation + ladder.opening_cost_s(
                 fidelity.ladder_level(i + 1)):
-            break  # the budget cannot pay for building the next level and one simulation there
+            # the budget cannot pay for building the next level and one simulation there
+            return _unverified(summary, verification.min_level) if summary.feasible else summary
+        # not feasible, or feasible below the trusted level: the plan goes one level up
     return summary
+
+
+def _unverified(summary: BevelSummary, trusted: str) -> BevelSummary:
+    """A verdict of a level below the trusted one, which the budget could not confirm."""
+    return replace(summary, feasible=False,
+                   violated=summary.violated + (f"unverified_below_{trusted}",))
 
 
 def check_corners(ctx: PlanningContext, verifier: PathSimulator, verification: Verification,
