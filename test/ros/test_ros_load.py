@@ -131,12 +131,14 @@ def test_a_burst_of_100_goals_is_all_answered(planner):
 
 def test_parameters_and_refusals_answer_at_once_while_plans_are_queued(planner, client_node):
     node, service, action, _ = planner
+    params = client_node.create_client(GetParameters, "/planner_load/get_parameters")
+    assert params.wait_for_service(timeout_sec=10.0)
+    # one answered request on the new client first (discovery drops replies, see conftest)
+    first_exchange(lambda: params.call_async(GetParameters.Request(names=["fidelity"])), node)
     # thirty plans queued (the first planning, the rest waiting on the planning thread)
     goals = [goal_for(t, max_planning_time=2.0) for t in targets(30, 2)]
     handles = [wait(action.send_goal_async(g), 30.0) for g in goals]
     pending = [h.get_result_async() for h in handles]
-    params = client_node.create_client(GetParameters, "/planner_load/get_parameters")
-    assert params.wait_for_service(timeout_sec=10.0)
     latencies = {}
     t0 = time.monotonic()
     values = wait(params.call_async(GetParameters.Request(names=["fidelity"])), 10.0).values
@@ -209,6 +211,8 @@ def test_50_simultaneous_executions_are_all_answered(start_node, client_node):
     client = client_node.create_client(ExecutePlan, "/sim_load/execute_plan", qos_profile=DEEP)
     wait_for_service(client, node)
     plan = InsertionPlan(y0=0.002, theta=0.05, bevel=InsertionPlan.BEVEL_LEFT, d=0.03)
+    # one answered execution before the figures count (discovery drops replies, see conftest)
+    first_exchange(lambda: client.call_async(ExecutePlan.Request(plan=plan)), node)
     rss0 = rss_kib(node.proc.pid)
     t0 = time.monotonic()
     futures = [client.call_async(ExecutePlan.Request(plan=plan)) for _ in range(50)]
