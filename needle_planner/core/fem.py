@@ -989,10 +989,6 @@ class P2TissueModel(_FreeDofModel):
         return model
 
     # ------------------------------------------------------------------ vectors
-    def corner_displacement(self, u: np.ndarray) -> np.ndarray:
-        """The (2n,) part of a full displacement on the corner nodes of ``mesh``."""
-        return np.asarray(u, dtype=np.float64)[: 2 * self.mesh.n_nodes]
-
     # ------------------------------------------------------------------ energies, fields
     def displacement_at(self, u: np.ndarray, bary: np.ndarray) -> np.ndarray:
         """Displacement (m, q, 2) [m] at barycentric points (q, 3) of every element."""

@@ -54,6 +54,7 @@ the rigid-tissue polygon exactly.
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import time
@@ -293,9 +294,12 @@ class NeedleSimulator:
         Outer tissue polygon (CCW, material frame) used to find the entry point.
     locator : needle_planner.core.locate.PointLocator, optional
         Point locator of ``model.mesh`` (built when omitted).
+    model_rules : tuple of str
+        Model-reduction rules that built ``model``, reported in every result's ``rules``.
     """
 
-    def __init__(self, model, needle, integrator, z0: float, boundary: np.ndarray, locator=None):
+    def __init__(self, model, needle, integrator, z0: float, boundary: np.ndarray, locator=None,
+                 model_rules: tuple[str, ...] = ()):
         self.model = model
         self.mesh = model.mesh
         self.needle = needle
@@ -322,8 +326,8 @@ class NeedleSimulator:
         self.fetch_radius = 3.0e-3
         self._dynamic = integrator.kind != "quasi_static"
         #: model-reduction rules that built this model (reported in every result's ``rules``;
-        #: :meth:`from_scene` sets the element rule, :func:`.elements.element_rules`)
-        self.model_rules: tuple[str, ...] = ()
+        #: :meth:`from_scene` passes the element rule, :func:`.elements.element_rules`)
+        self.model_rules = tuple(model_rules)
         #: the element (``"cst"`` or ``"p2"``) and its FE nodes: the nodes carrying the
         #: displacement (corner nodes first, with the mesh's indices), their connectivity
         #: (m, 3) or (m, 6) and which do not move
@@ -340,9 +344,6 @@ class NeedleSimulator:
             self.fe_elements = self.mesh.elements
             self.fe_fixed = self.mesh.fixed_nodes
             grad = model.grad
-        #: how pictures draw the (deformed) elements: the FE nodes, curved P2 edges
-        self.display_mesh = display_mesh(
-            self.mesh, model.quadratic if self.element == "p2" else None)
         self.n_fe_nodes = int(self.fe_nodes.shape[0])
         self.n_dofs = 2 * self.n_fe_nodes
         self._store_slot = np.full(self.n_fe_nodes, -1, dtype=np.int64)
@@ -416,9 +417,8 @@ class NeedleSimulator:
             explicit_safety=sim.explicit_safety,
             max_substeps=sim.max_substeps,
         )
-        out = cls(model, needle, integ, scene.insertion.z0, scene.tissue.boundary)
-        out.model_rules = scene_element_rules(scene)
-        return out
+        return cls(model, needle, integ, scene.insertion.z0, scene.tissue.boundary,
+                   model_rules=scene_element_rules(scene))
 
     # -- embedding --------------------------------------------------------------------------
     def _embed(self, point: np.ndarray, spread: bool) -> tuple[np.ndarray, np.ndarray] | None:
@@ -591,6 +591,14 @@ class NeedleSimulator:
             advance = self.needle.insertion_speed * self.integrator.time_step
             self.simulate(InsertionPlan(y0, 0.0, "left", s_entry + 3 * advance))
         return time.perf_counter() - t0
+
+    @functools.cached_property
+    def display_mesh(self) -> DisplayMesh:
+        """How pictures draw the (deformed) elements: the FE nodes, curved P2 edges.
+
+        Built on first use (a planner's simulators never draw).
+        """
+        return display_mesh(self.mesh, self.model.quadratic if self.element == "p2" else None)
 
     def response_store_bytes(self) -> int:
         """Bytes held in cached tissue responses (per-node column stores)."""

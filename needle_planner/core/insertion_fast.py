@@ -393,8 +393,6 @@ def divergence_reason(nodes, elements, u, rows, fixed_nodes, scale):
     return 0, umax
 
 
-#: barycentric coordinates of the 6 P2 nodes (a module global: numba freezes it)
-_P2_NODE_BARY = P2_NODE_BARY
 
 
 @numba.njit(cache=True)
@@ -427,9 +425,9 @@ def curved_inversion(mesh, u, rows):
                 known = False
         if not known:
             continue
-        for p in range(_P2_NODE_BARY.shape[0]):
-            sample_gradients(mesh, e, _P2_NODE_BARY[p, 0], _P2_NODE_BARY[p, 1],
-                             _P2_NODE_BARY[p, 2], g, 0)
+        for p in range(P2_NODE_BARY.shape[0]):
+            sample_gradients(mesh, e, P2_NODE_BARY[p, 0], P2_NODE_BARY[p, 1],
+                             P2_NODE_BARY[p, 2], g, 0)
             f00 = 1.0
             f01 = 0.0
             f10 = 0.0
