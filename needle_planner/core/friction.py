@@ -7,13 +7,21 @@ tangent). Transitions:
 - STUCK → SLIPPING when the tangential force needed to hold the node exceeds ``slip_force``
   (``f_s-max`` [N]) — checked within a frame's force solve (:func:`slips`) and once more at its
   end;
-- SLIPPING → STUCK when the needle's speed relative to the tissue at the node falls below
-  ``stick_velocity_tolerance * insertion_speed`` (:func:`sticks`), at the end of a frame.
+- SLIPPING → STUCK within the frame's solve when the needle's slip over the tissue at the
+  node would reverse under the kinetic force (:func:`slip_reverses`: the tissue would overtake
+  the needle), and at the end of a frame when the slip speed falls below
+  ``stick_velocity_tolerance * insertion_speed`` (:func:`sticks`).
 
-The dynamic friction force is viscous: ``f = kinetic_friction * (v_needle - v_tissue)`` along the
-tangent, ``kinetic_friction`` in [N s/m] per shaft node; with the tissue's tangential speed
-``(u_t - u_t_prev) / h`` over a frame of ``h`` [s] it is the linear row of
-:func:`kinetic_row`.
+The dynamic friction force is rate-independent (Coulomb-type, the paper's "dissipative force
+applied along the needle tangent in the direction of needle insertion"): a slipping node
+carries a force of fixed magnitude ``f_k`` [N] along the tangent, opposing the needle's slip
+over the tissue, treated implicitly in the frame's force system (a node whose slip would reverse
+under it sticks instead). The magnitude comes from the scene's existing keys,
+``f_k = kinetic_friction * insertion_speed`` (:func:`kinetic_force`): the scene's viscous
+coefficient [N s/m] times its insertion speed, i.e. the force the viscous law gave a node
+slipping at the full insertion speed (0.05 N for the shipped scenes, equal to their
+``slip_force``). At fixed ``f_k`` a quasi-static insertion depends neither on the time step nor
+on the speed (see ``docs/needle_model.md``).
 
 Shaft nodes are placed by :func:`is_new_shaft_node`. Every function is a compiled scalar
 rule (``numba.njit``, callable from Python too); :func:`update_friction_states` applies
@@ -57,28 +65,24 @@ def next_slipping(slipping: bool, holding_force: float, relative_speed: float,
 
 
 @numba.njit(cache=True)
-def kinetic_force(kinetic_friction: float, relative_speed: float) -> float:
-    """Dynamic friction force [N] on a slipping node for needle-minus-tissue speed [m/s]."""
-    return kinetic_friction * relative_speed
+def kinetic_force(kinetic_friction: float, insertion_speed: float) -> float:
+    """Magnitude ``f_k`` [N] of the dynamic friction force on a slipping node.
+
+    ``kinetic_friction`` [N s/m] times ``insertion_speed`` [m/s]: the force the scene's
+    coefficient gives a node slipping at the insertion speed, held constant while it slips
+    (rate-independent; see the module docstring).
+    """
+    return kinetic_friction * insertion_speed
 
 
 @numba.njit(cache=True)
-def kinetic_row(kinetic_friction: float, time_step: float, insertion_speed: float,
-                previous_tangential: float, free_tangential: float) -> tuple[float, float]:
-    """The viscous law as a linear row ``f + g * u_t(f) = rhs`` of a frame's force system.
+def slip_reverses(slip: float) -> bool:
+    """A slipping node whose needle-minus-tissue tangential motion [m] would be negative.
 
-    With ``u_t = free_tangential + (response to the needle forces)`` the node's tangential
-    displacement [m] at the end of the frame and ``previous_tangential`` its value at the
-    start, ``f = c (v - (u_t - previous) / h)`` reads ``f + g (u_t - free) = rhs`` with
-    ``g = c / h`` [N/m] and ``rhs = c v + g (previous - free)`` [N].
-
-    Returns
-    -------
-    tuple of float
-        ``(g, rhs)``.
+    The kinetic force opposes the slip, so it cannot make the tissue overtake the needle: a
+    node whose slip over the frame would reverse under it sticks instead.
     """
-    g = kinetic_friction / time_step
-    return g, kinetic_friction * insertion_speed + g * (previous_tangential - free_tangential)
+    return slip < 0.0
 
 
 @numba.njit(cache=True)

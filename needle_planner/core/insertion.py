@@ -22,8 +22,9 @@ Per frame, with ``h`` the frame time step and ``v`` the insertion speed:
   tip pushes the channel end along the needle axis ``q`` (unilateral: it never pulls) by the
   penetration;
 * **shaft nodes** (channel points ``shaft_node_spacing`` apart) are STUCK — moved ``v h``
-  along the needle tangent with it — or SLIPPING — loaded by the viscous dynamic friction
-  ``kinetic_friction * (v - tissue tangential speed)``; see :mod:`.friction`;
+  along the needle tangent with it — or SLIPPING — loaded by the rate-independent dynamic
+  friction force ``kinetic_friction * insertion_speed`` [N] opposing the slip, sticking again
+  in the same solve when the slip would reverse under it; see :mod:`.friction`;
 * the scalar needle forces (axial at the tip, tangential on the shaft) solve one linear system;
   stuck nodes whose holding force exceeds ``slip_force`` slip within the same frame;
 * when the tip force along the cutting direction exceeds ``cut_force`` the channel end advances
@@ -66,7 +67,12 @@ import scipy.spatial
 from needle_planner.core.cutting import bevel_sign_at, cut_threshold, material_cut
 from needle_planner.core.elements import element_for
 from needle_planner.core.fem import shape_gradients, tissue_model
-from needle_planner.core.friction import FrictionState, is_new_shaft_node, update_friction_states
+from needle_planner.core.friction import (
+    FrictionState,
+    is_new_shaft_node,
+    kinetic_force,
+    update_friction_states,
+)
 from needle_planner.core.geometry import bevel_sign, direction, ray_polygon_entry
 from needle_planner.core.insertion_fast import (
     NEED_COLUMNS,
@@ -739,6 +745,7 @@ class _InsertionRun:
         self.force_solver = solve_frame_forces
         self.tol_penetration = 1e-9 * max(needle.cut_step, 1e-12)  # [m]
         self.stick_speed = needle.stick_velocity_tolerance * self.v  # [m/s]
+        self.kinetic_force = kinetic_force(float(needle.kinetic_friction), self.v)  # [N]
         # material path: base, entry, cut points; s = insertion depth when reached
         self.path: list[np.ndarray] = [self.p0.copy()]
         self.svals: list[float] = [0.0]
@@ -891,7 +898,7 @@ class _InsertionRun:
         return KernelParams(
             v=self.v, h=self.h, cut_step=float(needle.cut_step), theta_d=self.theta_d,
             f_threshold=float(self.f_threshold), slip_force=float(needle.slip_force),
-            kinetic_friction=float(needle.kinetic_friction),
+            kinetic_force=float(self.kinetic_force),
             contact_radius=float(needle.contact_radius),
             shaft_node_spacing=float(needle.shaft_node_spacing),
             stick_speed=float(self.stick_speed), tol_penetration=float(self.tol_penetration),
@@ -999,7 +1006,6 @@ class _InsertionRun:
         self.gap_now = 0.0
         for index in range(n_frames):
             step = min(advance, self.plan.depth - self.depth)
-            self.depth += step
             check = index % CHECK_EVERY == CHECK_EVERY - 1 or index == n_frames - 1
             stop = self.frame(step, check)
             last = stop or index == n_frames - 1
@@ -1013,12 +1019,11 @@ class _InsertionRun:
         """Active slots, tip first, then the shaft from base to tip."""
         return np.array([self.tip, *self.shaft], dtype=np.int64)
 
-    def solve(self, act: np.ndarray, u_free_pts: np.ndarray, contact: bool, push: float,
-              base: float):
-        """Needle forces of the active set this frame (see :mod:`.needle_coupling`).
+    def solve(self, act: np.ndarray, u_free_pts: np.ndarray, gap: float, advance: float):
+        """Advance the needle up to ``advance`` [m] from the gap ``gap`` [m] and solve its forces.
 
-        Returns ``(f (J,), u_pts (J, 2), contact, cut)``; stick→slip transitions found in the
-        solve are written to the slots.
+        See :mod:`.needle_coupling`. Returns ``(f (J,), u_pts (J, 2), contact, cut, used)``;
+        the friction states found in the solve are written to the slots.
         """
         nd, needle = self.nodes, self.needle
         S = nd.S[np.ix_(act, act)]
@@ -1026,13 +1031,13 @@ class _InsertionRun:
         C = nd.compliance[np.ix_(cols, cols)]
         D = nd.dirs[act]
         slipping = nd.state[act] == FrictionState.SLIPPING
-        up_t = np.einsum("ja,ja->j", D, nd.u_prev[act])
-        f, u_pts, contact, cut = self.force_solver(
-            S, C, D, slipping, nd.target[act], up_t, u_free_pts, contact, push, base,
-            float(needle.kinetic_friction), self.h, self.v, float(needle.slip_force),
-            self.f_threshold, MAX_FRICTION_PASSES)
-        nd.state[act[slipping]] = FrictionState.SLIPPING
-        return f, u_pts, bool(contact), bool(cut)
+        f, u_pts, contact, cut, used = self.force_solver(
+            S, C, D, slipping, nd.target[act], u_free_pts, gap, advance, self.kinetic_force,
+            float(needle.slip_force), self.f_threshold, MAX_FRICTION_PASSES,
+            self.tol_penetration)
+        shaft = act[1:]
+        nd.state[shaft] = np.where(slipping[1:], FrictionState.SLIPPING, FrictionState.STUCK)
+        return f, u_pts, bool(contact), bool(cut), float(used)
 
     def slot_forces(self, act: np.ndarray, f: np.ndarray) -> np.ndarray:
         """Force vector (2 cap,) over all slots' y/z columns (zero on inactive slots)."""
@@ -1049,10 +1054,11 @@ class _InsertionRun:
         nd = self.nodes
         free = self.sim.integrator.free_step(self.state)
         free_u = np.asarray(free.u)
-        shaft = np.array(self.shaft, dtype=np.int64)
-        if shaft.size:
-            nd.target[shaft] = np.einsum("ja,ja->j", nd.dirs[shaft], nd.u_prev[shaft]) + step
-        self.gap_now -= step
+        act = self.active()
+        # every point's displacement along its direction now (the start of the advance)
+        nd.target[act] = np.einsum("ja,ja->j", nd.dirs[act], nd.u_prev[act])
+        frame_end = self.depth + step
+        remaining = step
         peak = 0.0
         stop = False
         for _ in range(MAX_CUTS_PER_FRAME):
@@ -1061,10 +1067,14 @@ class _InsertionRun:
                 u_free_pts = np.zeros((len(act), 2))
             else:
                 u_free_pts = nd.at(act, free_u)
-            contact = self.gap_now < -self.tol_penetration
-            base = float(nd.dirs[self.tip] @ nd.u_prev[self.tip])
-            f, u_pts, contact, cut = self.solve(act, u_free_pts, contact,
-                                                base - self.gap_now, base)
+            f, u_pts, contact, cut, used = self.solve(act, u_free_pts, self.gap_now, remaining)
+            # the needle advanced ``used``: the depth, the gap and the points' displacements
+            # at this instant
+            used = min(used, remaining)
+            remaining -= used
+            self.depth = frame_end - remaining
+            self.gap_now -= used
+            nd.target[act] = np.einsum("ja,ja->j", nd.dirs[act], u_pts)
             if not np.all(np.isfinite(f)):
                 self.status, self.message = InsertionStatus.DIVERGED, DIVERGED_REASONS[1]
                 self.u_full = self.u_good
@@ -1076,10 +1086,12 @@ class _InsertionRun:
             if stop:
                 break
         else:
+            self.depth = frame_end
             self.status = InsertionStatus.DIVERGED
             self.message = DIVERGED_REASONS[4]
             self.u_full = self.u_good
             return True
+        self.depth = frame_end
         self.end_frame(free, free_u, act, f, u_pts, peak, check or stop)
         return stop or self.status is InsertionStatus.DIVERGED
 
@@ -1140,6 +1152,7 @@ class _InsertionRun:
         self.tip = new
         self.tip_dir_m = _unit(dX)
         nd.u_prev[new] = nd.at(np.array([new]), u_now)[0]
+        nd.target[new] = float(nd.dirs[new] @ nd.u_prev[new])
         self.gap_now, _ = self.gap(u_now)
         return False
 

@@ -88,7 +88,7 @@ class KernelParams(NamedTuple):
     theta_d: float  # deflection angle per cut [rad]
     f_threshold: float  # axial tip force that cuts [N]
     slip_force: float  # static friction limit per shaft node [N]
-    kinetic_friction: float  # [N s/m]
+    kinetic_force: float  # dynamic friction force on a slipping node [N]
     contact_radius: float  # [m]
     shaft_node_spacing: float  # [m]
     stick_speed: float  # [m/s]
@@ -829,11 +829,13 @@ def run_quasi_static(mesh, params, start, store, store_slot, n_rows):  # noqa: C
 
     for _frame in range(n_frames):
         step = min(advance, start.depth - depth)
-        depth += step
+        frame_end = depth + step
+        remaining = step
+        # every point's displacement along its direction now (the start of the advance)
+        s_target[tip] = s_dir[tip, 0] * s_uprev[tip, 0] + s_dir[tip, 1] * s_uprev[tip, 1]
         for i in range(n_shaft):
             a_ = shaft[i]
-            s_target[a_] = s_dir[a_, 0] * s_uprev[a_, 0] + s_dir[a_, 1] * s_uprev[a_, 1] + step
-        gap -= step
+            s_target[a_] = s_dir[a_, 0] * s_uprev[a_, 0] + s_dir[a_, 1] * s_uprev[a_, 1]
         peak = 0.0
         stop = False
         n_cut_frame = 0
@@ -850,28 +852,32 @@ def run_quasi_static(mesh, params, start, store, store_slot, n_rows):  # noqa: C
             D = np.empty((J, 2))
             slipping = np.empty(J, dtype=np.bool_)
             target = np.empty(J)
-            up_t = np.empty(J)
             for r in range(J):
                 a_ = act[r]
                 D[r, 0], D[r, 1] = s_dir[a_, 0], s_dir[a_, 1]
                 slipping[r] = s_slip[a_]
                 target[r] = s_target[a_]
-                up_t[r] = D[r, 0] * s_uprev[a_, 0] + D[r, 1] * s_uprev[a_, 1]
                 for c in range(J):
                     b_ = act[c]
                     S[r, c] = s_S[a_, b_]
                     for x in range(2):
                         for y in range(2):
                             C[2 * r + x, 2 * c + y] = s_C[a_, b_, x, y]
-            contact = gap < -p.tol_penetration
-            base = up_t[0]
             uf = np.zeros((J, 2))
-            f, u_pts, contact, cut = solve_frame_forces(
-                S, C, D, slipping, target, up_t, uf, contact, base - gap, base,
-                p.kinetic_friction, p.h, p.v, p.slip_force, p.f_threshold, p.max_passes)
+            f, u_pts, contact, cut, used = solve_frame_forces(
+                S, C, D, slipping, target, uf, gap, remaining, p.kinetic_force, p.slip_force,
+                p.f_threshold, p.max_passes, p.tol_penetration)
+            # the needle advanced ``used``: the depth, the gap and the points' displacements
+            # at this instant
+            used = min(used, remaining)
+            remaining -= used
+            depth = frame_end - remaining
+            gap -= used
+            for r in range(J):
+                a_ = act[r]
+                s_target[a_] = D[r, 0] * u_pts[r, 0] + D[r, 1] * u_pts[r, 1]
             for r in range(1, J):
-                if slipping[r]:
-                    s_slip[act[r]] = True
+                s_slip[act[r]] = slipping[r]
             finite = True
             for r in range(J):
                 if not np.isfinite(f[r]):
@@ -974,6 +980,7 @@ def run_quasi_static(mesh, params, start, store, store_slot, n_rows):  # noqa: C
                     uy += s_w[k, pp] * ny
                     uz += s_w[k, pp] * nz
             s_uprev[k, 0], s_uprev[k, 1] = uy, uz
+            s_target[k] = s_dir[k, 0] * uy + s_dir[k, 1] * uz
             gap = _gap_forces(ch_x, ch_rows, ch_bary, n_ch, act, Fy, Fz, s_du, p0) - depth
             if miss[0] >= 0:
                 break
@@ -1003,6 +1010,7 @@ def run_quasi_static(mesh, params, start, store, store_slot, n_rows):  # noqa: C
                 n_free += 1
             tip = k
             tip_dir_y, tip_dir_z = dXy / dl, dXz / dl
+        depth = frame_end
         if miss[0] >= 0:
             break
         if status == _DIVERGED and (reason == 1 or reason == 4):
