@@ -2,27 +2,32 @@
 
 Every needle force is a scalar along a known direction: axial at the tip (``q``), tangential on
 the shaft nodes. With ``S_jk = d_j · C_jk d_k`` (``C_jk`` the 2×2 response of point j to a unit
-force at point k over one frame) and ``uf`` the points' displacement with no needle force, the
-rows are
+force at point k over one frame), ``uf`` the points' displacement with no needle force, ``st``
+their displacement along their direction at the start and ``s`` the needle's advance since
+then, the rows are
 
-- tip in contact: ``Σ_k S_0k f_k = push - d_0·uf_0`` (the tip carries the channel end to the
-  needle tip); not in contact: ``f_0 = 0``;
-- stuck shaft node: ``Σ_k S_jk f_k = target_j - d_j·uf_j`` (it moves with the needle);
+- tip in contact: ``Σ_k S_0k f_k = st_0 - gap + s - d_0·uf_0`` (the tip carries the channel
+  end to the needle tip; ``gap`` is the channel end's lead at the start); not in contact:
+  ``f_0 = 0``;
+- stuck shaft node: ``Σ_k S_jk f_k = st_j + s - d_j·uf_j`` (it moves with the needle);
 - slipping shaft node: ``f_j = σ_j f_k`` (rate-independent dynamic friction of magnitude
-  ``f_k``, :func:`~.friction.kinetic_force`, opposing the slip ``target_j - d_j·u_j`` of the
+  ``f_k``, :func:`~.friction.kinetic_force`, opposing the slip ``st_j + s - d_j·u_j`` of the
   needle over the tissue; ``σ_j`` = +1, the direction of insertion, for a node already
   slipping, the sign of its holding force for a node that starts slipping in this solve).
 
-The friction states are an active set solved within the frame: stuck nodes whose holding force
-exceeds ``slip_force`` slip (:func:`~.friction.slips`) with the force opposing the slip their
-holding force would prevent (its sign); slipping nodes whose slip would reverse under the
-kinetic force stick (:func:`~.friction.slip_reverses`), and may slip again in this solve only
-the other way (when holding them needs more than ``slip_force`` against the reversed
-direction: the direction just found inconsistent is not retried, which rules out two-pass
-cycles); a tip that would pull is released. The passes are
-bounded by ``max_passes``. When the tip force exceeds the cutting threshold,
-the state at the threshold is found by linear interpolation in the push (the system is
-linear in it for a fixed active set).
+The states of an advance ``s`` are an active set (:func:`_solve_increment`, one implicit
+increment from the start): stuck nodes over ``slip_force`` slip (:func:`~.friction.slips`),
+first; then slips that would reverse stick (:func:`~.friction.slip_reverses`; a direction found
+inconsistent is not retried within a solve, which rules out two-pass cycles); the unilateral
+tip contact is revisited in every pass (the tip never pulls; a free tip never lags behind the
+channel end it pushes), at most twice.
+
+:func:`solve_frame_forces` advances the needle by the frame's remaining advance. When the tip
+force would exceed the cutting threshold it returns at the advance ``used`` where it reaches
+it, with the states of that advance (for fixed states every force is linear in the advance;
+the states are re-solved at the advance found until they are the ones whose line gave it,
+bracketed otherwise); the caller cuts and calls again with the rest of the frame. So the cut
+sees the shaft moved by the advance made up to the cut, not by the whole frame.
 
 :func:`solve_frame_forces` is compiled with numba and applies the friction rules of
 :mod:`.friction` (:func:`~.friction.slips`, :func:`~.friction.slip_reverses`);

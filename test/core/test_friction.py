@@ -1,0 +1,67 @@
+"""The rate-independent (Coulomb-type) kinetic friction of the shaft nodes (issue 12).
+
+A slipping node carries ``f_k = kinetic_friction * insertion_speed`` opposing its slip; in a
+quasi-static insertion the rate then enters only through the frame's advance ``v h``, so the
+result converges as the time step shrinks and does not depend on the speed at fixed ``f_k``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from insertion_scenes import make_scene, simulator
+
+from needle_planner.core.friction import kinetic_force, slip_reverses
+from needle_planner.core.paths import InsertionPlan, InsertionStatus
+
+PLAN = InsertionPlan(0.0, 0.0, "left", 0.045)
+
+
+def test_kinetic_force_is_coefficient_times_speed():
+    # the shipped scenes: 1 N s/m at 50 mm/s is 0.05 N, their static limit
+    assert kinetic_force(1.0, 0.05) == pytest.approx(0.05, rel=1e-15)
+    assert kinetic_force(0.0, 0.05) == 0.0
+    assert slip_reverses(-1e-12) and not slip_reverses(0.0) and not slip_reverses(1e-12)
+
+
+@pytest.fixture(scope="module")
+def time_step_series():
+    tips = {}
+    for h in (0.01, 0.005, 0.0025, 0.00125):
+        res = simulator(make_scene(needle__time_step=h)).simulate(PLAN)
+        assert res.status is InsertionStatus.COMPLETED
+        assert res.n_slipping.max() > 0  # the kinetic law is exercised
+        tips[h] = res.tip_material
+    return tips
+
+
+def test_time_step_refinement_converges(time_step_series):
+    """Rate-independent quasi-statics: the cut path does not depend on the frame advance.
+
+    Frames of 0.5, 0.25, 0.125 and 0.0625 mm of advance (the cut step is 0.5 mm). Measured
+    0.037, 0.046, 0.001 mm successive material-tip changes; the viscous law gave 0.018, 0.446,
+    0.035 mm on this scene (its relaxation time c C ~ ms was not resolved by these steps).
+    """
+    hs = sorted(time_step_series, reverse=True)
+    diffs = [float(np.hypot(*(time_step_series[a] - time_step_series[b])))
+             for a, b in zip(hs, hs[1:])]
+    print("successive tip changes [mm]:", [round(1e3 * d, 4) for d in diffs])
+    assert max(diffs) < 1e-4  # eps_t / 10 of the shipped scenes at every halving
+    assert diffs[-1] < 1e-5  # and converged once a frame advances <= cut step / 4
+    assert diffs[-1] < 0.1 * max(diffs)
+
+
+def test_speed_enters_only_through_the_frame_advance_and_the_kinetic_force(time_step_series):
+    # half the speed with the same frame advance (2 h) and the same kinetic force (2 c):
+    # the same quasi-static insertion, exactly
+    n = make_scene().needle
+    slow = simulator(make_scene(needle__insertion_speed=0.5 * n.insertion_speed,
+                                needle__time_step=2 * n.time_step,
+                                needle__kinetic_friction=2 * n.kinetic_friction)).simulate(PLAN)
+    ref = simulator(make_scene()).simulate(PLAN)
+    np.testing.assert_allclose(slow.path, ref.path, atol=1e-12)
+    # half the speed at the same time step and kinetic force is the half time step
+    half = simulator(make_scene(needle__insertion_speed=0.5 * n.insertion_speed,
+                                needle__kinetic_friction=2 * n.kinetic_friction)).simulate(PLAN)
+    np.testing.assert_allclose(half.tip_material, time_step_series[0.5 * n.time_step],
+                               atol=1e-12)
