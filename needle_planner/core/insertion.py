@@ -27,9 +27,11 @@ Per frame, with ``h`` the frame time step and ``v`` the insertion speed:
   in the same solve when the slip would reverse under it; see :mod:`.friction`;
 * the scalar needle forces (axial at the tip, tangential on the shaft) solve one linear system;
   stuck nodes whose holding force exceeds ``slip_force`` slip within the same frame;
-* when the tip force along the cutting direction exceeds ``cut_force`` the channel end advances
-  ``cut_step`` (see :mod:`.cutting`); several cuts per frame are allowed, so the rigid-tissue
-  limit reproduces the constant-curvature circle exactly;
+* when the tip force along the cutting direction reaches ``cut_force`` the channel end
+  advances ``cut_step`` (see :mod:`.cutting`): at the needle advance within the frame where it
+  does, with the shaft moved by that advance (:mod:`.needle_coupling`), the frame continuing
+  from there with the rest of its advance; several cuts per frame are allowed, so the
+  rigid-tissue limit reproduces the constant-curvature circle exactly;
 * a plan's bevel flips (``plan.flip_depths``) act on the cuts: each cut turns toward the bevel
   side current at the tip's depth, the insertion depth at which the tip reached the channel
   end it cuts from (the needle depth plus the contact gap, :func:`.cutting.bevel_sign_at`),
