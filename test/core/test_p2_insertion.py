@@ -296,12 +296,16 @@ def test_p2_does_not_lock_at_nu_0_4999_where_cst_does():
     The default plan of prostate_biopsy_axial (balanced mesh, quasi-static): with P2 the
     tissue's tip deflection from the rigid arc changes by < 1 % from nu = 0.499 to 0.4999 (a
     1e-4 perturbation of an incompressible material), while CST loses a third of it there and
-    stays below half of P2's (measured with h / 4: 2.94 vs 0.83 mm).
+    stays below half of P2's (measured with h / 4 and the viscous friction: 2.94 vs 0.83 mm;
+    with the Coulomb friction and h / 8: P2 4.537 / 4.507 mm at nu = 0.499 / 0.4999, a 0.66 %
+    change, CST 1.545 / 0.883 mm).
     """
     base = load_scene(find_scene("prostate_biopsy_axial"))
     # a fine time step: at the scene's (one cut per frame) the stick/slip events of the
-    # discrete insertion move the tip by a few per cent between neighbouring materials
-    base = with_needle(base, time_step=base.needle.time_step / 4)
+    # discrete insertion move the tip by a few per cent between neighbouring materials; with
+    # the Coulomb friction h / 4 still leaves 1.1 % of time-step error in the P2 change (the
+    # balanced level's first-order error between cuts), h / 8 0.7 %, h / 16 0.8 %
+    base = with_needle(base, time_step=base.needle.time_step / 8)
     plan = probe_plan(base)
     kin_tip = KinematicSimulator.from_scene(base).simulate(plan).tip_world
     p2 = {nu: _tip_deflection(with_mesh(_with_nu(base, nu), element="p2"), plan, kin_tip)
