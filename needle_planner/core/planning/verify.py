@@ -40,6 +40,7 @@ from needle_planner.core.planning.context import (
     StopPlanningError,
     as_arrays,
     closest_vertex,
+    depth_between_cuts,
 )
 from needle_planner.core.planning.problem import BevelSummary
 
@@ -120,64 +121,33 @@ def _plan_of(ctx: PlanningContext, cand: Candidate) -> InsertionPlan:
                          float(min(cand.d, lim.d_max)))
 
 
-#: bisection probes per edge of the tip's plateau (each halves the uncertain interval)
-PLATEAU_PROBES = 2
-
-
-def _vertex_at(sim: Any, plan: InsertionPlan, depth: float, path: np.ndarray) -> int:
-    """Index of the deeper run's vertex the tip of ``plan`` inserted to ``depth`` sits on."""
-    tip = np.asarray(sim.simulate_path(plan.y0, plan.theta, plan.bevel, depth).path[-1])
-    return int(np.argmin(np.hypot(path[:, 0] - tip[0], path[:, 1] - tip[1])))
-
-
 def _placed(ctx: PlanningContext, ladder: Any, level: str, plan: InsertionPlan
-            ) -> tuple[InsertionPlan, Any]:
+            ) -> InsertionPlan:
     """``plan`` with its depth placed in the middle of the tip's plateau on ``level``.
 
-    The tissue simulation detects a cut at the end of a frame (insertion advance
-    ``f = speed * time_step``) and at the requested depth; the tip sits on vertex ``k`` for
-    depths between the crossing ``c_k`` of cut event ``k`` and the crossing ``c_{k+1}``.
-    The deeper run (two cut steps past the plan) gives the frame ends ``s_k`` at which each
-    event was detected, so ``c_k`` lies in ``(s_k - f, s_k]``; each edge is bisected with
-    :data:`PLATEAU_PROBES` simulations and the depth put half-way between the known upper
-    bound of ``c_k`` and the known lower bound of ``c_{k+1}`` (``k``: the vertex nearest
-    the target). A perturbation must then move a crossing by at least that half-plateau to
-    change the tip. The deeper run is causal, so its path up to ``k`` is the placed run's.
+    The tissue simulation records each cut at the insertion depth ``s_k`` where it happens
+    (the cut is located along the needle's advance, not at the end of a frame), so the tip
+    sits on vertex ``k`` for depths in ``[s_k, s_{k+1})``. One deeper run (four cut steps
+    or frames past the plan; causal, so its path up to ``k`` is the placed run's) gives the
+    events around the vertex nearest the target, and the depth goes half-way between them
+    (:func:`~.context.depth_between_cuts`): a perturbation must move an event by half a
+    plateau to change the tip.
     """
     sim = ladder.simulator(level)
     needle = sim.needle
-    cut = float(needle.cut_step)
     frame = float(needle.insertion_speed * sim.integrator.time_step)
     d_max = float(ctx.problem.limits.d_max)
-    deeper = min(plan.d + 4.0 * max(cut, frame), d_max)
+    deeper = min(plan.d + 4.0 * max(float(needle.cut_step), frame), d_max)
     before = ladder.simulations
     run = ladder.simulate(level, replace(plan, depth=deeper))
     ctx.simulations += ladder.simulations - before
-    path, s, status, _ = as_arrays(run)
+    path, s, _, _ = as_arrays(run)
     if s.size < 3:
-        return plan, None
+        return plan
     k, _ = closest_vertex(path, ctx.target)
     if k + 1 >= s.size:
-        return plan, None  # still approaching where the run ended: keep the plan's depth
-    # c_k in (lo_k, hi_k], c_{k+1} in (lo_n, hi_n]
-    lo_k, hi_k = max(float(s[k]) - frame, float(s[k - 1])), float(s[k])
-    lo_n, hi_n = max(float(s[k + 1]) - frame, float(s[k])), float(s[k + 1])
-    for _ in range(PLATEAU_PROBES):
-        mid = 0.5 * (lo_k + hi_k)
-        ctx.simulations += 1
-        if _vertex_at(sim, plan, mid, path) >= k:
-            hi_k = mid
-        else:
-            lo_k = mid
-        mid = 0.5 * (lo_n + hi_n)
-        ctx.simulations += 1
-        if _vertex_at(sim, plan, mid, path) > k:
-            hi_n = mid
-        else:
-            lo_n = mid
-    d = 0.5 * (hi_k + lo_n)
-    placed = replace(plan, depth=float(min(d, d_max)))
-    return placed, None
+        return plan  # still approaching where the run ended: keep the plan's depth
+    return replace(plan, depth=float(min(depth_between_cuts(s, k), d_max)))
 
 
 def _at_level(ctx: PlanningContext, ladder: Any, level: str, plan: InsertionPlan
@@ -190,8 +160,8 @@ def _at_level(ctx: PlanningContext, ladder: Any, level: str, plan: InsertionPlan
     """
     remaining = ctx.deadline - time.perf_counter()
     per_simulation = ctx.elapsed() / max(ctx.simulations, 1)  # the search's mean cost
-    if remaining > (2 * PLATEAU_PROBES + 2) * per_simulation:  # the probes fit the budget
-        plan, _ = _placed(ctx, ladder, level, plan)
+    if remaining > 2 * per_simulation:  # the deeper run fits the budget
+        plan = _placed(ctx, ladder, level, plan)
     before = ladder.simulations
     sim = ladder.simulate(level, plan)
     est = ladder.estimate(level, plan, sim)
