@@ -47,7 +47,7 @@ from needle_planner.core import fidelity, render, richardson
 from needle_planner.core.errors import InvalidRequestError
 from needle_planner.core.kinematic import KinematicSimulator
 from needle_planner.core.mesh import build_mesh, path_corridor
-from needle_planner.core.paths import InsertionPlan
+from needle_planner.core.paths import InsertionPlan, InsertionStatus
 from needle_planner.core.scene import with_mesh, with_needle
 
 logger = logging.getLogger(__name__)
@@ -265,20 +265,30 @@ def _plan_tuple(plan: InsertionPlan) -> tuple:
 
 
 def resample_path(path: np.ndarray, s: np.ndarray, depth: float,
-                  stations: int = PATH_STATIONS) -> np.ndarray:
+                  stations: int = PATH_STATIONS, reached: float | None = None) -> np.ndarray:
     """The path at ``stations`` equal insertion depths from 0 to ``depth`` [m].
 
-    Stations more than half a station spacing beyond the last simulated depth (a run that
-    stopped early) are ``nan``, so a comparison with it is ``nan`` rather than a small
-    number; a run ending a fraction of a frame short of ``depth`` keeps its last station.
+    ``reached`` is the insertion depth the run got to [m] (default: its last point's
+    ``s``; a completed tissue run reached ``depth`` although its last cut, where its last
+    point is, happened up to a cut step before). Stations more than half a station spacing
+    beyond it (a run that stopped early) are ``nan``, so a comparison with it is ``nan``
+    rather than a small number.
     """
     path = np.asarray(path, dtype=float).reshape(-1, 2)
     s = np.asarray(s, dtype=float).reshape(-1)
     grid = np.linspace(0.0, float(depth), int(stations))
     out = np.column_stack([np.interp(grid, s, path[:, k]) for k in range(2)])
     spacing = float(depth) / max(int(stations) - 1, 1)
-    out[grid > s[-1] + 0.5 * spacing] = np.nan
+    end = float(s[-1]) if reached is None else float(reached)
+    out[grid > end + 0.5 * spacing] = np.nan
     return out
+
+
+def reached_depth(result, depth: float) -> float:
+    """Insertion depth [m] a run to ``depth`` got to: ``depth`` when it completed."""
+    if str(result.status) == InsertionStatus.COMPLETED:
+        return float(depth)
+    return float(np.asarray(result.s, dtype=float).reshape(-1)[-1])
 
 
 def _run(sim, level: str, plan: InsertionPlan, stations: int) -> LevelRun:
@@ -289,7 +299,8 @@ def _run(sim, level: str, plan: InsertionPlan, stations: int) -> LevelRun:
     model = getattr(sim, "model", None)
     nodes = int(model.mesh.n_nodes) if model is not None else 0
     return LevelRun(level, nodes, dt, str(res.status), path[-1].copy(),
-                    resample_path(path, res.s, plan.depth, stations))
+                    resample_path(path, res.s, plan.depth, stations,
+                                  reached_depth(res, plan.depth)))
 
 
 def level_estimates(tips: Sequence[np.ndarray], ratio: float = RATIO) -> tuple[float, ...]:
@@ -434,8 +445,10 @@ def sensitivities(scene, plan: InsertionPlan | None = None, *,
     ``corridor_area/4`` (:func:`quarter_area_corridor_mesh` around ``plans_for_corridor``,
     default: the plan itself); ``speed=v`` for each of ``speeds``: the insertion speed set to
     ``v`` with the time step scaled by ``v0 / v`` so each frame advances the needle by the same
-    distance (the quasi-static model then changes only through rate-dependent forces, the
-    viscous friction).
+    distance. The quasi-static model then changes only through the kinetic friction force
+    ``f_k = kinetic_friction * insertion_speed`` (Coulomb-type, rate-independent at fixed
+    ``f_k``; ``docs/needle_model.md``): the rows measure how much a scene written with a
+    speed-proportional ``f_k`` depends on the speed.
     """
     say = progress or (lambda text: logger.info("%s", text))
     plan = fidelity.probe_plan(scene) if plan is None else plan

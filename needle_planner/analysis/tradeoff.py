@@ -36,6 +36,7 @@ from shapely.geometry import LineString, Polygon
 from needle_planner.analysis.convergence import (
     level_estimates,
     machine_info,
+    reached_depth,
     refined_level,
     representative_plans,
     resample_path,
@@ -239,6 +240,22 @@ def path_distance(path_a: np.ndarray, s_a: np.ndarray, path_b: np.ndarray,
     pa = np.column_stack([np.interp(grid, s_a, path_a[:, k]) for k in range(2)])
     pb = np.column_stack([np.interp(grid, s_b, path_b[:, k]) for k in range(2)])
     return max(float(np.hypot(*(pa - pb).T).max()), 0.0), tip
+
+
+def path_shape_distance(path_a: np.ndarray, path_b: np.ndarray) -> float:
+    """Larger of the paths' Hausdorff distance and their tip distance [m].
+
+    For a model whose points carry another depth than the tissue simulation's: the kinematic
+    model's ``s`` is where its needle tip is, the tissue simulation's is the depth of the cut
+    that made the channel point, up to a cut step before the needle gets there (in stiff
+    tissue exactly one cut step), so :func:`path_distance` at equal depth would report the
+    cut step, not the models' difference.
+    """
+    a, b = np.asarray(path_a, float).reshape(-1, 2), np.asarray(path_b, float).reshape(-1, 2)
+    tip = float(np.hypot(*(a[-1] - b[-1])))
+    if len(a) < 2 or len(b) < 2:
+        return tip
+    return max(float(LineString(a).hausdorff_distance(LineString(b))), tip)
 
 
 def _time_runs(fn: Callable[[], Any], repeats: int, cap_s: float) -> tuple[float, float, int, Any]:
@@ -481,7 +498,8 @@ def _limit_measures(scene, plans: Sequence, raw: dict, say: Callable[[str], None
         out = []
         for res, d in zip(results, depth, strict=True):
             path, s = _arrays(res)
-            out.append((path[-1].copy(), resample_path(path, s, d)))
+            out.append((path[-1].copy(),
+                        resample_path(path, s, d, reached=reached_depth(res, d))))
         return out
 
     runs = {name: stations(r["results"]) for name, r in raw.items()}
@@ -645,7 +663,7 @@ def _rule_stiff(scene, repeats: int, tolerance: float) -> RuleMeasurement:
     kin = fidelity.level_simulator(stiff, "kinematic")
     t_without, r_fem = _timed_probe(fem, plan, repeats)
     t_with, r_kin = _timed_probe(kin, plan, repeats)
-    err = max(path_distance(*_arrays(r_kin), *_arrays(r_fem)))
+    err = path_shape_distance(_arrays(r_kin)[0], _arrays(r_fem)[0])
     note = (f"predicted tip deformation {deformation:.2e} m vs limit {limit:.2e} m; "
             + ("fires on the scene" if applies else
                f"measured with every E x {factor:.3g}"

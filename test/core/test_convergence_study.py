@@ -96,6 +96,14 @@ def test_resample_path_marks_an_early_stop():
     assert np.all(np.isnan(out[3:]))
 
 
+def test_resample_path_of_a_completed_run_keeps_its_last_cut_to_the_depth():
+    # a completed tissue run's last point is its last cut, up to a cut step before the depth
+    s = np.array([0.0, 0.01, 0.02])
+    path = np.column_stack([np.zeros(3), s])
+    out = C.resample_path(path, s, 0.04, 5, reached=0.04)
+    np.testing.assert_allclose(out[:, 1], [0.0, 0.01, 0.02, 0.02, 0.02])
+
+
 def _coarse_ladder():
     # three discretizations refined by 2 each (mesh area / 4, cut and time steps / 2)
     return tuple(fidelity.FidelityLevel(f"x{f:g}", "test ladder", mesh_area_factor=f * f,
