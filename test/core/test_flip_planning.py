@@ -122,16 +122,23 @@ def test_s_curve_is_infeasible_without_flips_and_feasible_with_two() -> None:
 def test_zero_flips_reproduce_the_plans_of_the_single_bevel_planner() -> None:
     """``max_bevel_flips = 0``: the plan and numbers of the planner before flips existed.
 
-    Numbers recorded from commit 61f70db (before ``max_bevel_flips``) on the default scene.
+    Kinematic numbers recorded from commit 61f70db (before ``max_bevel_flips``) on the
+    default scene. The ``fast`` numbers were recorded there too (SUCCESS, tip 0.797 mm,
+    36 simulations) and re-recorded when the tissue physics changed (issue 12: Coulomb
+    friction, exact cut depths; the same plan is searched, verified up the ladder and found
+    INFEASIBLE, its tip error bounds 2-4 mm): the zero-flip planner must still reproduce
+    them exactly.
     """
     scene = load_scene(default_scene_path())
     golden = {
         "kinematic": ((-0.0054048565590092, -0.2187417221069336, "left", 0.055574953357971434),
-                      0.000749999999999954, 0.0010200007481283582, 6, 3974),
-        "fast": ((-0.0054048565590092, -0.2187417221069336, "left", 0.05736132079714848),
-                 0.0007974582031427282, 0.001295521947102674, 36, 3974),
+                      0.000749999999999954, 0.0010200007481283582, 6, 3974,
+                      PlanStatus.SUCCESS),
+        "fast": ((0.0054048565590092, 0.2187417221069336, "right", 0.056810767975579726),
+                 0.003596984920009463, 0.0026600199501440026, 30, 3974,
+                 PlanStatus.INFEASIBLE),
     }
-    for fid, (x, tip, clearance, sims, seeds) in golden.items():
+    for fid, (x, tip, clearance, sims, seeds, status) in golden.items():
         planner = ScenePlanner.from_scene(scene, fid)
         if planner.verification is not None:  # the verification of then: no trusted floor
             planner.verification = replace(planner.verification, min_level=fid)
@@ -141,7 +148,7 @@ def test_zero_flips_reproduce_the_plans_of_the_single_bevel_planner() -> None:
         assert (runs[0].simulations, runs[0].seed_evaluations) == (sims, seeds)
         for res in runs:
             p = res.plan
-            assert res.status is PlanStatus.SUCCESS
+            assert res.status is status
             assert (p.y0, p.theta, p.depth) == pytest.approx((x[0], x[1], x[3]), rel=1e-12)
             assert p.bevel == x[2] and p.flip_depths == ()
             assert res.tip_error == pytest.approx(tip, rel=1e-9)
