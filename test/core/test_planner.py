@@ -285,12 +285,11 @@ def test_default_scene_both_methods_both_bevels() -> None:
 
 
 @pytest.mark.xfail(strict=True, reason=(
-    "issue 12/13: judged with its error bound, the paper's method (no correction on the "
-    "verification level) gives no feasible plan of the default scene: at reference its tip "
-    "changes balanced->accurate->reference 0.16/0.48 -> 0.50/0.33 mm give bounds 0.9-1.5 mm; "
-    "the default method, verified at accurate or finer (verify.MIN_VERIFICATION_LEVEL), is "
-    "feasible with the left bevel but not the right one (clearance 1.05 +- 0.29 mm against "
-    "1 mm at reference); strict: fails loudly once it passes"))
+    "issues 12/13: judged with its error bound, no method gives a feasible plan of the "
+    "default scene with the time-step-converged Coulomb friction: the default method's "
+    "plans, corrected up to reference, have tips 1.39 +- 0.86 mm (left) and 1.71 +- 1.57 mm "
+    "(right), the bounds from level changes of 1.07 / 0.58 and 0.94 / 0.63 mm (mesh and cut "
+    "step not converged); strict: fails loudly once it passes"))
 def test_default_scene_both_methods_both_bevels_in_deforming_tissue() -> None:
     """Fig. 1 of the paper: plans for both bevels with the tissue simulation, verified."""
     scene = load_scene(default_scene_path())
