@@ -148,6 +148,48 @@ def _gather(idx: np.ndarray, w: np.ndarray, field2n: np.ndarray) -> np.ndarray:
     return out
 
 
+def observed_curvature(path: np.ndarray, s: np.ndarray, sign: float,
+                       flip_depths: np.ndarray, window: float) -> float | None:
+    """Curvature [1/m] toward the bevel of a material cut path over its last ``window`` [m].
+
+    Parameters
+    ----------
+    path : numpy.ndarray
+        Channel points (k, 2) [m] from the entry to the tip (material frame).
+    s : numpy.ndarray
+        Insertion depth [m] at which each point was cut (k,).
+    sign : float
+        The plan's starting bevel sign (+1 left: the heading ``atan2(dy, dz)`` grows).
+    flip_depths : numpy.ndarray
+        The plan's bevel flip depths [m] (sorted; may be empty).
+    window : float
+        Arc length [m] of the path's end used.
+
+    Returns
+    -------
+    float or None
+        ``sum(b_i dphi_i) / sum(ds_i)`` over the segments in the window, ``dphi_i`` the heading
+        turn into segment ``i``, ``ds_i`` its length and ``b_i`` the bevel sign of its cut (the
+        rigid-tissue value is ``deflection_angle / cut_step``); None with fewer than three
+        segments.
+    """
+    seg = np.diff(np.asarray(path, dtype=float), axis=0)
+    ds = np.hypot(seg[:, 0], seg[:, 1])
+    keep = ds > 0
+    seg, ds, cut_s = seg[keep], ds[keep], np.asarray(s, dtype=float)[1:][keep]
+    if len(ds) < 3:
+        return None
+    phi = np.arctan2(seg[:, 0], seg[:, 1])
+    turn = np.angle(np.exp(1j * np.diff(phi)))
+    from_end = np.cumsum(ds[::-1])[::-1]  # arc length from each segment's start to the tip
+    use = from_end[1:] <= max(float(window), 0.0)
+    if use.sum() < 2:
+        use[-2:] = True
+    flips = np.asarray(flip_depths, dtype=float)
+    bevel = np.array([bevel_sign_at(float(sign), flips, float(x)) for x in cut_s[1:][use]])
+    return float(np.sum(bevel * turn[use]) / np.sum(ds[1:][use]))
+
+
 def _unit(v: np.ndarray) -> np.ndarray:
     n = float(np.hypot(v[0], v[1]))
     return v / n if n > 0 else v
@@ -332,6 +374,28 @@ class NeedleSimulator:
         #: radius [m] of the neighbourhood whose columns are added when a compiled run
         #: reaches a node outside the corridor
         self.fetch_radius = 3.0e-3
+        #: the corridor of a large model follows the curvature of the needle's material path
+        #: (observed in the failed pass, or in the last run); False: the rigid-tissue arc (the
+        #: rule before issue 12's friction, kept for comparison)
+        self.follow_curvature = True
+        #: the corridor predicted ahead of a failed pass's tip widens by this much [m] per metre
+        #: ahead (the observed curvature's uncertainty), up to ``corridor_max_widening`` [m]
+        self.corridor_widening = 0.0
+        self.corridor_max_widening = 2.0e-3
+        #: arc length [m] of the end of a failed pass's path whose curvature predicts the path
+        #: ahead (:func:`observed_curvature`)
+        self.curvature_window = 5.0e-3
+        #: material-path curvature over the rigid-tissue curvature observed in this
+        #: simulator's last compiled run of a large model (``curvature_seen``; 1 before any):
+        #: the next plan's first corridor follows it
+        self.curvature_ratio = 1.0
+        self.curvature_seen = False
+        #: before any curvature is seen, a first corridor of more than ``scout_min_nodes``
+        #: nodes is fetched only for the first ``scout_length`` [m] past the entry: a first
+        #: pass runs that stretch (a scout) and the corridor of the rest follows the curvature
+        #: it showed
+        self.scout_length = 25.0e-3
+        self.scout_min_nodes = 1000
         self._dynamic = integrator.kind != "quasi_static"
         #: model-reduction rules that built this model (reported in every result's ``rules``;
         #: :meth:`from_scene` passes the element rule, :func:`.elements.element_rules`)
@@ -685,24 +749,25 @@ class NeedleSimulator:
             self._dense = True
         return self._store_du
 
-    def corridor_nodes(self, points: np.ndarray, radius: float) -> np.ndarray:
+    def corridor_nodes(self, points: np.ndarray, radius: float | np.ndarray) -> np.ndarray:
         """Free nodes of the elements within ``radius`` [m] of any of ``points`` (k, 2) [m].
 
-        The disks are sampled on a 9 x 9 grid (and the nodes within ``radius`` added), so an
-        element a needle force or a deformation gradient there reads is included.
+        ``radius`` is one value or one per point (k,). The disks are sampled on a 9 x 9 grid
+        (and the nodes within ``radius`` added), so an element a needle force or a deformation
+        gradient there reads is included.
         """
         pts = np.atleast_2d(np.asarray(points, dtype=float))
-        radius = max(float(radius), 0.0)
+        radii = np.maximum(np.broadcast_to(np.asarray(radius, dtype=float), pts.shape[:1]), 0.0)
         g = np.linspace(-1.0, 1.0, 9)
         gy, gz = np.meshgrid(g, g)
         inside = gy * gy + gz * gz <= 1.0
-        offsets = radius * np.column_stack([gy[inside], gz[inside]])
-        cloud = (pts[:, None, :] + offsets[None, :, :]).reshape(-1, 2)
+        unit = np.column_stack([gy[inside], gz[inside]])
+        cloud = (pts[:, None, :] + radii[:, None, None] * unit[None, :, :]).reshape(-1, 2)
         elem, _ = self.locator.locate(cloud)
         nodes = self.fe_elements[np.unique(elem[elem >= 0])].reshape(-1)
         if self._node_tree is None:
             self._node_tree = scipy.spatial.cKDTree(self.fe_nodes)
-        hits = self._node_tree.query_ball_point(pts, r=radius)
+        hits = self._node_tree.query_ball_point(pts, r=radii)
         near = [np.asarray(h, dtype=np.int64) for h in hits]
         nodes = np.unique(np.concatenate([nodes.astype(np.int64), *near]))
         return nodes[~self.fe_fixed[nodes]]
@@ -714,22 +779,67 @@ class NeedleSimulator:
         Each cut turns the channel by the deflection angle toward the bevel (``sign`` +1
         left, -1 right, flipped at each of ``flip_depths`` [m] when ``start`` is at insertion
         depth ``s_start`` [m]) and adds one cut step, for ``length`` [m]: where a needle in
-        undeformed tissue would go (used to pick the columns a large model computes before a
-        compiled run).
+        undeformed tissue would go (:meth:`needle_arc` with the rigid curvature).
+        """
+        return self.needle_arc(theta, sign, start, length, flip_depths, s_start)
+
+    def needle_arc(self, theta: float, sign: int, start: np.ndarray, length: float,
+                   flip_depths: Sequence[float] = (), s_start: float = 0.0,
+                   curvature: float | None = None) -> np.ndarray:
+        """A channel (k, 2) [m] of constant ``curvature`` [1/m] toward the bevel, by cut steps.
+
+        As :meth:`rigid_arc` (the default ``curvature`` is the rigid-tissue one, the
+        deflection angle per cut step); used to predict where a compiled run's needle goes
+        from the curvature its path showed so far (:func:`observed_curvature`).
         """
         needle = self.needle
+        turn = (needle.deflection_angle if curvature is None
+                else float(curvature) * needle.cut_step)
         n_cuts = max(int(math.ceil(length / needle.cut_step)), 0)
         if len(flip_depths):
             starts = s_start + needle.cut_step * np.arange(n_cuts)
             flips = np.searchsorted(np.asarray(flip_depths, dtype=float), starts, side="right")
             turns = np.cumsum(np.where(flips % 2 == 0, sign, -sign))
-            angles = needle.deflection_angle * turns
+            angles = turn * turns
         else:
-            angles = sign * needle.deflection_angle * np.arange(1, n_cuts + 1)
+            angles = sign * turn * np.arange(1, n_cuts + 1)
         q = direction(theta)
         c, s = np.cos(angles), np.sin(angles)
         steps = needle.cut_step * np.column_stack([q[0] * c + q[1] * s, q[1] * c - q[0] * s])
         return np.vstack([start[None, :], start + np.cumsum(steps, axis=0)])
+
+    def _ahead_corridor(self, path: np.ndarray, s: np.ndarray, sign: int,
+                        flip_depths: np.ndarray, depth: float, reach: float,
+                        fallback: float) -> np.ndarray:
+        """Nodes of the corridor a failed compiled pass needs next (see ``run_compiled``).
+
+        The end of the path the pass took (``curvature_window`` of it) and the channel
+        predicted from its tip to ``depth`` [m] with the curvature that end showed
+        (:func:`observed_curvature`, else ``fallback`` [1/m]), within ``reach`` [m] widened
+        by ``corridor_widening`` per metre ahead (up to ``corridor_max_widening``). Without
+        ``follow_curvature``: the rigid-tissue arc from the tip within ``reach``.
+        """
+        if not self.follow_curvature:
+            kappa = self.needle.deflection_angle / self.needle.cut_step
+        else:
+            kappa = observed_curvature(path, s, sign, flip_depths, self.curvature_window)
+            if kappa is None:
+                kappa = fallback
+        if len(path) > 1:
+            dy, dz = path[-1] - path[-2]
+        else:
+            dy, dz = 0.0, 1.0
+        ahead = self.needle_arc(math.atan2(dy, dz), sign, path[-1],
+                                max(depth - float(s[-1]), 0.0), flip_depths, float(s[-1]),
+                                kappa)
+        if not self.follow_curvature:
+            return self.corridor_nodes(ahead, reach)
+        dist = self.needle.cut_step * np.arange(len(ahead))
+        radii = reach + np.minimum(self.corridor_widening * dist, self.corridor_max_widening)
+        arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(path, axis=0).T))])
+        behind = path[arc >= arc[-1] - self.curvature_window]
+        return np.concatenate([self.corridor_nodes(behind, reach),
+                               self.corridor_nodes(ahead, radii)])
 
     # -- pieces -------------------------------------------------------------------------------
     def _check_cut_segment(self, a: np.ndarray, b: np.ndarray):
@@ -936,10 +1046,15 @@ class _InsertionRun:
 
         The kernel reads the tissue's compliance from the simulator's column store: every
         node's for a small model (:meth:`NeedleSimulator.dense_compliance`), else the nodes
-        within ``contact_radius + corridor_margin`` of the plan's rigid-tissue arc, plus the
-        ``fetch_radius`` neighbourhood of any node the run reaches outside it (the run is
-        repeated then). None when the columns one run needs exceed the store's memory cap
-        (the caller runs the interpreted loop instead).
+        within ``reach = contact_radius + corridor_margin`` of the plan's channel predicted
+        with the curvature the simulator's last run showed (``curvature_ratio`` times the
+        rigid-tissue one; the rigid arc before any run). When the run reaches a node outside
+        the store, the ``fetch_radius`` neighbourhood of that node, the end of the path the
+        pass took and the channel predicted from its tip with the curvature that end showed
+        (widened ahead, :meth:`NeedleSimulator._ahead_corridor`) are added and the run is
+        repeated: the kernel is exact given the columns, so the result does not depend on the
+        passes. None when the columns one run needs exceed the store's memory cap or after
+        ``MAX_COMPILED_PASSES`` passes (the caller runs the interpreted loop instead).
         """
         early = self.enter(create_nodes=False)
         if early is not None:
@@ -948,14 +1063,25 @@ class _InsertionRun:
         entry = np.asarray(self.path[self.entry_index], dtype=float)
         dense = sim.dense_compliance() is not None
         reach = float(self.needle.contact_radius) + sim.corridor_margin
+        rigid_kappa = self.theta_d / float(self.needle.cut_step)  # [1/m]
+        depth = float(self.plan.depth)
         if not dense:
-            arc = sim.rigid_arc(self.plan.theta, self.sign, entry, self.plan.depth - self.s_entry,
-                                self.flips, self.s_entry)
-            if not sim._ensure_rows(sim.corridor_nodes(arc, reach)):
+            ratio = sim.curvature_ratio if sim.follow_curvature else 1.0
+            arc = sim.needle_arc(self.plan.theta, self.sign, entry, depth - self.s_entry,
+                                 self.flips, self.s_entry, ratio * rigid_kappa)
+            first = sim.corridor_nodes(arc, reach)
+            if (sim.follow_curvature and not sim.curvature_seen
+                    and first.size > sim.scout_min_nodes
+                    and depth - self.s_entry > 2.0 * sim.scout_length):
+                # no curvature seen yet: scout the first stretch on the rigid arc's corridor
+                depth = self.s_entry + sim.scout_length
+                first = sim.corridor_nodes(arc[: int(sim.scout_length / self.needle.cut_step)
+                                               + 2], reach)
+            if not sim._ensure_rows(first):
                 return None
         params = self.kernel_params()
         start = KernelStart(p0=self.p0, q0=self.q0, entry=entry, entry_in=self.entry_in,
-                            s_entry=float(self.s_entry), depth=float(self.plan.depth),
+                            s_entry=float(self.s_entry), depth=depth,
                             flip_depths=np.ascontiguousarray(self.flips))
         sim.last_passes = 0
         while True:
@@ -966,25 +1092,29 @@ class _InsertionRun:
             else:
                 out = run_quasi_static(sim.kernel_mesh, params, start, sim._cstore, sim._cslot,
                                        2 * sim._cnodes.size)
-            if out.status != NEED_COLUMNS:
+            scouting = start.depth < self.plan.depth
+            if out.status != NEED_COLUMNS and not scouting:
                 break
             if dense or sim.last_passes > MAX_COMPILED_PASSES:
                 return None
-            # the needle left the corridor: the missing node's neighbourhood and the rest of
-            # the rigid-tissue arc from where the tip is now
-            tip = out.path[-1]
-            if len(out.path) > 1:
-                dy, dz = out.path[-1] - out.path[-2]
-            else:
-                dy, dz = self.q0
-            ahead = sim.rigid_arc(math.atan2(dy, dz), self.sign, tip,
-                                  max(self.plan.depth - float(out.s[-1]), 0.0),
-                                  self.flips, float(out.s[-1]))
-            need = np.concatenate([sim.corridor_nodes(sim.fe_nodes[out.missing],
-                                                      sim.fetch_radius),
-                                   sim.corridor_nodes(ahead, reach), out.missing])
-            if not sim._ensure_rows(need):
+            # the needle left the corridor (or the scout ended): the missing node's
+            # neighbourhood, the end of the path this pass took and the channel ahead with the
+            # curvature it showed; the next pass runs the whole plan (only a whole run's
+            # result is returned)
+            need = [sim._ahead_corridor(out.path, out.s, self.sign, self.flips,
+                                        float(self.plan.depth), reach,
+                                        sim.curvature_ratio * rigid_kappa)]
+            if out.status == NEED_COLUMNS:
+                need += [sim.corridor_nodes(sim.fe_nodes[out.missing], sim.fetch_radius),
+                         out.missing]
+            if not sim._ensure_rows(np.concatenate(need)):
                 return None
+            start = start._replace(depth=float(self.plan.depth))
+        if not dense and rigid_kappa > 0:
+            kappa = observed_curvature(out.path, out.s, self.sign, self.flips, math.inf)
+            if kappa is not None and math.isfinite(kappa):
+                sim.curvature_ratio = min(max(kappa / rigid_kappa, -2.0), 2.0)
+                sim.curvature_seen = True
         u = out.u
         umax = float(out.umax)
         if not dense:

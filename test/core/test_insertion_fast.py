@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from insertion_scenes import make_scene, simulator
 
-from needle_planner.core.insertion import InsertionPlan, InsertionStatus
+from needle_planner.core.insertion import InsertionPlan, InsertionStatus, observed_curvature
 
 BONE = [{"name": "bone", "polygon": [[-0.01, 0.03], [0.01, 0.03], [0.01, 0.04], [-0.01, 0.04]],
          "rigid": True}]
@@ -145,3 +145,86 @@ def test_a_store_too_small_for_one_run_falls_back_to_the_reference():
     ref = sim.simulate(plan)
     assert out.status is ref.status and out.cuts == ref.cuts
     np.testing.assert_allclose(out.path, ref.path, rtol=0, atol=1e-12)
+
+
+def test_observed_curvature_of_a_constant_curvature_channel():
+    """A channel of curvature kappa toward the bevel (flipped at a depth) shows kappa."""
+    sim = simulator(make_scene())
+    kappa = 7.3  # [1/m], not the needle's rigid 10 / m
+    start = np.array([0.001, 0.002])
+    flips = np.array([0.012])
+    arc = sim.needle_arc(0.2, -1, start, 0.02, flips, 0.004, kappa)
+    # a channel point's depth is the tip's when it was cut: one cut step behind its arc
+    s = 0.004 + sim.needle.cut_step * np.maximum(np.arange(len(arc)) - 1, 0)
+    # the window covers the flip: every turn signed by its cut's bevel
+    assert observed_curvature(arc, s, -1.0, flips, 0.015) == pytest.approx(kappa, rel=1e-9)
+    assert observed_curvature(arc, s, 1.0, flips, 0.015) == pytest.approx(-kappa, rel=1e-9)
+    assert observed_curvature(arc, s, -1.0, np.zeros(0), 1.0) != pytest.approx(kappa, rel=0.1)
+    rigid = sim.rigid_arc(-0.1, 1, start, 0.01)
+    s = sim.needle.cut_step * np.arange(len(rigid))
+    assert observed_curvature(rigid, s, 1.0, np.zeros(0), 1.0) == pytest.approx(
+        sim.needle.deflection_angle / sim.needle.cut_step, rel=1e-9)
+    assert observed_curvature(rigid[:3], s[:3], 1.0, np.zeros(0), 1.0) is None
+
+
+#: soft tissue on a finer mesh: the material path ends 2.9 mm off the rigid-tissue arc
+SOFT = {"mesh__max_element_area": 1.0e-6,
+        "tissue__material": {"youngs_modulus": 10.0e3, "poisson_ratio": 0.45,
+                             "density": 1000.0}}
+
+
+def test_the_corridor_follows_the_deflected_needle():
+    """Columns fetched along the observed curvature: fewer passes, the same insertion."""
+    plan = InsertionPlan(0.0, 0.1, "left", 0.05)
+    runs = {}
+    for follow in (False, True):
+        sim = large(simulator(make_scene(**SOFT)))
+        sim.corridor_margin = 0.0  # the contact disk's reach only
+        sim.fetch_radius = 1.0e-3
+        sim.follow_curvature = follow
+        runs[follow] = (sim.simulate(plan), sim.last_passes, sim)
+    new, passes, sim = runs[True]
+    old, old_passes, _ = runs[False]
+    entry = new.path[new.entry_index]
+    rigid = sim.rigid_arc(plan.theta, 1, entry, plan.depth - new.s[new.entry_index])
+    off = np.hypot(*(new.path[new.entry_index:, None, :] - rigid[None, :, :]).transpose(2, 0, 1))
+    assert off.min(axis=1).max() > 4 * (sim.needle.contact_radius + sim.corridor_margin)
+    assert passes < old_passes
+    assert sim.curvature_seen and sim.curvature_ratio < 0.8  # the path bends less than rigid
+    sim.use_compiled = False
+    ref = sim.simulate(plan)
+    for fast in (new, old):
+        assert fast.status is ref.status and fast.cuts == ref.cuts and fast.steps == ref.steps
+        np.testing.assert_allclose(fast.path, ref.path, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(fast.s, ref.s, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(fast.needle_world, ref.needle_world, rtol=0, atol=1e-12)
+        scale = float(np.abs(ref.displacement).max())
+        np.testing.assert_allclose(fast.displacement, ref.displacement, rtol=0,
+                                   atol=1e-9 * scale)
+        np.testing.assert_allclose(fast.tip_force, ref.tip_force, rtol=1e-9, atol=1e-12)
+        np.testing.assert_array_equal(fast.n_stuck, ref.n_stuck)
+
+
+def test_a_scout_pass_and_a_learned_curvature_give_the_same_insertion():
+    """The scouted first run and a run on a corridor from the last run's curvature agree."""
+    plan = InsertionPlan(0.0, 0.1, "left", 0.05)
+    plain = large(simulator(make_scene(**SOFT)))
+    plain.scout_min_nodes = 10**9
+    one = plain.simulate(plan)
+    scout = large(simulator(make_scene(**SOFT)))
+    scout.scout_min_nodes = 0
+    scout.scout_length = 0.015  # the first 15 mm past the entry, then the whole plan
+    two = scout.simulate(plan)
+    assert scout.last_passes >= 2
+    # a simulator that saw this curvature fetches its first corridor along it: one pass
+    # where the rigid-tissue arc's corridor took two
+    learned = large(simulator(make_scene(**SOFT)))
+    learned.curvature_ratio, learned.curvature_seen = scout.curvature_ratio, True
+    again = learned.simulate(plan)
+    assert learned.last_passes == 1 < plain.last_passes
+    for out in (two, again):
+        assert out.status is one.status and out.cuts == one.cuts
+        np.testing.assert_allclose(out.path, one.path, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(out.tip_force, one.tip_force, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(out.displacement, one.displacement, rtol=0,
+                                   atol=1e-9 * float(np.abs(one.displacement).max()))
