@@ -676,14 +676,15 @@ class NeedleSimulator:
         """Bytes held in cached tissue responses (per-node column stores)."""
         return int(self._store_du.nbytes + self._store_dv.nbytes + self._cstore.nbytes)
 
-    def _ensure_rows(self, nodes: np.ndarray) -> bool:
+    def _ensure_rows(self, nodes: np.ndarray, keep: np.ndarray | None = None) -> bool:
         """Add ``nodes`` (free ones) to the compiled run's row store of a large model.
 
         Each new node's static response columns come from one sparse solve (in batches); their
         values at every node of the store fill the new columns, and, by the symmetry of the
-        compliance (``C[2j+a, 2i+b] = C[2i+b, 2j+a]``), the new rows of the old columns. The
-        store starts afresh when it would exceed ``response_cache_bytes``; False when even
-        ``nodes`` alone do not fit.
+        compliance (``C[2j+a, 2i+b] = C[2i+b, 2j+a]``), the new rows of the old columns. When
+        the store would exceed ``response_cache_bytes`` every node but ``nodes`` and ``keep``
+        (the running insertion's) is evicted (:meth:`_keep_rows`, no solve); False when they
+        do not fit together.
         """
         nodes = np.unique(np.asarray(nodes, dtype=np.int64))
         new = nodes[(self._cslot[nodes] < 0) & ~self.fe_fixed[nodes]]
@@ -692,12 +693,15 @@ class NeedleSimulator:
         m0 = self._cnodes.size
         m1 = m0 + new.size
         if m1 * 2 * m1 * 2 * 8 > self.response_cache_bytes:
-            self._cslot[:] = -1
-            self._cnodes = np.zeros(0, dtype=np.int64)
-            new = nodes[~self.fe_fixed[nodes]]
-            m0, m1 = 0, new.size
+            kept = nodes if keep is None else np.concatenate([nodes, np.asarray(keep, np.int64)])
+            self._keep_rows(kept)
+            new = nodes[(self._cslot[nodes] < 0) & ~self.fe_fixed[nodes]]
+            m0 = self._cnodes.size
+            m1 = m0 + new.size
             if m1 * 2 * m1 * 2 * 8 > self.response_cache_bytes:
                 return False
+            if new.size == 0:
+                return True
         cap = self._cstore.shape[0]
         if m1 > cap:
             cap = max(m1, 2 * cap, 64)
@@ -726,6 +730,24 @@ class NeedleSimulator:
             x = self._cstore[m0:m1, : 2 * m0].reshape(nn, m0, 2, 2)
             self._cstore[:m0, 2 * m0 : 2 * m1] = x.transpose(1, 0, 3, 2).reshape(m0, 2 * nn, 2)
         return True
+
+    def _keep_rows(self, nodes: np.ndarray) -> None:
+        """Evict from the row store every node not in ``nodes``, compacting it in place.
+
+        The kept nodes' columns restricted to the kept rows are moved down (slot order kept),
+        so no column is solved again.
+        """
+        nodes = np.unique(np.asarray(nodes, dtype=np.int64))
+        slots = np.sort(self._cslot[nodes][self._cslot[nodes] >= 0])
+        dofs = np.empty(2 * slots.size, dtype=np.int64)
+        dofs[0::2] = 2 * slots
+        dofs[1::2] = 2 * slots + 1
+        for i, k in enumerate(slots):  # k >= i: row k is read before any write reaches it
+            self._cstore[i, : dofs.size] = self._cstore[k, dofs]
+        kept = self._cnodes[slots]
+        self._cslot[:] = -1
+        self._cslot[kept] = np.arange(kept.size)
+        self._cnodes = kept
 
     def dense_compliance(self) -> np.ndarray | None:
         """Per-node static responses ``G[i, :, a]`` (n, 2n, 2) [m/N] of every node, or None.
@@ -1077,6 +1099,7 @@ class _InsertionRun:
                 depth = self.s_entry + sim.scout_length
                 first = sim.corridor_nodes(arc[: int(sim.scout_length / self.needle.cut_step)
                                                + 2], reach)
+            wanted = [first]  # every node this run asked for (kept if the store is full)
             if not sim._ensure_rows(first):
                 return None
         params = self.kernel_params()
@@ -1107,7 +1130,8 @@ class _InsertionRun:
             if out.status == NEED_COLUMNS:
                 need += [sim.corridor_nodes(sim.fe_nodes[out.missing], sim.fetch_radius),
                          out.missing]
-            if not sim._ensure_rows(np.concatenate(need)):
+            wanted += need
+            if not sim._ensure_rows(np.concatenate(need), keep=np.concatenate(wanted)):
                 return None
             start = start._replace(depth=float(self.plan.depth))
         if not dense and rigid_kappa > 0:

@@ -228,3 +228,40 @@ def test_a_scout_pass_and_a_learned_curvature_give_the_same_insertion():
         np.testing.assert_allclose(out.tip_force, one.tip_force, rtol=1e-9, atol=1e-12)
         np.testing.assert_allclose(out.displacement, one.displacement, rtol=0,
                                    atol=1e-9 * float(np.abs(one.displacement).max()))
+
+
+def test_a_full_store_evicts_other_plans_columns_and_keeps_the_runs():
+    """Over its cap the store drops the earlier plan's nodes (no solve), not the running one's."""
+    first, second = InsertionPlan(-0.008, -0.1, "right", 0.05), InsertionPlan(0.0, 0.1, "left",
+                                                                            0.05)
+    alone = large(simulator(make_scene(**SOFT)))
+    ref = alone.simulate(second)
+    m = alone._cnodes.size
+    sim = large(simulator(make_scene(**SOFT)))
+    sim.response_cache_bytes = int((1.3 * m) ** 2 * 32)  # one plan's corridor, not two
+    sim.simulate(first)
+    before = set(sim._cnodes.tolist())
+    fetched = []  # what every fetch returned (False: the run fell back to the interpreted loop)
+    ensure_rows = sim._ensure_rows
+    sim._ensure_rows = lambda nodes, keep=None: fetched.append(ensure_rows(nodes, keep)) or (
+        fetched[-1])
+    out = sim.simulate(second)
+    assert fetched and all(fetched)
+    assert sim._cnodes.size ** 2 * 32 <= sim.response_cache_bytes
+    assert not before <= set(sim._cnodes.tolist())  # the first plan's columns were evicted
+    assert out.status is ref.status and out.cuts == ref.cuts
+    np.testing.assert_allclose(out.path, ref.path, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(out.displacement, ref.displacement, rtol=0,
+                               atol=1e-9 * float(np.abs(ref.displacement).max()))
+    # the compacted store still holds K^-1 on its rows
+    nodes = sim._cnodes
+    pick = nodes[[0, nodes.size // 2, nodes.size - 1]]
+    cols = np.zeros((sim.mesh.n_dofs, 2 * pick.size))
+    for k, node in enumerate(pick):
+        cols[2 * node, 2 * k] = cols[2 * node + 1, 2 * k + 1] = 1.0
+    direct = sim.model.solve_static(cols)
+    dofs = np.stack([2 * nodes, 2 * nodes + 1], axis=1).reshape(-1)
+    for k, node in enumerate(pick):
+        np.testing.assert_allclose(sim._cstore[sim._cslot[node], : 2 * nodes.size],
+                                   direct[dofs, 2 * k : 2 * k + 2], rtol=1e-10,
+                                   atol=1e-12 * np.abs(direct).max())
