@@ -370,10 +370,10 @@ class NeedleSimulator:
         self.response_cache_bytes = 256 * 2**20
         #: half-width [m] (beyond the contact radius) of the corridor around a plan's
         #: rigid-tissue arc whose columns a large model computes before a compiled run
-        self.corridor_margin = 1.0e-3
+        self.corridor_margin = 0.5e-3
         #: radius [m] of the neighbourhood whose columns are added when a compiled run
         #: reaches a node outside the corridor
-        self.fetch_radius = 3.0e-3
+        self.fetch_radius = 1.5e-3
         #: the corridor of a large model follows the curvature of the needle's material path
         #: (observed in the failed pass, or in the last run); False: the rigid-tissue arc (the
         #: rule before issue 12's friction, kept for comparison)
@@ -395,7 +395,7 @@ class NeedleSimulator:
         #: pass runs that stretch (a scout) and the corridor of the rest follows the curvature
         #: it showed
         self.scout_length = 25.0e-3
-        self.scout_min_nodes = 1000
+        self.scout_min_nodes = 300
         self._dynamic = integrator.kind != "quasi_static"
         #: model-reduction rules that built this model (reported in every result's ``rules``;
         #: :meth:`from_scene` passes the element rule, :func:`.elements.element_rules`)
