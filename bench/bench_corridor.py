@@ -39,13 +39,12 @@ class Meter:
         self.reset()
         inner = sim._ensure_rows
 
-        def ensure_rows(nodes: np.ndarray) -> bool:
-            before = sim._cnodes.size
+        def ensure_rows(nodes: np.ndarray, keep: np.ndarray | None = None) -> bool:
+            before = sim._cnodes.copy()
             t0 = time.perf_counter()
-            ok = inner(nodes)
+            ok = inner(nodes, keep)
             self.fetch_s += time.perf_counter() - t0
-            after = sim._cnodes.size
-            self.fetched += after - before if after >= before else after
+            self.fetched += np.setdiff1d(sim._cnodes, before).size
             return ok
 
         sim._ensure_rows = ensure_rows
@@ -60,8 +59,6 @@ def clear_store(sim: NeedleSimulator) -> None:
     """Empty the simulator's column store (the factorization is kept)."""
     sim._cslot[:] = -1
     sim._cnodes = np.zeros(0, dtype=np.int64)
-    if hasattr(sim, "_corridor_points"):
-        sim._corridor_points = np.zeros((0, 2))
 
 
 def run_case(sim: NeedleSimulator, meter: Meter, plan: InsertionPlan) -> dict:

@@ -64,6 +64,7 @@ import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
+import numba
 import numpy as np
 import scipy.spatial
 
@@ -146,6 +147,133 @@ def _gather(idx: np.ndarray, w: np.ndarray, field2n: np.ndarray) -> np.ndarray:
     out[:, 0] = np.einsum("jpc,jp->jc", field2n[2 * idx], w)
     out[:, 1] = np.einsum("jpc,jp->jc", field2n[2 * idx + 1], w)
     return out
+
+
+@numba.njit(cache=True)
+def _elimination_tree(indptr, indices, n):
+    """Parent of each column of a lower-triangular CSC factor (-1: a root)."""
+    parent = np.full(n, -1, dtype=np.int64)
+    for k in range(n):
+        best = n
+        for p in range(indptr[k], indptr[k + 1]):
+            i = indices[p]
+            if k < i < best:
+                best = i
+        if best < n:
+            parent[k] = best
+    return parent
+
+
+@numba.njit(cache=True)
+def _mark_ancestors(parent, targets, mark):
+    """Mark ``targets`` and their ancestors in the elimination tree (stops at marked ones)."""
+    for t in targets:
+        k = t
+        while k >= 0 and not mark[k]:
+            mark[k] = True
+            k = parent[k]
+
+
+@numba.njit(cache=True)
+def _inverse_entries(indptr, indices, data, d, sources, ancestors, targets, n):
+    """``X[t, c] = (L^-T D^-1 L^-1)[targets[t], sources[c]]`` (index -1: zero row/column).
+
+    ``L`` (CSC, unit lower triangle, the diagonal skipped) and ``d`` from ``A = L D L^T``: one
+    forward solve from the source's unit vector (only the columns it reaches are visited) and
+    one backward solve on ``ancestors`` (descending), the targets' ancestors in the
+    elimination tree, which are all the backward solve needs for the targets' values.
+    """
+    out = np.zeros((targets.shape[0], sources.shape[0]))
+    y = np.zeros(n)
+    x = np.zeros(n)
+    for c in range(sources.shape[0]):
+        s0 = sources[c]
+        if s0 < 0:
+            continue
+        y[:] = 0.0
+        y[s0] = 1.0
+        for j in range(s0, n):
+            yj = y[j]
+            if yj != 0.0:
+                for p in range(indptr[j], indptr[j + 1]):
+                    i = indices[p]
+                    if i > j:
+                        y[i] -= data[p] * yj
+        for q in range(ancestors.shape[0]):
+            k = ancestors[q]
+            acc = y[k] / d[k]
+            for p in range(indptr[k], indptr[k + 1]):
+                i = indices[p]
+                if i > k:
+                    acc -= data[p] * x[i]
+            x[k] = acc
+        for t in range(targets.shape[0]):
+            if targets[t] >= 0:
+                out[t, c] = x[targets[t]]
+    return out
+
+
+class _SparseInverse:
+    """Entries of ``K_ff^-1`` on chosen DOFs from the model's factorization, without full solves.
+
+    The static factorization is SuperLU's in symmetric mode (:func:`.fem.spd_splu`: one
+    permutation ``P`` for rows and columns, diagonal pivots), so ``P^T K_ff P = L D L^T`` with
+    ``U = D L^T``, and ``K^-1[r, s] = (L^-T D^-1 L^-1)[p_r, p_s]``: a forward solve from the
+    source and a backward solve restricted to the targets' ancestors in the elimination tree
+    (:func:`_inverse_entries`). On the default scene at ``reference`` one column costs about
+    1/7 of a full solve. :meth:`of` returns None when the factorization is not of that form
+    (a low-rank-updated solver, differing permutations, or a check column off by > 1e-9).
+    """
+
+    def __init__(self, model, solver) -> None:
+        lu = solver.lu
+        low = lu.L.tocsc()
+        self.solver = solver
+        self.indptr, self.indices, self.data = low.indptr, low.indices, low.data
+        self.d = np.ascontiguousarray(lu.U.diagonal())
+        self.n = int(low.shape[0])
+        self.perm = np.asarray(lu.perm_c, dtype=np.int64)
+        red = np.full(model.n_dofs, -1, dtype=np.int64)
+        red[model.free_dofs] = np.arange(len(model.free_dofs))
+        self.reduced = red  # full DOF -> row of K_ff (-1: fixed)
+        self.parent = _elimination_tree(self.indptr, self.indices, self.n)
+        self.mark = np.zeros(self.n, dtype=np.bool_)
+        self.ancestors = np.zeros(0, dtype=np.int64)
+
+    @classmethod
+    def of(cls, model) -> "_SparseInverse | None":
+        """The sparse inverse of ``model``'s static factorization, or None (see the class)."""
+        solver = model._static_solver()
+        lu = getattr(solver, "lu", None)
+        if (lu is None or getattr(solver, "capacitance", None) is not None
+                or not np.array_equal(lu.perm_r, lu.perm_c)):
+            return None
+        out = cls(model, solver)
+        free = np.asarray(model.free_dofs)
+        probe = free[[0, len(free) // 2, len(free) - 1]]
+        rhs = np.zeros((model.n_dofs, probe.size))
+        rhs[probe, np.arange(probe.size)] = 1.0
+        targets = free[:: max(1, len(free) // 64)]
+        direct = np.asarray(model.solve_static(rhs))[targets]
+        entries = out.entries(probe, targets)
+        out.mark[:] = False  # the check's ancestors are not the store's
+        out.ancestors = np.zeros(0, dtype=np.int64)
+        if not np.allclose(entries, direct, rtol=0.0, atol=1e-9 * np.abs(direct).max()):
+            return None
+        return out
+
+    def entries(self, sources: np.ndarray, targets: np.ndarray) -> np.ndarray:
+        """``K^-1`` (len(targets), len(sources)) [m/N] between full DOFs (fixed ones: zero)."""
+        src = self.reduced[np.asarray(sources, dtype=np.int64)]
+        tgt = self.reduced[np.asarray(targets, dtype=np.int64)]
+        src = np.where(src >= 0, self.perm[np.maximum(src, 0)], -1)
+        tgt = np.where(tgt >= 0, self.perm[np.maximum(tgt, 0)], -1)
+        fresh = tgt[tgt >= 0]
+        if np.any(~self.mark[fresh]):
+            _mark_ancestors(self.parent, fresh, self.mark)
+            self.ancestors = np.ascontiguousarray(np.flatnonzero(self.mark)[::-1])
+        return _inverse_entries(self.indptr, self.indices, self.data, self.d, src,
+                                self.ancestors, tgt, self.n)
 
 
 def observed_curvature(path: np.ndarray, s: np.ndarray, sign: float,
@@ -429,6 +557,11 @@ class NeedleSimulator:
         self._cnodes = np.zeros(0, dtype=np.int64)
         self._cstore = np.zeros((0, 0, 2))
         self._all_rows = np.arange(self.n_fe_nodes, dtype=np.int64)
+        #: a large model's compliance columns are computed on the store's rows only, from the
+        #: factorization's triangular factors (:class:`_SparseInverse`); False: full solves
+        self.sparse_columns = True
+        self._inverse: _SparseInverse | bool | None = None
+        self._inverse_solver = None
         lo, hi = self.mesh.nodes.min(axis=0), self.mesh.nodes.max(axis=0)
         self.scale = float(np.hypot(*(hi - lo)))
         loc = self.locator
@@ -715,14 +848,20 @@ class NeedleSimulator:
         dofs[0::2] = 2 * self._cnodes
         dofs[1::2] = 2 * self._cnodes + 1
         n2 = self.n_dofs
+        inverse = self._sparse_inverse()
         batch = 8
         for b0 in range(0, new.size, batch):
             part = new[b0 : b0 + batch]
-            cols = np.zeros((n2, 2 * part.size))
             k = np.arange(part.size)
-            cols[2 * part, 2 * k] = 1.0
-            cols[2 * part + 1, 2 * k + 1] = 1.0
-            du = np.asarray(self.model.solve_static(cols))[dofs]  # (2 m1, 2 b)
+            if inverse is not None:
+                src = np.empty(2 * part.size, dtype=np.int64)
+                src[0::2], src[1::2] = 2 * part, 2 * part + 1
+                du = inverse.entries(src, dofs)  # (2 m1, 2 b)
+            else:
+                cols = np.zeros((n2, 2 * part.size))
+                cols[2 * part, 2 * k] = 1.0
+                cols[2 * part + 1, 2 * k + 1] = 1.0
+                du = np.asarray(self.model.solve_static(cols))[dofs]  # (2 m1, 2 b)
             self._cstore[m0 + b0 + k, : 2 * m1] = du.reshape(2 * m1, part.size, 2).transpose(
                 1, 0, 2)
         nn = m1 - m0
@@ -730,6 +869,18 @@ class NeedleSimulator:
             x = self._cstore[m0:m1, : 2 * m0].reshape(nn, m0, 2, 2)
             self._cstore[:m0, 2 * m0 : 2 * m1] = x.transpose(1, 0, 3, 2).reshape(m0, 2 * nn, 2)
         return True
+
+    def _sparse_inverse(self) -> _SparseInverse | None:
+        """The model's :class:`_SparseInverse` (built once per factorization), or None."""
+        if not self.sparse_columns:
+            return None
+        solver = self.model._static_solver()
+        if self._inverse is None or self._inverse is False or self._inverse.solver is not solver:
+            if self._inverse is False and self._inverse_solver is solver:
+                return None
+            self._inverse = _SparseInverse.of(self.model) or False
+            self._inverse_solver = solver
+        return self._inverse or None
 
     def _keep_rows(self, nodes: np.ndarray) -> None:
         """Evict from the row store every node not in ``nodes``, compacting it in place.

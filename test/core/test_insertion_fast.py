@@ -6,7 +6,12 @@ import numpy as np
 import pytest
 from insertion_scenes import make_scene, simulator
 
-from needle_planner.core.insertion import InsertionPlan, InsertionStatus, observed_curvature
+from needle_planner.core.insertion import (
+    InsertionPlan,
+    InsertionStatus,
+    _SparseInverse,
+    observed_curvature,
+)
 
 BONE = [{"name": "bone", "polygon": [[-0.01, 0.03], [0.01, 0.03], [0.01, 0.04], [-0.01, 0.04]],
          "rigid": True}]
@@ -265,3 +270,31 @@ def test_a_full_store_evicts_other_plans_columns_and_keeps_the_runs():
         np.testing.assert_allclose(sim._cstore[sim._cslot[node], : 2 * nodes.size],
                                    direct[dofs, 2 * k : 2 * k + 2], rtol=1e-10,
                                    atol=1e-12 * np.abs(direct).max())
+
+
+def test_compliance_columns_from_the_triangular_factors_equal_full_solves():
+    """K^-1 entries by a forward and an ancestor-restricted backward solve, CST and P2."""
+    for changes in ({}, {"mesh__element": "p2"}):
+        sim = large(simulator(make_scene(**changes)))
+        inverse = _SparseInverse.of(sim.model)
+        assert inverse is not None
+        free = np.asarray(sim.model.free_dofs)
+        sources = free[[3, len(free) // 3, len(free) - 2]]
+        targets = np.concatenate([free[::7], [int(np.flatnonzero(
+            np.isin(np.arange(sim.model.n_dofs), free, invert=True))[0])]])  # one fixed DOF
+        rhs = np.zeros((sim.model.n_dofs, sources.size))
+        rhs[sources, np.arange(sources.size)] = 1.0
+        direct = np.asarray(sim.model.solve_static(rhs))[targets]
+        got = inverse.entries(sources, targets)
+        np.testing.assert_allclose(got, direct, rtol=0, atol=1e-12 * np.abs(direct).max())
+        assert np.all(got[-1] == 0.0)
+        # the same insertion with full solves for the columns
+        plan = CASES["default friction"][1]
+        fast = sim.simulate(plan)
+        full = large(simulator(make_scene(**changes)))
+        full.sparse_columns = False
+        ref = full.simulate(plan)
+        assert sim._inverse and full._inverse is None
+        np.testing.assert_allclose(fast.path, ref.path, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(fast.displacement, ref.displacement, rtol=0,
+                                   atol=1e-9 * float(np.abs(ref.displacement).max()))
