@@ -178,38 +178,55 @@ def _mark_ancestors(parent, targets, mark):
 def _inverse_entries(indptr, indices, data, d, sources, ancestors, targets, n):
     """``X[t, c] = (L^-T D^-1 L^-1)[targets[t], sources[c]]`` (index -1: zero row/column).
 
-    ``L`` (CSC, unit lower triangle, the diagonal skipped) and ``d`` from ``A = L D L^T``: one
-    forward solve from the source's unit vector (only the columns it reaches are visited) and
-    one backward solve on ``ancestors`` (descending), the targets' ancestors in the
-    elimination tree, which are all the backward solve needs for the targets' values.
+    ``L`` (CSC, unit lower triangle, the diagonal skipped) and ``d`` from ``A = L D L^T``: a
+    forward solve from the sources' unit vectors (only the rows they reach are visited) and a
+    backward solve on ``ancestors`` (descending), the targets' ancestors in the elimination
+    tree, which are all the backward solve needs for the targets' values. The sources go in
+    blocks of 16 so that each column of ``L`` is read once per block.
     """
+    nb = 16
     out = np.zeros((targets.shape[0], sources.shape[0]))
-    y = np.zeros(n)
-    x = np.zeros(n)
-    for c in range(sources.shape[0]):
-        s0 = sources[c]
-        if s0 < 0:
-            continue
-        y[:] = 0.0
-        y[s0] = 1.0
-        for j in range(s0, n):
-            yj = y[j]
-            if yj != 0.0:
-                for p in range(indptr[j], indptr[j + 1]):
-                    i = indices[p]
-                    if i > j:
-                        y[i] -= data[p] * yj
+    y = np.zeros((n, nb))
+    x = np.zeros((n, nb))
+    acc = np.zeros(nb)
+    for c0 in range(0, sources.shape[0], nb):
+        c1 = min(c0 + nb, sources.shape[0])
+        y[:, :] = 0.0
+        first = n
+        for c in range(c0, c1):
+            if sources[c] >= 0:
+                y[sources[c], c - c0] = 1.0
+                first = min(first, sources[c])
+        for j in range(first, n):
+            nonzero = False
+            for b in range(c1 - c0):
+                if y[j, b] != 0.0:
+                    nonzero = True
+                    break
+            if not nonzero:
+                continue
+            for p in range(indptr[j], indptr[j + 1]):
+                i = indices[p]
+                if i > j:
+                    v = data[p]
+                    for b in range(c1 - c0):
+                        y[i, b] -= v * y[j, b]
         for q in range(ancestors.shape[0]):
             k = ancestors[q]
-            acc = y[k] / d[k]
+            for b in range(c1 - c0):
+                acc[b] = y[k, b] / d[k]
             for p in range(indptr[k], indptr[k + 1]):
                 i = indices[p]
                 if i > k:
-                    acc -= data[p] * x[i]
-            x[k] = acc
+                    v = data[p]
+                    for b in range(c1 - c0):
+                        acc[b] -= v * x[i, b]
+            for b in range(c1 - c0):
+                x[k, b] = acc[b]
         for t in range(targets.shape[0]):
             if targets[t] >= 0:
-                out[t, c] = x[targets[t]]
+                for c in range(c0, c1):
+                    out[t, c] = x[targets[t], c - c0]
     return out
 
 
@@ -849,7 +866,7 @@ class NeedleSimulator:
         dofs[1::2] = 2 * self._cnodes + 1
         n2 = self.n_dofs
         inverse = self._sparse_inverse()
-        batch = 8
+        batch = 8 if inverse is None else 64
         for b0 in range(0, new.size, batch):
             part = new[b0 : b0 + batch]
             k = np.arange(part.size)
