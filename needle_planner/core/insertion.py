@@ -238,8 +238,9 @@ class _SparseInverse:
     ``U = D L^T``, and ``K^-1[r, s] = (L^-T D^-1 L^-1)[p_r, p_s]``: a forward solve from the
     source and a backward solve restricted to the targets' ancestors in the elimination tree
     (:func:`_inverse_entries`). On the default scene at ``reference`` one column costs about
-    1/7 of a full solve. :meth:`of` returns None when the factorization is not of that form
-    (a low-rank-updated solver, differing permutations, or a check column off by > 1e-9).
+    1/5 of a full solve (0.35 ms against 1.7 ms). It holds a copy of ``L``. :meth:`of`
+    returns None when the factorization is not of that form (a low-rank-updated solver,
+    differing permutations, or a check column off by > 1e-9).
     """
 
     def __init__(self, model, solver) -> None:
