@@ -64,6 +64,7 @@ import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
+import numba
 import numpy as np
 import scipy.spatial
 
@@ -146,6 +147,193 @@ def _gather(idx: np.ndarray, w: np.ndarray, field2n: np.ndarray) -> np.ndarray:
     out[:, 0] = np.einsum("jpc,jp->jc", field2n[2 * idx], w)
     out[:, 1] = np.einsum("jpc,jp->jc", field2n[2 * idx + 1], w)
     return out
+
+
+@numba.njit(cache=True)
+def _elimination_tree(indptr, indices, n):
+    """Parent of each column of a lower-triangular CSC factor (-1: a root)."""
+    parent = np.full(n, -1, dtype=np.int64)
+    for k in range(n):
+        best = n
+        for p in range(indptr[k], indptr[k + 1]):
+            i = indices[p]
+            if k < i < best:
+                best = i
+        if best < n:
+            parent[k] = best
+    return parent
+
+
+@numba.njit(cache=True)
+def _mark_ancestors(parent, targets, mark):
+    """Mark ``targets`` and their ancestors in the elimination tree (stops at marked ones)."""
+    for t in targets:
+        k = t
+        while k >= 0 and not mark[k]:
+            mark[k] = True
+            k = parent[k]
+
+
+@numba.njit(cache=True)
+def _inverse_entries(indptr, indices, data, d, sources, ancestors, targets, n):
+    """``X[t, c] = (L^-T D^-1 L^-1)[targets[t], sources[c]]`` (index -1: zero row/column).
+
+    ``L`` (CSC, unit lower triangle, the diagonal skipped) and ``d`` from ``A = L D L^T``: a
+    forward solve from the sources' unit vectors (only the rows they reach are visited) and a
+    backward solve on ``ancestors`` (descending), the targets' ancestors in the elimination
+    tree, which are all the backward solve needs for the targets' values. The sources go in
+    blocks of 16 so that each column of ``L`` is read once per block.
+    """
+    nb = 16
+    out = np.zeros((targets.shape[0], sources.shape[0]))
+    y = np.zeros((n, nb))
+    x = np.zeros((n, nb))
+    acc = np.zeros(nb)
+    for c0 in range(0, sources.shape[0], nb):
+        c1 = min(c0 + nb, sources.shape[0])
+        y[:, :] = 0.0
+        first = n
+        for c in range(c0, c1):
+            if sources[c] >= 0:
+                y[sources[c], c - c0] = 1.0
+                first = min(first, sources[c])
+        for j in range(first, n):
+            nonzero = False
+            for b in range(c1 - c0):
+                if y[j, b] != 0.0:
+                    nonzero = True
+                    break
+            if not nonzero:
+                continue
+            for p in range(indptr[j], indptr[j + 1]):
+                i = indices[p]
+                if i > j:
+                    v = data[p]
+                    for b in range(c1 - c0):
+                        y[i, b] -= v * y[j, b]
+        for q in range(ancestors.shape[0]):
+            k = ancestors[q]
+            for b in range(c1 - c0):
+                acc[b] = y[k, b] / d[k]
+            for p in range(indptr[k], indptr[k + 1]):
+                i = indices[p]
+                if i > k:
+                    v = data[p]
+                    for b in range(c1 - c0):
+                        acc[b] -= v * x[i, b]
+            for b in range(c1 - c0):
+                x[k, b] = acc[b]
+        for t in range(targets.shape[0]):
+            if targets[t] >= 0:
+                for c in range(c0, c1):
+                    out[t, c] = x[targets[t], c - c0]
+    return out
+
+
+class _SparseInverse:
+    """Entries of ``K_ff^-1`` on chosen DOFs from the model's factorization, without full solves.
+
+    The static factorization is SuperLU's in symmetric mode (:func:`.fem.spd_splu`: one
+    permutation ``P`` for rows and columns, diagonal pivots), so ``P^T K_ff P = L D L^T`` with
+    ``U = D L^T``, and ``K^-1[r, s] = (L^-T D^-1 L^-1)[p_r, p_s]``: a forward solve from the
+    source and a backward solve restricted to the targets' ancestors in the elimination tree
+    (:func:`_inverse_entries`). On the default scene at ``reference`` one column costs about
+    1/5 of a full solve (0.35 ms against 1.7 ms). It holds a copy of ``L``. :meth:`of`
+    returns None when the factorization is not of that form (a low-rank-updated solver,
+    differing permutations, or a check column off by > 1e-9).
+    """
+
+    def __init__(self, model, solver) -> None:
+        lu = solver.lu
+        low = lu.L.tocsc()
+        self.solver = solver
+        self.indptr, self.indices, self.data = low.indptr, low.indices, low.data
+        self.d = np.ascontiguousarray(lu.U.diagonal())
+        self.n = int(low.shape[0])
+        self.perm = np.asarray(lu.perm_c, dtype=np.int64)
+        red = np.full(model.n_dofs, -1, dtype=np.int64)
+        red[model.free_dofs] = np.arange(len(model.free_dofs))
+        self.reduced = red  # full DOF -> row of K_ff (-1: fixed)
+        self.parent = _elimination_tree(self.indptr, self.indices, self.n)
+        self.mark = np.zeros(self.n, dtype=np.bool_)
+        self.ancestors = np.zeros(0, dtype=np.int64)
+
+    @classmethod
+    def of(cls, model) -> "_SparseInverse | None":
+        """The sparse inverse of ``model``'s static factorization, or None (see the class)."""
+        solver = model._static_solver()
+        lu = getattr(solver, "lu", None)
+        if (lu is None or getattr(solver, "capacitance", None) is not None
+                or not np.array_equal(lu.perm_r, lu.perm_c)):
+            return None
+        out = cls(model, solver)
+        free = np.asarray(model.free_dofs)
+        probe = free[[0, len(free) // 2, len(free) - 1]]
+        rhs = np.zeros((model.n_dofs, probe.size))
+        rhs[probe, np.arange(probe.size)] = 1.0
+        targets = free[:: max(1, len(free) // 64)]
+        direct = np.asarray(model.solve_static(rhs))[targets]
+        entries = out.entries(probe, targets)
+        out.mark[:] = False  # the check's ancestors are not the store's
+        out.ancestors = np.zeros(0, dtype=np.int64)
+        if not np.allclose(entries, direct, rtol=0.0, atol=1e-9 * np.abs(direct).max()):
+            return None
+        return out
+
+    def entries(self, sources: np.ndarray, targets: np.ndarray) -> np.ndarray:
+        """``K^-1`` (len(targets), len(sources)) [m/N] between full DOFs (fixed ones: zero)."""
+        src = self.reduced[np.asarray(sources, dtype=np.int64)]
+        tgt = self.reduced[np.asarray(targets, dtype=np.int64)]
+        src = np.where(src >= 0, self.perm[np.maximum(src, 0)], -1)
+        tgt = np.where(tgt >= 0, self.perm[np.maximum(tgt, 0)], -1)
+        fresh = tgt[tgt >= 0]
+        if np.any(~self.mark[fresh]):
+            _mark_ancestors(self.parent, fresh, self.mark)
+            self.ancestors = np.ascontiguousarray(np.flatnonzero(self.mark)[::-1])
+        return _inverse_entries(self.indptr, self.indices, self.data, self.d, src,
+                                self.ancestors, tgt, self.n)
+
+
+def observed_curvature(path: np.ndarray, s: np.ndarray, sign: float,
+                       flip_depths: np.ndarray, window: float) -> float | None:
+    """Curvature [1/m] toward the bevel of a material cut path over its last ``window`` [m].
+
+    Parameters
+    ----------
+    path : numpy.ndarray
+        Channel points (k, 2) [m] from the entry to the tip (material frame).
+    s : numpy.ndarray
+        Insertion depth [m] at which each point was cut (k,).
+    sign : float
+        The plan's starting bevel sign (+1 left: the heading ``atan2(dy, dz)`` grows).
+    flip_depths : numpy.ndarray
+        The plan's bevel flip depths [m] (sorted; may be empty).
+    window : float
+        Arc length [m] of the path's end used.
+
+    Returns
+    -------
+    float or None
+        ``sum(b_i dphi_i) / sum(ds_i)`` over the segments in the window, ``dphi_i`` the heading
+        turn into segment ``i``, ``ds_i`` its length and ``b_i`` the bevel sign of its cut (the
+        rigid-tissue value is ``deflection_angle / cut_step``); None with fewer than three
+        segments.
+    """
+    seg = np.diff(np.asarray(path, dtype=float), axis=0)
+    ds = np.hypot(seg[:, 0], seg[:, 1])
+    keep = ds > 0
+    seg, ds, cut_s = seg[keep], ds[keep], np.asarray(s, dtype=float)[1:][keep]
+    if len(ds) < 3:
+        return None
+    phi = np.arctan2(seg[:, 0], seg[:, 1])
+    turn = np.angle(np.exp(1j * np.diff(phi)))
+    from_end = np.cumsum(ds[::-1])[::-1]  # arc length from each segment's start to the tip
+    use = from_end[1:] <= max(float(window), 0.0)
+    if use.sum() < 2:
+        use[-2:] = True
+    flips = np.asarray(flip_depths, dtype=float)
+    bevel = np.array([bevel_sign_at(float(sign), flips, float(x)) for x in cut_s[1:][use]])
+    return float(np.sum(bevel * turn[use]) / np.sum(ds[1:][use]))
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -328,10 +516,32 @@ class NeedleSimulator:
         self.response_cache_bytes = 256 * 2**20
         #: half-width [m] (beyond the contact radius) of the corridor around a plan's
         #: rigid-tissue arc whose columns a large model computes before a compiled run
-        self.corridor_margin = 1.0e-3
+        self.corridor_margin = 0.5e-3
         #: radius [m] of the neighbourhood whose columns are added when a compiled run
         #: reaches a node outside the corridor
-        self.fetch_radius = 3.0e-3
+        self.fetch_radius = 1.5e-3
+        #: the corridor of a large model follows the curvature of the needle's material path
+        #: (observed in the failed pass, or in the last run); False: the rigid-tissue arc (the
+        #: rule before issue 12's friction, kept for comparison)
+        self.follow_curvature = True
+        #: the corridor predicted ahead of a failed pass's tip widens by this much [m] per metre
+        #: ahead (the observed curvature's uncertainty), up to ``corridor_max_widening`` [m]
+        self.corridor_widening = 0.0
+        self.corridor_max_widening = 2.0e-3
+        #: arc length [m] of the end of a failed pass's path whose curvature predicts the path
+        #: ahead (:func:`observed_curvature`)
+        self.curvature_window = 5.0e-3
+        #: material-path curvature over the rigid-tissue curvature observed in this
+        #: simulator's last compiled run of a large model (``curvature_seen``; 1 before any):
+        #: the next plan's first corridor follows it
+        self.curvature_ratio = 1.0
+        self.curvature_seen = False
+        #: before any curvature is seen, a first corridor of more than ``scout_min_nodes``
+        #: nodes is fetched only for the first ``scout_length`` [m] past the entry: a first
+        #: pass runs that stretch (a scout) and the corridor of the rest follows the curvature
+        #: it showed
+        self.scout_length = 25.0e-3
+        self.scout_min_nodes = 300
         self._dynamic = integrator.kind != "quasi_static"
         #: model-reduction rules that built this model (reported in every result's ``rules``;
         #: :meth:`from_scene` passes the element rule, :func:`.elements.element_rules`)
@@ -365,6 +575,11 @@ class NeedleSimulator:
         self._cnodes = np.zeros(0, dtype=np.int64)
         self._cstore = np.zeros((0, 0, 2))
         self._all_rows = np.arange(self.n_fe_nodes, dtype=np.int64)
+        #: a large model's compliance columns are computed on the store's rows only, from the
+        #: factorization's triangular factors (:class:`_SparseInverse`); False: full solves
+        self.sparse_columns = True
+        self._inverse: _SparseInverse | bool | None = None
+        self._inverse_solver = None
         lo, hi = self.mesh.nodes.min(axis=0), self.mesh.nodes.max(axis=0)
         self.scale = float(np.hypot(*(hi - lo)))
         loc = self.locator
@@ -612,14 +827,15 @@ class NeedleSimulator:
         """Bytes held in cached tissue responses (per-node column stores)."""
         return int(self._store_du.nbytes + self._store_dv.nbytes + self._cstore.nbytes)
 
-    def _ensure_rows(self, nodes: np.ndarray) -> bool:
+    def _ensure_rows(self, nodes: np.ndarray, keep: np.ndarray | None = None) -> bool:
         """Add ``nodes`` (free ones) to the compiled run's row store of a large model.
 
         Each new node's static response columns come from one sparse solve (in batches); their
         values at every node of the store fill the new columns, and, by the symmetry of the
-        compliance (``C[2j+a, 2i+b] = C[2i+b, 2j+a]``), the new rows of the old columns. The
-        store starts afresh when it would exceed ``response_cache_bytes``; False when even
-        ``nodes`` alone do not fit.
+        compliance (``C[2j+a, 2i+b] = C[2i+b, 2j+a]``), the new rows of the old columns. When
+        the store would exceed ``response_cache_bytes`` every node but ``nodes`` and ``keep``
+        (the running insertion's) is evicted (:meth:`_keep_rows`, no solve); False when they
+        do not fit together.
         """
         nodes = np.unique(np.asarray(nodes, dtype=np.int64))
         new = nodes[(self._cslot[nodes] < 0) & ~self.fe_fixed[nodes]]
@@ -628,12 +844,15 @@ class NeedleSimulator:
         m0 = self._cnodes.size
         m1 = m0 + new.size
         if m1 * 2 * m1 * 2 * 8 > self.response_cache_bytes:
-            self._cslot[:] = -1
-            self._cnodes = np.zeros(0, dtype=np.int64)
-            new = nodes[~self.fe_fixed[nodes]]
-            m0, m1 = 0, new.size
+            kept = nodes if keep is None else np.concatenate([nodes, np.asarray(keep, np.int64)])
+            self._keep_rows(kept)
+            new = nodes[(self._cslot[nodes] < 0) & ~self.fe_fixed[nodes]]
+            m0 = self._cnodes.size
+            m1 = m0 + new.size
             if m1 * 2 * m1 * 2 * 8 > self.response_cache_bytes:
                 return False
+            if new.size == 0:
+                return True
         cap = self._cstore.shape[0]
         if m1 > cap:
             cap = max(m1, 2 * cap, 64)
@@ -647,14 +866,20 @@ class NeedleSimulator:
         dofs[0::2] = 2 * self._cnodes
         dofs[1::2] = 2 * self._cnodes + 1
         n2 = self.n_dofs
-        batch = 8
+        inverse = self._sparse_inverse()
+        batch = 8 if inverse is None else 64
         for b0 in range(0, new.size, batch):
             part = new[b0 : b0 + batch]
-            cols = np.zeros((n2, 2 * part.size))
             k = np.arange(part.size)
-            cols[2 * part, 2 * k] = 1.0
-            cols[2 * part + 1, 2 * k + 1] = 1.0
-            du = np.asarray(self.model.solve_static(cols))[dofs]  # (2 m1, 2 b)
+            if inverse is not None:
+                src = np.empty(2 * part.size, dtype=np.int64)
+                src[0::2], src[1::2] = 2 * part, 2 * part + 1
+                du = inverse.entries(src, dofs)  # (2 m1, 2 b)
+            else:
+                cols = np.zeros((n2, 2 * part.size))
+                cols[2 * part, 2 * k] = 1.0
+                cols[2 * part + 1, 2 * k + 1] = 1.0
+                du = np.asarray(self.model.solve_static(cols))[dofs]  # (2 m1, 2 b)
             self._cstore[m0 + b0 + k, : 2 * m1] = du.reshape(2 * m1, part.size, 2).transpose(
                 1, 0, 2)
         nn = m1 - m0
@@ -662,6 +887,36 @@ class NeedleSimulator:
             x = self._cstore[m0:m1, : 2 * m0].reshape(nn, m0, 2, 2)
             self._cstore[:m0, 2 * m0 : 2 * m1] = x.transpose(1, 0, 3, 2).reshape(m0, 2 * nn, 2)
         return True
+
+    def _sparse_inverse(self) -> _SparseInverse | None:
+        """The model's :class:`_SparseInverse` (built once per factorization), or None."""
+        if not self.sparse_columns:
+            return None
+        solver = self.model._static_solver()
+        if self._inverse is None or self._inverse is False or self._inverse.solver is not solver:
+            if self._inverse is False and self._inverse_solver is solver:
+                return None
+            self._inverse = _SparseInverse.of(self.model) or False
+            self._inverse_solver = solver
+        return self._inverse or None
+
+    def _keep_rows(self, nodes: np.ndarray) -> None:
+        """Evict from the row store every node not in ``nodes``, compacting it in place.
+
+        The kept nodes' columns restricted to the kept rows are moved down (slot order kept),
+        so no column is solved again.
+        """
+        nodes = np.unique(np.asarray(nodes, dtype=np.int64))
+        slots = np.sort(self._cslot[nodes][self._cslot[nodes] >= 0])
+        dofs = np.empty(2 * slots.size, dtype=np.int64)
+        dofs[0::2] = 2 * slots
+        dofs[1::2] = 2 * slots + 1
+        for i, k in enumerate(slots):  # k >= i: row k is read before any write reaches it
+            self._cstore[i, : dofs.size] = self._cstore[k, dofs]
+        kept = self._cnodes[slots]
+        self._cslot[:] = -1
+        self._cslot[kept] = np.arange(kept.size)
+        self._cnodes = kept
 
     def dense_compliance(self) -> np.ndarray | None:
         """Per-node static responses ``G[i, :, a]`` (n, 2n, 2) [m/N] of every node, or None.
@@ -685,24 +940,25 @@ class NeedleSimulator:
             self._dense = True
         return self._store_du
 
-    def corridor_nodes(self, points: np.ndarray, radius: float) -> np.ndarray:
+    def corridor_nodes(self, points: np.ndarray, radius: float | np.ndarray) -> np.ndarray:
         """Free nodes of the elements within ``radius`` [m] of any of ``points`` (k, 2) [m].
 
-        The disks are sampled on a 9 x 9 grid (and the nodes within ``radius`` added), so an
-        element a needle force or a deformation gradient there reads is included.
+        ``radius`` is one value or one per point (k,). The disks are sampled on a 9 x 9 grid
+        (and the nodes within ``radius`` added), so an element a needle force or a deformation
+        gradient there reads is included.
         """
         pts = np.atleast_2d(np.asarray(points, dtype=float))
-        radius = max(float(radius), 0.0)
+        radii = np.maximum(np.broadcast_to(np.asarray(radius, dtype=float), pts.shape[:1]), 0.0)
         g = np.linspace(-1.0, 1.0, 9)
         gy, gz = np.meshgrid(g, g)
         inside = gy * gy + gz * gz <= 1.0
-        offsets = radius * np.column_stack([gy[inside], gz[inside]])
-        cloud = (pts[:, None, :] + offsets[None, :, :]).reshape(-1, 2)
+        unit = np.column_stack([gy[inside], gz[inside]])
+        cloud = (pts[:, None, :] + radii[:, None, None] * unit[None, :, :]).reshape(-1, 2)
         elem, _ = self.locator.locate(cloud)
         nodes = self.fe_elements[np.unique(elem[elem >= 0])].reshape(-1)
         if self._node_tree is None:
             self._node_tree = scipy.spatial.cKDTree(self.fe_nodes)
-        hits = self._node_tree.query_ball_point(pts, r=radius)
+        hits = self._node_tree.query_ball_point(pts, r=radii)
         near = [np.asarray(h, dtype=np.int64) for h in hits]
         nodes = np.unique(np.concatenate([nodes.astype(np.int64), *near]))
         return nodes[~self.fe_fixed[nodes]]
@@ -714,22 +970,67 @@ class NeedleSimulator:
         Each cut turns the channel by the deflection angle toward the bevel (``sign`` +1
         left, -1 right, flipped at each of ``flip_depths`` [m] when ``start`` is at insertion
         depth ``s_start`` [m]) and adds one cut step, for ``length`` [m]: where a needle in
-        undeformed tissue would go (used to pick the columns a large model computes before a
-        compiled run).
+        undeformed tissue would go (:meth:`needle_arc` with the rigid curvature).
+        """
+        return self.needle_arc(theta, sign, start, length, flip_depths, s_start)
+
+    def needle_arc(self, theta: float, sign: int, start: np.ndarray, length: float,
+                   flip_depths: Sequence[float] = (), s_start: float = 0.0,
+                   curvature: float | None = None) -> np.ndarray:
+        """A channel (k, 2) [m] of constant ``curvature`` [1/m] toward the bevel, by cut steps.
+
+        As :meth:`rigid_arc` (the default ``curvature`` is the rigid-tissue one, the
+        deflection angle per cut step); used to predict where a compiled run's needle goes
+        from the curvature its path showed so far (:func:`observed_curvature`).
         """
         needle = self.needle
+        turn = (needle.deflection_angle if curvature is None
+                else float(curvature) * needle.cut_step)
         n_cuts = max(int(math.ceil(length / needle.cut_step)), 0)
         if len(flip_depths):
             starts = s_start + needle.cut_step * np.arange(n_cuts)
             flips = np.searchsorted(np.asarray(flip_depths, dtype=float), starts, side="right")
             turns = np.cumsum(np.where(flips % 2 == 0, sign, -sign))
-            angles = needle.deflection_angle * turns
+            angles = turn * turns
         else:
-            angles = sign * needle.deflection_angle * np.arange(1, n_cuts + 1)
+            angles = sign * turn * np.arange(1, n_cuts + 1)
         q = direction(theta)
         c, s = np.cos(angles), np.sin(angles)
         steps = needle.cut_step * np.column_stack([q[0] * c + q[1] * s, q[1] * c - q[0] * s])
         return np.vstack([start[None, :], start + np.cumsum(steps, axis=0)])
+
+    def _ahead_corridor(self, path: np.ndarray, s: np.ndarray, sign: int,
+                        flip_depths: np.ndarray, depth: float, reach: float,
+                        fallback: float) -> np.ndarray:
+        """Nodes of the corridor a failed compiled pass needs next (see ``run_compiled``).
+
+        The end of the path the pass took (``curvature_window`` of it) and the channel
+        predicted from its tip to ``depth`` [m] with the curvature that end showed
+        (:func:`observed_curvature`, else ``fallback`` [1/m]), within ``reach`` [m] widened
+        by ``corridor_widening`` per metre ahead (up to ``corridor_max_widening``). Without
+        ``follow_curvature``: the rigid-tissue arc from the tip within ``reach``.
+        """
+        if not self.follow_curvature:
+            kappa = self.needle.deflection_angle / self.needle.cut_step
+        else:
+            kappa = observed_curvature(path, s, sign, flip_depths, self.curvature_window)
+            if kappa is None:
+                kappa = fallback
+        if len(path) > 1:
+            dy, dz = path[-1] - path[-2]
+        else:
+            dy, dz = 0.0, 1.0
+        ahead = self.needle_arc(math.atan2(dy, dz), sign, path[-1],
+                                max(depth - float(s[-1]), 0.0), flip_depths, float(s[-1]),
+                                kappa)
+        if not self.follow_curvature:
+            return self.corridor_nodes(ahead, reach)
+        dist = self.needle.cut_step * np.arange(len(ahead))
+        radii = reach + np.minimum(self.corridor_widening * dist, self.corridor_max_widening)
+        arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(path, axis=0).T))])
+        behind = path[arc >= arc[-1] - self.curvature_window]
+        return np.concatenate([self.corridor_nodes(behind, reach),
+                               self.corridor_nodes(ahead, radii)])
 
     # -- pieces -------------------------------------------------------------------------------
     def _check_cut_segment(self, a: np.ndarray, b: np.ndarray):
@@ -936,10 +1237,15 @@ class _InsertionRun:
 
         The kernel reads the tissue's compliance from the simulator's column store: every
         node's for a small model (:meth:`NeedleSimulator.dense_compliance`), else the nodes
-        within ``contact_radius + corridor_margin`` of the plan's rigid-tissue arc, plus the
-        ``fetch_radius`` neighbourhood of any node the run reaches outside it (the run is
-        repeated then). None when the columns one run needs exceed the store's memory cap
-        (the caller runs the interpreted loop instead).
+        within ``reach = contact_radius + corridor_margin`` of the plan's channel predicted
+        with the curvature the simulator's last run showed (``curvature_ratio`` times the
+        rigid-tissue one; the rigid arc before any run). When the run reaches a node outside
+        the store, the ``fetch_radius`` neighbourhood of that node, the end of the path the
+        pass took and the channel predicted from its tip with the curvature that end showed
+        (widened ahead, :meth:`NeedleSimulator._ahead_corridor`) are added and the run is
+        repeated: the kernel is exact given the columns, so the result does not depend on the
+        passes. None when the columns one run needs exceed the store's memory cap or after
+        ``MAX_COMPILED_PASSES`` passes (the caller runs the interpreted loop instead).
         """
         early = self.enter(create_nodes=False)
         if early is not None:
@@ -948,14 +1254,26 @@ class _InsertionRun:
         entry = np.asarray(self.path[self.entry_index], dtype=float)
         dense = sim.dense_compliance() is not None
         reach = float(self.needle.contact_radius) + sim.corridor_margin
+        rigid_kappa = self.theta_d / float(self.needle.cut_step)  # [1/m]
+        depth = float(self.plan.depth)
         if not dense:
-            arc = sim.rigid_arc(self.plan.theta, self.sign, entry, self.plan.depth - self.s_entry,
-                                self.flips, self.s_entry)
-            if not sim._ensure_rows(sim.corridor_nodes(arc, reach)):
+            ratio = sim.curvature_ratio if sim.follow_curvature else 1.0
+            arc = sim.needle_arc(self.plan.theta, self.sign, entry, depth - self.s_entry,
+                                 self.flips, self.s_entry, ratio * rigid_kappa)
+            first = sim.corridor_nodes(arc, reach)
+            if (sim.follow_curvature and not sim.curvature_seen
+                    and first.size > sim.scout_min_nodes
+                    and depth - self.s_entry > 2.0 * sim.scout_length):
+                # no curvature seen yet: scout the first stretch on the rigid arc's corridor
+                depth = self.s_entry + sim.scout_length
+                first = sim.corridor_nodes(arc[: int(sim.scout_length / self.needle.cut_step)
+                                               + 2], reach)
+            wanted = [first]  # every node this run asked for (kept if the store is full)
+            if not sim._ensure_rows(first):
                 return None
         params = self.kernel_params()
         start = KernelStart(p0=self.p0, q0=self.q0, entry=entry, entry_in=self.entry_in,
-                            s_entry=float(self.s_entry), depth=float(self.plan.depth),
+                            s_entry=float(self.s_entry), depth=depth,
                             flip_depths=np.ascontiguousarray(self.flips))
         sim.last_passes = 0
         while True:
@@ -966,25 +1284,30 @@ class _InsertionRun:
             else:
                 out = run_quasi_static(sim.kernel_mesh, params, start, sim._cstore, sim._cslot,
                                        2 * sim._cnodes.size)
-            if out.status != NEED_COLUMNS:
+            scouting = start.depth < self.plan.depth
+            if out.status != NEED_COLUMNS and not scouting:
                 break
             if dense or sim.last_passes > MAX_COMPILED_PASSES:
                 return None
-            # the needle left the corridor: the missing node's neighbourhood and the rest of
-            # the rigid-tissue arc from where the tip is now
-            tip = out.path[-1]
-            if len(out.path) > 1:
-                dy, dz = out.path[-1] - out.path[-2]
-            else:
-                dy, dz = self.q0
-            ahead = sim.rigid_arc(math.atan2(dy, dz), self.sign, tip,
-                                  max(self.plan.depth - float(out.s[-1]), 0.0),
-                                  self.flips, float(out.s[-1]))
-            need = np.concatenate([sim.corridor_nodes(sim.fe_nodes[out.missing],
-                                                      sim.fetch_radius),
-                                   sim.corridor_nodes(ahead, reach), out.missing])
-            if not sim._ensure_rows(need):
+            # the needle left the corridor (or the scout ended): the missing node's
+            # neighbourhood, the end of the path this pass took and the channel ahead with the
+            # curvature it showed; the next pass runs the whole plan (only a whole run's
+            # result is returned)
+            need = [sim._ahead_corridor(out.path, out.s, self.sign, self.flips,
+                                        float(self.plan.depth), reach,
+                                        sim.curvature_ratio * rigid_kappa)]
+            if out.status == NEED_COLUMNS:
+                need += [sim.corridor_nodes(sim.fe_nodes[out.missing], sim.fetch_radius),
+                         out.missing]
+            wanted += need
+            if not sim._ensure_rows(np.concatenate(need), keep=np.concatenate(wanted)):
                 return None
+            start = start._replace(depth=float(self.plan.depth))
+        if not dense and rigid_kappa > 0:
+            kappa = observed_curvature(out.path, out.s, self.sign, self.flips, math.inf)
+            if kappa is not None and math.isfinite(kappa):
+                sim.curvature_ratio = min(max(kappa / rigid_kappa, -2.0), 2.0)
+                sim.curvature_seen = True
         u = out.u
         umax = float(out.umax)
         if not dense:
