@@ -42,6 +42,7 @@ LAYERS: dict[str, int] = {
     "needle_planner.core.locate": 1,
     "needle_planner.core.elements": 1,  # element shape functions and quadrature, numpy only
     "needle_planner.core.fem": 1,
+    "needle_planner.core.sparse_inverse": 1,  # K^-1 entries from fem's factorization, numba
     "needle_planner.core.integrators": 1,
     # needle model
     "needle_planner.core.cutting": 2,

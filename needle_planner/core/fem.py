@@ -573,7 +573,12 @@ class _FreeDofModel:
         """Elastic nodal force ``K u`` (2N,) [N] of a full displacement (fixed DOFs included)."""
         return self.K @ np.asarray(u, dtype=np.float64)
 
-    def _static_solver(self) -> _FactorizedSolver:
+    def static_solver(self) -> _FactorizedSolver:
+        """The factorization of ``K_ff`` the static solves use (built once, then cached).
+
+        Its ``lu`` is SuperLU's symmetric-mode factorization (:func:`spd_splu`); after a
+        low-rank update its ``capacitance`` is set (:meth:`_FactorizedSolver.updated`).
+        """
         solver = self._cache.get("static")
         if solver is None:
             solver = _FactorizedSolver(self.K_ff)
@@ -734,7 +739,7 @@ class TissueModel(_FreeDofModel):
         f = np.asarray(force, dtype=np.float64)
         if f.shape[0] != self.n_dofs or not np.all(np.isfinite(f)):
             raise NeedlePlannerError("force", f.shape, f"need finite ({self.n_dofs}, ...) force")
-        return self.expand(self._static_solver().solve(f[self.free_dofs]))
+        return self.expand(self.static_solver().solve(f[self.free_dofs]))
 
     # ------------------------------------------------------------------ local changes
     def moved_node(self, node: int, new_position) -> TissueModel:
@@ -1042,7 +1047,7 @@ class P2TissueModel(_FreeDofModel):
         f = np.asarray(force, dtype=np.float64)
         if f.shape[0] != self.n_dofs or not np.all(np.isfinite(f)):
             raise NeedlePlannerError("force", f.shape, f"need finite ({self.n_dofs}, ...) force")
-        return self.expand(self._static_solver().solve(f[self.free_dofs]))
+        return self.expand(self.static_solver().solve(f[self.free_dofs]))
 
 
 def tissue_model(mesh: TissueMesh, element: str = "cst", plane: Plane = "strain",

@@ -64,7 +64,6 @@ import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
-import numba
 import numpy as np
 import scipy.spatial
 
@@ -104,6 +103,7 @@ from needle_planner.core.paths import (
     InsertionResult,
     InsertionStatus,
 )
+from needle_planner.core.sparse_inverse import SparseInverse
 
 logger = logging.getLogger(__name__)
 
@@ -149,149 +149,41 @@ def _gather(idx: np.ndarray, w: np.ndarray, field2n: np.ndarray) -> np.ndarray:
     return out
 
 
-@numba.njit(cache=True)
-def _elimination_tree(indptr, indices, n):
-    """Parent of each column of a lower-triangular CSC factor (-1: a root)."""
-    parent = np.full(n, -1, dtype=np.int64)
-    for k in range(n):
-        best = n
-        for p in range(indptr[k], indptr[k + 1]):
-            i = indices[p]
-            if k < i < best:
-                best = i
-        if best < n:
-            parent[k] = best
-    return parent
+#: checked states solved together by :func:`checked_fields` (right-hand sides per solve)
+CHECK_BLOCK = 16
 
 
-@numba.njit(cache=True)
-def _mark_ancestors(parent, targets, mark):
-    """Mark ``targets`` and their ancestors in the elimination tree (stops at marked ones)."""
-    for t in targets:
-        k = t
-        while k >= 0 and not mark[k]:
-            mark[k] = True
-            k = parent[k]
+def checked_fields(model, mesh, rows: np.ndarray, out) -> tuple[np.ndarray, float] | None:
+    """The compiled run's checked states solved and checked on every node.
 
-
-@numba.njit(cache=True)
-def _inverse_entries(indptr, indices, data, d, sources, ancestors, targets, n):
-    """``X[t, c] = (L^-T D^-1 L^-1)[targets[t], sources[c]]`` (index -1: zero row/column).
-
-    ``L`` (CSC, unit lower triangle, the diagonal skipped) and ``d`` from ``A = L D L^T``: a
-    forward solve from the sources' unit vectors (only the rows they reach are visited) and a
-    backward solve on ``ancestors`` (descending), the targets' ancestors in the elimination
-    tree, which are all the backward solve needs for the targets' values. The sources go in
-    blocks of 16 so that each column of ``L`` is read once per block.
+    ``out`` (:class:`~.insertion_fast.KernelResult`) holds the nodal needle forces of every
+    state the kernel checked (every ``check_every`` frames, the last one and a stop); each
+    field ``K^-1 F`` is solved (:data:`CHECK_BLOCK` at a time) and checked whole with
+    :func:`~.insertion_fast.check_field`, the interpreted loop's checks. Returns
+    ``(u, umax)``: the last state's field (2N,) [m] and the largest nodal displacement of
+    all checked states [m]; None when a check fails (the interpreted loop then stops there).
     """
-    nb = 16
-    out = np.zeros((targets.shape[0], sources.shape[0]))
-    y = np.zeros((n, nb))
-    x = np.zeros((n, nb))
-    acc = np.zeros(nb)
-    for c0 in range(0, sources.shape[0], nb):
-        c1 = min(c0 + nb, sources.shape[0])
-        y[:, :] = 0.0
-        first = n
+    ptr = np.asarray(out.check_ptr)
+    n = int(model.n_dofs)
+    umax, u = 0.0, None
+    for c0 in range(0, ptr.size - 1, CHECK_BLOCK):
+        c1 = min(c0 + CHECK_BLOCK, ptr.size - 1)
+        forces = np.zeros((n, c1 - c0))
         for c in range(c0, c1):
-            if sources[c] >= 0:
-                y[sources[c], c - c0] = 1.0
-                first = min(first, sources[c])
-        for j in range(first, n):
-            nonzero = False
-            for b in range(c1 - c0):
-                if y[j, b] != 0.0:
-                    nonzero = True
-                    break
-            if not nonzero:
-                continue
-            for p in range(indptr[j], indptr[j + 1]):
-                i = indices[p]
-                if i > j:
-                    v = data[p]
-                    for b in range(c1 - c0):
-                        y[i, b] -= v * y[j, b]
-        for q in range(ancestors.shape[0]):
-            k = ancestors[q]
-            for b in range(c1 - c0):
-                acc[b] = y[k, b] / d[k]
-            for p in range(indptr[k], indptr[k + 1]):
-                i = indices[p]
-                if i > k:
-                    v = data[p]
-                    for b in range(c1 - c0):
-                        acc[b] -= v * x[i, b]
-            for b in range(c1 - c0):
-                x[k, b] = acc[b]
-        for t in range(targets.shape[0]):
-            if targets[t] >= 0:
-                for c in range(c0, c1):
-                    out[t, c] = x[targets[t], c - c0]
-    return out
-
-
-class _SparseInverse:
-    """Entries of ``K_ff^-1`` on chosen DOFs from the model's factorization, without full solves.
-
-    The static factorization is SuperLU's in symmetric mode (:func:`.fem.spd_splu`: one
-    permutation ``P`` for rows and columns, diagonal pivots), so ``P^T K_ff P = L D L^T`` with
-    ``U = D L^T``, and ``K^-1[r, s] = (L^-T D^-1 L^-1)[p_r, p_s]``: a forward solve from the
-    source and a backward solve restricted to the targets' ancestors in the elimination tree
-    (:func:`_inverse_entries`). On the default scene at ``reference`` one column costs about
-    1/5 of a full solve (0.35 ms against 1.7 ms). It holds a copy of ``L``. :meth:`of`
-    returns None when the factorization is not of that form (a low-rank-updated solver,
-    differing permutations, or a check column off by > 1e-9).
-    """
-
-    def __init__(self, model, solver) -> None:
-        lu = solver.lu
-        low = lu.L.tocsc()
-        self.solver = solver
-        self.indptr, self.indices, self.data = low.indptr, low.indices, low.data
-        self.d = np.ascontiguousarray(lu.U.diagonal())
-        self.n = int(low.shape[0])
-        self.perm = np.asarray(lu.perm_c, dtype=np.int64)
-        red = np.full(model.n_dofs, -1, dtype=np.int64)
-        red[model.free_dofs] = np.arange(len(model.free_dofs))
-        self.reduced = red  # full DOF -> row of K_ff (-1: fixed)
-        self.parent = _elimination_tree(self.indptr, self.indices, self.n)
-        self.mark = np.zeros(self.n, dtype=np.bool_)
-        self.ancestors = np.zeros(0, dtype=np.int64)
-
-    @classmethod
-    def of(cls, model) -> "_SparseInverse | None":
-        """The sparse inverse of ``model``'s static factorization, or None (see the class)."""
-        solver = model._static_solver()
-        lu = getattr(solver, "lu", None)
-        if (lu is None or getattr(solver, "capacitance", None) is not None
-                or not np.array_equal(lu.perm_r, lu.perm_c)):
-            return None
-        out = cls(model, solver)
-        free = np.asarray(model.free_dofs)
-        probe = free[[0, len(free) // 2, len(free) - 1]]
-        rhs = np.zeros((model.n_dofs, probe.size))
-        rhs[probe, np.arange(probe.size)] = 1.0
-        targets = free[:: max(1, len(free) // 64)]
-        direct = np.asarray(model.solve_static(rhs))[targets]
-        entries = out.entries(probe, targets)
-        out.mark[:] = False  # the check's ancestors are not the store's
-        out.ancestors = np.zeros(0, dtype=np.int64)
-        if not np.allclose(entries, direct, rtol=0.0, atol=1e-9 * np.abs(direct).max()):
-            return None
-        return out
-
-    def entries(self, sources: np.ndarray, targets: np.ndarray) -> np.ndarray:
-        """``K^-1`` (len(targets), len(sources)) [m/N] between full DOFs (fixed ones: zero)."""
-        src = self.reduced[np.asarray(sources, dtype=np.int64)]
-        tgt = self.reduced[np.asarray(targets, dtype=np.int64)]
-        src = np.where(src >= 0, self.perm[np.maximum(src, 0)], -1)
-        tgt = np.where(tgt >= 0, self.perm[np.maximum(tgt, 0)], -1)
-        fresh = tgt[tgt >= 0]
-        if np.any(~self.mark[fresh]):
-            _mark_ancestors(self.parent, fresh, self.mark)
-            self.ancestors = np.ascontiguousarray(np.flatnonzero(self.mark)[::-1])
-        return _inverse_entries(self.indptr, self.indices, self.data, self.d, src,
-                                self.ancestors, tgt, self.n)
+            nodes = out.check_nodes[ptr[c] : ptr[c + 1]]
+            f = out.check_forces[ptr[c] : ptr[c + 1]]
+            np.add.at(forces[:, c - c0], 2 * nodes, f[:, 0])
+            np.add.at(forces[:, c - c0], 2 * nodes + 1, f[:, 1])
+        fields = np.asarray(model.solve_static(forces))
+        for k in range(fields.shape[1]):
+            u = np.ascontiguousarray(fields[:, k])
+            why, frame_umax = check_field(mesh, u, rows)
+            if why:
+                return None
+            umax = max(umax, float(frame_umax))
+    if u is None:
+        u = np.asarray(model.solve_static(out.force))
+    return u, umax
 
 
 def observed_curvature(path: np.ndarray, s: np.ndarray, sign: float,
@@ -576,9 +468,9 @@ class NeedleSimulator:
         self._cstore = np.zeros((0, 0, 2))
         self._all_rows = np.arange(self.n_fe_nodes, dtype=np.int64)
         #: a large model's compliance columns are computed on the store's rows only, from the
-        #: factorization's triangular factors (:class:`_SparseInverse`); False: full solves
+        #: factorization's triangular factors (:class:`SparseInverse`); False: full solves
         self.sparse_columns = True
-        self._inverse: _SparseInverse | bool | None = None
+        self._inverse: SparseInverse | bool | None = None
         self._inverse_solver = None
         lo, hi = self.mesh.nodes.min(axis=0), self.mesh.nodes.max(axis=0)
         self.scale = float(np.hypot(*(hi - lo)))
@@ -888,15 +780,15 @@ class NeedleSimulator:
             self._cstore[:m0, 2 * m0 : 2 * m1] = x.transpose(1, 0, 3, 2).reshape(m0, 2 * nn, 2)
         return True
 
-    def _sparse_inverse(self) -> _SparseInverse | None:
-        """The model's :class:`_SparseInverse` (built once per factorization), or None."""
+    def _sparse_inverse(self) -> SparseInverse | None:
+        """The model's :class:`SparseInverse` (built once per factorization), or None."""
         if not self.sparse_columns:
             return None
-        solver = self.model._static_solver()
+        solver = self.model.static_solver()
         if self._inverse is None or self._inverse is False or self._inverse.solver is not solver:
             if self._inverse is False and self._inverse_solver is solver:
                 return None
-            self._inverse = _SparseInverse.of(self.model) or False
+            self._inverse = SparseInverse.of(self.model) or False
             self._inverse_solver = solver
         return self._inverse or None
 
@@ -1311,12 +1203,13 @@ class _InsertionRun:
         u = out.u
         umax = float(out.umax)
         if not dense:
-            # the whole field of the checked state, checked whole
-            u = np.asarray(sim.model.solve_static(out.force))
-            why, full_umax = check_field(sim.kernel_mesh, u, sim._all_rows)
-            if why:
+            # the kernel checked its states on the store's rows; every checked state is now
+            # checked whole, as the interpreted loop does (a failure there: that loop runs)
+            checked = checked_fields(sim.model, sim.kernel_mesh, sim._all_rows, out)
+            if checked is None:
                 return None
-            umax = max(umax, float(full_umax))
+            u, full_umax = checked
+            umax = max(umax, full_umax)
         self.path = self.path[: self.entry_index] + list(out.path)
         self.svals = self.svals[: self.entry_index] + list(out.s)
         self.n_channel = len(out.path)

@@ -132,6 +132,9 @@ class KernelResult(NamedTuple):
     missing: np.ndarray  # nodes whose response columns the store lacks (NEED_COLUMNS)
     force: np.ndarray  # (2N,) nodal needle forces of the checked state ``u`` [N]
     n_rows_used: int  # rows of the store the run read (2 per node)
+    check_ptr: np.ndarray  # (checks + 1,) check c's nodal forces: entries ptr[c]:ptr[c + 1]
+    check_nodes: np.ndarray  # (entries,) FE node of each entry
+    check_forces: np.ndarray  # (entries, 2) its y, z force [N] (repeated nodes add up)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -783,6 +786,11 @@ def run_quasi_static(mesh, params, start, store, store_slot, n_rows):  # noqa: C
     missing = np.zeros(0, dtype=np.int64)
     miss = np.full(1, -1, dtype=np.int64)
     force_good = np.zeros(n2_full)
+    # the nodal needle forces of every checked state (the caller checks them on every node)
+    chk_ptr = np.zeros(17, dtype=np.int64)
+    chk_nodes = np.zeros(64, dtype=np.int64)
+    chk_f = np.zeros((64, 2))
+    n_chk = 0
 
     # channel point 0: the entry
     e0, b0, b1, b2 = locate_point(entry_in[0], entry_in[1], mesh.loc)
@@ -802,13 +810,17 @@ def run_quasi_static(mesh, params, start, store, store_slot, n_rows):  # noqa: C
         return KernelResult(_LEFT, REASON_ENTRY_CANNOT_CARRY, ch_x[:n_ch].copy(),
                             ch_s[:n_ch].copy(), ch_nodes[:n_ch].copy(), ch_bary[:n_ch].copy(),
                             u_full, umax, h_tip[:0].copy(), h_stuck[:0].copy(),
-                            h_slip[:0].copy(), cuts, missing, force_good, n2)
+                            h_slip[:0].copy(), cuts, missing, force_good, n2,
+                            chk_ptr[: n_chk + 1].copy(),
+                            chk_nodes[: chk_ptr[n_chk]].copy(), chk_f[: chk_ptr[n_chk]].copy())
     missing = _missing_columns(tmp_idx, tmp_w, fixed, store_slot)
     if missing.shape[0]:
         return KernelResult(NEED_COLUMNS, 0, ch_x[:n_ch].copy(), ch_s[:n_ch].copy(),
                             ch_nodes[:n_ch].copy(), ch_bary[:n_ch].copy(), u_full, umax,
                             h_tip[:0].copy(), h_stuck[:0].copy(), h_slip[:0].copy(), cuts,
-                            missing, force_good, n2)
+                            missing, force_good, n2,
+                            chk_ptr[: n_chk + 1].copy(),
+                            chk_nodes[: chk_ptr[n_chk]].copy(), chk_f[: chk_ptr[n_chk]].copy())
     free_slots = np.arange(cap - 1, -1, -1)
     n_free = cap
     k = free_slots[n_free - 1]
@@ -941,7 +953,10 @@ def run_quasi_static(mesh, params, start, store, store_slot, n_rows):  # noqa: C
                                         ch_s[:n_ch].copy(), ch_nodes[:n_ch].copy(),
                                         ch_bary[:n_ch].copy(), u_full, umax, h_tip[:0].copy(),
                                         h_stuck[:0].copy(), h_slip[:0].copy(), cuts, missing,
-                                        force_good, n2)
+                                        force_good, n2,
+                                        chk_ptr[: n_chk + 1].copy(),
+                                        chk_nodes[: chk_ptr[n_chk]].copy(),
+                                        chk_f[: chk_ptr[n_chk]].copy())
             if n_ch == ch_x.shape[0]:
                 ch_x, ch_s, ch_arc, ch_nodes, ch_bary, ch_rows = _grow_channel(
                     ch_x, ch_s, ch_arc, ch_nodes, ch_bary, ch_rows)
@@ -1047,6 +1062,26 @@ def run_quasi_static(mesh, params, start, store, store_slot, n_rows):  # noqa: C
                 for i in range(n2):
                     u_new[i] += s_du[a_, i, 0] * Fy[r] + s_du[a_, i, 1] * Fz[r]
             why, frame_umax = check_field(mesh, u_new, store_slot)
+            if n_chk + 1 == chk_ptr.shape[0]:
+                chk_ptr = np.concatenate((chk_ptr, np.zeros(chk_ptr.shape[0], np.int64)))
+            e0_ = chk_ptr[n_chk]
+            need = e0_ + J * W
+            if need > chk_nodes.shape[0]:
+                grow = max(need, 2 * chk_nodes.shape[0])
+                more_n = np.zeros(grow, dtype=np.int64)
+                more_n[:e0_] = chk_nodes[:e0_]
+                more_f = np.zeros((grow, 2))
+                more_f[:e0_] = chk_f[:e0_]
+                chk_nodes, chk_f = more_n, more_f
+            for r in range(J):
+                a_ = act[r]
+                for pp in range(W):
+                    q = e0_ + r * W + pp
+                    chk_nodes[q] = s_idx[a_, pp]
+                    chk_f[q, 0] = s_w[a_, pp] * Fy[r]
+                    chk_f[q, 1] = s_w[a_, pp] * Fz[r]
+            n_chk += 1
+            chk_ptr[n_chk] = need
             if why:
                 status, reason = _DIVERGED, why
             if status == _DIVERGED:
@@ -1077,8 +1112,12 @@ def run_quasi_static(mesh, params, start, store, store_slot, n_rows):  # noqa: C
         return KernelResult(NEED_COLUMNS, 0, ch_x[:n_ch].copy(), ch_s[:n_ch].copy(),
                             ch_nodes[:n_ch].copy(), ch_bary[:n_ch].copy(), u_full, umax,
                             h_tip[:0].copy(), h_stuck[:0].copy(), h_slip[:0].copy(), cuts,
-                            missing, force_good, n2)
+                            missing, force_good, n2,
+                            chk_ptr[: n_chk + 1].copy(),
+                            chk_nodes[: chk_ptr[n_chk]].copy(), chk_f[: chk_ptr[n_chk]].copy())
     return KernelResult(status, reason, ch_x[:n_ch].copy(), ch_s[:n_ch].copy(),
                         ch_nodes[:n_ch].copy(), ch_bary[:n_ch].copy(), u_full, umax,
                         h_tip[:steps].copy(), h_stuck[:steps].copy(), h_slip[:steps].copy(),
-                        cuts, missing[:0].copy(), force_good, n2)
+                        cuts, missing[:0].copy(), force_good, n2,
+                        chk_ptr[: n_chk + 1].copy(),
+                        chk_nodes[: chk_ptr[n_chk]].copy(), chk_f[: chk_ptr[n_chk]].copy())

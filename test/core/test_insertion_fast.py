@@ -6,12 +6,8 @@ import numpy as np
 import pytest
 from insertion_scenes import make_scene, simulator
 
-from needle_planner.core.insertion import (
-    InsertionPlan,
-    InsertionStatus,
-    _SparseInverse,
-    observed_curvature,
-)
+from needle_planner.core.insertion import InsertionPlan, InsertionStatus, observed_curvature
+from needle_planner.core.sparse_inverse import SparseInverse
 
 BONE = [{"name": "bone", "polygon": [[-0.01, 0.03], [0.01, 0.03], [0.01, 0.04], [-0.01, 0.04]],
          "rigid": True}]
@@ -276,7 +272,7 @@ def test_compliance_columns_from_the_triangular_factors_equal_full_solves():
     """K^-1 entries by a forward and an ancestor-restricted backward solve, CST and P2."""
     for changes in ({}, {"mesh__element": "p2"}):
         sim = large(simulator(make_scene(**changes)))
-        inverse = _SparseInverse.of(sim.model)
+        inverse = SparseInverse.of(sim.model)
         assert inverse is not None
         free = np.asarray(sim.model.free_dofs)
         sources = free[[3, len(free) // 3, len(free) - 2]]

@@ -1,0 +1,161 @@
+"""Entries of a tissue model's inverse stiffness from its sparse factorization.
+
+The compliance columns a needle insertion needs (:class:`~.insertion.NeedleSimulator`'s column
+store) are entries of ``K_ff^-1`` between the DOFs the needle touches. A full solve per
+column costs a forward and a backward substitution over the whole factor; with SuperLU's
+symmetric-mode factorization (:func:`.fem.spd_splu`) ``P^T K_ff P = L D L^T``, so one entry
+needs only the forward solve from its source and the part of the backward solve on the
+target's ancestors in the elimination tree. :class:`SparseInverse` does that in numba for
+blocks of sources (about 1/5 of a full solve per column on the default scene at
+``reference``), checked against full solves when it is built.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+
+@numba.njit(cache=True)
+def _elimination_tree(indptr, indices, n):
+    """Parent of each column of a lower-triangular CSC factor (-1: a root)."""
+    parent = np.full(n, -1, dtype=np.int64)
+    for k in range(n):
+        best = n
+        for p in range(indptr[k], indptr[k + 1]):
+            i = indices[p]
+            if k < i < best:
+                best = i
+        if best < n:
+            parent[k] = best
+    return parent
+
+
+@numba.njit(cache=True)
+def _mark_ancestors(parent, targets, mark):
+    """Mark ``targets`` and their ancestors in the elimination tree (stops at marked ones)."""
+    for t in targets:
+        k = t
+        while k >= 0 and not mark[k]:
+            mark[k] = True
+            k = parent[k]
+
+
+@numba.njit(cache=True)
+def _inverse_entries(indptr, indices, data, d, sources, ancestors, targets, n):
+    """``X[t, c] = (L^-T D^-1 L^-1)[targets[t], sources[c]]`` (index -1: zero row/column).
+
+    ``L`` (CSC, unit lower triangle, the diagonal skipped) and ``d`` from ``A = L D L^T``: a
+    forward solve from the sources' unit vectors (only the rows they reach are visited) and a
+    backward solve on ``ancestors`` (descending), the targets' ancestors in the elimination
+    tree, which are all the backward solve needs for the targets' values. The sources go in
+    blocks of 16 so that each column of ``L`` is read once per block.
+    """
+    nb = 16
+    out = np.zeros((targets.shape[0], sources.shape[0]))
+    y = np.zeros((n, nb))
+    x = np.zeros((n, nb))
+    acc = np.zeros(nb)
+    for c0 in range(0, sources.shape[0], nb):
+        c1 = min(c0 + nb, sources.shape[0])
+        y[:, :] = 0.0
+        first = n
+        for c in range(c0, c1):
+            if sources[c] >= 0:
+                y[sources[c], c - c0] = 1.0
+                first = min(first, sources[c])
+        for j in range(first, n):
+            nonzero = False
+            for b in range(c1 - c0):
+                if y[j, b] != 0.0:
+                    nonzero = True
+                    break
+            if not nonzero:
+                continue
+            for p in range(indptr[j], indptr[j + 1]):
+                i = indices[p]
+                if i > j:
+                    v = data[p]
+                    for b in range(c1 - c0):
+                        y[i, b] -= v * y[j, b]
+        for q in range(ancestors.shape[0]):
+            k = ancestors[q]
+            for b in range(c1 - c0):
+                acc[b] = y[k, b] / d[k]
+            for p in range(indptr[k], indptr[k + 1]):
+                i = indices[p]
+                if i > k:
+                    v = data[p]
+                    for b in range(c1 - c0):
+                        acc[b] -= v * x[i, b]
+            for b in range(c1 - c0):
+                x[k, b] = acc[b]
+        for t in range(targets.shape[0]):
+            if targets[t] >= 0:
+                for c in range(c0, c1):
+                    out[t, c] = x[targets[t], c - c0]
+    return out
+
+
+class SparseInverse:
+    """Entries of ``K_ff^-1`` on chosen DOFs from the model's factorization, without full solves.
+
+    The static factorization is SuperLU's in symmetric mode (:func:`.fem.spd_splu`: one
+    permutation ``P`` for rows and columns, diagonal pivots), so ``P^T K_ff P = L D L^T`` with
+    ``U = D L^T``, and ``K^-1[r, s] = (L^-T D^-1 L^-1)[p_r, p_s]``: a forward solve from the
+    source and a backward solve restricted to the targets' ancestors in the elimination tree
+    (:func:`_inverse_entries`). On the default scene at ``reference`` one column costs about
+    1/5 of a full solve (0.35 ms against 1.7 ms). It holds a copy of ``L``. :meth:`of`
+    returns None when the factorization is not of that form (a low-rank-updated solver,
+    differing permutations, or a check column off by > 1e-9).
+    """
+
+    def __init__(self, model, solver) -> None:
+        lu = solver.lu
+        low = lu.L.tocsc()
+        self.solver = solver
+        self.indptr, self.indices, self.data = low.indptr, low.indices, low.data
+        self.d = np.ascontiguousarray(lu.U.diagonal())
+        self.n = int(low.shape[0])
+        self.perm = np.asarray(lu.perm_c, dtype=np.int64)
+        red = np.full(model.n_dofs, -1, dtype=np.int64)
+        red[model.free_dofs] = np.arange(len(model.free_dofs))
+        self.reduced = red  # full DOF -> row of K_ff (-1: fixed)
+        self.parent = _elimination_tree(self.indptr, self.indices, self.n)
+        self.mark = np.zeros(self.n, dtype=np.bool_)
+        self.ancestors = np.zeros(0, dtype=np.int64)
+
+    @classmethod
+    def of(cls, model) -> "SparseInverse | None":
+        """The sparse inverse of ``model``'s static factorization, or None (see the class)."""
+        solver = model.static_solver()
+        lu = getattr(solver, "lu", None)
+        if (lu is None or getattr(solver, "capacitance", None) is not None
+                or not np.array_equal(lu.perm_r, lu.perm_c)):
+            return None
+        out = cls(model, solver)
+        free = np.asarray(model.free_dofs)
+        probe = free[[0, len(free) // 2, len(free) - 1]]
+        rhs = np.zeros((model.n_dofs, probe.size))
+        rhs[probe, np.arange(probe.size)] = 1.0
+        targets = free[:: max(1, len(free) // 64)]
+        direct = np.asarray(model.solve_static(rhs))[targets]
+        entries = out.entries(probe, targets)
+        out.mark[:] = False  # the check's ancestors are not the store's
+        out.ancestors = np.zeros(0, dtype=np.int64)
+        if not np.allclose(entries, direct, rtol=0.0, atol=1e-9 * np.abs(direct).max()):
+            return None
+        return out
+
+    def entries(self, sources: np.ndarray, targets: np.ndarray) -> np.ndarray:
+        """``K^-1`` (len(targets), len(sources)) [m/N] between full DOFs (fixed ones: zero)."""
+        src = self.reduced[np.asarray(sources, dtype=np.int64)]
+        tgt = self.reduced[np.asarray(targets, dtype=np.int64)]
+        src = np.where(src >= 0, self.perm[np.maximum(src, 0)], -1)
+        tgt = np.where(tgt >= 0, self.perm[np.maximum(tgt, 0)], -1)
+        fresh = tgt[tgt >= 0]
+        if np.any(~self.mark[fresh]):
+            _mark_ancestors(self.parent, fresh, self.mark)
+            self.ancestors = np.ascontiguousarray(np.flatnonzero(self.mark)[::-1])
+        return _inverse_entries(self.indptr, self.indices, self.data, self.d, src,
+                                self.ancestors, tgt, self.n)
