@@ -33,6 +33,11 @@ orders ``p = log2(e1 / e2)`` of successive changes.
 steps; element size in the zone (mean edge, against the contact radius ``a``), nodes, wall time,
 tips and changes as above.
 
+``--study terms``: the change c -> c/2 -> c/4 split into vector terms: the rigid-tissue
+chain of arcs (kinematic model), the mean tip load (runs with 8 frames per cut) times the
+measured d tip / d cut_force, and the mean shaft-node spacing (the shipped rule replayed on
+the channel) times d tip / d shaft_node_spacing (both sensitivities at c/4, +-5 %).
+
 Distances are printed in mm. The machine is shared: times are wall-clock and indicative (the
 first simulation of a process compiles the numba kernels).
 """
