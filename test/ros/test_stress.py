@@ -357,6 +357,15 @@ def test_sequential_requests_memory_levels_off(stress_node, clients, one_simulat
     rng = np.random.default_rng(9)
     kinds = request_mix(SEQUENTIAL, rng)
     tally = Tally()
+    # the first request whose verification reaches a tissue level builds that level's model,
+    # factorization and sparse inverse once (bounded, per level); with the 0.3 s budget of the
+    # mix that may happen at any request, so one balanced request with time to climb the
+    # ladder builds them before the baseline (a one-time 45 MiB step at request 48-54 failed
+    # the second-half bound once in make test, flat afterwards)
+    req, _ = make_request("valid_balanced", np.random.default_rng(10))
+    req.max_planning_time = 60.0
+    resp, _ = call_and_wait(clients[1], req, RESPONSE_TIMEOUT)
+    assert resp is not None and resp.error_code in VALID_CODES
     rss = [(0, rss_kib(stress_node.proc.pid))]
     for i, kind in enumerate(kinds, 1):
         req, expected = make_request(kind, rng)
