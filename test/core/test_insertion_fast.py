@@ -125,6 +125,13 @@ def test_compliance_store_is_symmetric_and_matches_direct_solves():
     # symmetry of the compliance: u_b(j) per f_a(i) == u_a(i) per f_b(j)
     np.testing.assert_allclose(G, G.transpose(1, 0, 3, 2), rtol=1e-10,
                                atol=1e-12 * np.abs(G).max())
+    assert_store_holds_the_inverse(sim)
+
+
+def assert_store_holds_the_inverse(sim) -> None:
+    """Three stored nodes' rows equal direct solves of ``K^-1`` (first, middle, last)."""
+    nodes = sim._cnodes
+    m = nodes.size
     pick = nodes[[0, m // 2, m - 1]]
     cols = np.zeros((sim.mesh.n_dofs, 2 * pick.size))
     for k, node in enumerate(pick):
@@ -254,18 +261,7 @@ def test_a_full_store_evicts_other_plans_columns_and_keeps_the_runs():
     np.testing.assert_allclose(out.path, ref.path, rtol=0, atol=1e-12)
     np.testing.assert_allclose(out.displacement, ref.displacement, rtol=0,
                                atol=1e-9 * float(np.abs(ref.displacement).max()))
-    # the compacted store still holds K^-1 on its rows
-    nodes = sim._cnodes
-    pick = nodes[[0, nodes.size // 2, nodes.size - 1]]
-    cols = np.zeros((sim.mesh.n_dofs, 2 * pick.size))
-    for k, node in enumerate(pick):
-        cols[2 * node, 2 * k] = cols[2 * node + 1, 2 * k + 1] = 1.0
-    direct = sim.model.solve_static(cols)
-    dofs = np.stack([2 * nodes, 2 * nodes + 1], axis=1).reshape(-1)
-    for k, node in enumerate(pick):
-        np.testing.assert_allclose(sim._cstore[sim._cslot[node], : 2 * nodes.size],
-                                   direct[dofs, 2 * k : 2 * k + 2], rtol=1e-10,
-                                   atol=1e-12 * np.abs(direct).max())
+    assert_store_holds_the_inverse(sim)  # the compacted store still holds K^-1 on its rows
 
 
 def test_compliance_columns_from_the_triangular_factors_equal_full_solves():
