@@ -1033,6 +1033,8 @@ def plot_front(report: TradeoffReport, path, tolerance: float | None = None) -> 
                         textcoords="offset points", xytext=(4, 4), color="tab:red")
         ax.set_xscale("log")
         ax.set_yscale("log")
+        # a short log range labels its minor ticks too, which overlap on the time axis
+        ax.tick_params(axis="x", which="minor", labelbottom=False)
         ax.set_xlabel(xlabel)
         ax.set_ylabel(ylabel)
         ax.grid(True, which="both", alpha=0.3)
