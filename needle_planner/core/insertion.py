@@ -716,8 +716,14 @@ class NeedleSimulator:
         return display_mesh(self.mesh, self.model.quadratic if self.element == "p2" else None)
 
     def response_store_bytes(self) -> int:
-        """Bytes held in cached tissue responses (per-node column stores)."""
-        return int(self._store_du.nbytes + self._store_dv.nbytes + self._cstore.nbytes)
+        """Bytes held in cached tissue responses (column stores and the sparse inverse's factor).
+
+        The column stores are capped by ``response_cache_bytes``; the sparse inverse's copy
+        of the factor ``L`` (:class:`~.sparse_inverse.SparseInverse`) is held besides them.
+        """
+        inverse = self._inverse.nbytes() if isinstance(self._inverse, SparseInverse) else 0
+        return int(self._store_du.nbytes + self._store_dv.nbytes + self._cstore.nbytes
+                   + inverse)
 
     def _ensure_rows(self, nodes: np.ndarray, keep: np.ndarray | None = None) -> bool:
         """Add ``nodes`` (free ones) to the compiled run's row store of a large model.

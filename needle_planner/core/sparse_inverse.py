@@ -147,6 +147,12 @@ class SparseInverse:
             return None
         return out
 
+    def nbytes(self) -> int:
+        """Bytes of the arrays it holds (the copy of ``L`` above all)."""
+        arrays = (self.indptr, self.indices, self.data, self.d, self.perm, self.reduced,
+                  self.parent, self.mark, self.ancestors)
+        return int(sum(a.nbytes for a in arrays))
+
     def entries(self, sources: np.ndarray, targets: np.ndarray) -> np.ndarray:
         """``K^-1`` (len(targets), len(sources)) [m/N] between full DOFs (fixed ones: zero)."""
         src = self.reduced[np.asarray(sources, dtype=np.int64)]

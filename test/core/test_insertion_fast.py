@@ -287,6 +287,10 @@ def test_compliance_columns_from_the_triangular_factors_equal_full_solves():
         full.sparse_columns = False
         ref = full.simulate(plan)
         assert sim._inverse and full._inverse is None
+        # the factor's copy counts in the simulator's cached bytes
+        assert sim._inverse.nbytes() >= sim._inverse.data.nbytes > 0
+        assert sim.response_store_bytes() - full.response_store_bytes() == pytest.approx(
+            sim._inverse.nbytes() + sim._cstore.nbytes - full._cstore.nbytes)
         np.testing.assert_allclose(fast.path, ref.path, rtol=0, atol=1e-12)
         np.testing.assert_allclose(fast.displacement, ref.displacement, rtol=0,
                                    atol=1e-9 * float(np.abs(ref.displacement).max()))
