@@ -150,17 +150,17 @@ def _placed(ctx: PlanningContext, ladder: Any, level: str, plan: InsertionPlan
     return replace(plan, depth=float(min(depth_between_cuts(s, k), d_max)))
 
 
-def _at_level(ctx: PlanningContext, ladder: Any, level: str, plan: InsertionPlan
-              ) -> BevelSummary:
+def _at_level(ctx: PlanningContext, ladder: Any, level: str, plan: InsertionPlan,
+              run_s: float) -> BevelSummary:
     """``plan`` simulated at a tissue level and judged with that level's estimate.
 
     The depth is first re-placed on the level's own cut events (:func:`_placed`), unless the
-    planning budget is spent: then the plan is judged at the depth the search gave it (the
-    verdict stays honest; only the margin from a cut event is not sought).
+    planning budget cannot pay that deeper run and the run itself (``run_s``: the expected
+    seconds of one run at this level): then the plan is judged at the depth the search gave
+    it (the verdict stays honest; only the margin from a cut event is not sought).
     """
     remaining = ctx.deadline - time.perf_counter()
-    per_simulation = ctx.elapsed() / max(ctx.simulations, 1)  # the search's mean cost
-    if remaining > 2 * per_simulation:  # the deeper run fits the budget
+    if remaining > 2.0 * run_s:  # the deeper run and the run fit the budget
         plan = _placed(ctx, ladder, level, plan)
     before = ladder.simulations
     sim = ladder.simulate(level, plan)
@@ -220,11 +220,14 @@ def verify_plan(ctx: PlanningContext, verifier: PathSimulator, verification: Ver
     last = max(first, fidelity.ladder_index(verification.max_level))
     trusted = min(fidelity.ladder_index(verification.min_level), last)
     summary = None
+    run_s = ctx.elapsed() / max(ctx.simulations, 1)  # one run at the search level: its mean
     for i in range(first, last + 1):
         name = fidelity.ladder_level(i).name
-        t_level, n_level = time.perf_counter(), ctx.simulations
-        summary = _at_level(ctx, ladder, name, plan)
-        per_simulation = (time.perf_counter() - t_level) / max(ctx.simulations - n_level, 1)
+        t_level = time.perf_counter()
+        summary = _at_level(ctx, ladder, name, plan, run_s)
+        # the next level's run: NEXT_LEVEL_COST times this level's, whose call made two runs
+        # (the placed deeper one and the run; the estimate's coarser runs are cheap)
+        run_s = NEXT_LEVEL_COST * 0.5 * (time.perf_counter() - t_level)
         can_correct = (not summary.feasible and verification.correct and method == "default"
                        and seed is not None and ("target" in summary.violated
                                                  or "clearance" in summary.violated))
@@ -234,7 +237,7 @@ def verify_plan(ctx: PlanningContext, verifier: PathSimulator, verification: Ver
             better = _correct(ctx, ladder, name, seed, summary)
             if better is None or better == summary.plan:
                 break
-            again = _at_level(ctx, ladder, name, better)
+            again = _at_level(ctx, ladder, name, better, run_s / NEXT_LEVEL_COST)
             if again.feasible or again.tip_error < summary.tip_error:
                 summary, plan = again, better
             if summary.feasible:
@@ -242,9 +245,9 @@ def verify_plan(ctx: PlanningContext, verifier: PathSimulator, verification: Ver
         if summary.feasible and i >= trusted:
             return summary
         remaining = ctx.deadline - time.perf_counter()
-        if i < last and remaining < NEXT_LEVEL_COST * per_simulation + ladder.opening_cost_s(
+        if i < last and remaining < 2.0 * run_s + ladder.opening_cost_s(
                 fidelity.ladder_level(i + 1)):
-            # the budget cannot pay for building the next level and one simulation there
+            # the budget cannot pay for building the next level and its two runs there
             return _unverified(summary, verification.min_level) if summary.feasible else summary
         # not feasible, or feasible below the trusted level: the plan goes one level up
     return summary
