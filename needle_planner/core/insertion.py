@@ -416,10 +416,6 @@ class NeedleSimulator:
         #: (observed in the failed pass, or in the last run); False: the rigid-tissue arc (the
         #: rule before issue 12's friction, kept for comparison)
         self.follow_curvature = True
-        #: the corridor predicted ahead of a failed pass's tip widens by this much [m] per metre
-        #: ahead (the observed curvature's uncertainty), up to ``corridor_max_widening`` [m]
-        self.corridor_widening = 0.0
-        self.corridor_max_widening = 2.0e-3
         #: arc length [m] of the end of a failed pass's path whose curvature predicts the path
         #: ahead (:func:`observed_curvature`)
         self.curvature_window = 5.0e-3
@@ -470,8 +466,8 @@ class NeedleSimulator:
         #: a large model's compliance columns are computed on the store's rows only, from the
         #: factorization's triangular factors (:class:`SparseInverse`); False: full solves
         self.sparse_columns = True
-        self._inverse: SparseInverse | bool | None = None
-        self._inverse_solver = None
+        self._inverse: SparseInverse | None = None
+        self._inverse_solver = None  # the factorization ``_inverse`` was built (or not) for
         lo, hi = self.mesh.nodes.min(axis=0), self.mesh.nodes.max(axis=0)
         self.scale = float(np.hypot(*(hi - lo)))
         loc = self.locator
@@ -721,7 +717,7 @@ class NeedleSimulator:
         The column stores are capped by ``response_cache_bytes``; the sparse inverse's copy
         of the factor ``L`` (:class:`~.sparse_inverse.SparseInverse`) is held besides them.
         """
-        inverse = self._inverse.nbytes() if isinstance(self._inverse, SparseInverse) else 0
+        inverse = self._inverse.nbytes() if self._inverse is not None else 0
         return int(self._store_du.nbytes + self._store_dv.nbytes + self._cstore.nbytes
                    + inverse)
 
@@ -791,12 +787,10 @@ class NeedleSimulator:
         if not self.sparse_columns:
             return None
         solver = self.model.static_solver()
-        if self._inverse is None or self._inverse is False or self._inverse.solver is not solver:
-            if self._inverse is False and self._inverse_solver is solver:
-                return None
-            self._inverse = SparseInverse.of(self.model) or False
+        if self._inverse_solver is not solver:
+            self._inverse = SparseInverse.of(self.model)
             self._inverse_solver = solver
-        return self._inverse or None
+        return self._inverse
 
     def _keep_rows(self, nodes: np.ndarray) -> None:
         """Evict from the row store every node not in ``nodes``, compacting it in place.
@@ -838,25 +832,24 @@ class NeedleSimulator:
             self._dense = True
         return self._store_du
 
-    def corridor_nodes(self, points: np.ndarray, radius: float | np.ndarray) -> np.ndarray:
+    def corridor_nodes(self, points: np.ndarray, radius: float) -> np.ndarray:
         """Free nodes of the elements within ``radius`` [m] of any of ``points`` (k, 2) [m].
 
-        ``radius`` is one value or one per point (k,). The disks are sampled on a 9 x 9 grid
-        (and the nodes within ``radius`` added), so an element a needle force or a deformation
-        gradient there reads is included.
+        The disks are sampled on a 9 x 9 grid (and the nodes within ``radius`` added), so an
+        element a needle force or a deformation gradient there reads is included.
         """
         pts = np.atleast_2d(np.asarray(points, dtype=float))
-        radii = np.maximum(np.broadcast_to(np.asarray(radius, dtype=float), pts.shape[:1]), 0.0)
+        radius = max(float(radius), 0.0)
         g = np.linspace(-1.0, 1.0, 9)
         gy, gz = np.meshgrid(g, g)
         inside = gy * gy + gz * gz <= 1.0
-        unit = np.column_stack([gy[inside], gz[inside]])
-        cloud = (pts[:, None, :] + radii[:, None, None] * unit[None, :, :]).reshape(-1, 2)
+        offsets = radius * np.column_stack([gy[inside], gz[inside]])
+        cloud = (pts[:, None, :] + offsets[None, :, :]).reshape(-1, 2)
         elem, _ = self.locator.locate(cloud)
         nodes = self.fe_elements[np.unique(elem[elem >= 0])].reshape(-1)
         if self._node_tree is None:
             self._node_tree = scipy.spatial.cKDTree(self.fe_nodes)
-        hits = self._node_tree.query_ball_point(pts, r=radii)
+        hits = self._node_tree.query_ball_point(pts, r=radius)
         near = [np.asarray(h, dtype=np.int64) for h in hits]
         nodes = np.unique(np.concatenate([nodes.astype(np.int64), *near]))
         return nodes[~self.fe_fixed[nodes]]
@@ -904,8 +897,7 @@ class NeedleSimulator:
 
         The end of the path the pass took (``curvature_window`` of it) and the channel
         predicted from its tip to ``depth`` [m] with the curvature that end showed
-        (:func:`observed_curvature`, else ``fallback`` [1/m]), within ``reach`` [m] widened
-        by ``corridor_widening`` per metre ahead (up to ``corridor_max_widening``). Without
+        (:func:`observed_curvature`, else ``fallback`` [1/m]), within ``reach`` [m]. Without
         ``follow_curvature``: the rigid-tissue arc from the tip within ``reach``.
         """
         if not self.follow_curvature:
@@ -923,12 +915,9 @@ class NeedleSimulator:
                                 kappa)
         if not self.follow_curvature:
             return self.corridor_nodes(ahead, reach)
-        dist = self.needle.cut_step * np.arange(len(ahead))
-        radii = reach + np.minimum(self.corridor_widening * dist, self.corridor_max_widening)
         arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(path, axis=0).T))])
         behind = path[arc >= arc[-1] - self.curvature_window]
-        return np.concatenate([self.corridor_nodes(behind, reach),
-                               self.corridor_nodes(ahead, radii)])
+        return self.corridor_nodes(np.vstack([behind, ahead]), reach)
 
     # -- pieces -------------------------------------------------------------------------------
     def _check_cut_segment(self, a: np.ndarray, b: np.ndarray):
@@ -1140,7 +1129,7 @@ class _InsertionRun:
         rigid-tissue one; the rigid arc before any run). When the run reaches a node outside
         the store, the ``fetch_radius`` neighbourhood of that node, the end of the path the
         pass took and the channel predicted from its tip with the curvature that end showed
-        (widened ahead, :meth:`NeedleSimulator._ahead_corridor`) are added and the run is
+        (:meth:`NeedleSimulator._ahead_corridor`) are added and the run is
         repeated: the kernel is exact given the columns, so the result does not depend on the
         passes. None when the columns one run needs exceed the store's memory cap or after
         ``MAX_COMPILED_PASSES`` passes (the caller runs the interpreted loop instead).

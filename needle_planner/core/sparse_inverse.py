@@ -110,10 +110,9 @@ class SparseInverse:
     differing permutations, or a check column off by > 1e-9).
     """
 
-    def __init__(self, model, solver) -> None:
+    def __init__(self, model, solver) -> None:  # solver: model.static_solver()
         lu = solver.lu
         low = lu.L.tocsc()
-        self.solver = solver
         self.indptr, self.indices, self.data = low.indptr, low.indices, low.data
         self.d = np.ascontiguousarray(lu.U.diagonal())
         self.n = int(low.shape[0])
