@@ -611,6 +611,10 @@ class LevelLadder:
         #: wall time [s] of the first simulation at each level, by ladder index: it includes
         #: what a level builds lazily (factorization, the response columns along the path)
         self.first_s: dict[int, float] = {}
+        #: wall time [s] of the slowest simulation at each level (the first one, which builds,
+        #: included; a run through a new region fetches columns): what a budget must expect a
+        #: run there to cost (:meth:`run_cost_s`)
+        self.run_s: dict[int, float] = {}
 
     def simulator(self, level: str | FidelityLevel) -> PathSimulator:
         """The (cached) simulator of a tissue level of the ladder."""
@@ -636,7 +640,9 @@ class LevelLadder:
             flips = {"flip_depths": plan.flip_depths} if plan.flip_depths else {}
             t0 = time.perf_counter()
             hit = sim.simulate_path(plan.y0, plan.theta, plan.bevel, plan.d, **flips)
-            self.first_s.setdefault(index, time.perf_counter() - t0)
+            dt = time.perf_counter() - t0
+            self.run_s[index] = max(dt, self.run_s.get(index, 0.0))
+            self.first_s.setdefault(index, dt)
             self._runs[key] = hit
         return hit
 
@@ -655,6 +661,22 @@ class LevelLadder:
         timed = [(j, t) for j, t in self.first_s.items() if j < i]
         if not timed:
             return math.inf
+        j, t = max(timed)
+        return t * NEXT_LEVEL_COST ** (i - j)
+
+    def run_cost_s(self, level: str | FidelityLevel, default: float = math.inf) -> float:
+        """Expected wall time [s] of one (new) simulation at ``level``.
+
+        The slowest one there (:attr:`run_s`); else :data:`NEXT_LEVEL_COST` per level in
+        between times the slowest one at the finest coarser level this ladder simulated; else
+        ``default`` (a budgeted request then does not count on a level it knows nothing of).
+        """
+        i = ladder_index(level)
+        if i in self.run_s:
+            return self.run_s[i]
+        timed = [(j, t) for j, t in self.run_s.items() if j < i]
+        if not timed:
+            return float(default)
         j, t = max(timed)
         return t * NEXT_LEVEL_COST ** (i - j)
 

@@ -141,6 +141,21 @@ def test_opening_cost_of_a_level_is_extrapolated_from_the_finest_first_simulatio
     assert ladder.opening_cost_s("reference") == pytest.approx(k * first_accurate, rel=1e-12)
 
 
+def test_run_cost_of_a_level_is_its_slowest_run_or_extrapolated_from_a_coarser_one() -> None:
+    """What a budgeted verification expects one run at a level to cost."""
+    ladder = fidelity.LevelLadder(small_scene())
+    assert ladder.run_cost_s("balanced") == math.inf  # nothing timed
+    assert ladder.run_cost_s("balanced", default=0.25) == 0.25
+    ladder.simulate("balanced", InsertionPlan(0.0, 0.1, "left", 0.04))
+    ladder.simulate("balanced", InsertionPlan(0.001, 0.1, "left", 0.04))
+    i = fidelity.ladder_index("balanced")
+    slowest = ladder.run_s[i]
+    assert slowest >= ladder.first_s[i] > 0.0  # the first run (which builds) counts
+    assert ladder.run_cost_s("balanced", default=0.25) == slowest
+    k = fidelity.NEXT_LEVEL_COST
+    assert ladder.run_cost_s("reference") == pytest.approx(k * k * slowest, rel=1e-12)
+
+
 def test_budgeted_verification_does_not_open_a_level_it_cannot_pay_for() -> None:
     """The climb stops before a level whose estimated first run exceeds the budget left."""
     scene = small_scene(target=[0.004, 0.035])

@@ -46,6 +46,9 @@ from needle_planner.core.planning.problem import BevelSummary
 
 #: space-mapping corrections tried per verification level (default method)
 MAX_CORRECTIONS = 2
+#: simulations at the level one correction costs (its space mapping's runs and the placed
+#: deeper run and the run of its verdict), for the budget
+CORRECTION_RUNS = 4
 #: the coarsest tissue level whose error bound a verdict may rest on. Measured (issue 13,
 #: ``bench/bench_plans_hold.py``, 50 generated cases and the shipped scenes re-simulated one
 #: refinement beyond ``reference``): plans verified at ``balanced`` moved 0.25-1.1 mm (median
@@ -53,9 +56,6 @@ MAX_CORRECTIONS = 2
 #: and all 4 false successes were verified there; at ``accurate`` and ``reference`` the shift
 #: was 0.18-1.2x and 0.01-2.8x the bound with no false success (9 and 14 plans).
 MIN_VERIFICATION_LEVEL = "accurate"
-#: cost of one simulation on the next finer level, in simulations of the current level
-#: (a level quarters the element area and halves the cut and time steps: ~4 x 2)
-NEXT_LEVEL_COST = fidelity.NEXT_LEVEL_COST
 
 
 @dataclass(frozen=True)
@@ -150,17 +150,22 @@ def _placed(ctx: PlanningContext, ladder: Any, level: str, plan: InsertionPlan
     return replace(plan, depth=float(min(depth_between_cuts(s, k), d_max)))
 
 
+def _budget_pays(ctx: PlanningContext, seconds: float) -> bool:
+    """Whether the rest of the planning budget covers ``seconds`` (always without a budget)."""
+    return ctx.deadline - time.perf_counter() >= seconds
+
+
 def _at_level(ctx: PlanningContext, ladder: Any, level: str, plan: InsertionPlan,
-              run_s: float) -> BevelSummary:
+              search_run_s: float) -> BevelSummary:
     """``plan`` simulated at a tissue level and judged with that level's estimate.
 
     The depth is first re-placed on the level's own cut events (:func:`_placed`), unless the
-    planning budget cannot pay that deeper run and the run itself (``run_s``: the expected
-    seconds of one run at this level): then the plan is judged at the depth the search gave
-    it (the verdict stays honest; only the margin from a cut event is not sought).
+    planning budget cannot pay that deeper run and the run itself (each at the ladder's
+    :meth:`~.fidelity.LevelLadder.run_cost_s`, the search's mean ``search_run_s`` when the
+    ladder has none): then the plan is judged at the depth the search gave it (the verdict
+    stays honest; only the margin from a cut event is not sought).
     """
-    remaining = ctx.deadline - time.perf_counter()
-    if remaining > 2.0 * run_s:  # the deeper run and the run fit the budget
+    if _budget_pays(ctx, 2.0 * ladder.run_cost_s(level, default=search_run_s)):
         plan = _placed(ctx, ladder, level, plan)
     before = ladder.simulations
     sim = ladder.simulate(level, plan)
@@ -220,33 +225,32 @@ def verify_plan(ctx: PlanningContext, verifier: PathSimulator, verification: Ver
     last = max(first, fidelity.ladder_index(verification.max_level))
     trusted = min(fidelity.ladder_index(verification.min_level), last)
     summary = None
-    run_s = ctx.elapsed() / max(ctx.simulations, 1)  # one run at the search level: its mean
+    search_run_s = ctx.elapsed() / max(ctx.simulations, 1)  # the search's mean simulation
     for i in range(first, last + 1):
         name = fidelity.ladder_level(i).name
-        t_level = time.perf_counter()
-        summary = _at_level(ctx, ladder, name, plan, run_s)
-        # the next level's run: NEXT_LEVEL_COST times this level's, whose call made two runs
-        # (the placed deeper one and the run; the estimate's coarser runs are cheap)
-        run_s = NEXT_LEVEL_COST * 0.5 * (time.perf_counter() - t_level)
+        summary = _at_level(ctx, ladder, name, plan, search_run_s)
         can_correct = (not summary.feasible and verification.correct and method == "default"
                        and seed is not None and ("target" in summary.violated
                                                  or "clearance" in summary.violated))
         for _ in range(MAX_CORRECTIONS if can_correct else 0):
-            if ctx.out_of_time():  # corrections are optional work: the budget comes first
+            # corrections are optional work: the budget comes first (a correction's space
+            # mapping and its verdict: about CORRECTION_RUNS runs at this level)
+            if ctx.out_of_time() or not _budget_pays(
+                    ctx, CORRECTION_RUNS * ladder.run_cost_s(name, default=search_run_s)):
                 break
             better = _correct(ctx, ladder, name, seed, summary)
             if better is None or better == summary.plan:
                 break
-            again = _at_level(ctx, ladder, name, better, run_s / NEXT_LEVEL_COST)
+            again = _at_level(ctx, ladder, name, better, search_run_s)
             if again.feasible or again.tip_error < summary.tip_error:
                 summary, plan = again, better
             if summary.feasible:
                 break
         if summary.feasible and i >= trusted:
             return summary
-        remaining = ctx.deadline - time.perf_counter()
-        if i < last and remaining < 2.0 * run_s + ladder.opening_cost_s(
-                fidelity.ladder_level(i + 1)):
+        nxt = fidelity.ladder_level(i + 1) if i < last else None
+        if nxt is not None and not _budget_pays(
+                ctx, 2.0 * ladder.run_cost_s(nxt) + ladder.opening_cost_s(nxt)):
             # the budget cannot pay for building the next level and its two runs there
             return _unverified(summary, verification.min_level) if summary.feasible else summary
         # not feasible, or feasible below the trusted level: the plan goes one level up
@@ -265,14 +269,20 @@ def check_corners(ctx: PlanningContext, verifier: PathSimulator, verification: V
 
     Each corner ``(y0 ± y0_precision, theta ± theta_precision)`` (same depth, bevel and
     bevel flips) is simulated at the verification level and judged with the nominal plan's
-    bounds (counted in ``ctx.corner_simulations``, not in ``ctx.simulations``). Once the
-    planning budget is spent the corners are not simulated: ``robust`` stays None.
+    bounds (counted in ``ctx.corner_simulations``, not in ``ctx.simulations``). When the
+    rest of the planning budget cannot pay four runs at the verification level
+    (:meth:`~.fidelity.LevelLadder.run_cost_s`) the corners are not simulated: ``robust``
+    stays None.
     """
     dy, dth = float(ctx.problem.y0_precision), float(ctx.problem.theta_precision)
     plan = summary.plan
     if plan is None or (dy == 0.0 and dth == 0.0) or ctx.out_of_time():
         return summary
     ladder = verification.ladder
+    if (ladder is not None and summary.verified_fidelity in fidelity.TISSUE_LADDER
+            and not _budget_pays(ctx, 4.0 * ladder.run_cost_s(
+                summary.verified_fidelity, default=ctx.elapsed() / max(ctx.simulations, 1)))):
+        return summary  # the four corners' runs at the verification level do not fit
     tip_bound = 0.0 if math.isnan(summary.tip_error_bound) else summary.tip_error_bound
     cl_bound = 0.0 if math.isnan(summary.clearance_bound) else summary.clearance_bound
     flips = {"flip_depths": plan.flip_depths} if plan.flip_depths else {}  # kept at corners
