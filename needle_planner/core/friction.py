@@ -23,7 +23,8 @@ slipping at the full insertion speed (0.05 N for the shipped scenes, equal to th
 ``slip_force``). At fixed ``f_k`` a quasi-static insertion depends neither on the time step nor
 on the speed (see ``docs/needle_model.md``).
 
-Shaft nodes are placed by :func:`is_new_shaft_node`. Every function is a compiled scalar
+Shaft nodes are placed by :func:`shaft_node_due` on a fixed lattice of material arc length.
+Every function is a compiled scalar
 rule (``numba.njit``, callable from Python too); :func:`update_friction_states` applies
 :func:`next_slipping` over arrays.
 """
@@ -85,16 +86,33 @@ def slip_reverses(slip: float) -> bool:
     return slip < 0.0
 
 
-@numba.njit(cache=True)
-def is_new_shaft_node(with_friction: bool, arc: float, last_shaft_arc: float,
-                      spacing: float) -> bool:
-    """The shaft-node rule: a channel point left behind by the tip carries friction.
+#: a shaft node carries friction once the channel end is this many node spacings past it
+#: (the node stands for the shaft within half a spacing of it; see :func:`shaft_node_due`)
+SHAFT_NODE_LEAD = 0.5
 
-    It does when the needle has friction at all and the point lies at least ``spacing`` [m]
-    of material arc length beyond the last shaft node (``arc``/``last_shaft_arc`` [m] from the
-    entry); otherwise it stays a plain path point.
+
+@numba.njit(cache=True)
+def shaft_node_due(node_arc: float, channel_end_arc: float, spacing: float) -> bool:
+    """The shaft-node rule: whether the node at ``node_arc`` [m] now carries friction.
+
+    Shaft nodes are the channel's material points at arc lengths ``k * spacing`` [m] from the
+    entry (``k = 0, 1, ...``; the caller passes the next one, ``inf`` without friction). The
+    node at ``k * spacing`` stands for the shaft within ``spacing / 2`` of it and carries
+    friction from the cut that brings the channel end (``channel_end_arc`` [m] from the entry)
+    to ``(k + SHAFT_NODE_LEAD) * spacing`` or beyond, i.e. once its stretch of the channel
+    is cut.
+
+    The nodes' places and number do not depend on the cut step: they are interpolated on the
+    channel, not rounded to its cut points (rounded up to the first cut point ``spacing``
+    past the last node, as before, the nodes were ``spacing + [0, c)`` apart, a first-order
+    error in the cut step ``c`` worth 0.126 mm of the 0.167 mm change of the reference probe
+    tip when ``c`` was halved, ``docs/convergence_terms.md``). The lead keeps every node at
+    least ``spacing / 2`` behind the channel end (1 mm in the shipped scenes, beyond the
+    0.6 mm contact radius), so the tip's contact and a node's stick never hold nearly the
+    same point; a node made as soon as the tip passed it made the tip jitter with the time
+    step (0.03-0.12 mm per halving).
     """
-    return with_friction and arc - last_shaft_arc >= spacing
+    return channel_end_arc >= node_arc + SHAFT_NODE_LEAD * spacing
 
 
 def update_friction_states(

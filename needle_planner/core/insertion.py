@@ -21,7 +21,9 @@ Per frame, with ``h`` the frame time step and ``v`` the insertion speed:
   ``depth``, exceeds the world length of the straight part plus the deformed channel; then the
   tip pushes the channel end along the needle axis ``q`` (unilateral: it never pulls) by the
   penetration;
-* **shaft nodes** (channel points ``shaft_node_spacing`` apart) are STUCK — moved ``v h``
+* **shaft nodes** (the channel's material points ``shaft_node_spacing`` apart in material arc
+  length from the entry, each carrying friction once the channel end is half a spacing past
+  it, :func:`.friction.shaft_node_due`) are STUCK — moved ``v h``
   along the needle tangent with it — or SLIPPING — loaded by the rate-independent dynamic
   friction force ``kinetic_friction * insertion_speed`` [N] opposing the slip, sticking again
   in the same solve when the slip would reverse under it; see :mod:`.friction`;
@@ -72,8 +74,8 @@ from needle_planner.core.elements import element_for, element_rules
 from needle_planner.core.fem import shape_gradients, tissue_model
 from needle_planner.core.friction import (
     FrictionState,
-    is_new_shaft_node,
     kinetic_force,
+    shaft_node_due,
     update_friction_states,
 )
 from needle_planner.core.geometry import bevel_sign, direction, ray_polygon_entry
@@ -83,13 +85,13 @@ from needle_planner.core.insertion_fast import (
     KernelMesh,
     KernelParams,
     KernelStart,
+    channel_point_at,
     check_field,
     cut_segment_end,
     embed_channel_point,
     embed_force_point,
     field_deformation_gradient,
     run_quasi_static,
-    shaft_tangent,
 )
 from needle_planner.core.integrators import make_integrator
 from needle_planner.core.locate import PointLocator
@@ -240,7 +242,7 @@ class _NeedleNodes:
     response columns (``du``, ``dv``: the tissue state after one frame under unit y and z forces
     at the point), its needle direction ``dirs`` (material frame), friction ``state``,
     displacement ``u_prev`` at the end of the last frame, stuck ``target`` (tangential
-    displacement it must have this frame) and ``path_index``. ``compliance`` holds the 2×2
+    displacement it must have this frame). ``compliance`` holds the 2×2
     blocks ``C_jk = B_j du_k`` between slots and ``S`` their projections on the directions,
     ``S_jk = d_j · C_jk d_k``, kept up to date as slots come and go.
     """
@@ -265,10 +267,9 @@ class _NeedleNodes:
         self.state = np.zeros(cap, dtype=np.int64)
         self.u_prev = np.zeros((cap, 2))
         self.target = np.zeros(cap)
-        self.path_index = np.zeros(cap, dtype=np.int64)
         self.active = np.zeros(cap, dtype=bool)
         if old is not None:
-            for name in ("idx", "w", "dirs", "state", "u_prev", "target", "path_index", "active"):
+            for name in ("idx", "w", "dirs", "state", "u_prev", "target", "active"):
                 getattr(self, name)[:c] = old[name]
             self.du[:, : 2 * c], self.dv[:, : 2 * c] = old["du"], old["dv"]
             self.compliance[: 2 * c, : 2 * c] = old["compliance"]
@@ -277,7 +278,7 @@ class _NeedleNodes:
         self.cap = cap
 
     def add(self, idx: np.ndarray, w: np.ndarray, du: np.ndarray, dv: np.ndarray,
-            direction_m: np.ndarray, path_index: int) -> int:
+            direction_m: np.ndarray) -> int:
         """Store a new point; returns its slot."""
         if not self.free_slots:
             self._grow(2 * self.cap)
@@ -286,7 +287,6 @@ class _NeedleNodes:
         self.du[:, 2 * k : 2 * k + 2], self.dv[:, 2 * k : 2 * k + 2] = du, dv
         self.active[k] = True
         self.state[k] = FrictionState.STUCK
-        self.path_index[k] = path_index
         act = np.flatnonzero(self.active)
         cols = _gather(self.idx[act], self.w[act], du)  # (J, 2, 2): response at every point
         rows = _gather(idx[None, :], w[None, :], self.du)[0]  # (2, 2 cap)
@@ -1094,12 +1094,13 @@ class _InsertionRun:
         self.nodes = _NeedleNodes(sim.n_dofs, width)
         self.embed_path_point(entry_in)
         self.arc.append(0.0)
-        tip = self.new_node(entry_in, q0, self.entry_index)
+        tip = self.new_node(entry_in, q0)
         if tip is None:
             return self.result(InsertionStatus.LEFT_TISSUE, "the entry point cannot carry a force")
         self.tip = tip
         self.shaft: list[int] = []  # shaft slots, base to tip
-        self.last_shaft_arc = -math.inf
+        # the next shaft node's material arc from the entry [m] (friction.shaft_node_due)
+        self.next_node_arc = 0.0 if self.with_friction else math.inf
         self.tip_dir_m = q0.copy()  # material direction of the tip segment
         self.depth = self.s_entry
         self.state = sim.integrator.initial_state()
@@ -1223,13 +1224,13 @@ class _InsertionRun:
             message = "the entry point cannot carry a force"
         return self.result(status, message)
 
-    def new_node(self, x: np.ndarray, direction_m: np.ndarray, path_index: int) -> int | None:
+    def new_node(self, x: np.ndarray, direction_m: np.ndarray) -> int | None:
         """A force-carrying needle point at ``x``; None if it cannot be embedded."""
         emb = self.sim._embed(x, spread=True)
         if emb is None:
             return None
         du, dv = self.sim._responses(*emb)
-        return self.nodes.add(emb[0], emb[1], du, dv, direction_m, path_index)
+        return self.nodes.add(emb[0], emb[1], du, dv, direction_m)
 
     # -- the loop --------------------------------------------------------------------------
     def run(self) -> InsertionResult:
@@ -1318,7 +1319,7 @@ class _InsertionRun:
             peak = max(peak, min(float(f[0]) if contact else 0.0, self.f_threshold))
             if not cut:
                 break
-            stop = self.cut(free_u, act, f, u_pts)
+            stop = self.cut(free_u, act, f)
             if stop:
                 break
         else:
@@ -1331,7 +1332,7 @@ class _InsertionRun:
         self.end_frame(free, free_u, act, f, u_pts, peak, check or stop)
         return stop or self.status is InsertionStatus.DIVERGED
 
-    def cut(self, free_u, act, f, u_pts) -> bool:
+    def cut(self, free_u, act, f) -> bool:
         """Advance the channel end by one cut step; True when the insertion must stop."""
         nd, needle, sim = self.nodes, self.needle, self.sim
         x_tip = self.path[-1]
@@ -1365,32 +1366,35 @@ class _InsertionRun:
         self.embed_path_point(x_new)
         self.arc.append(self.arc[-1] + float(np.hypot(*dX)))
         old = self.tip
-        new = self.new_node(x_new, _unit(dX), len(self.path) - 1)
+        new = self.new_node(x_new, _unit(dX))
         if new is None:
             self.status, self.message = InsertionStatus.LEFT_TISSUE, None
             return True
         self.cuts += 1
-        # the old tip becomes a stuck shaft node holding its place, or a plain path point
-        nd.u_prev[old] = u_pts[0]
-        old_arc = self.arc[nd.path_index[old] - self.entry_index]
-        if is_new_shaft_node(self.with_friction, old_arc, self.last_shaft_arc,
-                             float(needle.shaft_node_spacing)):
-            ty, tz = shaft_tangent(self.channel_x, int(nd.path_index[old] - self.entry_index), 0,
-                                   float(x_tip[0]), float(x_tip[1]), float(dX[0]),
-                                   float(dX[1]), float(x_new[0]), float(x_new[1]))
-            nd.set_direction(old, np.array([ty, tz]))
-            nd.state[old] = FrictionState.STUCK
-            nd.target[old] = float(nd.dirs[old] @ nd.u_prev[old])
-            self.shaft.append(old)
-            self.last_shaft_arc = old_arc
-        else:
-            nd.remove(old)
+        nd.remove(old)
         self.tip = new
         self.tip_dir_m = _unit(dX)
-        nd.u_prev[new] = nd.at(np.array([new]), u_now)[0]
-        nd.target[new] = float(nd.dirs[new] @ nd.u_prev[new])
+        self.rest(new, u_now)
+        # the shaft nodes whose stretch this cut completed, stuck where they are
+        spacing = float(needle.shaft_node_spacing)
+        while shaft_node_due(self.next_node_arc, self.arc[-1], spacing):
+            y, z, ty, tz = channel_point_at(self.channel_x, np.asarray(self.arc), self.n_channel,
+                                            self.next_node_arc)
+            self.next_node_arc += spacing
+            node = self.new_node(np.array([y, z]), np.array([ty, tz]))
+            if node is not None:
+                self.rest(node, u_now)
+                self.shaft.append(node)
         self.gap_now, _ = self.gap(u_now)
         return False
+
+    def rest(self, k: int, u: np.ndarray) -> None:
+        """A new point in slot ``k`` at rest in the field ``u`` (2n,) [m]: its last
+        displacement and its stuck target along its direction."""
+        nd = self.nodes
+        nd.u_prev[k] = nd.at(np.array([k]), u)[0]
+        nd.state[k] = FrictionState.STUCK
+        nd.target[k] = float(nd.dirs[k] @ nd.u_prev[k])
 
     def end_frame(self, free, free_u, act, f, u_pts, peak: float, check: bool) -> None:
         """Tissue state, friction transitions, divergence checks and history of one frame.

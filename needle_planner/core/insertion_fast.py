@@ -43,7 +43,7 @@ import numpy as np
 
 from needle_planner.core.cutting import bevel_sign_at, material_cut
 from needle_planner.core.elements import P2_NODE_BARY
-from needle_planner.core.friction import is_new_shaft_node, next_slipping
+from needle_planner.core.friction import next_slipping, shaft_node_due
 from needle_planner.core.locate import LocatorArrays, _first_crossing_kernel, locate_point
 from needle_planner.core.needle_coupling import solve_frame_forces
 
@@ -466,37 +466,41 @@ def check_every_k(index, n_frames, k):
 
 
 @numba.njit(cache=True)
-def shaft_tangent(ch_x, kk, entry_index, xt_y, xt_z, dXy, dXz, xn_y, xn_z):
-    """Unit material tangent of a new shaft node at channel point ``kk``.
+def channel_point_at(ch_x, ch_arc, n_ch, arc):
+    """The channel's material point at material arc length ``arc`` [m] from the entry.
 
-    The chord from the point before it (or, at the entry, one cut back from the old tip
-    ``xt``) to the new tip ``xn``.
+    Linear on the segment that holds it (searched back from the channel end, where new shaft
+    nodes lie); returns ``(y, z, ty, tz)``: the point [m] and the segment's unit material
+    tangent.
     """
-    if kk > entry_index:
-        by, bz = ch_x[kk - 1, 0], ch_x[kk - 1, 1]
-    else:
-        by, bz = xt_y - dXy, xt_z - dXz
-    ty, tz = xn_y - by, xn_z - bz
+    j = n_ch - 2
+    while j > 0 and ch_arc[j] > arc:
+        j -= 1
+    ly = ch_arc[j + 1] - ch_arc[j]
+    t = (arc - ch_arc[j]) / ly if ly > 0 else 0.0
+    ty = ch_x[j + 1, 0] - ch_x[j, 0]
+    tz = ch_x[j + 1, 1] - ch_x[j, 1]
+    y = ch_x[j, 0] + t * ty
+    z = ch_x[j, 1] + t * tz
     tn = math.sqrt(ty * ty + tz * tz)
     if tn > 0:
         ty /= tn
         tz /= tn
-    return ty, tz
+    return y, z, ty, tz
 
 
 # ---------------------------------------------------------------------------------------------
 # the compiled run's slot store
 # ---------------------------------------------------------------------------------------------
 @numba.njit(cache=True)
-def _fill_slot(k, idx, w, path_index, dir_y, dir_z, s_idx, s_w, s_du, s_C, s_S, s_dir,
-               s_active, s_slip, s_path, fixed_nodes, store, store_slot):
+def _fill_slot(k, idx, w, dir_y, dir_z, s_idx, s_w, s_du, s_C, s_S, s_dir, s_active, s_slip,
+               fixed_nodes, store, store_slot):
     """Store a new needle point in slot k: embedding, response, couplings with every point."""
     s_idx[k] = idx
     s_w[k] = w
     _accumulate_response(s_du, k, idx, w, fixed_nodes, store, store_slot)
     s_active[k] = True
     s_slip[k] = False
-    s_path[k] = path_index
     W = idx.shape[0]
     for j in range(s_active.shape[0]):
         if s_active[j]:
@@ -566,6 +570,21 @@ def _accumulate_response(s_du, k, idx, w, fixed_nodes, store, store_slot):
         for i in range(n2):
             s_du[k, i, 0] += wq * g[i, 0]
             s_du[k, i, 1] += wq * g[i, 1]
+
+
+@numba.njit(cache=True)
+def _slot_rest(k, act, Fy, Fz, s_idx, s_w, s_du, s_dir, s_uprev, s_target, store_slot,
+               fixed_nodes, miss):
+    """A new point in slot ``k`` at rest under the active slots' forces: its displacement
+    (the last frame's, ``s_uprev``) and its stuck target along its direction."""
+    uy, uz = 0.0, 0.0
+    for pp in range(s_w.shape[1]):
+        if s_w[k, pp] != 0.0:
+            ny, nz = _nodal_u(s_idx[k, pp], act, Fy, Fz, s_du, store_slot, fixed_nodes, miss)
+            uy += s_w[k, pp] * ny
+            uz += s_w[k, pp] * nz
+    s_uprev[k, 0], s_uprev[k, 1] = uy, uz
+    s_target[k] = s_dir[k, 0] * uy + s_dir[k, 1] * uz
 
 
 @numba.njit(cache=True)
@@ -678,8 +697,7 @@ def _grow_channel(ch_x, ch_s, ch_arc, ch_nodes, ch_bary, ch_rows):
 
 
 @numba.njit(cache=True)
-def _grow_slots(s_idx, s_w, s_du, s_C, s_S, s_dir, s_slip, s_uprev, s_target, s_path,
-                s_active, shaft):
+def _grow_slots(s_idx, s_w, s_du, s_C, s_S, s_dir, s_slip, s_uprev, s_target, s_active, shaft):
     c = s_idx.shape[0]
     n = 2 * c
     idx = np.zeros((n, s_idx.shape[1]), dtype=np.int64)
@@ -691,7 +709,6 @@ def _grow_slots(s_idx, s_w, s_du, s_C, s_S, s_dir, s_slip, s_uprev, s_target, s_
     slip = np.zeros(n, dtype=np.bool_)
     uprev = np.zeros((n, 2))
     target = np.zeros(n)
-    path = np.zeros(n, dtype=np.int64)
     active = np.zeros(n, dtype=np.bool_)
     idx[:c] = s_idx
     w[:c] = s_w
@@ -702,14 +719,13 @@ def _grow_slots(s_idx, s_w, s_du, s_C, s_S, s_dir, s_slip, s_uprev, s_target, s_
     slip[:c] = s_slip
     uprev[:c] = s_uprev
     target[:c] = s_target
-    path[:c] = s_path
     active[:c] = s_active
     free = np.arange(n - 1, c - 1, -1)
     full_free = np.zeros(n, dtype=np.int64)
     full_free[: free.shape[0]] = free
     shaft_out = np.zeros(max(shaft.shape[0], n), dtype=np.int64)
     shaft_out[: shaft.shape[0]] = shaft
-    return (idx, w, du, C, S, dirs, slip, uprev, target, path, active, shaft_out, full_free,
+    return (idx, w, du, C, S, dirs, slip, uprev, target, active, shaft_out, full_free,
             free.shape[0])
 
 
@@ -765,7 +781,6 @@ def run_quasi_static(mesh, params, start, store, store_slot, n_rows):  # noqa: C
     s_slip = np.zeros(cap, dtype=np.bool_)
     s_uprev = np.zeros((cap, 2))
     s_target = np.zeros(cap)
-    s_path = np.zeros(cap, dtype=np.int64)
     s_active = np.zeros(cap, dtype=np.bool_)
     shaft = np.zeros(cap, dtype=np.int64)
     n_shaft = 0
@@ -802,7 +817,6 @@ def run_quasi_static(mesh, params, start, store, store_slot, n_rows):  # noqa: C
         ch_rows[0, a] = _row_of(ch_nodes[0, a], store_slot, fixed, miss)
     last_elem = e0
     n_ch = 1
-    entry_index = 0  # channel index of the entry (the caller prepends the base)
 
     # first tip slot
     ok = embed_force_point(entry_in[0], entry_in[1], mesh, radius, tmp_idx, tmp_w)
@@ -825,13 +839,13 @@ def run_quasi_static(mesh, params, start, store, store_slot, n_rows):  # noqa: C
     n_free = cap
     k = free_slots[n_free - 1]
     n_free -= 1
-    _fill_slot(k, tmp_idx, tmp_w, 0, q0y, q0z, s_idx, s_w, s_du, s_C, s_S, s_dir, s_active,
-               s_slip, s_path, fixed, store, store_slot)
+    _fill_slot(k, tmp_idx, tmp_w, q0y, q0z, s_idx, s_w, s_du, s_C, s_S, s_dir, s_active, s_slip,
+               fixed, store, store_slot)
     s_uprev[k, 0] = 0.0
     s_uprev[k, 1] = 0.0
     tip = k
     tip_dir_y, tip_dir_z = q0y, q0z
-    last_shaft_arc = -np.inf
+    next_node_arc = 0.0 if p.with_friction else np.inf  # the next shaft node's arc [m]
     depth = start.s_entry
     advance = p.v * p.h
     n_frames = max(int(math.ceil((start.depth - start.s_entry) / advance - 1e-9)), 0)
@@ -974,53 +988,58 @@ def run_quasi_static(mesh, params, start, store, store_slot, n_rows):  # noqa: C
                 stop = True
                 break
             if n_free == 0:
-                (s_idx, s_w, s_du, s_C, s_S, s_dir, s_slip, s_uprev, s_target, s_path,
-                 s_active, shaft, free_slots, n_free) = _grow_slots(
-                    s_idx, s_w, s_du, s_C, s_S, s_dir, s_slip, s_uprev, s_target, s_path,
-                    s_active, shaft)
+                (s_idx, s_w, s_du, s_C, s_S, s_dir, s_slip, s_uprev, s_target, s_active,
+                 shaft, free_slots, n_free) = _grow_slots(
+                    s_idx, s_w, s_du, s_C, s_S, s_dir, s_slip, s_uprev, s_target, s_active,
+                    shaft)
                 cap = s_idx.shape[0]
             k = free_slots[n_free - 1]
             n_free -= 1
-            _fill_slot(k, tmp_idx, tmp_w, n_ch - 1, dXy / dl, dXz / dl, s_idx, s_w, s_du, s_C,
-                       s_S, s_dir, s_active, s_slip, s_path, fixed, store, store_slot)
-            # displacement at the new tip and the gap, under this solve's forces (before the
-            # old tip's slot is released)
-            uy, uz = 0.0, 0.0
-            for pp in range(W):
-                if s_w[k, pp] != 0.0:
-                    ny, nz = _nodal_u(s_idx[k, pp], act, Fy, Fz, s_du, store_slot, fixed,
-                                      miss)
-                    uy += s_w[k, pp] * ny
-                    uz += s_w[k, pp] * nz
-            s_uprev[k, 0], s_uprev[k, 1] = uy, uz
-            s_target[k] = s_dir[k, 0] * uy + s_dir[k, 1] * uz
+            _fill_slot(k, tmp_idx, tmp_w, dXy / dl, dXz / dl, s_idx, s_w, s_du, s_C, s_S, s_dir,
+                       s_active, s_slip, fixed, store, store_slot)
+            # displacement at the new tip and the gap, under this solve's forces
+            _slot_rest(k, act, Fy, Fz, s_idx, s_w, s_du, s_dir, s_uprev, s_target,
+                       store_slot, fixed, miss)
             gap = _gap_forces(ch_x, ch_rows, ch_bary, n_ch, act, Fy, Fz, s_du, p0) - depth
             if miss[0] >= 0:
                 break
             cuts += 1
             n_cut_frame += 1
-            s_uprev[old, 0], s_uprev[old, 1] = u_pts[0, 0], u_pts[0, 1]
-            old_arc = ch_arc[s_path[old] - entry_index]
-            if is_new_shaft_node(p.with_friction, old_arc, last_shaft_arc,
-                                 p.shaft_node_spacing):
-                ty, tz = shaft_tangent(ch_x, s_path[old], entry_index, xt_y, xt_z, dXy, dXz,
-                                       xn_y, xn_z)
-                s_dir[old, 0], s_dir[old, 1] = ty, tz
-                _refresh_coupling(old, s_active, s_dir, s_C, s_S)
-                s_slip[old] = False
-                s_target[old] = ty * s_uprev[old, 0] + tz * s_uprev[old, 1]
+            # the shaft nodes whose stretch this cut completed, stuck where they are (made
+            # before the old tip's slot is released: act still reads its response)
+            while shaft_node_due(next_node_arc, ch_arc[n_ch - 1], p.shaft_node_spacing):
+                ly, lz, ty, tz = channel_point_at(ch_x, ch_arc, n_ch, next_node_arc)
+                next_node_arc += p.shaft_node_spacing
+                if not embed_force_point(ly, lz, mesh, radius, tmp_idx, tmp_w):
+                    continue
+                missing = _missing_columns(tmp_idx, tmp_w, fixed, store_slot)
+                if missing.shape[0]:
+                    miss[0] = missing[0]
+                    break
+                if n_free == 0:
+                    (s_idx, s_w, s_du, s_C, s_S, s_dir, s_slip, s_uprev, s_target, s_active,
+                     shaft, free_slots, n_free) = _grow_slots(
+                        s_idx, s_w, s_du, s_C, s_S, s_dir, s_slip, s_uprev, s_target,
+                        s_active, shaft)
+                    cap = s_idx.shape[0]
+                node = free_slots[n_free - 1]
+                n_free -= 1
+                _fill_slot(node, tmp_idx, tmp_w, ty, tz, s_idx, s_w, s_du, s_C, s_S, s_dir,
+                           s_active, s_slip, fixed, store, store_slot)
+                _slot_rest(node, act, Fy, Fz, s_idx, s_w, s_du, s_dir, s_uprev, s_target,
+                           store_slot, fixed, miss)
                 if n_shaft == shaft.shape[0]:
                     grown = np.zeros(2 * shaft.shape[0], dtype=np.int64)
                     grown[:n_shaft] = shaft
                     shaft = grown
-                shaft[n_shaft] = old
+                shaft[n_shaft] = node
                 n_shaft += 1
-                last_shaft_arc = old_arc
-            else:
-                # a released slot is never read again until it is overwritten by a new point
-                s_active[old] = False
-                free_slots[n_free] = old
-                n_free += 1
+            if miss[0] >= 0:
+                break
+            # a released slot is never read again until it is overwritten by a new point
+            s_active[old] = False
+            free_slots[n_free] = old
+            n_free += 1
             tip = k
             tip_dir_y, tip_dir_z = dXy / dl, dXz / dl
         depth = frame_end

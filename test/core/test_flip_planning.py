@@ -124,19 +124,20 @@ def test_zero_flips_reproduce_the_plans_of_the_single_bevel_planner() -> None:
 
     Kinematic numbers recorded from commit 61f70db (before ``max_bevel_flips``) on the
     default scene. The ``fast`` numbers were recorded there too (SUCCESS, tip 0.797 mm,
-    36 simulations) and re-recorded when the tissue physics changed (issue 12: Coulomb
-    friction, exact cut depths; the same plan is searched, verified up the ladder and found
-    INFEASIBLE, its tip error bounds 2-4 mm): the zero-flip planner must still reproduce
-    them exactly.
+    36 simulations) and re-recorded when the tissue physics changed (issue 12): with the
+    Coulomb friction and exact cut depths (INFEASIBLE, tip error bounds 2-4 mm), then with
+    shaft nodes on a fixed lattice of material arc length (``friction.shaft_node_due``:
+    SUCCESS verified at ``reference``, tip 0.242 +- 0.604 mm, 53 simulations). The zero-flip
+    planner must still reproduce them exactly.
     """
     scene = load_scene(default_scene_path())
     golden = {
         "kinematic": ((-0.0054048565590092, -0.2187417221069336, "left", 0.055574953357971434),
                       0.000749999999999954, 0.0010200007481283582, 6, 3974,
                       PlanStatus.SUCCESS),
-        "fast": ((0.0054048565590092, 0.2187417221069336, "right", 0.056810767975579726),
-                 0.003596984920009463, 0.0026600199501440026, 30, 3974,
-                 PlanStatus.INFEASIBLE),
+        "fast": ((-0.009390443054480354, -0.09995162010192872, "left", 0.05836528958538309),
+                 0.0002422754900729348, 0.0017707259435641523, 53, 11209,
+                 PlanStatus.SUCCESS),
     }
     for fid, (x, tip, clearance, sims, seeds, status) in golden.items():
         planner = ScenePlanner.from_scene(scene, fid)

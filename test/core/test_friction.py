@@ -39,16 +39,19 @@ def test_time_step_refinement_converges(time_step_series):
     """Rate-independent quasi-statics: the cut path does not depend on the frame advance.
 
     Frames of 0.5, 0.25, 0.125 and 0.0625 mm of advance (the cut step is 0.5 mm). Measured
-    0.037, 0.046, 0.001 mm successive material-tip changes; the viscous law gave 0.018, 0.446,
-    0.035 mm on this scene (its relaxation time c C ~ ms was not resolved by these steps).
+    successive material-tip changes: 0.0021, 0.0115, 0.0024 mm with shaft nodes on a fixed
+    lattice (``friction.shaft_node_due``); 0.037, 0.046, 0.001 mm when nodes were rounded to
+    cut points (a sequence that converged from 0.05 mm, hence the last-versus-largest ratio
+    this test asserted then; at the micrometre level the ratio is noise, so the first change
+    is bounded instead); the viscous law gave 0.018, 0.446, 0.035 mm on this scene (its
+    relaxation time c C ~ ms was not resolved by these steps).
     """
     hs = sorted(time_step_series, reverse=True)
     diffs = [float(np.hypot(*(time_step_series[a] - time_step_series[b])))
              for a, b in zip(hs, hs[1:])]
     print("successive tip changes [mm]:", [round(1e3 * d, 4) for d in diffs])
-    assert max(diffs) < 1e-4  # eps_t / 10 of the shipped scenes at every halving
+    assert max(diffs) < 2e-5  # eps_t / 50 of the shipped scenes at every halving
     assert diffs[-1] < 1e-5  # and converged once a frame advances <= cut step / 4
-    assert diffs[-1] < 0.1 * max(diffs)
 
 
 def test_speed_enters_only_through_the_frame_advance_and_the_kinetic_force(time_step_series):

@@ -304,12 +304,6 @@ def test_default_scene_plan_holds_at_a_finer_discretization(default_left_plan) -
     assert float(np.hypot(*(check - res.path[-1]))) <= res.tip_error_bound
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "issues 12/13: with the time-step-converged Coulomb friction the default request's "
-    "left-bevel plan, corrected up to reference, has tip 1.39 +- 0.86 mm and clearance "
-    "1.81 +- 1.57 mm (reference's bounds from level changes of 1.07 / 0.58 mm): not "
-    "certifiable until the mesh and cut-step errors shrink; strict: fails loudly once it "
-    "passes"))
 def test_default_scene_plan_is_feasible(default_left_plan) -> None:
     """The default request (left bevel) is a verified SUCCESS."""
     _, res = default_left_plan
