@@ -57,6 +57,7 @@ import numpy as np
 import shapely
 
 from needle_planner.core import fidelity, richardson
+from needle_planner.core.friction import shaft_node_due
 from needle_planner.core.kinematic import KinematicSimulator
 from needle_planner.core.mesh import build_mesh, corridor_element_mask, path_corridor
 from needle_planner.core.scene import find_scene, load_scene, with_mesh, with_needle
@@ -416,16 +417,17 @@ def study_mesh(scene, args, cache) -> None:
 def shaft_spacing(channel: np.ndarray, spacing: float) -> float:
     """Mean material arc [m] between the shaft nodes the insertion makes on ``channel``.
 
-    Replays :func:`needle_planner.core.friction.is_new_shaft_node` on the channel points left
-    behind by the tip (every point but the last): a point becomes a shaft node when it lies
-    at least ``spacing`` beyond the last one, so the spacing is rounded up to the cut lattice.
+    Replays :func:`needle_planner.core.friction.shaft_node_due` on the final channel: the
+    nodes are the lattice points ``k * spacing`` whose stretch the channel covers, so the
+    mean is ``spacing`` at any cut step (the rule before it rounded every node up to the
+    next cut point, ``spacing + [0, c)``: 2.085 / 2.031 / 2.016 mm for 2 mm on the axial
+    probe at c, c/2, c/4).
     """
-    arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(channel, axis=0).T))])
-    nodes, last = [], -math.inf
-    for a in arc[:-1]:
-        if a - last >= spacing:
-            nodes.append(a)
-            last = a
+    end = float(np.sum(np.hypot(*np.diff(channel, axis=0).T)))
+    nodes, arc = [], 0.0
+    while shaft_node_due(arc, end, spacing):
+        nodes.append(arc)
+        arc += spacing
     return float(np.mean(np.diff(nodes))) if len(nodes) > 1 else math.nan
 
 

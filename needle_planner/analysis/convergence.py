@@ -184,6 +184,10 @@ class PlanConvergence:
     estimate_m : tuple of float
         A-posteriori tip-error estimate of each run from the runs up to it
         (:func:`level_estimates`; ``nan`` for the coarsest).
+    bound_m : tuple of float
+        The verification's estimate of each run from the two runs before it
+        (:func:`needle_planner.core.fidelity.error_bound`, the estimate every verified plan
+        reports; ``nan`` for the two coarsest).
     """
 
     scene: str
@@ -198,6 +202,7 @@ class PlanConvergence:
     error_vs_refined_m: tuple[float, ...]
     error_vs_limit_m: tuple[float, ...]
     estimate_m: tuple[float, ...]
+    bound_m: tuple[float, ...]
 
     @property
     def levels(self) -> tuple[str, ...]:
@@ -340,7 +345,9 @@ def analyse(scene_name: str, plan: InsertionPlan, runs: Sequence[LevelRun],
         limit_order=est.order if est.trusted else math.nan,
         error_vs_refined_m=tuple(richardson.distance(t, tips[-1]) for t in tips),
         error_vs_limit_m=tuple(richardson.distance(t, limit) for t in tips),
-        estimate_m=level_estimates(tips, ratio))
+        estimate_m=level_estimates(tips, ratio),
+        bound_m=(math.nan, math.nan) + tuple(fidelity.error_bound(tips[k - 2:k + 1])[0]
+                                             for k in range(2, len(tips))))
 
 
 def study_levels() -> tuple[fidelity.FidelityLevel, ...]:
@@ -518,6 +525,7 @@ def run_study(scenes: Sequence[tuple[Any, Sequence[InsertionPlan] | None]], *,
 CSV_COLUMNS: tuple[str, ...] = (
     "scene", "plan", "level", "nodes", "time_s", "status", "tip_y_m", "tip_z_m",
     "difference_to_next_m", "order", "error_vs_refined_m", "error_vs_limit_m", "estimate_m",
+    "bound_m",
 )
 #: CSV columns of the sensitivity table
 SENSITIVITY_COLUMNS: tuple[str, ...] = (
@@ -547,6 +555,7 @@ def run_rows(study: ConvergenceStudy) -> list[dict]:
                 "order": pc.tip_orders[k - 2] if k >= 2 else math.nan,
                 "error_vs_refined_m": pc.error_vs_refined_m[k],
                 "error_vs_limit_m": pc.error_vs_limit_m[k], "estimate_m": pc.estimate_m[k],
+                "bound_m": pc.bound_m[k],
             })
     return rows
 
@@ -602,6 +611,7 @@ def to_json_dict(study: ConvergenceStudy) -> dict:
             "error_vs_refined_m": [_json_number(x) for x in pc.error_vs_refined_m],
             "error_vs_limit_m": [_json_number(x) for x in pc.error_vs_limit_m],
             "estimate_m": [_json_number(x) for x in pc.estimate_m],
+            "bound_m": [_json_number(x) for x in pc.bound_m],
             "monotone": pc.monotone,
             "reference_within_goal": bool(pc.reference_error_m < REFERENCE_GOAL_M),
         })

@@ -40,6 +40,7 @@ import logging
 import math
 import time
 import weakref
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -572,8 +573,24 @@ def _stations(path: np.ndarray, s: np.ndarray, stations: np.ndarray) -> np.ndarr
     return np.stack([np.interp(stations, s, path[:, k]) for k in range(2)], axis=1)
 
 
-def _bound(values: list[np.ndarray]) -> tuple[float, float, bool]:
-    """(error bound of the finest, observed order, trusted) of three values (coarsest first)."""
+def error_bound(values: Sequence[np.ndarray]) -> tuple[float, float, bool]:
+    """The verification's error estimate of the finest of three discretizations.
+
+    Parameters
+    ----------
+    values : sequence of numpy.ndarray
+        A tip ``(2,)`` [m] or sampled path ``(k, 2)`` [m] at three successive levels,
+        coarsest first (ratio :data:`REFINEMENT_RATIO`).
+
+    Returns
+    -------
+    tuple
+        ``(bound [m], observed order, trusted)``: the Richardson error of the last change
+        with the observed order capped at :data:`FORMAL_ORDER`, times
+        :data:`ESTIMATE_SAFETY_OBSERVED`; the last change times
+        :data:`ESTIMATE_SAFETY_UNOBSERVED` (order ``nan``, not trusted) when no order is
+        observed. The rule of :class:`ErrorEstimate`.
+    """
     est = richardson.richardson(values[0], values[1], values[2], REFINEMENT_RATIO)
     if est.trusted:
         used = min(est.order, FORMAL_ORDER)
@@ -695,12 +712,12 @@ class LevelLadder:
             return ErrorEstimate(names[2], (names[0], names[1]), tip, math.inf, math.inf,
                                  float("nan"), False, (math.nan, math.nan))
         tips = [p[-1] for p in paths]
-        tip_bound, order, trusted = _bound(tips)
+        tip_bound, order, trusted = error_bound(tips)
         arcs = [np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(p, axis=0).T))])
                 for p in paths]
         st = np.linspace(0.0, min(float(a[-1]) for a in arcs), PATH_STATIONS)
         sampled = [_stations(p, a, st) for p, a in zip(paths, arcs)]
-        path_bound, _, _ = _bound(sampled)
+        path_bound, _, _ = error_bound(sampled)
         changes = (richardson.distance(tips[1], tips[0]), richardson.distance(tips[2], tips[1]))
         return ErrorEstimate(names[2], (names[0], names[1]), tip, tip_bound,
                              max(path_bound, tip_bound), order, trusted, changes)

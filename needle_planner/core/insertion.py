@@ -1389,8 +1389,10 @@ class _InsertionRun:
         return False
 
     def rest(self, k: int, u: np.ndarray) -> None:
-        """A new point in slot ``k`` at rest in the field ``u`` (2n,) [m]: its last
-        displacement and its stuck target along its direction."""
+        """Put the new point of slot ``k`` at rest in the field ``u`` (2n,) [m].
+
+        Its last displacement and its stuck target along its direction.
+        """
         nd = self.nodes
         nd.u_prev[k] = nd.at(np.array([k]), u)[0]
         nd.state[k] = FrictionState.STUCK

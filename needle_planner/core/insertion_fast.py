@@ -575,8 +575,10 @@ def _accumulate_response(s_du, k, idx, w, fixed_nodes, store, store_slot):
 @numba.njit(cache=True)
 def _slot_rest(k, act, Fy, Fz, s_idx, s_w, s_du, s_dir, s_uprev, s_target, store_slot,
                fixed_nodes, miss):
-    """A new point in slot ``k`` at rest under the active slots' forces: its displacement
-    (the last frame's, ``s_uprev``) and its stuck target along its direction."""
+    """Put the new point of slot ``k`` at rest under the active slots' forces.
+
+    Its displacement (the last frame's, ``s_uprev``) and its stuck target along its direction.
+    """
     uy, uz = 0.0, 0.0
     for pp in range(s_w.shape[1]):
         if s_w[k, pp] != 0.0:

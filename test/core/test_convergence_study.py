@@ -57,6 +57,14 @@ def test_analyse_recovers_an_analytic_sequence():
     assert pc.estimate_m[1] == pytest.approx(norm * 0.75, rel=1e-9)
     for k in (2, 3):
         assert pc.estimate_m[k] == pytest.approx(pc.error_vs_limit_m[k], rel=1e-9)
+    # the verification's bound: the order capped at the formal one (1) and the safety factor,
+    # so it is 1.25 x the last change, above the true error of this second-order sequence
+    assert math.isnan(pc.bound_m[0]) and math.isnan(pc.bound_m[1])
+    for k in (2, 3):
+        change = norm * 0.75 * 0.25 ** (k - 1)
+        assert pc.bound_m[k] == pytest.approx(fidelity.ESTIMATE_SAFETY_OBSERVED * change,
+                                              rel=1e-9)
+        assert pc.bound_m[k] > pc.error_vs_limit_m[k]
 
 
 def test_analyse_of_a_non_converging_sequence_falls_back():
@@ -68,6 +76,8 @@ def test_analyse_of_a_non_converging_sequence_falls_back():
     assert math.isnan(pc.limit_order)
     np.testing.assert_array_equal(pc.limit_tip, runs[-1].tip)  # documented fallback
     assert pc.estimate_m[3] == pytest.approx(pc.tip_differences_m[2])
+    assert pc.bound_m[3] == pytest.approx(
+        fidelity.ESTIMATE_SAFETY_UNOBSERVED * pc.tip_differences_m[2])
     with pytest.raises(InvalidRequestError, match="runs"):
         C.analyse("short", PLAN, runs[:2])
 
