@@ -97,9 +97,15 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"demo: plan y0 = {plan.y0 * 1e3:.3f} mm, theta = {math.degrees(plan.theta):.3f} deg, "
         f"bevel = {BEVEL.get(plan.bevel, plan.bevel)}, d = {plan.d * 1e3:.3f} mm; "
-        f"tip error {res.tip_error * 1e3:.3f} mm, clearance {res.min_clearance * 1e3:.3f} mm, "
-        f"{res.simulations} simulations, planning time {res.planning_time:.2f} s"
+        f"tip error {res.tip_error * 1e3:.3f} +- {res.tip_error_bound * 1e3:.3f} mm, clearance "
+        f"{res.min_clearance * 1e3:.3f} +- {res.clearance_bound * 1e3:.3f} mm (verified at "
+        f"{res.verified_fidelity or 'no level'}), {res.simulations} simulations, planning time "
+        f"{res.planning_time:.2f} s"
     )
+    if res.robust_check != codes.ROBUST_NOT_CHECKED:
+        print(f"demo: robust to the robot's precision: {'yes' if res.robust else 'NO'} "
+              f"(worst corner tip error {res.worst_perturbed_tip_error * 1e3:.3f} mm, "
+              f"{res.corner_simulations} simulations)")
 
     t = time.perf_counter()
     exe = _wait(node, simulator.call_async(ExecutePlan.Request(plan=plan)), args.timeout,
