@@ -284,25 +284,37 @@ def test_default_scene_both_methods_both_bevels() -> None:
             assert res.per_bevel[bevel].feasible, (method, bevel)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "issues 12/13: judged with its error bound, no method gives a feasible plan of the "
-    "default scene with the time-step-converged Coulomb friction: the default method's "
-    "plans, corrected up to reference, have tips 1.39 +- 0.86 mm (left) and 1.71 +- 1.57 mm "
-    "(right), the bounds from level changes of 1.07 / 0.58 and 0.94 / 0.63 mm (mesh and cut "
-    "step not converged); strict: fails loudly once it passes"))
-def test_default_scene_both_methods_both_bevels_in_deforming_tissue() -> None:
-    """Fig. 1 of the paper: plans for both bevels with the tissue simulation, verified."""
+def _both_bevels_verified(method: str) -> None:
     scene = load_scene(default_scene_path())
     planner = ScenePlanner.from_scene(scene)  # balanced: the deforming-tissue simulation
-    for method in ("default", "paper"):
-        res = planner.plan(method=method)
-        assert res.status is PlanStatus.SUCCESS, method
-        assert not res.straight_reachable
-        for bevel in ("left", "right"):
-            b = res.per_bevel[bevel]
-            assert b.feasible, (method, bevel)
-            assert b.tip_error <= scene.tolerances.target
-            assert b.min_clearance >= scene.tolerances.clearance
+    res = planner.plan(method=method)
+    assert res.status is PlanStatus.SUCCESS, method
+    assert not res.straight_reachable
+    for bevel in ("left", "right"):
+        b = res.per_bevel[bevel]
+        assert b.feasible, (method, bevel)
+        assert b.tip_error <= scene.tolerances.target
+        assert b.min_clearance >= scene.tolerances.clearance
+
+
+def test_default_scene_both_bevels_in_deforming_tissue() -> None:
+    """Fig. 1 of the paper: plans for both bevels with the tissue simulation, verified.
+
+    The default method, with lattice shaft nodes (issue 12): left 0.172 +- 0.546 mm, right
+    0.175 +- 0.516 mm, verified at ``reference`` (failed, strict xfail, while the cut step was
+    not converged: 1.39 +- 0.86 / 1.71 +- 1.57 mm).
+    """
+    _both_bevels_verified("default")
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "issue 13: the paper's method searches at balanced and is verified up the ladder without "
+    "the default method's corrections (it stays faithful otherwise); with lattice shaft nodes "
+    "its plans miss at reference: left 2.151 +- 0.609 mm, right 2.248 +- 1.930 mm; strict: "
+    "fails loudly once it passes"))
+def test_default_scene_both_bevels_in_deforming_tissue_paper_method() -> None:
+    """The paper's method on the same request, judged the same way."""
+    _both_bevels_verified("paper")
 
 
 class VertexTipSimulator:
