@@ -127,7 +127,9 @@ def test_zero_flips_reproduce_the_plans_of_the_single_bevel_planner() -> None:
     36 simulations) and re-recorded when the tissue physics changed (issue 12): with the
     Coulomb friction and exact cut depths (INFEASIBLE, tip error bounds 2-4 mm), then with
     shaft nodes on a fixed lattice of material arc length (``friction.shaft_node_due``:
-    SUCCESS verified at ``reference``, tip 0.242 +- 0.604 mm, 53 simulations). The zero-flip
+    SUCCESS verified at ``reference``, tip 0.242 +- 0.604 mm, 53 simulations), and once more
+    when corrections aimed at the target even where a level's bound leaves no room
+    (``verify.CORRECTION_AIM_FLOOR``: tip 0.247 +- 0.656 mm, 67 simulations). The zero-flip
     planner must still reproduce them exactly.
     """
     scene = load_scene(default_scene_path())
@@ -135,8 +137,8 @@ def test_zero_flips_reproduce_the_plans_of_the_single_bevel_planner() -> None:
         "kinematic": ((-0.0054048565590092, -0.2187417221069336, "left", 0.055574953357971434),
                       0.000749999999999954, 0.0010200007481283582, 6, 3974,
                       PlanStatus.SUCCESS),
-        "fast": ((-0.009390443054480354, -0.09995162010192872, "left", 0.05836528958538309),
-                 0.0002422754900729348, 0.0017707259435641523, 53, 11209,
+        "fast": ((-0.009432941539881081, -0.0992753028869629, "left", 0.0583688025438353),
+                 0.0002467673736238461, 0.0017851914172712514, 67, 23872,
                  PlanStatus.SUCCESS),
     }
     for fid, (x, tip, clearance, sims, seeds, status) in golden.items():

@@ -49,6 +49,8 @@ MAX_CORRECTIONS = 2
 #: simulations at the level one correction costs (its space mapping's runs and the placed
 #: deeper run and the run of its verdict), for the budget
 CORRECTION_RUNS = 4
+#: the tip distance a correction aims at, at least, as a fraction of eps_t (see _correct)
+CORRECTION_AIM_FLOOR = 0.25
 #: the coarsest tissue level whose error bound a verdict may rest on. Measured (issue 13,
 #: ``bench/bench_plans_hold.py``, 50 generated cases and the shipped scenes re-simulated one
 #: refinement beyond ``reference``): plans verified at ``balanced`` moved 0.25-1.1 mm (median
@@ -179,12 +181,16 @@ def _correct(ctx: PlanningContext, ladder: Any, level: str, seed: Any, summary: 
     """Space-map the plan onto ``level`` (the default method's correction); the new plan.
 
     The correction aims the tip within ``eps_t - tip_error_bound`` and keeps the clearance
-    ``eps_o + clearance_bound`` (the bounds of the plan being corrected, a nearby plan).
+    ``eps_o + clearance_bound`` (the bounds of the plan being corrected, a nearby plan). When
+    the bound leaves less than :data:`CORRECTION_AIM_FLOOR` ``* eps_t`` (or is not finite),
+    the level cannot certify the plan, and the correction still aims there: the best plan
+    returned, and the plan the next level starts from, is as near the target as this level
+    makes it (before, such plans were not corrected and ended a median 1.45 mm from their
+    targets at ``reference``).
     """
     bound = summary.tip_error_bound
-    aim = min(default.FINE_AIM * ctx.eps_t, ctx.eps_t - bound) if math.isfinite(bound) else 0.0
-    if aim <= 0.0:
-        return None
+    room = ctx.eps_t - bound if math.isfinite(bound) else 0.0
+    aim = max(min(default.FINE_AIM * ctx.eps_t, room), CORRECTION_AIM_FLOOR * ctx.eps_t)
     saved = (ctx.simulator, ctx.exact_depth, ctx.best, ctx.eps_o)
     ctx.simulator = ladder.simulator(level)
     ctx.exact_depth = bool(getattr(ctx.simulator, "tip_at_depth", False))
