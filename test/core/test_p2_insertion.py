@@ -403,9 +403,10 @@ def _square_deflection(area: float, element: str, nu: float) -> float:
 
 @pytest.mark.xfail(strict=True, reason=(
     "issue 12: with the Coulomb friction the deflections changed and converge slowly: P2 "
-    "0.433 / 0.410 / 0.740 mm and CST 0.545 / 0.566 / 0.464 / 0.755 mm (1.6e-5 ... 2.5e-7 "
-    "m^2) at this time step (the frame advance is not resolved: the tip moves by a cut "
-    "event between meshes); at h / 4 (= h / 16 within 3 um) P2 0.710 / 0.692 / 0.678 and CST "
+    "0.466 / 0.416 / 0.700 mm and CST 0.532 / 0.564 / 0.446 / 0.723 mm (1.6e-5 ... 2.5e-7 "
+    "m^2, lattice shaft nodes) at this time step (the frame advance is not resolved: the "
+    "tip moves by a cut event between meshes); with cut-point shaft nodes at h / 4 "
+    "(= h / 16 within 3 um) P2 0.710 / 0.692 / 0.678 and CST "
     "0.411 (one cut more) / 0.730 / 0.702 / 0.682 mm: one limit, but P2 changes 2.5 % on the "
     "first refinement (not < 1 %), an observed order ~0.5; strict: fails loudly once it "
     "passes"))
