@@ -24,9 +24,8 @@ slipping at the full insertion speed (0.05 N for the shipped scenes, equal to th
 on the speed (see ``docs/needle_model.md``).
 
 Shaft nodes are placed by :func:`shaft_node_due` on a fixed lattice of material arc length.
-Every function is a compiled scalar
-rule (``numba.njit``, callable from Python too); :func:`update_friction_states` applies
-:func:`next_slipping` over arrays.
+Every function is a compiled scalar rule (``numba.njit``, callable from Python too);
+:func:`update_friction_states` applies :func:`next_slipping` over arrays.
 """
 
 from __future__ import annotations

@@ -476,8 +476,8 @@ def channel_point_at(ch_x, ch_arc, n_ch, arc):
     j = n_ch - 2
     while j > 0 and ch_arc[j] > arc:
         j -= 1
-    ly = ch_arc[j + 1] - ch_arc[j]
-    t = (arc - ch_arc[j]) / ly if ly > 0 else 0.0
+    seg = ch_arc[j + 1] - ch_arc[j]
+    t = (arc - ch_arc[j]) / seg if seg > 0 else 0.0
     ty = ch_x[j + 1, 0] - ch_x[j, 0]
     tz = ch_x[j + 1, 1] - ch_x[j, 1]
     y = ch_x[j, 0] + t * ty
@@ -1010,9 +1010,9 @@ def run_quasi_static(mesh, params, start, store, store_slot, n_rows):  # noqa: C
             # the shaft nodes whose stretch this cut completed, stuck where they are (made
             # before the old tip's slot is released: act still reads its response)
             while shaft_node_due(next_node_arc, ch_arc[n_ch - 1], p.shaft_node_spacing):
-                ly, lz, ty, tz = channel_point_at(ch_x, ch_arc, n_ch, next_node_arc)
+                node_y, node_z, ty, tz = channel_point_at(ch_x, ch_arc, n_ch, next_node_arc)
                 next_node_arc += p.shaft_node_spacing
-                if not embed_force_point(ly, lz, mesh, radius, tmp_idx, tmp_w):
+                if not embed_force_point(node_y, node_z, mesh, radius, tmp_idx, tmp_w):
                     continue
                 missing = _missing_columns(tmp_idx, tmp_w, fixed, store_slot)
                 if missing.shape[0]:
