@@ -11,7 +11,13 @@ import numpy as np
 import pytest
 from insertion_scenes import make_scene, simulator
 
-from needle_planner.core.friction import kinetic_force, slip_reverses
+from needle_planner.core.friction import (
+    SHAFT_NODE_LEAD,
+    kinetic_force,
+    shaft_node_due,
+    slip_reverses,
+)
+from needle_planner.core.insertion_fast import channel_point_at
 from needle_planner.core.paths import InsertionPlan, InsertionStatus
 
 PLAN = InsertionPlan(0.0, 0.0, "left", 0.045)
@@ -68,3 +74,38 @@ def test_speed_enters_only_through_the_frame_advance_and_the_kinetic_force(time_
                                 needle__kinetic_friction=2 * n.kinetic_friction)).simulate(PLAN)
     np.testing.assert_allclose(half.tip_material, time_step_series[0.5 * n.time_step],
                                atol=1e-12)
+
+
+def test_shaft_node_rule_and_its_place_on_the_channel():
+    spacing = 2e-3
+    # node k carries friction once the channel end is half a spacing past it, not before
+    assert shaft_node_due(4e-3, 4e-3 + SHAFT_NODE_LEAD * spacing, spacing)
+    assert not shaft_node_due(4e-3, 4e-3 + SHAFT_NODE_LEAD * spacing - 1e-12, spacing)
+    assert not shaft_node_due(np.inf, 1.0, spacing)  # no friction: no node ever
+    # on a polyline, the point at a given arc length is interpolated on its segment
+    ch = np.array([[0.0, 0.0], [0.0, 1e-3], [1e-3, 1e-3], [1e-3, 3e-3]])
+    arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(ch, axis=0).T))])
+    for a, point, tangent in ((0.0, (0.0, 0.0), (0.0, 1.0)), (0.5e-3, (0.0, 0.5e-3), (0.0, 1.0)),
+                              (1.25e-3, (0.25e-3, 1e-3), (1.0, 0.0)),
+                              (3.5e-3, (1e-3, 2.5e-3), (0.0, 1.0))):
+        y, z, ty, tz = channel_point_at(ch, arc, ch.shape[0], a)
+        np.testing.assert_allclose((y, z), point, atol=1e-15)
+        np.testing.assert_allclose((ty, tz), tangent, atol=1e-15)
+
+
+@pytest.mark.parametrize("cut_step", [5e-4, 2.5e-4, 1.25e-4])
+def test_shaft_nodes_are_the_lattice_at_any_cut_step(cut_step):
+    """The shaft carries one node per lattice point whose stretch is cut, at any cut step.
+
+    With nodes rounded to cut points (before) their number fell with a coarser cut step
+    (``spacing + [0, c)`` apart); on the lattice it is ``floor(L / s - 1/2) + 1`` for a
+    channel of material length ``L``.
+    """
+    scene = make_scene(needle__cut_step=cut_step, needle__time_step=cut_step / 0.05)
+    res = simulator(scene).simulate(PLAN)
+    assert res.status is InsertionStatus.COMPLETED
+    channel = res.path[res.entry_index:]
+    length = float(np.sum(np.hypot(*np.diff(channel, axis=0).T)))
+    spacing = scene.needle.shaft_node_spacing
+    expected = int(np.floor(length / spacing - SHAFT_NODE_LEAD)) + 1
+    assert res.n_stuck[-1] + res.n_slipping[-1] == expected
