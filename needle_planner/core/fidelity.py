@@ -605,6 +605,19 @@ def error_bound(values: Sequence[np.ndarray]) -> tuple[float, float, bool]:
 NEXT_LEVEL_COST = 8.0
 
 
+def _from_coarser(times: dict[int, float], index: int, default: float) -> float:
+    """A time [s] at ladder ``index`` from the finest coarser one in ``times``.
+
+    :data:`NEXT_LEVEL_COST` per level in between times it; ``default`` when ``times`` has no
+    coarser level.
+    """
+    timed = [(j, t) for j, t in times.items() if j < index]
+    if not timed:
+        return default
+    j, t = max(timed)
+    return t * NEXT_LEVEL_COST ** (index - j)
+
+
 class LevelLadder:
     """One scene's tissue levels: cached simulators and per-plan error estimates.
 
@@ -675,11 +688,7 @@ class LevelLadder:
         i = ladder_index(level)
         if i in self.first_s:
             return 0.0
-        timed = [(j, t) for j, t in self.first_s.items() if j < i]
-        if not timed:
-            return math.inf
-        j, t = max(timed)
-        return t * NEXT_LEVEL_COST ** (i - j)
+        return _from_coarser(self.first_s, i, math.inf)
 
     def run_cost_s(self, level: str | FidelityLevel, default: float = math.inf) -> float:
         """Expected wall time [s] of one (new) simulation at ``level``.
@@ -691,11 +700,7 @@ class LevelLadder:
         i = ladder_index(level)
         if i in self.run_s:
             return self.run_s[i]
-        timed = [(j, t) for j, t in self.run_s.items() if j < i]
-        if not timed:
-            return float(default)
-        j, t = max(timed)
-        return t * NEXT_LEVEL_COST ** (i - j)
+        return _from_coarser(self.run_s, i, float(default))
 
     def estimate(self, level: str | FidelityLevel, plan: InsertionPlan,
                  result: Any = None) -> ErrorEstimate:

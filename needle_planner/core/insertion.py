@@ -163,7 +163,9 @@ def checked_fields(model, mesh, rows: np.ndarray, out) -> tuple[np.ndarray, floa
     field ``K^-1 F`` is solved (:data:`CHECK_BLOCK` at a time) and checked whole with
     :func:`~.insertion_fast.check_field`, the interpreted loop's checks. Returns
     ``(u, umax)``: the last state's field (2N,) [m] and the largest nodal displacement of
-    all checked states [m]; None when a check fails (the interpreted loop then stops there).
+    all checked states [m] (the undeformed tissue when none was checked: no frame ran, or the
+    run diverged before its first check); None when a check fails (the interpreted loop then
+    stops there).
     """
     ptr = np.asarray(out.check_ptr)
     n = int(model.n_dofs)
@@ -184,7 +186,7 @@ def checked_fields(model, mesh, rows: np.ndarray, out) -> tuple[np.ndarray, floa
                 return None
             umax = max(umax, float(frame_umax))
     if u is None:
-        u = np.asarray(model.solve_static(out.force))
+        u = np.zeros(n)
     return u, umax
 
 

@@ -130,7 +130,6 @@ class KernelResult(NamedTuple):
     n_slipping: np.ndarray  # (steps,)
     cuts: int
     missing: np.ndarray  # nodes whose response columns the store lacks (NEED_COLUMNS)
-    force: np.ndarray  # (2N,) nodal needle forces of the checked state ``u`` [N]
     n_rows_used: int  # rows of the store the run read (2 per node)
     check_ptr: np.ndarray  # (checks + 1,) check c's nodal forces: entries ptr[c]:ptr[c + 1]
     check_nodes: np.ndarray  # (entries,) FE node of each entry
@@ -755,9 +754,8 @@ def run_quasi_static(mesh, params, start, store, store_slot, n_rows):  # noqa: C
     KernelResult
     """
     p = params
-    nodes, fixed = mesh.nodes, mesh.fixed_nodes
+    fixed = mesh.fixed_nodes
     n2 = n_rows
-    n2_full = 2 * nodes.shape[0]
     radius = p.contact_radius
     K = mesh.fe_elements.shape[1]
     W = K * (mesh.disk_offsets.shape[0] if radius > 0 else 1)
@@ -802,7 +800,6 @@ def run_quasi_static(mesh, params, start, store, store_slot, n_rows):  # noqa: C
     reason = 0
     missing = np.zeros(0, dtype=np.int64)
     miss = np.full(1, -1, dtype=np.int64)
-    force_good = np.zeros(n2_full)
     # the nodal needle forces of every checked state (the caller checks them on every node)
     chk_ptr = np.zeros(17, dtype=np.int64)
     chk_nodes = np.zeros(64, dtype=np.int64)
@@ -826,7 +823,7 @@ def run_quasi_static(mesh, params, start, store, store_slot, n_rows):  # noqa: C
         return KernelResult(_LEFT, REASON_ENTRY_CANNOT_CARRY, ch_x[:n_ch].copy(),
                             ch_s[:n_ch].copy(), ch_nodes[:n_ch].copy(), ch_bary[:n_ch].copy(),
                             u_full, umax, h_tip[:0].copy(), h_stuck[:0].copy(),
-                            h_slip[:0].copy(), cuts, missing, force_good, n2,
+                            h_slip[:0].copy(), cuts, missing, n2,
                             chk_ptr[: n_chk + 1].copy(),
                             chk_nodes[: chk_ptr[n_chk]].copy(), chk_f[: chk_ptr[n_chk]].copy())
     missing = _missing_columns(tmp_idx, tmp_w, fixed, store_slot)
@@ -834,7 +831,7 @@ def run_quasi_static(mesh, params, start, store, store_slot, n_rows):  # noqa: C
         return KernelResult(NEED_COLUMNS, 0, ch_x[:n_ch].copy(), ch_s[:n_ch].copy(),
                             ch_nodes[:n_ch].copy(), ch_bary[:n_ch].copy(), u_full, umax,
                             h_tip[:0].copy(), h_stuck[:0].copy(), h_slip[:0].copy(), cuts,
-                            missing, force_good, n2,
+                            missing, n2,
                             chk_ptr[: n_chk + 1].copy(),
                             chk_nodes[: chk_ptr[n_chk]].copy(), chk_f[: chk_ptr[n_chk]].copy())
     free_slots = np.arange(cap - 1, -1, -1)
@@ -969,7 +966,7 @@ def run_quasi_static(mesh, params, start, store, store_slot, n_rows):  # noqa: C
                                         ch_s[:n_ch].copy(), ch_nodes[:n_ch].copy(),
                                         ch_bary[:n_ch].copy(), u_full, umax, h_tip[:0].copy(),
                                         h_stuck[:0].copy(), h_slip[:0].copy(), cuts, missing,
-                                        force_good, n2,
+                                        n2,
                                         chk_ptr[: n_chk + 1].copy(),
                                         chk_nodes[: chk_ptr[n_chk]].copy(),
                                         chk_f[: chk_ptr[n_chk]].copy())
@@ -1030,10 +1027,7 @@ def run_quasi_static(mesh, params, start, store, store_slot, n_rows):  # noqa: C
                            s_active, s_slip, fixed, store, store_slot)
                 _slot_rest(node, act, Fy, Fz, s_idx, s_w, s_du, s_dir, s_uprev, s_target,
                            store_slot, fixed, miss)
-                if n_shaft == shaft.shape[0]:
-                    grown = np.zeros(2 * shaft.shape[0], dtype=np.int64)
-                    grown[:n_shaft] = shaft
-                    shaft = grown
+                # (``shaft`` has a place per slot: _grow_slots grows it with them)
                 shaft[n_shaft] = node
                 n_shaft += 1
             if miss[0] >= 0:
@@ -1111,13 +1105,6 @@ def run_quasi_static(mesh, params, start, store, store_slot, n_rows):  # noqa: C
                 umax = max(umax, frame_umax)
                 u_full = u_new
                 u_good = u_new
-                force_good = np.zeros(n2_full)
-                for r in range(J):
-                    a_ = act[r]
-                    for pp in range(W):
-                        node = s_idx[a_, pp]
-                        force_good[2 * node] += s_w[a_, pp] * Fy[r]
-                        force_good[2 * node + 1] += s_w[a_, pp] * Fz[r]
         if steps == h_tip.shape[0]:
             h_tip = np.concatenate((h_tip, np.zeros(steps)))
             h_stuck = np.concatenate((h_stuck, np.zeros(steps, dtype=np.int64)))
@@ -1133,12 +1120,12 @@ def run_quasi_static(mesh, params, start, store, store_slot, n_rows):  # noqa: C
         return KernelResult(NEED_COLUMNS, 0, ch_x[:n_ch].copy(), ch_s[:n_ch].copy(),
                             ch_nodes[:n_ch].copy(), ch_bary[:n_ch].copy(), u_full, umax,
                             h_tip[:0].copy(), h_stuck[:0].copy(), h_slip[:0].copy(), cuts,
-                            missing, force_good, n2,
+                            missing, n2,
                             chk_ptr[: n_chk + 1].copy(),
                             chk_nodes[: chk_ptr[n_chk]].copy(), chk_f[: chk_ptr[n_chk]].copy())
     return KernelResult(status, reason, ch_x[:n_ch].copy(), ch_s[:n_ch].copy(),
                         ch_nodes[:n_ch].copy(), ch_bary[:n_ch].copy(), u_full, umax,
                         h_tip[:steps].copy(), h_stuck[:steps].copy(), h_slip[:steps].copy(),
-                        cuts, missing[:0].copy(), force_good, n2,
+                        cuts, missing[:0].copy(), n2,
                         chk_ptr[: n_chk + 1].copy(),
                         chk_nodes[: chk_ptr[n_chk]].copy(), chk_f[: chk_ptr[n_chk]].copy())
