@@ -9,14 +9,16 @@ radius ``--zone-radius`` around the probe plan's channel end at ``reference`` (t
 below), at the reference corridor area ``/ 4^k``, ``k = 0 .. --halvings`` (``k = 0``: the
 reference mesh). At that point, a unit force along the channel's end tangent ``t``:
 
-- ``7-point``: spread as the simulator spreads every needle force (``insertion._DISK_*``: the
-  centre with weight 1/4 and six points at ``sqrt(2/3) a`` with 1/8 each, each a point load on
-  its element); reported are the disk-averaged compliance ``t . C t``
+- ``shipped``: spread as the simulator spreads every needle force (:mod:`.contact_disk`, a
+  4 x 12 ring rule of a uniform load; until session 7 it was a 7-point rule, the centre with
+  weight 1/4 and six points at ``sqrt(2/3) a`` with 1/8 each, whose compliance grew without
+  limit: ``docs/convergence_terms.md``, table M0), each sample a point load on its element;
+  reported are the disk-averaged compliance ``t . C t``
   (``NeedleSimulator.point_compliance``) and the displacement along ``t`` of the centre point
   itself (what places the tip: the channel end moves with the field interpolated there);
-- ``uniform``: the same force as a uniform load on the disk, a midpoint rule of ``--rings``
-  equal-area rings x ``--angles`` angles; the same two numbers, the average over the same
-  rule.
+- ``fine``: the same force as a uniform load on the disk, the same midpoint rule with
+  ``--rings`` equal-area rings x ``--angles`` angles (default 16 x 32); the same two numbers,
+  the average over that rule.
 
 In 2D the displacement under a point load grows like ``ln(1 / r)`` (Kelvin's solution), so a
 load made of a few point loads has a tip compliance that keeps growing as the mesh resolves
@@ -27,13 +29,13 @@ the scene's thickness); times are wall-clock (the machine is shared).
 from __future__ import annotations
 
 import argparse
-import math
 import time
 
 import numpy as np
 import shapely
 
 from needle_planner.core import fidelity
+from needle_planner.core.contact_disk import uniform_disk_rule
 from needle_planner.core.mesh import build_mesh
 from needle_planner.core.scene import find_scene, load_scene, with_mesh, with_needle
 
@@ -41,21 +43,6 @@ from needle_planner.core.scene import find_scene, load_scene, with_mesh, with_ne
 #: run, 618 cuts; `bench_convergence_terms --study mesh`)
 POINT = np.array([0.03336363966576034, 0.06662690321777165])
 TANGENT = np.array([0.7966606387356778, 0.6044268580144844])
-
-
-def uniform_disk_rule(rings: int, angles: int) -> tuple[np.ndarray, np.ndarray]:
-    """Midpoint rule of a uniform load on the unit disk: offsets ``(q, 2)``, weights ``(q,)``.
-
-    Ring ``i`` at radius ``sqrt((i + 1/2) / rings)`` (equal areas), ``angles`` points on it
-    (odd rings turned by half a step); equal weights summing to 1.
-    """
-    pts = []
-    for i in range(rings):
-        r = math.sqrt((i + 0.5) / rings)
-        for j in range(angles):
-            a = (j + 0.5 * (i % 2)) * 2.0 * math.pi / angles
-            pts.append((r * math.cos(a), r * math.sin(a)))
-    return np.array(pts), np.full(len(pts), 1.0 / len(pts))
 
 
 def _at(sim, field: np.ndarray, point: np.ndarray) -> np.ndarray:
@@ -66,11 +53,11 @@ def _at(sim, field: np.ndarray, point: np.ndarray) -> np.ndarray:
 
 def compliances(sim, radius: float, offsets: np.ndarray,
                 weights: np.ndarray) -> tuple[float, float, float, float]:
-    """``(7-point disk, 7-point centre, uniform disk, uniform centre)`` compliances [m/N]."""
+    """``(shipped disk, shipped centre, fine disk, fine centre)`` compliances [m/N]."""
     t = TANGENT
-    c7 = float(t @ sim.point_compliance(POINT) @ t)
+    c_ship = float(t @ sim.point_compliance(POINT) @ t)
     du, _ = sim._responses(*sim._embed(POINT, spread=True))
-    u7 = float(_at(sim, du @ t, POINT) @ t)
+    u_ship = float(_at(sim, du @ t, POINT) @ t)
     idx, w = [], []
     for p, wq in zip(offsets, weights):
         i, ww = sim._embed(POINT + radius * p, spread=False)
@@ -81,7 +68,7 @@ def compliances(sim, radius: float, offsets: np.ndarray,
     us = float(_at(sim, field, POINT) @ t)
     cs = float(sum(wq * (_at(sim, field, POINT + radius * p) @ t)
                    for p, wq in zip(offsets, weights)))
-    return c7, u7, cs, us
+    return c_ship, u_ship, cs, us
 
 
 def main(argv=None) -> None:
@@ -101,10 +88,10 @@ def main(argv=None) -> None:
     offsets, weights = uniform_disk_rule(args.rings, args.angles)
     area0 = ref.mesh.needle_corridor_area or ref.mesh.max_element_area
     zone = shapely.Point(*POINT).buffer(args.zone_radius)
-    print(f"element {args.element}, a = {1e3 * radius:.2f} mm, uniform rule "
+    print(f"element {args.element}, a = {1e3 * radius:.2f} mm, fine rule "
           f"{args.rings} x {args.angles}; compliances along the tangent [mm/N]")
-    print(f"{'k':>2s} {'nodes':>6s} {'edge mm':>7s} {'7pt disk':>9s} {'7pt ctr':>8s} "
-          f"{'unif disk':>9s} {'unif ctr':>8s} {'s':>6s}")
+    print(f"{'k':>2s} {'nodes':>6s} {'edge mm':>7s} {'ship disk':>9s} {'ship ctr':>8s} "
+          f"{'fine disk':>9s} {'fine ctr':>8s} {'s':>6s}")
     for k in range(args.halvings + 1):
         t0 = time.perf_counter()
         mesh = build_mesh(model) if k == 0 else build_mesh(model, zones=[(zone, area0 / 4 ** k)])
@@ -112,9 +99,10 @@ def main(argv=None) -> None:
         cen = mesh.nodes[mesh.elements].mean(axis=1)
         tri = mesh.nodes[mesh.elements[np.hypot(*(cen - POINT).T) < 1e-3]]
         edge = float(np.hypot(*(tri - np.roll(tri, 1, axis=1)).transpose(2, 0, 1)).mean())
-        c7, u7, cs, us = compliances(sim, radius, offsets, weights)
-        print(f"{k:2d} {mesh.n_nodes:6d} {1e3 * edge:7.3f} {1e3 * c7:9.4f} {1e3 * u7:8.4f} "
-              f"{1e3 * cs:9.4f} {1e3 * us:8.4f} {time.perf_counter() - t0:6.1f}", flush=True)
+        c_ship, u_ship, cs, us = compliances(sim, radius, offsets, weights)
+        print(f"{k:2d} {mesh.n_nodes:6d} {1e3 * edge:7.3f} {1e3 * c_ship:9.4f} "
+              f"{1e3 * u_ship:8.4f} {1e3 * cs:9.4f} {1e3 * us:8.4f} "
+              f"{time.perf_counter() - t0:6.1f}", flush=True)
 
 
 if __name__ == "__main__":

@@ -45,6 +45,7 @@ LAYERS: dict[str, int] = {
     "needle_planner.core.sparse_inverse": 1,  # K^-1 entries from fem's factorization, numba
     "needle_planner.core.integrators": 1,
     # needle model
+    "needle_planner.core.contact_disk": 2,  # how a needle force is spread, numpy only
     "needle_planner.core.cutting": 2,
     "needle_planner.core.friction": 2,
     "needle_planner.core.needle_coupling": 2,

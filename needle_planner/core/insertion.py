@@ -69,6 +69,7 @@ from typing import Any
 import numpy as np
 import scipy.spatial
 
+from needle_planner.core.contact_disk import DISK_OFFSETS, DISK_WEIGHTS
 from needle_planner.core.cutting import bevel_sign_at, cut_threshold, material_cut
 from needle_planner.core.elements import element_for, element_rules
 from needle_planner.core.fem import shape_gradients, tissue_model
@@ -109,16 +110,6 @@ from needle_planner.core.sparse_inverse import SparseInverse
 
 logger = logging.getLogger(__name__)
 
-#: 7-point rule on the unit disk (centre 1/4, six points at radius sqrt(2/3) with 1/8 each):
-#: how one needle force is spread over the contact radius
-_DISK_OFFSETS = np.vstack(
-    [[0.0, 0.0]]
-    + [
-        [math.sqrt(2.0 / 3.0) * math.cos(a), math.sqrt(2.0 / 3.0) * math.sin(a)]
-        for a in np.arange(6) * math.pi / 3.0
-    ]
-)
-_DISK_WEIGHTS = np.array([0.25] + [0.125] * 6)
 #: cap on cuts within one frame (a frame can need vh / cut_step of them)
 MAX_CUTS_PER_FRAME = 100_000
 #: frames between two divergence checks (every element's orientation, the largest
@@ -484,8 +475,8 @@ class NeedleSimulator:
             bnd_e=loc._be,
             bnd_fixed=np.ascontiguousarray(self.mesh.boundary_edge_fixed, dtype=np.bool_),
             scale=float(loc._scale),
-            disk_offsets=_DISK_OFFSETS,
-            disk_weights=_DISK_WEIGHTS,
+            disk_offsets=DISK_OFFSETS,
+            disk_weights=DISK_WEIGHTS,
             fe_elements=np.ascontiguousarray(self.fe_elements, dtype=np.int64),
             order=2 if self.element == "p2" else 1,
         )
@@ -540,7 +531,7 @@ class NeedleSimulator:
         See :func:`.insertion_fast.embed_force_point`; None if no disk sample carries force.
         """
         radius = float(self.needle.contact_radius) if spread else 0.0
-        width = self.fe_elements.shape[1] * (len(_DISK_WEIGHTS) if radius > 0 else 1)
+        width = self.fe_elements.shape[1] * (len(DISK_WEIGHTS) if radius > 0 else 1)
         idx = np.zeros(width, dtype=np.int64)
         w = np.zeros(width)
         if not embed_force_point(float(point[0]), float(point[1]), self.kernel_mesh, radius,
@@ -1091,7 +1082,7 @@ class _InsertionRun:
         self.depth = self.s_entry
         if not create_nodes:
             return None
-        width = sim.fe_elements.shape[1] * (len(_DISK_WEIGHTS)
+        width = sim.fe_elements.shape[1] * (len(DISK_WEIGHTS)
                                             if self.needle.contact_radius > 0 else 1)
         self.nodes = _NeedleNodes(sim.n_dofs, width)
         self.embed_path_point(entry_in)

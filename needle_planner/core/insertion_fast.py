@@ -193,14 +193,18 @@ def sample_gradients(mesh, e, b0, b1, b2, g, q):
 def embed_force_point(py, pz, mesh, radius, out_idx, out_w):
     """Spread a point force at ``(py, pz)`` over the contact disk of ``radius`` [m].
 
-    Writes node indices and weights (K per disk sample: the sample's element's FE nodes and
-    their shape functions, :func:`shape_weights`) into ``out_idx`` / ``out_w``; samples
-    outside the mesh or in rigid elements carry nothing and the others are renormalized.
+    The disk rule is :mod:`.contact_disk`'s (a uniform load); each sample is a point load on
+    its element (its FE nodes and shape functions, :func:`shape_weights`). Samples outside
+    the mesh or in rigid elements carry nothing and the others are renormalized. The
+    samples' shares are merged per FE node: ``out_idx[:m]`` / ``out_w[:m]`` hold the ``m``
+    distinct nodes and their weights, the rest of the arrays (width K per sample) weight 0.
     Returns False if no sample can carry the force.
     """
     offsets, weights = mesh.disk_offsets, mesh.disk_weights
     K = mesh.fe_elements.shape[1]
     nq = offsets.shape[0] if radius > 0 else 1
+    if out_idx.shape[0] < K * nq or out_w.shape[0] < K * nq:
+        raise ValueError("embed_force_point: the output arrays need K * disk samples entries")
     total = 0.0
     for q in range(nq):
         if radius > 0:
@@ -220,8 +224,26 @@ def embed_force_point(py, pz, mesh, radius, out_idx, out_w):
                 out_w[K * q + a] = 0.0
     if total == 0.0:
         return False
+    # merge per node (m <= p: an entry is overwritten only once it has been read)
+    m = 0
     for p in range(K * nq):
-        out_w[p] /= total
+        wp = out_w[p]
+        if wp == 0.0:
+            continue
+        node = out_idx[p]
+        found = False
+        for r in range(m):
+            if out_idx[r] == node:
+                out_w[r] += wp / total
+                found = True
+                break
+        if not found:
+            out_idx[m] = node
+            out_w[m] = wp / total
+            m += 1
+    for p in range(m, K * nq):
+        out_idx[p] = out_idx[0]
+        out_w[p] = 0.0
     return True
 
 
@@ -1088,15 +1110,17 @@ def run_quasi_static(mesh, params, start, store, store_slot, n_rows):  # noqa: C
                 more_f = np.zeros((grow, 2))
                 more_f[:e0_] = chk_f[:e0_]
                 chk_nodes, chk_f = more_n, more_f
+            q = e0_  # the loaded entries only (an embedding's tail has weight 0)
             for r in range(J):
                 a_ = act[r]
                 for pp in range(W):
-                    q = e0_ + r * W + pp
-                    chk_nodes[q] = s_idx[a_, pp]
-                    chk_f[q, 0] = s_w[a_, pp] * Fy[r]
-                    chk_f[q, 1] = s_w[a_, pp] * Fz[r]
+                    if s_w[a_, pp] != 0.0:
+                        chk_nodes[q] = s_idx[a_, pp]
+                        chk_f[q, 0] = s_w[a_, pp] * Fy[r]
+                        chk_f[q, 1] = s_w[a_, pp] * Fz[r]
+                        q += 1
             n_chk += 1
-            chk_ptr[n_chk] = need
+            chk_ptr[n_chk] = q
             if why:
                 status, reason = _DIVERGED, why
             if status == _DIVERGED:

@@ -15,6 +15,7 @@ from insertion_scenes import make_scene, rigid_changes, simulator
 
 from needle_planner.core import elements as el
 from needle_planner.core import fidelity
+from needle_planner.core.contact_disk import DISK_WEIGHTS
 from needle_planner.core.errors import InvalidSceneError
 from needle_planner.core.fem import P2TissueModel, TissueModel
 from needle_planner.core.fidelity import probe_plan, scene_at_level
@@ -132,13 +133,20 @@ def test_point_weights_are_the_p2_shape_functions(p2_sim):
         cst_err.append(np.abs(np.array([wc @ quad_field[2 * ic], wc @ quad_field[2 * ic + 1]])
                               - exact).max())
     assert max(cst_err) > 1e-7
-    # the disk-spread force: 7 samples x 6 weights, still summing to 1 and centred on x
-    idx = np.zeros(42, dtype=np.int64)
-    w = np.zeros(42)
+    # the disk-spread force (a uniform load: 6 weights per disk sample, merged per node),
+    # still summing to 1 and centred on x; every loaded node once
+    width = 6 * len(DISK_WEIGHTS)
+    idx = np.zeros(width, dtype=np.int64)
+    w = np.zeros(width)
     x = np.array([0.003, 0.02])
     assert embed_force_point(x[0], x[1], km, p2_sim.needle.contact_radius, idx, w)
     assert w.sum() == pytest.approx(1.0, abs=1e-14)
     np.testing.assert_allclose(w @ nodes[idx], x, rtol=0, atol=1e-15)
+    loaded = idx[w != 0.0]
+    assert loaded.size == np.unique(loaded).size > 6
+    # arrays too narrow for the rule are refused, not overrun
+    with pytest.raises(ValueError):
+        embed_force_point(x[0], x[1], km, p2_sim.needle.contact_radius, idx[:42], w[:42])
 
 
 def test_cut_rule_gradient_is_the_p2_gradient(p2_sim):
