@@ -302,7 +302,10 @@ def test_default_scene_both_bevels_in_deforming_tissue() -> None:
 
     The default method, with lattice shaft nodes (issue 12): left 0.172 +- 0.546 mm, right
     0.175 +- 0.516 mm, verified at ``reference`` (failed, strict xfail, while the cut step was
-    not converged: 1.39 +- 0.86 / 1.71 +- 1.57 mm).
+    not converged: 1.39 +- 0.86 / 1.71 +- 1.57 mm). With the uniform contact disk the search
+    found a shorter right plan that kept 1.80 mm of clearance against 1 + 0.83 mm and could not
+    be corrected with its whole bound (right failed: 1.33 +- 0.83 mm); with half of it
+    (``verify.CORRECTION_CLEARANCE_FRACTIONS``) left 0.182 +- 0.543, right 0.176 +- 0.538 mm.
     """
     _both_bevels_verified("default")
 
@@ -310,8 +313,8 @@ def test_default_scene_both_bevels_in_deforming_tissue() -> None:
 @pytest.mark.xfail(strict=True, reason=(
     "issue 13: the paper's method searches at balanced and is verified up the ladder without "
     "the default method's corrections (it stays faithful otherwise); with lattice shaft nodes "
-    "its plans miss at reference: left 2.151 +- 0.609 mm, right 2.248 +- 1.930 mm; strict: "
-    "fails loudly once it passes"))
+    "and the uniform contact disk its plans miss at reference: left 2.076 +- 0.677 mm, right "
+    "2.282 +- 1.906 mm; strict: fails loudly once it passes"))
 def test_default_scene_both_bevels_in_deforming_tissue_paper_method() -> None:
     """The paper's method on the same request, judged the same way."""
     _both_bevels_verified("paper")

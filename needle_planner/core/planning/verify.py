@@ -51,6 +51,10 @@ MAX_CORRECTIONS = 2
 CORRECTION_RUNS = 4
 #: the tip distance a correction aims at, at least, as a fraction of eps_t (see _correct)
 CORRECTION_AIM_FLOOR = 0.25
+#: the clearance margins a correction keeps, as fractions of the corrected plan's clearance
+#: bound, tried in turn until one moves the plan, on a level whose tip bound leaves room
+#: (see _correct; elsewhere the whole bound only)
+CORRECTION_CLEARANCE_FRACTIONS = (1.0, 0.5)
 #: the coarsest tissue level whose error bound a verdict may rest on. Measured (issue 13,
 #: ``bench/bench_plans_hold.py``, 50 generated cases and the shipped scenes re-simulated one
 #: refinement beyond ``reference``): plans verified at ``balanced`` moved 0.25-1.1 mm (median
@@ -186,24 +190,43 @@ def _correct(ctx: PlanningContext, ladder: Any, level: str, seed: Any, summary: 
     the level cannot certify the plan, and the correction still aims there: the best plan
     returned, and the plan the next level starts from, is as near the target as this level
     makes it (before, such plans were not corrected and ended a median 1.45 mm from their
-    targets at ``reference``).
+    targets at ``reference``). When no plan near keeps ``eps_o + clearance_bound`` (the
+    correction does not move the plan) and the level's tip bound leaves room, it is tried
+    again keeping a part of the bound (:data:`CORRECTION_CLEARANCE_FRACTIONS`): the bound is
+    the corrected plan's, another plan's may be smaller, and every verdict uses its own
+    (default scene, uniform contact disk: the right bevel's shortest plan kept 1.80 mm
+    against 1 + 0.83 mm; with half its bound the correction found one of 1.58 +- 0.57 mm).
     """
     bound = summary.tip_error_bound
     room = ctx.eps_t - bound if math.isfinite(bound) else 0.0
     aim = max(min(default.FINE_AIM * ctx.eps_t, room), CORRECTION_AIM_FLOOR * ctx.eps_t)
+    margins = [0.0]
+    if len(ctx.obstacles) and math.isfinite(summary.clearance_bound):
+        # keep the clearance with its bound; when no plan near can, and the level could
+        # certify a plan (its tip bound leaves room), with a part of it: the bound is this
+        # plan's, another plan's may be smaller, and its verdict uses its own
+        fractions = CORRECTION_CLEARANCE_FRACTIONS if room > 0.0 else (1.0,)
+        margins = [summary.clearance_bound * f for f in fractions]
     saved = (ctx.simulator, ctx.exact_depth, ctx.best, ctx.eps_o)
     ctx.simulator = ladder.simulator(level)
     ctx.exact_depth = bool(getattr(ctx.simulator, "tip_at_depth", False))
-    ctx.best = {}
-    if len(ctx.obstacles) and math.isfinite(summary.clearance_bound):
-        ctx.eps_o = ctx.eps_o + summary.clearance_bound  # keep the clearance with its bound
     plan = summary.plan
+    best = None
     try:
-        default.space_map(ctx, seed, plan.bevel, (plan.y0, plan.theta, plan.d), aim=aim)
-    except StopPlanningError:
-        pass
+        for margin in margins:
+            ctx.best = {}
+            ctx.eps_o = saved[3] + margin
+            try:
+                default.space_map(ctx, seed, plan.bevel, (plan.y0, plan.theta, plan.d),
+                                  aim=aim)
+            except StopPlanningError:
+                break
+            finally:
+                best = ctx.best.get(plan.bevel)
+            if best is not None and best.source != "grid" and (best.y0, best.theta) != (
+                    plan.y0, plan.theta):
+                break
     finally:
-        best = ctx.best.get(plan.bevel)
         ctx.simulator, ctx.exact_depth, ctx.best, ctx.eps_o = saved
     if best is None or best.source == "grid":
         return None
