@@ -129,16 +129,19 @@ def test_zero_flips_reproduce_the_plans_of_the_single_bevel_planner() -> None:
     shaft nodes on a fixed lattice of material arc length (``friction.shaft_node_due``:
     SUCCESS verified at ``reference``, tip 0.242 +- 0.604 mm, 53 simulations), and once more
     when corrections aimed at the target even where a level's bound leaves no room
-    (``verify.CORRECTION_AIM_FLOOR``: tip 0.247 +- 0.656 mm, 67 simulations). The zero-flip
-    planner must still reproduce them exactly.
+    (``verify.CORRECTION_AIM_FLOOR``: tip 0.247 +- 0.656 mm, 67 simulations), and when the
+    needle's forces became a uniform load over the contact disk (``contact_disk``) and a
+    correction that cannot keep the clearance with the whole bound tries half of it
+    (``verify.CORRECTION_CLEARANCE_FRACTIONS``: right bevel, tip 0.229 +- 0.562 mm,
+    83 simulations). The zero-flip planner must still reproduce them exactly.
     """
     scene = load_scene(default_scene_path())
     golden = {
         "kinematic": ((-0.0054048565590092, -0.2187417221069336, "left", 0.055574953357971434),
                       0.000749999999999954, 0.0010200007481283582, 6, 3974,
                       PlanStatus.SUCCESS),
-        "fast": ((-0.009432941539881081, -0.0992753028869629, "left", 0.0583688025438353),
-                 0.0002467673736238461, 0.0017851914172712514, 67, 23872,
+        "fast": ((0.009108652709417677, 0.10477489471435546, "right", 0.05835424529213195),
+                 0.00022938241497512347, 0.0016859833244924102, 83, 27153,
                  PlanStatus.SUCCESS),
     }
     for fid, (x, tip, clearance, sims, seeds, status) in golden.items():
