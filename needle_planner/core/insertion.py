@@ -63,6 +63,7 @@ import functools
 import logging
 import math
 import time
+from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -153,9 +154,81 @@ def _gather(idx: np.ndarray, w: np.ndarray, field2n: np.ndarray) -> np.ndarray:
 
 #: checked states solved together by :func:`checked_fields` (right-hand sides per solve)
 CHECK_BLOCK = 16
+#: memory cap [bytes] of a simulator's :class:`CheckedBlocks` (0: no cache)
+CHECKED_BLOCKS_BYTES = 64 * 2**20
 
 
-def checked_fields(model, mesh, rows: np.ndarray, out) -> tuple[np.ndarray, float] | None:
+class CheckedBlocks:
+    """The verdicts of :func:`checked_fields`' blocks for one model, keyed on their inputs.
+
+    A block (:data:`CHECK_BLOCK` consecutive checked states of one compiled run) is solved and
+    checked by a pure function of its nodal forces (the model, mesh and rows fixed): the same
+    forces give the same fields, bit for bit, and the same verdicts. Runs of one plan
+    ``(y0, theta, bevel)`` to different depths share their first frames (the insertion is
+    causal), so their first checked states, and every block made only of them, are the same:
+    a verification's placed deeper run, the run at the plan's depth and a correction's deeper
+    run of the same plan share all but their last block. The key is the block's exact input
+    (entries per state, nodes and forces as bytes; compared whole, not by a hash), the value
+    each state's ``(reason, umax)`` and, for a run's last block, its last field. Least
+    recently used blocks are dropped beyond ``max_bytes``.
+    """
+
+    def __init__(self, max_bytes: int = CHECKED_BLOCKS_BYTES) -> None:
+        self.max_bytes = int(max_bytes)
+        self._blocks: OrderedDict[bytes, tuple] = OrderedDict()
+        self.nbytes = 0
+        self._owner: tuple | None = None  # (model, mesh, rows) the verdicts belong to
+        self.hits = 0
+        self.misses = 0
+
+    def clear(self) -> None:
+        """Drop every block."""
+        self._blocks.clear()
+        self.nbytes = 0
+
+    def bind(self, model, mesh, rows) -> None:
+        """Use the cache for ``(model, mesh, rows)`` (cleared when they are not the last)."""
+        owner = (model, mesh, rows)
+        if self._owner is None or any(a is not b for a, b in zip(self._owner, owner)):
+            self.clear()
+            self._owner = owner
+
+    def get(self, key: bytes, want_field: bool):
+        """The block's ``(verdicts, field)``; None when unknown or its wanted field not kept."""
+        hit = self._blocks.get(key)
+        if hit is None or (want_field and hit[1] is None):
+            self.misses += 1
+            return None
+        self._blocks.move_to_end(key)
+        self.hits += 1
+        return hit
+
+    def put(self, key: bytes, verdicts: list[tuple[int, float]], u: np.ndarray | None) -> None:
+        """Keep a block's verdicts (and its last field ``u``, for a run's last block)."""
+        size = len(key) + 16 * len(verdicts) + (0 if u is None else u.nbytes)
+        if size > self.max_bytes:
+            return
+        old = self._blocks.pop(key, None)
+        if old is not None:
+            self.nbytes -= len(key) + 16 * len(old[0]) + (0 if old[1] is None else old[1].nbytes)
+        self._blocks[key] = (verdicts, u)
+        self.nbytes += size
+        while self.nbytes > self.max_bytes:
+            k, (v, f) = self._blocks.popitem(last=False)
+            self.nbytes -= len(k) + 16 * len(v) + (0 if f is None else f.nbytes)
+
+
+def _block_key(ptr: np.ndarray, nodes: np.ndarray, forces: np.ndarray, c0: int, c1: int
+               ) -> bytes:
+    """The exact input of checked states ``c0:c1``: entries per state, nodes and forces."""
+    e0, e1 = int(ptr[c0]), int(ptr[c1])
+    return b"".join((np.ascontiguousarray(np.diff(ptr[c0 : c1 + 1]), dtype=np.int64).tobytes(),
+                     np.ascontiguousarray(nodes[e0:e1], dtype=np.int64).tobytes(),
+                     np.ascontiguousarray(forces[e0:e1], dtype=np.float64).tobytes()))
+
+
+def checked_fields(model, mesh, rows: np.ndarray, out, cache: CheckedBlocks | None = None
+                   ) -> tuple[np.ndarray, float] | None:
     """The compiled run's checked states solved and checked on every node.
 
     ``out`` (:class:`~.insertion_fast.KernelResult`) holds the nodal needle forces of every
@@ -165,13 +238,31 @@ def checked_fields(model, mesh, rows: np.ndarray, out) -> tuple[np.ndarray, floa
     ``(u, umax)``: the last state's field (2N,) [m] and the largest nodal displacement of
     all checked states [m] (the undeformed tissue when none was checked: no frame ran, or the
     run diverged before its first check); None when a check fails (the interpreted loop then
-    stops there).
+    stops there). With ``cache`` (:class:`CheckedBlocks`), a block whose exact forces were
+    solved and checked before takes the verdicts (and, for the last block, the field) found
+    then: the same numbers as solving it again.
     """
     ptr = np.asarray(out.check_ptr)
     n = int(model.n_dofs)
     umax, u = 0.0, None
-    for c0 in range(0, ptr.size - 1, CHECK_BLOCK):
-        c1 = min(c0 + CHECK_BLOCK, ptr.size - 1)
+    if cache is not None:
+        cache.bind(model, mesh, rows)
+    n_checks = ptr.size - 1
+    for c0 in range(0, n_checks, CHECK_BLOCK):
+        c1 = min(c0 + CHECK_BLOCK, n_checks)
+        last = c1 == n_checks
+        key = None
+        if cache is not None:
+            key = _block_key(ptr, out.check_nodes, out.check_forces, c0, c1)
+            hit = cache.get(key, want_field=last)
+            if hit is not None:
+                for why, frame_umax in hit[0]:
+                    if why:
+                        return None
+                    umax = max(umax, frame_umax)
+                if last:
+                    u = hit[1].copy()
+                continue
         forces = np.zeros((n, c1 - c0))
         for c in range(c0, c1):
             nodes = out.check_nodes[ptr[c] : ptr[c + 1]]
@@ -179,12 +270,18 @@ def checked_fields(model, mesh, rows: np.ndarray, out) -> tuple[np.ndarray, floa
             np.add.at(forces[:, c - c0], 2 * nodes, f[:, 0])
             np.add.at(forces[:, c - c0], 2 * nodes + 1, f[:, 1])
         fields = np.asarray(model.solve_static(forces))
+        verdicts: list[tuple[int, float]] = []
         for k in range(fields.shape[1]):
             u = np.ascontiguousarray(fields[:, k])
             why, frame_umax = check_field(mesh, u, rows)
+            verdicts.append((int(why), float(frame_umax)))
             if why:
+                if cache is not None:
+                    cache.put(key, verdicts, None)
                 return None
             umax = max(umax, float(frame_umax))
+        if cache is not None:
+            cache.put(key, verdicts, u.copy() if last else None)
     if u is None:
         u = np.zeros(n)
     return u, umax
@@ -491,6 +588,9 @@ class NeedleSimulator:
         )
         #: number of compiled passes of the last compiled run (1 unless columns were missing)
         self.last_passes = 0
+        #: the verdicts of the whole-field checks of a large model's compiled runs
+        #: (:func:`checked_fields`), reused for the same checked states; None: no cache
+        self.checked_blocks: CheckedBlocks | None = CheckedBlocks()
 
     # -- construction from a scene ----------------------------------------------------------
     @classmethod
@@ -1203,7 +1303,8 @@ class _InsertionRun:
         if not dense:
             # the kernel checked its states on the store's rows; every checked state is now
             # checked whole, as the interpreted loop does (a failure there: that loop runs)
-            checked = checked_fields(sim.model, sim.kernel_mesh, sim._all_rows, out)
+            checked = checked_fields(sim.model, sim.kernel_mesh, sim._all_rows, out,
+                                     sim.checked_blocks)
             if checked is None:
                 return None
             u, full_umax = checked

@@ -294,3 +294,91 @@ def test_compliance_columns_from_the_triangular_factors_equal_full_solves():
         np.testing.assert_allclose(fast.path, ref.path, rtol=0, atol=1e-12)
         np.testing.assert_allclose(fast.displacement, ref.displacement, rtol=0,
                                    atol=1e-9 * float(np.abs(ref.displacement).max()))
+
+
+def _same_results(a, b) -> None:
+    """Every field of two insertion results equal, bit for bit (wall time aside)."""
+    assert a.status is b.status and a.message == b.message
+    for name in ("path", "s", "tip_material", "tip_world", "needle_world", "displacement",
+                 "tip_force", "n_stuck", "n_slipping"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+    assert a.max_displacement == b.max_displacement
+    assert (a.cuts, a.steps, a.entry_index, a.rules) == (b.cuts, b.steps, b.entry_index, b.rules)
+
+
+def test_checked_blocks_reuse_the_checks_of_a_shared_prefix_bit_for_bit(monkeypatch):
+    """Runs of one plan to different depths reuse the checks of their shared first blocks.
+
+    The reused verdicts and fields are those of the same solves: results identical to solving
+    (blocks of 4 states: this small scene's runs check about 14 states).
+    """
+    from needle_planner.core import insertion
+
+    monkeypatch.setattr(insertion, "CHECK_BLOCK", 4)
+    plans = [InsertionPlan(0.0, 0.1, "left", d) for d in (0.045, 0.040, 0.045, 0.047)]
+    cached = large(simulator(make_scene()))
+    plain = large(simulator(make_scene()))
+    plain.checked_blocks = None
+    for plan in plans:
+        _same_results(cached.simulate(plan), plain.simulate(plan))
+    blocks = cached.checked_blocks
+    assert 0 < blocks.nbytes <= blocks.max_bytes
+    # the shallower run took its first blocks from the deeper one; the repeated plan took
+    # every block, its last field included; the deeper one the blocks of the first
+    assert blocks.hits >= 2 + 4 + 3
+
+
+def test_checked_blocks_replay_a_failed_check_and_follow_their_model(monkeypatch):
+    """A block that failed its check fails again from the cache; another mesh clears it.
+
+    (After a failed check the run falls back to the interpreted loop, as without the cache.)
+    """
+    from needle_planner.core import insertion
+
+    monkeypatch.setattr(insertion, "CHECK_BLOCK", 4)
+    sim = large(simulator(make_scene()))
+    outs = []
+    checked = insertion.checked_fields
+
+    def spy(model, mesh, rows, out, cache=None):
+        outs.append(out)
+        return checked(model, mesh, rows, out, cache)
+
+    insertion.checked_fields = spy
+    try:
+        sim.simulate(InsertionPlan(0.0, 0.1, "left", 0.04))
+    finally:
+        insertion.checked_fields = checked
+    out = outs[-1]
+    assert len(out.check_ptr) - 1 > insertion.CHECK_BLOCK  # more than one block
+    cache = insertion.CheckedBlocks()
+    first = checked(sim.model, sim.kernel_mesh, sim._all_rows, out, cache)
+    again = checked(sim.model, sim.kernel_mesh, sim._all_rows, out, cache)
+    bare = checked(sim.model, sim.kernel_mesh, sim._all_rows, out)
+    for got in (first, again):
+        np.testing.assert_array_equal(got[0], bare[0])
+        assert got[1] == bare[1]
+    n_blocks = -(-(len(out.check_ptr) - 1) // insertion.CHECK_BLOCK)
+    assert cache.hits == n_blocks
+    # a mesh whose runaway threshold every field exceeds: the first block fails, from the
+    # cache too (bound to the new mesh: the old verdicts are dropped)
+    tight = sim.kernel_mesh._replace(scale=1e-12)
+    assert checked(sim.model, tight, sim._all_rows, out, cache) is None
+    assert len(cache._blocks) == 1
+    assert checked(sim.model, tight, sim._all_rows, out, cache) is None
+    assert cache.hits == n_blocks + 1
+    assert checked(sim.model, tight, sim._all_rows, out) is None
+
+
+def test_checked_blocks_stay_within_their_memory_cap():
+    from needle_planner.core.insertion import CheckedBlocks
+
+    cache = CheckedBlocks(max_bytes=1000)
+    for k in range(20):
+        cache.put(bytes([k]) * 100, [(0, 0.0)] * 4, None)
+        assert cache.nbytes <= 1000
+    assert cache.get(bytes([19]) * 100, want_field=False) is not None
+    assert cache.get(bytes([0]) * 100, want_field=False) is None  # the oldest were dropped
+    assert cache.get(bytes([19]) * 100, want_field=True) is None  # no field was kept
+    cache.put(b"x" * 2000, [], None)  # larger than the cap: not kept
+    assert cache.get(b"x" * 2000, want_field=False) is None
