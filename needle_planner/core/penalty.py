@@ -415,6 +415,107 @@ def violation_integral(
     return integral, min(float(c.min()), obstacles.polyline_clearance(tp))
 
 
+#: tolerance [m] by which :func:`clearance_at_least`'s compiled polyline distance is lowered
+#: before it may stand for the exact one (both are rounded computations of one distance
+#: between points within metres of the origin: they differ by about 1e-17 m)
+DISTANCE_LOWER_TOL = 1e-9
+
+
+def clearance_at_least(
+    path: np.ndarray,
+    s: np.ndarray,
+    obstacles: ObstacleSet,
+    clearance: float,
+    max_step: float,
+    depth: float,
+    accept: Any,
+) -> bool:
+    """``accept(violation_integral(path, s, obstacles, clearance, max_step, depth)[1])``.
+
+    The same verdict as the minimum clearance of :func:`violation_integral` passed to
+    ``accept``, a non-decreasing predicate (``accept(x)`` and ``y >= x`` imply ``accept(y)``,
+    e.g. ``lambda c: min(c, 1.0) - eps_o - margin >= 0``), without the exact (shapely)
+    polyline clearance when it cannot change the verdict. That minimum is
+    ``min(sampled, exact)``, so ``accept`` of it is ``accept(sampled) and accept(exact)``:
+
+    - when the sampled minimum (the compiled samples, computed anyway) is not accepted,
+      neither is the minimum: False;
+    - else every sample is outside every obstacle (when ``accept`` refuses clearances
+      ``<= 0``, as a required clearance does), and a lower bound of the exact clearance is
+      the compiled minimum distance between the path's segments and the obstacles' edges
+      (0 where they cross) minus :data:`DISTANCE_LOWER_TOL`: accepted, the exact clearance is
+      accepted too: True;
+    - else the exact clearance decides, as in :func:`violation_integral`.
+    """
+    if len(obstacles) == 0:
+        return bool(accept(math.inf))
+    path = np.ascontiguousarray(path, dtype=np.float64)
+    s = np.ascontiguousarray(s, dtype=np.float64)
+    d = float(depth)
+    out = _violation_kernel(path, s, d, float(max_step), float(clearance),
+                            obstacles._a, obstacles._b, obstacles._start)
+    sampled = float(out[1])
+    if not accept(sampled):
+        return False
+    tp = truncate_path(path, s, d)[0]
+    if not accept(0.0) and np.all(np.isfinite(tp)):
+        lower = float(_polyline_edge_distance(np.ascontiguousarray(tp), obstacles._a,
+                                              obstacles._b)) - DISTANCE_LOWER_TOL
+        if accept(lower):
+            return True
+    return bool(accept(min(sampled, obstacles.polyline_clearance(tp))))
+
+
+@njit(cache=True)
+def _segment_distance(py, pz, qy, qz, ay, az, by, bz):
+    """Distance between the segments ``p q`` and ``a b`` (0 when they cross)."""
+    d1 = (qy - py) * (az - pz) - (qz - pz) * (ay - py)
+    d2 = (qy - py) * (bz - pz) - (qz - pz) * (by - py)
+    d3 = (by - ay) * (pz - az) - (bz - az) * (py - ay)
+    d4 = (by - ay) * (qz - az) - (bz - az) * (qy - ay)
+    if ((d1 > 0.0 and d2 < 0.0) or (d1 < 0.0 and d2 > 0.0)) and (
+            (d3 > 0.0 and d4 < 0.0) or (d3 < 0.0 and d4 > 0.0)):
+        return 0.0
+    best = np.inf
+    for k in range(4):
+        if k == 0:
+            xy, xz, uy, uz, vy, vz = py, pz, ay, az, by, bz
+        elif k == 1:
+            xy, xz, uy, uz, vy, vz = qy, qz, ay, az, by, bz
+        elif k == 2:
+            xy, xz, uy, uz, vy, vz = ay, az, py, pz, qy, qz
+        else:
+            xy, xz, uy, uz, vy, vz = by, bz, py, pz, qy, qz
+        ey = vy - uy
+        ez = vz - uz
+        ee = ey * ey + ez * ez
+        f = ((xy - uy) * ey + (xz - uz) * ez) / ee if ee > 0.0 else 0.0
+        f = min(max(f, 0.0), 1.0)
+        dy = xy - uy - f * ey
+        dz = xz - uz - f * ez
+        best = min(best, math.sqrt(dy * dy + dz * dz))
+    return best
+
+
+@njit(cache=True)
+def _polyline_edge_distance(pts, a, b):
+    """Smallest distance between the polyline ``pts`` (or its one point) and edges ``a -> b``.
+
+    0 where a segment crosses an edge.
+    """
+    best = np.inf
+    n = pts.shape[0]
+    for k in range(a.shape[0]):
+        if n == 1:
+            best = min(best, _segment_distance(pts[0, 0], pts[0, 1], pts[0, 0], pts[0, 1],
+                                               a[k, 0], a[k, 1], b[k, 0], b[k, 1]))
+        for i in range(n - 1):
+            best = min(best, _segment_distance(pts[i, 0], pts[i, 1], pts[i + 1, 0],
+                                               pts[i + 1, 1], a[k, 0], a[k, 1], b[k, 0],
+                                               b[k, 1]))
+    return best
+
+
 @njit(cache=True)
 def _point_clearance(
     py: float, pz: float, a: np.ndarray, b: np.ndarray, start: np.ndarray

@@ -128,3 +128,83 @@ def test_penalty_objective_by_hand() -> None:
     # a target within eps_t and no obstacles leaves f = d
     free = penalty_objective(path, s, np.array([0.0005, 0.03]), [], eps_t, eps_o, mu)
     assert free.f == pytest.approx(0.08) and math.isinf(free.min_clearance)
+
+
+def _arc(y0: float, theta: float, kappa: float, length: float, n: int):
+    """A circular-arc polyline from (y0, -0.03) heading ``theta`` with curvature ``kappa``."""
+    s = np.linspace(0.0, length, n)
+    phi = theta + kappa * s
+    dy = np.concatenate([[0.0], np.cumsum(np.sin(phi[:-1]) * np.diff(s))])
+    dz = np.concatenate([[0.0], np.cumsum(np.cos(phi[:-1]) * np.diff(s))])
+    return np.stack([y0 + dy, -0.03 + dz], axis=1), s
+
+
+def test_clearance_at_least_gives_the_verdict_of_the_minimum_clearance() -> None:
+    """``clearance_at_least(..., accept)`` is ``accept`` of violation_integral's clearance.
+
+    For non-decreasing predicates: thresholds on either side of the clearance (to 1e-15 m and
+    exactly at it), the planner's ``min(c, 1) - eps_o - margin >= 0``; paths clear of,
+    grazing and through the obstacles (a thin wall too).
+    """
+    from needle_planner.core.penalty import clearance_at_least
+
+    wall = np.array([[0.012, -0.002], [0.0122, -0.002], [0.0122, 0.002], [0.012, 0.002]])
+    tri = np.array([[-0.02, 0.01], [-0.012, 0.012], [-0.016, 0.02]])
+    obs = ObstacleSet([SQUARE, wall, tri])
+    rng = np.random.default_rng(7)
+    shortcut: list[bool] = []
+    fallback: list[bool] = []
+    n_cases = 0
+    for _ in range(300):
+        path, s = _arc(rng.uniform(-0.025, 0.025), rng.uniform(-0.4, 0.4),
+                       rng.uniform(-20.0, 20.0), 0.07, int(rng.integers(2, 120)))
+        depth = float(rng.uniform(0.0, 0.08))
+        step = float(rng.choice([1e-3, 2.5e-4]))
+        eps = float(rng.choice([0.0, 5e-4, 1e-3]))
+        _, cmin = violation_integral(path, s, obs, eps, step, depth=depth)
+        margin = max(0.02 * eps, 1e-5)
+        other = float(rng.uniform(-0.01, 0.02))
+        accepts = [lambda c, t=cmin: c >= t, lambda c, t=cmin: c > t,
+                   lambda c, t=cmin: c >= t - 1e-15, lambda c, t=cmin: c >= t + 1e-15,
+                   lambda c, e=eps, m=margin: min(c, 1.0) - e - m >= 0,
+                   lambda c, t=other: c >= t]
+        for accept in accepts:
+            n_cases += 1
+            got = clearance_at_least(path, s, obs, eps, step, depth, accept)
+            assert got == bool(accept(cmin))
+        # the planner's predicate is mostly decided without shapely; a threshold at the
+        # clearance itself needs the exact clearance whenever the samples accept it
+        for accept, counts in ((accepts[4], shortcut), (accepts[0], fallback)):
+            calls = []
+            exact = obs.polyline_clearance
+            obs.polyline_clearance = lambda p, calls=calls, exact=exact: (
+                calls.append(1) or exact(p))
+            try:
+                clearance_at_least(path, s, obs, eps, step, depth, accept)
+            finally:
+                del obs.polyline_clearance
+            counts.append(bool(calls))
+    assert n_cases == 1800
+    assert shortcut.count(False) > 250 and fallback.count(True) > 50
+    assert clearance_at_least(*straight(-0.03, 0.03, y=0.05), ObstacleSet([]), 1e-3, 1e-3,
+                              0.06, lambda c: c == math.inf)
+
+
+def test_polyline_edge_distance_is_the_exact_distance_outside_the_obstacles() -> None:
+    """The compiled segment distance is shapely's to round-off (the bound allows 1e-9 m).
+
+    It is 0 for a path through an obstacle.
+    """
+    from needle_planner.core.penalty import _polyline_edge_distance
+
+    obs = ObstacleSet([SQUARE])
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        path, s = _arc(rng.uniform(-0.03, 0.03), rng.uniform(-0.4, 0.4),
+                       rng.uniform(-30.0, 30.0), 0.07, int(rng.integers(1, 60)))
+        got = _polyline_edge_distance(np.ascontiguousarray(path), obs._a, obs._b)
+        exact = obs.polyline_clearance(path)
+        if exact > 0.0:
+            assert abs(got - exact) <= 1e-15
+        else:
+            assert got <= 1e-15

@@ -17,6 +17,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from needle_planner.core.penalty import (
+    clearance_at_least,
     path_first_within,
     path_point_nearest,
     violation_integral,
@@ -192,7 +193,7 @@ class _OnTarget:
     y0: float
     theta: float
     d: float  # first entry into the disk of radius FINE_AIM * eps_t [m]
-    slack: float  # min clearance - eps_o - margin [m] (>= 0: clear)
+    clear: bool  # min clearance - eps_o - margin >= 0 (margin = max(0.02 eps_o, 10 um))
 
 
 def _through_target(
@@ -232,8 +233,12 @@ def _through_target(
     if hit is None:  # (a y0 clipped at a limit may still pass close enough)
         return None
     margin = max(0.02 * ctx.eps_o, 1e-5) if len(ctx.obstacles) else 0.0
-    _, cmin = violation_integral(path, s, ctx.obstacles, ctx.eps_o, ctx.sample_step, depth=hit[0])
-    return _OnTarget(y0, theta, hit[0], min(cmin, 1.0) - ctx.eps_o - margin)
+    eps_o = ctx.eps_o
+    # clear: min(cmin, 1) - eps_o - margin >= 0 with cmin violation_integral's minimum
+    # clearance up to the entry (clearance_at_least: that verdict, computed more cheaply)
+    clear = clearance_at_least(path, s, ctx.obstacles, eps_o, ctx.sample_step, hit[0],
+                               lambda c: min(c, 1.0) - eps_o - margin >= 0)
+    return _OnTarget(y0, theta, hit[0], clear)
 
 
 def _refine_on_model(
@@ -251,7 +256,7 @@ def _refine_on_model(
     lim = ctx.problem.limits
     if not lim.theta_max > lim.theta_min:
         sol = _through_target(ctx, model, lim.theta_min, x0[0])
-        return None if sol is None or sol.slack < 0 else (sol.y0, sol.theta, sol.d)
+        return None if sol is None or not sol.clear else (sol.y0, sol.theta, sol.d)
     step = max(width / 4.0, 1e-6)
     th0 = float(np.clip(x0[1], lim.theta_min, lim.theta_max))
     pts: dict[float, _OnTarget | None] = {}
@@ -277,14 +282,14 @@ def _refine_on_model(
             if cur is not None:
                 y_warm = cur.y0
                 found = True
-            worse = cur is None or (prev is not None and cur.d > prev.d and cur.slack >= 0)
+            worse = cur is None or (prev is not None and cur.d > prev.d and cur.clear)
             # at least a grid cell each way, two if nothing reaches the target yet
             if (k >= 4 and worse and found) or (k >= 8 and not found) or k >= 40:
                 break
             prev = cur
             k += 1
     thetas = sorted(pts)
-    clear = [th for th in thetas if pts[th] is not None and pts[th].slack >= 0]
+    clear = [th for th in thetas if pts[th] is not None and pts[th].clear]
     if not clear:
         return None
     best_th = min(clear, key=lambda th: pts[th].d)
@@ -294,14 +299,14 @@ def _refine_on_model(
         if nb < 0 or nb >= len(thetas):
             continue
         other = pts[thetas[nb]]
-        if other is not None and other.slack >= 0:
+        if other is not None and other.clear:
             continue
         # bisection toward the blocked (or unreachable) neighbour: the clear boundary
         lo_th, hi_th = best_th, thetas[nb]
         for _ in range(30):
             mid = 0.5 * (lo_th + hi_th)
             sol = _through_target(ctx, model, mid, best.y0)
-            if sol is not None and sol.slack >= 0:
+            if sol is not None and sol.clear:
                 lo_th = mid
                 if sol.d < best.d:
                     best = sol
@@ -312,14 +317,14 @@ def _refine_on_model(
     # golden-section on d between clear neighbours
     lo_i, hi_i = max(j - 1, 0), min(j + 1, len(thetas) - 1)
     a_th, b_th = thetas[lo_i], thetas[hi_i]
-    if all(pts[thetas[i]] is not None and pts[thetas[i]].slack >= 0 for i in (lo_i, hi_i)):
+    if all(pts[thetas[i]] is not None and pts[thetas[i]].clear for i in (lo_i, hi_i)):
         g = (math.sqrt(5.0) - 1.0) / 2.0
         c_th = b_th - g * (b_th - a_th)
         d_th = a_th + g * (b_th - a_th)
 
         def dval(th: float) -> float:
             sol = _through_target(ctx, model, th, best.y0)
-            if sol is None or sol.slack < 0:
+            if sol is None or not sol.clear:
                 return math.inf
             nonlocal_best[0] = min(nonlocal_best[0], sol, key=lambda z: z.d)
             return sol.d
