@@ -80,6 +80,11 @@ _CHUNK = 192
 
 def _finite_array(values: Any, name: str) -> np.ndarray:
     """``values`` as a 1-D float array, refused by name unless every entry is finite."""
+    if type(values) is np.ndarray and values.dtype == np.float64 and values.ndim == 1:
+        # already a float array (the planner's calls): only the finiteness to check
+        if not np.isfinite(values).all():
+            raise InvalidRequestError(name, values, "must be finite numbers")
+        return values
     try:
         if np.iscomplexobj(values):
             raise TypeError("complex")
@@ -372,11 +377,13 @@ class KinematicSimulator:
             raise InvalidRequestError("depth", depth, "must be a finite length >= 0")
         flips = flip_array(flip_depths, depth)
         n = y0.shape[0]
-        q = np.stack([np.sin(theta), np.cos(theta)], axis=-1)
-        p0 = np.stack([y0, np.full(n, self.z0)], axis=-1)
+        p0 = np.empty((n, 2))
+        p0[:, 0] = y0
+        p0[:, 1] = self.z0
         if use_numba:
             s_entry = _entry_kernel(p0, theta, self.boundary, self._tol)
         else:
+            q = np.stack([np.sin(theta), np.cos(theta)], axis=-1)
             s_entry = self._entry(p0, q)
         finite = np.isfinite(s_entry)
         k_max = 0
