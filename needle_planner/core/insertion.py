@@ -92,6 +92,7 @@ from needle_planner.core.insertion_fast import (
     embed_channel_point,
     embed_force_point,
     field_deformation_gradient,
+    known_elements,
     run_quasi_static,
 )
 from needle_planner.core.integrators import make_integrator
@@ -1268,12 +1269,17 @@ class _InsertionRun:
         sim.last_passes = 0
         while True:
             sim.last_passes += 1
+            km, slots = sim.kernel_mesh, (sim._store_slot if dense else sim._cslot)
+            # the elements the per-frame checks do not skip (all nodes with a row or fixed)
+            corners = known_elements(km.elements, slots, km.fixed_nodes)
+            fe = corners if km.order == 1 else known_elements(km.fe_elements, slots,
+                                                              km.fixed_nodes)
             if dense:
                 out = run_quasi_static(sim.kernel_mesh, params, start, sim._store_du,
-                                       sim._store_slot, sim.n_dofs)
+                                       sim._store_slot, sim.n_dofs, corners, fe)
             else:
                 out = run_quasi_static(sim.kernel_mesh, params, start, sim._cstore, sim._cslot,
-                                       2 * sim._cnodes.size)
+                                       2 * sim._cnodes.size, corners, fe)
             scouting = start.depth < self.plan.depth
             if out.status != NEED_COLUMNS and not scouting:
                 break

@@ -458,6 +458,102 @@ def check_field(mesh, u, rows):
     return why, umax
 
 
+def known_elements(elements, rows, fixed_nodes):
+    """The elements whose nodes all have a row or are fixed (ascending; int64).
+
+    :func:`divergence_reason` (corner triangles) and :func:`curved_inversion` (the FE
+    elements) skip every other element, so :func:`check_field_on` over these is
+    :func:`check_field`.
+    """
+    known = (np.asarray(rows) >= 0) | np.asarray(fixed_nodes, dtype=np.bool_)
+    return np.flatnonzero(known[np.asarray(elements)].all(axis=1)).astype(np.int64)
+
+
+@numba.njit(cache=True)
+def check_field_on(mesh, u, rows, corner_elems, fe_elems):
+    """:func:`check_field` visiting only the elements it does not skip.
+
+    ``corner_elems`` and ``fe_elems`` (:func:`known_elements` of ``mesh.elements`` and of
+    ``mesh.fe_elements`` for ``rows``): the elements with a node neither fixed nor with a row
+    are skipped by both checks, so the verdict and ``umax`` are :func:`check_field`'s (the
+    same arithmetic on the same elements; a reason does not depend on which element failed).
+    A large model's run holds rows for its corridor only: this visits its elements, not the
+    whole mesh, at every checked frame.
+    """
+    nodes, elements, fixed_nodes = mesh.nodes, mesh.elements, mesh.fixed_nodes
+    umax = 0.0
+    for i in range(rows.shape[0]):
+        r = rows[i]
+        if r < 0:
+            continue
+        m = math.hypot(u[2 * r], u[2 * r + 1])
+        if m > umax or not np.isfinite(m):
+            umax = m
+    if not np.isfinite(umax) or umax > mesh.scale:
+        return 3, umax
+    x = np.empty((3, 2))
+    for j in range(corner_elems.shape[0]):
+        e = corner_elems[j]
+        known = True
+        for a in range(3):
+            node = elements[e, a]
+            r = rows[node]
+            if r >= 0:
+                x[a, 0] = nodes[node, 0] + u[2 * r]
+                x[a, 1] = nodes[node, 1] + u[2 * r + 1]
+            elif fixed_nodes[node]:
+                x[a, 0] = nodes[node, 0]
+                x[a, 1] = nodes[node, 1]
+            else:
+                known = False
+        if not known:
+            continue
+        by = x[1, 0] - x[0, 0]
+        bz = x[1, 1] - x[0, 1]
+        cy = x[2, 0] - x[0, 0]
+        cz = x[2, 1] - x[0, 1]
+        if 0.5 * (by * cz - bz * cy) <= 0.0:
+            return 2, umax
+    if mesh.order == 2:
+        fe = mesh.fe_elements
+        K = fe.shape[1]
+        g = np.zeros((1, K, 2))
+        ue = np.zeros((K, 2))
+        for j in range(fe_elems.shape[0]):
+            e = fe_elems[j]
+            if mesh.rigid[e]:
+                continue
+            known = True
+            for a in range(K):
+                node = fe[e, a]
+                r = rows[node]
+                if r >= 0:
+                    ue[a, 0] = u[2 * r]
+                    ue[a, 1] = u[2 * r + 1]
+                elif mesh.fixed_nodes[node]:
+                    ue[a, 0] = 0.0
+                    ue[a, 1] = 0.0
+                else:
+                    known = False
+            if not known:
+                continue
+            for q in range(P2_NODE_BARY.shape[0]):
+                sample_gradients(mesh, e, P2_NODE_BARY[q, 0], P2_NODE_BARY[q, 1],
+                                 P2_NODE_BARY[q, 2], g, 0)
+                f00 = 1.0
+                f01 = 0.0
+                f10 = 0.0
+                f11 = 1.0
+                for a in range(K):
+                    f00 += ue[a, 0] * g[0, a, 0]
+                    f01 += ue[a, 0] * g[0, a, 1]
+                    f10 += ue[a, 1] * g[0, a, 0]
+                    f11 += ue[a, 1] * g[0, a, 1]
+                if f00 * f11 - f01 * f10 <= 0.0:
+                    return 2, umax
+    return 0, umax
+
+
 @numba.njit(cache=True)
 def check_every_k(index, n_frames, k):
     """Whether frame ``index`` runs the divergence checks (every ``k`` frames and the last)."""
@@ -734,7 +830,8 @@ def _grow_slots(s_idx, s_w, s_du, s_C, s_S, s_dir, s_slip, s_uprev, s_target, s_
 # the compiled quasi-static run
 # ---------------------------------------------------------------------------------------------
 @numba.njit(cache=True)
-def run_quasi_static(mesh, params, start, store, store_slot, n_rows):  # noqa: C901
+def run_quasi_static(mesh, params, start, store, store_slot, n_rows,  # noqa: C901
+                     check_corners, check_fe):
     """Run one quasi-static insertion from its entry point.
 
     Parameters
@@ -748,6 +845,9 @@ def run_quasi_static(mesh, params, start, store, store_slot, n_rows):  # noqa: C
         Slot of each node's column and rows in ``store`` (-1: none).
     n_rows : int
         Rows in use (twice the nodes with a slot).
+    check_corners, check_fe : ndarray (int64)
+        The corner triangles and FE elements the per-frame checks visit
+        (:func:`known_elements` for ``store_slot``: those the checks do not skip).
 
     Returns
     -------
@@ -1076,7 +1176,8 @@ def run_quasi_static(mesh, params, start, store, store_slot, n_rows):  # noqa: C
                 a_ = act[r]
                 for i in range(n2):
                     u_new[i] += s_du[a_, i, 0] * Fy[r] + s_du[a_, i, 1] * Fz[r]
-            why, frame_umax = check_field(mesh, u_new, store_slot)
+            why, frame_umax = check_field_on(mesh, u_new, store_slot, check_corners,
+                                             check_fe)
             if n_chk + 1 == chk_ptr.shape[0]:
                 chk_ptr = np.concatenate((chk_ptr, np.zeros(chk_ptr.shape[0], np.int64)))
             e0_ = chk_ptr[n_chk]

@@ -382,3 +382,35 @@ def test_checked_blocks_stay_within_their_memory_cap():
     assert cache.get(bytes([19]) * 100, want_field=True) is None  # no field was kept
     cache.put(b"x" * 2000, [], None)  # larger than the cap: not kept
     assert cache.get(b"x" * 2000, want_field=False) is None
+
+
+@pytest.mark.parametrize("element", ["cst", "p2"])
+def test_checks_on_the_known_elements_equal_the_checks_on_every_element(element):
+    """check_field_on over known_elements gives check_field's verdict and umax.
+
+    Rows on part of the mesh (or all of it); fields that pass, invert an element or run away.
+    """
+    from needle_planner.core.insertion_fast import check_field, check_field_on, known_elements
+
+    changes = {} if element == "cst" else {"mesh__element": "p2"}
+    sim = large(simulator(make_scene(**changes)))
+    km = sim.kernel_mesh
+    n = km.nodes.shape[0]
+    rng = np.random.default_rng(11)
+    verdicts = set()
+    for trial in range(60):
+        rows = np.full(n, -1, dtype=np.int64)
+        centre = km.nodes[rng.integers(n)]
+        near = np.flatnonzero(np.hypot(*(km.nodes - centre).T) < rng.uniform(0.003, 0.03))
+        rows[near] = np.arange(near.size)
+        if trial % 10 == 0:
+            rows = np.arange(n, dtype=np.int64)  # every node (a whole field)
+        m = int(rows.max()) + 1
+        u = rng.normal(scale=10.0 ** rng.uniform(-7, -2.5), size=2 * m)
+        if trial % 7 == 3:
+            u[0] = np.inf
+        corners = known_elements(km.elements, rows, km.fixed_nodes)
+        fe = corners if km.order == 1 else known_elements(km.fe_elements, rows, km.fixed_nodes)
+        assert check_field_on(km, u, rows, corners, fe) == check_field(km, u, rows)
+        verdicts.add(int(check_field(km, u, rows)[0]))
+    assert verdicts == {0, 2, 3}
