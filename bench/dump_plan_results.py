@@ -60,11 +60,14 @@ def exact(x):
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("out_dir")
-    ap.add_argument("groups", nargs="*", default=list(GROUPS), choices=list(GROUPS))
+    ap.add_argument("groups", nargs="*", help=f"groups (default: all): {', '.join(GROUPS)}")
     args = ap.parse_args()
+    unknown = sorted(set(args.groups) - set(GROUPS))
+    if unknown:
+        ap.error(f"unknown group(s) {unknown}; choose from {list(GROUPS)}")
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    for group in args.groups:
+    for group in args.groups or list(GROUPS):
         scene_name, requests = GROUPS[group]
         scene = load_scene(resolve_scene_path(scene_name))
         planner = ScenePlanner.from_scene(scene, "balanced")

@@ -429,7 +429,7 @@ def clearance_at_least(
     max_step: float,
     depth: float,
     accept: Any,
-) -> bool:
+) -> bool | None:
     """``accept(violation_integral(path, s, obstacles, clearance, max_step, depth)[1])``.
 
     The same verdict as the minimum clearance of :func:`violation_integral` passed to
@@ -446,6 +446,9 @@ def clearance_at_least(
       (0 where they cross) minus :data:`DISTANCE_LOWER_TOL`: accepted, the exact clearance is
       accepted too: True;
     - else the exact clearance decides, as in :func:`violation_integral`.
+
+    None when that minimum is not a number (a path with NaN samples: it is NaN exactly when
+    the sampled minimum is), where a caller's comparisons may differ from ``accept``'s.
     """
     if len(obstacles) == 0:
         return bool(accept(math.inf))
@@ -455,6 +458,8 @@ def clearance_at_least(
     out = _violation_kernel(path, s, d, float(max_step), float(clearance),
                             obstacles._a, obstacles._b, obstacles._start)
     sampled = float(out[1])
+    if math.isnan(sampled):
+        return None
     if not accept(sampled):
         return False
     tp = truncate_path(path, s, d)[0]

@@ -188,6 +188,13 @@ def test_clearance_at_least_gives_the_verdict_of_the_minimum_clearance() -> None
     assert shortcut.count(False) > 250 and fallback.count(True) > 50
     assert clearance_at_least(*straight(-0.03, 0.03, y=0.05), ObstacleSet([]), 1e-3, 1e-3,
                               0.06, lambda c: c == math.inf)
+    # paths with a NaN point: the same verdict, or None where the minimum is NaN
+    for k in (0, 1, 4):
+        bad, s_bad = straight(-0.03, 0.03, y=0.05, n=5)
+        bad[k] = np.nan
+        cmin = violation_integral(bad, s_bad, obs, 1e-3, 1e-3, depth=0.06)[1]
+        want = None if math.isnan(cmin) else bool(cmin >= 0.0)
+        assert clearance_at_least(bad, s_bad, obs, 1e-3, 1e-3, 0.06, lambda c: c >= 0.0) is want
 
 
 def test_polyline_edge_distance_is_the_exact_distance_outside_the_obstacles() -> None:

@@ -193,7 +193,9 @@ class _OnTarget:
     y0: float
     theta: float
     d: float  # first entry into the disk of radius FINE_AIM * eps_t [m]
-    clear: bool  # min clearance - eps_o - margin >= 0 (margin = max(0.02 eps_o, 10 um))
+    # slack = min(min clearance, 1 m) - eps_o - margin (margin = max(0.02 eps_o, 10 um)):
+    clear: bool  # slack >= 0
+    blocked: bool  # slack < 0 (neither when the clearance is not a number)
 
 
 def _through_target(
@@ -238,7 +240,7 @@ def _through_target(
     # clearance up to the entry (clearance_at_least: that verdict, computed more cheaply)
     clear = clearance_at_least(path, s, ctx.obstacles, eps_o, ctx.sample_step, hit[0],
                                lambda c: min(c, 1.0) - eps_o - margin >= 0)
-    return _OnTarget(y0, theta, hit[0], clear)
+    return _OnTarget(y0, theta, hit[0], clear is True, clear is False)
 
 
 def _refine_on_model(
@@ -256,7 +258,7 @@ def _refine_on_model(
     lim = ctx.problem.limits
     if not lim.theta_max > lim.theta_min:
         sol = _through_target(ctx, model, lim.theta_min, x0[0])
-        return None if sol is None or not sol.clear else (sol.y0, sol.theta, sol.d)
+        return None if sol is None or sol.blocked else (sol.y0, sol.theta, sol.d)
     step = max(width / 4.0, 1e-6)
     th0 = float(np.clip(x0[1], lim.theta_min, lim.theta_max))
     pts: dict[float, _OnTarget | None] = {}
@@ -324,7 +326,7 @@ def _refine_on_model(
 
         def dval(th: float) -> float:
             sol = _through_target(ctx, model, th, best.y0)
-            if sol is None or not sol.clear:
+            if sol is None or sol.blocked:
                 return math.inf
             nonlocal_best[0] = min(nonlocal_best[0], sol, key=lambda z: z.d)
             return sol.d

@@ -470,7 +470,7 @@ def _through(ctx: PlanningContext, seed: Any, bevel: str, flips: tuple[float, ..
     """``(y0, theta, d)`` through the target with ``flips`` at ``theta`` (clear), or None."""
     model = default._CorrectedModel(ctx, FlipBound(seed, flips), bevel)
     sol = default._through_target(ctx, model, theta, y0)
-    if sol is None or not sol.clear:
+    if sol is None or sol.blocked:
         return None
     return sol.y0, sol.theta, sol.d
 
