@@ -5,7 +5,8 @@ store) are entries of ``K_ff^-1`` between the DOFs the needle touches. A full so
 column costs a forward and a backward substitution over the whole factor; with SuperLU's
 symmetric-mode factorization (:func:`.fem.spd_splu`) ``P^T K_ff P = L D L^T``, so one entry
 needs only the forward solve from its source and the part of the backward solve on the
-target's ancestors in the elimination tree. :class:`SparseInverse` does that in numba for
+rows the target reads (its reach in the graph of ``L``: its ancestors in the elimination
+tree when ``L``'s pattern is the symbolic one). :class:`SparseInverse` does that in numba for
 blocks of sources (about 1/5 of a full solve per column on the default scene at
 ``reference``), checked against full solves when it is built.
 """
@@ -17,28 +18,32 @@ import numpy as np
 
 
 @numba.njit(cache=True)
-def _elimination_tree(indptr, indices, n):
-    """Parent of each column of a lower-triangular CSC factor (-1: a root)."""
-    parent = np.full(n, -1, dtype=np.int64)
-    for k in range(n):
-        best = n
-        for p in range(indptr[k], indptr[k + 1]):
-            i = indices[p]
-            if k < i < best:
-                best = i
-        if best < n:
-            parent[k] = best
-    return parent
+def _mark_reach(indptr, indices, targets, mark):
+    """Mark ``targets`` and every row their backward solve reads (stops at marked ones).
 
-
-@numba.njit(cache=True)
-def _mark_ancestors(parent, targets, mark):
-    """Mark ``targets`` and their ancestors in the elimination tree (stops at marked ones)."""
+    The backward solve ``x_k = y_k / d_k - sum_{i > k} L_ik x_i`` reads ``x_i`` for every
+    stored ``L_ik`` below the diagonal, so the rows a target needs are its reach in the graph
+    of ``L``'s columns (depth-first). That is the target's ancestors in the elimination tree
+    when ``L``'s stored pattern is its symbolic one; it is not when entries are missing from it
+    (the regular square mesh: ~10 % of columns), where walking a tree misses rows.
+    """
+    stack = np.empty(indptr.shape[0], dtype=np.int64)
     for t in targets:
-        k = t
-        while k >= 0 and not mark[k]:
-            mark[k] = True
-            k = parent[k]
+        if mark[t]:
+            continue
+        mark[t] = True
+        top = 0
+        stack[top] = t
+        top += 1
+        while top > 0:
+            top -= 1
+            k = stack[top]
+            for p in range(indptr[k], indptr[k + 1]):
+                i = indices[p]
+                if i > k and not mark[i]:
+                    mark[i] = True
+                    stack[top] = i
+                    top += 1
 
 
 @numba.njit(cache=True)
@@ -47,8 +52,8 @@ def _inverse_entries(indptr, indices, data, d, sources, ancestors, targets, n):
 
     ``L`` (CSC, unit lower triangle, the diagonal skipped) and ``d`` from ``A = L D L^T``: a
     forward solve from the sources' unit vectors (only the rows they reach are visited) and a
-    backward solve on ``ancestors`` (descending), the targets' ancestors in the elimination
-    tree, which are all the backward solve needs for the targets' values. The sources go in
+    backward solve on ``ancestors`` (descending), the rows the targets' values read
+    (:func:`_mark_reach`). The sources go in
     blocks of 16 so that each column of ``L`` is read once per block.
     """
     nb = 16
@@ -103,8 +108,8 @@ class SparseInverse:
     The static factorization is SuperLU's in symmetric mode (:func:`.fem.spd_splu`: one
     permutation ``P`` for rows and columns, diagonal pivots), so ``P^T K_ff P = L D L^T`` with
     ``U = D L^T``, and ``K^-1[r, s] = (L^-T D^-1 L^-1)[p_r, p_s]``: a forward solve from the
-    source and a backward solve restricted to the targets' ancestors in the elimination tree
-    (:func:`_inverse_entries`). On the default scene at ``reference`` one column costs about
+    source and a backward solve restricted to the rows the targets read (:func:`_mark_reach`,
+    :func:`_inverse_entries`). On the default scene at ``reference`` one column costs about
     1/5 of a full solve (0.35 ms against 1.7 ms). It holds a copy of ``L``. :meth:`of`
     returns None when the factorization is not of that form (a low-rank-updated solver,
     differing permutations, or a check column off by > 1e-9).
@@ -120,7 +125,6 @@ class SparseInverse:
         red = np.full(model.n_dofs, -1, dtype=np.int64)
         red[model.free_dofs] = np.arange(len(model.free_dofs))
         self.reduced = red  # full DOF -> row of K_ff (-1: fixed)
-        self.parent = _elimination_tree(self.indptr, self.indices, self.n)
         self.mark = np.zeros(self.n, dtype=np.bool_)
         self.ancestors = np.zeros(0, dtype=np.int64)
 
@@ -149,7 +153,7 @@ class SparseInverse:
     def nbytes(self) -> int:
         """Bytes of the arrays it holds (the copy of ``L`` above all)."""
         arrays = (self.indptr, self.indices, self.data, self.d, self.perm, self.reduced,
-                  self.parent, self.mark, self.ancestors)
+                  self.mark, self.ancestors)
         return int(sum(a.nbytes for a in arrays))
 
     def entries(self, sources: np.ndarray, targets: np.ndarray) -> np.ndarray:
@@ -160,7 +164,7 @@ class SparseInverse:
         tgt = np.where(tgt >= 0, self.perm[np.maximum(tgt, 0)], -1)
         fresh = tgt[tgt >= 0]
         if np.any(~self.mark[fresh]):
-            _mark_ancestors(self.parent, fresh, self.mark)
+            _mark_reach(self.indptr, self.indices, fresh, self.mark)
             self.ancestors = np.ascontiguousarray(np.flatnonzero(self.mark)[::-1])
         return _inverse_entries(self.indptr, self.indices, self.data, self.d, src,
                                 self.ancestors, tgt, self.n)

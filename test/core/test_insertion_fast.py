@@ -6,7 +6,9 @@ import numpy as np
 import pytest
 from insertion_scenes import make_scene, simulator
 
+from needle_planner.core import fidelity
 from needle_planner.core.insertion import InsertionPlan, InsertionStatus, observed_curvature
+from needle_planner.core.scene import find_scene, load_scene, with_mesh
 from needle_planner.core.sparse_inverse import SparseInverse
 
 BONE = [{"name": "bone", "polygon": [[-0.01, 0.03], [0.01, 0.03], [0.01, 0.04], [-0.01, 0.04]],
@@ -414,3 +416,24 @@ def test_checks_on_the_known_elements_equal_the_checks_on_every_element(element)
         assert check_field_on(km, u, rows, corners, fe) == check_field(km, u, rows)
         verdicts.add(int(check_field(km, u, rows)[0]))
     assert verdicts == {0, 2, 3}
+
+
+def test_sparse_inverse_on_a_regular_mesh_equals_full_solves():
+    """The square scene's regular mesh: the backward solve reads the rows the targets reach.
+
+    Walking the elimination tree of ``L``'s stored pattern missed rows there (111 of 1,200
+    columns at ``balanced``), the build-time check refused the inverse and every column was
+    a full solve; the reach in the graph of ``L`` is exact for any pattern.
+    """
+    scene = load_scene(find_scene("square_three_fixed_sides"))
+    for element in ("cst", "p2"):
+        model = fidelity.level_simulator(with_mesh(scene, element=element), "balanced").model
+        inverse = SparseInverse.of(model)
+        assert inverse is not None, element
+        free = np.asarray(model.free_dofs)
+        sources = free[[0, 5, len(free) // 2, len(free) - 1]]
+        rhs = np.zeros((model.n_dofs, sources.size))
+        rhs[sources, np.arange(sources.size)] = 1.0
+        direct = np.asarray(model.solve_static(rhs))[free]
+        got = inverse.entries(sources, free)
+        np.testing.assert_allclose(got, direct, rtol=0, atol=1e-12 * np.abs(direct).max())
