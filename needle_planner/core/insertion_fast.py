@@ -372,12 +372,13 @@ def cut_segment_end(ay, az, dy, dz, mesh):
 
 
 @numba.njit(cache=True)
-def divergence_reason(nodes, elements, u, rows, fixed_nodes, scale):
+def divergence_reason(nodes, elements, u, rows, fixed_nodes, scale, elems):
     """The divergence checks of a frame's displacement ``u`` [m], held on ``rows``.
 
     Node ``i``'s displacement is ``u[2 * rows[i] : 2 * rows[i] + 2]``; a node without a row
     (``rows[i] < 0``) has zero displacement if fixed, else is unknown (the elements touching it
-    are not checked). A full field ``u`` (2n,) has ``rows = arange(n)``.
+    are not checked). A full field ``u`` (2n,) has ``rows = arange(n)``. ``elems``: the
+    element indices checked (ascending; every element, or :func:`known_elements`).
 
     Returns ``(reason, umax)``: reason 3 when the largest nodal displacement is not finite or
     exceeds ``scale`` [m], 2 when an element is inverted (deformed signed area <= 0), else 0.
@@ -393,7 +394,8 @@ def divergence_reason(nodes, elements, u, rows, fixed_nodes, scale):
     if not np.isfinite(umax) or umax > scale:
         return 3, umax
     x = np.empty((3, 2))
-    for e in range(elements.shape[0]):
+    for j in range(elems.shape[0]):
+        e = elems[j]
         known = True
         for a in range(3):
             node = elements[e, a]
@@ -420,19 +422,21 @@ def divergence_reason(nodes, elements, u, rows, fixed_nodes, scale):
 
 
 @numba.njit(cache=True)
-def curved_inversion(mesh, u, rows):
+def curved_inversion(mesh, u, rows, elems):
     """Whether a deformed P2 element folds: ``det(I + grad u) <= 0`` at one of its 6 nodes.
 
     The deformed P2 element is curved: its corner triangle can keep its orientation while the
     map folds inside, so the Jacobian determinant of the deformed map, ``det(I + grad u)``
     times the reference one, is checked at the element's nodes. Node values as in
-    :func:`divergence_reason` (elements touching a free node without a row are skipped).
+    :func:`divergence_reason` (elements touching a free node without a row are skipped);
+    ``elems``: the FE elements checked.
     """
     fe = mesh.fe_elements
     K = fe.shape[1]
     g = np.zeros((1, K, 2))
     ue = np.zeros((K, 2))
-    for e in range(fe.shape[0]):
+    for j in range(elems.shape[0]):
+        e = elems[j]
         if mesh.rigid[e]:
             continue
         known = True
@@ -471,13 +475,10 @@ def check_field(mesh, u, rows):
     """The divergence checks of a displacement ``u`` held on ``rows`` for the mesh's element.
 
     :func:`divergence_reason` on the corner triangles; for P2 also :func:`curved_inversion`
-    (reason 2). Returns ``(reason, umax)``.
+    (reason 2), every element. Returns ``(reason, umax)``.
     """
-    why, umax = divergence_reason(mesh.nodes, mesh.elements, u, rows, mesh.fixed_nodes,
-                                  mesh.scale)
-    if why == 0 and mesh.order == 2 and curved_inversion(mesh, u, rows):
-        why = 2
-    return why, umax
+    return check_field_on(mesh, u, rows, np.arange(mesh.elements.shape[0]),
+                          np.arange(mesh.fe_elements.shape[0]))
 
 
 def known_elements(elements, rows, fixed_nodes):
@@ -502,78 +503,11 @@ def check_field_on(mesh, u, rows, corner_elems, fe_elems):
     A large model's run holds rows for its corridor only: this visits its elements, not the
     whole mesh, at every checked frame.
     """
-    nodes, elements, fixed_nodes = mesh.nodes, mesh.elements, mesh.fixed_nodes
-    umax = 0.0
-    for i in range(rows.shape[0]):
-        r = rows[i]
-        if r < 0:
-            continue
-        m = math.hypot(u[2 * r], u[2 * r + 1])
-        if m > umax or not np.isfinite(m):
-            umax = m
-    if not np.isfinite(umax) or umax > mesh.scale:
-        return 3, umax
-    x = np.empty((3, 2))
-    for j in range(corner_elems.shape[0]):
-        e = corner_elems[j]
-        known = True
-        for a in range(3):
-            node = elements[e, a]
-            r = rows[node]
-            if r >= 0:
-                x[a, 0] = nodes[node, 0] + u[2 * r]
-                x[a, 1] = nodes[node, 1] + u[2 * r + 1]
-            elif fixed_nodes[node]:
-                x[a, 0] = nodes[node, 0]
-                x[a, 1] = nodes[node, 1]
-            else:
-                known = False
-        if not known:
-            continue
-        by = x[1, 0] - x[0, 0]
-        bz = x[1, 1] - x[0, 1]
-        cy = x[2, 0] - x[0, 0]
-        cz = x[2, 1] - x[0, 1]
-        if 0.5 * (by * cz - bz * cy) <= 0.0:
-            return 2, umax
-    if mesh.order == 2:
-        fe = mesh.fe_elements
-        K = fe.shape[1]
-        g = np.zeros((1, K, 2))
-        ue = np.zeros((K, 2))
-        for j in range(fe_elems.shape[0]):
-            e = fe_elems[j]
-            if mesh.rigid[e]:
-                continue
-            known = True
-            for a in range(K):
-                node = fe[e, a]
-                r = rows[node]
-                if r >= 0:
-                    ue[a, 0] = u[2 * r]
-                    ue[a, 1] = u[2 * r + 1]
-                elif mesh.fixed_nodes[node]:
-                    ue[a, 0] = 0.0
-                    ue[a, 1] = 0.0
-                else:
-                    known = False
-            if not known:
-                continue
-            for q in range(P2_NODE_BARY.shape[0]):
-                sample_gradients(mesh, e, P2_NODE_BARY[q, 0], P2_NODE_BARY[q, 1],
-                                 P2_NODE_BARY[q, 2], g, 0)
-                f00 = 1.0
-                f01 = 0.0
-                f10 = 0.0
-                f11 = 1.0
-                for a in range(K):
-                    f00 += ue[a, 0] * g[0, a, 0]
-                    f01 += ue[a, 0] * g[0, a, 1]
-                    f10 += ue[a, 1] * g[0, a, 0]
-                    f11 += ue[a, 1] * g[0, a, 1]
-                if f00 * f11 - f01 * f10 <= 0.0:
-                    return 2, umax
-    return 0, umax
+    why, umax = divergence_reason(mesh.nodes, mesh.elements, u, rows, mesh.fixed_nodes,
+                                  mesh.scale, corner_elems)
+    if why == 0 and mesh.order == 2 and curved_inversion(mesh, u, rows, fe_elems):
+        why = 2
+    return why, umax
 
 
 @numba.njit(cache=True)
