@@ -806,14 +806,16 @@ class NeedleSimulator:
         return display_mesh(self.mesh, self.model.quadratic if self.element == "p2" else None)
 
     def response_store_bytes(self) -> int:
-        """Bytes held in cached tissue responses (column stores and the sparse inverse's factor).
+        """Bytes held in cached tissue responses (column stores, factor copy, checked blocks).
 
         The column stores are capped by ``response_cache_bytes``; the sparse inverse's copy
-        of the factor ``L`` (:class:`~.sparse_inverse.SparseInverse`) is held besides them.
+        of the factor ``L`` (:class:`~.sparse_inverse.SparseInverse`) and the whole-field
+        checks' :class:`CheckedBlocks` (capped by their own ``max_bytes``) are held besides.
         """
         inverse = self._inverse.nbytes() if self._inverse is not None else 0
+        blocks = self.checked_blocks.nbytes if self.checked_blocks is not None else 0
         return int(self._store_du.nbytes + self._store_dv.nbytes + self._cstore.nbytes
-                   + inverse)
+                   + inverse + blocks)
 
     def _ensure_rows(self, nodes: np.ndarray, keep: np.ndarray | None = None) -> bool:
         """Add ``nodes`` (free ones) to the compiled run's row store of a large model.

@@ -293,6 +293,11 @@ def test_compliance_columns_from_the_triangular_factors_equal_full_solves():
         assert sim._inverse.nbytes() >= sim._inverse.data.nbytes > 0
         assert sim.response_store_bytes() - full.response_store_bytes() == pytest.approx(
             sim._inverse.nbytes() + sim._cstore.nbytes - full._cstore.nbytes)
+        # the whole-field checks' blocks count too (the same states: the same bytes)
+        assert sim.checked_blocks.nbytes == full.checked_blocks.nbytes > 0
+        held = sim.response_store_bytes()
+        sim.checked_blocks.clear()
+        assert held - sim.response_store_bytes() == full.checked_blocks.nbytes
         np.testing.assert_allclose(fast.path, ref.path, rtol=0, atol=1e-12)
         np.testing.assert_allclose(fast.displacement, ref.displacement, rtol=0,
                                    atol=1e-9 * float(np.abs(ref.displacement).max()))
