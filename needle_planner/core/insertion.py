@@ -195,19 +195,24 @@ class CheckedBlocks:
         self.hits += 1
         return hit
 
+    @staticmethod
+    def _size(key: bytes, verdicts: list, u: np.ndarray | None) -> int:
+        """Bytes one block holds (its key, 16 per verdict, its field)."""
+        return len(key) + 16 * len(verdicts) + (0 if u is None else u.nbytes)
+
     def put(self, key: bytes, verdicts: list[tuple[int, float]], u: np.ndarray | None) -> None:
         """Keep a block's verdicts (and its last field ``u``, for a run's last block)."""
-        size = len(key) + 16 * len(verdicts) + (0 if u is None else u.nbytes)
+        size = self._size(key, verdicts, u)
         if size > self.max_bytes:
             return
         old = self._blocks.pop(key, None)
         if old is not None:
-            self.nbytes -= len(key) + 16 * len(old[0]) + (0 if old[1] is None else old[1].nbytes)
+            self.nbytes -= self._size(key, *old)
         self._blocks[key] = (verdicts, u)
         self.nbytes += size
         while self.nbytes > self.max_bytes:
-            k, (v, f) = self._blocks.popitem(last=False)
-            self.nbytes -= len(k) + 16 * len(v) + (0 if f is None else f.nbytes)
+            k, entry = self._blocks.popitem(last=False)
+            self.nbytes -= self._size(k, *entry)
 
 
 def _block_key(ptr: np.ndarray, nodes: np.ndarray, forces: np.ndarray, c0: int, c1: int

@@ -401,18 +401,27 @@ def violation_integral(
     s = np.ascontiguousarray(s, dtype=np.float64)
     d = float(s[-1]) if depth is None else float(depth)
     if use_numba:
-        out = _violation_kernel(
-            path, s, d, float(max_step), float(clearance),
-            obstacles._a, obstacles._b, obstacles._start,
-        )
-        exact = obstacles.polyline_clearance(truncate_path(path, s, d)[0])
-        return float(out[0]), min(float(out[1]), exact)
+        integral, sampled, tp = _compiled_samples(path, s, obstacles, clearance, max_step, d)
+        return integral, min(sampled, obstacles.polyline_clearance(tp))
     tp, ts = truncate_path(path, s, d)
     pts, ss = refine_path(tp, ts, max_step)
     c = obstacles.signed_clearance_numpy(pts)
     g = np.maximum(clearance - c, 0.0)
     integral = float(np.sum(0.5 * (g[1:] + g[:-1]) * np.diff(ss))) if ss.size > 1 else 0.0
     return integral, min(float(c.min()), obstacles.polyline_clearance(tp))
+
+
+def _compiled_samples(path: np.ndarray, s: np.ndarray, obstacles: ObstacleSet,
+                      clearance: float, max_step: float, depth: float
+                      ) -> tuple[float, float, np.ndarray]:
+    """The compiled samples' violation integral and minimum clearance, and the truncated path.
+
+    ``path`` and ``s`` contiguous float64; the polyline up to ``depth`` [m] sampled at most
+    ``max_step`` apart (:func:`_violation_kernel`).
+    """
+    out = _violation_kernel(path, s, depth, float(max_step), float(clearance),
+                            obstacles._a, obstacles._b, obstacles._start)
+    return float(out[0]), float(out[1]), truncate_path(path, s, depth)[0]
 
 
 #: tolerance [m] by which :func:`clearance_at_least`'s compiled polyline distance is lowered
@@ -454,15 +463,11 @@ def clearance_at_least(
         return bool(accept(math.inf))
     path = np.ascontiguousarray(path, dtype=np.float64)
     s = np.ascontiguousarray(s, dtype=np.float64)
-    d = float(depth)
-    out = _violation_kernel(path, s, d, float(max_step), float(clearance),
-                            obstacles._a, obstacles._b, obstacles._start)
-    sampled = float(out[1])
+    _, sampled, tp = _compiled_samples(path, s, obstacles, clearance, max_step, float(depth))
     if math.isnan(sampled):
         return None
     if not accept(sampled):
         return False
-    tp = truncate_path(path, s, d)[0]
     if not accept(0.0) and np.all(np.isfinite(tp)):
         lower = float(_polyline_edge_distance(np.ascontiguousarray(tp), obstacles._a,
                                               obstacles._b)) - DISTANCE_LOWER_TOL
@@ -481,25 +486,12 @@ def _segment_distance(py, pz, qy, qz, ay, az, by, bz):
     if ((d1 > 0.0 and d2 < 0.0) or (d1 < 0.0 and d2 > 0.0)) and (
             (d3 > 0.0 and d4 < 0.0) or (d3 < 0.0 and d4 > 0.0)):
         return 0.0
-    best = np.inf
-    for k in range(4):
-        if k == 0:
-            xy, xz, uy, uz, vy, vz = py, pz, ay, az, by, bz
-        elif k == 1:
-            xy, xz, uy, uz, vy, vz = qy, qz, ay, az, by, bz
-        elif k == 2:
-            xy, xz, uy, uz, vy, vz = ay, az, py, pz, qy, qz
-        else:
-            xy, xz, uy, uz, vy, vz = by, bz, py, pz, qy, qz
-        ey = vy - uy
-        ez = vz - uz
-        ee = ey * ey + ez * ez
-        f = ((xy - uy) * ey + (xz - uz) * ez) / ee if ee > 0.0 else 0.0
-        f = min(max(f, 0.0), 1.0)
-        dy = xy - uy - f * ey
-        dz = xz - uz - f * ez
-        best = min(best, math.sqrt(dy * dy + dz * dz))
-    return best
+    # not crossing: the nearest pair has an end point of one segment (finite inputs)
+    best = min(_point_segment_sq(py, pz, ay, az, by - ay, bz - az),
+               _point_segment_sq(qy, qz, ay, az, by - ay, bz - az),
+               _point_segment_sq(ay, az, py, pz, qy - py, qz - pz),
+               _point_segment_sq(by, bz, py, pz, qy - py, qz - pz))
+    return math.sqrt(best)
 
 
 @njit(cache=True)
@@ -522,6 +514,18 @@ def _polyline_edge_distance(pts, a, b):
 
 
 @njit(cache=True)
+def _point_segment_sq(py: float, pz: float, ay: float, az: float, ey: float,
+                      ez: float) -> float:
+    """Squared distance [m^2] from ``(py, pz)`` to the segment ``a -> a + e``."""
+    ee = ey * ey + ez * ez
+    f = ((py - ay) * ey + (pz - az) * ez) / ee if ee > 0.0 else 0.0
+    f = min(max(f, 0.0), 1.0)
+    dy = py - ay - f * ey
+    dz = pz - az - f * ez
+    return dy * dy + dz * dz
+
+
+@njit(cache=True)
 def _point_clearance(
     py: float, pz: float, a: np.ndarray, b: np.ndarray, start: np.ndarray
 ) -> float:
@@ -534,12 +538,7 @@ def _point_clearance(
             az = a[k, 1]
             ey = b[k, 0] - ay
             ez = b[k, 1] - az
-            ee = ey * ey + ez * ez
-            f = ((py - ay) * ey + (pz - az) * ez) / ee if ee > 0.0 else 0.0
-            f = min(max(f, 0.0), 1.0)
-            dy = py - ay - f * ey
-            dz = pz - az - f * ez
-            dmin = min(dmin, dy * dy + dz * dz)
+            dmin = min(dmin, _point_segment_sq(py, pz, ay, az, ey, ez))
             if (az > pz) != (b[k, 1] > pz):
                 if py < ay + (pz - az) * ey / ez:
                     crossings += 1
