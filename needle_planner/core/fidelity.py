@@ -1,9 +1,12 @@
 """Fidelity: the only place that turns (scene, fidelity name, tolerance) into simulators.
 
-A level scales the scene's own discretization (its mesh areas, cut step and frame time step)
-and nothing else: the physics (integrator, material, friction law, needle) is the scene's at
-every level, so the levels are discretizations of one model; ``balanced`` is the scene
-exactly as written. ``kinematic`` drops the
+A level scales the scene's own discretization (its mesh areas, cut step and frame time step,
+and the element order: ``accurate`` and ``reference`` take P2 where the scene's
+``mesh.element`` is ``auto``) and nothing else: the physics (integrator, material, friction
+law, needle) is the scene's at every level, so the levels are discretizations of one model;
+``balanced`` is the scene exactly as written. An error estimate compares discretizations of
+one element order (:meth:`LevelLadder.estimate`: ``reference``'s from ``balanced:p2`` and
+``accurate``). ``kinematic`` drops the
 FEM altogether (the constant-curvature rigid-tissue limit). ``auto`` picks the cheapest level
 whose *estimated* error on the scene itself stays below a requested tolerance: each level's
 :class:`ErrorEstimate` of a probe insertion (Richardson-type, from the two next coarser
@@ -22,8 +25,8 @@ of one :class:`ModelRules` object:
 - ``frictionless_shaft`` (in :mod:`.insertion`): a needle without friction makes no shaft
   nodes; switched off here by carrying a negligible (1e-9 N) slip force;
 - ``cst_moderate_poisson`` (in :mod:`.elements`, applied by ``NeedleSimulator.from_scene``):
-  ``mesh.element: auto`` takes CST when no deformable Poisson ratio reaches 0.49, else P2;
-  switched off here by building P2;
+  ``mesh.element: auto`` takes CST when no deformable Poisson ratio reaches 0.49, else P2
+  (at ``fast`` and ``balanced``: the finer levels are P2); switched off here by building P2;
 - ``kinematic_stiff_tissue``: tissue so stiff that the deformation the tip can cause (cut
   force times the measured tip compliance) is far below the target tolerance is simulated
   with the kinematic model, no FEM;
@@ -41,7 +44,7 @@ import math
 import time
 import weakref
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -68,6 +71,12 @@ class FidelityLevel:
     cut_step_factor: float = 1.0  # x the scene's cut step (curvature kept)
     time_step_factor: float = 1.0  # x the scene's frame time step
     planner_derivatives: str = "resimulate"  # "path_transform" (paper) or "resimulate"
+    #: element order where the scene's ``mesh.element`` is ``auto`` (None: the scene's rule,
+    #: :func:`~.elements.element_for`); a scene that names its element keeps it at every level
+    element: str | None = None
+    #: memory cap [bytes] of the simulator's response stores (None: the simulator's default,
+    #: ``NeedleSimulator.response_cache_bytes``); the refined checks hold one plan's corridor
+    store_bytes: int | None = None
 
 
 LEVELS: dict[str, FidelityLevel] = {
@@ -79,14 +88,20 @@ LEVELS: dict[str, FidelityLevel] = {
                       mesh_area_factor=4.0, cut_step_factor=2.0, time_step_factor=2.0,
                       planner_derivatives="path_transform"),
         FidelityLevel("balanced", "the scene as written"),
-        FidelityLevel("accurate", "fine mesh (1/4 area), half cut and time steps",
-                      mesh_area_factor=0.25, cut_step_factor=0.5, time_step_factor=0.5),
-        FidelityLevel("reference", "finest mesh (1/16 area), quarter cut and time steps",
-                      mesh_area_factor=1.0 / 16, cut_step_factor=0.25, time_step_factor=0.25),
+        FidelityLevel("accurate", "fine mesh (1/4 area), P2 elements, half cut and time steps",
+                      mesh_area_factor=0.25, cut_step_factor=0.5, time_step_factor=0.5,
+                      element="p2"),
+        FidelityLevel("reference", "finest mesh (1/16 area), P2 elements, quarter cut and time "
+                      "steps", mesh_area_factor=1.0 / 16, cut_step_factor=0.25,
+                      time_step_factor=0.25, element="p2"),
     )
 }
 #: ratio of successive levels' element size, cut step and time step (area ratio 4)
 REFINEMENT_RATIO = 2.0
+#: response-store cap [bytes] of the refined checks: P2 at ``reference/2`` on the shipped
+#: prostate scenes keeps 5,377-5,708 nodes' rows (0.9-1.0 GB, ``bench/bench_p2_levels.py``);
+#: under the default 256 MB the compiled run gave way to the interpreted loop
+CHECK_STORE_BYTES = 2 * 2**30
 
 
 def refined_level(halvings: int = 1) -> FidelityLevel:
@@ -103,7 +118,8 @@ def refined_level(halvings: int = 1) -> FidelityLevel:
     return FidelityLevel(f"reference/{2 ** k}", f"reference with its element size, cut and "
                          f"time steps / {2 ** k}", mesh_area_factor=ref.mesh_area_factor * h * h,
                          cut_step_factor=ref.cut_step_factor * h,
-                         time_step_factor=ref.time_step_factor * h)
+                         time_step_factor=ref.time_step_factor * h, element=ref.element,
+                         store_bytes=CHECK_STORE_BYTES)
 
 
 #: levels from the cheapest to the most faithful
@@ -212,13 +228,17 @@ def scene_at_level(scene, level: FidelityLevel | str):
 
     The integrator, material, friction law and needle are the scene's at every level, and the
     needle's curvature in rigid tissue is kept when the cut step changes: a level changes the
-    discretization, never the physics. ``level`` may be a name or any
-    :class:`FidelityLevel` (e.g. :func:`refined_level`, beyond ``reference``).
+    discretization, never the physics. A level's element order (``accurate`` and
+    ``reference``: P2) replaces the scene's ``mesh.element: auto``; an element the scene names
+    is kept. ``level`` may be a name or any :class:`FidelityLevel` (e.g.
+    :func:`refined_level`, beyond ``reference``).
     """
     level = get_level(level) if isinstance(level, str) else level
     out = scene
+    if level.element is not None and scene.mesh.element == "auto":
+        out = with_mesh(out, element=level.element)
     if level.mesh_area_factor != 1.0:
-        spec = scene.mesh
+        spec = out.mesh
         changes: dict = {}
         if spec.kind == "regular":
             changes["spacing"] = spec.spacing * math.sqrt(level.mesh_area_factor)
@@ -291,7 +311,10 @@ def level_simulator(scene: Any, level: str | FidelityLevel | None = None, *,
         scaled = with_needle(scaled, slip_force=CARRIED_SLIP_FORCE)
     if not rules.cst_moderate_poisson and scaled.mesh.element == "auto":
         scaled = with_mesh(scaled, element="p2")
-    return NeedleSimulator.from_scene(scaled, integrator=integrator, mesh=mesh)
+    sim = NeedleSimulator.from_scene(scaled, integrator=integrator, mesh=mesh)
+    if level.store_bytes is not None:
+        sim.response_cache_bytes = int(level.store_bytes)
+    return sim
 
 
 def choose_level(scene: Any, name: str | None, *, tolerance: float | None = None,
@@ -492,27 +515,58 @@ FORMAL_ORDER = 1.0
 PATH_STATIONS = 64
 
 
-def ladder_level(index: int) -> FidelityLevel:
+def ladder_level(index: int, element: str | None = "level") -> FidelityLevel:
     """The tissue level at ``index`` of the refinement ladder (any integer).
 
     ``0..3`` are ``fast, balanced, accurate, reference``; above, :func:`refined_level`;
     below 0, coarsenings of ``fast`` by the same ratio (used only as the coarser
-    discretizations an estimate of ``fast`` compares with).
+    discretizations an estimate of ``fast`` compares with). ``element`` other than
+    ``"level"`` gives the level's discretization with that element order instead of its own
+    (named ``"<name>:<element>"``, e.g. ``balanced:p2``; ``None``: the scene's rule): the
+    coarser discretizations of an error estimate have the estimated level's element order.
     """
     i = int(index)
     if 0 <= i < len(TISSUE_LADDER):
-        return LEVELS[TISSUE_LADDER[i]]
-    if i >= len(TISSUE_LADDER):
-        return refined_level(i - len(TISSUE_LADDER) + 1)
-    h = REFINEMENT_RATIO ** (1 - i)
-    return FidelityLevel(f"fast*{2 ** -i}", f"fast with element size, cut and time steps x "
-                         f"{2 ** -i}", mesh_area_factor=h * h, cut_step_factor=h,
-                         time_step_factor=h)
+        lv = LEVELS[TISSUE_LADDER[i]]
+    elif i >= len(TISSUE_LADDER):
+        lv = refined_level(i - len(TISSUE_LADDER) + 1)
+    else:
+        h = REFINEMENT_RATIO ** (1 - i)
+        lv = FidelityLevel(f"fast*{2 ** -i}", f"fast with element size, cut and time steps x "
+                           f"{2 ** -i}", mesh_area_factor=h * h, cut_step_factor=h,
+                           time_step_factor=h)
+    return lv if element == "level" else with_element(lv, element)
+
+
+def with_element(level: FidelityLevel, element: str | None) -> FidelityLevel:
+    """``level``'s discretization with element order ``element`` (None: the scene's rule).
+
+    ``level`` itself when it has that order; else named ``"<name>:<element>"`` (``:auto`` for
+    None), the name :func:`named_level` reads back.
+    """
+    if element == level.element:
+        return level
+    tag = element or "auto"
+    return replace(level, name=f"{level.name}:{tag}",
+                   description=f"{level.description}; element {tag}", element=element)
+
+
+def named_level(name: str | FidelityLevel) -> FidelityLevel:
+    """The tissue level of a ladder name (:func:`ladder_level`'s names and the levels')."""
+    if isinstance(name, FidelityLevel):
+        return name
+    base, _, element = str(name).partition(":")
+    lv = ladder_level(ladder_index(base))
+    return lv if not element else ladder_level(ladder_index(base),
+                                               None if element == "auto" else element)
 
 
 def ladder_index(level: str | FidelityLevel) -> int:
     """Index of a tissue level on the ladder (``InvalidRequestError`` for ``kinematic``)."""
-    name = level.name if isinstance(level, FidelityLevel) else _level_key(level)
+    name = level.name if isinstance(level, FidelityLevel) else str(level)
+    name = name.partition(":")[0]
+    if not (name.startswith(("reference/", "fast*"))):
+        name = _level_key(name)
     if name in TISSUE_LADDER:
         return TISSUE_LADDER.index(name)
     if name.startswith("reference/"):
@@ -648,8 +702,7 @@ class LevelLadder:
 
     def simulator(self, level: str | FidelityLevel) -> PathSimulator:
         """The (cached) simulator of a tissue level of the ladder."""
-        lv = level if isinstance(level, FidelityLevel) else (
-            LEVELS[level] if level in LEVELS else ladder_level(ladder_index(level)))
+        lv = named_level(level)
         sim = self.simulators.get(lv.name)
         if sim is None or isinstance(sim, KinematicSimulator):
             sim = level_simulator(self.scene, lv, rules=self.rules)
@@ -705,10 +758,12 @@ class LevelLadder:
     def estimate(self, level: str | FidelityLevel, plan: InsertionPlan,
                  result: Any = None) -> ErrorEstimate:
         """The :class:`ErrorEstimate` of ``plan`` simulated at ``level`` (``result`` reused)."""
-        i = ladder_index(level)
-        names = [ladder_level(i - 2).name, ladder_level(i - 1).name, ladder_level(i).name]
-        runs = [self.simulate(ladder_level(i - 2), plan), self.simulate(ladder_level(i - 1), plan),
-                result if result is not None else self.simulate(ladder_level(i), plan)]
+        lv = named_level(level)
+        i = ladder_index(lv)
+        levels = [ladder_level(i - 2, lv.element), ladder_level(i - 1, lv.element), lv]
+        names = [x.name for x in levels]
+        runs = [self.simulate(levels[0], plan), self.simulate(levels[1], plan),
+                result if result is not None else self.simulate(lv, plan)]
         paths = [np.asarray(r.path, dtype=float) for r in runs]
         tip = paths[2][-1].copy()
         ok = all(str(r.status) == "completed" for r in runs) and all(

@@ -145,3 +145,52 @@ def test_auto_respects_its_budget():
     assert choice.level.name == "fast" and "budget" in choice.reason
     assert set(sims) == {"kinematic", "fast"}
     assert set(choice.estimates) == {"kinematic", "fast"}
+
+
+def test_fine_levels_take_p2_where_the_scene_leaves_the_element_to_the_rule():
+    """Accurate and reference (and the refined checks) are P2; a scene naming CST keeps it."""
+    scene = make_scene(**COARSE)
+    assert scene.mesh.element == "auto"
+    built = {n: fidelity.level_simulator(scene, n).element
+             for n in ("fast", "balanced", "accurate", "reference")}
+    assert built == {"fast": "cst", "balanced": "cst", "accurate": "p2", "reference": "p2"}
+    assert fidelity.refined_level(1).element == "p2"
+    named = make_scene(mesh={**COARSE["mesh"], "element": "cst"})
+    assert fidelity.level_simulator(named, "reference").element == "cst"
+
+
+def test_ladder_names_of_other_element_orders_read_back():
+    for i in range(-1, 6):
+        for element in (None, "p2", "cst"):
+            lv = fidelity.ladder_level(i, element)
+            assert fidelity.named_level(lv.name) == lv
+            assert fidelity.ladder_index(lv.name) == i
+            assert lv.element == element
+    assert fidelity.ladder_level(1, "p2").name == "balanced:p2"
+    assert fidelity.ladder_level(3, "p2") is fidelity.LEVELS["reference"]
+    assert fidelity.named_level("reference") is fidelity.LEVELS["reference"]
+
+
+def test_an_estimate_compares_discretizations_of_one_element_order():
+    """The bound of reference comes from balanced and accurate with P2, not CST balanced."""
+    scene = make_scene(**COARSE)
+    ladder = fidelity.LevelLadder(scene)
+    plan = fidelity.probe_plan(scene)
+    est = ladder.estimate("accurate", plan)
+    assert est.coarser == ("fast:p2", "balanced:p2")
+    p2 = [ladder.simulate(n, plan).path[-1] for n in ("fast:p2", "balanced:p2", "accurate")]
+    bound, _, _ = fidelity.error_bound([np.asarray(t) for t in p2])
+    assert est.tip_error_bound == pytest.approx(bound, rel=1e-12)
+    assert ladder.simulator("balanced:p2").element == "p2"
+    assert ladder.simulator("balanced").element == "cst"
+    # the CST balanced run is another model discretization: its tip is not the P2 one
+    cst = np.asarray(ladder.simulate("balanced", plan).path[-1])
+    assert np.linalg.norm(cst - np.asarray(p2[1])) > 0.0
+
+
+def test_refined_checks_hold_a_larger_response_store():
+    scene = make_scene(**COARSE)
+    check = fidelity.level_simulator(scene, fidelity.refined_level(1))
+    assert check.response_cache_bytes == fidelity.CHECK_STORE_BYTES
+    assert fidelity.level_simulator(scene, "reference").response_cache_bytes < (
+        fidelity.CHECK_STORE_BYTES)
