@@ -501,7 +501,10 @@ def sensitivities(scene, plan: InsertionPlan | None = None, *,
     note = (f"{mesh.n_elements} -> {qmesh.n_elements} elements; "
             + (f"graded corridor area {area:.3g} m^2, half-width {width:.3g} m"
                if corridor is not None else "regular mesh: spacing / 2 everywhere"))
-    record("corridor_area/4", fidelity.level_simulator(scaled, "balanced", mesh=qmesh), note)
+    # a model finer than reference in the corridor: it holds a refined check's response store
+    check = dataclasses.replace(fidelity.get_level("balanced"),
+                                store_bytes=fidelity.CHECK_STORE_BYTES)
+    record("corridor_area/4", fidelity.level_simulator(scaled, check, mesh=qmesh), note)
     v0 = needle.insertion_speed
     for v in speeds:
         slow = with_needle(scaled, insertion_speed=float(v), curvature=needle.curvature,

@@ -845,6 +845,11 @@ class NeedleSimulator:
             m0 = self._cnodes.size
             m1 = m0 + new.size
             if m1 * 2 * m1 * 2 * 8 > self.response_cache_bytes:
+                logger.warning(
+                    "the rows of %d nodes one insertion needs (%.0f MB) exceed the response "
+                    "store's cap (response_cache_bytes, %.0f MB): this run takes the "
+                    "interpreted loop (same result, much slower)", m1,
+                    32.0 * m1 * m1 / 2**20, self.response_cache_bytes / 2**20)
                 return False
             if new.size == 0:
                 return True

@@ -442,3 +442,17 @@ def test_sparse_inverse_on_a_regular_mesh_equals_full_solves():
         direct = np.asarray(model.solve_static(rhs))[free]
         got = inverse.entries(sources, free)
         np.testing.assert_allclose(got, direct, rtol=0, atol=1e-12 * np.abs(direct).max())
+
+
+def test_a_row_store_over_its_cap_says_so_and_gives_the_same_insertion(caplog):
+    """Rows beyond ``response_cache_bytes``: a warning, and the interpreted loop's result."""
+    plan = CASES["default friction"][1]
+    roomy = large(simulator(make_scene()))
+    ok = roomy.simulate(plan)
+    tight = large(simulator(make_scene()))
+    tight.response_cache_bytes = 32 * 20 ** 2  # the rows of 20 nodes
+    with caplog.at_level("WARNING", logger="needle_planner.core.insertion"):
+        capped = tight.simulate(plan)
+    assert any("exceed the response store's cap" in r.getMessage() for r in caplog.records)
+    assert capped.status is ok.status and capped.cuts == ok.cuts
+    np.testing.assert_allclose(capped.path, ok.path, rtol=0, atol=1e-12)
