@@ -555,17 +555,19 @@ def named_level(name: str | FidelityLevel) -> FidelityLevel:
     """The tissue level of a ladder name (:func:`ladder_level`'s names and the levels')."""
     if isinstance(name, FidelityLevel):
         return name
-    base, _, element = str(name).partition(":")
+    base, tagged, element = str(name).partition(":")
     lv = ladder_level(ladder_index(base))
-    return lv if not element else ladder_level(ladder_index(base),
-                                               None if element == "auto" else element)
+    return with_element(lv, None if element == "auto" else element) if tagged else lv
 
 
 def ladder_index(level: str | FidelityLevel) -> int:
     """Index of a tissue level on the ladder (``InvalidRequestError`` for ``kinematic``)."""
-    name = level.name if isinstance(level, FidelityLevel) else str(level)
+    if isinstance(level, FidelityLevel):
+        name = level.name
+    else:
+        name = DEFAULT_LEVEL if level is None or level == "" else str(level)
     name = name.partition(":")[0]
-    if not (name.startswith(("reference/", "fast*"))):
+    if not name.startswith(("reference/", "fast*")):
         name = _level_key(name)
     if name in TISSUE_LADDER:
         return TISSUE_LADDER.index(name)
