@@ -320,13 +320,8 @@ def level_estimates(tips: Sequence[np.ndarray], ratio: float = RATIO) -> tuple[f
 
 
 def analyse(scene_name: str, plan: InsertionPlan, runs: Sequence[LevelRun],
-            ratio: float = RATIO, bounds: Sequence[float] | None = None) -> PlanConvergence:
-    """The convergence figures of one plan's runs (coarsest first, the refined check last).
-
-    ``bounds``: each run's verification bound when its coarser discretizations are not the
-    runs before it (another element order, :func:`study_scene`); default
-    :func:`fidelity.error_bound` of the run and the two before it (``nan`` for the first two).
-    """
+            ratio: float = RATIO) -> PlanConvergence:
+    """The convergence figures of one plan's runs (coarsest first, the refined check last)."""
     runs = tuple(runs)
     if len(runs) < 3:
         raise InvalidRequestError("runs", len(runs), "need at least three discretizations")
@@ -347,8 +342,8 @@ def analyse(scene_name: str, plan: InsertionPlan, runs: Sequence[LevelRun],
         error_vs_refined_m=tuple(richardson.distance(t, tips[-1]) for t in tips),
         error_vs_limit_m=tuple(richardson.distance(t, limit) for t in tips),
         estimate_m=level_estimates(tips, ratio),
-        bound_m=tuple(bounds) if bounds is not None else (math.nan, math.nan) + tuple(
-            fidelity.error_bound(tips[k - 2:k + 1])[0] for k in range(2, len(tips))))
+        bound_m=(math.nan, math.nan) + tuple(fidelity.error_bound(tips[k - 2:k + 1])[0]
+                                             for k in range(2, len(tips))))
 
 
 def study_levels() -> tuple[fidelity.FidelityLevel, ...]:
@@ -383,30 +378,17 @@ def study_scene(scene, plans: Sequence[InsertionPlan] | None = None, *,
     levels = tuple(study_levels() if levels is None else levels)
     if len(levels) < 3:
         raise InvalidRequestError("levels", len(levels), "need at least three levels")
-    # every level's bound is the verification's (fidelity.LevelLadder.estimate): from the two
-    # next coarser discretizations with the level's own element order, run besides the study
-    # levels where their order differs (e.g. balanced with P2 for reference's)
-    triples = [(fidelity.with_element(levels[k - 2], lv.element),
-                fidelity.with_element(levels[k - 1], lv.element), lv)
-               for k, lv in enumerate(levels) if k >= 2]
-    extra = {x.name: x for t in triples for x in t[:2]
-             if x.name not in {lv.name for lv in levels}}
-    by_name: dict[str, list[LevelRun]] = {}
-    for level in (*levels, *extra.values()):
+    runs: list[list[LevelRun]] = [[] for _ in plans]
+    for level in levels:
         t0 = time.perf_counter()
         sim = fidelity.level_simulator(scene, level)
         setup = time.perf_counter() - t0
-        by_name[level.name] = [_run(sim, level.name, plan, stations) for plan in plans]
-        say(f"{scene.name} {level.name}: {by_name[level.name][0].nodes} nodes, setup "
-            f"{setup:.3g} s, runs {sum(r.time_s for r in by_name[level.name]):.3g} s")
+        for i, plan in enumerate(plans):
+            runs[i].append(_run(sim, level.name, plan, stations))
+        say(f"{scene.name} {level.name}: {runs[0][-1].nodes} nodes, setup {setup:.3g} s, "
+            f"runs {sum(r[-1].time_s for r in runs):.3g} s")
         del sim
-    out = []
-    for i, plan in enumerate(plans):
-        bounds = (math.nan, math.nan) + tuple(
-            fidelity.error_bound([by_name[x.name][i].tip for x in t])[0] for t in triples)
-        out.append(analyse(scene.name, plan, [by_name[lv.name][i] for lv in levels],
-                           bounds=bounds))
-    return tuple(out)
+    return tuple(analyse(scene.name, p, r) for p, r in zip(plans, runs))
 
 
 def _shift(base: LevelRun, other: LevelRun) -> tuple[float, float]:

@@ -761,8 +761,9 @@ def _rule_far_field(scene, repeats: int) -> RuleMeasurement:
 
 
 def _rule_element(scene, repeats: int) -> RuleMeasurement:
-    what = ("probe insertion at balanced: CST (the rule, mesh.element auto at moderate "
-            "Poisson ratios) vs P2 on the same mesh (setup + probe time; error: path distance)")
+    what = ("probe insertion at balanced's discretization: CST (the rule, mesh.element auto "
+            "at moderate Poisson ratios, for a scene simulated without a level; the levels "
+            "build P2) vs P2 on the same mesh (setup + probe time; error: path distance)")
     auto = with_mesh(scene, element="auto")
     if not scene_element_rules(auto):
         return RuleMeasurement(MODERATE_POISSON_RULE, False, False, math.nan, math.nan,
@@ -770,11 +771,13 @@ def _rule_element(scene, repeats: int) -> RuleMeasurement:
                                f">= {LOCKING_POISSON_RATIO} (auto takes P2)")
     plan = fidelity.probe_plan(scene)
     mesh = build_mesh(auto)
+    # balanced's discretization with the scene's own element rule (the levels' P2 aside)
+    as_written = replace(fidelity.get_level("balanced"), element=None)
     out = {}
     for key, rules in (("with", fidelity.ALL_RULES),
                        ("without", fidelity.ModelRules.without(MODERATE_POISSON_RULE))):
         t0 = time.perf_counter()
-        sim = fidelity.level_simulator(auto, "balanced", mesh=mesh, rules=rules)
+        sim = fidelity.level_simulator(auto, as_written, mesh=mesh, rules=rules)
         setup = time.perf_counter() - t0
         t, res = _timed_probe(sim, plan, repeats)
         out[key] = (setup + t, res, sim.n_dofs)

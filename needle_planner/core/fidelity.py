@@ -1,12 +1,12 @@
 """Fidelity: the only place that turns (scene, fidelity name, tolerance) into simulators.
 
-A level scales the scene's own discretization (its mesh areas, cut step and frame time step,
-and the element order: ``accurate`` and ``reference`` take P2 where the scene's
-``mesh.element`` is ``auto``) and nothing else: the physics (integrator, material, friction
-law, needle) is the scene's at every level, so the levels are discretizations of one model;
-``balanced`` is the scene exactly as written. An error estimate compares discretizations of
-one element order (:meth:`LevelLadder.estimate`: ``reference``'s from ``balanced:p2`` and
-``accurate``). ``kinematic`` drops the
+A level scales the scene's own discretization (its mesh areas, cut step and frame time step;
+the element is P2 where the scene's ``mesh.element`` is ``auto``) and nothing else: the
+physics (integrator, material, friction law, needle) is the scene's at every level, so the
+levels are discretizations of one model;
+``balanced`` is the scene's own mesh, cut and time steps. Every tissue level has one element
+order (:data:`LEVEL_ELEMENT`, P2), so an error estimate compares discretizations of one
+model and one element. ``kinematic`` drops the
 FEM altogether (the constant-curvature rigid-tissue limit). ``auto`` picks the cheapest level
 whose *estimated* error on the scene itself stays below a requested tolerance: each level's
 :class:`ErrorEstimate` of a probe insertion (Richardson-type, from the two next coarser
@@ -25,8 +25,10 @@ of one :class:`ModelRules` object:
 - ``frictionless_shaft`` (in :mod:`.insertion`): a needle without friction makes no shaft
   nodes; switched off here by carrying a negligible (1e-9 N) slip force;
 - ``cst_moderate_poisson`` (in :mod:`.elements`, applied by ``NeedleSimulator.from_scene``):
-  ``mesh.element: auto`` takes CST when no deformable Poisson ratio reaches 0.49, else P2
-  (at ``fast`` and ``balanced``: the finer levels are P2); switched off here by building P2;
+  ``mesh.element: auto`` takes CST when no deformable Poisson ratio reaches 0.49, else P2,
+  for a scene simulated without a level (``NeedleSimulator.from_scene``); the tissue levels
+  build P2 (:data:`LEVEL_ELEMENT`), so it does not fire there; switched off here by building
+  P2;
 - ``kinematic_stiff_tissue``: tissue so stiff that the deformation the tip can cause (cut
   force times the measured tip compliance) is far below the target tolerance is simulated
   with the kinematic model, no FEM;
@@ -44,7 +46,7 @@ import math
 import time
 import weakref
 from collections.abc import Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -73,11 +75,21 @@ class FidelityLevel:
     planner_derivatives: str = "resimulate"  # "path_transform" (paper) or "resimulate"
     #: element order where the scene's ``mesh.element`` is ``auto`` (None: the scene's rule,
     #: :func:`~.elements.element_for`); a scene that names its element keeps it at every level
+    #: (the shipped levels: :data:`LEVEL_ELEMENT`)
     element: str | None = None
     #: memory cap [bytes] of the simulator's response stores (None: the simulator's default,
     #: ``NeedleSimulator.response_cache_bytes``); the refined checks hold one plan's corridor
     store_bytes: int | None = None
 
+
+#: the element order of every tissue level where the scene's ``mesh.element`` is ``auto``:
+#: P2. Measured (``docs/convergence.md``, session 8): with CST at ν = 0.45 the ¼-area corridor
+#: moved the ``reference`` tip 0.105-0.355 mm and ``reference`` was 0.051-0.426 mm from the
+#: refined check; with P2 0.010 mm and 0.077-0.080 mm on the axial scene; a ladder that changed
+#: the order between two levels did not shrink monotonically (CST balanced is 2.9 mm from P2
+#: accurate); P2 balanced costs about what CST balanced does (warm 26 vs 40 ms, cold 0.45 vs
+#: 0.67 s at load 2: the compiled row store instead of the dense compliance)
+LEVEL_ELEMENT = "p2"
 
 LEVELS: dict[str, FidelityLevel] = {
     level.name: level
@@ -86,14 +98,15 @@ LEVELS: dict[str, FidelityLevel] = {
                       kinematic=True, planner_derivatives="path_transform"),
         FidelityLevel("fast", "coarse mesh (4x area), 2x cut and time steps",
                       mesh_area_factor=4.0, cut_step_factor=2.0, time_step_factor=2.0,
-                      planner_derivatives="path_transform"),
-        FidelityLevel("balanced", "the scene as written"),
-        FidelityLevel("accurate", "fine mesh (1/4 area), P2 elements, half cut and time steps",
+                      planner_derivatives="path_transform", element=LEVEL_ELEMENT),
+        FidelityLevel("balanced", "the scene's mesh, cut and time steps",
+                      element=LEVEL_ELEMENT),
+        FidelityLevel("accurate", "fine mesh (1/4 area), half cut and time steps",
                       mesh_area_factor=0.25, cut_step_factor=0.5, time_step_factor=0.5,
-                      element="p2"),
-        FidelityLevel("reference", "finest mesh (1/16 area), P2 elements, quarter cut and time "
-                      "steps", mesh_area_factor=1.0 / 16, cut_step_factor=0.25,
-                      time_step_factor=0.25, element="p2"),
+                      element=LEVEL_ELEMENT),
+        FidelityLevel("reference", "finest mesh (1/16 area), quarter cut and time steps",
+                      mesh_area_factor=1.0 / 16, cut_step_factor=0.25, time_step_factor=0.25,
+                      element=LEVEL_ELEMENT),
     )
 }
 #: ratio of successive levels' element size, cut step and time step (area ratio 4)
@@ -228,10 +241,10 @@ def scene_at_level(scene, level: FidelityLevel | str):
 
     The integrator, material, friction law and needle are the scene's at every level, and the
     needle's curvature in rigid tissue is kept when the cut step changes: a level changes the
-    discretization, never the physics. A level's element order (``accurate`` and
-    ``reference``: P2) replaces the scene's ``mesh.element: auto``; an element the scene names
-    is kept. ``level`` may be a name or any :class:`FidelityLevel` (e.g.
-    :func:`refined_level`, beyond ``reference``).
+    discretization, never the physics. A level's element order (:data:`LEVEL_ELEMENT`)
+    replaces the scene's ``mesh.element: auto``; an element the scene names is kept.
+    ``level`` may be a name or any :class:`FidelityLevel` (e.g. :func:`refined_level`, beyond
+    ``reference``).
     """
     level = get_level(level) if isinstance(level, str) else level
     out = scene
@@ -515,60 +528,33 @@ FORMAL_ORDER = 1.0
 PATH_STATIONS = 64
 
 
-def ladder_level(index: int, element: str | None = "level") -> FidelityLevel:
+def ladder_level(index: int) -> FidelityLevel:
     """The tissue level at ``index`` of the refinement ladder (any integer).
 
     ``0..3`` are ``fast, balanced, accurate, reference``; above, :func:`refined_level`;
     below 0, coarsenings of ``fast`` by the same ratio (used only as the coarser
-    discretizations an estimate of ``fast`` compares with). ``element`` other than
-    ``"level"`` gives the level's discretization with that element order instead of its own
-    (named ``"<name>:<element>"``, e.g. ``balanced:p2``; ``None``: the scene's rule): the
-    coarser discretizations of an error estimate have the estimated level's element order.
+    discretizations an estimate of ``fast`` compares with). Every one has the element order
+    :data:`LEVEL_ELEMENT`: an estimate compares discretizations of one model and one element.
     """
     i = int(index)
     if 0 <= i < len(TISSUE_LADDER):
-        lv = LEVELS[TISSUE_LADDER[i]]
-    elif i >= len(TISSUE_LADDER):
-        lv = refined_level(i - len(TISSUE_LADDER) + 1)
-    else:
-        h = REFINEMENT_RATIO ** (1 - i)
-        lv = FidelityLevel(f"fast*{2 ** -i}", f"fast with element size, cut and time steps x "
-                           f"{2 ** -i}", mesh_area_factor=h * h, cut_step_factor=h,
-                           time_step_factor=h)
-    return lv if element == "level" else with_element(lv, element)
-
-
-def with_element(level: FidelityLevel, element: str | None) -> FidelityLevel:
-    """``level``'s discretization with element order ``element`` (None: the scene's rule).
-
-    ``level`` itself when it has that order; else named ``"<name>:<element>"`` (``:auto`` for
-    None), the name :func:`named_level` reads back.
-    """
-    if element == level.element:
-        return level
-    tag = element or "auto"
-    return replace(level, name=f"{level.name}:{tag}",
-                   description=f"{level.description}; element {tag}", element=element)
-
-
-def named_level(name: str | FidelityLevel) -> FidelityLevel:
-    """The tissue level of a ladder name (:func:`ladder_level`'s names and the levels')."""
-    if isinstance(name, FidelityLevel):
-        return name
-    base, tagged, element = str(name).partition(":")
-    lv = ladder_level(ladder_index(base))
-    return with_element(lv, None if element == "auto" else element) if tagged else lv
+        return LEVELS[TISSUE_LADDER[i]]
+    if i >= len(TISSUE_LADDER):
+        return refined_level(i - len(TISSUE_LADDER) + 1)
+    h = REFINEMENT_RATIO ** (1 - i)
+    return FidelityLevel(f"fast*{2 ** -i}", f"fast with element size, cut and time steps x "
+                         f"{2 ** -i}", mesh_area_factor=h * h, cut_step_factor=h,
+                         time_step_factor=h, element=LEVELS["fast"].element)
 
 
 def ladder_index(level: str | FidelityLevel) -> int:
     """Index of a tissue level on the ladder (``InvalidRequestError`` for ``kinematic``)."""
     if isinstance(level, FidelityLevel):
         name = level.name
+    elif isinstance(level, str) and level.startswith(("reference/", "fast*")):
+        name = level
     else:
-        name = DEFAULT_LEVEL if level is None or level == "" else str(level)
-    name = name.partition(":")[0]
-    if not name.startswith(("reference/", "fast*")):
-        name = _level_key(name)
+        name = _level_key(level)
     if name in TISSUE_LADDER:
         return TISSUE_LADDER.index(name)
     if name.startswith("reference/"):
@@ -704,7 +690,7 @@ class LevelLadder:
 
     def simulator(self, level: str | FidelityLevel) -> PathSimulator:
         """The (cached) simulator of a tissue level of the ladder."""
-        lv = named_level(level)
+        lv = level if isinstance(level, FidelityLevel) else ladder_level(ladder_index(level))
         sim = self.simulators.get(lv.name)
         if sim is None or isinstance(sim, KinematicSimulator):
             sim = level_simulator(self.scene, lv, rules=self.rules)
@@ -760,12 +746,11 @@ class LevelLadder:
     def estimate(self, level: str | FidelityLevel, plan: InsertionPlan,
                  result: Any = None) -> ErrorEstimate:
         """The :class:`ErrorEstimate` of ``plan`` simulated at ``level`` (``result`` reused)."""
-        lv = named_level(level)
-        i = ladder_index(lv)
-        levels = [ladder_level(i - 2, lv.element), ladder_level(i - 1, lv.element), lv]
+        i = ladder_index(level)
+        levels = [ladder_level(i - 2), ladder_level(i - 1), ladder_level(i)]
         names = [x.name for x in levels]
         runs = [self.simulate(levels[0], plan), self.simulate(levels[1], plan),
-                result if result is not None else self.simulate(lv, plan)]
+                result if result is not None else self.simulate(levels[2], plan)]
         paths = [np.asarray(r.path, dtype=float) for r in runs]
         tip = paths[2][-1].copy()
         ok = all(str(r.status) == "completed" for r in runs) and all(

@@ -53,8 +53,10 @@ class PlanExecution:
     def __init__(self, scene: Any, stream: MarkerStream, parameter: Callable[[str], Any],
                  logger: Any) -> None:
         self.scene = scene
-        #: the tissue at rest as the markers draw it (6-node elements for a P2 scene)
-        self.rest_mesh = scene_display_mesh(scene)
+        #: the tissue at rest as the markers draw it: the default level's mesh and element
+        #: (P2 where the scene says auto, fidelity.LEVEL_ELEMENT)
+        self.rest_mesh = scene_display_mesh(fidelity.scene_at_level(scene,
+                                                                    fidelity.DEFAULT_LEVEL))
         self.stop = threading.Event()
         self._stream = stream
         self._param = parameter

@@ -10,7 +10,7 @@ from PIL import Image
 
 from needle_planner.cli.main import main
 from needle_planner.core import fidelity, richardson
-from needle_planner.core.insertion import InsertionPlan, NeedleSimulator
+from needle_planner.core.insertion import InsertionPlan
 from needle_planner.core.scene import find_scene, load_scene
 
 ARGS = ["--y0", "0.0", "--theta", "0.05", "--bevel", "right", "--depth", "0.05"]
@@ -23,15 +23,17 @@ def test_json_matches_the_core_simulation(capsys):
                 "frames", "wall_time_s"):
         assert key in out
     scene = load_scene(find_scene("square_three_fixed_sides"))
-    res = NeedleSimulator.from_scene(scene).simulate(InsertionPlan(0.0, 0.05, "right", 0.05))
+    res = fidelity.level_simulator(scene, "balanced").simulate(
+        InsertionPlan(0.0, 0.05, "right", 0.05))
     assert out["status"] == "completed"
     np.testing.assert_allclose(out["tip"], res.tip_material, atol=1e-12)
     np.testing.assert_allclose(out["path"], res.path[res.entry_index:], atol=1e-12)
     assert len(out["s"]) == len(out["path"])
     assert out["path"][0][1] == pytest.approx(scene.tissue.boundary[:, 1].min(), abs=1e-9)
     assert out["elements"] == 1250 and out["frames"] == res.steps
-    assert out["element"] == "cst" and out["dofs"] == 2 * out["nodes"]  # auto, nu = 0.45
-    assert "cst_moderate_poisson" in out["rules"]
+    # auto at nu = 0.45: the levels' P2 (fidelity.LEVEL_ELEMENT), not the CST rule
+    assert out["element"] == "p2" and out["dofs"] > 2 * out["nodes"]
+    assert "cst_moderate_poisson" not in out["rules"]
     # the right bevel bends toward -y
     assert out["tip"][0] < 0.05 * 0.05
 

@@ -178,17 +178,3 @@ def test_sensitivities_measure_each_change():
     # a finer corridor changes the model (not a no-op)
     assert sens["corridor_area/4"].tip_shift_m > 0.0
 
-
-def test_a_study_bounds_each_level_as_the_verification_does():
-    """A P2 level's bound comes from coarser P2 runs, as ``LevelLadder.estimate`` computes it."""
-    scene = make_scene(**COARSE)
-    levels = (fidelity.get_level("fast"), fidelity.get_level("balanced"),
-              fidelity.get_level("accurate"))
-    (pc,) = C.study_scene(scene, [PLAN], levels=levels, stations=11)
-    assert [r.level for r in pc.runs] == ["fast", "balanced", "accurate"]
-    est = fidelity.LevelLadder(scene).estimate("accurate", PLAN)
-    assert est.coarser == ("fast:p2", "balanced:p2")
-    assert pc.bound_m[2] == pytest.approx(est.tip_error_bound, rel=1e-9)
-    # not the mixed-order triple of the study's own runs
-    mixed = fidelity.error_bound([r.tip for r in pc.runs])[0]
-    assert abs(mixed - pc.bound_m[2]) > 1e-9

@@ -29,7 +29,10 @@ def test_levels_scale_the_discretization_not_the_physics():
         assert scaled.needle.curvature == pytest.approx(scene.needle.curvature, rel=1e-9)
         assert scaled.needle.cut_force == scene.needle.cut_force
         assert scaled.tissue.material == scene.tissue.material
-    assert fidelity.scene_at_level(scene, "balanced") is scene
+    # balanced keeps the scene's mesh, cut and time steps (its element: the next test)
+    balanced = fidelity.scene_at_level(scene, "balanced")
+    assert balanced.mesh.max_element_area == scene.mesh.max_element_area
+    assert balanced.needle == scene.needle
 
 
 def test_simulator_kinds_and_bad_names():
@@ -147,45 +150,23 @@ def test_auto_respects_its_budget():
     assert set(choice.estimates) == {"kinematic", "fast"}
 
 
-def test_fine_levels_take_p2_where_the_scene_leaves_the_element_to_the_rule():
-    """Accurate and reference (and the refined checks) are P2; a scene naming CST keeps it."""
+def test_every_level_is_p2_where_the_scene_leaves_the_element_to_the_rule():
+    """One element order on the whole ladder: its estimates compare one model.
+
+    A scene that names CST keeps it; a scene simulated without a level keeps the CST rule.
+    """
     scene = make_scene(**COARSE)
     assert scene.mesh.element == "auto"
+    for i in range(-2, 5):
+        assert fidelity.ladder_level(i).element == "p2", i
     built = {n: fidelity.level_simulator(scene, n).element
              for n in ("fast", "balanced", "accurate", "reference")}
-    assert built == {"fast": "cst", "balanced": "cst", "accurate": "p2", "reference": "p2"}
-    assert fidelity.refined_level(1).element == "p2"
+    assert set(built.values()) == {"p2"}
+    assert NeedleSimulator.from_scene(scene).element == "cst"  # cst_moderate_poisson
+    assert fidelity.scene_at_level(scene, "balanced").mesh.element == "p2"
     named = make_scene(mesh={**COARSE["mesh"], "element": "cst"})
+    assert fidelity.scene_at_level(named, "balanced") is named
     assert fidelity.level_simulator(named, "reference").element == "cst"
-
-
-def test_ladder_names_of_other_element_orders_read_back():
-    for i in range(-1, 6):
-        for element in (None, "p2", "cst"):
-            lv = fidelity.ladder_level(i, element)
-            assert fidelity.named_level(lv.name) == lv
-            assert fidelity.ladder_index(lv.name) == i
-            assert lv.element == element
-    assert fidelity.ladder_level(1, "p2").name == "balanced:p2"
-    assert fidelity.ladder_level(3, "p2") is fidelity.LEVELS["reference"]
-    assert fidelity.named_level("reference") is fidelity.LEVELS["reference"]
-
-
-def test_an_estimate_compares_discretizations_of_one_element_order():
-    """The bound of reference comes from balanced and accurate with P2, not CST balanced."""
-    scene = make_scene(**COARSE)
-    ladder = fidelity.LevelLadder(scene)
-    plan = fidelity.probe_plan(scene)
-    est = ladder.estimate("accurate", plan)
-    assert est.coarser == ("fast:p2", "balanced:p2")
-    p2 = [ladder.simulate(n, plan).path[-1] for n in ("fast:p2", "balanced:p2", "accurate")]
-    bound, _, _ = fidelity.error_bound([np.asarray(t) for t in p2])
-    assert est.tip_error_bound == pytest.approx(bound, rel=1e-12)
-    assert ladder.simulator("balanced:p2").element == "p2"
-    assert ladder.simulator("balanced").element == "cst"
-    # the CST balanced run is another model discretization: its tip is not the P2 one
-    cst = np.asarray(ladder.simulate("balanced", plan).path[-1])
-    assert np.linalg.norm(cst - np.asarray(p2[1])) > 0.0
 
 
 def test_refined_checks_hold_a_larger_response_store():

@@ -133,17 +133,17 @@ def test_zero_flips_reproduce_the_plans_of_the_single_bevel_planner() -> None:
     needle's forces became a uniform load over the contact disk (``contact_disk``) and a
     correction that cannot keep the clearance with the whole bound tries half of it
     (``verify.CORRECTION_CLEARANCE_FRACTIONS``: right bevel, tip 0.229 +- 0.562 mm,
-    83 simulations), and when ``accurate`` and ``reference`` became P2 with estimates from
-    discretizations of one element order (verified at ``accurate``: tip 0.246 +- 0.437 mm,
-    69 simulations). The zero-flip planner must still reproduce them exactly.
+    83 simulations), and when every tissue level became P2 (``fidelity.LEVEL_ELEMENT``:
+    verified at ``accurate``, tip 0.163 +- 0.440 mm, 58 simulations). The zero-flip planner
+    must still reproduce them exactly.
     """
     scene = load_scene(default_scene_path())
     golden = {
         "kinematic": ((-0.0054048565590092, -0.2187417221069336, "left", 0.055574953357971434),
                       0.000749999999999954, 0.0010200007481283582, 6, 3974,
                       PlanStatus.SUCCESS),
-        "fast": ((0.009160823050743809, 0.10185019493103026, "right", 0.058222200926915366),
-                 0.0002463992725738625, 0.0016914043740907517, 69, 18242,
+        "fast": ((0.00899754010180246, 0.10324475288391115, "right", 0.05821614197364499),
+                 0.00016314562393896978, 0.001589958075972111, 58, 13982,
                  PlanStatus.SUCCESS),
     }
     for fid, (x, tip, clearance, sims, seeds, status) in golden.items():

@@ -7,6 +7,7 @@ uses the P2 gradients there, and the compiled run works on the 6-node elements a
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -460,10 +461,13 @@ def test_auto_element_is_chosen_by_the_poisson_ratio():
     assert el.MODERATE_POISSON_RULE in simulator(scene(0.45)).simulate(plan).rules
     for sc in (scene(0.4999), scene(0.45, "cst"), scene(0.45, "p2")):
         assert el.MODERATE_POISSON_RULE not in simulator(sc).simulate(plan).rules
-    # switched off by its flag, the same auto scene is built with P2
+    # switched off by its flag, the same auto scene is built with P2; the fidelity levels
+    # build P2 anyway (fidelity.LEVEL_ELEMENT), a level with the scene's own rule CST
     off = fidelity.ModelRules.without(el.MODERATE_POISSON_RULE)
-    assert fidelity.level_simulator(scene(0.45), "fast", rules=off).element == "p2"
-    assert fidelity.level_simulator(scene(0.45), "fast").element == "cst"
+    as_written = dataclasses.replace(fidelity.get_level("fast"), element=None)
+    assert fidelity.level_simulator(scene(0.45), as_written, rules=off).element == "p2"
+    assert fidelity.level_simulator(scene(0.45), as_written).element == "cst"
+    assert fidelity.level_simulator(scene(0.45), "fast").element == "p2"
     # a region's material counts too
     assert el.element_for("auto", [0.45, 0.495]) == "p2"
     assert el.LOCKING_POISSON_RATIO == 0.49

@@ -15,8 +15,7 @@ from test_ros_planner_node import _get, _set
 from visualization_msgs.msg import Marker, MarkerArray
 
 from conftest import SMALL_SCENE, wait_for_service
-from needle_planner.core.fidelity import simulator_for
-from needle_planner.core.insertion import NeedleSimulator
+from needle_planner.core.fidelity import level_simulator, simulator_for
 from needle_planner.core.paths import InsertionPlan as CorePlan
 from needle_planner.core.scene import load_scene
 from needle_planner.nodes import markers as mk
@@ -87,7 +86,7 @@ def test_executed_plan_gives_valid_markers_ending_at_the_simulated_tip(simulatio
     # the same plan in the core, with the node's snapshot interval, gives the same tip
     h = SCENE.needle.time_step
     frame_every = int(4.0 / (30.0 * h))  # time_scale 4, publish_rate 30 Hz
-    core = NeedleSimulator.from_scene(SCENE).simulate(
+    core = level_simulator(SCENE, "balanced").simulate(
         CorePlan(PLAN.y0, PLAN.theta, "right", PLAN.d), frame_every=frame_every
     )
     np.testing.assert_allclose([res.tip.y, res.tip.z], core.tip_world, atol=1e-12)
@@ -106,9 +105,10 @@ def test_executed_plan_gives_valid_markers_ending_at_the_simulated_tip(simulatio
     # the final mesh is the core's deformed mesh: nodes + u, element by element
     tissue = shown[("tissue", 0)]
     assert tissue.type == Marker.TRIANGLE_LIST
-    sim = NeedleSimulator.from_scene(SCENE)
-    world = sim.mesh.nodes + core.displacement.reshape(-1, 2)
-    expected = world[sim.mesh.elements.reshape(-1)]
+    sim = level_simulator(SCENE, "balanced")
+    view = sim.display_mesh  # P2 elements: 4 triangles through the mid-edge nodes
+    world = view.nodes + core.displacement.reshape(-1, 2)
+    expected = world[view.triangles.reshape(-1)]
     got = np.array([[p.y, p.z] for p in tissue.points])
     np.testing.assert_allclose(got, expected, atol=1e-12)
     assert len(tissue.colors) == len(tissue.points)
@@ -140,15 +140,16 @@ def test_reset_deletes_all_and_restores_the_undeformed_tissue(simulation, ros, s
     assert first[0].action == Marker.DELETEALL
     shown = latest_markers(markers.arrays)
     assert ("needle", 0) not in shown
-    sim = NeedleSimulator.from_scene(SCENE)
+    sim = level_simulator(SCENE, "balanced")
     got = np.array([[p.y, p.z] for p in shown[("tissue", 0)].points])
-    np.testing.assert_allclose(got, sim.mesh.nodes[sim.mesh.elements.reshape(-1)], atol=0.0)
+    view = sim.display_mesh
+    np.testing.assert_allclose(got, view.nodes[view.triangles.reshape(-1)], atol=0.0)
     ros.destroy_client(reset)
 
 
 def test_plan_from_the_plan_topic_is_executed(simulation, ros, spin):
     _, _, markers, _ = simulation
-    core = NeedleSimulator.from_scene(SCENE).simulate(
+    core = level_simulator(SCENE, "balanced").simulate(
         CorePlan(-0.003, -0.1, "left", 0.02), frame_every=13
     )
     markers.arrays.clear()
@@ -259,8 +260,8 @@ def test_fast_fidelity_executes_on_the_coarse_level_mesh(simulation, spin, call)
     np.testing.assert_allclose([res.tip.y, res.tip.z], core.tip_world, atol=1e-12)
     _settle(spin)
     tissue = latest_markers(markers.arrays)[("tissue", 0)]
-    assert len(tissue.points) == 3 * fast.mesh.n_elements
-    assert fast.mesh.n_elements < NeedleSimulator.from_scene(SCENE).mesh.n_elements
+    assert len(tissue.points) == 3 * len(fast.display_mesh.triangles)
+    assert fast.mesh.n_elements < level_simulator(SCENE, "balanced").mesh.n_elements
 
 
 def test_marker_traffic_sends_the_mesh_at_most_mesh_rate_times_a_second(
@@ -278,8 +279,8 @@ def test_marker_traffic_sends_the_mesh_at_most_mesh_rate_times_a_second(
     assert res.success, res.message
     _settle(spin)
     ros.destroy_subscription(sub)
-    sim = NeedleSimulator.from_scene(SCENE)
-    full = len(marker_array_bytes(mk.tissue_markers(sim.mesh, None)
+    sim = level_simulator(SCENE, "balanced")
+    full = len(marker_array_bytes(mk.tissue_markers(sim.display_mesh, None)
                                   + mk.needle_markers(np.zeros((40, 2)), np.zeros(2))))
     with_mesh = [n for _, n in arrays if n > full // 2]
     needle_only = [n for _, n in arrays if n <= full // 2]
