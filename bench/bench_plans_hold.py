@@ -428,7 +428,7 @@ class _Run:
     def generated(self) -> None:
         base = load_scene(default_scene_path())
         cases = generate_cases(base, self.args.cases, seed=self.args.seed)
-        for case in cases:
+        for case in cases[self.args.skip:]:
             self.one("generated", base, case.name, "either", case.problem)
 
     def scenes(self) -> None:
@@ -449,6 +449,9 @@ def main() -> None:
     ap.add_argument("--cases", type=int, default=50,
                     help="generated problems (bench_planner's Part 2 cases, first N)")
     ap.add_argument("--seed", type=int, default=1, help="seed of the generated problems")
+    ap.add_argument("--skip", type=int, default=0,
+                    help="leave out the first N generated cases (split a run over processes "
+                         "with their own --out-dir)")
     ap.add_argument("--parts", nargs="+", choices=("generated", "scenes"),
                     default=["generated", "scenes"], help="what to measure, in this order")
     ap.add_argument("--quick", action="store_true",
