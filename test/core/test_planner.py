@@ -306,8 +306,8 @@ def test_default_scene_both_bevels_in_deforming_tissue() -> None:
     found a shorter right plan that kept 1.80 mm of clearance against 1 + 0.83 mm and could not
     be corrected with its whole bound (right failed: 1.33 +- 0.83 mm); with half of it
     (``verify.CORRECTION_CLEARANCE_FRACTIONS``) left 0.182 +- 0.543, right 0.176 +- 0.538 mm.
-    With ``accurate`` and ``reference`` on P2 both verify at ``accurate``: left 0.144 +- 0.460,
-    right 0.175 +- 0.437 mm.
+    With every level on P2 (``fidelity.LEVEL_ELEMENT``) both verify at ``accurate``: left
+    0.152 +- 0.437, right 0.165 +- 0.422 mm.
     """
     _both_bevels_verified("default")
 
@@ -315,9 +315,8 @@ def test_default_scene_both_bevels_in_deforming_tissue() -> None:
 @pytest.mark.xfail(strict=True, reason=(
     "issue 13: the paper's method searches at balanced and is verified up the ladder without "
     "the default method's corrections (it stays faithful otherwise); with lattice shaft nodes, "
-    "the uniform contact disk and P2 at accurate / reference its plans miss at reference: left "
-    "2.332 +- 0.089 mm, right 2.515 +- 0.166 mm (eps_t 1 mm); strict: fails loudly once it "
-    "passes"))
+    "the uniform contact disk and every level on P2 its plans miss at reference: left 1.666 +- "
+    "0.088 mm, right 1.660 +- 0.106 mm (eps_t 1 mm); strict: fails loudly once it passes"))
 def test_default_scene_both_bevels_in_deforming_tissue_paper_method() -> None:
     """The paper's method on the same request, judged the same way."""
     _both_bevels_verified("paper")
