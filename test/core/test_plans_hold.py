@@ -268,13 +268,12 @@ def test_the_knife_edge_is_gone_on_the_default_scene() -> None:
 
 
 @pytest.mark.xfail(strict=True, reason=(
-    "issue 12: with the Coulomb friction (rate-independent, one implicit increment per frame) "
-    "the balanced tip is not a smooth function of E: with lattice shaft nodes E x 0.995 / "
-    "0.99 / 0.98 / 0.96 / 1.02 move it 0.024 / 0.068 / 0.076 / 0.094 / 0.177 mm (cut step "
-    "0.5 mm: no cut dropped, the old knife edge moved 0.5 mm), about balanced's time-step "
-    "error, which does not shrink there (h/2, h/4, h/8: 0.044, 0.091, 0.093 mm; at reference "
-    "0.001 mm); E x 0.98 at h/2, h/4, h/8: 0.003, 0.150, 0.056 mm; strict: fails loudly once "
-    "it passes"))
+    "issue 12: no cut is dropped (the old knife edge moved 0.5 mm), but the tip's physical "
+    "sensitivity to E exceeds 0.1 cut step: with every level on P2 the balanced tip is a "
+    "smooth, near-linear function of E (E x 0.995 / 0.99 / 0.98 / 0.96 / 1.02 move it 0.015 / "
+    "0.035 / 0.070 / 0.143 / 0.071 mm, ~3.5 mm per unit relative change; with CST it was not "
+    "smooth: 0.024 / 0.068 / 0.076 / 0.094 / 0.177 mm); 0.070 > 0.05 mm; strict: fails loudly "
+    "once it passes"))
 def test_a_softer_tissue_moves_the_planned_tip_by_much_less_than_a_cut_step() -> None:
     """Lowering E by 2 % moves the planned tip by << one cut step."""
     scene, plan, tip, cut, _ = _balanced_plan_and_tip()
