@@ -83,12 +83,12 @@ class FidelityLevel:
 
 
 #: the element order of every tissue level where the scene's ``mesh.element`` is ``auto``:
-#: P2. Measured (``docs/convergence.md``, session 8): with CST at ν = 0.45 the ¼-area corridor
-#: moved the ``reference`` tip 0.105-0.355 mm and ``reference`` was 0.051-0.426 mm from the
-#: refined check; with P2 0.010 mm and 0.077-0.080 mm on the axial scene; a ladder that changed
-#: the order between two levels did not shrink monotonically (CST balanced is 2.9 mm from P2
-#: accurate); P2 balanced costs about what CST balanced does (warm 26 vs 40 ms, cold 0.45 vs
-#: 0.67 s at load 2: the compiled row store instead of the dense compliance)
+#: P2. Measured (``docs/convergence.md``, "Every level on P2"): with CST at ν = 0.45 the
+#: ¼-area corridor moved the ``reference`` tip 0.105-0.355 mm and ``reference`` was
+#: 0.051-0.426 mm from the refined check; with P2 0.004-0.010 mm and 0.014-0.082 mm; a ladder
+#: that changed the element between two levels did not shrink monotonically (CST balanced is
+#: 2.9 mm from P2 accurate on the axial probe); P2 balanced costs about what CST balanced does
+#: warm (77 vs 71 ms at load 3; the compiled row store instead of the dense compliance)
 LEVEL_ELEMENT = "p2"
 
 LEVELS: dict[str, FidelityLevel] = {
@@ -549,12 +549,7 @@ def ladder_level(index: int) -> FidelityLevel:
 
 def ladder_index(level: str | FidelityLevel) -> int:
     """Index of a tissue level on the ladder (``InvalidRequestError`` for ``kinematic``)."""
-    if isinstance(level, FidelityLevel):
-        name = level.name
-    elif isinstance(level, str) and level.startswith(("reference/", "fast*")):
-        name = level
-    else:
-        name = _level_key(level)
+    name = level.name if isinstance(level, FidelityLevel) else _level_key(level)
     if name in TISSUE_LADDER:
         return TISSUE_LADDER.index(name)
     if name.startswith("reference/"):
@@ -690,7 +685,8 @@ class LevelLadder:
 
     def simulator(self, level: str | FidelityLevel) -> PathSimulator:
         """The (cached) simulator of a tissue level of the ladder."""
-        lv = level if isinstance(level, FidelityLevel) else ladder_level(ladder_index(level))
+        lv = level if isinstance(level, FidelityLevel) else (
+            LEVELS[level] if level in LEVELS else ladder_level(ladder_index(level)))
         sim = self.simulators.get(lv.name)
         if sim is None or isinstance(sim, KinematicSimulator):
             sim = level_simulator(self.scene, lv, rules=self.rules)
@@ -747,10 +743,9 @@ class LevelLadder:
                  result: Any = None) -> ErrorEstimate:
         """The :class:`ErrorEstimate` of ``plan`` simulated at ``level`` (``result`` reused)."""
         i = ladder_index(level)
-        levels = [ladder_level(i - 2), ladder_level(i - 1), ladder_level(i)]
-        names = [x.name for x in levels]
-        runs = [self.simulate(levels[0], plan), self.simulate(levels[1], plan),
-                result if result is not None else self.simulate(levels[2], plan)]
+        names = [ladder_level(i - 2).name, ladder_level(i - 1).name, ladder_level(i).name]
+        runs = [self.simulate(ladder_level(i - 2), plan), self.simulate(ladder_level(i - 1), plan),
+                result if result is not None else self.simulate(ladder_level(i), plan)]
         paths = [np.asarray(r.path, dtype=float) for r in runs]
         tip = paths[2][-1].copy()
         ok = all(str(r.status) == "completed" for r in runs) and all(
