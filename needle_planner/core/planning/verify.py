@@ -60,7 +60,9 @@ CORRECTION_CLEARANCE_FRACTIONS = (1.0, 0.5)
 #: refinement beyond ``reference``): plans verified at ``balanced`` moved 0.25-1.1 mm (median
 #: 0.5 mm) against bounds of median 0.12 mm (4.4x, at most 68x: the bound held for 3 of 33)
 #: and all 4 false successes were verified there; at ``accurate`` and ``reference`` the shift
-#: was 0.18-1.2x and 0.01-2.8x the bound with no false success (9 and 14 plans).
+#: was 0.18-1.2x and 0.01-2.8x the bound with no false success (9 and 14 plans). With every
+#: level on P2 (session 8, ``docs/planner.md``): verdicts at ``accurate`` and ``reference``
+#: held their bounds on every plan whose refined check completed.
 MIN_VERIFICATION_LEVEL = "accurate"
 
 
