@@ -248,11 +248,11 @@ def scene_at_level(scene, level: FidelityLevel | str):
     """
     level = get_level(level) if isinstance(level, str) else level
     out = scene
-    if level.element is not None and scene.mesh.element == "auto":
-        out = with_mesh(out, element=level.element)
+    spec = scene.mesh
+    changes: dict = {}  # one mesh change (each goes through the scene's validation)
+    if level.element is not None and spec.element == "auto":
+        changes["element"] = level.element
     if level.mesh_area_factor != 1.0:
-        spec = out.mesh
-        changes: dict = {}
         if spec.kind == "regular":
             changes["spacing"] = spec.spacing * math.sqrt(level.mesh_area_factor)
         else:
@@ -266,6 +266,7 @@ def scene_at_level(scene, level: FidelityLevel | str):
                      "max_element_area": z.max_element_area * level.mesh_area_factor}
                     for z in spec.refine
                 ]
+    if changes:
         out = with_mesh(out, **changes)
     if level.cut_step_factor != 1.0 or level.time_step_factor != 1.0:
         n = scene.needle
