@@ -26,6 +26,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 #: Names of the available elements.
@@ -259,3 +260,55 @@ def p2_interpolate(values: np.ndarray, bary: np.ndarray) -> np.ndarray:
 def barycentric_to_points(corners: np.ndarray, bary: np.ndarray) -> np.ndarray:
     """Physical coordinates (m, q, 2) [m] of barycentric points (q, 3) in triangles (m, 3, 2)."""
     return np.einsum("qk,ekd->eqd", np.asarray(bary, float), np.asarray(corners, float))
+
+
+@numba.njit(cache=True)
+def quadratic_min_on_triangle(values: np.ndarray) -> float:
+    """Exact minimum over its triangle of a quadratic field given by its 6 P2 nodal values.
+
+    The field ``q = sum_i values[i] N_i(L)`` (nodes as :data:`P2_NODE_BARY`) is, in
+    ``s = L1, t = L2``, ``c0 + c1 s + c2 t + c3 s^2 + c4 s t + c5 t^2``. A quadratic's
+    minimum over the closed triangle is at a corner, at a critical point of one edge's
+    restriction, or at the interior critical point when the Hessian is positive definite:
+    all are evaluated. Used for the Jacobian determinant of a deformed P2 element, which is
+    quadratic (``grad u`` is linear), so its 6 nodal values give it exactly.
+    """
+    v0, v1, v2, v3, v4, v5 = (values[0], values[1], values[2], values[3], values[4],
+                              values[5])
+    c0 = v0
+    c3 = 2.0 * (v0 + v1 - 2.0 * v3)
+    c1 = v1 - c0 - c3
+    c5 = 2.0 * (v0 + v2 - 2.0 * v5)
+    c2 = v2 - c0 - c5
+    c4 = 4.0 * (v4 - c0 - 0.5 * c1 - 0.5 * c2 - 0.25 * c3 - 0.25 * c5)
+    best = min(v0, v1, v2)
+    if c3 > 0.0:  # edge t = 0
+        x = -c1 / (2.0 * c3)
+        if 0.0 < x < 1.0:
+            best = min(best, c0 + c1 * x + c3 * x * x)
+    if c5 > 0.0:  # edge s = 0
+        x = -c2 / (2.0 * c5)
+        if 0.0 < x < 1.0:
+            best = min(best, c0 + c2 * x + c5 * x * x)
+    a = c3 - c4 + c5  # edge s + t = 1, in s
+    if a > 0.0:
+        b = c1 - c2 + c4 - 2.0 * c5
+        x = -b / (2.0 * a)
+        if 0.0 < x < 1.0:
+            best = min(best, (c0 + c2 + c5) + b * x + a * x * x)
+    h = 4.0 * c3 * c5 - c4 * c4
+    if c3 > 0.0 and h > 0.0:  # interior minimum
+        s = (c4 * c2 - 2.0 * c5 * c1) / h
+        t = (c4 * c1 - 2.0 * c3 * c2) / h
+        if s > 0.0 and t > 0.0 and s + t < 1.0:
+            best = min(best, c0 + c1 * s + c2 * t + c3 * s * s + c4 * s * t + c5 * t * t)
+    return best
+
+
+@numba.njit(cache=True)
+def quadratic_mins_on_triangles(values: np.ndarray) -> np.ndarray:
+    """:func:`quadratic_min_on_triangle` of each row of ``values`` (m, 6) -> (m,)."""
+    out = np.empty(values.shape[0])
+    for e in range(values.shape[0]):
+        out[e] = quadratic_min_on_triangle(values[e])
+    return out

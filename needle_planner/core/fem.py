@@ -1021,13 +1021,15 @@ class P2TissueModel(_FreeDofModel):
     def inverted_elements(self, u: np.ndarray) -> np.ndarray:
         """Boolean (m,) mask of elements whose deformed (curved) map folds.
 
-        A deformed P2 element is curved: its corner triangle can keep its orientation while
-        the map folds inside, so the mask is ``det F <= 0`` at one of the element's 6 nodes
-        (:data:`~.elements.P2_NODE_BARY`), the rule the compiled insertion checks too.
-        Rigid elements are never inverted (they do not move).
+        A deformed P2 element is curved and its map is the element: its corner triangle can
+        invert while the map keeps its orientation, or keep it while the map folds inside.
+        ``det F`` is quadratic on the element, given exactly by its values at the 6 nodes
+        (:data:`~.elements.P2_NODE_BARY`); the mask is its exact minimum over the element
+        ``<= 0`` (:func:`~.elements.quadratic_mins_on_triangles`), the rule the compiled
+        insertion checks too. Rigid elements are never inverted (they do not move).
         """
         det = np.linalg.det(self.deformation_gradient_at(u, el.P2_NODE_BARY))
-        folded = (det <= 0.0).any(axis=1)
+        folded = el.quadratic_mins_on_triangles(np.ascontiguousarray(det)) <= 0.0
         folded[np.asarray(self.mesh.rigid_elements, dtype=bool)] = False
         return folded
 

@@ -11,7 +11,7 @@ same functions from Python:
 - :func:`disk_elements` and :func:`disk_gradient`: the deformation gradient averaged over the
   contact disk (the cut direction's ``F``);
 - :func:`cut_segment_end`: whether a cut leaves cuttable tissue (boundary, rigid region);
-- :func:`divergence_reason`: the runaway-displacement and inverted-element checks;
+- :func:`check_field_on`: the runaway-displacement and inverted-element checks;
 - the cutting rule (:mod:`.cutting`), the friction rules (:mod:`.friction`) and the frame's
   force solve (:mod:`.needle_coupling`).
 
@@ -42,7 +42,7 @@ import numba
 import numpy as np
 
 from needle_planner.core.cutting import bevel_sign_at, material_cut
-from needle_planner.core.elements import P2_NODE_BARY
+from needle_planner.core.elements import P2_NODE_BARY, quadratic_min_on_triangle
 from needle_planner.core.friction import next_slipping, shaft_node_due
 from needle_planner.core.locate import LocatorArrays, _first_crossing_kernel, locate_point
 from needle_planner.core.needle_coupling import solve_frame_forces
@@ -372,16 +372,13 @@ def cut_segment_end(ay, az, dy, dz, mesh):
 
 
 @numba.njit(cache=True)
-def divergence_reason(nodes, elements, u, rows, fixed_nodes, scale, elems):
-    """The divergence checks of a frame's displacement ``u`` [m], held on ``rows``.
+def runaway_reason(u, rows, scale):
+    """The runaway-displacement check of a frame's displacement ``u`` [m], held on ``rows``.
 
     Node ``i``'s displacement is ``u[2 * rows[i] : 2 * rows[i] + 2]``; a node without a row
-    (``rows[i] < 0``) has zero displacement if fixed, else is unknown (the elements touching it
-    are not checked). A full field ``u`` (2n,) has ``rows = arange(n)``. ``elems``: the
-    element indices checked (ascending; every element, or :func:`known_elements`).
-
-    Returns ``(reason, umax)``: reason 3 when the largest nodal displacement is not finite or
-    exceeds ``scale`` [m], 2 when an element is inverted (deformed signed area <= 0), else 0.
+    (``rows[i] < 0``) is not checked (fixed: zero; free: unknown). A full field ``u`` (2n,)
+    has ``rows = arange(n)``. Returns ``(reason, umax)``: reason 3 when the largest nodal
+    displacement is not finite or exceeds ``scale`` [m], else 0.
     """
     umax = 0.0
     for i in range(rows.shape[0]):
@@ -393,6 +390,19 @@ def divergence_reason(nodes, elements, u, rows, fixed_nodes, scale, elems):
             umax = m
     if not np.isfinite(umax) or umax > scale:
         return 3, umax
+    return 0, umax
+
+
+@numba.njit(cache=True)
+def corner_inversion(nodes, elements, u, rows, fixed_nodes, elems):
+    """Whether a deformed CST triangle is inverted (deformed signed area <= 0).
+
+    Node values as in :func:`runaway_reason`; a fixed node without a row does not move, an
+    element touching a free node without a row is skipped. ``elems``: the element indices
+    checked (ascending; every element, or :func:`known_elements`). The CST element's map is
+    its corner triangle, so this is its inversion check; a P2 element's is
+    :func:`curved_inversion`.
+    """
     x = np.empty((3, 2))
     for j in range(elems.shape[0]):
         e = elems[j]
@@ -415,26 +425,27 @@ def divergence_reason(nodes, elements, u, rows, fixed_nodes, scale, elems):
         cy = x[2, 0] - x[0, 0]
         cz = x[2, 1] - x[0, 1]
         if 0.5 * (by * cz - bz * cy) <= 0.0:
-            return 2, umax
-    return 0, umax
-
-
+            return True
+    return False
 
 
 @numba.njit(cache=True)
 def curved_inversion(mesh, u, rows, elems):
-    """Whether a deformed P2 element folds: ``det(I + grad u) <= 0`` at one of its 6 nodes.
+    """Whether a deformed P2 element folds: ``det(I + grad u) <= 0`` somewhere in it.
 
-    The deformed P2 element is curved: its corner triangle can keep its orientation while the
-    map folds inside, so the Jacobian determinant of the deformed map, ``det(I + grad u)``
-    times the reference one, is checked at the element's nodes. Node values as in
-    :func:`divergence_reason` (elements touching a free node without a row are skipped);
-    ``elems``: the FE elements checked.
+    The deformed P2 element is curved, and its map is the element: its corner triangle can
+    invert while the map keeps its orientation everywhere (a strongly bent element near the
+    tip), or keep its orientation while the map folds inside. ``grad u`` is linear on the
+    element, so ``det(I + grad u)`` is quadratic and its values at the 6 nodes give it
+    exactly; the check is its exact minimum over the element
+    (:func:`~.elements.quadratic_min_on_triangle`). Node values as in
+    :func:`corner_inversion`; ``elems``: the FE elements checked.
     """
     fe = mesh.fe_elements
     K = fe.shape[1]
     g = np.zeros((1, K, 2))
     ue = np.zeros((K, 2))
+    dets = np.empty(P2_NODE_BARY.shape[0])
     for j in range(elems.shape[0]):
         e = elems[j]
         if mesh.rigid[e]:
@@ -465,8 +476,9 @@ def curved_inversion(mesh, u, rows, elems):
                 f01 += ue[a, 0] * g[0, a, 1]
                 f10 += ue[a, 1] * g[0, a, 0]
                 f11 += ue[a, 1] * g[0, a, 1]
-            if f00 * f11 - f01 * f10 <= 0.0:
-                return True
+            dets[p] = f00 * f11 - f01 * f10
+        if quadratic_min_on_triangle(dets) <= 0.0:
+            return True
     return False
 
 
@@ -474,8 +486,9 @@ def curved_inversion(mesh, u, rows, elems):
 def check_field(mesh, u, rows):
     """The divergence checks of a displacement ``u`` held on ``rows`` for the mesh's element.
 
-    :func:`divergence_reason` on the corner triangles; for P2 also :func:`curved_inversion`
-    (reason 2), every element. Returns ``(reason, umax)``.
+    :func:`runaway_reason` (reason 3), then the element's inversion check (reason 2):
+    :func:`corner_inversion` for CST, :func:`curved_inversion` for P2, every element.
+    Returns ``(reason, umax)``.
     """
     return check_field_on(mesh, u, rows, np.arange(mesh.elements.shape[0]),
                           np.arange(mesh.fe_elements.shape[0]))
@@ -484,7 +497,7 @@ def check_field(mesh, u, rows):
 def known_elements(elements, rows, fixed_nodes):
     """The elements whose nodes all have a row or are fixed (ascending; int64).
 
-    :func:`divergence_reason` (corner triangles) and :func:`curved_inversion` (the FE
+    :func:`corner_inversion` (corner triangles) and :func:`curved_inversion` (the FE
     elements) skip every other element, so :func:`check_field_on` over these is
     :func:`check_field`.
     """
@@ -503,10 +516,15 @@ def check_field_on(mesh, u, rows, corner_elems, fe_elems):
     A large model's run holds rows for its corridor only: this visits its elements, not the
     whole mesh, at every checked frame.
     """
-    why, umax = divergence_reason(mesh.nodes, mesh.elements, u, rows, mesh.fixed_nodes,
-                                  mesh.scale, corner_elems)
-    if why == 0 and mesh.order == 2 and curved_inversion(mesh, u, rows, fe_elems):
-        why = 2
+    why, umax = runaway_reason(u, rows, mesh.scale)
+    if why == 0:
+        if mesh.order == 2:
+            folded = curved_inversion(mesh, u, rows, fe_elems)
+        else:
+            folded = corner_inversion(mesh.nodes, mesh.elements, u, rows, mesh.fixed_nodes,
+                                      corner_elems)
+        if folded:
+            why = 2
     return why, umax
 
 

@@ -116,6 +116,37 @@ def test_p2_shape_functions_are_a_nodal_partition_of_unity_with_correct_gradient
         assert np.allclose(fd, grad[0, :, :, d], rtol=0, atol=1e-5 * np.abs(grad).max())
 
 
+def test_quadratic_minimum_on_a_triangle_is_exact_and_below_every_sample():
+    """The exact minimum of a P2 field over its triangle, against dense sampling.
+
+    Random quadratics: never above the smallest of 20,301 samples, and within the sampling's
+    own error of it. Constructed ones: an interior minimum the 6 nodes do not see
+    (``(s - 1/3)^2 + (t - 1/3)^2 - 0.01``: every nodal value positive, minimum -0.01), an edge
+    minimum and a corner minimum.
+    """
+    n = 200
+    st = np.array([(i / n, j / n) for i in range(n + 1) for j in range(n + 1 - i)])
+    shape = el.p2_shape_functions(np.column_stack([1 - st.sum(axis=1), st]))
+    rng = np.random.default_rng(11)
+    values = rng.normal(size=(500, 6))
+    exact = el.quadratic_mins_on_triangles(values)
+    sampled = (values @ shape.T).min(axis=1)
+    assert np.all(exact <= sampled + 1e-12)
+    assert np.max(sampled - exact) < 1e-3  # the grid's spacing 1/200 squared, times the curvature
+
+    def nodal(q):
+        return np.array([q(s, t) for s, t in ((0, 0), (1, 0), (0, 1), (.5, 0), (.5, .5), (0, .5))])
+
+    bowl = nodal(lambda s, t: (s - 1 / 3) ** 2 + (t - 1 / 3) ** 2 - 0.01)
+    assert bowl.min() > 0 and el.quadratic_min_on_triangle(bowl) == pytest.approx(-0.01, abs=1e-15)
+    edge = nodal(lambda s, t: (s - 0.3) ** 2 + t + 0.2)  # on t = 0 at s = 0.3
+    assert el.quadratic_min_on_triangle(edge) == pytest.approx(0.2, abs=1e-15)
+    slant = nodal(lambda s, t: (s - t) ** 2 - 2 * (s + t) + 3)  # on s + t = 1 at s = t = 1/2
+    assert el.quadratic_min_on_triangle(slant) == pytest.approx(1.0, abs=1e-14)
+    corner = nodal(lambda s, t: 2 + s - t * t)  # at corner 2 (s, t) = (0, 1)
+    assert el.quadratic_min_on_triangle(corner) == pytest.approx(1.0, abs=1e-15)
+
+
 def test_p2_element_stiffness_is_symmetric_psd_with_exactly_three_rigid_modes():
     corners = np.array([[[0.0, 0.0], [0.004, 0.001], [0.001, 0.0035]]])
     d = fem.constitutive_matrix(E0, NU0, "strain")[None]

@@ -24,6 +24,7 @@ from needle_planner.core.geometry import direction, rotate_direction
 from needle_planner.core.insertion import scene_element
 from needle_planner.core.insertion_fast import (
     check_field,
+    check_field_on,
     embed_force_point,
     field_deformation_gradient,
 )
@@ -208,6 +209,48 @@ def test_a_folded_p2_element_is_diverged_although_its_corners_are_not(p2_sim):
     u *= 0.05
     assert check_field(km, u, rows)[0] == 0
     assert not p2_sim.model.inverted_elements(u).any()
+
+
+def test_a_bent_p2_element_whose_corner_triangle_inverts_is_not_diverged(p2_sim):
+    """The P2 element's map is the element: a chord triangle that flips is no fold.
+
+    The field ``u_z = k (Y - Yc)^2`` has ``det F = 1`` everywhere (a pure bending), and P2
+    represents it exactly; with ``k`` large enough the corner triangle of an element whose
+    middle vertex (in Y) lies above its chord turns over. The P2 check (compiled and the
+    model's) passes it, CST's corner check, the straight element's own rule, does not.
+    (Found on a refined check at the entry: a corner triangle at -0.046 of its area while the
+    curved element's ``det F`` was >= 0.345 everywhere.)
+    """
+    km = p2_sim.kernel_mesh
+    fe, x = p2_sim.fe_elements, p2_sim.fe_nodes
+    free = [e for e in range(fe.shape[0]) if not p2_sim.fe_fixed[fe[e]].any()]
+    e = free[len(free) // 2]
+    c = x[fe[e, :3]]
+    mid = int(np.argsort(c[:, 0])[1])
+    lo, hi = c[np.argsort(c[:, 0])[[0, 2]]]
+    chord_z = lo[1] + (c[mid, 0] - lo[0]) / (hi[0] - lo[0]) * (hi[1] - lo[1])
+    sign = 1.0 if c[mid, 1] > chord_z else -1.0
+    # the parabola lowers the middle vertex against the chord by k (y_mid - y_lo)(y_hi - y_mid)
+    k = sign * 2.0 * abs(c[mid, 1] - chord_z) / ((c[mid, 0] - lo[0]) * (hi[0] - c[mid, 0]))
+    yc = c[:, 0].mean()
+    u = np.zeros(p2_sim.n_dofs)
+    u[1::2] = k * (x[:, 0] - yc) ** 2
+    rows = np.full(p2_sim.n_fe_nodes, -1, dtype=np.int64)
+    rows[fe[e]] = fe[e]  # the element's own nodes only (the field is not zero on the fixed ones)
+    one = np.array([e], dtype=np.int64)
+    b, d = c[1:] + u.reshape(-1, 2)[fe[e, 1:3]] - c[0] - u.reshape(-1, 2)[fe[e, 0]]
+    assert b[0] * d[1] - b[1] * d[0] < 0  # the chord triangle has turned over
+    assert check_field_on(km, u, rows, one, one)[0] == 0
+    assert not p2_sim.model.inverted_elements(u)[e]
+    F = p2_sim.model.deformation_gradient_at(u, el.GAUSS_7.points)[e]
+    np.testing.assert_allclose(np.linalg.det(F), 1.0, rtol=0, atol=1e-9)
+    corner_u = u[: 2 * p2_sim.mesh.n_nodes]
+    assert TissueModel.from_mesh(p2_sim.mesh).inverted_elements(corner_u)[e]
+    cst = simulator(make_scene())  # the same corner mesh, CST elements
+    np.testing.assert_array_equal(cst.mesh.elements, fe[:, :3])
+    cst_rows = np.full(cst.mesh.n_nodes, -1, dtype=np.int64)
+    cst_rows[fe[e, :3]] = fe[e, :3]
+    assert check_field_on(cst.kernel_mesh, corner_u, cst_rows, one, one)[0] == 2
 
 
 def test_p2_deformation_gradient_is_exact_for_a_quadratic_field(p2_sim):
