@@ -62,3 +62,44 @@ def uniform_disk_rule(rings: int = DISK_RINGS,
 
 #: the shipped rule: sample offsets on the unit disk and their weights
 DISK_OFFSETS, DISK_WEIGHTS = uniform_disk_rule()
+
+#: percentile of the deformable elements' sizes taken as a mesh's finest element size (a few
+#: small elements at polygon corners do not refine the rule of the whole model)
+ELEMENT_SIZE_PERCENTILE = 1.0
+
+
+def rings_for_element_size(radius: float, element_size: float) -> int:
+    """Rings of the disk rule that resolves a mesh of ``element_size`` [m] under ``radius``.
+
+    The samples' ring spacing ``radius / rings`` is kept within half an element
+    (``rings >= 2 radius / h``; at least :data:`DISK_RINGS`, with ``3 rings`` angles the
+    angular spacing is then within ~1 element). Why: the rule's point loads give
+    ``|grad u| ~ 1 / r`` at each sample, which the elements see once they resolve the spacing.
+    Measured with ``bench/bench_disk_near_field.py`` (a 10 kPa block under the cut force,
+    ``a`` = 0.6 mm): the smallest ``det(I + grad u)`` with the 4 x 12 rule is 0.233 at
+    ``h`` = 0.32 mm (0.255 with 16 x 32), then 0.016 and -0.830 at 0.16 and 0.08 mm, while the
+    16 x 32 rule's converges (0.312, 0.315). The shipped levels up to the refined check
+    (``h`` >= 0.3 mm at ``a`` = 0.6 mm) keep the shipped rule.
+    """
+    if radius <= 0 or not element_size > 0:
+        return DISK_RINGS
+    return max(DISK_RINGS, math.ceil(2.0 * radius / element_size - 1e-9))
+
+
+def disk_rule_for_mesh(radius: float, areas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The contact-disk rule of a mesh: :func:`uniform_disk_rule` refined with its elements.
+
+    ``areas``: the deformable elements' areas [m^2]; their size ``h = sqrt(2 A)`` at
+    :data:`ELEMENT_SIZE_PERCENTILE` sets the rings (:func:`rings_for_element_size`), with
+    ``3 rings`` angles (the shipped proportion). The shipped rule's own arrays where it
+    suffices.
+    """
+    a = np.asarray(areas, dtype=float)
+    a = a[a > 0]
+    if a.size == 0:
+        return DISK_OFFSETS, DISK_WEIGHTS
+    h = float(np.sqrt(2.0 * np.percentile(a, ELEMENT_SIZE_PERCENTILE)))
+    rings = rings_for_element_size(radius, h)
+    if rings == DISK_RINGS:
+        return DISK_OFFSETS, DISK_WEIGHTS
+    return uniform_disk_rule(rings, DISK_ANGLES * rings // DISK_RINGS)

@@ -70,7 +70,7 @@ from typing import Any
 import numpy as np
 import scipy.spatial
 
-from needle_planner.core.contact_disk import DISK_OFFSETS, DISK_WEIGHTS
+from needle_planner.core.contact_disk import disk_rule_for_mesh
 from needle_planner.core.cutting import bevel_sign_at, cut_threshold, material_cut
 from needle_planner.core.elements import element_for, element_rules
 from needle_planner.core.fem import shape_gradients, tissue_model
@@ -98,7 +98,13 @@ from needle_planner.core.insertion_fast import (
 )
 from needle_planner.core.integrators import make_integrator
 from needle_planner.core.locate import PointLocator
-from needle_planner.core.mesh import DisplayMesh, build_mesh, display_mesh, quadratic_mesh
+from needle_planner.core.mesh import (
+    DisplayMesh,
+    build_mesh,
+    display_mesh,
+    element_signed_areas,
+    quadratic_mesh,
+)
 from needle_planner.core.needle_coupling import solve_frame_forces
 from needle_planner.core.paths import (
     DIVERGED_REASONS,
@@ -567,6 +573,12 @@ class NeedleSimulator:
         lo, hi = self.mesh.nodes.min(axis=0), self.mesh.nodes.max(axis=0)
         self.scale = float(np.hypot(*(hi - lo)))
         loc = self.locator
+        #: the contact disk's samples (unit-disk offsets, weights), refined with the mesh
+        #: (:func:`.contact_disk.disk_rule_for_mesh`)
+        self.disk_offsets, self.disk_weights = disk_rule_for_mesh(
+            float(self.needle.contact_radius),
+            element_signed_areas(self.mesh.nodes, self.mesh.elements)[
+                ~np.asarray(self.mesh.rigid_elements, dtype=bool)])
         self.kernel_mesh = KernelMesh(
             nodes=np.ascontiguousarray(self.fe_nodes, dtype=np.float64),
             elements=np.ascontiguousarray(self.mesh.elements, dtype=np.int64),
@@ -578,8 +590,8 @@ class NeedleSimulator:
             bnd_e=loc._be,
             bnd_fixed=np.ascontiguousarray(self.mesh.boundary_edge_fixed, dtype=np.bool_),
             scale=float(loc._scale),
-            disk_offsets=DISK_OFFSETS,
-            disk_weights=DISK_WEIGHTS,
+            disk_offsets=np.ascontiguousarray(self.disk_offsets, dtype=np.float64),
+            disk_weights=np.ascontiguousarray(self.disk_weights, dtype=np.float64),
             fe_elements=np.ascontiguousarray(self.fe_elements, dtype=np.int64),
             order=2 if self.element == "p2" else 1,
         )
@@ -637,7 +649,7 @@ class NeedleSimulator:
         See :func:`.insertion_fast.embed_force_point`; None if no disk sample carries force.
         """
         radius = float(self.needle.contact_radius) if spread else 0.0
-        width = self.fe_elements.shape[1] * (len(DISK_WEIGHTS) if radius > 0 else 1)
+        width = self.fe_elements.shape[1] * (len(self.disk_weights) if radius > 0 else 1)
         idx = np.zeros(width, dtype=np.int64)
         w = np.zeros(width)
         if not embed_force_point(float(point[0]), float(point[1]), self.kernel_mesh, radius,
@@ -1195,7 +1207,7 @@ class _InsertionRun:
         self.depth = self.s_entry
         if not create_nodes:
             return None
-        width = sim.fe_elements.shape[1] * (len(DISK_WEIGHTS)
+        width = sim.fe_elements.shape[1] * (len(sim.disk_weights)
                                             if self.needle.contact_radius > 0 else 1)
         self.nodes = _NeedleNodes(sim.n_dofs, width)
         self.embed_path_point(entry_in)

@@ -15,14 +15,19 @@ import pytest
 import shapely
 from insertion_scenes import make_scene, simulator
 
+from bench.bench_disk_near_field import block, near_field
+from needle_planner.core import fidelity
 from needle_planner.core.contact_disk import (
     DISK_ANGLES,
     DISK_OFFSETS,
     DISK_RINGS,
     DISK_WEIGHTS,
+    disk_rule_for_mesh,
+    rings_for_element_size,
     uniform_disk_rule,
 )
-from needle_planner.core.mesh import build_mesh
+from needle_planner.core.mesh import build_mesh, element_signed_areas
+from needle_planner.core.scene import default_scene_path, load_scene
 
 #: the rule before session 7: centre 1/4, six points at sqrt(2/3) with 1/8 each
 SEVEN_POINT_OFFSETS = np.vstack([[0.0, 0.0]] + [
@@ -88,3 +93,51 @@ def test_tip_compliance_converges_under_the_uniform_load() -> None:
     # the point loads' increments do not shrink: the test can tell the rules apart
     assert d7[2] > 0.8 * d7[1], seven
     assert seven[-1] - uniform[-1] > 2.0 * (du[2]), (seven, uniform)
+
+
+def test_rule_refines_with_the_elements_and_keeps_the_shipped_one_down_to_half_the_radius():
+    assert rings_for_element_size(6e-4, 1.2e-3) == DISK_RINGS
+    assert rings_for_element_size(6e-4, 3.0e-4) == DISK_RINGS  # ring spacing = h / 2
+    assert rings_for_element_size(6e-4, 2.9e-4) == 5
+    assert rings_for_element_size(6e-4, 1.5e-4) == 8
+    assert rings_for_element_size(0.0, 1e-5) == DISK_RINGS  # no disk: nothing to resolve
+    off, w = disk_rule_for_mesh(6e-4, np.full(10, 0.5 * 1.5e-4 ** 2))
+    assert off.shape == (8 * 24, 2) and w.sum() == pytest.approx(1.0, abs=1e-14)
+    off, w = disk_rule_for_mesh(6e-4, np.full(10, 0.5 * 6e-4 ** 2))
+    assert off is DISK_OFFSETS and w is DISK_WEIGHTS
+
+
+@pytest.mark.parametrize("level", ["reference", "refined"])
+def test_shipped_levels_keep_the_shipped_rule(level):
+    """Up to the refined check the default scene's models spread forces as before."""
+    lv = fidelity.refined_level(1) if level == "refined" else fidelity.get_level(level)
+    mesh = build_mesh(fidelity.scene_at_level(load_scene(default_scene_path()), lv))
+    areas = element_signed_areas(mesh.nodes, mesh.elements)[~mesh.rigid_elements]
+    off, w = disk_rule_for_mesh(6e-4, areas)
+    assert off is DISK_OFFSETS and w is DISK_WEIGHTS
+
+
+def test_near_field_deformation_converges_with_the_refined_rule_not_with_4x12():
+    """The smallest det(I + grad u) next to the cut force converges with the mesh.
+
+    A 6 mm block of 10 kPa tissue under the cut force (0.3 N) spread over the disk, at
+    h ~ 0.16 and ~ 0.08 mm: the simulator's rule (refined with the mesh: 13 x 39, 25 x 75)
+    agrees within 0.01 with a rule of twice its rings (its own error is resolved), and the
+    smallest det changes by < 0.03 between the meshes (measured 0.269, 0.248); the shipped
+    4 x 12 rule there resolves its own point loads (each ``|grad u| ~ 1 / r``): the same change
+    is > 0.3 (measured -0.132, -0.656; ``bench/bench_disk_near_field.py``, 20 mm block: 0.016,
+    -0.830, while the refined rule gives 0.301 at 0.16 mm).
+    """
+    got = []
+    for area in (1.25e-8, 3.125e-9):
+        sim = block(area, half=0.003)
+        rings = round(math.sqrt(len(sim.disk_weights) / 3))
+        assert len(sim.disk_weights) == 3 * rings * rings and rings > DISK_RINGS
+        model = near_field(sim, sim.disk_offsets, sim.disk_weights)[0][0]
+        finer = near_field(sim, *uniform_disk_rule(2 * rings, 6 * rings))[0][0]
+        shipped = near_field(sim, DISK_OFFSETS, DISK_WEIGHTS)[0][0]
+        assert abs(model - finer) < 0.01
+        got.append((model, shipped))
+    (model0, shipped0), (model1, shipped1) = got
+    assert abs(model1 - model0) < 0.03
+    assert abs(shipped1 - shipped0) > 0.3
