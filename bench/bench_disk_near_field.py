@@ -1,4 +1,4 @@
-"""Does the tissue's deformation next to the needle converge with the mesh? (issue 12, measurement).
+"""Does the tissue next to the needle deform the same on finer meshes? (issue 12, measurement).
 
 Run from the repository root::
 

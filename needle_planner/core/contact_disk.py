@@ -13,6 +13,10 @@ compliance that keeps growing as the mesh resolves them (the 7-point rule used b
 table M0). A uniform load has a finite compliance; the rule's samples are close enough
 (radial 0.15 mm, angular <= 0.30 mm at ``a`` = 0.6 mm) that the rule's own error stays below
 the mesh's down to element edges of ~0.2 mm (M0: 4 x 12 within 0.3 % of a 16 x 32 rule).
+The strain next to the needle is more demanding: once the elements resolve the samples'
+spacing, each sample's ``1 / r`` strain shows, so a simulator takes the rule of its mesh
+(:func:`disk_rule_for_mesh`: the shipped 4 x 12 down to elements of ``a / 2``, more rings
+below).
 """
 
 from __future__ import annotations
