@@ -27,10 +27,11 @@ from pathlib import Path
 import numpy as np
 
 from bench.bench_planner import scene_with_elements
-from needle_planner.core.fidelity import scene_at_level
+from needle_planner.core.elements import ELEMENT_CHOICES
+from needle_planner.core.fidelity import CHECK_STORE_BYTES, LEVEL_ELEMENT, scene_at_level
 from needle_planner.core.insertion import InsertionPlan, NeedleSimulator
 from needle_planner.core.mesh import build_mesh
-from needle_planner.core.scene import default_scene_path, load_scene, with_needle
+from needle_planner.core.scene import default_scene_path, load_scene, with_mesh, with_needle
 
 PAPER_FPS = 100.0  # frames/s, 1250 elements, Pentium M 1.6 GHz (paper §III-F)
 GOAL_FPS = 10_000.0
@@ -91,16 +92,19 @@ def default_plan(scene) -> InsertionPlan:
 
 
 def cold_and_warm(scene, plan: InsertionPlan, repeats: int, mesh=None,
-                  budget_s: float | None = None) -> dict:
+                  budget_s: float | None = None, store_bytes: int | None = None) -> dict:
     """Build a quasi-static simulator of ``scene``; time its first and its repeated insertions.
 
-    Returns the element count, the free DOFs, the build time [s] (mesh, model, factorization),
-    the first insertion [s] (compliance columns computed), the median of the repeated ones [s]
-    (the first run is their warm-up; at most ``budget_s`` of repeats), the number of timed
-    repeats, the result, the compiled passes and the store's rows (nodes).
+    ``store_bytes``: the simulator's response store cap (``response_cache_bytes``; None: its
+    default). Returns the element count, the free DOFs, the build time [s] (mesh, model,
+    factorization), the first insertion [s] (compliance columns computed), the median of the
+    repeated ones [s] (the first run is their warm-up; at most ``budget_s`` of repeats), the
+    number of timed repeats, the result, the compiled passes and the store's rows (nodes).
     """
     t = time.perf_counter()
     sim = NeedleSimulator.from_scene(scene, integrator="quasi_static", mesh=mesh)
+    if store_bytes is not None:
+        sim.response_cache_bytes = int(store_bytes)
     build = time.perf_counter() - t
     t = time.perf_counter()
     sim.simulate(plan)
@@ -145,6 +149,13 @@ def main() -> int:
                         choices=FEM_LEVELS, help="fidelity levels of the level sweep")
     parser.add_argument("--budget", type=float, default=None,
                         help="stop a row's warm repeats once they took this long [s]")
+    parser.add_argument("--element", choices=ELEMENT_CHOICES, default=LEVEL_ELEMENT,
+                        help="element of the size sweep's models (default: the levels' "
+                             f"element, {LEVEL_ELEMENT}; auto: the scene's rule)")
+    parser.add_argument("--store-mb", type=float, default=CHECK_STORE_BYTES / 2**20,
+                        help="response store cap of the size sweep's models [MB] (default: "
+                             "the refined checks'; a P2 model of ~80k elements needs ~650 MB "
+                             "of rows, beyond a simulator's default 256 MB)")
     args = parser.parse_args()
     scene = load_scene(args.scene or default_scene_path())
     print(f"machine: {cpu_model()}, {os.cpu_count()} cores, Python {platform.python_version()}")
@@ -166,13 +177,15 @@ def main() -> int:
     print_sweep(rows)
 
     # 5. model size, quasi-static
-    print("\n== model size (default scene re-meshed, quasi-static, full insertion)")
+    print(f"\n== model size (default scene re-meshed, {args.element} elements, quasi-static, "
+          "full insertion)")
     rows = []
+    sized = scene if args.element == "auto" else with_mesh(scene, element=args.element)
     for target in args.sizes:
-        sc, _ = scene_with_elements(scene, target)
-        rows.append(dict(name=f"~{target}", **cold_and_warm(sc, default_plan(sc),
-                                                              max(1, args.repeats // 2),
-                                                              budget_s=args.budget)))
+        sc, _ = scene_with_elements(sized, target)
+        rows.append(dict(name=f"~{target}", **cold_and_warm(
+            sc, default_plan(sc), max(1, args.repeats // 2), budget_s=args.budget,
+            store_bytes=int(args.store_mb * 2**20))))
     if rows:
         print_sweep(rows)
     print(f"load average at the end: {load_average()}")
