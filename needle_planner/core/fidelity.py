@@ -525,6 +525,13 @@ ESTIMATE_SAFETY_UNOBSERVED = 3.0
 #: Euler step are first order): an observed order above it is capped at it in the estimate
 #: (the GCI procedure's rule; a larger apparent order is outside the asymptotic range)
 FORMAL_ORDER = 1.0
+#: an observed order above this many times :data:`FORMAL_ORDER` is not taken as observed: the
+#: changes shrank faster than the discretization can converge, so the last change is an
+#: accident of where the finest run's cut events fell, not a scale of its error (measured:
+#: the square scene's angled plans, changes 0.473 -> 0.025 mm, order 4.3, then 0.068 mm to the
+#: refined check; 1.25 x 0.025 mm did not bound it). The estimate is then the last change
+#: times :data:`ESTIMATE_SAFETY_UNOBSERVED`, Roache's factor outside the asymptotic range.
+ASYMPTOTIC_ORDER_FACTOR = 2.0
 #: path stations compared between discretizations (path error estimate)
 PATH_STATIONS = 64
 
@@ -569,7 +576,8 @@ class ErrorEstimate:
     observed order ``p = log(e1 / e2) / log r`` of the successive tip changes ``e1, e2``, and
     the error of the ``level`` tip ``≈ e2 / (r^q − 1)`` with ``q = min(p, FORMAL_ORDER)``
     (``needle_planner.core.richardson``), times :data:`ESTIMATE_SAFETY_OBSERVED`; when no
-    order is observed (changes that do not shrink or reverse), ``e2`` times
+    order is observed (changes that do not shrink or reverse) or ``p`` exceeds
+    :data:`ASYMPTOTIC_ORDER_FACTOR` times the formal order, ``e2`` times
     :data:`ESTIMATE_SAFETY_UNOBSERVED`. The assumption is the asymptotic range
     (``x_h = L + C h^p``); it is an estimate, not a proof of a bound (``order_trusted``
     says whether the order was observed). ``inf`` when a simulation did
@@ -592,7 +600,8 @@ class ErrorEstimate:
     observed_order : float
         Observed order of the tip (``nan`` when not observed).
     order_trusted : bool
-        Whether ``observed_order`` was observed (else the unobserved-order rule was used).
+        Whether ``observed_order`` was observed within the asymptotic range (else the
+        unobserved-order rule was used).
     tip_changes : tuple of float
         ``(e1, e2)`` [m]: tip changes coarsest → middle → ``level``.
     """
@@ -626,16 +635,18 @@ def error_bound(values: Sequence[np.ndarray]) -> tuple[float, float, bool]:
         ``(bound [m], observed order, trusted)``: the Richardson error of the last change
         with the observed order capped at :data:`FORMAL_ORDER`, times
         :data:`ESTIMATE_SAFETY_OBSERVED`; the last change times
-        :data:`ESTIMATE_SAFETY_UNOBSERVED` (order ``nan``, not trusted) when no order is
-        observed. The rule of :class:`ErrorEstimate`.
+        :data:`ESTIMATE_SAFETY_UNOBSERVED` (not trusted) when no order is observed (order
+        ``nan``) or the observed one exceeds :data:`ASYMPTOTIC_ORDER_FACTOR` times the formal
+        order (outside the asymptotic range; the order is returned). The rule of
+        :class:`ErrorEstimate`.
     """
     est = richardson.richardson(values[0], values[1], values[2], REFINEMENT_RATIO)
-    if est.trusted:
+    if est.trusted and est.order <= ASYMPTOTIC_ORDER_FACTOR * FORMAL_ORDER:
         used = min(est.order, FORMAL_ORDER)
         err = richardson.error_estimate(values[1], values[2], used, REFINEMENT_RATIO)
         return ESTIMATE_SAFETY_OBSERVED * err, est.order, True
     change = richardson.distance(values[2], values[1])
-    return ESTIMATE_SAFETY_UNOBSERVED * change, float("nan"), False
+    return ESTIMATE_SAFETY_UNOBSERVED * change, est.order if est.trusted else float("nan"), False
 
 
 #: cost of one simulation (or of building the model) on the next finer level, in units of the

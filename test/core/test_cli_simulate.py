@@ -86,7 +86,8 @@ def test_error_estimate_from_the_command_line(capsys):
         plan.y0, plan.theta, plan.bevel, plan.depth).path[-1] for i in (-1, 0, 1)]
     np.testing.assert_allclose(tips[2], out["tip"], atol=1e-12)
     r = richardson.richardson(*tips)
-    if r.trusted:  # the observed order, capped at the formal order
+    if r.trusted and r.order <= fidelity.ASYMPTOTIC_ORDER_FACTOR * fidelity.FORMAL_ORDER:
+        # the observed order, capped at the formal order
         q = min(r.order, fidelity.FORMAL_ORDER)
         expect = fidelity.ESTIMATE_SAFETY_OBSERVED * richardson.error_estimate(
             tips[1], tips[2], q)

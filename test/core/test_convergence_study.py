@@ -67,6 +67,26 @@ def test_analyse_recovers_an_analytic_sequence():
         assert pc.bound_m[k] > pc.error_vs_limit_m[k]
 
 
+def test_an_order_beyond_the_asymptotic_range_is_not_trusted():
+    """Changes that shrink faster than twice the formal order: the last change is no scale.
+
+    The square scene's angled plans: changes 0.473 -> 0.025 mm (order 4.3) at reference, then
+    0.068 mm to the refined check, which 1.25 x 0.025 mm did not bound; outside the
+    asymptotic range the bound is 3 x the last change (0.074 mm), the order still reported.
+    Below twice the formal order (1.74 here) the observed rule stays.
+    """
+    x0 = np.array([0.0, 0.0])
+    for e1, e2, trusted in ((0.473e-3, 0.025e-3, False), (0.4e-3, 0.12e-3, True)):
+        tips = [x0, x0 + [e1, 0.0], x0 + [e1 + e2, 0.0]]
+        bound, order, ok = fidelity.error_bound(tips)
+        assert order == pytest.approx(math.log2(e1 / e2), rel=1e-12)
+        assert ok is trusted
+        safety = (fidelity.ESTIMATE_SAFETY_OBSERVED if trusted
+                  else fidelity.ESTIMATE_SAFETY_UNOBSERVED)
+        assert bound == pytest.approx(safety * e2, rel=1e-12)
+    assert fidelity.error_bound([x0, x0 + [0.473e-3, 0], x0 + [0.498e-3, 0]])[0] >= 0.068e-3
+
+
 def test_analyse_of_a_non_converging_sequence_falls_back():
     limit = np.array([0.01, 0.05])
     runs = _synthetic_runs(limit, np.array([1e-3, 0.0]), -1.0)  # differences grow

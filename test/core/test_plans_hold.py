@@ -111,6 +111,7 @@ def test_error_estimate_formula_on_the_ladder() -> None:
     if est.order_trusted:
         p = math.log(e1 / e2) / math.log(2.0)
         assert est.observed_order == pytest.approx(p, rel=1e-9)
+        assert p <= fidelity.ASYMPTOTIC_ORDER_FACTOR * fidelity.FORMAL_ORDER
         q = min(p, fidelity.FORMAL_ORDER)
         expect = fidelity.ESTIMATE_SAFETY_OBSERVED * e2 / (2.0 ** q - 1.0)
     else:
