@@ -34,6 +34,7 @@ import numpy as np
 
 from needle_planner.core import elements as el
 from needle_planner.core.contact_disk import DISK_OFFSETS, DISK_WEIGHTS, uniform_disk_rule
+from needle_planner.core.fem import quadratic_mins_on_triangles
 from needle_planner.core.insertion import NeedleSimulator
 from needle_planner.core.scene import scene_from_dict
 
@@ -76,7 +77,7 @@ def near_field(sim: NeedleSimulator, offsets: np.ndarray,
     mins = []
     for E in MODULI:
         det = np.linalg.det(np.eye(2) + grad * (MODULI[0] / E))
-        mins.append(el.quadratic_mins_on_triangles(np.ascontiguousarray(det)))
+        mins.append(quadratic_mins_on_triangles(np.ascontiguousarray(det)))
     worst = int(np.argmin(mins[0]))
     at = sim.fe_nodes[sim.fe_elements[worst, :3]].mean(axis=0)
     return [float(m.min()) for m in mins], float(np.hypot(*(at - centre))), float(

@@ -26,7 +26,6 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-import numba
 import numpy as np
 
 #: Names of the available elements.
@@ -262,7 +261,6 @@ def barycentric_to_points(corners: np.ndarray, bary: np.ndarray) -> np.ndarray:
     return np.einsum("qk,ekd->eqd", np.asarray(bary, float), np.asarray(corners, float))
 
 
-@numba.njit(cache=True)
 def quadratic_min_on_triangle(values: np.ndarray) -> float:
     """Exact minimum over its triangle of a quadratic field given by its 6 P2 nodal values.
 
@@ -271,7 +269,9 @@ def quadratic_min_on_triangle(values: np.ndarray) -> float:
     minimum over the closed triangle is at a corner, at a critical point of one edge's
     restriction, or at the interior critical point when the Hessian is positive definite:
     all are evaluated. Used for the Jacobian determinant of a deformed P2 element, which is
-    quadratic (``grad u`` is linear), so its 6 nodal values give it exactly.
+    quadratic (``grad u`` is linear), so its 6 nodal values give it exactly. Plain arithmetic
+    (this module stays numpy only); compiled for the kernels as
+    :func:`.fem.quadratic_min_compiled` and :func:`.fem.quadratic_mins_on_triangles`.
     """
     v0, v1, v2, v3, v4, v5 = (values[0], values[1], values[2], values[3], values[4],
                               values[5])
@@ -303,12 +303,3 @@ def quadratic_min_on_triangle(values: np.ndarray) -> float:
         if s > 0.0 and t > 0.0 and s + t < 1.0:
             best = min(best, c0 + c1 * s + c2 * t + c3 * s * s + c4 * s * t + c5 * t * t)
     return best
-
-
-@numba.njit(cache=True)
-def quadratic_mins_on_triangles(values: np.ndarray) -> np.ndarray:
-    """:func:`quadratic_min_on_triangle` of each row of ``values`` (m, 6) -> (m,)."""
-    out = np.empty(values.shape[0])
-    for e in range(values.shape[0]):
-        out[e] = quadratic_min_on_triangle(values[e])
-    return out

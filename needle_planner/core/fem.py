@@ -39,6 +39,19 @@ Plane = Literal["strain", "stress"]
 
 #: An element whose area is at most this fraction of its longest edge squared is degenerate.
 DEGENERATE_AREA_RATIO = 1e-12
+
+#: :func:`~.elements.quadratic_min_on_triangle` compiled (the insertion kernels' P2 check)
+quadratic_min_compiled = numba.njit(cache=True)(el.quadratic_min_on_triangle)
+
+
+@numba.njit(cache=True)
+def quadratic_mins_on_triangles(values: np.ndarray) -> np.ndarray:
+    """:func:`~.elements.quadratic_min_on_triangle` of each row of ``values`` (m, 6) -> (m,)."""
+    out = np.empty(values.shape[0])
+    for e in range(values.shape[0]):
+        out[e] = quadratic_min_compiled(values[e])
+    return out
+
 #: Largest accepted Young's modulus [Pa] (diamond is ~1.2e12 Pa); keeps D and K finite.
 MAX_YOUNGS_MODULUS = 1e15
 #: The low-rank (Woodbury) update of ``solve_static`` is dropped for a fresh factorization once
@@ -1025,11 +1038,11 @@ class P2TissueModel(_FreeDofModel):
         invert while the map keeps its orientation, or keep it while the map folds inside.
         ``det F`` is quadratic on the element, given exactly by its values at the 6 nodes
         (:data:`~.elements.P2_NODE_BARY`); the mask is its exact minimum over the element
-        ``<= 0`` (:func:`~.elements.quadratic_mins_on_triangles`), the rule the compiled
+        ``<= 0`` (:func:`quadratic_mins_on_triangles`), the rule the compiled
         insertion checks too. Rigid elements are never inverted (they do not move).
         """
         det = np.linalg.det(self.deformation_gradient_at(u, el.P2_NODE_BARY))
-        folded = el.quadratic_mins_on_triangles(np.ascontiguousarray(det)) <= 0.0
+        folded = quadratic_mins_on_triangles(np.ascontiguousarray(det)) <= 0.0
         folded[np.asarray(self.mesh.rigid_elements, dtype=bool)] = False
         return folded
 

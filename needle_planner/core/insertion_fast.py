@@ -42,7 +42,8 @@ import numba
 import numpy as np
 
 from needle_planner.core.cutting import bevel_sign_at, material_cut
-from needle_planner.core.elements import P2_NODE_BARY, quadratic_min_on_triangle
+from needle_planner.core.elements import P2_NODE_BARY
+from needle_planner.core.fem import quadratic_min_compiled
 from needle_planner.core.friction import next_slipping, shaft_node_due
 from needle_planner.core.locate import LocatorArrays, _first_crossing_kernel, locate_point
 from needle_planner.core.needle_coupling import solve_frame_forces
@@ -438,7 +439,7 @@ def curved_inversion(mesh, u, rows, elems):
     tip), or keep its orientation while the map folds inside. ``grad u`` is linear on the
     element, so ``det(I + grad u)`` is quadratic and its values at the 6 nodes give it
     exactly; the check is its exact minimum over the element
-    (:func:`~.elements.quadratic_min_on_triangle`). Node values as in
+    (:func:`~.elements.quadratic_min_on_triangle`, compiled). Node values as in
     :func:`corner_inversion`; ``elems``: the FE elements checked.
     """
     fe = mesh.fe_elements
@@ -477,7 +478,7 @@ def curved_inversion(mesh, u, rows, elems):
                 f10 += ue[a, 1] * g[0, a, 0]
                 f11 += ue[a, 1] * g[0, a, 1]
             dets[p] = f00 * f11 - f01 * f10
-        if quadratic_min_on_triangle(dets) <= 0.0:
+        if quadratic_min_compiled(dets) <= 0.0:
             return True
     return False
 

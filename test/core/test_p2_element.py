@@ -129,9 +129,11 @@ def test_quadratic_minimum_on_a_triangle_is_exact_and_below_every_sample():
     shape = el.p2_shape_functions(np.column_stack([1 - st.sum(axis=1), st]))
     rng = np.random.default_rng(11)
     values = rng.normal(size=(500, 6))
-    exact = el.quadratic_mins_on_triangles(values)
+    exact = fem.quadratic_mins_on_triangles(values)
     sampled = (values @ shape.T).min(axis=1)
     assert np.all(exact <= sampled + 1e-12)
+    # the compiled rule (the kernels') is the plain one
+    assert all(fem.quadratic_min_compiled(v) == el.quadratic_min_on_triangle(v) for v in values)
     assert np.max(sampled - exact) < 1e-3  # the grid's spacing 1/200 squared, times the curvature
 
     def nodal(q):
