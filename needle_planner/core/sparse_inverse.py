@@ -8,13 +8,23 @@ needs only the forward solve from its source and the part of the backward solve 
 rows the target reads (its reach in the graph of ``L``: its ancestors in the elimination
 tree when ``L``'s pattern is the symbolic one). :class:`SparseInverse` does that in numba for
 blocks of sources (about 1/5 of a full solve per column on the default scene at
-``reference``), checked against full solves when it is built.
+``reference``), checked against full solves when it is built. The blocks of sources are
+shared among numba's threads (``NUMBA_NUM_THREADS``, default: the cores): the entries are the
+same numbers whatever the thread count (each block's arithmetic is one thread's, in one order).
 """
 
 from __future__ import annotations
 
+import threading
+
 import numba
 import numpy as np
+
+#: sources per block of :func:`_inverse_entries` (each column of ``L`` is read once per block)
+BLOCK = 16
+#: one :func:`_inverse_entries` at a time per process: numba's fallback threading layer
+#: (workqueue, where neither OpenMP nor TBB is installed) aborts on concurrent parallel calls
+_PARALLEL_CALL = threading.Lock()
 
 
 @numba.njit(cache=True)
@@ -47,21 +57,17 @@ def _mark_reach(indptr, indices, targets, mark):
 
 
 @numba.njit(cache=True)
-def _inverse_entries(indptr, indices, data, d, sources, ancestors, targets, n):
-    """``X[t, c] = (L^-T D^-1 L^-1)[targets[t], sources[c]]`` (index -1: zero row/column).
+def _entries_of_blocks(indptr, indices, data, d, sources, ancestors, targets, n, first_block,
+                       block_stride, out):
+    """:func:`_inverse_entries` for the blocks ``first_block, first_block + block_stride, ...``.
 
-    ``L`` (CSC, unit lower triangle, the diagonal skipped) and ``d`` from ``A = L D L^T``: a
-    forward solve from the sources' unit vectors (only the rows they reach are visited) and a
-    backward solve on ``ancestors`` (descending), the rows the targets' values read
-    (:func:`_mark_reach`). The sources go in
-    blocks of 16 so that each column of ``L`` is read once per block.
+    Fills those blocks' columns of ``out`` with its own work arrays (one call per thread).
     """
-    nb = 16
-    out = np.zeros((targets.shape[0], sources.shape[0]))
+    nb = BLOCK
     y = np.zeros((n, nb))
     x = np.zeros((n, nb))
     acc = np.zeros(nb)
-    for c0 in range(0, sources.shape[0], nb):
+    for c0 in range(first_block * nb, sources.shape[0], block_stride * nb):
         c1 = min(c0 + nb, sources.shape[0])
         y[:, :] = 0.0
         first = n
@@ -99,6 +105,26 @@ def _inverse_entries(indptr, indices, data, d, sources, ancestors, targets, n):
             if targets[t] >= 0:
                 for c in range(c0, c1):
                     out[t, c] = x[targets[t], c - c0]
+
+
+@numba.njit(cache=True, parallel=True)
+def _inverse_entries(indptr, indices, data, d, sources, ancestors, targets, n, threads):
+    """``X[t, c] = (L^-T D^-1 L^-1)[targets[t], sources[c]]`` (index -1: zero row/column).
+
+    ``L`` (CSC, unit lower triangle, the diagonal skipped) and ``d`` from ``A = L D L^T``: a
+    forward solve from the sources' unit vectors (only the rows they reach are visited) and a
+    backward solve on ``ancestors`` (descending), the rows the targets' values read
+    (:func:`_mark_reach`). The sources go in blocks of :data:`BLOCK` so that each column of
+    ``L`` is read once per block; the blocks are shared among ``threads`` threads (each
+    block's columns are computed by one thread, in the same order of operations whatever the
+    thread count: the entries do not depend on it).
+    """
+    out = np.zeros((targets.shape[0], sources.shape[0]))
+    blocks = (sources.shape[0] + BLOCK - 1) // BLOCK
+    workers = max(1, min(threads, blocks))
+    for w in numba.prange(workers):
+        _entries_of_blocks(indptr, indices, data, d, sources, ancestors, targets, n, w,
+                           workers, out)
     return out
 
 
@@ -166,5 +192,6 @@ class SparseInverse:
         if np.any(~self.mark[fresh]):
             _mark_reach(self.indptr, self.indices, fresh, self.mark)
             self.ancestors = np.ascontiguousarray(np.flatnonzero(self.mark)[::-1])
-        return _inverse_entries(self.indptr, self.indices, self.data, self.d, src,
-                                self.ancestors, tgt, self.n)
+        with _PARALLEL_CALL:
+            return _inverse_entries(self.indptr, self.indices, self.data, self.d, src,
+                                    self.ancestors, tgt, self.n, numba.get_num_threads())

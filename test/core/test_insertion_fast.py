@@ -456,3 +456,29 @@ def test_a_row_store_over_its_cap_says_so_and_gives_the_same_insertion(caplog):
     assert any("exceed the response store's cap" in r.getMessage() for r in caplog.records)
     assert capped.status is ok.status and capped.cuts == ok.cuts
     np.testing.assert_allclose(capped.path, ok.path, rtol=0, atol=1e-12)
+
+
+def test_compliance_entries_do_not_depend_on_the_thread_count():
+    """The column blocks shared among threads give the same numbers as one thread."""
+    import numba
+
+    from needle_planner.core import sparse_inverse as si
+
+    sim = large(simulator(make_scene()))
+    inv = SparseInverse.of(sim.model)
+    assert inv is not None
+    free = np.asarray(sim.model.free_dofs)
+    sources = free[:: max(1, free.size // 70)]  # several blocks of si.BLOCK sources
+    assert sources.size > 3 * si.BLOCK
+    targets = free[:: max(1, free.size // 40)]
+    inv.entries(sources[:1], targets)  # marks the targets' rows
+    src = inv.perm[inv.reduced[sources]]
+    tgt = inv.perm[inv.reduced[targets]]
+    args = (inv.indptr, inv.indices, inv.data, inv.d, src, inv.ancestors, tgt, inv.n)
+    one = si._inverse_entries(*args, 1)
+    for threads in (2, 3, numba.get_num_threads()):
+        np.testing.assert_array_equal(si._inverse_entries(*args, threads), one)
+    rhs = np.zeros((sim.model.n_dofs, sources.size))
+    rhs[sources, np.arange(sources.size)] = 1.0
+    direct = np.asarray(sim.model.solve_static(rhs))[targets]
+    np.testing.assert_allclose(one, direct, rtol=0, atol=1e-9 * np.abs(direct).max())
