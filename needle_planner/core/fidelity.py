@@ -531,7 +531,13 @@ FORMAL_ORDER = 1.0
 #: the square scene's angled plans, changes 0.473 -> 0.025 mm, order 4.3, then 0.068 mm to the
 #: refined check; 1.25 x 0.025 mm did not bound it). The estimate is then the last change
 #: times :data:`ESTIMATE_SAFETY_UNOBSERVED`, Roache's factor outside the asymptotic range.
-ASYMPTOTIC_ORDER_FACTOR = 2.0
+#: Orders up to 3 occur on plans whose changes do converge (the P2 levels' mesh term is
+#: second order): on the convergence study's 15 plans at ``accurate`` and ``reference`` the
+#: estimate with orders up to 3 trusted (and capped at the formal one) bounds all 30 distances
+#: to the refined check; those it changes by 1.5x at least (session 10, ``docs/convergence.md``;
+#: session 9 had 2, whose 3 x rule gave 2.4x larger bounds on the orders 2.0-2.4 and sent most
+#: plans to ``reference``)
+ASYMPTOTIC_ORDER_FACTOR = 3.0
 #: path stations compared between discretizations (path error estimate)
 PATH_STATIONS = 64
 

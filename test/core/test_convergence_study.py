@@ -68,15 +68,18 @@ def test_analyse_recovers_an_analytic_sequence():
 
 
 def test_an_order_beyond_the_asymptotic_range_is_not_trusted():
-    """Changes that shrink faster than twice the formal order: the last change is no scale.
+    """Changes that shrink faster than ``ASYMPTOTIC_ORDER_FACTOR`` x the formal order (3).
 
     The square scene's angled plans: changes 0.473 -> 0.025 mm (order 4.3) at reference, then
     0.068 mm to the refined check, which 1.25 x 0.025 mm did not bound; outside the
     asymptotic range the bound is 3 x the last change (0.074 mm), the order still reported.
-    Below twice the formal order (1.74 here) the observed rule stays.
+    Up to three times the formal order (1.74 and 2.51 here, the study's plans reach 2.43) the
+    observed rule stays.
     """
+    assert fidelity.ASYMPTOTIC_ORDER_FACTOR * fidelity.FORMAL_ORDER == pytest.approx(3.0)
     x0 = np.array([0.0, 0.0])
-    for e1, e2, trusted in ((0.473e-3, 0.025e-3, False), (0.4e-3, 0.12e-3, True)):
+    for e1, e2, trusted in ((0.473e-3, 0.025e-3, False), (0.4e-3, 0.12e-3, True),
+                            (0.4e-3, 0.07e-3, True), (0.4e-3, 0.049e-3, False)):
         tips = [x0, x0 + [e1, 0.0], x0 + [e1 + e2, 0.0]]
         bound, order, ok = fidelity.error_bound(tips)
         assert order == pytest.approx(math.log2(e1 / e2), rel=1e-12)

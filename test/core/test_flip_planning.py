@@ -136,17 +136,18 @@ def test_zero_flips_reproduce_the_plans_of_the_single_bevel_planner() -> None:
     83 simulations), and when every tissue level became P2 (``fidelity.LEVEL_ELEMENT``:
     verified at ``accurate``, tip 0.163 +- 0.440 mm, 58 simulations), and when an observed
     order beyond twice the formal one stopped counting as observed
-    (``fidelity.ASYMPTOTIC_ORDER_FACTOR``: left bevel, verified at ``reference``, tip
-    0.168 +- 0.177 mm, 62 simulations). The zero-flip planner must still reproduce them
-    exactly.
+    (``fidelity.ASYMPTOTIC_ORDER_FACTOR`` = 2: left bevel, verified at ``reference``, tip
+    0.168 +- 0.177 mm, 62 simulations), and back when that factor became 3 (the session-8
+    numbers above again: right bevel at ``accurate``, 0.163 +- 0.440 mm, 58 simulations). The
+    zero-flip planner must still reproduce them exactly.
     """
     scene = load_scene(default_scene_path())
     golden = {
         "kinematic": ((-0.0054048565590092, -0.2187417221069336, "left", 0.055574953357971434),
                       0.000749999999999954, 0.0010200007481283582, 6, 3974,
                       PlanStatus.SUCCESS),
-        "fast": ((-0.0087618472496418, -0.10555897879129308, "left", 0.05822779521915036),
-                 0.00016814611311791167, 0.0015185076600701907, 62, 18077,
+        "fast": ((0.00899754010180246, 0.10324475288391115, "right", 0.05821614197364499),
+                 0.00016314562393896978, 0.001589958075972111, 58, 13982,
                  PlanStatus.SUCCESS),
     }
     for fid, (x, tip, clearance, sims, seeds, status) in golden.items():

@@ -307,9 +307,10 @@ def test_default_scene_both_bevels_in_deforming_tissue() -> None:
     be corrected with its whole bound (right failed: 1.33 +- 0.83 mm); with half of it
     (``verify.CORRECTION_CLEARANCE_FRACTIONS``) left 0.182 +- 0.543, right 0.176 +- 0.538 mm.
     With every level on P2 (``fidelity.LEVEL_ELEMENT``) both verify at ``accurate``: left
-    0.152 +- 0.437, right 0.165 +- 0.422 mm; since an observed order beyond twice the formal
-    one is not trusted (``fidelity.ASYMPTOTIC_ORDER_FACTOR``) both verify at ``reference``:
-    left 0.222 +- 0.178, right 0.235 +- 0.323 mm.
+    0.152 +- 0.437, right 0.165 +- 0.422 mm; while an observed order beyond twice the formal
+    one was not trusted (``fidelity.ASYMPTOTIC_ORDER_FACTOR`` = 2) both verified at
+    ``reference``: left 0.222 +- 0.178, right 0.235 +- 0.323 mm; with the factor 3 at
+    ``accurate`` again (0.152 +- 0.437 / 0.165 +- 0.422 mm).
     """
     _both_bevels_verified("default")
 
@@ -318,7 +319,8 @@ def test_default_scene_both_bevels_in_deforming_tissue() -> None:
     "issue 13: the paper's method searches at balanced and is verified up the ladder without "
     "the default method's corrections (it stays faithful otherwise); with lattice shaft nodes, "
     "the uniform contact disk and every level on P2 its plans miss at reference: left 1.666 +- "
-    "0.212 mm, right 1.660 +- 0.254 mm (eps_t 1 mm); strict: fails loudly once it passes"))
+    "0.088 mm, right 1.660 +- 0.106 mm (eps_t 1 mm; bounds with orders up to 3 trusted); "
+    "strict: fails loudly once it passes"))
 def test_default_scene_both_bevels_in_deforming_tissue_paper_method() -> None:
     """The paper's method on the same request, judged the same way."""
     _both_bevels_verified("paper")
