@@ -529,8 +529,10 @@ FORMAL_ORDER = 1.0
 #: changes shrank faster than the discretization can converge, so the last change is an
 #: accident of where the finest run's cut events fell, not a scale of its error (measured:
 #: the square scene's angled plans, changes 0.473 -> 0.025 mm, order 4.3, then 0.068 mm to the
-#: refined check; 1.25 x 0.025 mm did not bound it). The estimate is then the last change
-#: times :data:`ESTIMATE_SAFETY_UNOBSERVED`, Roache's factor outside the asymptotic range.
+#: refined check; 1.25 x 0.025 mm did not bound it). The estimate is then the larger of the
+#: two changes times :data:`ESTIMATE_SAFETY_UNOBSERVED`, Roache's factor outside the
+#: asymptotic range (the last change alone, 3 x 0.071 mm, missed the default probe's 3.63 mm
+#: at ``fast``: changes 1.83 -> 0.07 mm, order 4.7, then 2.63 mm to ``balanced``).
 #: Orders up to 3 occur on plans whose changes do converge (the P2 levels' mesh term is
 #: second order): on the convergence study's 15 plans at ``accurate`` and ``reference`` the
 #: estimate with orders up to 3 trusted (and capped at the formal one) bounds all 30 distances
@@ -583,7 +585,7 @@ class ErrorEstimate:
     the error of the ``level`` tip ``≈ e2 / (r^q − 1)`` with ``q = min(p, FORMAL_ORDER)``
     (``needle_planner.core.richardson``), times :data:`ESTIMATE_SAFETY_OBSERVED`; when no
     order is observed (changes that do not shrink or reverse) or ``p`` exceeds
-    :data:`ASYMPTOTIC_ORDER_FACTOR` times the formal order, ``e2`` times
+    :data:`ASYMPTOTIC_ORDER_FACTOR` times the formal order, ``max(e1, e2)`` times
     :data:`ESTIMATE_SAFETY_UNOBSERVED`. The assumption is the asymptotic range
     (``x_h = L + C h^p``); it is an estimate, not a proof of a bound (``order_trusted``
     says whether the order was observed). ``inf`` when a simulation did
@@ -640,7 +642,7 @@ def error_bound(values: Sequence[np.ndarray]) -> tuple[float, float, bool]:
     tuple
         ``(bound [m], observed order, trusted)``: the Richardson error of the last change
         with the observed order capped at :data:`FORMAL_ORDER`, times
-        :data:`ESTIMATE_SAFETY_OBSERVED`; the last change times
+        :data:`ESTIMATE_SAFETY_OBSERVED`; the larger of the two changes times
         :data:`ESTIMATE_SAFETY_UNOBSERVED` (not trusted) when no order is observed (order
         ``nan``) or the observed one exceeds :data:`ASYMPTOTIC_ORDER_FACTOR` times the formal
         order (outside the asymptotic range; the order is returned). The rule of
@@ -651,7 +653,9 @@ def error_bound(values: Sequence[np.ndarray]) -> tuple[float, float, bool]:
         used = min(est.order, FORMAL_ORDER)
         err = richardson.error_estimate(values[1], values[2], used, REFINEMENT_RATIO)
         return ESTIMATE_SAFETY_OBSERVED * err, est.order, True
-    change = richardson.distance(values[2], values[1])
+    # outside the asymptotic range neither change is known to be the smaller scale: the larger
+    change = max(richardson.distance(values[2], values[1]),
+                 richardson.distance(values[1], values[0]))
     return ESTIMATE_SAFETY_UNOBSERVED * change, est.order if est.trusted else float("nan"), False
 
 

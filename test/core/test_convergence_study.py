@@ -71,10 +71,11 @@ def test_an_order_beyond_the_asymptotic_range_is_not_trusted():
     """Changes that shrink faster than ``ASYMPTOTIC_ORDER_FACTOR`` x the formal order (3).
 
     The square scene's angled plans: changes 0.473 -> 0.025 mm (order 4.3) at reference, then
-    0.068 mm to the refined check, which 1.25 x 0.025 mm did not bound; outside the
-    asymptotic range the bound is 3 x the last change (0.074 mm), the order still reported.
-    Up to three times the formal order (1.74 and 2.51 here, the study's plans reach 2.43) the
-    observed rule stays.
+    0.068 mm to the refined check, which 1.25 x 0.025 mm did not bound; the default probe at
+    fast: changes 1.83 -> 0.07 mm (order 4.7), 3.63 mm from the refined check, which 3 x
+    0.07 mm did not bound. Outside the asymptotic range the bound is 3 x the larger change,
+    the order still reported. Up to three times the formal order (1.74 and 2.51 here, the
+    study's plans reach 2.43) the observed rule stays.
     """
     assert fidelity.ASYMPTOTIC_ORDER_FACTOR * fidelity.FORMAL_ORDER == pytest.approx(3.0)
     x0 = np.array([0.0, 0.0])
@@ -84,10 +85,16 @@ def test_an_order_beyond_the_asymptotic_range_is_not_trusted():
         bound, order, ok = fidelity.error_bound(tips)
         assert order == pytest.approx(math.log2(e1 / e2), rel=1e-12)
         assert ok is trusted
-        safety = (fidelity.ESTIMATE_SAFETY_OBSERVED if trusted
-                  else fidelity.ESTIMATE_SAFETY_UNOBSERVED)
-        assert bound == pytest.approx(safety * e2, rel=1e-12)
+        expected = (fidelity.ESTIMATE_SAFETY_OBSERVED * e2 if trusted
+                    else fidelity.ESTIMATE_SAFETY_UNOBSERVED * e1)
+        assert bound == pytest.approx(expected, rel=1e-12)
     assert fidelity.error_bound([x0, x0 + [0.473e-3, 0], x0 + [0.498e-3, 0]])[0] >= 0.068e-3
+    # the probe at fast: 3 x 1.829 mm bounds its 3.632 mm (3 x 0.071 did not)
+    assert fidelity.error_bound([x0, x0 + [1.829e-3, 0], x0 + [1.9e-3, 0]])[0] >= 3.632e-3
+    # changes that grow: the last (larger) one is the scale
+    bound, order, ok = fidelity.error_bound([x0, x0 + [0.1e-3, 0], x0 + [0.4e-3, 0]])
+    assert not ok and math.isnan(order)
+    assert bound == pytest.approx(fidelity.ESTIMATE_SAFETY_UNOBSERVED * 0.3e-3, rel=1e-12)
 
 
 def test_analyse_of_a_non_converging_sequence_falls_back():
