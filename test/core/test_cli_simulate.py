@@ -92,7 +92,7 @@ def test_error_estimate_from_the_command_line(capsys):
         expect = fidelity.ESTIMATE_SAFETY_OBSERVED * richardson.error_estimate(
             tips[1], tips[2], q)
     else:
-        expect = fidelity.ESTIMATE_SAFETY_UNOBSERVED * r.differences[1]
+        expect = fidelity.ESTIMATE_SAFETY_UNOBSERVED * max(r.differences[0], r.differences[1])
     assert est["tip_error_bound"] == pytest.approx(expect, rel=1e-9)
     assert main(["simulate", "square_three_fixed_sides", *ARGS, "--fidelity", "kinematic",
                  "--error-estimate"]) == 2

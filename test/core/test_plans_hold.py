@@ -115,7 +115,7 @@ def test_error_estimate_formula_on_the_ladder() -> None:
         q = min(p, fidelity.FORMAL_ORDER)
         expect = fidelity.ESTIMATE_SAFETY_OBSERVED * e2 / (2.0 ** q - 1.0)
     else:
-        expect = fidelity.ESTIMATE_SAFETY_UNOBSERVED * e2
+        expect = fidelity.ESTIMATE_SAFETY_UNOBSERVED * max(e1, e2)
     assert est.tip_error_bound == pytest.approx(expect, rel=1e-9)
     assert est.path_error_bound >= est.tip_error_bound
     np.testing.assert_array_equal(est.tip, tips[2])
