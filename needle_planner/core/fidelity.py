@@ -518,7 +518,7 @@ def planner_simulators(scene: Any, name: str | None = "balanced", *,
 #: steps ``2^(1 - i)`` times the scene's (``fast`` = 0, ``balanced`` = 1, ...)
 TISSUE_LADDER: tuple[str, ...] = ("fast", "balanced", "accurate", "reference")
 #: safety factors of the estimate (Roache's grid convergence index): with an observed order
-#: from three discretizations, and with the last change alone (order not observed)
+#: from three discretizations, and on the larger of the two changes (order not observed)
 ESTIMATE_SAFETY_OBSERVED = 1.25
 ESTIMATE_SAFETY_UNOBSERVED = 3.0
 #: formal order of the discretization (the tip staircase of the cut step and the frame's
@@ -526,19 +526,14 @@ ESTIMATE_SAFETY_UNOBSERVED = 3.0
 #: (the GCI procedure's rule; a larger apparent order is outside the asymptotic range)
 FORMAL_ORDER = 1.0
 #: an observed order above this many times :data:`FORMAL_ORDER` is not taken as observed: the
-#: changes shrank faster than the discretization can converge, so the last change is an
-#: accident of where the finest run's cut events fell, not a scale of its error (measured:
-#: the square scene's angled plans, changes 0.473 -> 0.025 mm, order 4.3, then 0.068 mm to the
-#: refined check; 1.25 x 0.025 mm did not bound it). The estimate is then the larger of the
-#: two changes times :data:`ESTIMATE_SAFETY_UNOBSERVED`, Roache's factor outside the
-#: asymptotic range (the last change alone, 3 x 0.071 mm, missed the default probe's 3.63 mm
-#: at ``fast``: changes 1.83 -> 0.07 mm, order 4.7, then 2.63 mm to ``balanced``).
-#: Orders up to 3 occur on plans whose changes do converge (the P2 levels' mesh term is
-#: second order): on the convergence study's 15 plans at ``accurate`` and ``reference`` the
-#: estimate with orders up to 3 trusted (and capped at the formal one) bounds all 30 distances
-#: to the refined check; those it changes by 1.5x at least (session 10, ``docs/convergence.md``;
-#: session 9 had 2, whose 3 x rule gave 2.4x larger bounds on the orders 2.0-2.4 and sent most
-#: plans to ``reference``)
+#: changes shrank faster than the discretization converges, so the last change is an accident
+#: of where the finest run's cut events fell, not a scale of its error; the estimate is then
+#: the unobserved-order rule (:func:`error_bound`). Measured: the square's angled plans at
+#: ``reference`` (changes 0.473 -> 0.025 mm, order 4.3, 0.068 mm from the refined check) and
+#: the default probe at ``fast`` (1.83 -> 0.07 mm, order 4.7, 3.63 mm from it); orders up to 3
+#: occur on plans that converge (the P2 mesh term is second order), and with this factor the
+#: estimate bounds all 30 of the convergence study's at ``accurate`` and ``reference``
+#: (``docs/convergence.md``, "The estimate's asymptotic range")
 ASYMPTOTIC_ORDER_FACTOR = 3.0
 #: path stations compared between discretizations (path error estimate)
 PATH_STATIONS = 64
