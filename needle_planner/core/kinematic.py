@@ -96,6 +96,42 @@ def _finite_array(values: Any, name: str) -> np.ndarray:
     return arr
 
 
+#: the flip depths of a plan without flips (the kernels' empty array)
+_NO_FLIPS = np.zeros(0)
+
+
+def _finite_scalar(value: Any, name: str) -> float:
+    """``value`` as one finite float, refused by name otherwise (:func:`_finite_array`'s rule)."""
+    if type(value) is float or type(value) is np.float64:
+        if not math.isfinite(value):
+            raise InvalidRequestError(name, value, "must be finite numbers")
+        return float(value)
+    arr = _finite_array(value, name)
+    if arr.size != 1:
+        raise InvalidRequestError(name, value, "must be one finite number")
+    return float(arr[0])
+
+
+def _depth_value(depth: Any) -> float:
+    """The insertion depth [m] as a float, refused unless finite and >= 0."""
+    try:
+        value = float(depth)
+    except (OverflowError, TypeError, ValueError):
+        raise InvalidRequestError("depth", depth, "must be a finite length >= 0") from None
+    if not (value >= 0.0 and math.isfinite(value)):
+        raise InvalidRequestError("depth", depth, "must be a finite length >= 0")
+    return value
+
+
+def _too_large(n: int, m: int, depth: float) -> ModelTooLargeError:
+    """The refusal of ``n`` insertions of ``m`` points: beyond :data:`MAX_BATCH_BYTES`."""
+    return ModelTooLargeError(
+        "depth", depth,
+        f"{n} insertions of {m} points need {n * m * 24 / 2**30:.3g} GiB "
+        f"(limit {MAX_BATCH_BYTES / 2**30:.3g} GiB); ask for a shorter depth",
+    )
+
+
 def radius_of_curvature(cut_step: float, deflection_angle: float) -> float:
     """Radius [m] of the circle through the cut-step vertices: ``d_cut / (2 sin(theta_d/2))``.
 
@@ -238,15 +274,24 @@ class KinematicSimulator:
         ``flip_depths`` [m] are the insertion depths of the plan's bevel rotations
         (strictly increasing inside ``(0, depth)``; ``bevel`` is the starting side).
         Returns a :class:`.paths.SimulatedPath` (path from the base through the entry point to
-        the tip, arc lengths, status).
+        the tip, arc lengths, status). The arithmetic of :meth:`simulate_batch` (its kernels,
+        then the zero-length steps dropped), in one compiled call: the planner's searches
+        make thousands of these.
         """
-        batch = self.simulate_batch(np.array([y0]), np.array([theta]), bevel, depth,
-                                    flip_depths=flip_depths)
-        n = int(batch.n_valid[0])
-        status = InsertionStatus.from_code(int(batch.status[0]))
-        path = batch.points[0, :n].copy()
-        s = batch.s[0, :n].copy()
-        path, s = _drop_repeats(path, s)
+        y = _finite_scalar(y0, "y0")
+        th = _finite_scalar(theta, "theta")
+        sign = bevel_sign(bevel)
+        depth = _depth_value(depth)
+        flips = _NO_FLIPS if isinstance(flip_depths, tuple) and not flip_depths else (
+            flip_array(flip_depths, depth))
+        path, s, code = _path_kernel(
+            y, th, self.z0, float(sign), self.deflection_angle, self.cut_step, depth,
+            self.boundary, self._edge_a, self._edge_b, self._edge_kind, self._rigid_start,
+            self._tol, flips, MAX_BATCH_BYTES,
+        )
+        if code < 0:
+            raise _too_large(1, s.size, depth)
+        status = InsertionStatus.from_code(int(code))
         message = "" if status == "completed" else f"stopped: {status} at s={s[-1]:.6g} m"
         return SimulatedPath(path=path, s=s, status=status, message=message)
 
@@ -369,12 +414,7 @@ class KinematicSimulator:
         theta = _finite_array(theta, "theta")
         y0, theta = np.broadcast_arrays(y0, theta)
         sign = bevel_sign(bevel)
-        try:
-            depth = float(depth)
-        except (OverflowError, TypeError, ValueError):
-            raise InvalidRequestError("depth", depth, "must be a finite length >= 0") from None
-        if not (depth >= 0.0 and math.isfinite(depth)):
-            raise InvalidRequestError("depth", depth, "must be a finite length >= 0")
+        depth = _depth_value(depth)
         flips = flip_array(flip_depths, depth)
         n = y0.shape[0]
         p0 = np.empty((n, 2))
@@ -392,11 +432,7 @@ class KinematicSimulator:
             k_max = max(k_max, 0)
         m = k_max + 2
         if n * m * 3 * 8 > MAX_BATCH_BYTES:
-            raise ModelTooLargeError(
-                "depth", depth,
-                f"{n} insertions of {m} points need {n * m * 24 / 2**30:.3g} GiB "
-                f"(limit {MAX_BATCH_BYTES / 2**30:.3g} GiB); ask for a shorter depth",
-            )
+            raise _too_large(n, m, depth)
         points = np.empty((n, m, 2))
         s_all = np.empty((n, m))
         status = np.zeros(n, dtype=np.int64)
@@ -709,10 +745,47 @@ def _entry_kernel(
     return out
 
 
-def _drop_repeats(path: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Remove zero-length steps (keeps the first point of each run)."""
-    if s.size <= 1:
-        return path, s
-    keep = np.ones(s.size, dtype=bool)
-    keep[1:] = np.diff(s) > 0.0
-    return path[keep], s[keep]
+@njit(cache=True)
+def _path_kernel(
+    y0: float, theta: float, z0: float, sign: float, theta_d: float, cut: float, depth: float,
+    boundary: np.ndarray, edge_a: np.ndarray, edge_b: np.ndarray, edge_kind: np.ndarray,
+    rigid_start: np.ndarray, tol: float, flips: np.ndarray, max_bytes: int,
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """One insertion: :func:`_entry_kernel`, :func:`_march_kernel`, zero-length steps dropped.
+
+    Returns ``(path, s, status code)``; code ``-1`` (and ``s`` of the needed number of points)
+    when the march would exceed ``max_bytes`` (the batch's limit).
+    """
+    p0 = np.empty((1, 2))
+    p0[0, 0] = y0
+    p0[0, 1] = z0
+    th = np.empty(1)
+    th[0] = theta
+    s_entry = _entry_kernel(p0, th, boundary, tol)
+    k_max = 0
+    if math.isfinite(s_entry[0]):
+        k_max = int(math.ceil(max(depth - s_entry[0], 0.0) / cut))
+    m = k_max + 2
+    if m * 3 * 8 > max_bytes:
+        return np.empty((0, 2)), np.empty(m), -1
+    points = np.empty((1, m, 2))
+    s_all = np.empty((1, m))
+    status = np.zeros(1, dtype=np.int64)
+    n_valid = np.empty(1, dtype=np.int64)
+    _march_kernel(p0, th, sign, theta_d, cut, depth, boundary, edge_a, edge_b, edge_kind,
+                  rigid_start, k_max, points, s_all, status, n_valid, s_entry, flips)
+    n = n_valid[0]
+    keep = 1
+    for k in range(1, n):
+        if s_all[0, k] - s_all[0, k - 1] > 0.0:
+            keep += 1
+    path = np.empty((keep, 2))
+    s = np.empty(keep)
+    j = 0
+    for k in range(n):
+        if k == 0 or s_all[0, k] - s_all[0, k - 1] > 0.0:
+            path[j, 0] = points[0, k, 0]
+            path[j, 1] = points[0, k, 1]
+            s[j] = s_all[0, k]
+            j += 1
+    return path, s, status[0]

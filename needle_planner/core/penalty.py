@@ -264,24 +264,49 @@ class NearestPoint:
 def path_point_nearest(path: np.ndarray, s: np.ndarray, target: np.ndarray) -> NearestPoint:
     """Nearest point to ``target`` on the polyline ``path`` (segments included).
 
-    Ties are resolved toward the smallest arc length.
+    Ties are resolved toward the smallest arc length (a NaN distance counts as the smallest,
+    as ``numpy.argmin`` has it).
     """
-    path = np.asarray(path, dtype=np.float64)
-    s = np.asarray(s, dtype=np.float64)
+    path = np.ascontiguousarray(path, dtype=np.float64)
+    s = np.ascontiguousarray(s, dtype=np.float64)
     t = np.asarray(target, dtype=np.float64)
+    i, fr, cy, cz, dist = _nearest_kernel(path, float(t[0]), float(t[1]))
+    d = float(s[i] + fr * (s[i + 1] - s[i])) if path.shape[0] > 1 else float(s[0])
+    return NearestPoint(d, np.array([cy, cz]), int(i), float(fr), float(dist))
+
+
+@njit(cache=True)
+def _nearest_kernel(path: np.ndarray, ty: float, tz: float
+                    ) -> tuple[int, float, float, float, float]:
+    """``(segment, fraction, point y, point z, distance)`` of the nearest polyline point."""
     if path.shape[0] == 1:
-        return NearestPoint(float(s[0]), path[0].copy(), 0, 0.0, float(np.hypot(*(path[0] - t))))
-    a = path[:-1]
-    e = path[1:] - a
-    ee = np.einsum("ij,ij->i", e, e)
-    f = np.clip(np.einsum("ij,ij->i", t - a, e) / np.maximum(ee, 1e-300), 0.0, 1.0)
-    f = np.where(ee > 0.0, f, 0.0)
-    closest = a + f[:, None] * e
-    dist = np.hypot(closest[:, 0] - t[0], closest[:, 1] - t[1])
-    i = int(np.argmin(dist))
-    fr = float(f[i])
-    d = float(s[i] + fr * (s[i + 1] - s[i]))
-    return NearestPoint(d, closest[i].copy(), i, fr, float(dist[i]))
+        return 0, 0.0, path[0, 0], path[0, 1], math.hypot(path[0, 0] - ty, path[0, 1] - tz)
+    best_i = 0
+    best_f = 0.0
+    best_y = 0.0
+    best_z = 0.0
+    best_d = np.inf
+    for i in range(path.shape[0] - 1):
+        ay = path[i, 0]
+        az = path[i, 1]
+        ey = path[i + 1, 0] - ay
+        ez = path[i + 1, 1] - az
+        ee = ey * ey + ez * ez
+        f = ((ty - ay) * ey + (tz - az) * ez) / max(ee, 1e-300)
+        if f < 0.0:
+            f = 0.0
+        elif f > 1.0:
+            f = 1.0
+        if not ee > 0.0:
+            f = 0.0
+        cy = ay + f * ey
+        cz = az + f * ez
+        dist = math.hypot(cy - ty, cz - tz)
+        if dist < best_d or (math.isnan(dist) and not math.isnan(best_d)) or i == 0:
+            best_i, best_f, best_y, best_z, best_d = i, f, cy, cz, dist
+            if math.isnan(dist):
+                break
+    return best_i, best_f, best_y, best_z, best_d
 
 
 def path_first_within(
@@ -293,32 +318,48 @@ def path_first_within(
     never comes within ``radius`` of the target. This is the shortest depth that meets the
     target constraint along a given path.
     """
-    path = np.asarray(path, dtype=np.float64)
-    s = np.asarray(s, dtype=np.float64)
+    path = np.ascontiguousarray(path, dtype=np.float64)
+    s = np.ascontiguousarray(s, dtype=np.float64)
     t = np.asarray(target, dtype=np.float64)
-    r2 = radius * radius
-    rel0 = path[0] - t
-    if float(rel0 @ rel0) <= r2:
+    i, u, py, pz = _first_within_kernel(path, float(t[0]), float(t[1]), float(radius))
+    if i < 0:
+        return None
+    if i == 0 and u < 0.0:  # the path starts inside the disk
         return float(s[0]), path[0].copy()
-    if path.shape[0] < 2:
-        return None
-    a = path[:-1] - t
-    e = path[1:] - path[:-1]
-    A = np.einsum("ij,ij->i", e, e)
-    Bh = np.einsum("ij,ij->i", a, e)
-    C = np.einsum("ij,ij->i", a, a) - r2
-    disc = Bh * Bh - A * C
-    ok = (A > 0.0) & (disc >= 0.0)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        u = np.where(ok, (-Bh - np.sqrt(np.maximum(disc, 0.0))) / np.where(A > 0, A, 1.0), np.inf)
-    u = np.where(C <= 0.0, 0.0, u)  # segment starts inside the disk
-    hit = ok & (u >= 0.0) & (u <= 1.0) | (C <= 0.0)
-    idx = np.flatnonzero(hit)
-    if idx.size == 0:
-        return None
-    i = int(idx[0])
-    ui = float(u[i])
-    return float(s[i] + ui * (s[i + 1] - s[i])), path[i] + ui * e[i]
+    return float(s[i] + u * (s[i + 1] - s[i])), np.array([py, pz])
+
+
+@njit(cache=True)
+def _first_within_kernel(path: np.ndarray, ty: float, tz: float, radius: float
+                         ) -> tuple[int, float, float, float]:
+    """``(segment, fraction, y, z)`` of the polyline's entry into the disk; segment -1: never.
+
+    Fraction ``-1`` on segment 0: the first point is inside.
+    """
+    r2 = radius * radius
+    ry = path[0, 0] - ty
+    rz = path[0, 1] - tz
+    if ry * ry + rz * rz <= r2:
+        return 0, -1.0, path[0, 0], path[0, 1]
+    for i in range(path.shape[0] - 1):
+        ay = path[i, 0] - ty
+        az = path[i, 1] - tz
+        ey = path[i + 1, 0] - path[i, 0]
+        ez = path[i + 1, 1] - path[i, 1]
+        a_ = ey * ey + ez * ez
+        bh = ay * ey + az * ez
+        c = (ay * ay + az * az) - r2
+        disc = bh * bh - a_ * c
+        ok = a_ > 0.0 and disc >= 0.0
+        if c <= 0.0:
+            u = 0.0
+        elif ok:
+            u = (-bh - math.sqrt(max(disc, 0.0))) / a_
+        else:
+            u = np.inf
+        if (ok and u >= 0.0 and u <= 1.0) or c <= 0.0:
+            return i, u, path[i, 0] + u * ey, path[i, 1] + u * ez
+    return -1, 0.0, 0.0, 0.0
 
 
 def truncate_path(path: np.ndarray, s: np.ndarray, d: float) -> tuple[np.ndarray, np.ndarray]:

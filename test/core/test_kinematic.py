@@ -172,6 +172,38 @@ def test_numba_kernel_matches_numpy_twin() -> None:
     assert np.all(on)
 
 
+def test_single_path_kernel_is_the_batch_row_without_repeats() -> None:
+    """``simulate_path`` (one compiled call) = the batch's row, zero-length steps dropped."""
+    rng = np.random.default_rng(11)
+    bone = np.array([[0.02, 0.05], [0.04, 0.05], [0.04, 0.07], [0.02, 0.07]])
+    boundary = np.array([[-0.05, 0.0], [0.05, 0.0], [0.06, 0.05], [0.04, 0.1], [-0.05, 0.09]])
+    ks = KinematicSimulator(
+        boundary, math.radians(1.0), 1e-3, -0.01, rigid_polygons=[bone], fixed_edges=[2]
+    )
+    statuses = set()
+    for k in range(300):
+        y0, th = rng.uniform(-0.06, 0.06), rng.uniform(-0.7, 0.7)
+        depth = rng.uniform(0.0, 0.12)
+        flips = tuple(np.sort(rng.uniform(0.01, depth, 2))) if k % 3 == 0 and depth > 0.02 else ()
+        bevel = ("left", "right")[k % 2]
+        one = ks.simulate_path(y0, th, bevel, depth, flip_depths=flips)
+        for use_numba in (True, False):
+            b = ks.simulate_batch(np.array([y0]), np.array([th]), bevel, depth,
+                                  use_numba=use_numba, flip_depths=flips)
+            n = int(b.n_valid[0])
+            s = b.s[0, :n]
+            keep = np.concatenate([[True], np.diff(s) > 0.0])
+            tol = 0.0 if use_numba else 1e-14
+            np.testing.assert_allclose(one.path, b.points[0, :n][keep], rtol=0, atol=tol)
+            np.testing.assert_allclose(one.s, s[keep], rtol=0, atol=tol)
+            assert one.status == InsertionStatus.from_code(int(b.status[0]))
+        statuses.add(str(one.status))
+    assert len(statuses) >= 3  # the sample exercises several statuses
+    for bad in (math.nan, "x", 1j, np.array([0.0, 0.01])):
+        with pytest.raises(InvalidRequestError, match="y0"):
+            ks.simulate_path(bad, 0.0, "left", 0.05)
+
+
 def test_status_codes_are_the_contract_codes() -> None:
     """One status table: the batch codes are ``paths.InsertionStatus`` codes."""
     assert STATUS_NAMES == tuple(s.value for s in InsertionStatus)

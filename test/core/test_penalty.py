@@ -99,6 +99,40 @@ def test_first_point_within_a_disk() -> None:
     assert path_first_within(path, s, np.array([0.0, 0.0005]), r)[0] == 0.0
 
 
+def test_nearest_and_first_within_agree_with_dense_sampling() -> None:
+    """The compiled segment rules against points sampled every 1e-4 of each segment."""
+    rng = np.random.default_rng(5)
+    u = np.linspace(0.0, 1.0, 10001)
+    for _ in range(40):
+        n = int(rng.integers(2, 12))
+        path = np.cumsum(rng.normal(size=(n, 2)) * 1e-3, axis=0)
+        path[int(rng.integers(1, n))] = path[int(rng.integers(0, n))]  # a zero-length step
+        s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(path, axis=0).T))])
+        dense = np.concatenate([path[i] + u[:, None] * (path[i + 1] - path[i])
+                                for i in range(n - 1)])
+        ds = np.concatenate([s[i] + u * (s[i + 1] - s[i]) for i in range(n - 1)])
+        t = rng.normal(size=2) * 2e-3
+        step = float(np.diff(s).max()) * 1e-4  # the densest sampling's spacing [m]
+        dist = np.hypot(*(dense - t).T)
+        near = path_point_nearest(path, s, t)
+        assert near.distance <= dist.min() + 1e-15
+        assert near.distance == pytest.approx(dist.min(), abs=step)
+        assert near.distance == pytest.approx(np.hypot(*(near.point - t)), rel=1e-12)
+        r = float(rng.uniform(0.2, 1.5) * dist.min())
+        hit = path_first_within(path, s, t, r)
+        inside = np.flatnonzero(dist <= r)
+        if inside.size == 0:
+            assert hit is None
+            continue
+        assert hit is not None
+        assert np.hypot(*(hit[1] - t)) == pytest.approx(r, rel=1e-9) or hit[0] == 0.0
+        assert ds[inside[0]] - step <= hit[0] <= ds[inside[0]] + 1e-12
+    # NaN (a diverged path): the first NaN distance, as numpy's argmin
+    path = np.array([[0.0, 0.0], [0.0, 0.01], [np.nan, 0.02], [0.0, 0.03]])
+    near = path_point_nearest(path, np.array([0.0, 0.01, 0.02, 0.03]), np.array([0.0, 0.03]))
+    assert near.index == 1 and math.isnan(near.distance)
+
+
 def test_truncate_and_refine_keep_the_polyline() -> None:
     path = np.array([[0.0, 0.0], [0.0, 0.01], [0.01, 0.02]])
     s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(path, axis=0).T))])
