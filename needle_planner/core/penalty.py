@@ -442,8 +442,8 @@ def violation_integral(
     s = np.ascontiguousarray(s, dtype=np.float64)
     d = float(s[-1]) if depth is None else float(depth)
     if use_numba:
-        integral, sampled, tp = _compiled_samples(path, s, obstacles, clearance, max_step, d)
-        return integral, min(sampled, obstacles.polyline_clearance(tp))
+        integral, sampled = _compiled_samples(path, s, obstacles, clearance, max_step, d)
+        return integral, min(sampled, obstacles.polyline_clearance(truncate_path(path, s, d)[0]))
     tp, ts = truncate_path(path, s, d)
     pts, ss = refine_path(tp, ts, max_step)
     c = obstacles.signed_clearance_numpy(pts)
@@ -453,16 +453,15 @@ def violation_integral(
 
 
 def _compiled_samples(path: np.ndarray, s: np.ndarray, obstacles: ObstacleSet,
-                      clearance: float, max_step: float, depth: float
-                      ) -> tuple[float, float, np.ndarray]:
-    """The compiled samples' violation integral and minimum clearance, and the truncated path.
+                      clearance: float, max_step: float, depth: float) -> tuple[float, float]:
+    """The compiled samples' violation integral and minimum clearance.
 
     ``path`` and ``s`` contiguous float64; the polyline up to ``depth`` [m] sampled at most
     ``max_step`` apart (:func:`_violation_kernel`).
     """
     out = _violation_kernel(path, s, depth, float(max_step), float(clearance),
                             obstacles._a, obstacles._b, obstacles._start)
-    return float(out[0]), float(out[1]), truncate_path(path, s, depth)[0]
+    return float(out[0]), float(out[1])
 
 
 #: tolerance [m] by which :func:`clearance_at_least`'s compiled polyline distance is lowered
@@ -504,11 +503,12 @@ def clearance_at_least(
         return bool(accept(math.inf))
     path = np.ascontiguousarray(path, dtype=np.float64)
     s = np.ascontiguousarray(s, dtype=np.float64)
-    _, sampled, tp = _compiled_samples(path, s, obstacles, clearance, max_step, float(depth))
+    _, sampled = _compiled_samples(path, s, obstacles, clearance, max_step, float(depth))
     if math.isnan(sampled):
         return None
     if not accept(sampled):
         return False
+    tp = truncate_path(path, s, float(depth))[0]
     if not accept(0.0) and np.all(np.isfinite(tp)):
         lower = float(_polyline_edge_distance(np.ascontiguousarray(tp), obstacles._a,
                                               obstacles._b)) - DISTANCE_LOWER_TOL

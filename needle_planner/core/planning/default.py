@@ -179,10 +179,9 @@ class _CorrectedModel:
     def path(self, y0: float, theta: float) -> tuple[np.ndarray, np.ndarray]:
         path, s = self.coarse(y0, theta)
         if self.delta_s.size > 1:
-            dyz = np.stack(
-                [np.interp(s, self.delta_s, self.delta[:, k]) for k in range(2)], axis=1
-            )
-            path = path + dyz
+            path = path.copy()
+            for k in range(2):
+                path[:, k] += np.interp(s, self.delta_s, self.delta[:, k])
         return path, s
 
 
@@ -196,6 +195,11 @@ class _OnTarget:
     # slack = min(min clearance, 1 m) - eps_o - margin (margin = max(0.02 eps_o, 10 um)):
     clear: bool  # slack >= 0
     blocked: bool  # slack < 0 (neither when the clearance is not a number)
+
+
+def _clip(x: float, lo: float, hi: float) -> float:
+    """``numpy.clip`` of one float (NaN stays NaN), without the array call."""
+    return float(lo if x < lo else hi if x > hi else x)
 
 
 def _through_target(
@@ -212,7 +216,7 @@ def _through_target(
     ctx.check_time()
     lim = ctx.problem.limits
     t = ctx.target
-    y0 = float(np.clip(y_start, lim.y_min, lim.y_max))
+    y0 = _clip(float(y_start), lim.y_min, lim.y_max)
     fixed_y = not lim.y_max > lim.y_min
     for _ in range(12):
         path, s = model.path(y0, theta)
@@ -226,7 +230,7 @@ def _through_target(
             break
         if abs(q[1]) < 1e-6:
             return None
-        y_new = float(np.clip(y0 + off / q[1], lim.y_min, lim.y_max))
+        y_new = _clip(y0 + off / q[1], lim.y_min, lim.y_max)
         if y_new == y0:
             break
         y0 = y_new
