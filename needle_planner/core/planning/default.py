@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from typing import Any, Sequence
 
 import numpy as np
+from numba import njit
 
 from needle_planner.core.penalty import (
     clearance_at_least,
@@ -75,16 +76,8 @@ def _grid_assess(
             [np.interp(ss, model.delta_s, model.delta[:, k]) for k in range(2)], axis=-1
         )
     t = ctx.target
-    a = pts[:, :-1]
-    e = pts[:, 1:] - a
-    ee = np.einsum("nij,nij->ni", e, e)
-    f = np.clip(np.einsum("nij,nij->ni", t - a, e) / np.maximum(ee, 1e-300), 0.0, 1.0)
-    cl = a + f[..., None] * e
-    dist = np.hypot(cl[..., 0] - t[0], cl[..., 1] - t[1])
-    idx = np.argmin(dist, axis=1)
-    rows = np.arange(y.size)
-    err = dist[rows, idx]
-    d = ss[rows, idx] + f[rows, idx] * (ss[rows, idx + 1] - ss[rows, idx])
+    err, d = _batch_nearest(np.ascontiguousarray(pts), np.ascontiguousarray(ss),
+                            float(t[0]), float(t[1]))
     if len(ctx.obstacles):
         # clearance only where it can matter: up to d and near the obstacles' bounding box
         # (elsewhere it exceeds eps_o + 1 mm, which ranks the same)
@@ -101,6 +94,41 @@ def _grid_assess(
     else:
         cmin = np.full(y.size, np.inf)
     return {"y0": y, "theta": th, "d": d, "err": err, "cmin": cmin, "shape": np.array([ny, nt])}
+
+
+@njit(cache=True)
+def _batch_nearest(pts: np.ndarray, ss: np.ndarray, ty: float, tz: float
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Per padded path ``(n, m, 2)``: distance [m] of its nearest point to the target, depth [m].
+
+    The segment rule of :func:`~needle_planner.core.penalty.path_point_nearest` (a padded
+    zero-length segment projects on its start; ties and NaN as ``numpy.argmin``).
+    """
+    n, m = ss.shape
+    err = np.empty(n)
+    d = np.empty(n)
+    for r in range(n):
+        best = np.inf
+        bi = 0
+        bf = 0.0
+        for i in range(m - 1):
+            ay = pts[r, i, 0]
+            az = pts[r, i, 1]
+            ey = pts[r, i + 1, 0] - ay
+            ez = pts[r, i + 1, 1] - az
+            f = ((ty - ay) * ey + (tz - az) * ez) / max(ey * ey + ez * ez, 1e-300)
+            if f < 0.0:
+                f = 0.0
+            elif f > 1.0:
+                f = 1.0
+            dist = math.hypot(ay + f * ey - ty, az + f * ez - tz)
+            if dist < best or i == 0 or (math.isnan(dist) and not math.isnan(best)):
+                best, bi, bf = dist, i, f
+                if math.isnan(dist):
+                    break
+        err[r] = best
+        d[r] = ss[r, bi] + bf * (ss[r, bi + 1] - ss[r, bi])
+    return err, d
 
 
 @dataclass
