@@ -572,21 +572,38 @@ def _fill_slot(k, idx, w, dir_y, dir_z, s_idx, s_w, s_du, s_C, s_S, s_dir, s_act
     s_active[k] = True
     s_slip[k] = False
     W = idx.shape[0]
+    # the new point's loaded entries with a row (the embedding's weights are mostly zero)
+    k_p = np.empty(W, dtype=np.int64)
+    nk = 0
+    for p in range(W):
+        if s_w[k, p] != 0.0 and store_slot[s_idx[k, p]] >= 0:
+            k_p[nk] = p
+            nk += 1
+    cjk = np.empty((2, 2))
+    ckj = np.empty((2, 2))
     for j in range(s_active.shape[0]):
         if s_active[j]:
+            # C_jk[a, b] = sum_p w_jp du_k[row_jp, a, b] and C_kj likewise, each over p
+            # ascending (the order of the sums is the per-entry loop's)
+            cjk[:] = 0.0
+            ckj[:] = 0.0
+            for p in range(W):
+                if s_w[j, p] != 0.0:
+                    rj = store_slot[s_idx[j, p]]
+                    if rj >= 0:
+                        for a in range(2):
+                            for b in range(2):
+                                cjk[a, b] += s_w[j, p] * s_du[k, 2 * rj + a, b]
+            for q in range(nk):
+                p = k_p[q]
+                rk = store_slot[s_idx[k, p]]
+                for a in range(2):
+                    for b in range(2):
+                        ckj[a, b] += s_w[k, p] * s_du[j, 2 * rk + a, b]
             for a in range(2):
                 for b in range(2):
-                    cjk = 0.0
-                    ckj = 0.0
-                    for p in range(W):
-                        rj = store_slot[s_idx[j, p]]
-                        rk = store_slot[s_idx[k, p]]
-                        if s_w[j, p] != 0.0 and rj >= 0:
-                            cjk += s_w[j, p] * s_du[k, 2 * rj + a, b]
-                        if s_w[k, p] != 0.0 and rk >= 0:
-                            ckj += s_w[k, p] * s_du[j, 2 * rk + a, b]
-                    s_C[j, k, a, b] = cjk
-                    s_C[k, j, a, b] = ckj
+                    s_C[j, k, a, b] = cjk[a, b]
+                    s_C[k, j, a, b] = ckj[a, b]
     s_dir[k, 0], s_dir[k, 1] = dir_y, dir_z
     _refresh_coupling(k, s_active, s_dir, s_C, s_S)
 
@@ -702,12 +719,17 @@ def _slot_deformation_gradient(py, pz, act, Fy, Fz, s_du, mesh, radius, store_sl
     g = np.zeros((nq, K, 2))
     total = disk_elements(py, pz, mesh, radius, elem, wq, g)
     u_disk = np.zeros((nq, K, 2))
+    done = np.zeros(s_du.shape[1] // 2, dtype=np.bool_)
+    memo = np.empty((s_du.shape[1] // 2, 2))
     for q in range(nq):
         if elem[q] >= 0:
             for i in range(K):
-                u_disk[q, i, 0], u_disk[q, i, 1] = _nodal_u(
-                    mesh.fe_elements[elem[q], i], act, Fy, Fz, s_du, store_slot,
-                    mesh.fixed_nodes, miss)
+                row = _row_of(mesh.fe_elements[elem[q], i], store_slot, mesh.fixed_nodes, miss)
+                if row >= 0:
+                    if not done[row]:  # the samples share their elements' nodes
+                        memo[row, 0], memo[row, 1] = _row_u(row, act, Fy, Fz, s_du)
+                        done[row] = True
+                    u_disk[q, i, 0], u_disk[q, i, 1] = memo[row, 0], memo[row, 1]
     return disk_gradient(elem, wq, total, u_disk, g)
 
 
@@ -734,6 +756,8 @@ def _gap_forces(ch_x, ch_rows, ch_bary, n_ch, act, Fy, Fz, s_du, p0):
     """
     length = 0.0
     py, pz = p0[0], p0[1]
+    done = np.zeros(s_du.shape[1] // 2, dtype=np.bool_)
+    memo = np.empty((s_du.shape[1] // 2, 2))
     for c in range(n_ch):
         y = ch_x[c, 0]
         z = ch_x[c, 1]
@@ -741,9 +765,11 @@ def _gap_forces(ch_x, ch_rows, ch_bary, n_ch, act, Fy, Fz, s_du, p0):
             row = ch_rows[c, a]
             if row < 0:
                 continue
-            uy, uz = _row_u(row, act, Fy, Fz, s_du)
-            y += ch_bary[c, a] * uy
-            z += ch_bary[c, a] * uz
+            if not done[row]:  # the points share their elements' nodes: each summed once
+                memo[row, 0], memo[row, 1] = _row_u(row, act, Fy, Fz, s_du)
+                done[row] = True
+            y += ch_bary[c, a] * memo[row, 0]
+            z += ch_bary[c, a] * memo[row, 1]
         length += math.hypot(y - py, z - pz)
         py, pz = y, z
     return length
