@@ -123,11 +123,11 @@ def _depth_value(depth: Any) -> float:
     return value
 
 
-def _too_large(n: int, m: int, depth: float) -> ModelTooLargeError:
+def _too_large(n: int, m: float, depth: float) -> ModelTooLargeError:
     """The refusal of ``n`` insertions of ``m`` points: beyond :data:`MAX_BATCH_BYTES`."""
     return ModelTooLargeError(
         "depth", depth,
-        f"{n} insertions of {m} points need {n * m * 24 / 2**30:.3g} GiB "
+        f"{n} insertions of {float(m):.4g} points need {n * float(m) * 24 / 2**30:.3g} GiB "
         f"(limit {MAX_BATCH_BYTES / 2**30:.3g} GiB); ask for a shorter depth",
     )
 
@@ -290,7 +290,7 @@ class KinematicSimulator:
             self._tol, flips, MAX_BATCH_BYTES,
         )
         if code < 0:
-            raise _too_large(1, s.size, depth)
+            raise _too_large(1, float(s[0]) if math.isinf(s[0]) else int(s[0]), depth)
         status = InsertionStatus.from_code(int(code))
         message = "" if status == "completed" else f"stopped: {status} at s={s[-1]:.6g} m"
         return SimulatedPath(path=path, s=s, status=status, message=message)
@@ -428,8 +428,11 @@ class KinematicSimulator:
         finite = np.isfinite(s_entry)
         k_max = 0
         if np.any(finite):
-            k_max = int(math.ceil(max(depth - float(s_entry[finite].min()), 0.0) / self.cut_step))
-            k_max = max(k_max, 0)
+            ratio = max(depth - float(s_entry[finite].min()), 0.0) / self.cut_step
+            if not math.isfinite(ratio):  # a depth near the largest float: no count of points
+                raise _too_large(n, math.inf, depth)
+            chords = math.ceil(ratio)
+            k_max = max(int(chords), 0)
         m = k_max + 2
         if n * m * 3 * 8 > MAX_BATCH_BYTES:
             raise _too_large(n, m, depth)
@@ -753,8 +756,8 @@ def _path_kernel(
 ) -> tuple[np.ndarray, np.ndarray, int]:
     """One insertion: :func:`_entry_kernel`, :func:`_march_kernel`, zero-length steps dropped.
 
-    Returns ``(path, s, status code)``; code ``-1`` (and ``s`` of the needed number of points)
-    when the march would exceed ``max_bytes`` (the batch's limit).
+    Returns ``(path, s, status code)``; code ``-1``, nothing allocated and ``s`` the number
+    of points needed when the march would exceed ``max_bytes`` (the batch's limit).
     """
     p0 = np.empty((1, 2))
     p0[0, 0] = y0
@@ -762,12 +765,15 @@ def _path_kernel(
     th = np.empty(1)
     th[0] = theta
     s_entry = _entry_kernel(p0, th, boundary, tol)
-    k_max = 0
+    chords = 0.0
     if math.isfinite(s_entry[0]):
-        k_max = int(math.ceil(max(depth - s_entry[0], 0.0) / cut))
+        chords = np.ceil(max(depth - s_entry[0], 0.0) / cut)  # a float (inf: refused)
+    if (chords + 2.0) * 3.0 * 8.0 > max_bytes:  # (in floats: any finite depth is refused)
+        need = np.empty(1)
+        need[0] = chords + 2.0
+        return np.empty((0, 2)), need, -1
+    k_max = int(chords)
     m = k_max + 2
-    if m * 3 * 8 > max_bytes:
-        return np.empty((0, 2)), np.empty(m), -1
     points = np.empty((1, m, 2))
     s_all = np.empty((1, m))
     status = np.zeros(1, dtype=np.int64)

@@ -398,12 +398,20 @@ def test_kinematic_non_finite_plan_is_refused(y0, theta, depth):
         _kinematic().simulate_path(y0, theta, "left", depth)
 
 
-def test_kinematic_hostile_depth_is_bounded():
+@pytest.mark.parametrize("depth", [1e9, 1e300, 1.7e308])
+@pytest.mark.parametrize("batch", [False, True])
+def test_kinematic_hostile_depth_is_bounded(depth, batch):
     # fuzz finding (fixed): depth = 1e9 m asked for 29 TiB of path points (MemoryError); it
-    # is now refused up front
+    # is now refused up front. Session 11: the single-path kernel's first refusal allocated
+    # the count it refused (MemoryError), and a depth near the largest float overflowed the
+    # count of points (OverflowError, both paths): refused by name on both paths
+    sim = _kinematic()
     try:
-        res = _kinematic().simulate_path(0.0, 0.2, "left", 1e9)
+        if batch:
+            sim.simulate_batch(np.array([0.0]), np.array([0.2]), "left", depth)
+        else:
+            res = sim.simulate_path(0.0, 0.2, "left", depth)
     except ModelTooLargeError as exc:
         assert exc.key_path == "depth"
         return
-    assert res.status != "completed" and np.all(np.isfinite(res.path))
+    assert not batch and res.status != "completed" and np.all(np.isfinite(res.path))
