@@ -147,13 +147,19 @@ def test_the_path_up_to_s_does_not_depend_on_inserting_further() -> None:
     np.testing.assert_allclose(short.path[-1], tip, atol=1e-14)
 
 
+BONE = np.array([[0.02, 0.05], [0.04, 0.05], [0.04, 0.07], [0.02, 0.07]])
+BONY = np.array([[-0.05, 0.0], [0.05, 0.0], [0.06, 0.05], [0.04, 0.1], [-0.05, 0.09]])
+
+
+def bony_simulator() -> KinematicSimulator:
+    """A tissue with a bone inside and a fixed edge: every stop status occurs."""
+    return KinematicSimulator(BONY, math.radians(1.0), 1e-3, -0.01, rigid_polygons=[BONE],
+                              fixed_edges=[2])
+
+
 def test_numba_kernel_matches_numpy_twin() -> None:
     rng = np.random.default_rng(3)
-    bone = np.array([[0.02, 0.05], [0.04, 0.05], [0.04, 0.07], [0.02, 0.07]])
-    boundary = np.array([[-0.05, 0.0], [0.05, 0.0], [0.06, 0.05], [0.04, 0.1], [-0.05, 0.09]])
-    ks = KinematicSimulator(
-        boundary, math.radians(1.0), 1e-3, -0.01, rigid_polygons=[bone], fixed_edges=[2]
-    )
+    ks = bony_simulator()
     y0 = rng.uniform(-0.06, 0.06, 400)
     th = rng.uniform(-0.7, 0.7, 400)
     for bevel in ("left", "right"):
@@ -168,18 +174,14 @@ def test_numba_kernel_matches_numpy_twin() -> None:
     stopped = (a.status != InsertionStatus.COMPLETED.code) & (
         a.status != InsertionStatus.MISSED_TISSUE.code)
     ends = a.points[np.arange(400), a.n_valid - 1][stopped]
-    on = point_in_polygon(ends, boundary) | point_in_polygon(ends, bone)
+    on = point_in_polygon(ends, BONY) | point_in_polygon(ends, BONE)
     assert np.all(on)
 
 
 def test_single_path_kernel_is_the_batch_row_without_repeats() -> None:
     """``simulate_path`` (one compiled call) = the batch's row, zero-length steps dropped."""
     rng = np.random.default_rng(11)
-    bone = np.array([[0.02, 0.05], [0.04, 0.05], [0.04, 0.07], [0.02, 0.07]])
-    boundary = np.array([[-0.05, 0.0], [0.05, 0.0], [0.06, 0.05], [0.04, 0.1], [-0.05, 0.09]])
-    ks = KinematicSimulator(
-        boundary, math.radians(1.0), 1e-3, -0.01, rigid_polygons=[bone], fixed_edges=[2]
-    )
+    ks = bony_simulator()
     statuses = set()
     for k in range(300):
         y0, th = rng.uniform(-0.06, 0.06), rng.uniform(-0.7, 0.7)
