@@ -290,7 +290,7 @@ class KinematicSimulator:
             self._tol, flips, MAX_BATCH_BYTES,
         )
         if code < 0:
-            raise _too_large(1, float(s[0]) if math.isinf(s[0]) else int(s[0]), depth)
+            raise _too_large(1, float(s[0]), depth)
         status = InsertionStatus.from_code(int(code))
         message = "" if status == "completed" else f"stopped: {status} at s={s[-1]:.6g} m"
         return SimulatedPath(path=path, s=s, status=status, message=message)

@@ -309,6 +309,31 @@ def _nearest_kernel(path: np.ndarray, ty: float, tz: float
     return best_i, best_f, best_y, best_z, best_d
 
 
+
+def paths_nearest(points: np.ndarray, s: np.ndarray, target: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`path_point_nearest` of each padded path of a batch, in one compiled pass.
+
+    ``points`` ``(n, m, 2)`` and ``s`` ``(n, m)`` (a path shorter than ``m`` repeats its last
+    point). Returns the distances [m] ``(n,)`` and the depths ``d`` [m] ``(n,)``.
+    """
+    t = np.asarray(target, dtype=np.float64)
+    return _paths_nearest_kernel(np.ascontiguousarray(points, dtype=np.float64),
+                                 np.ascontiguousarray(s, dtype=np.float64),
+                                 float(t[0]), float(t[1]))
+
+
+@njit(cache=True)
+def _paths_nearest_kernel(points: np.ndarray, s: np.ndarray, ty: float, tz: float
+                          ) -> tuple[np.ndarray, np.ndarray]:
+    n = s.shape[0]
+    dist = np.empty(n)
+    d = np.empty(n)
+    for r in range(n):
+        i, fr, _, _, dist[r] = _nearest_kernel(points[r], ty, tz)
+        d[r] = s[r, i] + fr * (s[r, i + 1] - s[r, i]) if s.shape[1] > 1 else s[r, 0]
+    return dist, d
+
 def path_first_within(
     path: np.ndarray, s: np.ndarray, target: np.ndarray, radius: float
 ) -> tuple[float, np.ndarray] | None:

@@ -11,6 +11,7 @@ from needle_planner.core.penalty import (
     ObstacleSet,
     path_first_within,
     path_point_nearest,
+    paths_nearest,
     penalty_objective,
     refine_path,
     signed_clearance,
@@ -249,3 +250,17 @@ def test_polyline_edge_distance_is_the_exact_distance_outside_the_obstacles() ->
             assert abs(got - exact) <= 1e-15
         else:
             assert got <= 1e-15
+
+
+def test_paths_nearest_is_the_single_path_rule_on_every_row() -> None:
+    """The seeding grid's batch nearest points = ``path_point_nearest`` row by row."""
+    rng = np.random.default_rng(8)
+    pts = np.cumsum(rng.normal(size=(30, 25, 2)) * 1e-3, axis=1)
+    pts[:, -4:] = pts[:, -5:-4]  # the batch's padding: the last point repeated
+    ss = np.concatenate([np.zeros((30, 1)), np.cumsum(
+        np.hypot(*np.moveaxis(np.diff(pts, axis=1), -1, 0)), axis=1)], axis=1)
+    t = np.array([0.5e-3, 2e-3])
+    err, d = paths_nearest(pts, ss, t)
+    for r in range(30):
+        near = path_point_nearest(pts[r], ss[r], t)
+        assert err[r] == near.distance and d[r] == near.d

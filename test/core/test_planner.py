@@ -17,12 +17,7 @@ from needle_planner.core.errors import (
     bounded_repr,
 )
 from needle_planner.core.kinematic import KinematicSimulator
-from needle_planner.core.penalty import (
-    ObstacleSet,
-    path_first_within,
-    path_point_nearest,
-    violation_integral,
-)
+from needle_planner.core.penalty import ObstacleSet, path_first_within, violation_integral
 from needle_planner.core.planning import (
     PlanningCancelled,
     PlanningProblem,
@@ -35,7 +30,6 @@ from needle_planner.core.planning import (
     validate_problem,
 )
 from needle_planner.core.planning.context import Candidate
-from needle_planner.core.planning.default import _batch_nearest
 from needle_planner.core.scene import InsertionLimits, default_scene_path, load_scene
 from needle_planner.core.work_bounds import MAX_OBSTACLES
 
@@ -498,17 +492,3 @@ def test_refusals_are_one_line_in_mm_and_degrees_with_scene_names() -> None:
         assert "\n" not in res.message
         for w in words:
             assert w in res.message, (w, res.message)
-
-
-def test_grid_nearest_kernel_is_the_single_path_rule_on_every_row() -> None:
-    """The seeding grid's compiled nearest point = ``path_point_nearest`` row by row."""
-    rng = np.random.default_rng(8)
-    pts = np.cumsum(rng.normal(size=(30, 25, 2)) * 1e-3, axis=1)
-    pts[:, -4:] = pts[:, -5:-4]  # the batch's padding: the last point repeated
-    ss = np.concatenate([np.zeros((30, 1)), np.cumsum(
-        np.hypot(*np.moveaxis(np.diff(pts, axis=1), -1, 0)), axis=1)], axis=1)
-    t = np.array([0.5e-3, 2e-3])
-    err, d = _batch_nearest(pts, ss, float(t[0]), float(t[1]))
-    for r in range(30):
-        near = path_point_nearest(pts[r], ss[r], t)
-        assert err[r] == near.distance and d[r] == near.d

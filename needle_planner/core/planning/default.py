@@ -15,12 +15,12 @@ from dataclasses import dataclass
 from typing import Any, Sequence
 
 import numpy as np
-from numba import njit
 
 from needle_planner.core.penalty import (
     clearance_at_least,
     path_first_within,
     path_point_nearest,
+    paths_nearest,
     violation_integral,
 )
 from needle_planner.core.planning.context import (
@@ -76,8 +76,7 @@ def _grid_assess(
             [np.interp(ss, model.delta_s, model.delta[:, k]) for k in range(2)], axis=-1
         )
     t = ctx.target
-    err, d = _batch_nearest(np.ascontiguousarray(pts), np.ascontiguousarray(ss),
-                            float(t[0]), float(t[1]))
+    err, d = paths_nearest(pts, ss, t)
     if len(ctx.obstacles):
         # clearance only where it can matter: up to d and near the obstacles' bounding box
         # (elsewhere it exceeds eps_o + 1 mm, which ranks the same)
@@ -94,41 +93,6 @@ def _grid_assess(
     else:
         cmin = np.full(y.size, np.inf)
     return {"y0": y, "theta": th, "d": d, "err": err, "cmin": cmin, "shape": np.array([ny, nt])}
-
-
-@njit(cache=True)
-def _batch_nearest(pts: np.ndarray, ss: np.ndarray, ty: float, tz: float
-                   ) -> tuple[np.ndarray, np.ndarray]:
-    """Per padded path ``(n, m, 2)``: distance [m] of its nearest point to the target, depth [m].
-
-    The segment rule of :func:`~needle_planner.core.penalty.path_point_nearest` (a padded
-    zero-length segment projects on its start; ties and NaN as ``numpy.argmin``).
-    """
-    n, m = ss.shape
-    err = np.empty(n)
-    d = np.empty(n)
-    for r in range(n):
-        best = np.inf
-        bi = 0
-        bf = 0.0
-        for i in range(m - 1):
-            ay = pts[r, i, 0]
-            az = pts[r, i, 1]
-            ey = pts[r, i + 1, 0] - ay
-            ez = pts[r, i + 1, 1] - az
-            f = ((ty - ay) * ey + (tz - az) * ez) / max(ey * ey + ez * ez, 1e-300)
-            if f < 0.0:
-                f = 0.0
-            elif f > 1.0:
-                f = 1.0
-            dist = math.hypot(ay + f * ey - ty, az + f * ez - tz)
-            if dist < best or i == 0 or (math.isnan(dist) and not math.isnan(best)):
-                best, bi, bf = dist, i, f
-                if math.isnan(dist):
-                    break
-        err[r] = best
-        d[r] = ss[r, bi] + bf * (ss[r, bi + 1] - ss[r, bi])
-    return err, d
 
 
 @dataclass
