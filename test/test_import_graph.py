@@ -35,6 +35,7 @@ LAYERS: dict[str, int] = {
     "needle_planner.core.geometry": 0,
     "needle_planner.core.paths": 0,
     "needle_planner.core.richardson": 0,  # error-estimate arithmetic, numpy only
+    "needle_planner.core.parallel": 0,  # the lock of numba's parallel kernels
     # scene, mesh, FEM
     "needle_planner.core.scene_io": 1,
     "needle_planner.core.scene": 1,

@@ -41,8 +41,9 @@ import time
 from dataclasses import dataclass
 from typing import Any, Callable, Sequence
 
+import numba
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 from needle_planner.core.errors import InvalidRequestError, ModelTooLargeError
 from needle_planner.core.geometry import (
@@ -51,6 +52,7 @@ from needle_planner.core.geometry import (
     point_in_polygon,
     polygon_scale,
 )
+from needle_planner.core.parallel import PARALLEL_CALL
 from needle_planner.core.paths import (
     STATUS_MESSAGES,
     InsertionFrame,
@@ -76,6 +78,9 @@ _MISSED = InsertionStatus.MISSED_TISSUE.code
 MAX_BATCH_BYTES = 2**31
 #: number of insertions processed together by the batch kernel (bounds the temporary arrays)
 _CHUNK = 192
+#: batches of at least this many insertions are marched in numba's threads (the rows are
+#: independent: the same numbers for any thread count)
+PARALLEL_BATCH = 256
 
 
 def _finite_array(values: Any, name: str) -> np.ndarray:
@@ -441,11 +446,15 @@ class KinematicSimulator:
         status = np.zeros(n, dtype=np.int64)
         n_valid = np.empty(n, dtype=np.int64)
         if use_numba:
-            _march_kernel(
-                p0, theta, float(sign), self.deflection_angle, self.cut_step, depth,
-                self.boundary, self._edge_a, self._edge_b, self._edge_kind, self._rigid_start,
-                k_max, points, s_all, status, n_valid, s_entry, flips,
-            )
+            args = (float(sign), self.deflection_angle, self.cut_step, depth, self.boundary,
+                    self._edge_a, self._edge_b, self._edge_kind, self._rigid_start, k_max)
+            threads = numba.get_num_threads() if n >= PARALLEL_BATCH else 1
+            if threads > 1:
+                with PARALLEL_CALL:
+                    _march_parallel(p0, theta, *args, points, s_all, status, n_valid, s_entry,
+                                    flips, threads)
+            else:
+                _march_kernel(p0, theta, *args, points, s_all, status, n_valid, s_entry, flips)
             return KinematicBatch(points=points, s=s_all, status=status, n_valid=n_valid)
         for lo in range(0, n, _CHUNK):
             hi = min(n, lo + _CHUNK)
@@ -703,6 +712,20 @@ def _march_kernel(
             s_out[i, 1 + j] = sc
             nv += 1
         n_valid[i] = nv
+
+
+@njit(cache=True, parallel=True)
+def _march_parallel(p0, theta, sign, theta_d, cut, depth, boundary, edge_a, edge_b, edge_kind,
+                    rigid_start, k_max, points, s_out, status, n_valid, s_entry, flips,
+                    threads):
+    """:func:`_march_kernel` on ``threads`` contiguous parts of the batch (rows independent)."""
+    n = p0.shape[0]
+    for w in prange(threads):
+        lo = w * n // threads
+        hi = (w + 1) * n // threads
+        _march_kernel(p0[lo:hi], theta[lo:hi], sign, theta_d, cut, depth, boundary, edge_a,
+                      edge_b, edge_kind, rigid_start, k_max, points[lo:hi], s_out[lo:hi],
+                      status[lo:hi], n_valid[lo:hi], s_entry[lo:hi], flips)
 
 
 @njit(cache=True)

@@ -15,16 +15,13 @@ same numbers whatever the thread count (each block's arithmetic is one thread's,
 
 from __future__ import annotations
 
-import threading
-
 import numba
 import numpy as np
 
+from needle_planner.core.parallel import PARALLEL_CALL
+
 #: sources per block of :func:`_inverse_entries` (each column of ``L`` is read once per block)
 BLOCK = 16
-#: one :func:`_inverse_entries` at a time per process: numba's fallback threading layer
-#: (workqueue, where neither OpenMP nor TBB is installed) aborts on concurrent parallel calls
-_PARALLEL_CALL = threading.Lock()
 
 
 @numba.njit(cache=True)
@@ -192,6 +189,6 @@ class SparseInverse:
         if np.any(~self.mark[fresh]):
             _mark_reach(self.indptr, self.indices, fresh, self.mark)
             self.ancestors = np.ascontiguousarray(np.flatnonzero(self.mark)[::-1])
-        with _PARALLEL_CALL:
+        with PARALLEL_CALL:
             return _inverse_entries(self.indptr, self.indices, self.data, self.d, src,
                                     self.ancestors, tgt, self.n, numba.get_num_threads())

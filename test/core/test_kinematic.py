@@ -9,7 +9,12 @@ import pytest
 
 from needle_planner.core.errors import InvalidRequestError
 from needle_planner.core.geometry import direction, point_in_polygon
-from needle_planner.core.kinematic import STATUS_NAMES, KinematicSimulator, radius_of_curvature
+from needle_planner.core.kinematic import (
+    PARALLEL_BATCH,
+    STATUS_NAMES,
+    KinematicSimulator,
+    radius_of_curvature,
+)
 from needle_planner.core.paths import InsertionPlan, InsertionResult, InsertionStatus
 
 BOX = np.array([[-0.2, 0.0], [0.2, 0.0], [0.2, 0.4], [-0.2, 0.4]])
@@ -176,6 +181,21 @@ def test_numba_kernel_matches_numpy_twin() -> None:
     ends = a.points[np.arange(400), a.n_valid - 1][stopped]
     on = point_in_polygon(ends, BONY) | point_in_polygon(ends, BONE)
     assert np.all(on)
+
+
+def test_batch_march_in_threads_gives_the_serial_numbers() -> None:
+    """A batch of >= PARALLEL_BATCH rows (numba's threads) = the same rows marched alone."""
+    rng = np.random.default_rng(4)
+    ks = bony_simulator()
+    n = 2 * PARALLEL_BATCH + 7
+    y0, th = rng.uniform(-0.06, 0.06, n), rng.uniform(-0.7, 0.7, n)
+    whole = ks.simulate_batch(y0, th, "left", 0.12)
+    for r in range(0, n, 37):
+        one = ks.simulate_batch(y0[r : r + 1], th[r : r + 1], "left", 0.12)
+        k = int(whole.n_valid[r])
+        assert int(one.n_valid[0]) == k and one.status[0] == whole.status[r]
+        np.testing.assert_array_equal(one.points[0, :k], whole.points[r, :k])
+        np.testing.assert_array_equal(one.s[0, :k], whole.s[r, :k])
 
 
 def test_single_path_kernel_is_the_batch_row_without_repeats() -> None:
