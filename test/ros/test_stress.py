@@ -453,14 +453,13 @@ CORRUPT_SCENES = {
 
 def test_corrupt_scene_files_give_a_log_line_and_scene_error_on_every_call(
         start_node, ros, call, tmp_path):
-    nodes = {}
-    for name, (data, _) in CORRUPT_SCENES.items():
+    # one node at a time: with five started together and stopped one by one, one of them once
+    # died before printing anything, by a general protection fault inside Fast DDS (thread
+    # "dds.tls.replies", libfastdds.so.3.2, in the kernel log): not what this test is about
+    for name, (data, words) in CORRUPT_SCENES.items():
         path = tmp_path / f"{name}.yaml"
         path.write_bytes(data)
-        nodes[name] = (path, start_node("planner_node", name=f"planner_corrupt_{name}",
-                                        scene_file=path))
-    for name, (path, node) in nodes.items():
-        words = CORRUPT_SCENES[name][1]
+        node = start_node("planner_node", name=f"planner_corrupt_{name}", scene_file=path)
         client = ros.create_client(PlanInsertion, f"/planner_corrupt_{name}/plan_insertion")
         wait_for_service(client, node)
         for _ in range(3):  # every call, not only the first
