@@ -765,7 +765,10 @@ def _gap_forces(ch_x, ch_rows, ch_bary, n_ch, act, Fy, Fz, s_du, p0):
             row = ch_rows[c, a]
             if row < 0:
                 continue
-            if not done[row]:  # the points share their elements' nodes: each summed once
+            # the points share their elements' nodes: each summed once (written out here and in
+            # _slot_deformation_gradient: a numba helper for it, even inline="always", made the
+            # balanced insertion 21 -> 27-41 ms)
+            if not done[row]:
                 memo[row, 0], memo[row, 1] = _row_u(row, act, Fy, Fz, s_du)
                 done[row] = True
             y += ch_bary[c, a] * memo[row, 0]

@@ -101,10 +101,6 @@ def _finite_array(values: Any, name: str) -> np.ndarray:
     return arr
 
 
-#: the flip depths of a plan without flips (the kernels' empty array)
-_NO_FLIPS = np.zeros(0)
-
-
 def _finite_scalar(value: Any, name: str) -> float:
     """``value`` as one finite float, refused by name otherwise (:func:`_finite_array`'s rule)."""
     if type(value) is float or type(value) is np.float64:
@@ -287,8 +283,7 @@ class KinematicSimulator:
         th = _finite_scalar(theta, "theta")
         sign = bevel_sign(bevel)
         depth = _depth_value(depth)
-        flips = _NO_FLIPS if isinstance(flip_depths, tuple) and not flip_depths else (
-            flip_array(flip_depths, depth))
+        flips = flip_array(flip_depths, depth)
         path, s, code = _path_kernel(
             y, th, self.z0, float(sign), self.deflection_angle, self.cut_step, depth,
             self.boundary, self._edge_a, self._edge_b, self._edge_kind, self._rigid_start,
@@ -431,16 +426,12 @@ class KinematicSimulator:
             q = np.stack([np.sin(theta), np.cos(theta)], axis=-1)
             s_entry = self._entry(p0, q)
         finite = np.isfinite(s_entry)
-        k_max = 0
-        if np.any(finite):
-            ratio = max(depth - float(s_entry[finite].min()), 0.0) / self.cut_step
-            if not math.isfinite(ratio):  # a depth near the largest float: no count of points
-                raise _too_large(n, math.inf, depth)
-            chords = math.ceil(ratio)
-            k_max = max(int(chords), 0)
-        m = k_max + 2
-        if n * m * 3 * 8 > MAX_BATCH_BYTES:
-            raise _too_large(n, m, depth)
+        first = float(s_entry[finite].min()) if np.any(finite) else math.inf
+        need = _points_needed(depth, first, self.cut_step)
+        if n * need * 3 * 8 > MAX_BATCH_BYTES:
+            raise _too_large(n, need, depth)
+        m = int(need)
+        k_max = m - 2
         points = np.empty((n, m, 2))
         s_all = np.empty((n, m))
         status = np.zeros(n, dtype=np.int64)
@@ -788,33 +779,35 @@ def _path_kernel(
     th = np.empty(1)
     th[0] = theta
     s_entry = _entry_kernel(p0, th, boundary, tol)
-    chords = 0.0
-    if math.isfinite(s_entry[0]):
-        chords = np.ceil(max(depth - s_entry[0], 0.0) / cut)  # a float (inf: refused)
-    if (chords + 2.0) * 3.0 * 8.0 > max_bytes:  # (in floats: any finite depth is refused)
-        need = np.empty(1)
-        need[0] = chords + 2.0
-        return np.empty((0, 2)), need, -1
-    k_max = int(chords)
-    m = k_max + 2
+    need = _points_needed(depth, s_entry[0], cut)
+    if need * 3.0 * 8.0 > max_bytes:
+        out = np.empty(1)
+        out[0] = need
+        return np.empty((0, 2)), out, -1
+    m = int(need)
     points = np.empty((1, m, 2))
     s_all = np.empty((1, m))
     status = np.zeros(1, dtype=np.int64)
     n_valid = np.empty(1, dtype=np.int64)
     _march_kernel(p0, th, sign, theta_d, cut, depth, boundary, edge_a, edge_b, edge_kind,
-                  rigid_start, k_max, points, s_all, status, n_valid, s_entry, flips)
-    n = n_valid[0]
-    keep = 1
-    for k in range(1, n):
-        if s_all[0, k] - s_all[0, k - 1] > 0.0:
-            keep += 1
-    path = np.empty((keep, 2))
-    s = np.empty(keep)
+                  rigid_start, m - 2, points, s_all, status, n_valid, s_entry, flips)
     j = 0
-    for k in range(n):
+    for k in range(n_valid[0]):  # keep the first point of each run of equal arc lengths
         if k == 0 or s_all[0, k] - s_all[0, k - 1] > 0.0:
-            path[j, 0] = points[0, k, 0]
-            path[j, 1] = points[0, k, 1]
-            s[j] = s_all[0, k]
+            s_all[0, j] = s_all[0, k]
+            points[0, j] = points[0, k]
             j += 1
-    return path, s, status[0]
+    return points[0, :j].copy(), s_all[0, :j].copy(), status[0]
+
+
+@njit(cache=True)
+def _points_needed(depth: float, s_entry: float, cut: float) -> float:
+    """Points of a march to ``depth`` [m] entering at ``s_entry`` [m] (inf: never enters).
+
+    The base, the entry and one per chord of ``cut`` [m]; a float, so that a depth near the
+    largest float is counted (inf) and refused rather than overflowing an integer.
+    """
+    chords = 0.0
+    if math.isfinite(s_entry):
+        chords = np.ceil(max(depth - s_entry, 0.0) / cut)
+    return chords + 2.0

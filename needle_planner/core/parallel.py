@@ -1,10 +1,11 @@
 """The process-wide rule of numba's parallel kernels: one at a time.
 
-numba's fallback threading layer (workqueue, used where neither OpenMP nor TBB is installed, as
-with the PyPI wheels here) aborts the process when two threads of one process enter parallel
-kernels at once; a ROS node's callbacks or a dask worker's threads can. Every ``parallel=True``
-kernel of the core is entered under :data:`PARALLEL_CALL` (``sparse_inverse``'s compliance
-entries, the kinematic batch march). Their results do not depend on the thread count.
+numba's fallback threading layer (workqueue, used where neither OpenMP nor TBB is installed;
+this machine's numba runs the OpenMP layer) aborts the process when two threads of one process
+enter parallel kernels at once; a ROS node's callbacks or a dask worker's threads can, and a
+user's install may lack OpenMP. Every ``parallel=True`` kernel of the core is entered under
+:data:`PARALLEL_CALL` (``sparse_inverse``'s compliance entries, the kinematic batch march).
+Their results do not depend on the thread count.
 """
 
 from __future__ import annotations

@@ -176,8 +176,8 @@ def flip_array(flip_depths: Any, depth: float, name: str = "flip_depths") -> np.
     Valid: finite, strictly increasing and inside ``(0, depth)`` (the one rule, also of
     :meth:`InsertionPlan.validate`); ``()`` or None gives an empty array.
     """
-    if flip_depths is None:
-        return np.zeros(0)
+    if flip_depths is None or (isinstance(flip_depths, tuple) and not flip_depths):
+        return np.zeros(0)  # (the planner's searches ask this thousands of times)
     try:
         if np.iscomplexobj(flip_depths):
             raise TypeError("complex")
