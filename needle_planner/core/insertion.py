@@ -230,8 +230,8 @@ def _block_key(ptr: np.ndarray, nodes: np.ndarray, forces: np.ndarray, c0: int, 
                      np.ascontiguousarray(forces[e0:e1], dtype=np.float64).tobytes()))
 
 
-def checked_fields(model, mesh, rows: np.ndarray, out, cache: CheckedBlocks | None = None
-                   ) -> tuple[np.ndarray, float] | None:
+def checked_fields(model, mesh, rows: np.ndarray, out, cache: CheckedBlocks | None = None,
+                   solve=None) -> tuple[np.ndarray, float] | None:
     """The compiled run's checked states solved and checked on every node.
 
     ``out`` (:class:`~.insertion_fast.KernelResult`) holds the nodal needle forces of every
@@ -243,7 +243,9 @@ def checked_fields(model, mesh, rows: np.ndarray, out, cache: CheckedBlocks | No
     run diverged before its first check); None when a check fails (the interpreted loop then
     stops there). With ``cache`` (:class:`CheckedBlocks`), a block whose exact forces were
     solved and checked before takes the verdicts (and, for the last block, the field) found
-    then: the same numbers as solving it again.
+    then: the same numbers as solving it again. ``solve``: the fields of full-length forces
+    (n_dofs, k) (default ``model.solve_static``; a large model's run passes its
+    :meth:`~.sparse_inverse.SparseInverse.solve`, which visits only the rows the forces reach).
     """
     ptr = np.asarray(out.check_ptr)
     n = int(model.n_dofs)
@@ -272,7 +274,7 @@ def checked_fields(model, mesh, rows: np.ndarray, out, cache: CheckedBlocks | No
             f = out.check_forces[ptr[c] : ptr[c + 1]]
             np.add.at(forces[:, c - c0], 2 * nodes, f[:, 0])
             np.add.at(forces[:, c - c0], 2 * nodes + 1, f[:, 1])
-        fields = np.asarray(model.solve_static(forces))
+        fields = np.asarray((solve or model.solve_static)(forces))
         verdicts: list[tuple[int, float]] = []
         for k in range(fields.shape[1]):
             u = np.ascontiguousarray(fields[:, k])
@@ -1324,8 +1326,10 @@ class _InsertionRun:
         if not dense:
             # the kernel checked its states on the store's rows; every checked state is now
             # checked whole, as the interpreted loop does (a failure there: that loop runs)
+            inverse = sim._sparse_inverse()
             checked = checked_fields(sim.model, sim.kernel_mesh, sim._all_rows, out,
-                                     sim.checked_blocks)
+                                     sim.checked_blocks,
+                                     inverse.solve if inverse is not None else None)
             if checked is None:
                 return None
             u, full_umax = checked

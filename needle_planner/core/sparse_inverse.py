@@ -11,6 +11,8 @@ blocks of sources (about 1/5 of a full solve per column on the default scene at
 ``reference``), checked against full solves when it is built. The blocks of sources are
 shared among numba's threads (``NUMBA_NUM_THREADS``, default: the cores): the entries are the
 same numbers whatever the thread count (each block's arithmetic is one thread's, in one order).
+:meth:`SparseInverse.solve` gives whole fields the same way (the whole-field checks of a large
+model's compiled runs): a forward solve from the forces, a backward solve on every row.
 """
 
 from __future__ import annotations
@@ -18,10 +20,13 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from needle_planner.core.errors import NeedlePlannerError
 from needle_planner.core.parallel import PARALLEL_CALL
 
 #: sources per block of :func:`_inverse_entries` (each column of ``L`` is read once per block)
 BLOCK = 16
+#: right-hand sides per call of :func:`_solve_columns` (its work arrays stay in cache)
+SOLVE_BLOCK = 16
 
 
 @numba.njit(cache=True)
@@ -125,6 +130,67 @@ def _inverse_entries(indptr, indices, data, d, sources, ancestors, targets, n, t
     return out
 
 
+@numba.njit(cache=True)
+def _solve_columns(indptr, indices, data, d, b):
+    """``X = L^-T D^-1 L^-1 B`` for right-hand sides ``b`` (n, k) in the factor's order.
+
+    ``L``: the strictly lower part of the unit lower factor (CSC). Forward ``L y = b``
+    visiting only the rows a right-hand side reaches (a needle's nodal forces reach a few
+    percent of them), each update made only for the columns whose pivot is not zero, so that
+    every column's arithmetic is the one it has alone; then the backward solve
+    ``L^T x = D^-1 y`` on every row (the whole field). Each column's result is the same
+    numbers whatever other columns are solved with it.
+    """
+    n = indptr.shape[0] - 1
+    m = b.shape[1]
+    y = b.copy()
+    live = np.empty(m, dtype=np.int64)
+    for j in range(n):
+        nl = 0
+        for c in range(m):
+            if y[j, c] != 0.0:
+                live[nl] = c
+                nl += 1
+        if nl == 0:
+            continue
+        for p in range(indptr[j], indptr[j + 1]):
+            i = indices[p]
+            v = data[p]
+            for q in range(nl):
+                c = live[q]
+                y[i, c] -= v * y[j, c]
+    x = np.empty((n, m))
+    acc = np.empty(m)
+    for k in range(n - 1, -1, -1):
+        dk = d[k]
+        for c in range(m):
+            acc[c] = y[k, c] / dk
+        for p in range(indptr[k], indptr[k + 1]):
+            i = indices[p]
+            v = data[p]
+            for c in range(m):
+                acc[c] -= v * x[i, c]
+        for c in range(m):
+            x[k, c] = acc[c]
+    return x
+
+
+def strictly_lower(low) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(indptr, indices, data)`` of a CSC lower triangle without its diagonal.
+
+    The entries keep their order within each column (a solve's sums over a column then run
+    in the factor's order).
+    """
+    indptr = np.asarray(low.indptr, dtype=np.int64)
+    cols = np.repeat(np.arange(indptr.size - 1), np.diff(indptr))
+    keep = np.asarray(low.indices) > cols
+    counts = np.bincount(cols[keep], minlength=indptr.size - 1)
+    new_ptr = np.zeros(indptr.size, dtype=np.int64)
+    np.cumsum(counts, out=new_ptr[1:])
+    return (new_ptr, np.ascontiguousarray(np.asarray(low.indices)[keep]),
+            np.ascontiguousarray(np.asarray(low.data)[keep]))
+
+
 class SparseInverse:
     """Entries of ``K_ff^-1`` on chosen DOFs from the model's factorization, without full solves.
 
@@ -140,14 +206,16 @@ class SparseInverse:
 
     def __init__(self, model, solver) -> None:  # solver: model.static_solver()
         lu = solver.lu
-        low = lu.L.tocsc()
-        self.indptr, self.indices, self.data = low.indptr, low.indices, low.data
+        # ``L`` without its unit diagonal (every kernel here reads only ``L_ik``, ``i > k``)
+        self.indptr, self.indices, self.data = strictly_lower(lu.L.tocsc())
         self.d = np.ascontiguousarray(lu.U.diagonal())
-        self.n = int(low.shape[0])
+        self.n = int(lu.L.shape[0])
         self.perm = np.asarray(lu.perm_c, dtype=np.int64)
         red = np.full(model.n_dofs, -1, dtype=np.int64)
         red[model.free_dofs] = np.arange(len(model.free_dofs))
         self.reduced = red  # full DOF -> row of K_ff (-1: fixed)
+        self.free_dofs = np.asarray(model.free_dofs, dtype=np.int64)
+        self.factor_row = self.perm[red[self.free_dofs]]  # free DOF i -> its row of L
         self.mark = np.zeros(self.n, dtype=np.bool_)
         self.ancestors = np.zeros(0, dtype=np.int64)
 
@@ -176,7 +244,7 @@ class SparseInverse:
     def nbytes(self) -> int:
         """Bytes of the arrays it holds (the copy of ``L`` above all)."""
         arrays = (self.indptr, self.indices, self.data, self.d, self.perm, self.reduced,
-                  self.mark, self.ancestors)
+                  self.free_dofs, self.factor_row, self.mark, self.ancestors)
         return int(sum(a.nbytes for a in arrays))
 
     def entries(self, sources: np.ndarray, targets: np.ndarray) -> np.ndarray:
@@ -192,3 +260,38 @@ class SparseInverse:
         with PARALLEL_CALL:
             return _inverse_entries(self.indptr, self.indices, self.data, self.d, src,
                                     self.ancestors, tgt, self.n, numba.get_num_threads())
+
+    def solve(self, force: np.ndarray) -> np.ndarray:
+        """Static fields ``u = K_ff^-1 f`` (n_dofs, k) [m] of full-length forces (n_dofs, k) [N].
+
+        A 1-D force gives a 1-D field. The forces on fixed DOFs are ignored and their
+        displacements are zero, as in ``model.solve_static``, which it agrees with to a few
+        1e-15 relative. The forward solve visits only the rows the forces reach
+        (:func:`_solve_columns`): for a needle's nodal forces ~5 % of them at ``accurate``; 16 such
+        fields cost 0.55 of SuperLU's solve at ``accurate`` and 0.45 at ``reference`` (one
+        field: about twice SuperLU's, whose supernodes do better on one column). Each column
+        is the same numbers whatever other columns are solved with it: a field is a function of
+        its own forces only.
+
+        Raises
+        ------
+        NeedlePlannerError
+            ``force`` not finite or not of ``n_dofs`` rows.
+        """
+        f = np.asarray(force, dtype=np.float64)
+        one = f.ndim == 1
+        f2 = f[:, None] if one else f
+        if f2.ndim != 2 or f2.shape[0] != self.reduced.shape[0] or not np.all(np.isfinite(f2)):
+            raise NeedlePlannerError("force", f.shape,
+                                     f"need finite ({self.reduced.shape[0]}, ...) force")
+        free, at = self.free_dofs, self.factor_row
+        b = np.zeros((self.n, f2.shape[1]))
+        b[at] = f2[free]
+        x = np.empty_like(b)
+        for c0 in range(0, b.shape[1], SOLVE_BLOCK):
+            c1 = min(c0 + SOLVE_BLOCK, b.shape[1])
+            x[:, c0:c1] = _solve_columns(self.indptr, self.indices, self.data, self.d,
+                                         np.ascontiguousarray(b[:, c0:c1]))
+        u = np.zeros((f2.shape[0], f2.shape[1]))
+        u[free] = x[at]
+        return u[:, 0] if one else u

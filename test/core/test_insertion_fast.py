@@ -347,9 +347,9 @@ def test_checked_blocks_replay_a_failed_check_and_follow_their_model(monkeypatch
     outs = []
     checked = insertion.checked_fields
 
-    def spy(model, mesh, rows, out, cache=None):
+    def spy(model, mesh, rows, out, cache=None, solve=None):
         outs.append(out)
-        return checked(model, mesh, rows, out, cache)
+        return checked(model, mesh, rows, out, cache, solve)
 
     insertion.checked_fields = spy
     try:
@@ -482,3 +482,65 @@ def test_compliance_entries_do_not_depend_on_the_thread_count():
     rhs[sources, np.arange(sources.size)] = 1.0
     direct = np.asarray(sim.model.solve_static(rhs))[targets]
     np.testing.assert_allclose(one, direct, rtol=0, atol=1e-9 * np.abs(direct).max())
+
+
+@pytest.mark.parametrize("element", ["cst", "p2"])
+def test_sparse_inverse_fields_equal_full_solves_and_each_column_alone(element):
+    """``SparseInverse.solve``: the fields of needle-like forces as SuperLU's, column by column.
+
+    Forces on a few nearby nodes (the forward solve visits only the rows they reach), one
+    right-hand side all zero, forces on fixed DOFs ignored; each column is the same numbers
+    solved alone or in another block (a field is a function of its own forces only), and
+    more columns than one call's block.
+    """
+    from needle_planner.core import sparse_inverse as si
+
+    changes = {} if element == "cst" else {"mesh__element": "p2"}
+    sim = large(simulator(make_scene(**changes)))
+    model = sim.model
+    inverse = SparseInverse.of(model)
+    assert inverse is not None
+    rng = np.random.default_rng(5)
+    n, k = model.n_dofs, si.SOLVE_BLOCK + 5
+    forces = np.zeros((n, k))
+    for c in range(k - 1):  # the last column stays zero
+        near = rng.integers(0, n // 2) * 2 + rng.integers(0, 60, size=12)
+        forces[np.minimum(near, n - 1), c] = rng.normal(size=12)
+    fixed = np.setdiff1d(np.arange(n), model.free_dofs)
+    forces[fixed[:3], 0] = 7.0
+    got = inverse.solve(forces)
+    direct = np.asarray(model.solve_static(forces))
+    np.testing.assert_allclose(got, direct, rtol=0, atol=1e-12 * np.abs(direct).max())
+    assert np.all(got[fixed] == 0.0) and np.all(got[:, -1] == 0.0)
+    for c in (0, 3, k - 2):
+        np.testing.assert_array_equal(inverse.solve(forces[:, c]), got[:, c])
+    np.testing.assert_array_equal(inverse.solve(forces[:, 2:9]), got[:, 2:9])
+    with pytest.raises(ValueError, match="force"):
+        inverse.solve(np.full((n, 1), np.nan))
+
+
+
+def test_compiled_fold_check_equals_the_models_numpy_check():
+    """The compiled fold check equals the model's numpy one, element by element.
+
+    ``curved_inversion`` (grad u at the corners, means at the mid-edge nodes) against
+    ``P2TissueModel.inverted_elements`` (the gradients at all 6 nodes, numpy determinants), on
+    fields from near-rigid to folding many elements.
+    """
+    from needle_planner.core.insertion_fast import curved_inversion
+
+    sim = large(simulator(make_scene(mesh__element="p2")))
+    km, model = sim.kernel_mesh, sim.model
+    rows = np.arange(km.nodes.shape[0], dtype=np.int64)
+    rng = np.random.default_rng(8)
+    shares = []
+    for scale in (1e-5, 3e-4, 1e-3, 3e-3):
+        u = rng.normal(scale=scale, size=model.n_dofs)
+        u[model.fixed_dofs] = 0.0
+        want = model.inverted_elements(u)
+        got = np.array([curved_inversion(km, u, rows, np.array([e]))
+                        for e in range(km.fe_elements.shape[0])])
+        np.testing.assert_array_equal(got, want)
+        assert curved_inversion(km, u, rows, np.arange(got.size)) == want.any()
+        shares.append(want.mean())
+    assert shares[0] == 0.0 and 0.0 < shares[1] < shares[-1]
