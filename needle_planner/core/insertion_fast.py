@@ -42,7 +42,7 @@ import numba
 import numpy as np
 
 from needle_planner.core.cutting import bevel_sign_at, material_cut
-from needle_planner.core.elements import P2_NODE_BARY
+from needle_planner.core.elements import P2_EDGES, P2_NODE_BARY
 from needle_planner.core.fem import quadratic_min_compiled
 from needle_planner.core.friction import next_slipping, shaft_node_due
 from needle_planner.core.locate import LocatorArrays, _first_crossing_kernel, locate_point
@@ -430,6 +430,10 @@ def corner_inversion(nodes, elements, u, rows, fixed_nodes, elems):
     return False
 
 
+#: the P2 mid-edge node between corners c and i (-1 on the diagonal; :data:`~.elements.P2_EDGES`)
+_P2_MID_NODE = np.array([[-1, 3, 5], [3, -1, 4], [5, 4, -1]], dtype=np.int64)
+
+
 @numba.njit(cache=True)
 def curved_inversion(mesh, u, rows, elems):
     """Whether a deformed P2 element folds: ``det(I + grad u) <= 0`` somewhere in it.
@@ -444,8 +448,8 @@ def curved_inversion(mesh, u, rows, elems):
     """
     fe = mesh.fe_elements
     K = fe.shape[1]
-    g = np.zeros((1, K, 2))
     ue = np.zeros((K, 2))
+    gc = np.empty((3, 4))  # grad u at the corners: [du_y/dy, du_y/dz, du_z/dy, du_z/dz]
     dets = np.empty(P2_NODE_BARY.shape[0])
     for j in range(elems.shape[0]):
         e = elems[j]
@@ -465,18 +469,30 @@ def curved_inversion(mesh, u, rows, elems):
                 known = False
         if not known:
             continue
-        for p in range(P2_NODE_BARY.shape[0]):
-            sample_gradients(mesh, e, P2_NODE_BARY[p, 0], P2_NODE_BARY[p, 1],
-                             P2_NODE_BARY[p, 2], g, 0)
-            f00 = 1.0
-            f01 = 0.0
-            f10 = 0.0
-            f11 = 1.0
-            for a in range(K):
-                f00 += ue[a, 0] * g[0, a, 0]
-                f01 += ue[a, 0] * g[0, a, 1]
-                f10 += ue[a, 1] * g[0, a, 0]
-                f11 += ue[a, 1] * g[0, a, 1]
+        # grad u at the corners (sample_gradients' formulas with L_c = 1: the corner's own
+        # shape 3 dL_c, the other corners' -dL_i, its two edges' mid-nodes 4 dL_j); it is
+        # linear, so at a mid-edge node it is the mean of the edge's corners
+        for c in range(3):
+            for i in range(3):
+                if i == c:
+                    vy, vz = 3.0 * ue[c, 0], 3.0 * ue[c, 1]
+                else:
+                    m = _P2_MID_NODE[c, i]
+                    vy, vz = 4.0 * ue[m, 0] - ue[i, 0], 4.0 * ue[m, 1] - ue[i, 1]
+                gy, gz = mesh.grad[e, i, 0], mesh.grad[e, i, 1]
+                if i == 0:
+                    gc[c, 0], gc[c, 1], gc[c, 2], gc[c, 3] = vy * gy, vy * gz, vz * gy, vz * gz
+                else:
+                    gc[c, 0] += vy * gy
+                    gc[c, 1] += vy * gz
+                    gc[c, 2] += vz * gy
+                    gc[c, 3] += vz * gz
+        for p in range(6):
+            a, b = (p, p) if p < 3 else (P2_EDGES[p - 3, 0], P2_EDGES[p - 3, 1])
+            f00 = 1.0 + 0.5 * (gc[a, 0] + gc[b, 0])
+            f01 = 0.5 * (gc[a, 1] + gc[b, 1])
+            f10 = 0.5 * (gc[a, 2] + gc[b, 2])
+            f11 = 1.0 + 0.5 * (gc[a, 3] + gc[b, 3])
             dets[p] = f00 * f11 - f01 * f10
         if quadratic_min_compiled(dets) <= 0.0:
             return True
