@@ -131,10 +131,12 @@ def _inverse_entries(indptr, indices, data, d, sources, ancestors, targets, n, t
 
 
 @numba.njit(cache=True)
-def _solve_columns(indptr, indices, data, d, b):
-    """``X = L^-T D^-1 L^-1 B`` for right-hand sides ``b`` (n, k) in the factor's order.
+def _solve_columns(indptr, indices, data, d, f, row_of):
+    """Fields ``u`` (N, k) of full-length forces ``f`` (N, k): ``L^-T D^-1 L^-1`` in between.
 
-    ``L``: the strictly lower part of the unit lower factor (CSC). Forward ``L y = b``
+    ``row_of[g]``: the factor's row of DOF ``g`` (-1: fixed, its force ignored, its
+    displacement zero). ``L``: the strictly lower part of the unit lower factor (CSC). Forward
+    ``L y = b``
     visiting only the rows a right-hand side reaches (a needle's nodal forces reach a few
     percent of them), each update made only for the columns whose pivot is not zero, so that
     every column's arithmetic is the one it has alone; then the backward solve
@@ -142,8 +144,13 @@ def _solve_columns(indptr, indices, data, d, b):
     numbers whatever other columns are solved with it.
     """
     n = indptr.shape[0] - 1
-    m = b.shape[1]
-    y = b.copy()
+    m = f.shape[1]
+    y = np.zeros((n, m))
+    for g in range(f.shape[0]):
+        r = row_of[g]
+        if r >= 0:
+            for c in range(m):
+                y[r, c] = f[g, c]
     live = np.empty(m, dtype=np.int64)
     for j in range(n):
         nl = 0
@@ -172,7 +179,13 @@ def _solve_columns(indptr, indices, data, d, b):
                 acc[c] -= v * x[i, c]
         for c in range(m):
             x[k, c] = acc[c]
-    return x
+    u = np.zeros((f.shape[0], m))
+    for g in range(f.shape[0]):
+        r = row_of[g]
+        if r >= 0:
+            for c in range(m):
+                u[g, c] = x[r, c]
+    return u
 
 
 def strictly_lower(low) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -214,8 +227,8 @@ class SparseInverse:
         red = np.full(model.n_dofs, -1, dtype=np.int64)
         red[model.free_dofs] = np.arange(len(model.free_dofs))
         self.reduced = red  # full DOF -> row of K_ff (-1: fixed)
-        self.free_dofs = np.asarray(model.free_dofs, dtype=np.int64)
-        self.factor_row = self.perm[red[self.free_dofs]]  # free DOF i -> its row of L
+        # full DOF -> its row of L (-1: fixed)
+        self.row_of = np.where(red >= 0, self.perm[np.maximum(red, 0)], -1).astype(np.int64)
         self.mark = np.zeros(self.n, dtype=np.bool_)
         self.ancestors = np.zeros(0, dtype=np.int64)
 
@@ -244,15 +257,13 @@ class SparseInverse:
     def nbytes(self) -> int:
         """Bytes of the arrays it holds (the copy of ``L`` above all)."""
         arrays = (self.indptr, self.indices, self.data, self.d, self.perm, self.reduced,
-                  self.free_dofs, self.factor_row, self.mark, self.ancestors)
+                  self.row_of, self.mark, self.ancestors)
         return int(sum(a.nbytes for a in arrays))
 
     def entries(self, sources: np.ndarray, targets: np.ndarray) -> np.ndarray:
         """``K^-1`` (len(targets), len(sources)) [m/N] between full DOFs (fixed ones: zero)."""
-        src = self.reduced[np.asarray(sources, dtype=np.int64)]
-        tgt = self.reduced[np.asarray(targets, dtype=np.int64)]
-        src = np.where(src >= 0, self.perm[np.maximum(src, 0)], -1)
-        tgt = np.where(tgt >= 0, self.perm[np.maximum(tgt, 0)], -1)
+        src = self.row_of[np.asarray(sources, dtype=np.int64)]
+        tgt = self.row_of[np.asarray(targets, dtype=np.int64)]
         fresh = tgt[tgt >= 0]
         if np.any(~self.mark[fresh]):
             _mark_reach(self.indptr, self.indices, fresh, self.mark)
@@ -284,14 +295,9 @@ class SparseInverse:
         if f2.ndim != 2 or f2.shape[0] != self.reduced.shape[0] or not np.all(np.isfinite(f2)):
             raise NeedlePlannerError("force", f.shape,
                                      f"need finite ({self.reduced.shape[0]}, ...) force")
-        free, at = self.free_dofs, self.factor_row
-        b = np.zeros((self.n, f2.shape[1]))
-        b[at] = f2[free]
-        x = np.empty_like(b)
-        for c0 in range(0, b.shape[1], SOLVE_BLOCK):
-            c1 = min(c0 + SOLVE_BLOCK, b.shape[1])
-            x[:, c0:c1] = _solve_columns(self.indptr, self.indices, self.data, self.d,
-                                         np.ascontiguousarray(b[:, c0:c1]))
-        u = np.zeros((f2.shape[0], f2.shape[1]))
-        u[free] = x[at]
+        u = np.empty(f2.shape)
+        for c0 in range(0, f2.shape[1], SOLVE_BLOCK):
+            c1 = min(c0 + SOLVE_BLOCK, f2.shape[1])
+            u[:, c0:c1] = _solve_columns(self.indptr, self.indices, self.data, self.d,
+                                         np.ascontiguousarray(f2[:, c0:c1]), self.row_of)
         return u[:, 0] if one else u

@@ -472,8 +472,8 @@ def test_compliance_entries_do_not_depend_on_the_thread_count():
     assert sources.size > 3 * si.BLOCK
     targets = free[:: max(1, free.size // 40)]
     inv.entries(sources[:1], targets)  # marks the targets' rows
-    src = inv.perm[inv.reduced[sources]]
-    tgt = inv.perm[inv.reduced[targets]]
+    src = inv.row_of[sources]
+    tgt = inv.row_of[targets]
     args = (inv.indptr, inv.indices, inv.data, inv.d, src, inv.ancestors, tgt, inv.n)
     one = si._inverse_entries(*args, 1)
     for threads in (2, 3, numba.get_num_threads()):
