@@ -11,7 +11,7 @@ warm-up (``ScenePlanner.warm_up``, which plans the same request once). Modes (wh
 from earlier requests; the factorizations and the response-column stores always are):
 
 - ``fresh``: nothing: the ladder's run cache and the simulators' checked blocks
-  (``insertion.CheckedBlocks``) emptied before each plan (the cost of a new request);
+  (``insertion.CheckedStates``) emptied before each plan (the cost of a new request);
 - ``ladder-cleared``: the ladder's run cache emptied (the protocol of
   ``bench/bench_plans_hold.py``);
 - ``node``: everything kept (the node answering the request its warm-up planned).
@@ -46,8 +46,8 @@ def main() -> None:
             ladder._runs.clear()
         if args.mode == "fresh":
             for sim in ladder.simulators.values():
-                if getattr(sim, "checked_blocks", None) is not None:
-                    sim.checked_blocks.clear()
+                if getattr(sim, "checked_states", None) is not None:
+                    sim.checked_states.clear()
         load = os.getloadavg()[0]
         prof = cProfile.Profile() if args.profile and i == args.repeats - 1 else None
         c0 = time.process_time()

@@ -150,38 +150,40 @@ def _gather(idx: np.ndarray, w: np.ndarray, field2n: np.ndarray) -> np.ndarray:
     return out
 
 
-#: checked states solved together by :func:`checked_fields` (right-hand sides per solve)
-CHECK_BLOCK = 16
-#: memory cap [bytes] of a simulator's :class:`CheckedBlocks` (0: no cache)
-CHECKED_BLOCKS_BYTES = 64 * 2**20
+#: right-hand sides per solve of :func:`checked_fields` (a solve's backward pass over the whole
+#: factor is most of its cost: a run's new states go together, up to this many)
+CHECK_BLOCK = 48
+#: memory cap [bytes] of a simulator's :class:`CheckedStates` (0: no cache)
+CHECKED_STATES_BYTES = 64 * 2**20
 
 
-class CheckedBlocks:
-    """The verdicts of :func:`checked_fields`' blocks for one model, keyed on their inputs.
+class CheckedStates:
+    """The verdicts of :func:`checked_fields`' states for one model, keyed on their forces.
 
-    A block (:data:`CHECK_BLOCK` consecutive checked states of one compiled run) is solved and
-    checked by a pure function of its nodal forces (the model, mesh and rows fixed): the same
-    forces give the same fields, bit for bit, and the same verdicts. Runs of one plan
-    ``(y0, theta, bevel)`` to different depths share their first frames (the insertion is
-    causal), so their first checked states, and every block made only of them, are the same:
-    a verification's placed deeper run, the run at the plan's depth and a correction's deeper
-    run of the same plan share all but their last block. The key is the block's exact input
-    (entries per state, nodes and forces as bytes; compared whole, not by a hash), the value
-    each state's ``(reason, umax)`` and, for a run's last block, its last field. Least
-    recently used blocks are dropped beyond ``max_bytes``.
+    A checked state's field ``K^-1 F`` is a function of its nodal forces only (the model, mesh
+    and rows fixed): :meth:`~.sparse_inverse.SparseInverse.solve` gives each column the same
+    numbers whatever other columns it is solved with, and without it each state is solved
+    alone. So the same forces give the same field, bit for bit, and the same verdict. Runs of
+    one plan ``(y0, theta, bevel)`` to different depths share their first frames (the
+    insertion is causal), so every checked state but the last of the shallower run is one of
+    the deeper run's: a verification's placed deeper run, the run at the plan's depth and a
+    correction's run of the same plan share all but their last states. The key is the state's
+    exact input (its nodes and forces as bytes; compared whole, not by a hash), the value its
+    ``(reason, umax)`` and, for a state that ended a run, its field. Least recently used
+    states are dropped beyond ``max_bytes``.
     """
 
-    def __init__(self, max_bytes: int = CHECKED_BLOCKS_BYTES) -> None:
+    def __init__(self, max_bytes: int = CHECKED_STATES_BYTES) -> None:
         self.max_bytes = int(max_bytes)
-        self._blocks: OrderedDict[bytes, tuple] = OrderedDict()
+        self._states: OrderedDict[bytes, tuple] = OrderedDict()
         self.nbytes = 0
         self._owner: tuple | None = None  # (model, mesh, rows) the verdicts belong to
         self.hits = 0
         self.misses = 0
 
     def clear(self) -> None:
-        """Drop every block."""
-        self._blocks.clear()
+        """Drop every state."""
+        self._states.clear()
         self.nbytes = 0
 
     def bind(self, model, mesh, rows) -> None:
@@ -192,101 +194,107 @@ class CheckedBlocks:
             self._owner = owner
 
     def get(self, key: bytes, want_field: bool):
-        """The block's ``(verdicts, field)``; None when unknown or its wanted field not kept."""
-        hit = self._blocks.get(key)
+        """The state's ``(verdict, field)``; None when unknown or its wanted field not kept."""
+        hit = self._states.get(key)
         if hit is None or (want_field and hit[1] is None):
             self.misses += 1
             return None
-        self._blocks.move_to_end(key)
+        self._states.move_to_end(key)
         self.hits += 1
         return hit
 
     @staticmethod
-    def _size(key: bytes, verdicts: list, u: np.ndarray | None) -> int:
-        """Bytes one block holds (its key, 16 per verdict, its field)."""
-        return len(key) + 16 * len(verdicts) + (0 if u is None else u.nbytes)
+    def _size(key: bytes, verdict: tuple, u: np.ndarray | None) -> int:
+        """Bytes one state holds (its key, 16 for its verdict, its field)."""
+        return len(key) + 16 + (0 if u is None else u.nbytes)
 
-    def put(self, key: bytes, verdicts: list[tuple[int, float]], u: np.ndarray | None) -> None:
-        """Keep a block's verdicts (and its last field ``u``, for a run's last block)."""
-        size = self._size(key, verdicts, u)
+    def put(self, key: bytes, verdict: tuple[int, float], u: np.ndarray | None) -> None:
+        """Keep a state's verdict ``(reason, umax)`` (and its field ``u``, for a run's last)."""
+        size = self._size(key, verdict, u)
         if size > self.max_bytes:
             return
-        old = self._blocks.pop(key, None)
+        old = self._states.pop(key, None)
         if old is not None:
             self.nbytes -= self._size(key, *old)
-        self._blocks[key] = (verdicts, u)
+            if u is None and old[1] is not None:
+                u = old[1]  # keep the field a run's end left
+                size = self._size(key, verdict, u)
+        self._states[key] = (verdict, u)
         self.nbytes += size
         while self.nbytes > self.max_bytes:
-            k, entry = self._blocks.popitem(last=False)
+            k, entry = self._states.popitem(last=False)
             self.nbytes -= self._size(k, *entry)
 
 
-def _block_key(ptr: np.ndarray, nodes: np.ndarray, forces: np.ndarray, c0: int, c1: int
-               ) -> bytes:
-    """The exact input of checked states ``c0:c1``: entries per state, nodes and forces."""
-    e0, e1 = int(ptr[c0]), int(ptr[c1])
-    return b"".join((np.ascontiguousarray(np.diff(ptr[c0 : c1 + 1]), dtype=np.int64).tobytes(),
-                     np.ascontiguousarray(nodes[e0:e1], dtype=np.int64).tobytes(),
-                     np.ascontiguousarray(forces[e0:e1], dtype=np.float64).tobytes()))
+def _state_key(nodes: np.ndarray, forces: np.ndarray) -> bytes:
+    """The exact input of one checked state: its nodes and their forces."""
+    return (np.ascontiguousarray(nodes, dtype=np.int64).tobytes()
+            + np.ascontiguousarray(forces, dtype=np.float64).tobytes())
 
 
-def checked_fields(model, mesh, rows: np.ndarray, out, cache: CheckedBlocks | None = None,
+def checked_fields(model, mesh, rows: np.ndarray, out, cache: CheckedStates | None = None,
                    solve=None) -> tuple[np.ndarray, float] | None:
     """The compiled run's checked states solved and checked on every node.
 
     ``out`` (:class:`~.insertion_fast.KernelResult`) holds the nodal needle forces of every
     state the kernel checked (every ``check_every`` frames, the last one and a stop); each
-    field ``K^-1 F`` is solved (:data:`CHECK_BLOCK` at a time) and checked whole with
-    :func:`~.insertion_fast.check_field`, the interpreted loop's checks. Returns
-    ``(u, umax)``: the last state's field (2N,) [m] and the largest nodal displacement of
-    all checked states [m] (the undeformed tissue when none was checked: no frame ran, or the
-    run diverged before its first check); None when a check fails (the interpreted loop then
-    stops there). With ``cache`` (:class:`CheckedBlocks`), a block whose exact forces were
-    solved and checked before takes the verdicts (and, for the last block, the field) found
-    then: the same numbers as solving it again. ``solve``: the fields of full-length forces
-    (n_dofs, k) (default ``model.solve_static``; a large model's run passes its
-    :meth:`~.sparse_inverse.SparseInverse.solve`, which visits only the rows the forces reach).
+    field ``K^-1 F`` is solved and checked whole with :func:`~.insertion_fast.check_field`,
+    the interpreted loop's checks. Returns ``(u, umax)``: the last state's field (2N,) [m]
+    and the largest nodal displacement of all checked states [m] (the undeformed tissue when
+    none was checked: no frame ran, or the run diverged before its first check); None when a
+    check fails (the interpreted loop then stops there). ``solve``: the fields of full-length
+    forces (n_dofs, k), each column a function of its own forces (a large model's run passes
+    its :meth:`~.sparse_inverse.SparseInverse.solve`, which visits only the rows the forces
+    reach; None: ``model.solve_static`` one state at a time). The states ``cache``
+    (:class:`CheckedStates`) does not hold are solved together, up to :data:`CHECK_BLOCK` a
+    solve, in order; a state it holds takes the verdict (and, for the last state, the field)
+    found then: the same numbers as solving it again.
     """
     ptr = np.asarray(out.check_ptr)
     n = int(model.n_dofs)
-    umax, u = 0.0, None
+    n_checks = ptr.size - 1
     if cache is not None:
         cache.bind(model, mesh, rows)
-    n_checks = ptr.size - 1
-    for c0 in range(0, n_checks, CHECK_BLOCK):
-        c1 = min(c0 + CHECK_BLOCK, n_checks)
-        last = c1 == n_checks
+    umax, u = 0.0, None
+    todo: list[tuple[int, bytes | None]] = []
+    for c in range(n_checks):
+        last = c == n_checks - 1
         key = None
         if cache is not None:
-            key = _block_key(ptr, out.check_nodes, out.check_forces, c0, c1)
+            key = _state_key(out.check_nodes[ptr[c] : ptr[c + 1]],
+                             out.check_forces[ptr[c] : ptr[c + 1]])
             hit = cache.get(key, want_field=last)
             if hit is not None:
-                for why, frame_umax in hit[0]:
-                    if why:
-                        return None
-                    umax = max(umax, frame_umax)
+                why, frame_umax = hit[0]
+                if why:
+                    return None
+                umax = max(umax, frame_umax)
                 if last:
                     u = hit[1].copy()
                 continue
-        forces = np.zeros((n, c1 - c0))
-        for c in range(c0, c1):
+        todo.append((c, key))
+    step = CHECK_BLOCK if solve is not None else 1
+    for b0 in range(0, len(todo), step):
+        part = todo[b0 : b0 + step]
+        forces = np.zeros((n, len(part)))
+        for k, (c, _) in enumerate(part):
             nodes = out.check_nodes[ptr[c] : ptr[c + 1]]
             f = out.check_forces[ptr[c] : ptr[c + 1]]
-            np.add.at(forces[:, c - c0], 2 * nodes, f[:, 0])
-            np.add.at(forces[:, c - c0], 2 * nodes + 1, f[:, 1])
+            np.add.at(forces[:, k], 2 * nodes, f[:, 0])
+            np.add.at(forces[:, k], 2 * nodes + 1, f[:, 1])
         fields = np.asarray((solve or model.solve_static)(forces))
-        verdicts: list[tuple[int, float]] = []
-        for k in range(fields.shape[1]):
-            u = np.ascontiguousarray(fields[:, k])
-            why, frame_umax = check_field(mesh, u, rows)
-            verdicts.append((int(why), float(frame_umax)))
+        for k, (c, key) in enumerate(part):
+            field = np.ascontiguousarray(fields[:, k])
+            why, frame_umax = check_field(mesh, field, rows)
+            last = c == n_checks - 1
+            if cache is not None:
+                cache.put(key, (int(why), float(frame_umax)),
+                          field.copy() if last and not why else None)
             if why:
-                if cache is not None:
-                    cache.put(key, verdicts, None)
                 return None
             umax = max(umax, float(frame_umax))
-        if cache is not None:
-            cache.put(key, verdicts, u.copy() if last else None)
+            if last:
+                u = field
     if u is None:
         u = np.zeros(n)
     return u, umax
@@ -601,7 +609,7 @@ class NeedleSimulator:
         self.last_passes = 0
         #: the verdicts of the whole-field checks of a large model's compiled runs
         #: (:func:`checked_fields`), reused for the same checked states; None: no cache
-        self.checked_blocks: CheckedBlocks | None = CheckedBlocks()
+        self.checked_states: CheckedStates | None = CheckedStates()
 
     # -- construction from a scene ----------------------------------------------------------
     @classmethod
@@ -825,16 +833,16 @@ class NeedleSimulator:
         return display_mesh(self.mesh, self.model.quadratic if self.element == "p2" else None)
 
     def response_store_bytes(self) -> int:
-        """Bytes held in cached tissue responses (column stores, factor copy, checked blocks).
+        """Bytes held in cached tissue responses (column stores, factor copy, checked states).
 
         The column stores are capped by ``response_cache_bytes``; the sparse inverse's copy
         of the factor ``L`` (:class:`~.sparse_inverse.SparseInverse`) and the whole-field
-        checks' :class:`CheckedBlocks` (capped by their own ``max_bytes``) are held besides.
+        checks' :class:`CheckedStates` (capped by their own ``max_bytes``) are held besides.
         """
         inverse = self._inverse.nbytes() if self._inverse is not None else 0
-        blocks = self.checked_blocks.nbytes if self.checked_blocks is not None else 0
+        states = self.checked_states.nbytes if self.checked_states is not None else 0
         return int(self._store_du.nbytes + self._store_dv.nbytes + self._cstore.nbytes
-                   + inverse + blocks)
+                   + inverse + states)
 
     def _ensure_rows(self, nodes: np.ndarray, keep: np.ndarray | None = None) -> bool:
         """Add ``nodes`` (free ones) to the compiled run's row store of a large model.
@@ -1328,7 +1336,7 @@ class _InsertionRun:
             # checked whole, as the interpreted loop does (a failure there: that loop runs)
             inverse = sim._sparse_inverse()
             checked = checked_fields(sim.model, sim.kernel_mesh, sim._all_rows, out,
-                                     sim.checked_blocks,
+                                     sim.checked_states,
                                      inverse.solve if inverse is not None else None)
             if checked is None:
                 return None

@@ -294,10 +294,10 @@ def test_compliance_columns_from_the_triangular_factors_equal_full_solves():
         assert sim.response_store_bytes() - full.response_store_bytes() == pytest.approx(
             sim._inverse.nbytes() + sim._cstore.nbytes - full._cstore.nbytes)
         # the whole-field checks' blocks count too (the same states: the same bytes)
-        assert sim.checked_blocks.nbytes == full.checked_blocks.nbytes > 0
+        assert sim.checked_states.nbytes == full.checked_states.nbytes > 0
         held = sim.response_store_bytes()
-        sim.checked_blocks.clear()
-        assert held - sim.response_store_bytes() == full.checked_blocks.nbytes
+        sim.checked_states.clear()
+        assert held - sim.response_store_bytes() == full.checked_states.nbytes
         np.testing.assert_allclose(fast.path, ref.path, rtol=0, atol=1e-12)
         np.testing.assert_allclose(fast.displacement, ref.displacement, rtol=0,
                                    atol=1e-9 * float(np.abs(ref.displacement).max()))
@@ -313,37 +313,10 @@ def _same_results(a, b) -> None:
     assert (a.cuts, a.steps, a.entry_index, a.rules) == (b.cuts, b.steps, b.entry_index, b.rules)
 
 
-def test_checked_blocks_reuse_the_checks_of_a_shared_prefix_bit_for_bit(monkeypatch):
-    """Runs of one plan to different depths reuse the checks of their shared first blocks.
-
-    The reused verdicts and fields are those of the same solves: results identical to solving
-    (blocks of 4 states: this small scene's runs check about 14 states).
-    """
+def _spy_checks(monkeypatch) -> list:
+    """The kernel results ``checked_fields`` is called with (appended as they come)."""
     from needle_planner.core import insertion
 
-    monkeypatch.setattr(insertion, "CHECK_BLOCK", 4)
-    plans = [InsertionPlan(0.0, 0.1, "left", d) for d in (0.045, 0.040, 0.045, 0.047)]
-    cached = large(simulator(make_scene()))
-    plain = large(simulator(make_scene()))
-    plain.checked_blocks = None
-    for plan in plans:
-        _same_results(cached.simulate(plan), plain.simulate(plan))
-    blocks = cached.checked_blocks
-    assert 0 < blocks.nbytes <= blocks.max_bytes
-    # the shallower run took its first blocks from the deeper one; the repeated plan took
-    # every block, its last field included; the deeper one the blocks of the first
-    assert blocks.hits >= 2 + 4 + 3
-
-
-def test_checked_blocks_replay_a_failed_check_and_follow_their_model(monkeypatch):
-    """A block that failed its check fails again from the cache; another mesh clears it.
-
-    (After a failed check the run falls back to the interpreted loop, as without the cache.)
-    """
-    from needle_planner.core import insertion
-
-    monkeypatch.setattr(insertion, "CHECK_BLOCK", 4)
-    sim = large(simulator(make_scene()))
     outs = []
     checked = insertion.checked_fields
 
@@ -351,43 +324,99 @@ def test_checked_blocks_replay_a_failed_check_and_follow_their_model(monkeypatch
         outs.append(out)
         return checked(model, mesh, rows, out, cache, solve)
 
-    insertion.checked_fields = spy
-    try:
-        sim.simulate(InsertionPlan(0.0, 0.1, "left", 0.04))
-    finally:
-        insertion.checked_fields = checked
+    monkeypatch.setattr(insertion, "checked_fields", spy)
+    return outs
+
+
+@pytest.mark.parametrize("block", [1, 4, 48])
+def test_checked_states_reuse_the_checks_of_a_shared_prefix_bit_for_bit(monkeypatch, block):
+    """Runs of one plan to different depths reuse the checks of their shared states.
+
+    The reused verdicts and fields are those of the same solves: results identical to solving
+    every state (whatever the number of states solved together); every state of a run that
+    an earlier run checked is taken from the cache, and only those.
+    """
+    from needle_planner.core import insertion
+
+    monkeypatch.setattr(insertion, "CHECK_BLOCK", block)
+    plans = [InsertionPlan(0.0, 0.1, "left", d) for d in (0.045, 0.040, 0.045, 0.047)]
+    cached = large(simulator(make_scene()))
+    plain = large(simulator(make_scene()))
+    plain.checked_states = None
+    outs = _spy_checks(monkeypatch)
+    for plan in plans:
+        _same_results(cached.simulate(plan), plain.simulate(plan))
+    states = cached.checked_states
+    assert 0 < states.nbytes <= states.max_bytes
+    runs = outs[0::2]  # the cached simulator's (each plan ran on both, cached first)
+    keys = [[insertion._state_key(o.check_nodes[o.check_ptr[c] : o.check_ptr[c + 1]],
+                                  o.check_forces[o.check_ptr[c] : o.check_ptr[c + 1]])
+             for c in range(len(o.check_ptr) - 1)] for o in runs]
+    assert all(len(k) > 3 for k in keys)
+    expected, seen, kept_field = 0, set(), set()
+    for run in keys:
+        for i, key in enumerate(run):
+            last = i == len(run) - 1
+            expected += key in seen and (not last or key in kept_field)
+            seen.add(key)
+        kept_field.add(run[-1])
+    # at least: the shallower run shares all but its last state with the first run; the
+    # repeat takes every state (its last with its field); the deeper one the first run's
+    # but its last (and that one too when the first run's depth ends a full frame)
+    assert expected >= (len(keys[1]) - 1) + len(keys[2]) + (len(keys[0]) - 1)
+    assert states.hits == expected
+
+
+def test_checked_states_replay_a_failed_check_and_follow_their_model(monkeypatch):
+    """A state that failed its check fails again from the cache; another mesh clears it.
+
+    (After a failed check the run falls back to the interpreted loop, as without the cache.)
+    """
+    from needle_planner.core import insertion
+
+    sim = large(simulator(make_scene()))
+    checked = insertion.checked_fields
+    outs = _spy_checks(monkeypatch)
+    sim.simulate(InsertionPlan(0.0, 0.1, "left", 0.04))
     out = outs[-1]
-    assert len(out.check_ptr) - 1 > insertion.CHECK_BLOCK  # more than one block
-    cache = insertion.CheckedBlocks()
+    n_states = len(out.check_ptr) - 1
+    assert n_states > 4
+    cache = insertion.CheckedStates()
     first = checked(sim.model, sim.kernel_mesh, sim._all_rows, out, cache)
     again = checked(sim.model, sim.kernel_mesh, sim._all_rows, out, cache)
     bare = checked(sim.model, sim.kernel_mesh, sim._all_rows, out)
+    inverse = sim._sparse_inverse()
+    fast = checked(sim.model, sim.kernel_mesh, sim._all_rows, out, None, inverse.solve)
     for got in (first, again):
         np.testing.assert_array_equal(got[0], bare[0])
         assert got[1] == bare[1]
-    n_blocks = -(-(len(out.check_ptr) - 1) // insertion.CHECK_BLOCK)
-    assert cache.hits == n_blocks
-    # a mesh whose runaway threshold every field exceeds: the first block fails, from the
+    np.testing.assert_allclose(fast[0], bare[0], rtol=0, atol=1e-12 * np.abs(bare[0]).max())
+    assert cache.hits == n_states
+    # a mesh whose runaway threshold every field exceeds: the first state fails, from the
     # cache too (bound to the new mesh: the old verdicts are dropped)
     tight = sim.kernel_mesh._replace(scale=1e-12)
     assert checked(sim.model, tight, sim._all_rows, out, cache) is None
-    assert len(cache._blocks) == 1
+    assert len(cache._states) == 1
     assert checked(sim.model, tight, sim._all_rows, out, cache) is None
-    assert cache.hits == n_blocks + 1
+    assert cache.hits == n_states + 1
     assert checked(sim.model, tight, sim._all_rows, out) is None
 
 
-def test_checked_blocks_stay_within_their_memory_cap():
-    from needle_planner.core.insertion import CheckedBlocks
+def test_checked_states_stay_within_their_memory_cap():
+    from needle_planner.core.insertion import CheckedStates
 
-    cache = CheckedBlocks(max_bytes=1000)
+    cache = CheckedStates(max_bytes=1000)
     for k in range(20):
-        cache.put(bytes([k]) * 100, [(0, 0.0)] * 4, None)
+        cache.put(bytes([k]) * 100, (0, 0.0), None)
         assert cache.nbytes <= 1000
     assert cache.get(bytes([19]) * 100, want_field=False) is not None
     assert cache.get(bytes([0]) * 100, want_field=False) is None  # the oldest were dropped
     assert cache.get(bytes([19]) * 100, want_field=True) is None  # no field was kept
-    cache.put(b"x" * 2000, [], None)  # larger than the cap: not kept
+    cache.put(bytes([19]) * 100, (0, 0.0), np.zeros(10))
+    assert cache.get(bytes([19]) * 100, want_field=True) is not None
+    cache.put(bytes([19]) * 100, (0, 0.0), None)  # a later run's mid state keeps the field
+    assert cache.get(bytes([19]) * 100, want_field=True) is not None
+    cache.put(b"x" * 2000, (0, 0.0), None)  # larger than the cap: not kept
     assert cache.get(b"x" * 2000, want_field=False) is None
 
 
