@@ -167,6 +167,13 @@ def _solve_columns(indptr, indices, data, d, f, row_of):
                 c = live[q]
                 y[i, c] -= v * y[j, c]
     x = np.empty((n, m))
+    if m == 1:  # the same arithmetic with a scalar sum (the loops below cost twice on one)
+        for k in range(n - 1, -1, -1):
+            a = y[k, 0] / d[k]
+            for p in range(indptr[k], indptr[k + 1]):
+                a -= data[p] * x[indices[p], 0]
+            x[k, 0] = a
+        return _to_dofs(x, row_of, f.shape[0])
     acc = np.empty(m)
     for k in range(n - 1, -1, -1):
         dk = d[k]
@@ -179,8 +186,15 @@ def _solve_columns(indptr, indices, data, d, f, row_of):
                 acc[c] -= v * x[i, c]
         for c in range(m):
             x[k, c] = acc[c]
-    u = np.zeros((f.shape[0], m))
-    for g in range(f.shape[0]):
+    return _to_dofs(x, row_of, f.shape[0])
+
+
+@numba.njit(cache=True)
+def _to_dofs(x, row_of, n_dofs):
+    """The fields ``x`` (n, k), in the factor's order, on the full DOFs (fixed ones: zero)."""
+    m = x.shape[1]
+    u = np.zeros((n_dofs, m))
+    for g in range(n_dofs):
         r = row_of[g]
         if r >= 0:
             for c in range(m):
