@@ -202,20 +202,37 @@ def _to_dofs(x, row_of, n_dofs):
     return u
 
 
+@numba.njit(cache=True)
+def _drop_diagonal(indptr, indices, data):
+    """The CSC arrays of a lower triangle without the entries on or above the diagonal."""
+    n = indptr.shape[0] - 1
+    new_ptr = np.zeros(n + 1, dtype=np.int64)
+    for j in range(n):
+        kept = 0
+        for p in range(indptr[j], indptr[j + 1]):
+            if indices[p] > j:
+                kept += 1
+        new_ptr[j + 1] = new_ptr[j] + kept
+    new_idx = np.empty(new_ptr[n], dtype=indices.dtype)
+    new_val = np.empty(new_ptr[n])
+    q = 0
+    for j in range(n):
+        for p in range(indptr[j], indptr[j + 1]):
+            if indices[p] > j:
+                new_idx[q] = indices[p]
+                new_val[q] = data[p]
+                q += 1
+    return new_ptr, new_idx, new_val
+
+
 def strictly_lower(low) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(indptr, indices, data)`` of a CSC lower triangle without its diagonal.
 
     The entries keep their order within each column (a solve's sums over a column then run
     in the factor's order).
     """
-    indptr = np.asarray(low.indptr, dtype=np.int64)
-    cols = np.repeat(np.arange(indptr.size - 1), np.diff(indptr))
-    keep = np.asarray(low.indices) > cols
-    counts = np.bincount(cols[keep], minlength=indptr.size - 1)
-    new_ptr = np.zeros(indptr.size, dtype=np.int64)
-    np.cumsum(counts, out=new_ptr[1:])
-    return (new_ptr, np.ascontiguousarray(np.asarray(low.indices)[keep]),
-            np.ascontiguousarray(np.asarray(low.data)[keep]))
+    return _drop_diagonal(np.asarray(low.indptr, dtype=np.int64), np.asarray(low.indices),
+                          np.asarray(low.data, dtype=np.float64))
 
 
 class SparseInverse:

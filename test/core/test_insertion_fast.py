@@ -573,3 +573,20 @@ def test_compiled_fold_check_equals_the_models_numpy_check():
         assert curved_inversion(km, u, rows, np.arange(got.size)) == want.any()
         shares.append(want.mean())
     assert shares[0] == 0.0 and 0.0 < shares[1] < shares[-1]
+
+
+def test_strictly_lower_keeps_the_entries_below_the_diagonal_in_their_order():
+    """The factor's copy: every entry below the diagonal, in its column's order, none else."""
+    import scipy.sparse as sp
+
+    from needle_planner.core.sparse_inverse import strictly_lower
+
+    n = 400
+    low = (sp.tril(sp.random(n, n, density=0.03, random_state=2), format="csc")
+           + sp.eye(n, format="csc")).tocsc()
+    ptr, idx, val = strictly_lower(low)
+    cols = np.repeat(np.arange(n), np.diff(low.indptr))
+    keep = low.indices > cols
+    np.testing.assert_array_equal(idx, low.indices[keep])
+    np.testing.assert_array_equal(val, low.data[keep])
+    np.testing.assert_array_equal(np.diff(ptr), np.bincount(cols[keep], minlength=n))
