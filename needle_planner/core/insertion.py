@@ -150,8 +150,9 @@ def _gather(idx: np.ndarray, w: np.ndarray, field2n: np.ndarray) -> np.ndarray:
     return out
 
 
-#: right-hand sides per solve of :func:`checked_fields` (a solve's backward pass over the whole
-#: factor is most of its cost: a run's new states go together, up to this many)
+#: checked states whose fields :func:`checked_fields` solves in one call (a run's new states
+#: go together, up to this many held at once; ``SparseInverse.solve`` runs them in passes of
+#: ``sparse_inverse.SOLVE_BLOCK``)
 CHECK_BLOCK = 48
 #: memory cap [bytes] of a simulator's :class:`CheckedStates` (0: no cache)
 CHECKED_STATES_BYTES = 64 * 2**20

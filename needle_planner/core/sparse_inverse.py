@@ -135,11 +135,10 @@ def _solve_columns(indptr, indices, data, d, f, row_of):
     """Fields ``u`` (N, k) of full-length forces ``f`` (N, k): ``L^-T D^-1 L^-1`` in between.
 
     ``row_of[g]``: the factor's row of DOF ``g`` (-1: fixed, its force ignored, its
-    displacement zero). ``L``: the strictly lower part of the unit lower factor (CSC). Forward
-    ``L y = b``
-    visiting only the rows a right-hand side reaches (a needle's nodal forces reach a few
-    percent of them), each update made only for the columns whose pivot is not zero, so that
-    every column's arithmetic is the one it has alone; then the backward solve
+    displacement zero). ``L``: the strictly lower part of the unit lower factor (CSC). The
+    forward solve ``L y = b`` visits only the rows a right-hand side reaches (a needle's nodal
+    forces reach a few percent of them) and updates only the columns whose pivot is not zero,
+    so that every column's arithmetic is the one it has alone; then the backward solve
     ``L^T x = D^-1 y`` on every row (the whole field). Each column's result is the same
     numbers whatever other columns are solved with it.
     """
@@ -253,7 +252,7 @@ class SparseInverse:
         # ``L`` without its unit diagonal (every kernel here reads only ``L_ik``, ``i > k``)
         self.indptr, self.indices, self.data = strictly_lower(lu.L.tocsc())
         self.d = np.ascontiguousarray(lu.U.diagonal())
-        self.n = int(lu.L.shape[0])
+        self.n = int(self.indptr.size - 1)
         self.perm = np.asarray(lu.perm_c, dtype=np.int64)
         red = np.full(model.n_dofs, -1, dtype=np.int64)
         red[model.free_dofs] = np.arange(len(model.free_dofs))
@@ -309,11 +308,10 @@ class SparseInverse:
         A 1-D force gives a 1-D field. The forces on fixed DOFs are ignored and their
         displacements are zero, as in ``model.solve_static``, which it agrees with to a few
         1e-15 relative. The forward solve visits only the rows the forces reach
-        (:func:`_solve_columns`): for a needle's nodal forces ~5 % of them at ``accurate``; 16 such
-        fields cost 0.55 of SuperLU's solve at ``accurate`` and 0.45 at ``reference`` (one
-        field: about twice SuperLU's, whose supernodes do better on one column). Each column
-        is the same numbers whatever other columns are solved with it: a field is a function of
-        its own forces only.
+        (:func:`_solve_columns`): for a needle's nodal forces ~5 % of them at ``accurate``. 16
+        such fields cost 0.55 of SuperLU's solve at ``accurate`` and 0.45 at ``reference``;
+        one field about as much as SuperLU's. Each column is the same numbers whatever other
+        columns are solved with it: a field is a function of its own forces only.
 
         Raises
         ------

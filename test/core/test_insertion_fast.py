@@ -293,7 +293,7 @@ def test_compliance_columns_from_the_triangular_factors_equal_full_solves():
         assert sim._inverse.nbytes() >= sim._inverse.data.nbytes > 0
         assert sim.response_store_bytes() - full.response_store_bytes() == pytest.approx(
             sim._inverse.nbytes() + sim._cstore.nbytes - full._cstore.nbytes)
-        # the whole-field checks' blocks count too (the same states: the same bytes)
+        # the whole-field checks' states count too (the same states: the same bytes)
         assert sim.checked_states.nbytes == full.checked_states.nbytes > 0
         held = sim.response_store_bytes()
         sim.checked_states.clear()
@@ -348,7 +348,8 @@ def test_checked_states_reuse_the_checks_of_a_shared_prefix_bit_for_bit(monkeypa
         _same_results(cached.simulate(plan), plain.simulate(plan))
     states = cached.checked_states
     assert 0 < states.nbytes <= states.max_bytes
-    runs = outs[0::2]  # the cached simulator's (each plan ran on both, cached first)
+    assert len(outs) == 2 * len(plans)  # one check of each run, the cached simulator's first
+    runs = outs[0::2]
     keys = [[insertion._state_key(o.check_nodes[o.check_ptr[c] : o.check_ptr[c + 1]],
                                   o.check_forces[o.check_ptr[c] : o.check_ptr[c + 1]])
              for c in range(len(o.check_ptr) - 1)] for o in runs]
@@ -546,7 +547,6 @@ def test_sparse_inverse_fields_equal_full_solves_and_each_column_alone(element):
     np.testing.assert_array_equal(inverse.solve(forces[:, 2:9]), got[:, 2:9])
     with pytest.raises(ValueError, match="force"):
         inverse.solve(np.full((n, 1), np.nan))
-
 
 
 def test_compiled_fold_check_equals_the_models_numpy_check():
