@@ -449,7 +449,7 @@ def curved_inversion(mesh, u, rows, elems):
     fe = mesh.fe_elements
     K = fe.shape[1]
     ue = np.zeros((K, 2))
-    gc = np.empty((3, 4))  # grad u at the corners: [du_y/dy, du_y/dz, du_z/dy, du_z/dz]
+    gc = np.zeros((3, 4))  # grad u at the corners: [du_y/dy, du_y/dz, du_z/dy, du_z/dz]
     dets = np.empty(P2_NODE_BARY.shape[0])
     for j in range(elems.shape[0]):
         e = elems[j]
@@ -472,6 +472,7 @@ def curved_inversion(mesh, u, rows, elems):
         # grad u at the corners (sample_gradients' formulas with L_c = 1: the corner's own
         # shape 3 dL_c, the other corners' -dL_i, its two edges' mid-nodes 4 dL_j); it is
         # linear, so at a mid-edge node it is the mean of the edge's corners
+        gc[:] = 0.0
         for c in range(3):
             for i in range(3):
                 if i == c:
@@ -480,13 +481,10 @@ def curved_inversion(mesh, u, rows, elems):
                     m = _P2_MID_NODE[c, i]
                     vy, vz = 4.0 * ue[m, 0] - ue[i, 0], 4.0 * ue[m, 1] - ue[i, 1]
                 gy, gz = mesh.grad[e, i, 0], mesh.grad[e, i, 1]
-                if i == 0:
-                    gc[c, 0], gc[c, 1], gc[c, 2], gc[c, 3] = vy * gy, vy * gz, vz * gy, vz * gz
-                else:
-                    gc[c, 0] += vy * gy
-                    gc[c, 1] += vy * gz
-                    gc[c, 2] += vz * gy
-                    gc[c, 3] += vz * gz
+                gc[c, 0] += vy * gy
+                gc[c, 1] += vy * gz
+                gc[c, 2] += vz * gy
+                gc[c, 3] += vz * gz
         for p in range(6):
             a, b = (p, p) if p < 3 else (P2_EDGES[p - 3, 0], P2_EDGES[p - 3, 1])
             f00 = 1.0 + 0.5 * (gc[a, 0] + gc[b, 0])

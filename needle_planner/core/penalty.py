@@ -309,7 +309,6 @@ def _nearest_kernel(path: np.ndarray, ty: float, tz: float
     return best_i, best_f, best_y, best_z, best_d
 
 
-
 def paths_nearest(points: np.ndarray, s: np.ndarray, target: np.ndarray
                   ) -> tuple[np.ndarray, np.ndarray]:
     """:func:`path_point_nearest` of each padded path of a batch, in one compiled pass.
@@ -333,6 +332,7 @@ def _paths_nearest_kernel(points: np.ndarray, s: np.ndarray, ty: float, tz: floa
         i, fr, _, _, dist[r] = _nearest_kernel(points[r], ty, tz)
         d[r] = s[r, i] + fr * (s[r, i + 1] - s[r, i]) if s.shape[1] > 1 else s[r, 0]
     return dist, d
+
 
 def path_first_within(
     path: np.ndarray, s: np.ndarray, target: np.ndarray, radius: float
