@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import faulthandler
+import signal
 import warnings
 from collections.abc import Callable
 
@@ -14,8 +16,12 @@ def run_node(make_node: Callable[[], Node], num_threads: int, args: list[str] | 
     """Create a node and spin it in a ``MultiThreadedExecutor`` until shutdown.
 
     Ctrl-C and an external ``rclpy.shutdown`` end it quietly; the node is destroyed and the
-    context shut down in every case.
+    context shut down in every case. ``SIGUSR1`` (``kill -USR1 <pid>``) prints every thread's
+    Python stack to stderr and lets the node run on: what a node that does not stop or answer
+    is doing.
     """
+    if hasattr(signal, "SIGUSR1"):  # POSIX
+        faulthandler.register(signal.SIGUSR1, all_threads=True)
     # every reply the middleware drops is one line in the log, not only the first (rclpy
     # reports it as a RuntimeWarning, which Python shows once per place by default)
     warnings.filterwarnings("always", message="failed to send response",

@@ -81,14 +81,24 @@ class NodeProcess:
         return self.proc.poll() is None
 
     def stop(self) -> int:
-        """SIGINT, then wait (kill after 10 s); returns the exit code."""
+        """SIGINT, then wait (kill after 10 s); returns the exit code.
+
+        A node still running after 10 s is asked for its threads' stacks first (``SIGUSR1``,
+        ``nodes/runner.py``), so that the log says where it hung.
+        """
         if self.proc.poll() is None:
             self.proc.send_signal(signal.SIGINT)
             try:
                 self.proc.wait(timeout=10)
             except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
+                self._log.write("\n[test] no exit 10 s after SIGINT; the node's threads:\n")
+                self._log.flush()
+                self.proc.send_signal(signal.SIGUSR1)
+                try:
+                    self.proc.wait(timeout=2)
+                except subprocess.TimeoutExpired:
+                    self.proc.kill()
+                    self.proc.wait()
         if not self._log.closed:
             self._log.write(f"\n[test] the node process ended with exit code "
                             f"{self.proc.returncode}\n")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import signal
 import time
 
 import numpy as np
@@ -349,8 +350,13 @@ def test_lifecycle_transitions_and_not_ready_until_active(start_node, ros, call)
         return res.error_code, time.monotonic() - t0
 
     assert state() == State.PRIMARY_STATE_UNCONFIGURED
-    code, latency = answer()
-    assert code == Codes.NOT_READY and latency < 0.5
+    # the first exchange of a new client is discovery as well: the middleware may drop an
+    # immediate reply to it (conftest.DROPPED_REPLY) and the call is sent again 1 s later
+    # (1.26 s once, in a clean-clone run); the refusal's own speed is timed on the calls after it
+    assert answer()[0] == Codes.NOT_READY
+    for _ in range(3):
+        code, latency = answer()
+        assert code == Codes.NOT_READY and latency < 0.5
     go(Transition.TRANSITION_CONFIGURE)  # loads the scene, warms the planner up
     assert state() == State.PRIMARY_STATE_INACTIVE
     assert answer()[0] == Codes.NOT_READY
@@ -366,6 +372,25 @@ def test_lifecycle_transitions_and_not_ready_until_active(start_node, ros, call)
     assert answer()[0] == Codes.SUCCESS  # configured again from scratch
     for c in (client, change, get):
         ros.destroy_client(c)
+    assert node.stop() == 0, node.log()
+
+
+def test_sigusr1_prints_every_threads_stack_and_the_node_runs_on(start_node, ros, call):
+    """``kill -USR1`` shows what a node is doing (its threads' stacks) without stopping it."""
+    node = start_node("planner_node", name="planner_stacks", scene_file=SMALL_SCENE,
+                      fidelity="kinematic")
+    client = ros.create_client(PlanInsertion, "/planner_stacks/plan_insertion")
+    wait_for_service(client, node)
+    node.proc.send_signal(signal.SIGUSR1)
+    deadline = time.monotonic() + 10.0  # the main thread's stack is printed last
+    while "in run_node" not in node.log() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    log = node.log()
+    assert log.count("(most recent call first)") >= 2, log  # the executor's threads and more
+    assert "runner.py" in log and "in run_node" in log, log  # the main thread, spinning
+    assert node.alive()
+    assert call(client, _request(), 60.0).error_code == Codes.SUCCESS  # still serving
+    ros.destroy_client(client)
     assert node.stop() == 0, node.log()
 
 
