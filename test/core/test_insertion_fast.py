@@ -7,7 +7,8 @@ import pytest
 from insertion_scenes import make_scene, simulator
 
 from needle_planner.core import fidelity
-from needle_planner.core.insertion import InsertionPlan, InsertionStatus, observed_curvature
+from needle_planner.core.insertion import (InsertionPlan, InsertionStatus, NeedleSimulator,
+                                           observed_curvature)
 from needle_planner.core.scene import find_scene, load_scene, with_mesh
 from needle_planner.core.sparse_inverse import SparseInverse
 
@@ -590,3 +591,28 @@ def test_strictly_lower_keeps_the_entries_below_the_diagonal_in_their_order():
     np.testing.assert_array_equal(idx, low.indices[keep])
     np.testing.assert_array_equal(val, low.data[keep])
     np.testing.assert_array_equal(np.diff(ptr), np.bincount(cols[keep], minlength=n))
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "a run's last bits depend on the runs before it: the column store's entries K^-1[a, b] and "
+    "K^-1[b, a] come from different solves (the forward solve from the newer node's source, "
+    "the backward solve at the other) and differ in the last bit on ~95 % of pairs (4.7e-16 "
+    "relative at most, default scene at accurate); which one the store holds depends on which "
+    "node entered it first. With entries chosen by a fixed rule (the solve from the smaller DOF "
+    "both ways) the two runs are bit-identical (measured); a fix needs entries that are "
+    "symmetric by construction (docs/needle_model.md, 'A run's last bits'); strict: fails "
+    "loudly once it passes"))
+def test_a_runs_result_does_not_depend_on_the_runs_before_it():
+    """The same plan on the same model gives the same numbers, whatever was simulated first."""
+    scene = fidelity.scene_at_level(load_scene(find_scene("prostate_biopsy_axial")), "accurate")
+    ins = scene.insertion
+    first = InsertionPlan(ins.y_min + 0.3 * (ins.y_max - ins.y_min), 0.05, "right",
+                          0.8 * ins.d_max)
+    second = InsertionPlan(0.5 * (ins.y_min + ins.y_max), 0.0, "left", ins.d_max)
+    ref = NeedleSimulator.from_scene(scene, integrator="quasi_static").simulate(second)
+    sim = NeedleSimulator.from_scene(scene, integrator="quasi_static")
+    sim.simulate(first)
+    out = sim.simulate(second)
+    assert out.status is ref.status and out.cuts == ref.cuts
+    np.testing.assert_allclose(out.path, ref.path, rtol=0, atol=1e-12)  # the same run ...
+    assert np.array_equal(out.path, ref.path)  # ... to the last bit
