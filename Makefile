@@ -2,7 +2,7 @@
 #
 #   make setup   .venv from PyPI (pinned by constraints.txt) + colcon build of msg_defs/ and .
 #                + the numba kernels compiled into .numba_cache/ (first plan in seconds)
-#   make test    setup, then the whole test suite (pytest test/)
+#   make test    setup, then the whole test suite (scripts/run_tests.sh: pytest test/)
 #   make demo    setup, then both ROS 2 nodes + a client on the default scene (PNG in out/)
 #   make lint    ruff over the tree
 #   make clean   remove build/ install/ log/ and stamps (keeps .venv)
@@ -54,6 +54,9 @@ endif
 
 RUN := scripts/run_in_env.sh
 PYTEST_ARGS ?=
+# processes for the tests outside test/ros (pytest-xdist; 0: in one process), see
+# scripts/run_tests.sh; the node tests always run in one process after them
+PYTEST_WORKERS ?= 2
 
 .PHONY: setup venv build test demo lint clean
 
@@ -79,7 +82,7 @@ $(KERNEL_STAMP): $(BUILD_STAMP)
 	touch $@
 
 test: setup
-	$(RUN) python -m pytest test/ $(PYTEST_ARGS)
+	PYTEST_WORKERS=$(PYTEST_WORKERS) $(RUN) scripts/run_tests.sh $(PYTEST_ARGS)
 
 demo: setup
 	$(RUN) python scripts/demo.py

@@ -7,8 +7,12 @@ import pytest
 from insertion_scenes import make_scene, simulator
 
 from needle_planner.core import fidelity
-from needle_planner.core.insertion import (InsertionPlan, InsertionStatus, NeedleSimulator,
-                                           observed_curvature)
+from needle_planner.core.insertion import (
+    InsertionPlan,
+    InsertionStatus,
+    NeedleSimulator,
+    observed_curvature,
+)
 from needle_planner.core.scene import find_scene, load_scene, with_mesh
 from needle_planner.core.sparse_inverse import SparseInverse
 

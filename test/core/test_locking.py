@@ -109,7 +109,7 @@ def test_cantilever_locking_table_cst_locks_p2_does_not(record_property):
     table = {(e, nu): tip_ratio(regular_beam(4, nu), e, nu) for e in ("cst", "p2") for nu in NUS}
     fine = {nu: tip_ratio(regular_beam(8, nu), "p2", nu) for nu in NUS}
     for (e, nu), r in table.items():
-        record_property(f"tip_ratio_{e}_{nu}", r)
+        record_property(f"tip_ratio_{e}_{nu}", float(r))
     print("tip / exact (128 el):", {f"{e} {nu}": round(r, 5) for (e, nu), r in table.items()},
           "P2 512 el:", {nu: round(r, 6) for nu, r in fine.items()})
     cst = np.array([table[("cst", nu)] for nu in NUS])
@@ -134,7 +134,7 @@ def test_cantilever_on_triangle_meshes_p2_within_two_percent_at_0_4999(record_pr
     print("Triangle meshes, nu=0.4999, tip / exact:",
           {f"{e} {n} el": round(r, 5) for (e, n), r in ratios.items()})
     for key, r in ratios.items():
-        record_property(f"triangle_tip_ratio_{key[0]}_{key[1]}", r)
+        record_property(f"triangle_tip_ratio_{key[0]}_{key[1]}", float(r))
     for n in (coarse.n_elements, fine.n_elements):
         assert abs(ratios[("p2", n)] - 1.0) < 0.02
         assert abs(ratios[("p2", n)] - 1.0) < 1e-3  # measured < 5e-5
@@ -153,6 +153,6 @@ def test_p2_locks_mildly_on_uniform_diagonal_meshes_not_on_triangle_meshes(recor
     ratio = {m: err[(m, 0.4999)] / err[(m, 0.3)] for m in ("right", "triangle")}
     print(f"P2 L2 error nu=0.4999 / nu=0.3 at 32 cells: {ratio}")
     for m, r in ratio.items():
-        record_property(f"p2_incompressible_error_ratio_{m}", r)
+        record_property(f"p2_incompressible_error_ratio_{m}", float(r))
     assert ratio["triangle"] < 6.0
     assert ratio["right"] > 10.0

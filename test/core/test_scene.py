@@ -154,7 +154,17 @@ def _set(d, path, value):
         node[path[-1]] = value
 
 
-_DELETE = object()
+class _Delete:
+    """Marker of a key to delete, with one name in test ids.
+
+    A plain ``object()`` would put its address there, which differs between processes.
+    """
+
+    def __repr__(self) -> str:
+        return "<delete>"
+
+
+_DELETE = _Delete()
 NAN = float("nan")
 INF = float("inf")
 BAD = [
