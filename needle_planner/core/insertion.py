@@ -205,26 +205,26 @@ class CheckedStates:
         return hit
 
     @staticmethod
-    def _size(key: bytes, verdict: tuple, u: np.ndarray | None) -> int:
+    def _size(key: bytes, u: np.ndarray | None) -> int:
         """Bytes one state holds (its key, 16 for its verdict, its field)."""
         return len(key) + 16 + (0 if u is None else u.nbytes)
 
     def put(self, key: bytes, verdict: tuple[int, float], u: np.ndarray | None) -> None:
         """Keep a state's verdict ``(reason, umax)`` (and its field ``u``, for a run's last)."""
-        size = self._size(key, verdict, u)
+        size = self._size(key, u)
         if size > self.max_bytes:
             return
         old = self._states.pop(key, None)
         if old is not None:
-            self.nbytes -= self._size(key, *old)
+            self.nbytes -= self._size(key, old[1])
             if u is None and old[1] is not None:
                 u = old[1]  # keep the field a run's end left
-                size = self._size(key, verdict, u)
+                size = self._size(key, u)
         self._states[key] = (verdict, u)
         self.nbytes += size
         while self.nbytes > self.max_bytes:
             k, entry = self._states.popitem(last=False)
-            self.nbytes -= self._size(k, *entry)
+            self.nbytes -= self._size(k, entry[1])
 
 
 def _state_key(nodes: np.ndarray, forces: np.ndarray) -> bytes:
