@@ -114,7 +114,7 @@ from needle_planner.core.paths import (
     InsertionResult,
     InsertionStatus,
 )
-from needle_planner.core.sparse_inverse import SparseInverse
+from needle_planner.core.sparse_inverse import ForwardPaths, SparseInverse
 
 logger = logging.getLogger(__name__)
 
@@ -581,6 +581,7 @@ class NeedleSimulator:
         self.sparse_columns = True
         self._inverse: SparseInverse | None = None
         self._inverse_solver = None  # the factorization ``_inverse`` was built (or not) for
+        self._cpaths: ForwardPaths | None = None  # the row store's forward solves (sparse)
         lo, hi = self.mesh.nodes.min(axis=0), self.mesh.nodes.max(axis=0)
         self.scale = float(np.hypot(*(hi - lo)))
         loc = self.locator
@@ -843,17 +844,24 @@ class NeedleSimulator:
         inverse = self._inverse.nbytes() if self._inverse is not None else 0
         states = self.checked_states.nbytes if self.checked_states is not None else 0
         return int(self._store_du.nbytes + self._store_dv.nbytes + self._cstore.nbytes
-                   + inverse + states)
+                   + self._paths_bytes() + inverse + states)
+
+    def _paths_bytes(self) -> int:
+        """Bytes of the row store's forward solves (:class:`ForwardPaths`; 0 without)."""
+        return self._cpaths.nbytes if self._cpaths is not None else 0
 
     def _ensure_rows(self, nodes: np.ndarray, keep: np.ndarray | None = None) -> bool:
         """Add ``nodes`` (free ones) to the compiled run's row store of a large model.
 
-        Each new node's static response columns come from one sparse solve (in batches); their
-        values at every node of the store fill the new columns, and, by the symmetry of the
+        With the sparse inverse, each new node's DOFs are solved forward once
+        (:class:`~.sparse_inverse.ForwardPaths`, kept with the store) and their entries
+        against every node of the store, new and old, come from those paths: the same numbers
+        both ways and whatever the store held before. Without it, full solves (in batches)
+        give the new columns at every node of the store and, by the symmetry of the
         compliance (``C[2j+a, 2i+b] = C[2i+b, 2j+a]``), the new rows of the old columns. When
-        the store would exceed ``response_cache_bytes`` every node but ``nodes`` and ``keep``
-        (the running insertion's) is evicted (:meth:`_keep_rows`, no solve); False when they
-        do not fit together.
+        the store (with its paths) would exceed ``response_cache_bytes`` every node but
+        ``nodes`` and ``keep`` (the running insertion's) is evicted (:meth:`_keep_rows`, no
+        solve); False when they do not fit together.
         """
         nodes = np.unique(np.asarray(nodes, dtype=np.int64))
         new = nodes[(self._cslot[nodes] < 0) & ~self.fe_fixed[nodes]]
@@ -861,18 +869,18 @@ class NeedleSimulator:
             return True
         m0 = self._cnodes.size
         m1 = m0 + new.size
-        if m1 * 2 * m1 * 2 * 8 > self.response_cache_bytes:
+        if self._store_bytes(m1, new.size) > self.response_cache_bytes:
             kept = nodes if keep is None else np.concatenate([nodes, np.asarray(keep, np.int64)])
             self._keep_rows(kept)
             new = nodes[(self._cslot[nodes] < 0) & ~self.fe_fixed[nodes]]
             m0 = self._cnodes.size
             m1 = m0 + new.size
-            if m1 * 2 * m1 * 2 * 8 > self.response_cache_bytes:
+            if self._store_bytes(m1, new.size) > self.response_cache_bytes:
                 logger.warning(
                     "the rows of %d nodes one insertion needs (%.0f MB) exceed the response "
                     "store's cap (response_cache_bytes, %.0f MB): this run takes the "
                     "interpreted loop (same result, much slower)", m1,
-                    32.0 * m1 * m1 / 2**20, self.response_cache_bytes / 2**20)
+                    self._store_bytes(m1, new.size) / 2**20, self.response_cache_bytes / 2**20)
                 return False
             if new.size == 0:
                 return True
@@ -888,28 +896,40 @@ class NeedleSimulator:
         dofs = np.empty(2 * m1, dtype=np.int64)
         dofs[0::2] = 2 * self._cnodes
         dofs[1::2] = 2 * self._cnodes + 1
-        n2 = self.n_dofs
+        src = dofs[2 * m0 :]
+        nn = m1 - m0
         inverse = self._sparse_inverse()
-        batch = 8 if inverse is None else 64
-        for b0 in range(0, new.size, batch):
-            part = new[b0 : b0 + batch]
-            k = np.arange(part.size)
-            if inverse is not None:
-                src = np.empty(2 * part.size, dtype=np.int64)
-                src[0::2], src[1::2] = 2 * part, 2 * part + 1
-                du = inverse.entries(src, dofs)  # (2 m1, 2 b)
-            else:
+        if inverse is not None:
+            if self._cpaths is None or self._cpaths.inverse is not inverse:
+                self._cpaths = ForwardPaths(inverse)
+            self._cpaths.add(src)
+            du = self._cpaths.entries(src, dofs)  # (2 m1, 2 nn)
+            self._cstore[m0:m1, : 2 * m1] = du.reshape(2 * m1, nn, 2).transpose(1, 0, 2)
+        else:
+            n2 = self.n_dofs
+            for b0 in range(0, nn, 8):
+                part = new[b0 : b0 + 8]
+                k = np.arange(part.size)
                 cols = np.zeros((n2, 2 * part.size))
                 cols[2 * part, 2 * k] = 1.0
                 cols[2 * part + 1, 2 * k + 1] = 1.0
                 du = np.asarray(self.model.solve_static(cols))[dofs]  # (2 m1, 2 b)
-            self._cstore[m0 + b0 + k, : 2 * m1] = du.reshape(2 * m1, part.size, 2).transpose(
-                1, 0, 2)
-        nn = m1 - m0
+                self._cstore[m0 + b0 + k, : 2 * m1] = du.reshape(
+                    2 * m1, part.size, 2).transpose(1, 0, 2)
         if m0:
             x = self._cstore[m0:m1, : 2 * m0].reshape(nn, m0, 2, 2)
             self._cstore[:m0, 2 * m0 : 2 * m1] = x.transpose(1, 0, 3, 2).reshape(m0, 2 * nn, 2)
         return True
+
+    def _store_bytes(self, m1: int, new: int) -> int:
+        """Bytes of a row store of ``m1`` nodes, ``new`` of them to add, with its paths.
+
+        The new nodes' paths are estimated by the mean of the paths held (none yet: 0).
+        """
+        paths = self._paths_bytes()
+        held = 2 * (m1 - new)
+        per_dof = paths / held if held else 0.0
+        return int(32 * m1 * m1 + paths + 2 * new * per_dof)
 
     def _sparse_inverse(self) -> SparseInverse | None:
         """The model's :class:`SparseInverse` (built once per factorization), or None."""
@@ -925,7 +945,8 @@ class NeedleSimulator:
         """Evict from the row store every node not in ``nodes``, compacting it in place.
 
         The kept nodes' columns restricted to the kept rows are moved down (slot order kept),
-        so no column is solved again.
+        and their forward solves are kept (:meth:`~.sparse_inverse.ForwardPaths.keep`), so no
+        column is solved again.
         """
         nodes = np.unique(np.asarray(nodes, dtype=np.int64))
         slots = np.sort(self._cslot[nodes][self._cslot[nodes] >= 0])
@@ -938,6 +959,8 @@ class NeedleSimulator:
         self._cslot[:] = -1
         self._cslot[kept] = np.arange(kept.size)
         self._cnodes = kept
+        if self._cpaths is not None:
+            self._cpaths.keep(np.concatenate([2 * kept, 2 * kept + 1]))
 
     def dense_compliance(self) -> np.ndarray | None:
         """Per-node static responses ``G[i, :, a]`` (n, 2n, 2) [m/N] of every node, or None.

@@ -3,16 +3,17 @@
 The compliance columns a needle insertion needs (:class:`~.insertion.NeedleSimulator`'s column
 store) are entries of ``K_ff^-1`` between the DOFs the needle touches. A full solve per
 column costs a forward and a backward substitution over the whole factor; with SuperLU's
-symmetric-mode factorization (:func:`.fem.spd_splu`) ``P^T K_ff P = L D L^T``, so one entry
-needs only the forward solve from its source and the part of the backward solve on the
-rows the target reads (its reach in the graph of ``L``: its ancestors in the elimination
-tree when ``L``'s pattern is the symbolic one). :class:`SparseInverse` does that in numba for
-blocks of sources (about 1/5 of a full solve per column on the default scene at
-``reference``), checked against full solves when it is built. The blocks of sources are
-shared among numba's threads (``NUMBA_NUM_THREADS``, default: the cores): the entries are the
-same numbers whatever the thread count (each block's arithmetic is one thread's, in one order).
-:meth:`SparseInverse.solve` gives whole fields the same way (the whole-field checks of a large
-model's compiled runs): a forward solve from the forces, a backward solve on every row.
+symmetric-mode factorization (:func:`.fem.spd_splu`) ``P^T K_ff P = L D L^T``, so
+``K^-1[t, s] = w_t . w_s`` with ``w_s = D^-1/2 L^-1 e_{p_s}``, which is not zero only on the
+reach of ``p_s`` in the graph of ``L`` (its ancestors in the elimination tree when ``L``'s
+pattern is the symbolic one). :class:`ForwardPaths` keeps those forward solves for a set of
+DOFs, in tiles, and gives the entries among them as sums over the rows two paths share, in
+numba's threads (``NUMBA_NUM_THREADS``, default: the cores): symmetric to the last bit and a
+function of the two DOFs alone — whatever the thread count, the tiles, or the order in which
+a column store took its DOFs in. :class:`SparseInverse` is checked against full solves when
+it is built. :meth:`SparseInverse.solve` gives whole fields from the same factors (the
+whole-field checks of a large model's compiled runs): a forward solve from the forces, a
+backward solve on every row.
 """
 
 from __future__ import annotations
@@ -23,21 +24,26 @@ import numpy as np
 from needle_planner.core.errors import NeedlePlannerError
 from needle_planner.core.parallel import PARALLEL_CALL
 
-#: sources per block of :func:`_inverse_entries` (each column of ``L`` is read once per block)
-BLOCK = 16
+#: source DOFs per tile of :class:`ForwardPaths` (a tile's forward solves share one row list)
+TILE = 64
+#: columns of a forward solve's work array (:func:`_forward_tile`; each column of ``L`` is
+#: read once per chunk): a whole tile (the default scene's store at ``reference``: 0.6-0.8 s
+#: for its forward solves against 1.0 s in chunks of 16 and 1.4 s of 8, session 14)
+CHUNK = TILE
 #: right-hand sides per call of :func:`_solve_columns` (its work arrays stay in cache)
 SOLVE_BLOCK = 16
 
 
 @numba.njit(cache=True)
 def _mark_reach(indptr, indices, targets, mark):
-    """Mark ``targets`` and every row their backward solve reads (stops at marked ones).
+    """Mark ``targets`` and every row a forward solve from them writes (stops at marked ones).
 
-    The backward solve ``x_k = y_k / d_k - sum_{i > k} L_ik x_i`` reads ``x_i`` for every
-    stored ``L_ik`` below the diagonal, so the rows a target needs are its reach in the graph
-    of ``L``'s columns (depth-first). That is the target's ancestors in the elimination tree
-    when ``L``'s stored pattern is its symbolic one; it is not when entries are missing from it
-    (the regular square mesh: ~10 % of columns), where walking a tree misses rows.
+    The forward solve from ``e_t`` subtracts ``L_ik y_k`` from row ``i`` for every stored
+    ``L_ik`` below the diagonal of a row ``k`` it reached, so the rows it writes are ``t``'s
+    reach in the graph of ``L``'s columns (depth-first). That is the target's ancestors in the
+    elimination tree when ``L``'s stored pattern is its symbolic one; it is not when entries
+    are missing from it (the regular square mesh: ~10 % of columns), where walking a tree
+    misses rows.
     """
     stack = np.empty(indptr.shape[0], dtype=np.int64)
     for t in targets:
@@ -59,75 +65,109 @@ def _mark_reach(indptr, indices, targets, mark):
 
 
 @numba.njit(cache=True)
-def _entries_of_blocks(indptr, indices, data, d, sources, ancestors, targets, n, first_block,
-                       block_stride, out):
-    """:func:`_inverse_entries` for the blocks ``first_block, first_block + block_stride, ...``.
+def _forward_tile(indptr, indices, data, scale, rows, src, pos, w):
+    """``w[q, c] = (D^-1/2 L^-1 e_src[c])[rows[q]]``: a tile's forward solves on its rows.
 
-    Fills those blocks' columns of ``out`` with its own work arrays (one call per thread).
+    ``rows``: the sources' reach in the graph of ``L`` (:func:`_mark_reach`), ascending, so it
+    holds every row a forward solve from them writes; the solve runs on a compact copy of
+    those rows (``pos``: work array, factor row -> its place in ``rows``), :data:`CHUNK`
+    columns at a time. A row is eliminated only where one of the chunk's columns is not
+    zero, and a column whose value there is zero is changed by nothing (``y - v * 0``), so
+    each column's values are the ones it has alone, whatever the tile it is in. Source -1
+    (a fixed DOF): a zero column. ``w`` (len(rows), len(src)) is zero on entry.
     """
-    nb = BLOCK
-    y = np.zeros((n, nb))
-    x = np.zeros((n, nb))
-    acc = np.zeros(nb)
-    for c0 in range(first_block * nb, sources.shape[0], block_stride * nb):
-        c1 = min(c0 + nb, sources.shape[0])
-        y[:, :] = 0.0
-        first = n
+    nr = rows.shape[0]
+    m = src.shape[0]
+    for q in range(nr):
+        pos[rows[q]] = q
+    y = np.zeros((nr, CHUNK))
+    for c0 in range(0, m, CHUNK):
+        c1 = min(c0 + CHUNK, m)
+        nb = c1 - c0
         for c in range(c0, c1):
-            if sources[c] >= 0:
-                y[sources[c], c - c0] = 1.0
-                first = min(first, sources[c])
-        for j in range(first, n):
+            if src[c] >= 0:
+                y[pos[src[c]], c - c0] = 1.0
+        for q in range(nr):
             nonzero = False
-            for b in range(c1 - c0):
-                if y[j, b] != 0.0:
+            for b in range(nb):
+                if y[q, b] != 0.0:
                     nonzero = True
                     break
             if not nonzero:
                 continue
+            j = rows[q]
             for p in range(indptr[j], indptr[j + 1]):
-                i = indices[p]
-                if i > j:
-                    v = data[p]
-                    for b in range(c1 - c0):
-                        y[i, b] -= v * y[j, b]
-        for q in range(ancestors.shape[0]):
-            k = ancestors[q]
-            for b in range(c1 - c0):
-                acc[b] = y[k, b] / d[k]
-            for p in range(indptr[k], indptr[k + 1]):
-                i = indices[p]
-                if i > k:
-                    v = data[p]
-                    for b in range(c1 - c0):
-                        acc[b] -= v * x[i, b]
-            for b in range(c1 - c0):
-                x[k, b] = acc[b]
-        for t in range(targets.shape[0]):
-            if targets[t] >= 0:
-                for c in range(c0, c1):
-                    out[t, c] = x[targets[t], c - c0]
+                r = pos[indices[p]]
+                v = data[p]
+                for b in range(nb):
+                    y[r, b] -= v * y[q, b]
+        for q in range(nr):
+            sq = scale[rows[q]]
+            for b in range(nb):
+                w[q, c0 + b] = y[q, b] * sq
+                y[q, b] = 0.0
 
 
 @numba.njit(cache=True, parallel=True)
-def _inverse_entries(indptr, indices, data, d, sources, ancestors, targets, n, threads):
-    """``X[t, c] = (L^-T D^-1 L^-1)[targets[t], sources[c]]`` (index -1: zero row/column).
+def _forward_tiles(indptr, indices, data, scale, rows, src, w, n, threads):
+    """:func:`_forward_tile` of every tile ``(rows[t], src[t])`` into ``w[t]``, in threads."""
+    for t in numba.prange(threads):
+        pos = np.empty(n, dtype=np.int64)
+        for q in range(t, len(rows), threads):
+            _forward_tile(indptr, indices, data, scale, rows[q], src[q], pos, w[q])
 
-    ``L`` (CSC, unit lower triangle, the diagonal skipped) and ``d`` from ``A = L D L^T``: a
-    forward solve from the sources' unit vectors (only the rows they reach are visited) and a
-    backward solve on ``ancestors`` (descending), the rows the targets' values read
-    (:func:`_mark_reach`). The sources go in blocks of :data:`BLOCK` so that each column of
-    ``L`` is read once per block; the blocks are shared among ``threads`` threads (each
-    block's columns are computed by one thread, in the same order of operations whatever the
-    thread count: the entries do not depend on it).
+
+@numba.njit(cache=True)
+def _tile_gram(ra, wa, rb, wb, out):
+    """``out[i, j] = sum_k wa[k, i] wb[k, j]`` over the rows ``ra`` and ``rb`` share, ascending.
+
+    Every entry is one running sum over the rows in ascending order, so it is a function of
+    its two columns only: a row that is not on both columns' paths adds an exact zero (and
+    is skipped where the first column's value is zero), and which other columns share the
+    tiles does not change a bit. ``sum_k wa[k, i] wb[k, j]`` and ``sum_k wb[k, j] wa[k, i]``
+    are the same products in the same order: the entries are symmetric to the last bit.
+    ``out`` is zero on entry.
     """
-    out = np.zeros((targets.shape[0], sources.shape[0]))
-    blocks = (sources.shape[0] + BLOCK - 1) // BLOCK
-    workers = max(1, min(threads, blocks))
-    for w in numba.prange(workers):
-        _entries_of_blocks(indptr, indices, data, d, sources, ancestors, targets, n, w,
-                           workers, out)
-    return out
+    na = wa.shape[1]
+    nb = wb.shape[1]
+    p = 0
+    q = 0
+    while p < ra.shape[0] and q < rb.shape[0]:
+        if ra[p] < rb[q]:
+            p += 1
+        elif ra[p] > rb[q]:
+            q += 1
+        else:
+            for i in range(na):
+                a = wa[p, i]
+                if a != 0.0:
+                    for j in range(nb):
+                        out[i, j] += a * wb[q, j]
+            p += 1
+            q += 1
+
+
+@numba.njit(cache=True, parallel=True)
+def _gram_pairs(rows, w, at_source, at_target, pa, pb, out, threads):
+    """The entries of the tile pairs ``(pa[q], pb[q])`` (:func:`_tile_gram`) into ``out``.
+
+    ``out[at_target[t][j], at_source[u][i]] = K^-1[DOF j of tile t, DOF i of tile u]`` for
+    both orders of each pair (-1: not asked). Each pair's block is one thread's, in one
+    order, and each entry of ``out`` one pair's: the entries do not depend on the thread
+    count.
+    """
+    for t in numba.prange(threads):
+        for q in range(t, pa.shape[0], threads):
+            a, b = pa[q], pb[q]
+            block = np.zeros((w[a].shape[1], w[b].shape[1]))
+            _tile_gram(rows[a], w[a], rows[b], w[b], block)
+            sa, ta, sb, tb = at_source[a], at_target[a], at_source[b], at_target[b]
+            for i in range(block.shape[0]):
+                for j in range(block.shape[1]):
+                    if sa[i] >= 0 and tb[j] >= 0:
+                        out[tb[j], sa[i]] = block[i, j]
+                    if a != b and sb[j] >= 0 and ta[i] >= 0:
+                        out[ta[i], sb[j]] = block[i, j]
 
 
 @numba.njit(cache=True)
@@ -239,12 +279,12 @@ class SparseInverse:
 
     The static factorization is SuperLU's in symmetric mode (:func:`.fem.spd_splu`: one
     permutation ``P`` for rows and columns, diagonal pivots), so ``P^T K_ff P = L D L^T`` with
-    ``U = D L^T``, and ``K^-1[r, s] = (L^-T D^-1 L^-1)[p_r, p_s]``: a forward solve from the
-    source and a backward solve restricted to the rows the targets read (:func:`_mark_reach`,
-    :func:`_inverse_entries`). On the default scene at ``reference`` one column costs about
-    1/5 of a full solve (0.35 ms against 1.7 ms). It holds a copy of ``L``. :meth:`of`
-    returns None when the factorization is not of that form (a low-rank-updated solver,
-    differing permutations, or a check column off by > 1e-9).
+    ``U = D L^T``, and ``K^-1[r, s] = (L^-T D^-1 L^-1)[p_r, p_s] = w_r . w_s`` with
+    ``w_s = D^-1/2 L^-1 e_{p_s}``: forward solves only, each on its source's reach in the
+    graph of ``L`` (:class:`ForwardPaths`; symmetric to the last bit and a function of the
+    pair of DOFs alone). It holds a copy of ``L``. :meth:`of` returns None when the
+    factorization is not of that form (a low-rank-updated solver, differing permutations, or
+    a check entry off by > 1e-9).
     """
 
     def __init__(self, model, solver) -> None:  # solver: model.static_solver()
@@ -259,8 +299,8 @@ class SparseInverse:
         self.reduced = red  # full DOF -> row of K_ff (-1: fixed)
         # full DOF -> its row of L (-1: fixed)
         self.row_of = np.where(red >= 0, self.perm[np.maximum(red, 0)], -1).astype(np.int64)
-        self.mark = np.zeros(self.n, dtype=np.bool_)
-        self.ancestors = np.zeros(0, dtype=np.int64)
+        self.scale = 1.0 / np.sqrt(self.d)  # D^-1/2 (d > 0: K_ff is positive definite)
+        self.mark = np.zeros(self.n, dtype=np.bool_)  # work array of ForwardPaths.add
 
     @classmethod
     def of(cls, model) -> "SparseInverse | None":
@@ -277,30 +317,30 @@ class SparseInverse:
         rhs[probe, np.arange(probe.size)] = 1.0
         targets = free[:: max(1, len(free) // 64)]
         direct = np.asarray(model.solve_static(rhs))[targets]
+        if not np.all(out.d > 0.0):
+            return None
         entries = out.entries(probe, targets)
-        out.mark[:] = False  # the check's ancestors are not the store's
-        out.ancestors = np.zeros(0, dtype=np.int64)
         if not np.allclose(entries, direct, rtol=0.0, atol=1e-9 * np.abs(direct).max()):
             return None
         return out
 
     def nbytes(self) -> int:
         """Bytes of the arrays it holds (the copy of ``L`` above all)."""
-        arrays = (self.indptr, self.indices, self.data, self.d, self.perm, self.reduced,
-                  self.row_of, self.mark, self.ancestors)
+        arrays = (self.indptr, self.indices, self.data, self.d, self.scale, self.perm,
+                  self.reduced, self.row_of, self.mark)
         return int(sum(a.nbytes for a in arrays))
 
     def entries(self, sources: np.ndarray, targets: np.ndarray) -> np.ndarray:
-        """``K^-1`` (len(targets), len(sources)) [m/N] between full DOFs (fixed ones: zero)."""
-        src = self.row_of[np.asarray(sources, dtype=np.int64)]
-        tgt = self.row_of[np.asarray(targets, dtype=np.int64)]
-        fresh = tgt[tgt >= 0]
-        if np.any(~self.mark[fresh]):
-            _mark_reach(self.indptr, self.indices, fresh, self.mark)
-            self.ancestors = np.ascontiguousarray(np.flatnonzero(self.mark)[::-1])
-        with PARALLEL_CALL:
-            return _inverse_entries(self.indptr, self.indices, self.data, self.d, src,
-                                    self.ancestors, tgt, self.n, numba.get_num_threads())
+        """``K^-1`` (len(targets), len(sources)) [m/N] between full DOFs (fixed ones: zero).
+
+        The entries of :class:`ForwardPaths` (of these DOFs alone): ``entries(a, b)`` is
+        ``entries(b, a).T`` to the last bit, and each entry the same numbers whatever the
+        other DOFs asked with it.
+        """
+        paths = ForwardPaths(self)
+        paths.add(sources)
+        paths.add(targets)
+        return paths.entries(sources, targets)
 
     def solve(self, force: np.ndarray) -> np.ndarray:
         """Static fields ``u = K_ff^-1 f`` (n_dofs, k) [m] of full-length forces (n_dofs, k) [N].
@@ -330,3 +370,125 @@ class SparseInverse:
             u[:, c0:c1] = _solve_columns(self.indptr, self.indices, self.data, self.d,
                                          np.ascontiguousarray(f2[:, c0:c1]), self.row_of)
         return u[:, 0] if one else u
+
+
+class ForwardPaths:
+    """The forward solves ``w_s = D^-1/2 L^-1 e_{p_s}`` of a set of DOFs: ``K^-1`` among them.
+
+    ``K^-1[t, s] = sum_k w_t[k] w_s[k]`` (:class:`SparseInverse`); ``w_s`` is not zero only on
+    the reach of ``p_s`` in the graph of ``L`` (its path to the root of the elimination
+    tree), so the sum runs over the rows two paths share. The DOFs are held in tiles of
+    :data:`TILE` (sorted by their factor row, so that a tile's paths overlap), each with the
+    sorted union of its columns' reaches and the dense values there (:func:`_forward_tile`);
+    a pair of tiles gives a block of entries (:func:`_tile_gram`). Each entry is one running
+    sum over the shared rows in ascending order: symmetric to the last bit, and a function
+    of its two DOFs alone, whatever tiles they are in, what was added before or evicted
+    since (a column store built in another order holds the same numbers). Per pair of
+    DOFs it costs their shared path; on the default scene at ``reference`` (the store's 3,246
+    DOFs) 7.9 G multiply-adds, in two threads about 0.6 s, against 1.8 s for the forward
+    and backward solves it replaces (session 14).
+    """
+
+    def __init__(self, inverse: SparseInverse) -> None:
+        self.inverse = inverse
+        self.rows: list[np.ndarray] = []  # per tile: the factor rows its values are on
+        self.values: list[np.ndarray] = []  # per tile: (rows, columns) values of w
+        self.dofs: list[np.ndarray] = []  # per tile: its columns' full DOFs
+        n_full = inverse.row_of.shape[0]
+        self.tile = np.full(n_full, -1, dtype=np.int64)  # full DOF -> its tile (-1: none)
+        self.column = np.full(n_full, -1, dtype=np.int64)  # full DOF -> its column there
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes held: the tiles' values and rows and the DOF maps."""
+        held = sum(v.nbytes + r.nbytes + d.nbytes
+                   for v, r, d in zip(self.values, self.rows, self.dofs))
+        return int(held + self.tile.nbytes + self.column.nbytes)
+
+    def add(self, dofs: np.ndarray) -> None:
+        """Solve forward from every DOF of ``dofs`` not held yet (fixed ones: zero columns)."""
+        dofs = np.unique(np.asarray(dofs, dtype=np.int64))
+        new = dofs[self.tile[dofs] < 0]
+        if new.size == 0:
+            return
+        inv = self.inverse
+        new = new[np.argsort(inv.row_of[new], kind="stable")]
+        rows, src, values = numba.typed.List(), numba.typed.List(), numba.typed.List()
+        for c0 in range(0, new.size, TILE):
+            part = new[c0 : c0 + TILE]
+            s = inv.row_of[part]
+            _mark_reach(inv.indptr, inv.indices, s[s >= 0], inv.mark)
+            r = np.flatnonzero(inv.mark)
+            inv.mark[r] = False
+            self.tile[part] = len(self.rows)
+            self.column[part] = np.arange(part.size)
+            self.rows.append(r)
+            self.dofs.append(part)
+            self.values.append(np.zeros((r.size, part.size)))
+            rows.append(r)
+            src.append(s)
+            values.append(self.values[-1])
+        with PARALLEL_CALL:
+            _forward_tiles(inv.indptr, inv.indices, inv.data, inv.scale, rows, src, values,
+                           inv.n, numba.get_num_threads())
+
+    def keep(self, dofs: np.ndarray) -> None:
+        """Drop every column whose DOF is not in ``dofs`` (no solve; empty tiles go)."""
+        keep = np.zeros(self.tile.shape[0], dtype=bool)
+        keep[np.asarray(dofs, dtype=np.int64)] = True
+        tiles = list(zip(self.rows, self.values, self.dofs))
+        self.rows, self.values, self.dofs = [], [], []
+        self.tile[:] = -1
+        self.column[:] = -1
+        for rows, values, part in tiles:
+            kept = keep[part]
+            if not kept.any():
+                continue
+            part = part[kept]
+            self.tile[part] = len(self.rows)
+            self.column[part] = np.arange(part.size)
+            self.rows.append(rows)
+            self.values.append(np.ascontiguousarray(values[:, kept]))
+            self.dofs.append(part)
+
+    def entries(self, sources: np.ndarray, targets: np.ndarray) -> np.ndarray:
+        """``K^-1`` (len(targets), len(sources)) [m/N] between held DOFs.
+
+        The blocks of every pair of a source's tile and a target's tile, each pair once (a
+        block and its transpose are the same numbers), in numba's threads.
+
+        Raises
+        ------
+        NeedlePlannerError
+            A DOF not held (:meth:`add` it first).
+        """
+        sources = np.asarray(sources, dtype=np.int64)
+        targets = np.asarray(targets, dtype=np.int64)
+        ts, tt = self.tile[sources], self.tile[targets]
+        if np.any(ts < 0) or np.any(tt < 0):
+            raise NeedlePlannerError("dofs", "not held", "add the DOFs before their entries")
+        us, ut = np.unique(sources), np.unique(targets)
+        if us.size < sources.size or ut.size < targets.size:  # repeated DOFs: once each
+            full = self.entries(us, ut)
+            return full[np.ix_(np.searchsorted(ut, targets), np.searchsorted(us, sources))]
+        n_full = self.tile.shape[0]
+        pos_s = np.full(n_full, -1, dtype=np.int64)
+        pos_s[sources] = np.arange(sources.size)
+        pos_t = np.full(n_full, -1, dtype=np.int64)
+        pos_t[targets] = np.arange(targets.size)
+        pairs = sorted({(min(a, b), max(a, b)) for a in np.unique(ts).tolist()
+                        for b in np.unique(tt).tolist()})
+        pa = np.array([p[0] for p in pairs], dtype=np.int64)
+        pb = np.array([p[1] for p in pairs], dtype=np.int64)
+        rows, values = numba.typed.List(), numba.typed.List()
+        at_source, at_target = numba.typed.List(), numba.typed.List()
+        for r, v, d in zip(self.rows, self.values, self.dofs):
+            rows.append(r)
+            values.append(v)
+            at_source.append(pos_s[d])
+            at_target.append(pos_t[d])
+        out = np.zeros((targets.size, sources.size))
+        with PARALLEL_CALL:
+            _gram_pairs(rows, values, at_source, at_target, pa, pb, out,
+                        numba.get_num_threads())
+        return out

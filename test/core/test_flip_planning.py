@@ -138,8 +138,12 @@ def test_zero_flips_reproduce_the_plans_of_the_single_bevel_planner() -> None:
     order beyond twice the formal one stopped counting as observed
     (``fidelity.ASYMPTOTIC_ORDER_FACTOR`` = 2: left bevel, verified at ``reference``, tip
     0.168 +- 0.177 mm, 62 simulations), and back when that factor became 3 (the session-8
-    numbers above again: right bevel at ``accurate``, 0.163 +- 0.440 mm, 58 simulations). The
-    zero-flip planner must still reproduce them exactly.
+    numbers above again: right bevel at ``accurate``, 0.163 +- 0.440 mm, 58 simulations), and
+    when the row store's ``K^-1`` entries became sums over forward solves
+    (``sparse_inverse.ForwardPaths``, session 14: their last bits changed, and a Newton
+    iteration of the corrected search that stops on ``y_new == y0`` took one seed evaluation
+    fewer, 13,981 of 13,982; the plan, tip and clearance the same to 1e-13). The zero-flip
+    planner must still reproduce them exactly.
     """
     scene = load_scene(default_scene_path())
     golden = {
@@ -147,7 +151,7 @@ def test_zero_flips_reproduce_the_plans_of_the_single_bevel_planner() -> None:
                       0.000749999999999954, 0.0010200007481283582, 6, 3974,
                       PlanStatus.SUCCESS),
         "fast": ((0.00899754010180246, 0.10324475288391115, "right", 0.05821614197364499),
-                 0.00016314562393896978, 0.001589958075972111, 58, 13982,
+                 0.00016314562393896978, 0.001589958075972111, 58, 13981,
                  PlanStatus.SUCCESS),
     }
     for fid, (x, tip, clearance, sims, seeds, status) in golden.items():

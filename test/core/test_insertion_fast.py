@@ -7,6 +7,7 @@ import pytest
 from insertion_scenes import make_scene, simulator
 
 from needle_planner.core import fidelity
+from needle_planner.core.errors import NeedlePlannerError
 from needle_planner.core.insertion import (
     InsertionPlan,
     InsertionStatus,
@@ -14,7 +15,7 @@ from needle_planner.core.insertion import (
     observed_curvature,
 )
 from needle_planner.core.scene import find_scene, load_scene, with_mesh
-from needle_planner.core.sparse_inverse import SparseInverse
+from needle_planner.core.sparse_inverse import ForwardPaths, SparseInverse
 
 BONE = [{"name": "bone", "polygon": [[-0.01, 0.03], [0.01, 0.03], [0.01, 0.04], [-0.01, 0.04]],
          "rigid": True}]
@@ -253,7 +254,8 @@ def test_a_full_store_evicts_other_plans_columns_and_keeps_the_runs():
     ref = alone.simulate(second)
     m = alone._cnodes.size
     sim = large(simulator(make_scene(**SOFT)))
-    sim.response_cache_bytes = int((1.3 * m) ** 2 * 32)  # one plan's corridor, not two
+    # one plan's corridor (its rows and their forward solves), not two
+    sim.response_cache_bytes = int(1.3 ** 2 * 32 * m * m + 1.3 * alone._paths_bytes())
     sim.simulate(first)
     before = set(sim._cnodes.tolist())
     fetched = []  # what every fetch returned (False: the run fell back to the interpreted loop)
@@ -262,7 +264,7 @@ def test_a_full_store_evicts_other_plans_columns_and_keeps_the_runs():
         fetched[-1])
     out = sim.simulate(second)
     assert fetched and all(fetched)
-    assert sim._cnodes.size ** 2 * 32 <= sim.response_cache_bytes
+    assert sim._store_bytes(sim._cnodes.size, 0) <= sim.response_cache_bytes
     assert not before <= set(sim._cnodes.tolist())  # the first plan's columns were evicted
     assert out.status is ref.status and out.cuts == ref.cuts
     np.testing.assert_allclose(out.path, ref.path, rtol=0, atol=1e-12)
@@ -272,7 +274,7 @@ def test_a_full_store_evicts_other_plans_columns_and_keeps_the_runs():
 
 
 def test_compliance_columns_from_the_triangular_factors_equal_full_solves():
-    """K^-1 entries by a forward and an ancestor-restricted backward solve, CST and P2."""
+    """K^-1 entries as sums of forward solves over their shared rows, CST and P2."""
     for changes in ({}, {"mesh__element": "p2"}):
         sim = large(simulator(make_scene(**changes)))
         inverse = SparseInverse.of(sim.model)
@@ -297,7 +299,9 @@ def test_compliance_columns_from_the_triangular_factors_equal_full_solves():
         # the factor's copy counts in the simulator's cached bytes
         assert sim._inverse.nbytes() >= sim._inverse.data.nbytes > 0
         assert sim.response_store_bytes() - full.response_store_bytes() == pytest.approx(
-            sim._inverse.nbytes() + sim._cstore.nbytes - full._cstore.nbytes)
+            sim._inverse.nbytes() + sim._paths_bytes() + sim._cstore.nbytes
+            - full._cstore.nbytes)
+        assert sim._paths_bytes() > 0 == full._paths_bytes()
         # the whole-field checks' states count too (the same states: the same bytes)
         assert sim.checked_states.nbytes == full.checked_states.nbytes > 0
         held = sim.response_store_bytes()
@@ -459,7 +463,7 @@ def test_checks_on_the_known_elements_equal_the_checks_on_every_element(element)
 
 
 def test_sparse_inverse_on_a_regular_mesh_equals_full_solves():
-    """The square scene's regular mesh: the backward solve reads the rows the targets reach.
+    """The square scene's regular mesh: the forward solves run on the rows their sources reach.
 
     Walking the elimination tree of ``L``'s stored pattern missed rows there (111 of 1,200
     columns at ``balanced``), the build-time check refused the inverse and every column was
@@ -494,7 +498,7 @@ def test_a_row_store_over_its_cap_says_so_and_gives_the_same_insertion(caplog):
 
 
 def test_compliance_entries_do_not_depend_on_the_thread_count():
-    """The column blocks shared among threads give the same numbers as one thread."""
+    """The tile pairs shared among threads give the same numbers as one thread."""
     import numba
 
     from needle_planner.core import sparse_inverse as si
@@ -503,20 +507,62 @@ def test_compliance_entries_do_not_depend_on_the_thread_count():
     inv = SparseInverse.of(sim.model)
     assert inv is not None
     free = np.asarray(sim.model.free_dofs)
-    sources = free[:: max(1, free.size // 70)]  # several blocks of si.BLOCK sources
-    assert sources.size > 3 * si.BLOCK
+    sources = free[:: max(1, free.size // 200)]  # several tiles of si.TILE DOFs
+    assert sources.size > 2 * si.TILE
     targets = free[:: max(1, free.size // 40)]
-    inv.entries(sources[:1], targets)  # marks the targets' rows
-    src = inv.row_of[sources]
-    tgt = inv.row_of[targets]
-    args = (inv.indptr, inv.indices, inv.data, inv.d, src, inv.ancestors, tgt, inv.n)
-    one = si._inverse_entries(*args, 1)
-    for threads in (2, 3, numba.get_num_threads()):
-        np.testing.assert_array_equal(si._inverse_entries(*args, threads), one)
+    threads = numba.get_num_threads()
+    try:
+        numba.set_num_threads(1)
+        one = inv.entries(sources, targets)
+        for k in sorted({2, threads}):
+            numba.set_num_threads(k)
+            np.testing.assert_array_equal(inv.entries(sources, targets), one)
+    finally:
+        numba.set_num_threads(threads)
     rhs = np.zeros((sim.model.n_dofs, sources.size))
     rhs[sources, np.arange(sources.size)] = 1.0
     direct = np.asarray(sim.model.solve_static(rhs))[targets]
-    np.testing.assert_allclose(one, direct, rtol=0, atol=1e-9 * np.abs(direct).max())
+    np.testing.assert_allclose(one, direct, rtol=0, atol=1e-12 * np.abs(direct).max())
+
+
+@pytest.mark.parametrize("element", ["cst", "p2"])
+def test_compliance_entries_are_symmetric_and_a_function_of_their_pair_alone(element):
+    """``K^-1[a, b]`` is ``K^-1[b, a]`` to the last bit, whatever DOFs were added, and when.
+
+    Two sets of forward solves that hold the same DOFs in other tiles (added in another
+    order, with other DOFs among them, some evicted) give bit-identical entries: a column
+    store's numbers do not depend on the runs that filled it.
+    """
+    sim = large(simulator(make_scene(mesh__element=element)))
+    inv = SparseInverse.of(sim.model)
+    assert inv is not None
+    free = np.asarray(sim.model.free_dofs)
+    rng = np.random.default_rng(3)
+    a = rng.choice(free, 90, replace=False)
+    b = rng.choice(free, 70, replace=False)
+    other = rng.choice(free, 150, replace=False)
+    first = ForwardPaths(inv)
+    first.add(a)
+    first.add(b)
+    second = ForwardPaths(inv)
+    second.add(other)
+    second.add(b[::-1])
+    second.add(np.concatenate([other[:40], a]))
+    second.keep(np.concatenate([a, b]))  # the others evicted: tiles with holes
+    assert len(second.rows) != len(first.rows) or any(
+        not np.array_equal(x, y) for x, y in zip(first.dofs, second.dofs))
+    ab = first.entries(a, b)
+    np.testing.assert_array_equal(second.entries(a, b), ab)
+    np.testing.assert_array_equal(first.entries(b, a), ab.T)
+    aa = first.entries(a, a)
+    np.testing.assert_array_equal(aa, aa.T)
+    assert np.all(np.diag(aa) > 0.0)
+    rhs = np.zeros((sim.model.n_dofs, a.size))
+    rhs[a, np.arange(a.size)] = 1.0
+    direct = np.asarray(sim.model.solve_static(rhs))[b]
+    np.testing.assert_allclose(ab, direct, rtol=0, atol=1e-12 * np.abs(direct).max())
+    with pytest.raises(NeedlePlannerError, match="dofs"):
+        first.entries(other[~np.isin(other, np.concatenate([a, b]))][:1], a)
 
 
 @pytest.mark.parametrize("element", ["cst", "p2"])
@@ -597,15 +643,6 @@ def test_strictly_lower_keeps_the_entries_below_the_diagonal_in_their_order():
     np.testing.assert_array_equal(np.diff(ptr), np.bincount(cols[keep], minlength=n))
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "a run's last bits depend on the runs before it: the column store's entries K^-1[a, b] and "
-    "K^-1[b, a] come from different solves (the forward solve from the newer node's source, "
-    "the backward solve at the other) and differ in the last bit on ~95 % of pairs (4.7e-16 "
-    "relative at most, default scene at accurate); which one the store holds depends on which "
-    "node entered it first. With entries chosen by a fixed rule (the solve from the smaller DOF "
-    "both ways) the two runs are bit-identical (measured); a fix needs entries that are "
-    "symmetric by construction (docs/needle_model.md, 'A run's last bits'); strict: fails "
-    "loudly once it passes"))
 def test_a_runs_result_does_not_depend_on_the_runs_before_it():
     """The same plan on the same model gives the same numbers, whatever was simulated first."""
     scene = fidelity.scene_at_level(load_scene(find_scene("prostate_biopsy_axial")), "accurate")
