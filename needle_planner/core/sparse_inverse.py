@@ -109,12 +109,21 @@ def _forward_tile(indptr, indices, data, scale, rows, src, pos, w):
 
 
 @numba.njit(cache=True, parallel=True)
-def _forward_tiles(indptr, indices, data, scale, rows, src, w, n, threads):
-    """:func:`_forward_tile` of every tile ``(rows[t], src[t])`` into ``w[t]``, in threads."""
-    for t in numba.prange(threads):
+def _forward_tiles(indptr, indices, data, scale, rows, rptr, src, cptr, vals, vptr, tiles, n,
+                   threads):
+    """:func:`_forward_tile` of the tiles ``tiles``, in threads.
+
+    Tile ``t``: rows ``rows[rptr[t]:rptr[t + 1]]``, sources ``src[cptr[t]:cptr[t + 1]]``,
+    values ``vals[vptr[t]:vptr[t + 1]]`` (row-major, zero on entry).
+    """
+    for h in numba.prange(threads):
         pos = np.empty(n, dtype=np.int64)
-        for q in range(t, len(rows), threads):
-            _forward_tile(indptr, indices, data, scale, rows[q], src[q], pos, w[q])
+        for q in range(h, tiles.shape[0], threads):
+            t = tiles[q]
+            r = rows[rptr[t] : rptr[t + 1]]
+            c = src[cptr[t] : cptr[t + 1]]
+            w = vals[vptr[t] : vptr[t + 1]].reshape((r.shape[0], c.shape[0]))
+            _forward_tile(indptr, indices, data, scale, r, c, pos, w)
 
 
 @numba.njit(cache=True)
@@ -148,26 +157,32 @@ def _tile_gram(ra, wa, rb, wb, out):
 
 
 @numba.njit(cache=True, parallel=True)
-def _gram_pairs(rows, w, at_source, at_target, pa, pb, out, threads):
+def _gram_pairs(rows, rptr, vals, vptr, cptr, at_source, at_target, pa, pb, out, threads):
     """The entries of the tile pairs ``(pa[q], pb[q])`` (:func:`_tile_gram`) into ``out``.
 
-    ``out[at_target[t][j], at_source[u][i]] = K^-1[DOF j of tile t, DOF i of tile u]`` for
-    both orders of each pair (-1: not asked). Each pair's block is one thread's, in one
-    order, and each entry of ``out`` one pair's: the entries do not depend on the thread
-    count.
+    Tiles as in :func:`_forward_tiles`; ``at_source[c]`` / ``at_target[c]``: where column
+    ``c`` (of all tiles, ``cptr``) goes in ``out`` as a source / a target (-1: not asked).
+    ``out[at_target[j], at_source[i]] = K^-1[DOF of j, DOF of i]`` for both orders of each
+    pair. Each pair's block is one thread's, in one order, and each entry of ``out`` one
+    pair's: the entries do not depend on the thread count.
     """
-    for t in numba.prange(threads):
-        for q in range(t, pa.shape[0], threads):
+    for h in numba.prange(threads):
+        for q in range(h, pa.shape[0], threads):
             a, b = pa[q], pb[q]
-            block = np.zeros((w[a].shape[1], w[b].shape[1]))
-            _tile_gram(rows[a], w[a], rows[b], w[b], block)
-            sa, ta, sb, tb = at_source[a], at_target[a], at_source[b], at_target[b]
-            for i in range(block.shape[0]):
-                for j in range(block.shape[1]):
-                    if sa[i] >= 0 and tb[j] >= 0:
-                        out[tb[j], sa[i]] = block[i, j]
-                    if a != b and sb[j] >= 0 and ta[i] >= 0:
-                        out[ta[i], sb[j]] = block[i, j]
+            na, nb = cptr[a + 1] - cptr[a], cptr[b + 1] - cptr[b]
+            ra, rb = rows[rptr[a] : rptr[a + 1]], rows[rptr[b] : rptr[b + 1]]
+            wa = vals[vptr[a] : vptr[a + 1]].reshape((ra.shape[0], na))
+            wb = vals[vptr[b] : vptr[b + 1]].reshape((rb.shape[0], nb))
+            block = np.zeros((na, nb))
+            _tile_gram(ra, wa, rb, wb, block)
+            for i in range(na):
+                si, ti = at_source[cptr[a] + i], at_target[cptr[a] + i]
+                for j in range(nb):
+                    sj, tj = at_source[cptr[b] + j], at_target[cptr[b] + j]
+                    if si >= 0 and tj >= 0:
+                        out[tj, si] = block[i, j]
+                    if a != b and sj >= 0 and ti >= 0:
+                        out[ti, sj] = block[i, j]
 
 
 @numba.njit(cache=True)
@@ -391,19 +406,34 @@ class ForwardPaths:
 
     def __init__(self, inverse: SparseInverse) -> None:
         self.inverse = inverse
-        self.rows: list[np.ndarray] = []  # per tile: the factor rows its values are on
-        self.values: list[np.ndarray] = []  # per tile: (rows, columns) values of w
-        self.dofs: list[np.ndarray] = []  # per tile: its columns' full DOFs
         n_full = inverse.row_of.shape[0]
         self.tile = np.full(n_full, -1, dtype=np.int64)  # full DOF -> its tile (-1: none)
-        self.column = np.full(n_full, -1, dtype=np.int64)  # full DOF -> its column there
+        self._clear()
+
+    def _clear(self) -> None:
+        """No tile (the DOF maps emptied too)."""
+        self.tile[:] = -1
+        self.dofs = np.zeros(0, dtype=np.int64)  # every tile's columns' full DOFs, in order
+        self.cptr = np.zeros(1, dtype=np.int64)  # tile t's columns: cptr[t] : cptr[t + 1]
+        self.rptr = np.zeros(1, dtype=np.int64)  # its rows: rows[rptr[t] : rptr[t + 1]]
+        self.vptr = np.zeros(1, dtype=np.int64)  # its values (row-major): vals[vptr...]
+        self._rows = np.zeros(0, dtype=np.int64)  # buffers, grown by doubling
+        self._vals = np.zeros(0)
+
+    @property
+    def n_tiles(self) -> int:
+        """Tiles held."""
+        return int(self.cptr.size - 1)
+
+    def tile_dofs(self, t: int) -> np.ndarray:
+        """The full DOFs of tile ``t``'s columns."""
+        return self.dofs[self.cptr[t] : self.cptr[t + 1]]
 
     @property
     def nbytes(self) -> int:
-        """Bytes held: the tiles' values and rows and the DOF maps."""
-        held = sum(v.nbytes + r.nbytes + d.nbytes
-                   for v, r, d in zip(self.values, self.rows, self.dofs))
-        return int(held + self.tile.nbytes + self.column.nbytes)
+        """Bytes held: the tiles' values and rows (with their buffers' room) and the maps."""
+        arrays = (self._rows, self._vals, self.dofs, self.cptr, self.rptr, self.vptr, self.tile)
+        return int(sum(a.nbytes for a in arrays))
 
     def add(self, dofs: np.ndarray) -> None:
         """Solve forward from every DOF of ``dofs`` not held yet (fixed ones: zero columns)."""
@@ -413,43 +443,57 @@ class ForwardPaths:
             return
         inv = self.inverse
         new = new[np.argsort(inv.row_of[new], kind="stable")]
-        rows, src, values = numba.typed.List(), numba.typed.List(), numba.typed.List()
+        first = self.n_tiles
+        parts, reaches = [], []
         for c0 in range(0, new.size, TILE):
             part = new[c0 : c0 + TILE]
             s = inv.row_of[part]
             _mark_reach(inv.indptr, inv.indices, s[s >= 0], inv.mark)
             r = np.flatnonzero(inv.mark)
             inv.mark[r] = False
-            self.tile[part] = len(self.rows)
-            self.column[part] = np.arange(part.size)
-            self.rows.append(r)
-            self.dofs.append(part)
-            self.values.append(np.zeros((r.size, part.size)))
-            rows.append(r)
-            src.append(s)
-            values.append(self.values[-1])
+            parts.append(part)
+            reaches.append(r)
+        widths = np.array([p.size for p in parts], dtype=np.int64)
+        heights = np.array([r.size for r in reaches], dtype=np.int64)
+        r_used, v_used = int(self.rptr[-1]), int(self.vptr[-1])
+        self._rows = _room(self._rows, r_used, int(heights.sum()))
+        self._vals = _room(self._vals, v_used, int((heights * widths).sum()))
+        self._rows[r_used : r_used + heights.sum()] = np.concatenate(reaches)
+        self._vals[v_used : v_used + (heights * widths).sum()] = 0.0
+        for t, part in enumerate(parts):
+            self.tile[part] = first + t
+        self.dofs = np.concatenate([self.dofs] + parts)
+        self.cptr = np.concatenate([self.cptr, self.cptr[-1] + np.cumsum(widths)])
+        self.rptr = np.concatenate([self.rptr, r_used + np.cumsum(heights)])
+        self.vptr = np.concatenate([self.vptr, v_used + np.cumsum(heights * widths)])
         with PARALLEL_CALL:
-            _forward_tiles(inv.indptr, inv.indices, inv.data, inv.scale, rows, src, values,
-                           inv.n, numba.get_num_threads())
+            _forward_tiles(inv.indptr, inv.indices, inv.data, inv.scale, self._rows, self.rptr,
+                           inv.row_of[self.dofs], self.cptr, self._vals, self.vptr,
+                           np.arange(first, self.n_tiles, dtype=np.int64), inv.n,
+                           numba.get_num_threads())
 
     def keep(self, dofs: np.ndarray) -> None:
         """Drop every column whose DOF is not in ``dofs`` (no solve; empty tiles go)."""
         keep = np.zeros(self.tile.shape[0], dtype=bool)
         keep[np.asarray(dofs, dtype=np.int64)] = True
-        tiles = list(zip(self.rows, self.values, self.dofs))
-        self.rows, self.values, self.dofs = [], [], []
-        self.tile[:] = -1
-        self.column[:] = -1
-        for rows, values, part in tiles:
+        tiles = []
+        for t in range(self.n_tiles):
+            part = self.tile_dofs(t)
             kept = keep[part]
-            if not kept.any():
-                continue
-            part = part[kept]
-            self.tile[part] = len(self.rows)
-            self.column[part] = np.arange(part.size)
-            self.rows.append(rows)
-            self.values.append(np.ascontiguousarray(values[:, kept]))
-            self.dofs.append(part)
+            if kept.any():
+                rows = self._rows[self.rptr[t] : self.rptr[t + 1]]
+                vals = self._vals[self.vptr[t] : self.vptr[t + 1]].reshape(rows.size, part.size)
+                tiles.append((part[kept], rows.copy(), vals[:, kept].ravel()))
+        self._clear()
+        for t, (part, _, _) in enumerate(tiles):
+            self.tile[part] = t
+        if tiles:
+            self.dofs = np.concatenate([p for p, _, _ in tiles])
+            self.cptr = np.concatenate([[0], np.cumsum([p.size for p, _, _ in tiles])])
+            self.rptr = np.concatenate([[0], np.cumsum([r.size for _, r, _ in tiles])])
+            self.vptr = np.concatenate([[0], np.cumsum([v.size for _, _, v in tiles])])
+            self._rows = np.concatenate([r for _, r, _ in tiles])
+            self._vals = np.concatenate([v for _, _, v in tiles])
 
     def entries(self, sources: np.ndarray, targets: np.ndarray) -> np.ndarray:
         """``K^-1`` (len(targets), len(sources)) [m/N] between held DOFs.
@@ -476,19 +520,21 @@ class ForwardPaths:
         pos_s[sources] = np.arange(sources.size)
         pos_t = np.full(n_full, -1, dtype=np.int64)
         pos_t[targets] = np.arange(targets.size)
-        pairs = sorted({(min(a, b), max(a, b)) for a in np.unique(ts).tolist()
-                        for b in np.unique(tt).tolist()})
-        pa = np.array([p[0] for p in pairs], dtype=np.int64)
-        pb = np.array([p[1] for p in pairs], dtype=np.int64)
-        rows, values = numba.typed.List(), numba.typed.List()
-        at_source, at_target = numba.typed.List(), numba.typed.List()
-        for r, v, d in zip(self.rows, self.values, self.dofs):
-            rows.append(r)
-            values.append(v)
-            at_source.append(pos_s[d])
-            at_target.append(pos_t[d])
+        a, b = np.meshgrid(np.unique(ts), np.unique(tt), indexing="ij")
+        pairs = np.unique(np.stack([np.minimum(a, b).ravel(), np.maximum(a, b).ravel()]),
+                          axis=1)
         out = np.zeros((targets.size, sources.size))
         with PARALLEL_CALL:
-            _gram_pairs(rows, values, at_source, at_target, pa, pb, out,
-                        numba.get_num_threads())
+            _gram_pairs(self._rows, self.rptr, self._vals, self.vptr, self.cptr,
+                        pos_s[self.dofs], pos_t[self.dofs], np.ascontiguousarray(pairs[0]),
+                        np.ascontiguousarray(pairs[1]), out, numba.get_num_threads())
         return out
+
+
+def _room(buf: np.ndarray, used: int, extra: int) -> np.ndarray:
+    """``buf`` with room for ``extra`` more entries after its first ``used`` (doubling)."""
+    if used + extra <= buf.size:
+        return buf
+    grown = np.empty(max(used + extra, 2 * buf.size), dtype=buf.dtype)
+    grown[:used] = buf[:used]
+    return grown

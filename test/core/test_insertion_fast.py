@@ -549,8 +549,8 @@ def test_compliance_entries_are_symmetric_and_a_function_of_their_pair_alone(ele
     second.add(b[::-1])
     second.add(np.concatenate([other[:40], a]))
     second.keep(np.concatenate([a, b]))  # the others evicted: tiles with holes
-    assert len(second.rows) != len(first.rows) or any(
-        not np.array_equal(x, y) for x, y in zip(first.dofs, second.dofs))
+    assert first.n_tiles != second.n_tiles or any(  # other tiles
+        not np.array_equal(first.tile_dofs(t), second.tile_dofs(t)) for t in range(3))
     ab = first.entries(a, b)
     np.testing.assert_array_equal(second.entries(a, b), ab)
     np.testing.assert_array_equal(first.entries(b, a), ab.T)
