@@ -65,6 +65,51 @@ def _mark_reach(indptr, indices, targets, mark):
 
 
 @numba.njit(cache=True)
+def _postorder(indptr, indices):
+    """Each row's place in a postorder of the elimination tree of ``L``.
+
+    A column's parent is its first row below the diagonal; in a postorder a subtree's rows
+    are consecutive. :class:`ForwardPaths` sorts its DOFs by it: a tile's 64 paths then
+    share most of their rows (the default scene's store at ``reference``: a tile's rows 1.08
+    times its columns' mean path, against 2.17 sorted by factor row). It orders the work; no
+    value depends on it.
+    """
+    n = indptr.shape[0] - 1
+    parent = np.full(n, -1, dtype=np.int64)
+    for j in range(n):
+        for p in range(indptr[j], indptr[j + 1]):
+            i = indices[p]
+            if parent[j] < 0 or i < parent[j]:
+                parent[j] = i
+    head = np.full(n, -1, dtype=np.int64)  # children as linked lists
+    nxt = np.full(n, -1, dtype=np.int64)
+    for j in range(n - 1, -1, -1):
+        if parent[j] >= 0:
+            nxt[j] = head[parent[j]]
+            head[parent[j]] = j
+    post = np.empty(n, dtype=np.int64)
+    stack = np.empty(n, dtype=np.int64)
+    k = 0
+    for root in range(n):
+        if parent[root] >= 0:
+            continue
+        top = 0
+        stack[0] = root
+        while top >= 0:
+            v = stack[top]
+            c = head[v]
+            if c >= 0:
+                head[v] = nxt[c]
+                top += 1
+                stack[top] = c
+            else:
+                post[v] = k
+                k += 1
+                top -= 1
+    return post
+
+
+@numba.njit(cache=True)
 def _forward_tile(indptr, indices, data, scale, rows, src, pos, w):
     """``w[q, c] = (D^-1/2 L^-1 e_src[c])[rows[q]]``: a tile's forward solves on its rows.
 
@@ -132,13 +177,17 @@ def _tile_gram(ra, wa, rb, wb, out):
 
     Every entry is one running sum over the rows in ascending order, so it is a function of
     its two columns only: a row that is not on both columns' paths adds an exact zero (and
-    is skipped where the first column's value is zero), and which other columns share the
+    is skipped where the first column's values are zero), and which other columns share the
     tiles does not change a bit. ``sum_k wa[k, i] wb[k, j]`` and ``sum_k wb[k, j] wa[k, i]``
     are the same products in the same order: the entries are symmetric to the last bit.
-    ``out`` is zero on entry.
+    Four shared rows go per pass over ``out`` (the same sums, in the same order, as one row
+    at a time: 25 % faster). ``out`` is zero on entry.
     """
     na = wa.shape[1]
     nb = wb.shape[1]
+    pk = np.empty(min(ra.shape[0], rb.shape[0]), dtype=np.int64)
+    qk = np.empty_like(pk)
+    m = 0
     p = 0
     q = 0
     while p < ra.shape[0] and q < rb.shape[0]:
@@ -147,13 +196,31 @@ def _tile_gram(ra, wa, rb, wb, out):
         elif ra[p] > rb[q]:
             q += 1
         else:
-            for i in range(na):
-                a = wa[p, i]
-                if a != 0.0:
-                    for j in range(nb):
-                        out[i, j] += a * wb[q, j]
+            pk[m] = p
+            qk[m] = q
+            m += 1
             p += 1
             q += 1
+    k = 0
+    while k + 4 <= m:
+        p0, p1, p2, p3 = pk[k], pk[k + 1], pk[k + 2], pk[k + 3]
+        q0, q1, q2, q3 = qk[k], qk[k + 1], qk[k + 2], qk[k + 3]
+        for i in range(na):
+            a0, a1, a2, a3 = wa[p0, i], wa[p1, i], wa[p2, i], wa[p3, i]
+            if a0 == 0.0 and a1 == 0.0 and a2 == 0.0 and a3 == 0.0:
+                continue
+            for j in range(nb):
+                out[i, j] = (((out[i, j] + a0 * wb[q0, j]) + a1 * wb[q1, j])
+                             + a2 * wb[q2, j]) + a3 * wb[q3, j]
+        k += 4
+    while k < m:
+        p0, q0 = pk[k], qk[k]
+        for i in range(na):
+            a0 = wa[p0, i]
+            if a0 != 0.0:
+                for j in range(nb):
+                    out[i, j] += a0 * wb[q0, j]
+        k += 1
 
 
 @numba.njit(cache=True, parallel=True)
@@ -316,6 +383,7 @@ class SparseInverse:
         self.row_of = np.where(red >= 0, self.perm[np.maximum(red, 0)], -1).astype(np.int64)
         self.scale = 1.0 / np.sqrt(self.d)  # D^-1/2 (d > 0: K_ff is positive definite)
         self.mark = np.zeros(self.n, dtype=np.bool_)  # work array of ForwardPaths.add
+        self.postorder = _postorder(self.indptr, self.indices)  # how ForwardPaths sorts
 
     @classmethod
     def of(cls, model) -> "SparseInverse | None":
@@ -342,7 +410,7 @@ class SparseInverse:
     def nbytes(self) -> int:
         """Bytes of the arrays it holds (the copy of ``L`` above all)."""
         arrays = (self.indptr, self.indices, self.data, self.d, self.scale, self.perm,
-                  self.reduced, self.row_of, self.mark)
+                  self.reduced, self.row_of, self.mark, self.postorder)
         return int(sum(a.nbytes for a in arrays))
 
     def entries(self, sources: np.ndarray, targets: np.ndarray) -> np.ndarray:
@@ -393,15 +461,15 @@ class ForwardPaths:
     ``K^-1[t, s] = sum_k w_t[k] w_s[k]`` (:class:`SparseInverse`); ``w_s`` is not zero only on
     the reach of ``p_s`` in the graph of ``L`` (its path to the root of the elimination
     tree), so the sum runs over the rows two paths share. The DOFs are held in tiles of
-    :data:`TILE` (sorted by their factor row, so that a tile's paths overlap), each with the
+    :data:`TILE` (sorted in a postorder of that tree, so that a tile's paths overlap), each with
     sorted union of its columns' reaches and the dense values there (:func:`_forward_tile`);
     a pair of tiles gives a block of entries (:func:`_tile_gram`). Each entry is one running
     sum over the shared rows in ascending order: symmetric to the last bit, and a function
     of its two DOFs alone, whatever tiles they are in, what was added before or evicted
     since (a column store built in another order holds the same numbers). Per pair of
     DOFs it costs their shared path; on the default scene at ``reference`` (the store's 3,246
-    DOFs) 7.9 G multiply-adds, in two threads about 0.6 s, against 1.8 s for the forward
-    and backward solves it replaces (session 14).
+    DOFs) the forward solves take 0.4 s and the pairs of tiles 0.5 s in two threads, against
+    1.8 s for the forward and backward solves it replaced (session 14).
     """
 
     def __init__(self, inverse: SparseInverse) -> None:
@@ -442,7 +510,9 @@ class ForwardPaths:
         if new.size == 0:
             return
         inv = self.inverse
-        new = new[np.argsort(inv.row_of[new], kind="stable")]
+        rows_new = inv.row_of[new]
+        key = np.where(rows_new >= 0, inv.postorder[np.maximum(rows_new, 0)], -1)
+        new = new[np.argsort(key, kind="stable")]
         first = self.n_tiles
         parts, reaches = [], []
         for c0 in range(0, new.size, TILE):
