@@ -525,6 +525,30 @@ def test_compliance_entries_do_not_depend_on_the_thread_count():
     np.testing.assert_allclose(one, direct, rtol=0, atol=1e-12 * np.abs(direct).max())
 
 
+def test_forward_paths_sort_by_a_postorder_of_the_elimination_tree():
+    """Every row after its children, each subtree's rows consecutive: a permutation."""
+    from needle_planner.core import sparse_inverse as si
+
+    inv = SparseInverse.of(large(simulator(make_scene())).model)
+    assert inv is not None
+    post = inv.postorder
+    assert np.array_equal(np.sort(post), np.arange(inv.n))
+    parent = np.full(inv.n, -1)
+    size = np.ones(inv.n, dtype=np.int64)  # subtree sizes (children have smaller indices)
+    for j in range(inv.n):
+        below = inv.indices[inv.indptr[j]:inv.indptr[j + 1]]
+        if below.size:
+            parent[j] = below.min()
+    for j in range(inv.n):
+        if parent[j] >= 0:
+            size[parent[j]] += size[j]
+    child = parent >= 0
+    assert np.all(post[parent[child]] > post[child])
+    # a subtree is the block of postorder places ending at its root's
+    assert np.all(post[child] >= post[parent[child]] - size[parent[child]] + 1)
+    assert si._postorder(inv.indptr, inv.indices).tolist() == post.tolist()
+
+
 @pytest.mark.parametrize("element", ["cst", "p2"])
 def test_compliance_entries_are_symmetric_and_a_function_of_their_pair_alone(element):
     """``K^-1[a, b]`` is ``K^-1[b, a]`` to the last bit, whatever DOFs were added, and when.
