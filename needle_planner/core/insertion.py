@@ -902,7 +902,7 @@ class NeedleSimulator:
         if inverse is not None:
             if self._cpaths is None or self._cpaths.inverse is not inverse:
                 self._cpaths = ForwardPaths(inverse)
-            self._cpaths.add(src)
+            self._cpaths.add(dofs)  # the new nodes' (and, for new paths, the store's) DOFs
             du = self._cpaths.entries(src, dofs)  # (2 m1, 2 nn)
             self._cstore[m0:m1, : 2 * m1] = du.reshape(2 * m1, nn, 2).transpose(1, 0, 2)
         else:

@@ -381,7 +381,7 @@ class SparseInverse:
         self.reduced = red  # full DOF -> row of K_ff (-1: fixed)
         # full DOF -> its row of L (-1: fixed)
         self.row_of = np.where(red >= 0, self.perm[np.maximum(red, 0)], -1).astype(np.int64)
-        self.scale = 1.0 / np.sqrt(self.d)  # D^-1/2 (d > 0: K_ff is positive definite)
+        self.scale = 1.0 / np.sqrt(self.d)  # D^-1/2 (d > 0: checked by :meth:`of`)
         self.mark = np.zeros(self.n, dtype=np.bool_)  # work array of ForwardPaths.add
         self.postorder = _postorder(self.indptr, self.indices)  # how ForwardPaths sorts
 
@@ -391,7 +391,8 @@ class SparseInverse:
         solver = model.static_solver()
         lu = getattr(solver, "lu", None)
         if (lu is None or getattr(solver, "capacitance", None) is not None
-                or not np.array_equal(lu.perm_r, lu.perm_c)):
+                or not np.array_equal(lu.perm_r, lu.perm_c)
+                or not np.all(lu.U.diagonal() > 0.0)):
             return None
         out = cls(model, solver)
         free = np.asarray(model.free_dofs)
@@ -400,8 +401,6 @@ class SparseInverse:
         rhs[probe, np.arange(probe.size)] = 1.0
         targets = free[:: max(1, len(free) // 64)]
         direct = np.asarray(model.solve_static(rhs))[targets]
-        if not np.all(out.d > 0.0):
-            return None
         entries = out.entries(probe, targets)
         if not np.allclose(entries, direct, rtol=0.0, atol=1e-9 * np.abs(direct).max()):
             return None

@@ -525,6 +525,25 @@ def test_compliance_entries_do_not_depend_on_the_thread_count():
     np.testing.assert_allclose(one, direct, rtol=0, atol=1e-12 * np.abs(direct).max())
 
 
+def test_a_store_filled_by_full_solves_goes_on_with_the_sparse_inverse():
+    """Rows from full solves, then the forward paths: the old nodes' paths are solved too."""
+    first, second = InsertionPlan(-0.008, -0.1, "right", 0.05), InsertionPlan(0.0, 0.1, "left",
+                                                                            0.05)
+    ref = large(simulator(make_scene(**SOFT))).simulate(second)
+    sim = large(simulator(make_scene(**SOFT)))
+    sim.sparse_columns = False
+    sim.simulate(first)
+    held = sim._cnodes.size
+    assert held > 0 and sim._cpaths is None
+    sim.sparse_columns = True
+    out = sim.simulate(second)
+    assert sim._cpaths is not None and sim._cnodes.size > held
+    assert np.all(sim._cpaths.tile[2 * sim._cnodes] >= 0)  # every stored node has its paths
+    assert out.status is ref.status and out.cuts == ref.cuts
+    np.testing.assert_allclose(out.path, ref.path, rtol=0, atol=1e-12)
+    assert_store_holds_the_inverse(sim)
+
+
 def test_forward_paths_sort_by_a_postorder_of_the_elimination_tree():
     """Every row after its children, each subtree's rows consecutive: a permutation."""
     from needle_planner.core import sparse_inverse as si
