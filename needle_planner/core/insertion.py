@@ -903,19 +903,19 @@ class NeedleSimulator:
             if self._cpaths is None or self._cpaths.inverse is not inverse:
                 self._cpaths = ForwardPaths(inverse)
             self._cpaths.add(dofs)  # the new nodes' (and, for new paths, the store's) DOFs
-            du = self._cpaths.entries(src, dofs)  # (2 m1, 2 nn)
-            self._cstore[m0:m1, : 2 * m1] = du.reshape(2 * m1, nn, 2).transpose(1, 0, 2)
-        else:
-            n2 = self.n_dofs
-            for b0 in range(0, nn, 8):
-                part = new[b0 : b0 + 8]
-                k = np.arange(part.size)
-                cols = np.zeros((n2, 2 * part.size))
-                cols[2 * part, 2 * k] = 1.0
-                cols[2 * part + 1, 2 * k + 1] = 1.0
-                du = np.asarray(self.model.solve_static(cols))[dofs]  # (2 m1, 2 b)
-                self._cstore[m0 + b0 + k, : 2 * m1] = du.reshape(
-                    2 * m1, part.size, 2).transpose(1, 0, 2)
+            # the new rows and the old rows' new columns, straight from the paths
+            self._cpaths.node_rows_into(src, self._cstore, self._cslot)
+            return True
+        n2 = self.n_dofs
+        for b0 in range(0, nn, 8):
+            part = new[b0 : b0 + 8]
+            k = np.arange(part.size)
+            cols = np.zeros((n2, 2 * part.size))
+            cols[2 * part, 2 * k] = 1.0
+            cols[2 * part + 1, 2 * k + 1] = 1.0
+            du = np.asarray(self.model.solve_static(cols))[dofs]  # (2 m1, 2 b)
+            self._cstore[m0 + b0 + k, : 2 * m1] = du.reshape(
+                2 * m1, part.size, 2).transpose(1, 0, 2)
         if m0:
             x = self._cstore[m0:m1, : 2 * m0].reshape(nn, m0, 2, 2)
             self._cstore[:m0, 2 * m0 : 2 * m1] = x.transpose(1, 0, 3, 2).reshape(m0, 2 * nn, 2)

@@ -223,33 +223,47 @@ def _tile_gram(ra, wa, rb, wb, out):
         k += 1
 
 
-@numba.njit(cache=True, parallel=True)
-def _gram_pairs(rows, rptr, vals, vptr, cptr, at_source, at_target, pa, pb, out, threads):
-    """The entries of the tile pairs ``(pa[q], pb[q])`` (:func:`_tile_gram`) into ``out``.
+@numba.njit(cache=True)
+def _pair_block(rows, rptr, vals, vptr, cptr, a, b):
+    """The block ``K^-1[DOFs of tile a, DOFs of tile b]`` (:func:`_tile_gram`).
 
-    Tiles as in :func:`_forward_tiles`; ``at_source[c]`` / ``at_target[c]``: where column
-    ``c`` (of all tiles, ``cptr``) goes in ``out`` as a source / a target (-1: not asked).
-    ``out[at_target[j], at_source[i]] = K^-1[DOF of j, DOF of i]`` for both orders of each
-    pair. Each pair's block is one thread's, in one order, and each entry of ``out`` one
-    pair's: the entries do not depend on the thread count.
+    Tiles as in :func:`_forward_tiles`.
+    """
+    na, nb = cptr[a + 1] - cptr[a], cptr[b + 1] - cptr[b]
+    ra, rb = rows[rptr[a] : rptr[a + 1]], rows[rptr[b] : rptr[b + 1]]
+    wa = vals[vptr[a] : vptr[a + 1]].reshape((ra.shape[0], na))
+    wb = vals[vptr[b] : vptr[b + 1]].reshape((rb.shape[0], nb))
+    block = np.zeros((na, nb))
+    _tile_gram(ra, wa, rb, wb, block)
+    return block
+
+
+@numba.njit(cache=True, parallel=True)
+def _gram_scatter(rows, rptr, vals, vptr, cptr, row, col, comp, pa, pb, out, threads):
+    """The entries of the tile pairs ``(pa[q], pb[q])`` (:func:`_pair_block`) into ``out``.
+
+    Tiles as in :func:`_forward_tiles`. For every two columns ``i, j`` of a pair (of all
+    tiles' columns, ``cptr``), ``v = K^-1[DOF i, DOF j]`` goes to
+    ``out[row[i], col[j], comp[i]]`` and ``out[row[j], col[i], comp[j]]`` where neither
+    index is -1: with ``row`` a source's place, ``col`` a target's and ``comp`` 0 a
+    (sources, targets, 1) matrix (:meth:`ForwardPaths.entries`); with ``row`` a node's row,
+    ``col = 2 row + comp`` its DOF's column and ``comp`` the DOF's component the compiled
+    run's column store (row = source node, column = target DOF, last axis = source
+    component; :meth:`ForwardPaths.node_rows_into`). Each unordered pair of columns is one
+    block's, in one thread, with one value: ``out`` does not depend on the thread count.
     """
     for h in numba.prange(threads):
         for q in range(h, pa.shape[0], threads):
             a, b = pa[q], pb[q]
-            na, nb = cptr[a + 1] - cptr[a], cptr[b + 1] - cptr[b]
-            ra, rb = rows[rptr[a] : rptr[a + 1]], rows[rptr[b] : rptr[b + 1]]
-            wa = vals[vptr[a] : vptr[a + 1]].reshape((ra.shape[0], na))
-            wb = vals[vptr[b] : vptr[b + 1]].reshape((rb.shape[0], nb))
-            block = np.zeros((na, nb))
-            _tile_gram(ra, wa, rb, wb, block)
-            for i in range(na):
-                si, ti = at_source[cptr[a] + i], at_target[cptr[a] + i]
-                for j in range(nb):
-                    sj, tj = at_source[cptr[b] + j], at_target[cptr[b] + j]
-                    if si >= 0 and tj >= 0:
-                        out[tj, si] = block[i, j]
-                    if a != b and sj >= 0 and ti >= 0:
-                        out[ti, sj] = block[i, j]
+            block = _pair_block(rows, rptr, vals, vptr, cptr, a, b)
+            for i in range(block.shape[0]):
+                ri, ci, ki = row[cptr[a] + i], col[cptr[a] + i], comp[cptr[a] + i]
+                for j in range(block.shape[1]):
+                    rj, cj, kj = row[cptr[b] + j], col[cptr[b] + j], comp[cptr[b] + j]
+                    if ri >= 0 and cj >= 0:
+                        out[ri, cj, ki] = block[i, j]
+                    if rj >= 0 and ci >= 0:
+                        out[rj, ci, kj] = block[i, j]
 
 
 @numba.njit(cache=True)
@@ -589,15 +603,49 @@ class ForwardPaths:
         pos_s[sources] = np.arange(sources.size)
         pos_t = np.full(n_full, -1, dtype=np.int64)
         pos_t[targets] = np.arange(targets.size)
-        a, b = np.meshgrid(np.unique(ts), np.unique(tt), indexing="ij")
+        out = np.zeros((sources.size, targets.size, 1))
+        self._scatter(np.unique(ts), np.unique(tt), pos_s[self.dofs], pos_t[self.dofs],
+                      np.zeros_like(self.dofs), out)
+        return np.ascontiguousarray(out[:, :, 0].T)
+
+    def _scatter(self, tiles_a: np.ndarray, tiles_b: np.ndarray, row: np.ndarray,
+                 col: np.ndarray, comp: np.ndarray, out: np.ndarray) -> None:
+        """:func:`_gram_scatter` of the pairs of a tile of ``tiles_a`` and one of ``tiles_b``.
+
+        Each unordered pair once, in numba's threads.
+        """
+        a, b = np.meshgrid(tiles_a, tiles_b, indexing="ij")
         pairs = np.unique(np.stack([np.minimum(a, b).ravel(), np.maximum(a, b).ravel()]),
                           axis=1)
-        out = np.zeros((targets.size, sources.size))
         with PARALLEL_CALL:
-            _gram_pairs(self._rows, self.rptr, self._vals, self.vptr, self.cptr,
-                        pos_s[self.dofs], pos_t[self.dofs], np.ascontiguousarray(pairs[0]),
-                        np.ascontiguousarray(pairs[1]), out, numba.get_num_threads())
-        return out
+            _gram_scatter(self._rows, self.rptr, self._vals, self.vptr, self.cptr, row, col,
+                          comp, np.ascontiguousarray(pairs[0]), np.ascontiguousarray(pairs[1]),
+                          out, numba.get_num_threads())
+
+
+    def node_rows_into(self, sources: np.ndarray, out: np.ndarray, slot: np.ndarray) -> None:
+        """Write ``K^-1`` between the sources' tiles and every tile into a store of node rows.
+
+        ``out`` (rows, 2 * rows, 2): row ``slot[node]`` of a node holds ``K^-1[t, 2 node + a]``
+        at ``[slot[node], 2 slot[t // 2] + t % 2, a]`` (the compiled run's column store). Both
+        orders of every pair are written straight from the blocks (:func:`_gram_scatter`):
+        the new nodes' rows and the old rows' new columns, with no intermediate matrix. Every
+        held DOF's node needs a row (``slot >= 0``).
+
+        Raises
+        ------
+        NeedlePlannerError
+            A source not held, or a held DOF whose node has no row.
+        """
+        sources = np.asarray(sources, dtype=np.int64)
+        ts = self.tile[sources]
+        node_slot = np.asarray(slot, dtype=np.int64)[self.dofs // 2]
+        if np.any(ts < 0) or np.any(node_slot < 0):
+            raise NeedlePlannerError("dofs", "not held or without a row",
+                                     "add the sources and give every held node a row")
+        comp = self.dofs % 2
+        self._scatter(np.unique(ts), np.arange(self.n_tiles), node_slot, 2 * node_slot + comp,
+                      comp, out)
 
 
 def _room(buf: np.ndarray, used: int, extra: int) -> np.ndarray:

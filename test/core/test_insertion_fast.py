@@ -606,6 +606,19 @@ def test_compliance_entries_are_symmetric_and_a_function_of_their_pair_alone(ele
     np.testing.assert_allclose(ab, direct, rtol=0, atol=1e-12 * np.abs(direct).max())
     with pytest.raises(NeedlePlannerError, match="dofs"):
         first.entries(other[~np.isin(other, np.concatenate([a, b]))][:1], a)
+    # the same numbers written straight into a store of node rows (both orders of each pair)
+    nodes = np.unique(np.concatenate([a, b]) // 2)
+    paths = ForwardPaths(inv)
+    paths.add(np.concatenate([2 * nodes, 2 * nodes + 1]))
+    slot = np.full(sim.model.n_dofs // 2, -1, dtype=np.int64)
+    slot[nodes] = np.arange(nodes.size)
+    store = np.zeros((nodes.size, 2 * nodes.size, 2))
+    dofs = np.stack([2 * nodes, 2 * nodes + 1], axis=1).reshape(-1)
+    paths.node_rows_into(dofs, store, slot)
+    full = paths.entries(dofs, dofs)  # (targets, sources)
+    np.testing.assert_array_equal(store.transpose(1, 0, 2).reshape(dofs.size, dofs.size), full)
+    with pytest.raises(NeedlePlannerError, match="dofs"):
+        paths.node_rows_into(dofs, store, np.full_like(slot, -1))
 
 
 @pytest.mark.parametrize("element", ["cst", "p2"])
