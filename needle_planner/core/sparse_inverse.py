@@ -474,9 +474,10 @@ class ForwardPaths:
     ``K^-1[t, s] = sum_k w_t[k] w_s[k]`` (:class:`SparseInverse`); ``w_s`` is not zero only on
     the reach of ``p_s`` in the graph of ``L`` (its path to the root of the elimination
     tree), so the sum runs over the rows two paths share. The DOFs are held in tiles of
-    :data:`TILE` (sorted in a postorder of that tree, so that a tile's paths overlap), each with
-    sorted union of its columns' reaches and the dense values there (:func:`_forward_tile`);
-    a pair of tiles gives a block of entries (:func:`_tile_gram`). Each entry is one running
+    :data:`TILE` (sorted in a postorder of that tree, so that a tile's paths overlap), each
+    with the sorted union of its columns' reaches and the dense values there
+    (:func:`_forward_tile`); a pair of tiles gives a block of entries (:func:`_tile_gram`),
+    written where they are asked (:func:`_gram_scatter`). Each entry is one running
     sum over the shared rows in ascending order: symmetric to the last bit, and a function
     of its two DOFs alone, whatever tiles they are in, what was added before or evicted
     since (a column store built in another order holds the same numbers). Per pair of
