@@ -26,10 +26,6 @@ from needle_planner.core.parallel import PARALLEL_CALL
 
 #: source DOFs per tile of :class:`ForwardPaths` (a tile's forward solves share one row list)
 TILE = 64
-#: columns of a forward solve's work array (:func:`_forward_tile`; each column of ``L`` is
-#: read once per chunk): a whole tile (the default scene's store at ``reference``: 0.6-0.8 s
-#: for its forward solves against 1.0 s in chunks of 16 and 1.4 s of 8, session 14)
-CHUNK = TILE
 #: right-hand sides per call of :func:`_solve_columns` (its work arrays stay in cache)
 SOLVE_BLOCK = 16
 
@@ -114,43 +110,41 @@ def _forward_tile(indptr, indices, data, scale, rows, src, pos, w):
     """``w[q, c] = (D^-1/2 L^-1 e_src[c])[rows[q]]``: a tile's forward solves on its rows.
 
     ``rows``: the sources' reach in the graph of ``L`` (:func:`_mark_reach`), ascending, so it
-    holds every row a forward solve from them writes; the solve runs on a compact copy of
-    those rows (``pos``: work array, factor row -> its place in ``rows``), :data:`CHUNK`
-    columns at a time. A row is eliminated only where one of the chunk's columns is not
+    holds every row a forward solve from them writes; the solve runs on a local compact copy
+    of those rows (``pos``: work array, factor row -> its place in ``rows``), all the tile's
+    columns at once (session 14: 0.4-0.8 s for the default scene's store at ``reference``
+    against 1.0 s in chunks of 16 columns and 1.4 s of 8; in ``w`` itself, a view of the
+    paths' buffer, 0.55-0.8 s). A row is eliminated only where one of the columns is not
     zero, and a column whose value there is zero is changed by nothing (``y - v * 0``), so
     each column's values are the ones it has alone, whatever the tile it is in. Source -1
-    (a fixed DOF): a zero column. ``w`` (len(rows), len(src)) is zero on entry.
+    (a fixed DOF): a zero column. ``w``: (len(rows), len(src)).
     """
     nr = rows.shape[0]
     m = src.shape[0]
     for q in range(nr):
         pos[rows[q]] = q
-    y = np.zeros((nr, CHUNK))
-    for c0 in range(0, m, CHUNK):
-        c1 = min(c0 + CHUNK, m)
-        nb = c1 - c0
-        for c in range(c0, c1):
-            if src[c] >= 0:
-                y[pos[src[c]], c - c0] = 1.0
-        for q in range(nr):
-            nonzero = False
-            for b in range(nb):
-                if y[q, b] != 0.0:
-                    nonzero = True
-                    break
-            if not nonzero:
-                continue
-            j = rows[q]
-            for p in range(indptr[j], indptr[j + 1]):
-                r = pos[indices[p]]
-                v = data[p]
-                for b in range(nb):
-                    y[r, b] -= v * y[q, b]
-        for q in range(nr):
-            sq = scale[rows[q]]
-            for b in range(nb):
-                w[q, c0 + b] = y[q, b] * sq
-                y[q, b] = 0.0
+    y = np.zeros((nr, m))
+    for c in range(m):
+        if src[c] >= 0:
+            y[pos[src[c]], c] = 1.0
+    for q in range(nr):
+        nonzero = False
+        for c in range(m):
+            if y[q, c] != 0.0:
+                nonzero = True
+                break
+        if not nonzero:
+            continue
+        j = rows[q]
+        for p in range(indptr[j], indptr[j + 1]):
+            r = pos[indices[p]]
+            v = data[p]
+            for c in range(m):
+                y[r, c] -= v * y[q, c]
+    for q in range(nr):
+        sq = scale[rows[q]]
+        for c in range(m):
+            w[q, c] = y[q, c] * sq
 
 
 @numba.njit(cache=True, parallel=True)
