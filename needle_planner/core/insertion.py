@@ -89,6 +89,7 @@ from needle_planner.core.insertion_fast import (
     KernelStart,
     channel_point_at,
     check_field,
+    check_fields,
     cut_segment_end,
     embed_channel_point,
     embed_force_point,
@@ -106,6 +107,7 @@ from needle_planner.core.mesh import (
     quadratic_mesh,
 )
 from needle_planner.core.needle_coupling import solve_frame_forces
+from needle_planner.core.parallel import PARALLEL_CALL
 from needle_planner.core.paths import (
     DIVERGED_REASONS,
     STATUS_MESSAGES,
@@ -240,7 +242,8 @@ def checked_fields(model, mesh, rows: np.ndarray, out, cache: CheckedStates | No
     ``out`` (:class:`~.insertion_fast.KernelResult`) holds the nodal needle forces of every
     state the kernel checked (every ``check_every`` frames, the last one and a stop); each
     field ``K^-1 F`` is solved and checked whole with :func:`~.insertion_fast.check_field`,
-    the interpreted loop's checks. Returns ``(u, umax)``: the last state's field (2N,) [m]
+    the interpreted loop's checks (a solve's fields together, in threads:
+    :func:`~.insertion_fast.check_fields`, the same verdicts). Returns ``(u, umax)``: the last state's field (2N,) [m]
     and the largest nodal displacement of all checked states [m] (the undeformed tissue when
     none was checked: no frame ran, or the run diverged before its first check); None when a
     check fails (the interpreted loop then stops there). ``solve``: the fields of full-length
@@ -283,10 +286,14 @@ def checked_fields(model, mesh, rows: np.ndarray, out, cache: CheckedStates | No
             f = out.check_forces[ptr[c] : ptr[c + 1]]
             np.add.at(forces[:, k], 2 * nodes, f[:, 0])
             np.add.at(forces[:, k], 2 * nodes + 1, f[:, 1])
-        fields = np.asarray((solve or model.solve_static)(forces))
+        fields = np.ascontiguousarray((solve or model.solve_static)(forces))
+        if fields.ndim == 1:
+            fields = fields[:, None]
+        with PARALLEL_CALL:
+            reasons, umaxes = check_fields(mesh, fields, rows)
         for k, (c, key) in enumerate(part):
-            field = np.ascontiguousarray(fields[:, k])
-            why, frame_umax = check_field(mesh, field, rows)
+            field = fields[:, k]
+            why, frame_umax = reasons[k], umaxes[k]
             last = c == n_checks - 1
             if cache is not None:
                 cache.put(key, (int(why), float(frame_umax)),
@@ -295,7 +302,7 @@ def checked_fields(model, mesh, rows: np.ndarray, out, cache: CheckedStates | No
                 return None
             umax = max(umax, float(frame_umax))
             if last:
-                u = field
+                u = field.copy()
     if u is None:
         u = np.zeros(n)
     return u, umax

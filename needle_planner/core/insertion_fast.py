@@ -446,14 +446,19 @@ def curved_inversion(mesh, u, rows, elems):
     (:func:`~.elements.quadratic_min_on_triangle`, compiled). Node values as in
     :func:`corner_inversion`; ``elems``: the FE elements checked.
     """
-    fe = mesh.fe_elements
+    return _p2_folds(mesh.fe_elements, mesh.rigid, mesh.fixed_nodes, mesh.grad, u, rows, elems)
+
+
+@numba.njit(cache=True)
+def _p2_folds(fe, rigid, fixed_nodes, grad, u, rows, elems):
+    """:func:`curved_inversion` on the mesh's arrays (a parallel kernel cannot take the mesh)."""
     K = fe.shape[1]
     ue = np.zeros((K, 2))
     gc = np.zeros((3, 4))  # grad u at the corners: [du_y/dy, du_y/dz, du_z/dy, du_z/dz]
     dets = np.empty(P2_NODE_BARY.shape[0])
     for j in range(elems.shape[0]):
         e = elems[j]
-        if mesh.rigid[e]:
+        if rigid[e]:
             continue
         known = True
         for a in range(K):
@@ -462,7 +467,7 @@ def curved_inversion(mesh, u, rows, elems):
             if r >= 0:
                 ue[a, 0] = u[2 * r]
                 ue[a, 1] = u[2 * r + 1]
-            elif mesh.fixed_nodes[node]:
+            elif fixed_nodes[node]:
                 ue[a, 0] = 0.0
                 ue[a, 1] = 0.0
             else:
@@ -480,7 +485,7 @@ def curved_inversion(mesh, u, rows, elems):
                 else:
                     m = _P2_MID_NODE[c, i]
                     vy, vz = 4.0 * ue[m, 0] - ue[i, 0], 4.0 * ue[m, 1] - ue[i, 1]
-                gy, gz = mesh.grad[e, i, 0], mesh.grad[e, i, 1]
+                gy, gz = grad[e, i, 0], grad[e, i, 1]
                 gc[c, 0] += vy * gy
                 gc[c, 1] += vy * gz
                 gc[c, 2] += vz * gy
@@ -531,15 +536,50 @@ def check_field_on(mesh, u, rows, corner_elems, fe_elems):
     A large model's run holds rows for its corridor only: this visits its elements, not the
     whole mesh, at every checked frame.
     """
-    why, umax = runaway_reason(u, rows, mesh.scale)
+    return _field_reason(mesh.order, mesh.scale, mesh.nodes, mesh.elements, mesh.fe_elements,
+                         mesh.rigid, mesh.fixed_nodes, mesh.grad, u, rows, corner_elems,
+                         fe_elems)
+
+
+@numba.njit(cache=True)
+def _field_reason(order, scale, nodes, elements, fe, rigid, fixed_nodes, grad, u, rows,
+                  corner_elems, fe_elems):
+    """:func:`check_field_on` on the mesh's arrays (a parallel kernel cannot take the mesh)."""
+    why, umax = runaway_reason(u, rows, scale)
     if why == 0:
-        if mesh.order == 2:
-            folded = curved_inversion(mesh, u, rows, fe_elems)
+        if order == 2:
+            folded = _p2_folds(fe, rigid, fixed_nodes, grad, u, rows, fe_elems)
         else:
-            folded = corner_inversion(mesh.nodes, mesh.elements, u, rows, mesh.fixed_nodes,
-                                      corner_elems)
+            folded = corner_inversion(nodes, elements, u, rows, fixed_nodes, corner_elems)
         if folded:
             why = 2
+    return why, umax
+
+
+@numba.njit(cache=True)
+def check_fields(mesh, fields, rows):
+    """:func:`check_field` of every column of ``fields`` (n, k), in threads.
+
+    Returns ``(reasons, umaxes)`` (k,): each column's verdict and largest displacement, the
+    numbers :func:`check_field` gives it alone. Enter it under
+    :data:`~.parallel.PARALLEL_CALL`.
+    """
+    return _field_reasons(mesh.order, mesh.scale, mesh.nodes, mesh.elements, mesh.fe_elements,
+                          mesh.rigid, mesh.fixed_nodes, mesh.grad, fields, rows)
+
+
+@numba.njit(cache=True, parallel=True)
+def _field_reasons(order, scale, nodes, elements, fe, rigid, fixed_nodes, grad, fields, rows):
+    """:func:`check_fields` on the mesh's arrays."""
+    k = fields.shape[1]
+    why = np.zeros(k, dtype=np.int64)
+    umax = np.zeros(k)
+    corners = np.arange(elements.shape[0])
+    fe_all = np.arange(fe.shape[0])
+    for c in numba.prange(k):
+        why[c], umax[c] = _field_reason(order, scale, nodes, elements, fe, rigid, fixed_nodes,
+                                        grad, np.ascontiguousarray(fields[:, c]), rows,
+                                        corners, fe_all)
     return why, umax
 
 

@@ -318,6 +318,21 @@ def _solve_columns(indptr, indices, data, d, f, row_of):
     return _to_dofs(x, row_of, f.shape[0])
 
 
+@numba.njit(cache=True, parallel=True)
+def _solve_groups(indptr, indices, data, d, f, row_of, starts):
+    """:func:`_solve_columns` of the column groups ``f[:, starts[g]:starts[g + 1]]``, in threads.
+
+    Each group is solved alone (its own work arrays), so every column is the same numbers as
+    :func:`_solve_columns` gives it in any group.
+    """
+    u = np.empty(f.shape)
+    for g in numba.prange(starts.shape[0] - 1):
+        c0, c1 = starts[g], starts[g + 1]
+        u[:, c0:c1] = _solve_columns(indptr, indices, data, d,
+                                     np.ascontiguousarray(f[:, c0:c1]), row_of)
+    return u
+
+
 @numba.njit(cache=True)
 def _to_dofs(x, row_of, n_dofs):
     """The fields ``x`` (n, k), in the factor's order, on the full DOFs (fixed ones: zero)."""
@@ -362,6 +377,21 @@ def strictly_lower(low) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """
     return _drop_diagonal(np.asarray(low.indptr, dtype=np.int64), np.asarray(low.indices),
                           np.asarray(low.data, dtype=np.float64))
+
+
+def solve_groups(k: int, threads: int) -> np.ndarray:
+    """Bounds (g + 1,) of the column groups a solve of ``k`` fields runs in ``threads`` threads.
+
+    At most :data:`SOLVE_BLOCK` columns a group; more than one group: a multiple of
+    ``threads`` of them, sizes within one of each other. A sweep costs nearly as much for a few
+    columns as for 16 (at ``accurate``, one field's solve 4.3 ms, 8 fields 9.4 ms, 16 fields
+    11.8 ms), so up to 16 fields stay one group: two threads splitting them gain nothing.
+    """
+    groups = -(-k // SOLVE_BLOCK)
+    if groups > 1:
+        threads = max(int(threads), 1)
+        groups = min(-(-groups // threads) * threads, k)
+    return np.linspace(0, k, max(groups, 1) + 1).round().astype(np.int64)
 
 
 class SparseInverse:
@@ -440,8 +470,11 @@ class SparseInverse:
         1e-15 relative. The forward solve visits only the rows the forces reach
         (:func:`_solve_columns`): for a needle's nodal forces ~5 % of them at ``accurate``. 16
         such fields cost 0.55 of SuperLU's solve at ``accurate`` and 0.45 at ``reference``;
-        one field about as much as SuperLU's. Each column is the same numbers whatever other
-        columns are solved with it: a field is a function of its own forces only.
+        one field about as much as SuperLU's. More than 16 fields are solved in groups of at
+        most 16 in numba's threads (:func:`solve_groups`; 48 fields 36 → 31 ms at
+        ``accurate``, 176 → 114 ms at ``reference``, session 15). Each column is the same
+        numbers whatever other columns are solved with it and in any thread: a field is a
+        function of its own forces only.
 
         Raises
         ------
@@ -454,11 +487,14 @@ class SparseInverse:
         if f2.ndim != 2 or f2.shape[0] != self.reduced.shape[0] or not np.all(np.isfinite(f2)):
             raise NeedlePlannerError("force", f.shape,
                                      f"need finite ({self.reduced.shape[0]}, ...) force")
-        u = np.empty(f2.shape)
-        for c0 in range(0, f2.shape[1], SOLVE_BLOCK):
-            c1 = min(c0 + SOLVE_BLOCK, f2.shape[1])
-            u[:, c0:c1] = _solve_columns(self.indptr, self.indices, self.data, self.d,
-                                         np.ascontiguousarray(f2[:, c0:c1]), self.row_of)
+        starts = solve_groups(f2.shape[1], numba.get_num_threads())
+        f2 = np.ascontiguousarray(f2)
+        if starts.size == 2:  # one group: no threads
+            u = _solve_columns(self.indptr, self.indices, self.data, self.d, f2, self.row_of)
+        else:
+            with PARALLEL_CALL:
+                u = _solve_groups(self.indptr, self.indices, self.data, self.d, f2,
+                                  self.row_of, starts)
         return u[:, 0] if one else u
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 import pytest
 from insertion_scenes import make_scene, simulator
@@ -499,8 +500,6 @@ def test_a_row_store_over_its_cap_says_so_and_gives_the_same_insertion(caplog):
 
 def test_compliance_entries_do_not_depend_on_the_thread_count():
     """The tile pairs shared among threads give the same numbers as one thread."""
-    import numba
-
     from needle_planner.core import sparse_inverse as si
 
     sim = large(simulator(make_scene()))
@@ -652,8 +651,45 @@ def test_sparse_inverse_fields_equal_full_solves_and_each_column_alone(element):
     for c in (0, 3, k - 2):
         np.testing.assert_array_equal(inverse.solve(forces[:, c]), got[:, c])
     np.testing.assert_array_equal(inverse.solve(forces[:, 2:9]), got[:, 2:9])
+    threads = numba.get_num_threads()
+    try:  # the column groups run in threads: the same numbers in one
+        numba.set_num_threads(1)
+        np.testing.assert_array_equal(inverse.solve(forces), got)
+    finally:
+        numba.set_num_threads(threads)
+    assert [si.solve_groups(kk, 2).tolist() for kk in (1, 16, 17, 48)] == [
+        [0, 1], [0, 16], [0, 8, 17], [0, 12, 24, 36, 48]]
     with pytest.raises(ValueError, match="force"):
         inverse.solve(np.full((n, 1), np.nan))
+
+
+@pytest.mark.parametrize("element", ["cst", "p2"])
+def test_fields_checked_together_get_the_verdicts_each_gets_alone(element):
+    """``check_fields`` (columns in threads) gives every field ``check_field``'s verdict.
+
+    Whole fields that pass, fold an element or run away, in one thread and in several.
+    """
+    from needle_planner.core.insertion_fast import check_field, check_fields
+
+    changes = {} if element == "cst" else {"mesh__element": "p2"}
+    km = large(simulator(make_scene(**changes))).kernel_mesh
+    n = km.nodes.shape[0]
+    rows = np.arange(n, dtype=np.int64)
+    rng = np.random.default_rng(12)
+    fields = rng.normal(size=(2 * n, 24)) * 10.0 ** rng.uniform(-7, -2.5, size=24)
+    fields[5, 3] = np.inf
+    fields[:, 7] = 0.0
+    alone = [check_field(km, np.ascontiguousarray(fields[:, c]), rows) for c in range(24)]
+    assert {int(w) for w, _ in alone} == {0, 2, 3}
+    threads = numba.get_num_threads()
+    try:
+        for k in sorted({1, 2, threads}):
+            numba.set_num_threads(k)
+            why, umax = check_fields(km, fields, rows)
+            assert [(int(w), float(m)) for w, m in zip(why, umax)] == [
+                (int(w), float(m)) for w, m in alone]
+    finally:
+        numba.set_num_threads(threads)
 
 
 def test_compiled_fold_check_equals_the_models_numpy_check():
