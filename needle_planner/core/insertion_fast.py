@@ -823,7 +823,13 @@ def _gap_forces(ch_x, ch_rows, ch_bary, n_ch, act, Fy, Fz, s_du, p0):
             # _slot_deformation_gradient: a numba helper for it, even inline="always", made the
             # balanced insertion 21 -> 27-41 ms)
             if not done[row]:
-                memo[row, 0], memo[row, 1] = _row_u(row, act, Fy, Fz, s_du)
+                uy = 0.0
+                uz = 0.0
+                for r in range(act.shape[0]):  # _row_u written out: no call per row
+                    a_ = act[r]
+                    uy += s_du[a_, 2 * row, 0] * Fy[r] + s_du[a_, 2 * row, 1] * Fz[r]
+                    uz += s_du[a_, 2 * row + 1, 0] * Fy[r] + s_du[a_, 2 * row + 1, 1] * Fz[r]
+                memo[row, 0], memo[row, 1] = uy, uz
                 done[row] = True
             y += ch_bary[c, a] * memo[row, 0]
             z += ch_bary[c, a] * memo[row, 1]
