@@ -243,16 +243,16 @@ def checked_fields(model, mesh, rows: np.ndarray, out, cache: CheckedStates | No
     state the kernel checked (every ``check_every`` frames, the last one and a stop); each
     field ``K^-1 F`` is solved and checked whole with :func:`~.insertion_fast.check_field`,
     the interpreted loop's checks (a solve's fields together, in threads:
-    :func:`~.insertion_fast.check_fields`, the same verdicts). Returns ``(u, umax)``: the last state's field (2N,) [m]
-    and the largest nodal displacement of all checked states [m] (the undeformed tissue when
-    none was checked: no frame ran, or the run diverged before its first check); None when a
-    check fails (the interpreted loop then stops there). ``solve``: the fields of full-length
-    forces (n_dofs, k), each column a function of its own forces (a large model's run passes
-    its :meth:`~.sparse_inverse.SparseInverse.solve`, which visits only the rows the forces
-    reach; None: ``model.solve_static`` one state at a time). The states ``cache``
-    (:class:`CheckedStates`) does not hold are solved together, up to :data:`CHECK_BLOCK` a
-    solve, in order; a state it holds takes the verdict (and, for the last state, the field)
-    found then: the same numbers as solving it again.
+    :func:`~.insertion_fast.check_fields`, the same verdicts). Returns ``(u, umax)``: the last
+    state's field (2N,) [m] and the largest nodal displacement of all checked states [m] (the
+    undeformed tissue when none was checked: no frame ran, or the run diverged before its
+    first check); None when a check fails (the interpreted loop then stops there). ``solve``:
+    the fields of full-length forces (n_dofs, k), each column a function of its own forces (a
+    large model's run passes its :meth:`~.sparse_inverse.SparseInverse.solve`, which visits
+    only the rows the forces reach; None: ``model.solve_static`` one state at a time). The
+    states ``cache`` (:class:`CheckedStates`) does not hold are solved together, up to
+    :data:`CHECK_BLOCK` a solve, in order; a state it holds takes the verdict (and, for the
+    last state, the field) found then: the same numbers as solving it again.
     """
     ptr = np.asarray(out.check_ptr)
     n = int(model.n_dofs)
@@ -931,11 +931,13 @@ class NeedleSimulator:
     def _store_bytes(self, m1: int, new: int) -> int:
         """Bytes of a row store of ``m1`` nodes, ``new`` of them to add, with its paths.
 
-        The new nodes' paths are estimated by the mean of the paths held (none yet: 0).
+        The new nodes' paths are estimated by the mean of the paths held
+        (:meth:`~.sparse_inverse.ForwardPaths.column_bytes`: their values and rows, not the
+        maps, whose 8 bytes per DOF of the model divided among a few kept columns made the
+        estimate of a corridor 1 GB at ``reference``, session 15; none held: 0).
         """
         paths = self._paths_bytes()
-        held = 2 * (m1 - new)
-        per_dof = paths / held if held else 0.0
+        per_dof = self._cpaths.column_bytes() if self._cpaths is not None else 0.0
         return int(32 * m1 * m1 + paths + 2 * new * per_dof)
 
     def _sparse_inverse(self) -> SparseInverse | None:

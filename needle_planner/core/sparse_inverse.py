@@ -547,6 +547,15 @@ class ForwardPaths:
         arrays = (self._rows, self._vals, self.dofs, self.cptr, self.rptr, self.vptr, self.tile)
         return int(sum(a.nbytes for a in arrays))
 
+    def column_bytes(self) -> float:
+        """Mean bytes of one held column's forward solve (its values and its tile's rows).
+
+        What one more DOF's path costs, about (0 with none held); the maps and the buffers'
+        room are not in it (:attr:`nbytes` has them).
+        """
+        n = int(self.dofs.size)
+        return 8.0 * (float(self.rptr[-1]) + float(self.vptr[-1])) / n if n else 0.0
+
     def add(self, dofs: np.ndarray) -> None:
         """Solve forward from every DOF of ``dofs`` not held yet (fixed ones: zero columns)."""
         dofs = np.unique(np.asarray(dofs, dtype=np.int64))
@@ -587,7 +596,14 @@ class ForwardPaths:
                            numba.get_num_threads())
 
     def keep(self, dofs: np.ndarray) -> None:
-        """Drop every column whose DOF is not in ``dofs`` (no solve; empty tiles go)."""
+        """Drop every column whose DOF is not in ``dofs`` (no solve; empty tiles go).
+
+        A tile keeps only the rows where a kept column is not zero: a tile whose columns go
+        but one would otherwise hold the whole union of its old columns' reaches for it (after
+        many evictions the store's estimate of a new node's paths, their mean per column, grew
+        from ~13 KB to ~350 KB a DOF at ``reference`` and sent every run to the interpreted
+        loop, session 15). The entries do not change: a dropped row adds exact zeros.
+        """
         keep = np.zeros(self.tile.shape[0], dtype=bool)
         keep[np.asarray(dofs, dtype=np.int64)] = True
         tiles = []
@@ -597,7 +613,9 @@ class ForwardPaths:
             if kept.any():
                 rows = self._rows[self.rptr[t] : self.rptr[t + 1]]
                 vals = self._vals[self.vptr[t] : self.vptr[t + 1]].reshape(rows.size, part.size)
-                tiles.append((part[kept], rows.copy(), vals[:, kept].ravel()))
+                sub = vals[:, kept]
+                live = np.any(sub != 0.0, axis=1)
+                tiles.append((part[kept], rows[live], np.ascontiguousarray(sub[live]).ravel()))
         self._clear()
         for t, (part, _, _) in enumerate(tiles):
             self.tile[part] = t

@@ -274,6 +274,25 @@ def test_a_full_store_evicts_other_plans_columns_and_keeps_the_runs():
     assert_store_holds_the_inverse(sim)  # the compacted store still holds K^-1 on its rows
 
 
+def test_an_eviction_that_keeps_one_node_leaves_a_true_estimate_of_new_paths():
+    """The store's estimate of a new node's forward solves is the mean path, not the maps.
+
+    Session 15: the estimate divided all the paths' bytes, their 8-byte-per-model-DOF maps
+    included, among the columns held; an eviction that kept one node made it ~10x here
+    (~27x at ``reference``: a 1,340-node corridor estimated 995 MB against a 256 MB cap, and
+    every run went to the interpreted loop).
+    """
+    sim = large(simulator(make_scene(**SOFT)))
+    sim.simulate(InsertionPlan(-0.008, -0.1, "right", 0.05))
+    m, mean = sim._cnodes.size, sim._cpaths.column_bytes()
+    sim._keep_rows(sim._cnodes[:1])
+    assert sim._cnodes.size == 1
+    assert 0.0 < sim._cpaths.column_bytes() <= 2.0 * mean
+    assert sim._cpaths.nbytes / 2 > 5.0 * sim._cpaths.column_bytes()  # what it divided
+    estimate = sim._store_bytes(m, m - 1) - 32 * m * m - sim._paths_bytes()
+    assert estimate <= 2 * (m - 1) * 2.0 * mean
+
+
 def test_compliance_columns_from_the_triangular_factors_equal_full_solves():
     """K^-1 entries as sums of forward solves over their shared rows, CST and P2."""
     for changes in ({}, {"mesh__element": "p2"}):
@@ -541,6 +560,34 @@ def test_a_store_filled_by_full_solves_goes_on_with_the_sparse_inverse():
     assert out.status is ref.status and out.cuts == ref.cuts
     np.testing.assert_allclose(out.path, ref.path, rtol=0, atol=1e-12)
     assert_store_holds_the_inverse(sim)
+
+
+def test_kept_paths_hold_only_the_rows_their_columns_reach_and_the_same_entries():
+    """``ForwardPaths.keep``: a tile keeps the rows its kept columns reach; entries unchanged.
+
+    DOFs spread over the mesh make tiles whose row unions are much wider than one path; a
+    tile left with a few columns held that whole union for them, and the store's estimate of
+    a new node's paths (their mean per column) grew with every eviction (session 15).
+    """
+    sim = large(simulator(make_scene(mesh__element="p2")))
+    inv = SparseInverse.of(sim.model)
+    free = np.asarray(sim.model.free_dofs)
+    dofs = free[:: max(1, free.size // 300)]
+    paths = ForwardPaths(inv)
+    paths.add(dofs)
+    kept = dofs[::17]
+    before = paths.entries(kept, kept)
+    alone = 0  # the kept DOFs' paths, each solved alone: their own reaches
+    for d in kept:
+        one = ForwardPaths(inv)
+        one.add(np.array([d]))
+        alone += int(one.rptr[-1])
+    tiles = np.unique(paths.tile[kept])
+    untrimmed = int(sum(paths.rptr[t + 1] - paths.rptr[t] for t in tiles))  # their unions
+    paths.keep(kept)
+    assert int(paths.rptr[-1]) <= alone and int(paths.rptr[-1]) < untrimmed
+    np.testing.assert_array_equal(paths.entries(kept, kept), before)
+    np.testing.assert_array_equal(inv.entries(kept, kept), before)  # fresh paths: the same
 
 
 def test_forward_paths_sort_by_a_postorder_of_the_elimination_tree():
