@@ -51,7 +51,7 @@ from needle_planner.core.planning.problem import (
     straight_reachable,
     validate_problem,
 )
-from needle_planner.core.planning.verify import Verification, check_corners, verify_plan
+from needle_planner.core.planning.verify import Verification, check_corners, verify_bevels
 
 __all__ = [
     "METHODS",
@@ -160,10 +160,8 @@ def plan_insertion(
         stop_status = stop.status
 
     verification = verification or Verification()
-    per_bevel: dict[str, BevelSummary] = {}
-    for b, cand in ctx.best.items():
-        per_bevel[b] = verify_plan(ctx, verifier, verification, cand, method=method,
-                                   seed=seed_simulator)
+    per_bevel = verify_bevels(ctx, verifier, verification, dict(ctx.best), method=method,
+                              seed=seed_simulator)
     if not per_bevel:
         status = stop_status or PlanStatus.INFEASIBLE
         return PlanResult(

@@ -11,7 +11,9 @@ Multi-fidelity: the verification starts at the level the search ran on and climb
 (``balanced → accurate → reference``) while the plan is not feasible with its bound; at each
 level the default method first corrects the plan on that level by space mapping (the
 simulated path of the level corrects the kinematic model, which is re-optimized), so a level
-costs a few simulations, not a search. The paper's method is only re-verified (it stays the
+costs a few simulations, not a search. With both bevels (:func:`verify_bevels`) each is first
+verified up to the trusted level; a plan not feasible there climbs further only if no bevel
+has a feasible plan as short as it. The paper's method is only re-verified (it stays the
 paper's search). The returned plan's corners ``(y0 ± δy, theta ± δθ)`` (the robot's stated
 precision) are simulated at the verification level: ``robust`` and the worst tip error.
 
@@ -252,11 +254,29 @@ def verify_plan(ctx: PlanningContext, verifier: PathSimulator, verification: Ver
         bound = float(declared) if declared is not None else (0.0 if exact else math.nan)
         name = "kinematic" if exact else "given"
         return _judge(ctx, plan, sim, bound, bound, name, None)
-    first = fidelity.ladder_index(level)
+    first, trusted, last = _level_range(verification)
+    search_run_s = ctx.elapsed() / max(ctx.simulations, 1)  # the search's mean simulation
+    return _climb(ctx, verification, plan, first, last, trusted, method, seed, search_run_s)[0]
+
+
+def _level_range(verification: Verification) -> tuple[int, int, int]:
+    """Ladder indices ``(first, trusted, last)`` of a ladder verification."""
+    first = fidelity.ladder_index(verification.level)
     last = max(first, fidelity.ladder_index(verification.max_level))
     trusted = min(fidelity.ladder_index(verification.min_level), last)
+    return first, trusted, last
+
+
+def _climb(ctx: PlanningContext, verification: Verification, plan: InsertionPlan, first: int,
+           last: int, trusted: int, method: str, seed: Any, search_run_s: float
+           ) -> tuple[BevelSummary, InsertionPlan]:
+    """:func:`verify_plan`'s climb of the ladder from level ``first`` to ``last``.
+
+    Returns the verdict and the plan the next level would start from (the last accepted
+    correction, its depth before the level's placement).
+    """
+    ladder = verification.ladder
     summary = None
-    search_run_s = ctx.elapsed() / max(ctx.simulations, 1)  # the search's mean simulation
     for i in range(first, last + 1):
         name = fidelity.ladder_level(i).name
         summary = _at_level(ctx, ladder, name, plan, search_run_s)
@@ -278,14 +298,58 @@ def verify_plan(ctx: PlanningContext, verifier: PathSimulator, verification: Ver
             if summary.feasible:
                 break
         if summary.feasible and i >= trusted:
-            return summary
-        nxt = fidelity.ladder_level(i + 1) if i < last else None
-        if nxt is not None and not _budget_pays(
-                ctx, 2.0 * ladder.run_cost_s(nxt) + ladder.opening_cost_s(nxt)):
-            # the budget cannot pay for building the next level and its two runs there
-            return _unverified(summary, verification.min_level) if summary.feasible else summary
+            return summary, plan
+        if i < last and not _next_level_pays(ctx, ladder, i + 1):
+            return (_unverified(summary, verification.min_level) if summary.feasible
+                    else summary), plan
         # not feasible, or feasible below the trusted level: the plan goes one level up
-    return summary
+    return summary, plan
+
+
+def _next_level_pays(ctx: PlanningContext, ladder: Any, i: int) -> bool:
+    """Whether the budget pays for building ladder level ``i`` and two runs there."""
+    nxt = fidelity.ladder_level(i)
+    return _budget_pays(ctx, 2.0 * ladder.run_cost_s(nxt) + ladder.opening_cost_s(nxt))
+
+
+def verify_bevels(ctx: PlanningContext, verifier: PathSimulator, verification: Verification,
+                  candidates: dict[str, Candidate], *, method: str, seed: Any = None
+                  ) -> dict[str, BevelSummary]:
+    """Each bevel's candidate verified: all up to the trusted level before any climbs further.
+
+    Every candidate is first verified up to the trusted level (``min_level``); only then does
+    a plan not feasible there climb further, in the candidates' order, and only if no bevel
+    has a feasible plan as short as it (its climb could not change the answer unless the
+    finer level placed it shorter: measured in ``docs/planner.md``, "A bevel that cannot win
+    is not verified further"). Without that rule the verdicts are :func:`verify_plan`'s,
+    the same numbers (a simulation's result does not depend on the ones before it).
+    """
+    if verification.ladder is None or verification.level is None:
+        return {b: verify_plan(ctx, verifier, verification, cand, method=method, seed=seed)
+                for b, cand in candidates.items()}
+    first, trusted, last = _level_range(verification)
+    upto = max(first, trusted)
+    out: dict[str, BevelSummary] = {}
+    resume: dict[str, tuple[InsertionPlan, float]] = {}
+    for b, cand in candidates.items():
+        run_s = ctx.elapsed() / max(ctx.simulations, 1)  # as verify_plan's
+        out[b], plan = _climb(ctx, verification, _plan_of(ctx, cand), first, upto, trusted,
+                              method, seed, run_s)
+        resume[b] = (plan, run_s)
+    if upto >= last:
+        return out
+    for b in candidates:
+        summary = out[b]
+        if summary.feasible or summary.plan is None:
+            continue
+        if any(o.feasible and o.plan.d <= summary.plan.d for o in out.values()):
+            continue  # a verified plan of another bevel is no longer: this one cannot win
+        if not _next_level_pays(ctx, verification.ladder, upto + 1):
+            continue
+        plan, run_s = resume[b]
+        out[b] = _climb(ctx, verification, plan, upto + 1, last, trusted, method, seed,
+                        run_s)[0]
+    return out
 
 
 def _unverified(summary: BevelSummary, trusted: str) -> BevelSummary:
