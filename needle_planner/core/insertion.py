@@ -84,9 +84,11 @@ from needle_planner.core.geometry import bevel_sign, direction, ray_polygon_entr
 from needle_planner.core.insertion_fast import (
     NEED_COLUMNS,
     REASON_ENTRY_CANNOT_CARRY,
+    REASON_TIP_HELD,
     KernelMesh,
     KernelParams,
     KernelStart,
+    carries_force,
     channel_point_at,
     check_field,
     check_fields,
@@ -122,6 +124,9 @@ logger = logging.getLogger(__name__)
 
 #: cap on cuts within one frame (a frame can need vh / cut_step of them)
 MAX_CUTS_PER_FRAME = 100_000
+#: the message of a stop whose new tip lies on nodes the supports hold (REASON_TIP_HELD)
+TIP_HELD_MESSAGE = ("the tip cannot carry a force there: the tissue around it is held by the "
+                    "supports")
 #: frames between two divergence checks (every element's orientation, the largest
 #: displacement); the last frame and a stop are always checked
 CHECK_EVERY = 5
@@ -1255,9 +1260,10 @@ class _InsertionRun:
         self.nodes = _NeedleNodes(sim.n_dofs, width)
         self.embed_path_point(entry_in)
         self.arc.append(0.0)
-        tip = self.new_node(entry_in, q0)
-        if tip is None:
+        emb = sim._embed(entry_in, spread=True)
+        if emb is None or not carries_force(emb[0], emb[1], sim.kernel_mesh.fixed_nodes):
             return self.result(InsertionStatus.LEFT_TISSUE, "the entry point cannot carry a force")
+        tip = self._add_node(emb, q0)
         self.tip = tip
         self.shaft: list[int] = []  # shaft slots, base to tip
         # the next shaft node's material arc from the entry [m] (friction.shaft_node_due)
@@ -1391,6 +1397,8 @@ class _InsertionRun:
         message = DIVERGED_REASONS.get(reason) if status is InsertionStatus.DIVERGED else None
         if status is InsertionStatus.LEFT_TISSUE and reason == REASON_ENTRY_CANNOT_CARRY:
             message = "the entry point cannot carry a force"
+        if status is InsertionStatus.HIT_FIXED_BOUNDARY and reason == REASON_TIP_HELD:
+            message = TIP_HELD_MESSAGE
         return self.result(status, message)
 
     def new_node(self, x: np.ndarray, direction_m: np.ndarray) -> int | None:
@@ -1398,6 +1406,10 @@ class _InsertionRun:
         emb = self.sim._embed(x, spread=True)
         if emb is None:
             return None
+        return self._add_node(emb, direction_m)
+
+    def _add_node(self, emb: tuple[np.ndarray, np.ndarray], direction_m: np.ndarray) -> int:
+        """The needle point of embedding ``emb`` (:meth:`NeedleSimulator._embed`)."""
         du, dv = self.sim._responses(*emb)
         return self.nodes.add(emb[0], emb[1], du, dv, direction_m)
 
@@ -1535,10 +1547,14 @@ class _InsertionRun:
         self.embed_path_point(x_new)
         self.arc.append(self.arc[-1] + float(np.hypot(*dX)))
         old = self.tip
-        new = self.new_node(x_new, _unit(dX))
-        if new is None:
+        emb = sim._embed(x_new, spread=True)
+        if emb is None:
             self.status, self.message = InsertionStatus.LEFT_TISSUE, None
             return True
+        if not carries_force(emb[0], emb[1], sim.kernel_mesh.fixed_nodes):
+            self.status, self.message = InsertionStatus.HIT_FIXED_BOUNDARY, TIP_HELD_MESSAGE
+            return True
+        new = self._add_node(emb, _unit(dX))
         self.cuts += 1
         nd.remove(old)
         self.tip = new

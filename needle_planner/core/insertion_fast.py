@@ -54,6 +54,9 @@ _COMPLETED, _HIT_RIGID, _HIT_FIXED, _LEFT, _DIVERGED = range(5)
 NEED_COLUMNS = -1
 #: reason code of a LEFT_TISSUE stop at the entry: no point of the contact disk carries force
 REASON_ENTRY_CANNOT_CARRY = 5
+#: reason code of a HIT_FIXED_BOUNDARY stop after a cut: the new tip's contact disk lies on
+#: nodes the supports hold (:func:`carries_force`), so its force could never grow
+REASON_TIP_HELD = 6
 
 
 class KernelMesh(NamedTuple):
@@ -246,6 +249,21 @@ def embed_force_point(py, pz, mesh, radius, out_idx, out_w):
         out_idx[p] = out_idx[0]
         out_w[p] = 0.0
     return True
+
+
+@numba.njit(cache=True)
+def carries_force(idx, w, fixed_nodes):
+    """Whether an embedding (:func:`embed_force_point`) loads a node that can move.
+
+    A needle point whose loaded nodes are all fixed has no compliance: the tip there could
+    push forever without its force growing to the cutting threshold (found by the fuzz test:
+    a tip embedded on four fixed nodes of a coarse mesh's corner stalled, and a depth of
+    1e9 m ran until memory ran out, session 15).
+    """
+    for p in range(idx.shape[0]):
+        if w[p] != 0.0 and not fixed_nodes[idx[p]]:
+            return True
+    return False
 
 
 @numba.njit(cache=True)
@@ -983,7 +1001,7 @@ def run_quasi_static(mesh, params, start, store, store_slot, n_rows,  # noqa: C9
 
     # first tip slot
     ok = embed_force_point(entry_in[0], entry_in[1], mesh, radius, tmp_idx, tmp_w)
-    if not ok:
+    if not ok or not carries_force(tmp_idx, tmp_w, fixed):
         return KernelResult(_LEFT, REASON_ENTRY_CANNOT_CARRY, ch_x[:n_ch].copy(),
                             ch_s[:n_ch].copy(), ch_nodes[:n_ch].copy(), ch_bary[:n_ch].copy(),
                             u_full, umax, h_tip[:0].copy(), h_stuck[:0].copy(),
@@ -1148,6 +1166,10 @@ def run_quasi_static(mesh, params, start, store, store_slot, n_rows,  # noqa: C9
             old = tip
             if not ok:
                 status = _LEFT
+                stop = True
+                break
+            if not carries_force(tmp_idx, tmp_w, fixed):
+                status, reason = _HIT_FIXED, REASON_TIP_HELD
                 stop = True
                 break
             if n_free == 0:

@@ -286,6 +286,24 @@ def test_singular_frame_system_is_not_an_exception():
     _assert_finite_result(res, plan)
 
 
+def test_a_tip_on_nodes_the_supports_hold_stops_instead_of_stalling():
+    # CI fuzz finding (fixed, session 15): after 31 cuts the tip lay on four fixed nodes of
+    # the coarse mesh's corner (no compliance), its force never grew to the cutting
+    # threshold, and a depth of 1e9 m ran frame after frame until memory ran out
+    plan = InsertionPlan(0.02, -0.2, "left", 1e9)
+    compiled = _simulator().simulate(plan)
+    sim = _simulator()
+    sim.use_compiled = False
+    interpreted = sim.simulate(plan)
+    for res in (compiled, interpreted):
+        assert res.status is InsertionStatus.HIT_FIXED_BOUNDARY
+        assert "held by the supports" in res.message
+        assert res.steps < 200
+        _assert_finite_result(res, plan)
+    assert compiled.cuts == interpreted.cuts > 0
+    np.testing.assert_allclose(compiled.path, interpreted.path, rtol=0, atol=1e-12)
+
+
 @pytest.mark.parametrize("kind", ["implicit", "quasi_static"])
 def test_hostile_depth_ends_with_a_status_in_bounded_work(kind):
     # d = 1e9 m: the needle leaves the 4 cm tissue long before, and the loop must stop there
