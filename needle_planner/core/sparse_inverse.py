@@ -407,11 +407,12 @@ class SparseInverse:
     a check entry off by > 1e-9).
     """
 
-    def __init__(self, model, solver) -> None:  # solver: model.static_solver()
+    def __init__(self, model, solver, d: np.ndarray) -> None:
+        # solver: model.static_solver(); d: the diagonal of its U (D), which :meth:`of` checked
         lu = solver.lu
         # ``L`` without its unit diagonal (every kernel here reads only ``L_ik``, ``i > k``)
         self.indptr, self.indices, self.data = strictly_lower(lu.L.tocsc())
-        self.d = np.ascontiguousarray(lu.U.diagonal())
+        self.d = np.ascontiguousarray(d, dtype=np.float64)
         self.n = int(self.indptr.size - 1)
         self.perm = np.asarray(lu.perm_c, dtype=np.int64)
         red = np.full(model.n_dofs, -1, dtype=np.int64)
@@ -429,10 +430,12 @@ class SparseInverse:
         solver = model.static_solver()
         lu = getattr(solver, "lu", None)
         if (lu is None or getattr(solver, "capacitance", None) is not None
-                or not np.array_equal(lu.perm_r, lu.perm_c)
-                or not np.all(lu.U.diagonal() > 0.0)):
+                or not np.array_equal(lu.perm_r, lu.perm_c)):
             return None
-        out = cls(model, solver)
+        d = lu.U.diagonal()  # once: each access of ``lu.U`` builds U anew (9 ms at reference)
+        if not np.all(d > 0.0):
+            return None
+        out = cls(model, solver, d)
         free = np.asarray(model.free_dofs)
         probe = free[[0, len(free) // 2, len(free) - 1]]
         rhs = np.zeros((model.n_dofs, probe.size))
@@ -670,7 +673,6 @@ class ForwardPaths:
             _gram_scatter(self._rows, self.rptr, self._vals, self.vptr, self.cptr, row, col,
                           comp, np.ascontiguousarray(pairs[0]), np.ascontiguousarray(pairs[1]),
                           out, numba.get_num_threads())
-
 
     def node_rows_into(self, sources: np.ndarray, out: np.ndarray, slot: np.ndarray) -> None:
         """Write ``K^-1`` between the sources' tiles and every tile into a store of node rows.

@@ -340,7 +340,7 @@ def verify_bevels(ctx: PlanningContext, verifier: PathSimulator, verification: V
         return out
     for b in candidates:
         summary = out[b]
-        if summary.feasible or summary.plan is None:
+        if summary.feasible:
             continue
         if any(o.feasible and o.plan.d <= summary.plan.d for o in out.values()):
             continue  # a verified plan of another bevel is no longer: this one cannot win
