@@ -399,6 +399,44 @@ def runaway_reason(u, rows, scale):
     has ``rows = arange(n)``. Returns ``(reason, umax)``: reason 3 when the largest nodal
     displacement is not finite or exceeds ``scale`` [m], else 0.
     """
+    # the largest squared norm first (a multiply-add a node, against a hypot); the hypot
+    # only of the nodes whose squared norm is within 1e-12 of it, which hold the largest
+    # hypot (each squared norm is within a few ulps of the exact one, each hypot of the exact
+    # norm): the same umax as the hypot of every node. A non-finite value: every node's hypot,
+    # in order (the loop keeps the last non-finite one)
+    top = 0.0
+    finite = True
+    for i in range(rows.shape[0]):
+        r = rows[i]
+        if r < 0:
+            continue
+        a, b = u[2 * r], u[2 * r + 1]
+        q = a * a + b * b
+        if q > top:
+            top = q
+        elif not q <= top:  # NaN (or an infinite square)
+            finite = False
+    if not finite or not top < math.inf:
+        return _runaway_every_node(u, rows, scale)
+    floor = top * (1.0 - 1e-12)
+    umax = 0.0
+    for i in range(rows.shape[0]):
+        r = rows[i]
+        if r < 0:
+            continue
+        a, b = u[2 * r], u[2 * r + 1]
+        if a * a + b * b >= floor:
+            m = math.hypot(a, b)
+            if m > umax:
+                umax = m
+    if umax > scale:
+        return 3, umax
+    return 0, umax
+
+
+@numba.njit(cache=True)
+def _runaway_every_node(u, rows, scale):
+    """:func:`runaway_reason` with every node's hypot (a field with a non-finite value)."""
     umax = 0.0
     for i in range(rows.shape[0]):
         r = rows[i]
@@ -515,9 +553,36 @@ def _p2_folds(fe, rigid, fixed_nodes, grad, u, rows, elems):
             f10 = 0.5 * (gc[a, 2] + gc[b, 2])
             f11 = 1.0 + 0.5 * (gc[a, 3] + gc[b, 3])
             dets[p] = f00 * f11 - f01 * f10
-        if quadratic_min_compiled(dets) <= 0.0:
+        if not _bernstein_positive(dets) and quadratic_min_compiled(dets) <= 0.0:
             return True
     return False
+
+
+@numba.njit(cache=True)
+def _bernstein_positive(v):
+    """Whether the quadratic of P2 nodal values ``v`` is clearly positive on its triangle.
+
+    Its Bernstein coefficients are the corner values and, for edge ``(i, j)`` with mid-node
+    value ``v_m``, ``2 v_m - (v_i + v_j) / 2``; the quadratic is a convex combination of them
+    (the Bernstein basis is >= 0 and sums to 1), so it is at least their minimum. True when
+    that minimum exceeds 1e-9 of the largest value: the exact minimum
+    (:func:`~.elements.quadratic_min_on_triangle`), rounding included, is then > 0 too, and
+    the fold check's verdict is the same without it. A NaN or infinite value: False.
+    """
+    big = 0.0
+    for p in range(6):
+        if not abs(v[p]) < math.inf:  # NaN or infinite
+            return False
+        big = max(big, abs(v[p]))
+    floor = 1e-9 * big
+    for p in range(3):
+        if not v[p] > floor:
+            return False
+    for e in range(3):
+        i, j = P2_EDGES[e, 0], P2_EDGES[e, 1]
+        if not 2.0 * v[3 + e] - 0.5 * (v[i] + v[j]) > floor:
+            return False
+    return True
 
 
 @numba.njit(cache=True)

@@ -765,6 +765,72 @@ def test_compiled_fold_check_equals_the_models_numpy_check():
     assert shares[0] == 0.0 and 0.0 < shares[1] < shares[-1]
 
 
+def test_the_fold_checks_positive_bernstein_shortcut_never_changes_a_verdict():
+    """Skipping the exact minimum where the Bernstein coefficients are clearly positive.
+
+    ``_bernstein_positive`` is True only where the exact minimum
+    (``quadratic_min_on_triangle``) is > 0, on quadratics from far from a fold to just past
+    one (minima of both signs within 1e-12 of zero), scaled from 1e-6 to 1e6; it is True on
+    most near-rigid elements (what the shortcut saves) and False with a NaN.
+    """
+    from needle_planner.core.elements import quadratic_min_on_triangle
+    from needle_planner.core.insertion_fast import _bernstein_positive
+
+    rng = np.random.default_rng(16)
+    taken = 0
+    for spread in (1e-3, 0.1, 0.5, 1.0, 2.0):
+        for scale in (1e-6, 1.0, 1e6):
+            v = scale * (1.0 + spread * rng.standard_normal((4000, 6)))
+            for row in v:
+                exact = quadratic_min_on_triangle(row)
+                # the same shape shifted so its minimum sits a hair above or below zero
+                for shifted in (row, row - exact + 1e-12 * scale, row - exact - 1e-12 * scale):
+                    fast = _bernstein_positive(shifted)
+                    assert not fast or quadratic_min_on_triangle(shifted) > 0.0
+                    taken += fast
+    assert taken > 10_000
+    assert _bernstein_positive(np.ones(6))
+    assert not _bernstein_positive(np.array([1.0, 1.0, 1.0, np.nan, 1.0, 1.0]))
+
+
+def test_the_runaway_checks_largest_displacement_is_every_nodes_hypot_maximum():
+    """The runaway check's hypot of the nodes near the largest squared norm: exact.
+
+    The same ``(reason, umax)`` to the last bit as the hypot of every node
+    (``_runaway_every_node``), with ties, subnormal and huge values, rows without a node, NaN
+    and infinity.
+    """
+    from needle_planner.core.insertion_fast import _runaway_every_node, runaway_reason
+
+    rng = np.random.default_rng(17)
+    n = 500
+    rows = np.arange(n, dtype=np.int64)
+    rows[::7] = -1
+    cases = []
+    for scale in (1e-300, 1e-160, 1e-3, 1.0, 1e150, 1e200):
+        cases.append(scale * rng.standard_normal(2 * n))
+    tie = rng.standard_normal(2 * n)
+    tie[10:20] = [3.0, 4.0, 4.0, 3.0, -3.0, 4.0, 5.0, 0.0, 0.0, -5.0]  # |u| = 5 five times
+    cases.append(tie)
+    near = np.full(2 * n, 0.1)
+    near[1::2] = np.nextafter(0.1, 1.0) * rng.integers(0, 2, n)  # hypots a few ulps apart
+    cases.append(near)
+    for bad in (np.nan, np.inf, -np.inf):
+        for where in (0, 3, 2 * n - 1):
+            u = rng.standard_normal(2 * n)
+            u[where] = bad
+            cases.append(u)
+    nan_then_inf = rng.standard_normal(2 * n)
+    nan_then_inf[2], nan_then_inf[40] = np.nan, np.inf
+    cases += [nan_then_inf, np.zeros(2 * n)]
+    for u in cases:
+        for scale in (1e-3, 1e300):
+            got, want = runaway_reason(u, rows, scale), _runaway_every_node(u, rows, scale)
+            assert got[0] == want[0]
+            assert np.array_equal(np.float64(got[1]), np.float64(want[1]), equal_nan=True)
+            assert np.float64(got[1]).tobytes() == np.float64(want[1]).tobytes()
+
+
 def test_strictly_lower_keeps_the_entries_below_the_diagonal_in_their_order():
     """The factor's copy: every entry below the diagonal, in its column's order, none else."""
     import scipy.sparse as sp
