@@ -124,6 +124,8 @@ logger = logging.getLogger(__name__)
 
 #: cap on cuts within one frame (a frame can need vh / cut_step of them)
 MAX_CUTS_PER_FRAME = 100_000
+#: a compiled run's store columns when its rows are the store's own (the dense compliance)
+_NO_COLUMNS = np.zeros(0, dtype=np.int64)
 #: the message of a stop whose new tip lies on nodes the supports hold (REASON_TIP_HELD)
 TIP_HELD_MESSAGE = ("the tip cannot carry a force there: the tissue around it is held by the "
                     "supports")
@@ -933,6 +935,28 @@ class NeedleSimulator:
             self._cstore[:m0, 2 * m0 : 2 * m1] = x.transpose(1, 0, 3, 2).reshape(m0, 2 * nn, 2)
         return True
 
+    def run_rows(self, nodes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The rows of one compiled run: the row store's nodes among ``nodes``, in store order.
+
+        Returns ``(place, columns)``: each node's place among them (-1: not one of them; the
+        kernel's ``store_slot``) and the store column of each of their rows (``2 slot + a``,
+        the kernel's ``read_cols``). A run given the nodes it asked for works on its own
+        corridor's rows, however many the store holds for the runs before it (each of its
+        numbers is the same sum over the same columns): the same warm run at ``accurate``
+        took 20.5 ms beside a store of its own ~420 nodes and 31.8 ms beside 2,314 (session
+        16). A node the run reaches outside them is fetched as one the store lacks (no solve
+        when the store holds it).
+        """
+        nodes = np.unique(np.asarray(nodes, dtype=np.int64))
+        held = nodes[self._cslot[nodes] >= 0]
+        held = held[np.argsort(self._cslot[held], kind="stable")]
+        place = np.full(self.n_fe_nodes, -1, dtype=np.int64)
+        place[held] = np.arange(held.size)
+        cols = np.empty(2 * held.size, dtype=np.int64)
+        cols[0::2] = 2 * self._cslot[held]
+        cols[1::2] = 2 * self._cslot[held] + 1
+        return place, cols
+
     def _store_bytes(self, m1: int, new: int) -> int:
         """Bytes of a row store of ``m1`` nodes, ``new`` of them to add, with its paths.
 
@@ -1333,17 +1357,20 @@ class _InsertionRun:
         sim.last_passes = 0
         while True:
             sim.last_passes += 1
-            km, slots = sim.kernel_mesh, (sim._store_slot if dense else sim._cslot)
+            km = sim.kernel_mesh
+            if dense:
+                store, slots, read_slot, read_cols = (sim._store_du, sim._store_slot,
+                                                      sim._store_slot, _NO_COLUMNS)
+            else:
+                store, read_slot = sim._cstore, sim._cslot
+                slots, read_cols = sim.run_rows(np.concatenate(wanted))
             # the elements the per-frame checks do not skip (all nodes with a row or fixed)
             corners = known_elements(km.elements, slots, km.fixed_nodes)
             fe = corners if km.order == 1 else known_elements(km.fe_elements, slots,
                                                               km.fixed_nodes)
-            if dense:
-                out = run_quasi_static(sim.kernel_mesh, params, start, sim._store_du,
-                                       sim._store_slot, sim.n_dofs, corners, fe)
-            else:
-                out = run_quasi_static(sim.kernel_mesh, params, start, sim._cstore, sim._cslot,
-                                       2 * sim._cnodes.size, corners, fe)
+            n_rows = sim.n_dofs if dense else read_cols.size
+            out = run_quasi_static(km, params, start, store, slots, n_rows, corners, fe,
+                                   read_slot, read_cols)
             scouting = start.depth < self.plan.depth
             if out.status != NEED_COLUMNS and not scouting:
                 break

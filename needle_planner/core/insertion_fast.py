@@ -701,11 +701,11 @@ def channel_point_at(ch_x, ch_arc, n_ch, arc):
 # ---------------------------------------------------------------------------------------------
 @numba.njit(cache=True)
 def _fill_slot(k, idx, w, dir_y, dir_z, s_idx, s_w, s_du, s_C, s_S, s_dir, s_active, s_slip,
-               fixed_nodes, store, store_slot):
+               fixed_nodes, store, store_slot, read_slot, read_cols):
     """Store a new needle point in slot k: embedding, response, couplings with every point."""
     s_idx[k] = idx
     s_w[k] = w
-    _accumulate_response(s_du, k, idx, w, fixed_nodes, store, store_slot)
+    _accumulate_response(s_du, k, idx, w, fixed_nodes, store, read_slot, read_cols)
     s_active[k] = True
     s_slip[k] = False
     W = idx.shape[0]
@@ -765,8 +765,13 @@ def _missing_columns(idx, w, fixed_nodes, store_slot):
 
 
 @numba.njit(cache=True)
-def _accumulate_response(s_du, k, idx, w, fixed_nodes, store, store_slot):
-    """``s_du[k] = sum_p w_p store[node_p]`` over distinct free nodes, without temporaries."""
+def _accumulate_response(s_du, k, idx, w, fixed_nodes, store, read_slot, read_cols):
+    """``s_du[k] = sum_p w_p store[node_p]`` over distinct free nodes, without temporaries.
+
+    ``store[read_slot[node]]`` is a node's row of the store; ``read_cols[i]`` the store column
+    of the run's row ``i`` (empty: the run's rows are the store's, in its order). Each entry
+    is the same sum, in the same order, whichever rows are read.
+    """
     n = idx.shape[0]
     nodes = np.empty(n, dtype=np.int64)
     weights = np.empty(n)
@@ -788,12 +793,19 @@ def _accumulate_response(s_du, k, idx, w, fixed_nodes, store, store_slot):
     for i in range(n2):
         s_du[k, i, 0] = 0.0
         s_du[k, i, 1] = 0.0
+    gather = read_cols.shape[0] > 0
     for q in range(m):
-        g = store[store_slot[nodes[q]]]
+        g = store[read_slot[nodes[q]]]
         wq = weights[q]
-        for i in range(n2):
-            s_du[k, i, 0] += wq * g[i, 0]
-            s_du[k, i, 1] += wq * g[i, 1]
+        if gather:
+            for i in range(n2):
+                c = read_cols[i]
+                s_du[k, i, 0] += wq * g[c, 0]
+                s_du[k, i, 1] += wq * g[c, 1]
+        else:
+            for i in range(n2):
+                s_du[k, i, 0] += wq * g[i, 0]
+                s_du[k, i, 1] += wq * g[i, 1]
 
 
 @numba.njit(cache=True)
@@ -978,7 +990,7 @@ def _grow_slots(s_idx, s_w, s_du, s_C, s_S, s_dir, s_slip, s_uprev, s_target, s_
 # ---------------------------------------------------------------------------------------------
 @numba.njit(cache=True)
 def run_quasi_static(mesh, params, start, store, store_slot, n_rows,  # noqa: C901
-                     check_corners, check_fe):
+                     check_corners, check_fe, read_slot, read_cols):
     """Run one quasi-static insertion from its entry point.
 
     Parameters
@@ -989,12 +1001,18 @@ def run_quasi_static(mesh, params, start, store, store_slot, n_rows,  # noqa: C9
     store : ndarray (m, >= n_rows, 2)
         Per-node static response columns [m/N] on the rows (see the module docstring).
     store_slot : ndarray (n,)
-        Slot of each node's column and rows in ``store`` (-1: none).
+        Each node's place among the run's rows (-1: none): its rows are ``2 store_slot + a``.
     n_rows : int
-        Rows in use (twice the nodes with a slot).
+        The run's rows (twice its nodes with a place).
     check_corners, check_fe : ndarray (int64)
         The corner triangles and FE elements the per-frame checks visit
         (:func:`known_elements` for ``store_slot``: those the checks do not skip).
+    read_slot : ndarray (n,)
+        Each node's row of ``store`` (where its column is read).
+    read_cols : ndarray (n_rows,) or (0,)
+        The store column of each of the run's rows; empty when the run's rows are the
+        store's own (``read_slot`` is then ``store_slot``). A run given the rows of its own
+        corridor does work in proportion to them, not to all the store holds.
 
     Returns
     -------
@@ -1086,7 +1104,7 @@ def run_quasi_static(mesh, params, start, store, store_slot, n_rows,  # noqa: C9
     k = free_slots[n_free - 1]
     n_free -= 1
     _fill_slot(k, tmp_idx, tmp_w, q0y, q0z, s_idx, s_w, s_du, s_C, s_S, s_dir, s_active, s_slip,
-               fixed, store, store_slot)
+               fixed, store, store_slot, read_slot, read_cols)
     s_uprev[k, 0] = 0.0
     s_uprev[k, 1] = 0.0
     tip = k
@@ -1246,7 +1264,7 @@ def run_quasi_static(mesh, params, start, store, store_slot, n_rows,  # noqa: C9
             k = free_slots[n_free - 1]
             n_free -= 1
             _fill_slot(k, tmp_idx, tmp_w, dXy / dl, dXz / dl, s_idx, s_w, s_du, s_C, s_S, s_dir,
-                       s_active, s_slip, fixed, store, store_slot)
+                       s_active, s_slip, fixed, store, store_slot, read_slot, read_cols)
             # displacement at the new tip and the gap, under this solve's forces
             _slot_rest(k, act, Fy, Fz, s_idx, s_w, s_du, s_dir, s_uprev, s_target,
                        store_slot, fixed, miss)
@@ -1275,7 +1293,7 @@ def run_quasi_static(mesh, params, start, store, store_slot, n_rows,  # noqa: C9
                 node = free_slots[n_free - 1]
                 n_free -= 1
                 _fill_slot(node, tmp_idx, tmp_w, ty, tz, s_idx, s_w, s_du, s_C, s_S, s_dir,
-                           s_active, s_slip, fixed, store, store_slot)
+                           s_active, s_slip, fixed, store, store_slot, read_slot, read_cols)
                 _slot_rest(node, act, Fy, Fz, s_idx, s_w, s_du, s_dir, s_uprev, s_target,
                            store_slot, fixed, miss)
                 # (``shaft`` has a place per slot: _grow_slots grows it with them)

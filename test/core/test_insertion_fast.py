@@ -848,6 +848,39 @@ def test_strictly_lower_keeps_the_entries_below_the_diagonal_in_their_order():
     np.testing.assert_array_equal(np.diff(ptr), np.bincount(cols[keep], minlength=n))
 
 
+def test_a_run_reads_its_own_corridors_rows_not_the_whole_store(monkeypatch):
+    """Beside a store filled by other plans, a compiled run works on the rows it asked for.
+
+    Its kernel gets fewer rows than the store holds, and the result is a fresh simulator's
+    to the last bit (path, displacement, largest displacement, tip force history).
+    """
+    from needle_planner.core import insertion
+
+    scene = fidelity.scene_at_level(load_scene(find_scene("prostate_biopsy_axial")), "accurate")
+    ins = scene.insertion
+    others = [InsertionPlan(ins.y_min + f * (ins.y_max - ins.y_min), th, bevel, ins.d_max)
+              for f, th, bevel in ((0.1, 0.3, "right"), (0.9, -0.3, "left"), (0.3, 0.1, "left"))]
+    plan = InsertionPlan(0.5 * (ins.y_min + ins.y_max), 0.0, "right", 0.8 * ins.d_max)
+    ref = NeedleSimulator.from_scene(scene, integrator="quasi_static").simulate(plan)
+    sim = NeedleSimulator.from_scene(scene, integrator="quasi_static")
+    for other in others:
+        sim.simulate(other)
+    kernel = insertion.run_quasi_static
+    calls = []
+
+    def spy(km, params, start, store, slots, n_rows, *rest):
+        calls.append((n_rows, 2 * sim._cnodes.size))
+        return kernel(km, params, start, store, slots, n_rows, *rest)
+
+    monkeypatch.setattr(insertion, "run_quasi_static", spy)
+    out = sim.simulate(plan)
+    assert calls and all(0 < used < 0.6 * held for used, held in calls)
+    assert out.status is ref.status and out.cuts == ref.cuts
+    for name in ("path", "s", "displacement", "tip_force"):
+        assert np.array_equal(getattr(out, name), getattr(ref, name)), name
+    assert out.max_displacement == ref.max_displacement
+
+
 def test_a_runs_result_does_not_depend_on_the_runs_before_it():
     """The same plan on the same model gives the same numbers, whatever was simulated first."""
     scene = fidelity.scene_at_level(load_scene(find_scene("prostate_biopsy_axial")), "accurate")
