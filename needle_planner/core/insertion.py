@@ -1315,16 +1315,18 @@ class _InsertionRun:
         """The same run in the compiled quasi-static kernel (see :mod:`.insertion_fast`).
 
         The kernel reads the tissue's compliance from the simulator's column store: every
-        node's for a small model (:meth:`NeedleSimulator.dense_compliance`), else the nodes
-        within ``reach = contact_radius + corridor_margin`` of the plan's channel predicted
-        with the curvature the simulator's last run showed (``curvature_ratio`` times the
-        rigid-tissue one; the rigid arc before any run). When the run reaches a node outside
-        the store, the ``fetch_radius`` neighbourhood of that node, the end of the path the
-        pass took and the channel predicted from its tip with the curvature that end showed
-        (:meth:`NeedleSimulator._ahead_corridor`) are added and the run is
-        repeated: the kernel is exact given the columns, so the result does not depend on the
-        passes. None when the columns one run needs exceed the store's memory cap or after
-        ``MAX_COMPILED_PASSES`` passes (the caller runs the interpreted loop instead).
+        node's for a small model (:meth:`NeedleSimulator.dense_compliance`), else the rows of
+        the nodes this run asked for (:meth:`NeedleSimulator.run_rows`), first those within
+        ``reach = contact_radius + corridor_margin`` of the plan's channel predicted with the
+        curvature the simulator's last run showed (``curvature_ratio`` times the rigid-tissue
+        one; the rigid arc before any run). When the run reaches a node outside its rows, the
+        ``fetch_radius`` neighbourhood of that node, the end of the path the pass took and
+        the channel predicted from its tip with the curvature that end showed
+        (:meth:`NeedleSimulator._ahead_corridor`) are added (no solve for a node the store
+        holds for another run) and the run is repeated: the kernel is exact given the
+        columns, so the result does not depend on the passes. None when the columns one run
+        needs exceed the store's memory cap or after ``MAX_COMPILED_PASSES`` passes (the
+        caller runs the interpreted loop instead).
         """
         early = self.enter(create_nodes=False)
         if early is not None:

@@ -16,16 +16,19 @@ same functions from Python:
   force solve (:mod:`.needle_coupling`).
 
 The compiled run holds the tissue's static compliance as per-node response columns
-restricted to a set of *rows*: ``store[store_slot[i], 2 * store_slot[j] + b, a]`` is the
+restricted to a set of *rows*: ``store[slot[i], 2 * slot[j] + b, a]`` is the
 displacement of node ``j`` along ``b`` under a unit force on node ``i`` along ``a``. For a
-small model every node is a row (the dense compliance, ``store_slot[i] = i``); for a large one
-the rows are the nodes the needle touches (its corridor), filled on demand by the simulator
-from one sparse factorization. Fixed nodes without a row have zero displacement. When the run
-needs a free node that has no row (a force point, a channel point or the tip's disk), it
-returns :data:`NEED_COLUMNS` with the node, and the simulator adds it (and its neighbourhood)
-and runs again: the run is deterministic, so the answer does not depend on how many passes it
-took. The per-frame divergence checks read the rows; the simulator checks the final field
-of a large model whole (from the returned nodal forces, one sparse solve).
+small model every node is a row (the dense compliance, ``slot[i] = i``); for a large one
+the rows are the nodes the needle touches (corridors), filled on demand by the simulator
+from one sparse factorization, and a run is given the rows of its own corridor: its
+``store_slot`` places them, ``read_slot`` and ``read_cols`` say where their values are read in
+the store (which may hold other runs' rows too). Fixed nodes without a row have zero
+displacement. When the run needs a free node that has no row (a force point, a channel point
+or the tip's disk), it returns :data:`NEED_COLUMNS` with the node, and the simulator adds it
+(and its neighbourhood) and runs again: the run is deterministic, so the answer does not
+depend on how many passes it took. The per-frame divergence checks read the rows; the
+simulator checks every checked state of a large model whole (from the returned nodal forces,
+sparse solves).
 ``test_insertion_fast.py`` checks that both runs give the same path, depths, displacement and
 statuses to round-off.
 
