@@ -14,9 +14,14 @@ from earlier requests; the factorizations and the response-column stores always 
   (``insertion.CheckedStates``) emptied before each plan (the cost of a new request);
 - ``ladder-cleared``: the ladder's run cache emptied (the protocol of
   ``bench/bench_plans_hold.py``);
-- ``node``: everything kept (the node answering the request its warm-up planned).
+- ``node``: everything kept (the node answering the request its warm-up planned);
+- ``new-targets``: the scene's request for each of :data:`NEW_TARGETS` in turn, once each
+  (what a node answers when the robot asks for a target its warm-up did not plan; the
+  ``reference`` model is built by the first request that climbs there; ``--repeats`` is
+  ignored).
 
-Prints each plan's wall time, CPU time and the 1-minute load, then the medians.
+Prints each plan's wall time, CPU time and the 1-minute load (and, for ``new-targets``, its
+plan and verification level), then the medians.
 """
 
 from __future__ import annotations
@@ -27,43 +32,58 @@ import os
 import statistics
 import time
 
+import numpy as np
+
 from needle_planner.core.planning import ScenePlanner
 from needle_planner.core.scene import default_scene_path, load_scene
+
+#: targets (y, z) [m] of the ``new-targets`` mode (sessions 14-16): inside the default scene's
+#: prostate, away from its own target (0, 55) mm
+NEW_TARGETS = ((-6e-3, 53e-3), (4e-3, 49e-3), (-2e-3, 58e-3), (8e-3, 55e-3))
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--mode", choices=("fresh", "ladder-cleared", "node"), default="fresh")
+    ap.add_argument("--mode", choices=("fresh", "ladder-cleared", "node", "new-targets"),
+                    default="fresh")
     ap.add_argument("--profile", metavar="FILE", help="cProfile of the last plan (pstats file)")
     args = ap.parse_args()
     planner = ScenePlanner.from_scene(load_scene(default_scene_path()), "balanced")
     print(f"warm-up {planner.warm_up():.2f} s")
     ladder = planner.verification.ladder
     walls, cpus = [], []
-    for i in range(args.repeats):
-        if args.mode != "node":
+    targets = NEW_TARGETS if args.mode == "new-targets" else (None,) * args.repeats
+    for i, target in enumerate(targets):
+        if args.mode not in ("node", "new-targets"):
             ladder._runs.clear()
         if args.mode == "fresh":
             for sim in ladder.simulators.values():
                 if getattr(sim, "checked_states", None) is not None:
                     sim.checked_states.clear()
         load = os.getloadavg()[0]
-        prof = cProfile.Profile() if args.profile and i == args.repeats - 1 else None
+        prof = cProfile.Profile() if args.profile and i == len(targets) - 1 else None
+        problem = None if target is None else planner.problem(target=np.array(target))
         c0 = time.process_time()
         if prof is not None:
             prof.enable()
-        res = planner.plan()
+        res = planner.plan(problem)
         if prof is not None:
             prof.disable()
             prof.dump_stats(args.profile)
         cpu = time.process_time() - c0
         walls.append(res.wall_time_s)
         cpus.append(cpu)
-        print(f"plan {i}: {res.wall_time_s:.3f} s wall, {cpu:.3f} s CPU, load {load:.2f}: "
-              f"{res.status.name}, {res.simulations} + {res.corner_simulations} simulations",
-              flush=True)
-    print(f"median of {args.repeats} ({args.mode}): {statistics.median(walls):.3f} s wall, "
+        where = "" if target is None else (
+            f" target ({target[0] * 1e3:g}, {target[1] * 1e3:g}) mm:")
+        print(f"plan {i}:{where} {res.wall_time_s:.3f} s wall, {cpu:.3f} s CPU, load "
+              f"{load:.2f}: {res.status.name}, {res.simulations} + {res.corner_simulations} "
+              f"simulations", flush=True)
+        if target is not None and res.plan is not None:
+            p = res.plan
+            print(f"  {p.bevel}, y0 {p.y0 * 1e3:.4f} mm, theta {p.theta:.5f} rad, d "
+                  f"{p.d * 1e3:.4f} mm, verified at {res.verified_fidelity}", flush=True)
+    print(f"median of {len(targets)} ({args.mode}): {statistics.median(walls):.3f} s wall, "
           f"{statistics.median(cpus):.3f} s CPU")
 
 
