@@ -812,8 +812,9 @@ def test_the_runaway_checks_largest_displacement_is_every_nodes_hypot_maximum():
     tie = rng.standard_normal(2 * n)
     tie[10:20] = [3.0, 4.0, 4.0, 3.0, -3.0, 4.0, 5.0, 0.0, 0.0, -5.0]  # |u| = 5 five times
     cases.append(tie)
-    near = np.full(2 * n, 0.1)
-    near[1::2] = np.nextafter(0.1, 1.0) * rng.integers(0, 2, n)  # hypots a few ulps apart
+    near = np.empty(2 * n)  # displacements a few ulps apart: squares and hypots near ties
+    near[0::2] = 0.1 + np.spacing(0.1) * rng.integers(0, 4, n)
+    near[1::2] = 1e-9 * rng.random(n)
     cases.append(near)
     for bad in (np.nan, np.inf, -np.inf):
         for where in (0, 3, 2 * n - 1):
