@@ -28,6 +28,7 @@ def run_node(make_node: Callable[[], Node], num_threads: int, args: list[str] | 
                             category=RuntimeWarning)
     rclpy.init(args=args)
     node = None
+    executor = None
     try:
         node = make_node()
         executor = MultiThreadedExecutor(num_threads=num_threads)
@@ -40,13 +41,22 @@ def run_node(make_node: Callable[[], Node], num_threads: int, args: list[str] | 
             raise
         # Ctrl-C while the node was being made: its context is gone, the error is only that
     finally:
-        _shut_down(node)
+        _shut_down(node, executor)
 
 
-def _shut_down(node: Node | None) -> None:
-    """Destroy the node and shut the context down, even if a second Ctrl-C arrives meanwhile."""
+def _shut_down(node: Node | None, executor: MultiThreadedExecutor | None = None) -> None:
+    """Stop the executor, destroy the node and shut the context down.
+
+    Even if a second Ctrl-C arrives meanwhile. The executor's thread pool is told to stop
+    (its idle workers wake and end; a running callback ends first), without waiting: twice,
+    a planner node was still running 10 s after SIGINT, its main thread joining a pool
+    worker that waited for work nobody would send (``docs/reliability.md``).
+    """
     for _ in range(2):
         try:
+            if executor is not None:
+                executor.shutdown(timeout_sec=0.0, wait_for_threads=False)
+                executor = None
             if node is not None:
                 node.destroy_node()
                 node = None
