@@ -76,7 +76,13 @@ DIVERGED_REASONS: dict[int, str] = {
 }
 
 
-def _finite_number(value: Any) -> bool:
+def finite_number(value: Any) -> bool:
+    """Whether ``value`` is a finite real number: an int or float (numpy's too), not a bool.
+
+    Not a string that ``float()`` would read, either: a request's ``d_max = '0'`` passed a
+    ``float()`` test and then failed on ``'0' <= 0.0`` with a ``TypeError`` (hypothesis,
+    session 16).
+    """
     try:
         return isinstance(value, (int, float, np.floating, np.integer)) and (
             not isinstance(value, bool)) and math.isfinite(float(value))
@@ -151,7 +157,7 @@ class InsertionPlan:
         """Raise :class:`InvalidRequestError` naming the bad field."""
         for name in ("y0", "theta", "depth"):
             value = getattr(self, name)
-            if not _finite_number(value):
+            if not finite_number(value):
                 raise InvalidRequestError(f"{key_path}.{name}", value, "must be a finite number")
         bevel_sign(self.bevel)
         if self.depth < 0:
@@ -161,7 +167,7 @@ class InsertionPlan:
             raise InvalidRequestError(f"{key_path}.flip_depths", flips,
                                       "must be a sequence of depths [m]")
         for i, value in enumerate(flips):
-            if not _finite_number(value):
+            if not finite_number(value):
                 raise InvalidRequestError(f"{key_path}.flip_depths[{i}]", value,
                                           "must be a finite number")
         flip_array(flips, self.depth, f"{key_path}.flip_depths")

@@ -226,6 +226,27 @@ def test_invalid_requests_are_refused_by_the_paper_method_too(fault_problem):
 
 
 @pytest.mark.parametrize("method", ["default", "paper"])
+@pytest.mark.parametrize("field, value, status", [
+    ("d_max", "0", "INVALID_D_MAX"),  # fuzz finding (fixed): TypeError on '0' <= 0.0
+    ("d_max", "0.05", "INVALID_D_MAX"),  # a number as text is not a number
+    ("d_max", True, "INVALID_D_MAX"),
+    ("y_min", "-0.01", "INVALID_LIMITS"),
+    ("theta_max", b"0.5", "INVALID_LIMITS"),
+    ("target_tolerance", "0.001", "INVALID_TOLERANCE"),
+    ("y0_precision", "0", "INVALID_REQUEST"),
+])
+def test_numbers_given_as_text_or_bools_are_refused(method, field, value, status):
+    """A request field ``float()`` would read but that is not a number: refused by name."""
+    if field in ("target_tolerance", "y0_precision"):
+        problem = _base_problem(**{field: value})
+    else:
+        problem = _base_problem(limits=_limits(**{field: value}))
+    res = _plan(problem, method=method)
+    assert res.status is PlanStatus[status], res.message
+    assert res.plan is None and res.simulations == 0
+
+
+@pytest.mark.parametrize("method", ["default", "paper"])
 def test_bad_method_is_a_programming_error(method):
     with pytest.raises(ValueError):
         _plan(_base_problem(), method=method.upper())

@@ -18,7 +18,7 @@ import shapely
 
 from needle_planner.core.errors import InvalidRequestError, NeedlePlannerError, bounded_repr
 from needle_planner.core.geometry import normalize_polygon, overlapping_pairs, point_in_polygon
-from needle_planner.core.paths import InsertionPlan
+from needle_planner.core.paths import InsertionPlan, finite_number
 from needle_planner.core.penalty import ObstacleSet
 from needle_planner.core.work_bounds import check_polygon_set
 
@@ -277,10 +277,8 @@ def _obstacle_error(key_path: str, value: Any, reason: str) -> InvalidRequestErr
 # validation
 # --------------------------------------------------------------------------------------------
 def _finite(*values: Any) -> bool:
-    try:
-        return all(math.isfinite(float(v)) for v in values)
-    except (TypeError, ValueError, OverflowError):
-        return False
+    """Whether every value is a finite real number (:func:`~.paths.finite_number`)."""
+    return all(finite_number(v) for v in values)
 
 
 def _mm(value: float) -> str:
