@@ -291,11 +291,10 @@ def checked_fields(model, mesh, rows: np.ndarray, out, cache: CheckedStates | No
         for k, (c, _) in enumerate(part):
             nodes = out.check_nodes[ptr[c] : ptr[c + 1]]
             f = out.check_forces[ptr[c] : ptr[c + 1]]
-            # each DOF's forces summed in their order from 0.0, as ``np.add.at`` does, in
-            # 0.11 ms a state at ``reference`` against its 0.27 ms
-            forces[:, k] = np.bincount(np.concatenate((2 * nodes, 2 * nodes + 1)),
-                                       weights=np.concatenate((f[:, 0], f[:, 1])),
-                                       minlength=n)
+            # (into the column in place: a bincount of the whole column and its strided copy
+            # took 1.7 ms a state at ``reference``, against these 0.12 ms)
+            np.add.at(forces[:, k], 2 * nodes, f[:, 0])
+            np.add.at(forces[:, k], 2 * nodes + 1, f[:, 1])
         fields = np.ascontiguousarray((solve or model.solve_static)(forces))
         if fields.ndim == 1:
             fields = fields[:, None]

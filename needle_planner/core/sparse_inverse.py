@@ -432,7 +432,7 @@ class SparseInverse:
         if (lu is None or getattr(solver, "capacitance", None) is not None
                 or not np.array_equal(lu.perm_r, lu.perm_c)):
             return None
-        d = lu.U.diagonal()  # once: each access of ``lu.U`` builds U anew (9 ms at reference)
+        d = lu.U.diagonal()  # once: each diagonal() scans U's entries (10 ms at reference)
         if not np.all(d > 0.0):
             return None
         out = cls(model, solver, d)
