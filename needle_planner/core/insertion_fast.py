@@ -48,7 +48,12 @@ from needle_planner.core.cutting import bevel_sign_at, material_cut
 from needle_planner.core.elements import P2_EDGES, P2_NODE_BARY
 from needle_planner.core.fem import quadratic_min_compiled
 from needle_planner.core.friction import next_slipping, shaft_node_due
-from needle_planner.core.locate import LocatorArrays, _first_crossing_kernel, locate_point
+from needle_planner.core.locate import (
+    LocatorArrays,
+    _first_crossing_kernel,
+    _locate_one_kernel,
+    locate_point,
+)
 from needle_planner.core.needle_coupling import solve_frame_forces
 
 #: the kernel's status codes (:attr:`.paths.InsertionStatus.code`, checked by a test)
@@ -207,27 +212,24 @@ def embed_force_point(py, pz, mesh, radius, out_idx, out_w):
     distinct nodes and their weights, the rest of the arrays (width K per sample) weight 0.
     Returns False if no sample can carry the force.
     """
-    offsets, weights = mesh.disk_offsets, mesh.disk_weights
-    K = mesh.fe_elements.shape[1]
-    nq = offsets.shape[0] if radius > 0 else 1
+    fe, rigid = mesh.fe_elements, mesh.rigid
+    K = fe.shape[1]
+    nq = mesh.disk_offsets.shape[0] if radius > 0 else 1
     if out_idx.shape[0] < K * nq or out_w.shape[0] < K * nq:
         raise ValueError("embed_force_point: the output arrays need K * disk samples entries")
+    elem = np.empty(nq, dtype=np.int64)
+    bary = np.empty((nq, 3))
+    wqs = np.empty(nq)
+    disk_samples(py, pz, mesh, radius, elem, bary, wqs)
     total = 0.0
     for q in range(nq):
-        if radius > 0:
-            e, b0, b1, b2 = locate_point(py + radius * offsets[q, 0],
-                                         pz + radius * offsets[q, 1], mesh.loc)
-            wq = weights[q]
-        else:
-            e, b0, b1, b2 = locate_point(py, pz, mesh.loc)
-            wq = 1.0
-        ok = e >= 0 and not mesh.rigid[e]
-        if ok:
-            shape_weights(mesh, e, b0, b1, b2, wq, out_idx, out_w, K * q)
+        e, wq = elem[q], wqs[q]
+        if e >= 0 and not rigid[e]:
+            shape_weights(mesh, e, bary[q, 0], bary[q, 1], bary[q, 2], wq, out_idx, out_w, K * q)
             total += wq
         else:
             for a in range(K):
-                out_idx[K * q + a] = mesh.fe_elements[0, a]
+                out_idx[K * q + a] = fe[0, a]
                 out_w[K * q + a] = 0.0
     if total == 0.0:
         return False
@@ -301,23 +303,43 @@ def disk_elements(py, pz, mesh, radius, out_elem, out_w, out_g):
     Also the shape-function gradients there (``out_g[q]``, (K, 2), :func:`sample_gradients`).
     Returns the total weight of the samples inside the mesh (rigid elements included).
     """
-    offsets, weights = mesh.disk_offsets, mesh.disk_weights
-    nq = offsets.shape[0] if radius > 0 else 1
+    nq = mesh.disk_offsets.shape[0] if radius > 0 else 1
+    bary = np.empty((nq, 3))
+    disk_samples(py, pz, mesh, radius, out_elem, bary, out_w)
     total = 0.0
     for q in range(nq):
-        if radius > 0:
-            e, b0, b1, b2 = locate_point(py + radius * offsets[q, 0],
-                                         pz + radius * offsets[q, 1], mesh.loc)
-            wq = weights[q]
-        else:
-            e, b0, b1, b2 = locate_point(py, pz, mesh.loc)
-            wq = 1.0
-        out_elem[q] = e
-        out_w[q] = wq
+        e = out_elem[q]
         if e >= 0:
-            total += wq
-            sample_gradients(mesh, e, b0, b1, b2, out_g, q)
+            total += out_w[q]
+            sample_gradients(mesh, e, bary[q, 0], bary[q, 1], bary[q, 2], out_g, q)
     return total
+
+
+@numba.njit(cache=True)
+def disk_samples(py, pz, mesh, radius, out_elem, out_bary, out_w):
+    """The contact disk's samples around ``(py, pz)``: element, barycentric coordinates, weight.
+
+    ``out_elem[q]`` the element of sample ``q`` (-1 outside the mesh), ``out_bary[q]`` its
+    coordinates there, ``out_w[q]`` its weight (:mod:`.contact_disk`'s rule; one sample of
+    weight 1 at the point itself when ``radius`` is 0). The locator's arrays are read once
+    for all the samples, not once a sample: each read of a tuple's array is a reference count
+    taken and dropped, and those counts were a quarter of a compiled run's time (session 17).
+    """
+    loc = mesh.loc
+    origin, inv_h, ncy, ncz = loc.origin, loc.inv_h, loc.ncy, loc.ncz
+    cell_start, cell_items, affine, tol = loc.cell_start, loc.cell_items, loc.affine, loc.tol
+    offsets, weights = mesh.disk_offsets, mesh.disk_weights
+    for q in range(offsets.shape[0] if radius > 0 else 1):
+        yq, zq, wq = py, pz, 1.0
+        if radius > 0:
+            yq = py + radius * offsets[q, 0]
+            zq = pz + radius * offsets[q, 1]
+            wq = weights[q]
+        e, b0, b1, b2 = _locate_one_kernel(yq, zq, origin, inv_h, ncy, ncz, cell_start,
+                                           cell_items, affine, tol)
+        out_elem[q] = e
+        out_bary[q, 0], out_bary[q, 1], out_bary[q, 2] = b0, b1, b2
+        out_w[q] = wq
 
 
 @numba.njit(cache=True)
@@ -817,27 +839,21 @@ def _slot_rest(k, act, Fy, Fz, s_idx, s_w, s_du, s_dir, s_uprev, s_target, store
     """Put the new point of slot ``k`` at rest under the active slots' forces.
 
     Its displacement (the last frame's, ``s_uprev``) and its stuck target along its direction.
+    A node without a row is at rest if fixed; a free one is recorded in ``miss[0]``
+    (:func:`_row_of` written out: its calls counted references).
     """
     uy, uz = 0.0, 0.0
     for pp in range(s_w.shape[1]):
         if s_w[k, pp] != 0.0:
-            ny, nz = _nodal_u(s_idx[k, pp], act, Fy, Fz, s_du, store_slot, fixed_nodes, miss)
+            node = s_idx[k, pp]
+            row = store_slot[node]
+            if row < 0 and not fixed_nodes[node]:
+                miss[0] = node
+            ny, nz = (0.0, 0.0) if row < 0 else _row_u(row, act, Fy, Fz, s_du)
             uy += s_w[k, pp] * ny
             uz += s_w[k, pp] * nz
     s_uprev[k, 0], s_uprev[k, 1] = uy, uz
     s_target[k] = s_dir[k, 0] * uy + s_dir[k, 1] * uz
-
-
-@numba.njit(cache=True)
-def _nodal_u(node, act, Fy, Fz, s_du, store_slot, fixed_nodes, miss):
-    """Displacement of one node under the slot forces (Fy, Fz) of the active slots.
-
-    A node without a row is at rest if fixed; a free one is recorded in ``miss[0]``.
-    """
-    row = _row_of(node, store_slot, fixed_nodes, miss)
-    if row < 0:
-        return 0.0, 0.0
-    return _row_u(row, act, Fy, Fz, s_du)
 
 
 @numba.njit(cache=True)
@@ -873,10 +889,14 @@ def _slot_deformation_gradient(py, pz, act, Fy, Fz, s_du, mesh, radius, store_sl
     u_disk = np.zeros((nq, K, 2))
     done = np.zeros(s_du.shape[1] // 2, dtype=np.bool_)
     memo = np.empty((s_du.shape[1] // 2, 2))
+    fe, fixed = mesh.fe_elements, mesh.fixed_nodes
     for q in range(nq):
         if elem[q] >= 0:
             for i in range(K):
-                row = _row_of(mesh.fe_elements[elem[q], i], store_slot, mesh.fixed_nodes, miss)
+                node = fe[elem[q], i]
+                row = store_slot[node]  # _row_of written out (its call counted references)
+                if row < 0 and not fixed[node]:
+                    miss[0] = node
                 if row >= 0:
                     if not done[row]:  # the samples share their elements' nodes
                         memo[row, 0], memo[row, 1] = _row_u(row, act, Fy, Fz, s_du)
