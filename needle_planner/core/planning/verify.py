@@ -13,7 +13,8 @@ level the default method first corrects the plan on that level by space mapping 
 simulated path of the level corrects the kinematic model, which is re-optimized), so a level
 costs a few simulations, not a search. With both bevels (:func:`verify_bevels`) each is first
 verified up to the trusted level; a plan not feasible there climbs further only if no bevel
-has a feasible plan as short as it. The paper's method is only re-verified (it stays the
+has a feasible plan as short as it, and, when one has a feasible plan, only if it fails by no
+more than its error bounds (:func:`fails_beyond_bounds`). The paper's method is only re-verified (it stays the
 paper's search). The returned plan's corners ``(y0 ± δy, theta ± δθ)`` (the robot's stated
 precision) are simulated at the verification level: ``robust`` and the worst tip error.
 
@@ -321,7 +322,9 @@ def verify_bevels(ctx: PlanningContext, verifier: PathSimulator, verification: V
     a plan not feasible there climb further, in the candidates' order, and only if no bevel
     has a feasible plan as short as it (its climb could not change the answer unless the
     finer level placed it shorter: measured in ``docs/planner.md``, "A bevel that cannot win
-    is not verified further"). Without that rule the verdicts are :func:`verify_plan`'s,
+    is not verified further"), and, when a bevel has a feasible plan, only if it does not
+    fail by more than its bounds (:func:`fails_beyond_bounds`: then no finer level passes
+    it; session 17). Without those rules the verdicts are :func:`verify_plan`'s,
     the same numbers (a simulation's result does not depend on the ones before it).
     """
     if verification.ladder is None or verification.level is None:
@@ -344,12 +347,34 @@ def verify_bevels(ctx: PlanningContext, verifier: PathSimulator, verification: V
             continue
         if any(o.feasible and o.plan.d <= summary.plan.d for o in out.values()):
             continue  # a verified plan of another bevel is no longer: this one cannot win
+        if any(o.feasible for o in out.values()) and fails_beyond_bounds(ctx, summary):
+            continue  # no finer level can pass it, and another bevel has a verified plan
         if not _next_level_pays(ctx, verification.ladder, upto + 1):
             continue
         plan, run_s = resume[b]
         out[b] = _climb(ctx, verification, plan, upto + 1, last, trusted, method, seed,
                         run_s)[0]
     return out
+
+
+def fails_beyond_bounds(ctx: PlanningContext, summary: BevelSummary) -> bool:
+    """Whether a verdict misses the tolerances by more than its own error bounds.
+
+    True when the run completed within the limits and its tip or its clearance fails even at
+    the most favourable reading of its estimate: ``tip_error - tip_error_bound > eps_t`` or
+    ``min_clearance + clearance_bound < eps_o`` (finite bounds only). If the bounds hold —
+    what every feasible verdict rests on — the converged model fails this plan too, so no
+    finer level can pass it; a finer level could only pass a different plan, by its
+    correction. :func:`verify_bevels` uses it to spare a losing bevel's climb when another
+    bevel already has a verified plan (``docs/planner.md``, session 17).
+    """
+    if any(v not in ("target", "clearance") for v in summary.violated):
+        return False
+    tip_b, cl_b = summary.tip_error_bound, summary.clearance_bound
+    misses = math.isfinite(tip_b) and summary.tip_error - tip_b > ctx.eps_t
+    if len(ctx.obstacles) and math.isfinite(cl_b):
+        misses = misses or summary.min_clearance + cl_b < ctx.eps_o
+    return bool(misses)
 
 
 def _unverified(summary: BevelSummary, trusted: str) -> BevelSummary:
