@@ -3,9 +3,10 @@
 ``verify.verify_bevels`` verifies every bevel's candidate up to the trusted level first, then
 lets a plan not feasible there climb the ladder only if no bevel has a feasible plan as short
 as it, and, when one has a feasible plan, only if it does not fail by more than its own error
-bounds (``verify.fails_beyond_bounds``). The climbs are replaced by a table here (what a level says of a plan), so the test is
-about the order and the rule alone; the climb itself is :func:`verify.verify_plan`'s (tested
-with the tissue simulation in ``test_plans_hold.py``).
+bounds (``verify.fails_beyond_bounds``). The climbs are replaced by a table here (what a
+level says of a plan), so the test is about the order and the rules alone; the climb itself
+is :func:`verify.verify_plan`'s (tested with the tissue simulation in
+``test_plans_hold.py``).
 """
 
 from __future__ import annotations
@@ -63,7 +64,8 @@ def _run(table, monkeypatch, order=("left", "right")):
     """verify_bevels with ``_climb`` answering from ``table[(bevel, first level)]``.
 
     ``table`` maps to ``(feasible, d)`` or ``(feasible, d, numbers)``: the verdict of the
-    climb starting at that level (``numbers``: :func:`_verdict`'s keywords). Returns the verdicts and the climbs asked, ``(bevel, first, last, plan depth)``.
+    climb starting at that level (``numbers``: :func:`_verdict`'s keywords). Returns the
+    verdicts and the climbs asked, ``(bevel, first, last, plan depth)``.
     """
     calls = []
 

@@ -14,9 +14,10 @@ simulated path of the level corrects the kinematic model, which is re-optimized)
 costs a few simulations, not a search. With both bevels (:func:`verify_bevels`) each is first
 verified up to the trusted level; a plan not feasible there climbs further only if no bevel
 has a feasible plan as short as it, and, when one has a feasible plan, only if it fails by no
-more than its error bounds (:func:`fails_beyond_bounds`). The paper's method is only re-verified (it stays the
-paper's search). The returned plan's corners ``(y0 ± δy, theta ± δθ)`` (the robot's stated
-precision) are simulated at the verification level: ``robust`` and the worst tip error.
+more than its error bounds (:func:`fails_beyond_bounds`). The paper's method is only
+re-verified (it stays the paper's search). The returned plan's corners
+``(y0 ± δy, theta ± δθ)`` (the robot's stated precision) are simulated at the verification
+level: ``robust`` and the worst tip error.
 
 A verifier passed without a ladder is judged with the bound it declares (an attribute
 ``tip_error_bound`` [m]), else ``0`` when it is exact at any depth (``tip_at_depth``, the
