@@ -591,6 +591,7 @@ class NeedleSimulator:
         self._cslot = np.full(self.n_fe_nodes, -1, dtype=np.int64)
         self._cnodes = np.zeros(0, dtype=np.int64)
         self._cstore = np.zeros((0, 0, 2))
+        self._cstore_high = 0  # the most nodes it held (the part of it written: its bytes)
         self._all_rows = np.arange(self.n_fe_nodes, dtype=np.int64)
         #: a large model's compliance columns are computed on the store's rows only, from the
         #: factorization's triangular factors (:class:`SparseInverse`); False: full solves
@@ -859,8 +860,15 @@ class NeedleSimulator:
         """
         inverse = self._inverse.nbytes() if self._inverse is not None else 0
         states = self.checked_states.nbytes if self.checked_states is not None else 0
-        return int(self._store_du.nbytes + self._store_dv.nbytes + self._cstore.nbytes
+        return int(self._store_du.nbytes + self._store_dv.nbytes + self._row_store_bytes()
                    + self._paths_bytes() + inverse + states)
+
+    def _row_store_bytes(self) -> int:
+        """Bytes of the row store that were written (it is allocated at its cap, mapped lazily).
+
+        The rows and columns of the most nodes it held: its pages stay after an eviction.
+        """
+        return 32 * self._cstore_high ** 2
 
     def _paths_bytes(self) -> int:
         """Bytes of the row store's forward solves (:class:`ForwardPaths`; 0 without)."""
@@ -902,11 +910,15 @@ class NeedleSimulator:
                 return True
         cap = self._cstore.shape[0]
         if m1 > cap:
-            cap = max(m1, 2 * cap, 64)
-            cap = min(cap, max(m1, int(math.isqrt(self.response_cache_bytes // 32))))
+            # at its capacity at once: numpy's zeros are mapped lazily, a page is touched when
+            # a row or column reaches it, so the store never grows by a copy into a larger one
+            # (growing from 1,680 to 2,896 nodes copied 86 MB into 256 MB for 0.38 s of one
+            # request, session 17)
+            cap = max(m1, int(math.isqrt(self.response_cache_bytes // 32)))
             grown = np.zeros((cap, 2 * cap, 2))
             grown[:m0, : 2 * m0] = self._cstore[:m0, : 2 * m0]
             self._cstore = grown
+        self._cstore_high = max(self._cstore_high, m1)
         self._cslot[new] = np.arange(m0, m1)
         self._cnodes = np.concatenate([self._cnodes, new])
         dofs = np.empty(2 * m1, dtype=np.int64)

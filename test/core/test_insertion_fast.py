@@ -319,8 +319,8 @@ def test_compliance_columns_from_the_triangular_factors_equal_full_solves():
         # the factor's copy counts in the simulator's cached bytes
         assert sim._inverse.nbytes() >= sim._inverse.data.nbytes > 0
         assert sim.response_store_bytes() - full.response_store_bytes() == pytest.approx(
-            sim._inverse.nbytes() + sim._paths_bytes() + sim._cstore.nbytes
-            - full._cstore.nbytes)
+            sim._inverse.nbytes() + sim._paths_bytes() + sim._row_store_bytes()
+            - full._row_store_bytes())
         assert sim._paths_bytes() > 0 == full._paths_bytes()
         # the whole-field checks' states count too (the same states: the same bytes)
         assert sim.checked_states.nbytes == full.checked_states.nbytes > 0
