@@ -914,8 +914,12 @@ class NeedleSimulator:
             # a row or column reaches it, so the store never grows by a copy into a larger one
             # (growing from 1,680 to 2,896 nodes copied 86 MB into 256 MB for 0.38 s of one
             # request, session 17)
-            cap = max(m1, int(math.isqrt(self.response_cache_bytes // 32)))
-            grown = np.zeros((cap, 2 * cap, 2))
+            full = max(m1, int(math.isqrt(self.response_cache_bytes // 32)))
+            try:
+                grown = np.zeros((full, 2 * full, 2))
+            except MemoryError:  # a system that will not reserve it (strict overcommit): grow
+                cap = min(full, max(m1, 2 * cap, 64))
+                grown = np.zeros((cap, 2 * cap, 2))
             grown[:m0, : 2 * m0] = self._cstore[:m0, : 2 * m0]
             self._cstore = grown
         self._cstore_high = max(self._cstore_high, m1)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numba
 import numpy as np
 import pytest
@@ -151,6 +153,28 @@ def assert_store_holds_the_inverse(sim) -> None:
         slot = sim._cslot[node]
         np.testing.assert_allclose(sim._cstore[slot, : 2 * m], direct[dofs, 2 * k : 2 * k + 2],
                                    rtol=1e-10, atol=1e-12 * np.abs(direct).max())
+
+
+def test_the_row_store_is_allocated_once_at_its_cap_or_grows_where_it_cannot_be():
+    """Reserved at its cap at once, or grown where the system refuses that (1 TB here).
+
+    Never a growing copy where the reservation succeeds; grown as needed where it fails, with
+    the same rows and the same run.
+    """
+    plan = CASES["default friction"][1]
+    sim = large(simulator(make_scene()))
+    out = sim.simulate(plan)
+    m = sim._cnodes.size
+    cap = math.isqrt(sim.response_cache_bytes // 32)
+    assert sim._cstore.shape == (cap, 2 * cap, 2) and m < cap
+    assert sim._row_store_bytes() == 32 * m * m
+    huge = large(simulator(make_scene()))
+    huge.response_cache_bytes = 2**40  # a (185k, 371k, 2) store: 1.1 PB
+    again = huge.simulate(plan)
+    assert m <= huge._cstore.shape[0] < 2 * m + 64
+    np.testing.assert_array_equal(huge._cstore[:m, : 2 * m], sim._cstore[:m, : 2 * m])
+    assert again.status is out.status and again.cuts == out.cuts
+    np.testing.assert_array_equal(again.path, out.path)
 
 
 def test_a_store_too_small_for_one_run_falls_back_to_the_reference():
