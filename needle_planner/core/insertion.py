@@ -98,6 +98,7 @@ from needle_planner.core.insertion_fast import (
     field_deformation_gradient,
     known_elements,
     run_quasi_static,
+    state_forces,
 )
 from needle_planner.core.integrators import make_integrator
 from needle_planner.core.locate import PointLocator
@@ -287,14 +288,8 @@ def checked_fields(model, mesh, rows: np.ndarray, out, cache: CheckedStates | No
     step = CHECK_BLOCK if solve is not None else 1
     for b0 in range(0, len(todo), step):
         part = todo[b0 : b0 + step]
-        forces = np.zeros((n, len(part)))
-        for k, (c, _) in enumerate(part):
-            nodes = out.check_nodes[ptr[c] : ptr[c + 1]]
-            f = out.check_forces[ptr[c] : ptr[c + 1]]
-            # (into the column in place: a bincount of the whole column and its strided copy
-            # took 1.7 ms a state at ``reference``, against these 0.12 ms)
-            np.add.at(forces[:, k], 2 * nodes, f[:, 0])
-            np.add.at(forces[:, k], 2 * nodes + 1, f[:, 1])
+        forces = state_forces(ptr, np.asarray(out.check_nodes), np.asarray(out.check_forces),
+                              np.array([c for c, _ in part], dtype=np.int64), n)
         fields = np.ascontiguousarray((solve or model.solve_static)(forces))
         if fields.ndim == 1:
             fields = fields[:, None]

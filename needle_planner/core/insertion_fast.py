@@ -692,6 +692,23 @@ def _field_reasons(order, scale, nodes, elements, fe, rigid, fixed_nodes, grad, 
 
 
 @numba.njit(cache=True)
+def state_forces(ptr, nodes, forces, states, n_dofs):
+    """Full-length nodal forces (n_dofs, len(states)) [N] of a run's checked states.
+
+    ``ptr``/``nodes``/``forces``: a :class:`KernelResult`'s ``check_ptr``, ``check_nodes``,
+    ``check_forces``; column ``k`` sums the entries of state ``states[k]`` in their order (a
+    repeated node adds up), as ``np.add.at`` did at 0.25 ms a state at ``reference``.
+    """
+    out = np.zeros((n_dofs, states.shape[0]))
+    for k in range(states.shape[0]):
+        c = states[k]
+        for e in range(ptr[c], ptr[c + 1]):
+            out[2 * nodes[e], k] += forces[e, 0]
+            out[2 * nodes[e] + 1, k] += forces[e, 1]
+    return out
+
+
+@numba.njit(cache=True)
 def check_every_k(index, n_frames, k):
     """Whether frame ``index`` runs the divergence checks (every ``k`` frames and the last)."""
     return index % k == k - 1 or index == n_frames - 1
