@@ -859,11 +859,14 @@ class NeedleSimulator:
                    + self._paths_bytes() + inverse + states)
 
     def _row_store_bytes(self) -> int:
-        """Bytes of the row store that were written (it is allocated at its cap, mapped lazily).
+        """Bytes the row store's written rows span (it is allocated at its cap, mapped lazily).
 
-        The rows and columns of the most nodes it held: its pages stay after an eviction.
+        The rows of the most nodes it held, each its whole length: the memory those pages take
+        (with numpy's huge pages a row's untouched tail is mapped too: 100 rows of 2,000 of a
+        5,792-column store held 8.4 MB, their span 9.3 MB, their data 3.2 MB); they stay after
+        an eviction. At most the cap, ``response_cache_bytes``.
         """
-        return 32 * self._cstore_high ** 2
+        return self._cstore_high * (self._cstore[0].nbytes if self._cstore.shape[0] else 0)
 
     def _paths_bytes(self) -> int:
         """Bytes of the row store's forward solves (:class:`ForwardPaths`; 0 without)."""

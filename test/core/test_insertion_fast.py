@@ -167,7 +167,7 @@ def test_the_row_store_is_allocated_once_at_its_cap_or_grows_where_it_cannot_be(
     m = sim._cnodes.size
     cap = math.isqrt(sim.response_cache_bytes // 32)
     assert sim._cstore.shape == (cap, 2 * cap, 2) and m < cap
-    assert sim._row_store_bytes() == 32 * m * m
+    assert sim._row_store_bytes() == m * 2 * cap * 2 * 8 <= sim.response_cache_bytes
     huge = large(simulator(make_scene()))
     huge.response_cache_bytes = 2**40  # a (185k, 371k, 2) store: 1.1 PB
     again = huge.simulate(plan)
