@@ -931,7 +931,7 @@ class NeedleSimulator:
         inverse = self._sparse_inverse()
         if inverse is not None:
             if self._cpaths is None or self._cpaths.inverse is not inverse:
-                self._cpaths = ForwardPaths(inverse)
+                self._cpaths = ForwardPaths(inverse, reserve_bytes=self.response_cache_bytes)
             self._cpaths.add(dofs)  # the new nodes' (and, for new paths, the store's) DOFs
             # the new rows and the old rows' new columns, straight from the paths
             self._cpaths.node_rows_into(src, self._cstore, self._cslot)

@@ -519,8 +519,11 @@ class ForwardPaths:
     1.8 s for the forward and backward solves it replaced (session 14).
     """
 
-    def __init__(self, inverse: SparseInverse) -> None:
+    def __init__(self, inverse: SparseInverse, reserve_bytes: int = 0) -> None:
+        # reserve_bytes: the values' buffer is allocated that large when it first grows (numpy's
+        # empty is mapped lazily: untouched room costs nothing), so it does not grow by copies
         self.inverse = inverse
+        self.reserve_bytes = max(int(reserve_bytes), 0)
         n_full = inverse.row_of.shape[0]
         self.tile = np.full(n_full, -1, dtype=np.int64)  # full DOF -> its tile (-1: none)
         self._clear()
@@ -546,9 +549,13 @@ class ForwardPaths:
 
     @property
     def nbytes(self) -> int:
-        """Bytes held: the tiles' values and rows (with their buffers' room) and the maps."""
-        arrays = (self._rows, self._vals, self.dofs, self.cptr, self.rptr, self.vptr, self.tile)
-        return int(sum(a.nbytes for a in arrays))
+        """Bytes held: the tiles' values and rows and the maps.
+
+        The buffers' room beyond their used part is not counted: allocated by ``np.empty``
+        (mapped lazily) and never written until used, it takes no memory.
+        """
+        arrays = (self.dofs, self.cptr, self.rptr, self.vptr, self.tile)
+        return int(8 * (self.rptr[-1] + self.vptr[-1]) + sum(a.nbytes for a in arrays))
 
     def column_bytes(self) -> float:
         """Mean bytes of one held column's forward solve (its values and its tile's rows).
@@ -583,7 +590,8 @@ class ForwardPaths:
         heights = np.array([r.size for r in reaches], dtype=np.int64)
         r_used, v_used = int(self.rptr[-1]), int(self.vptr[-1])
         self._rows = _room(self._rows, r_used, int(heights.sum()))
-        self._vals = _room(self._vals, v_used, int((heights * widths).sum()))
+        self._vals = _room(self._vals, v_used, int((heights * widths).sum()),
+                           self.reserve_bytes // 8)
         self._rows[r_used : r_used + heights.sum()] = np.concatenate(reaches)
         self._vals[v_used : v_used + (heights * widths).sum()] = 0.0
         for t, part in enumerate(parts):
@@ -699,10 +707,19 @@ class ForwardPaths:
                       comp, out)
 
 
-def _room(buf: np.ndarray, used: int, extra: int) -> np.ndarray:
-    """``buf`` with room for ``extra`` more entries after its first ``used`` (doubling)."""
+def _room(buf: np.ndarray, used: int, extra: int, reserve: int = 0) -> np.ndarray:
+    """``buf`` with room for ``extra`` more entries after its first ``used``.
+
+    Grown to ``reserve`` entries at once when that holds them (a copy into a larger buffer
+    took 0.08 s of a request at ``accurate``, session 17), else by doubling (also where the
+    system will not reserve that much: ``MemoryError``).
+    """
     if used + extra <= buf.size:
         return buf
-    grown = np.empty(max(used + extra, 2 * buf.size), dtype=buf.dtype)
+    size = max(used + extra, 2 * buf.size)
+    try:
+        grown = np.empty(max(size, reserve), dtype=buf.dtype)
+    except MemoryError:
+        grown = np.empty(size, dtype=buf.dtype)
     grown[:used] = buf[:used]
     return grown

@@ -657,6 +657,14 @@ def test_compliance_entries_are_symmetric_and_a_function_of_their_pair_alone(ele
     first = ForwardPaths(inv)
     first.add(a)
     first.add(b)
+    # a reserved values' buffer: allocated once, its room not counted, the same numbers
+    reserved = ForwardPaths(inv, reserve_bytes=2**24)
+    reserved.add(a)
+    buffer = reserved._vals
+    reserved.add(b)
+    assert reserved._vals is buffer and buffer.size == 2**21 > reserved.vptr[-1]
+    assert reserved.nbytes == first.nbytes < buffer.nbytes
+    np.testing.assert_array_equal(reserved.entries(a, b), first.entries(a, b))
     second = ForwardPaths(inv)
     second.add(other)
     second.add(b[::-1])
