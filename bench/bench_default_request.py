@@ -21,7 +21,10 @@ from earlier requests; the factorizations and the response-column stores always 
   ignored).
 
 Prints each plan's wall time, CPU time and the 1-minute load (and, for ``new-targets``, its
-plan and verification level), then the medians.
+plan and verification level), then the medians, and a calibration: the median of 15 warm
+runs of one plan on a simulator of its own at ``balanced`` (8.2-8.4 ms on a quiet phase of the
+2-core machine, session 17; the same code took 1.3-1.4x as long on its slow phases), so that
+figures taken at different times can be compared.
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ import time
 
 import numpy as np
 
+from needle_planner.core import fidelity
 from needle_planner.core.planning import ScenePlanner
 from needle_planner.core.scene import default_scene_path, load_scene
 
@@ -85,6 +89,24 @@ def main() -> None:
                   f"{p.d * 1e3:.4f} mm, verified at {res.verified_fidelity}", flush=True)
     print(f"median of {len(targets)} ({args.mode}): {statistics.median(walls):.3f} s wall, "
           f"{statistics.median(cpus):.3f} s CPU")
+    print(f"calibration: warm balanced run {calibration_ms():.2f} ms (median of 15)")
+
+
+def calibration_ms(runs: int = 15) -> float:
+    """Median wall time [ms] of warm ``balanced`` runs of one default-scene plan.
+
+    On a simulator of its own (the planner's caches are not touched), after one run that
+    fills its compliance store: the machine's speed at the time, in the units of the kernel.
+    """
+    sim = fidelity.level_simulator(load_scene(default_scene_path()), "balanced")
+    plan = (-1.4e-3, -0.297, "left", 0.0629)
+    sim.simulate_path(*plan)
+    times = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        sim.simulate_path(*plan)
+        times.append(time.perf_counter() - t0)
+    return 1e3 * statistics.median(times)
 
 
 if __name__ == "__main__":
