@@ -210,8 +210,10 @@ def _through_target(
     t = ctx.target
     y0 = _clip(float(y_start), lim.y_min, lim.y_max)
     fixed_y = not lim.y_max > lim.y_min
+    at = math.nan  # the y0 whose path is ``path``
     for _ in range(12):
         path, s = model.path(y0, theta)
+        at = y0
         near = path_point_nearest(path, s, t)
         i = min(near.index, path.shape[0] - 2)
         q = path[i + 1] - path[i]
@@ -226,7 +228,8 @@ def _through_target(
         if y_new == y0:
             break
         y0 = y_new
-    path, s = model.path(y0, theta)
+    if at != y0:  # (the loop stopped on a path of this y0 but after its last step)
+        path, s = model.path(y0, theta)
     hit = path_first_within(path, s, t, FINE_AIM * ctx.eps_t)
     if hit is None:  # (a y0 clipped at a limit may still pass close enough)
         return None
