@@ -177,6 +177,35 @@ def test_the_row_store_is_allocated_once_at_its_cap_or_grows_where_it_cannot_be(
     np.testing.assert_array_equal(again.path, out.path)
 
 
+@pytest.mark.parametrize("radius", [0.0, 0.6e-3])
+def test_disk_samples_are_the_locators_answers_for_the_disks_points(radius):
+    """``disk_samples`` (the locator's arrays read once) against the batch locator, per point.
+
+    Points inside, near the boundary and outside the mesh: the same element (-1 outside), the
+    same barycentric coordinates to the last bit, the disk rule's weights (1 without a disk).
+    """
+    from needle_planner.core.insertion_fast import disk_samples
+
+    sim = simulator(make_scene())
+    mesh = sim.kernel_mesh
+    rng = np.random.default_rng(7)
+    lo, hi = sim.fe_nodes.min(axis=0), sim.fe_nodes.max(axis=0)
+    centres = lo + (hi - lo) * rng.uniform(-0.05, 1.05, size=(40, 2))
+    offsets = np.asarray(mesh.disk_offsets) if radius > 0 else np.zeros((1, 2))
+    nq = offsets.shape[0]
+    elem, bary, w = np.empty(nq, dtype=np.int64), np.empty((nq, 3)), np.empty(nq)
+    outside = 0
+    for c in centres:
+        disk_samples(float(c[0]), float(c[1]), mesh, radius, elem, bary, w)
+        want_e, want_b = sim.locator.locate(c + radius * offsets)
+        np.testing.assert_array_equal(elem, want_e)
+        inside = want_e >= 0
+        np.testing.assert_array_equal(bary[inside], want_b[inside])
+        np.testing.assert_array_equal(w, mesh.disk_weights if radius > 0 else [1.0])
+        outside += int(np.sum(~inside))
+    assert 0 < outside < 40 * nq  # both kinds of sample were met
+
+
 def test_a_store_too_small_for_one_run_falls_back_to_the_reference():
     plan = CASES["default friction"][1]
     sim = large(simulator(make_scene()))
