@@ -18,8 +18,12 @@ def run_node(make_node: Callable[[], Node], num_threads: int, args: list[str] | 
     Ctrl-C and an external ``rclpy.shutdown`` end it quietly; the node is destroyed and the
     context shut down in every case. ``SIGUSR1`` (``kill -USR1 <pid>``) prints every thread's
     Python stack to stderr and lets the node run on: what a node that does not stop or answer
-    is doing.
+    is doing. A fatal signal (a crash in native code: the middleware, a compiled kernel)
+    prints them too before the process dies, so its log says where it was (a CI run's planner
+    node died at start-up of a general protection fault in ``libfastdds`` with an empty log,
+    session 17).
     """
+    faulthandler.enable(all_threads=True)
     if hasattr(signal, "SIGUSR1"):  # POSIX
         faulthandler.register(signal.SIGUSR1, all_threads=True)
     # every reply the middleware drops is one line in the log, not only the first (rclpy

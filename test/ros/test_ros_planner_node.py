@@ -394,6 +394,20 @@ def test_sigusr1_prints_every_threads_stack_and_the_node_runs_on(start_node, ros
     assert node.stop() == 0, node.log()
 
 
+def test_a_crashing_node_leaves_every_threads_stack_in_its_log(start_node, ros):
+    """A fatal signal (a crash in native code) prints the threads' stacks, then it dies."""
+    node = start_node("planner_node", name="planner_crash", scene_file=SMALL_SCENE,
+                      fidelity="kinematic")
+    client = ros.create_client(PlanInsertion, "/planner_crash/plan_insertion")
+    wait_for_service(client, node)
+    ros.destroy_client(client)
+    node.proc.send_signal(signal.SIGSEGV)
+    assert node.proc.wait(timeout=30.0) == -signal.SIGSEGV
+    log = node.log()
+    assert "Fatal Python error: Segmentation fault" in log, log
+    assert log.count("(most recent call first)") >= 2 and "in run_node" in log, log
+
+
 def test_autostart_node_is_active_when_its_service_answers(planner, ros, call):
     get = ros.create_client(GetState, "/planner_node/get_state")
     assert get.wait_for_service(timeout_sec=30.0)
