@@ -856,16 +856,12 @@ def _slot_rest(k, act, Fy, Fz, s_idx, s_w, s_du, s_dir, s_uprev, s_target, store
     """Put the new point of slot ``k`` at rest under the active slots' forces.
 
     Its displacement (the last frame's, ``s_uprev``) and its stuck target along its direction.
-    A node without a row is at rest if fixed; a free one is recorded in ``miss[0]``
-    (:func:`_row_of` written out: its calls counted references).
+    A node without a row is at rest if fixed; a free one is recorded in ``miss[0]``.
     """
     uy, uz = 0.0, 0.0
     for pp in range(s_w.shape[1]):
         if s_w[k, pp] != 0.0:
-            node = s_idx[k, pp]
-            row = store_slot[node]
-            if row < 0 and not fixed_nodes[node]:
-                miss[0] = node
+            row = _row_of(s_idx[k, pp], store_slot, fixed_nodes, miss)
             ny, nz = (0.0, 0.0) if row < 0 else _row_u(row, act, Fy, Fz, s_du)
             uy += s_w[k, pp] * ny
             uz += s_w[k, pp] * nz
@@ -875,10 +871,16 @@ def _slot_rest(k, act, Fy, Fz, s_idx, s_w, s_du, s_dir, s_uprev, s_target, store
 
 @numba.njit(cache=True)
 def _row_of(node, store_slot, fixed_nodes, miss):
-    """Row slot of a node (-1: none; a free node without one is recorded in ``miss[0]``)."""
+    """Row slot of a node (-1: none; a free node without one is recorded in ``miss[0]``).
+
+    Every array is read and written in one block, without a branch: numba then drops the
+    reference counts it takes on them (with the write under an ``if`` each call took and
+    dropped four, a quarter of a compiled run's time in the loops that call it, session 17).
+    """
     row = store_slot[node]
-    if row < 0 and not fixed_nodes[node]:
-        miss[0] = node
+    fixed = fixed_nodes[node]
+    old = miss[0]
+    miss[0] = node if row < 0 and not fixed else old
     return row
 
 
@@ -910,10 +912,7 @@ def _slot_deformation_gradient(py, pz, act, Fy, Fz, s_du, mesh, radius, store_sl
     for q in range(nq):
         if elem[q] >= 0:
             for i in range(K):
-                node = fe[elem[q], i]
-                row = store_slot[node]  # _row_of written out (its call counted references)
-                if row < 0 and not fixed[node]:
-                    miss[0] = node
+                row = _row_of(fe[elem[q], i], store_slot, fixed, miss)
                 if row >= 0:
                     if not done[row]:  # the samples share their elements' nodes
                         memo[row, 0], memo[row, 1] = _row_u(row, act, Fy, Fz, s_du)
