@@ -119,7 +119,7 @@ from needle_planner.core.paths import (
     InsertionResult,
     InsertionStatus,
 )
-from needle_planner.core.sparse_inverse import ForwardPaths, SparseInverse
+from needle_planner.core.sparse_inverse import ForwardPaths, SparseInverse, reserved
 
 logger = logging.getLogger(__name__)
 
@@ -913,11 +913,8 @@ class NeedleSimulator:
             # (growing from 1,680 to 2,896 nodes copied 86 MB into 256 MB for 0.38 s of one
             # request, session 17)
             full = max(m1, int(math.isqrt(self.response_cache_bytes // 32)))
-            try:
-                grown = np.zeros((full, 2 * full, 2))
-            except MemoryError:  # a system that will not reserve it (strict overcommit): grow
-                cap = min(full, max(m1, 2 * cap, 64))
-                grown = np.zeros((cap, 2 * cap, 2))
+            grow = min(full, max(m1, 2 * cap, 64))  # where the cap cannot be reserved
+            grown = reserved((full, 2 * full, 2), (grow, 2 * grow, 2), zeros=True)
             grown[:m0, : 2 * m0] = self._cstore[:m0, : 2 * m0]
             self._cstore = grown
         self._cstore_high = max(self._cstore_high, m1)

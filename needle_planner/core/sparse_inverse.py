@@ -717,9 +717,22 @@ def _room(buf: np.ndarray, used: int, extra: int, reserve: int = 0) -> np.ndarra
     if used + extra <= buf.size:
         return buf
     size = max(used + extra, 2 * buf.size)
-    try:
-        grown = np.empty(max(size, reserve), dtype=buf.dtype)
-    except MemoryError:
-        grown = np.empty(size, dtype=buf.dtype)
+    grown = reserved((max(size, reserve),), (size,), buf.dtype)
     grown[:used] = buf[:used]
     return grown
+
+
+def reserved(shape: tuple[int, ...], fallback: tuple[int, ...], dtype=np.float64, *,
+             zeros: bool = False) -> np.ndarray:
+    """A buffer of ``shape``, or of ``fallback`` where the system will not reserve that much.
+
+    A large ``np.empty`` or ``np.zeros`` is mapped lazily: its untouched room costs no memory,
+    so a store can be reserved at its cap and never grow by copies (session 17). Where the
+    system refuses the reservation (``MemoryError``: strict overcommit) the smaller
+    ``fallback`` is returned and the caller grows as it needs.
+    """
+    make = np.zeros if zeros else np.empty
+    try:
+        return make(shape, dtype=dtype)
+    except MemoryError:
+        return make(fallback, dtype=dtype)
