@@ -142,16 +142,18 @@ def test_zero_flips_reproduce_the_plans_of_the_single_bevel_planner() -> None:
     when the row store's ``K^-1`` entries became sums over forward solves
     (``sparse_inverse.ForwardPaths``, session 14: their last bits changed, and a Newton
     iteration of the corrected search that stops on ``y_new == y0`` took one seed evaluation
-    fewer, 13,981 of 13,982; the plan, tip and clearance the same to 1e-13). The zero-flip
-    planner must still reproduce them exactly.
+    fewer, 13,981 of 13,982; the plan, tip and clearance the same to 1e-13), and when a request
+    kept its seed-model paths and grid batches (``PlanningContext.seed_path``/``seed_batch``,
+    session 18: the same numbers, each distinct evaluation counted once: 3,973 of 3,974 and
+    7,103 of 13,981). The zero-flip planner must still reproduce them exactly.
     """
     scene = load_scene(default_scene_path())
     golden = {
         "kinematic": ((-0.0054048565590092, -0.2187417221069336, "left", 0.055574953357971434),
-                      0.000749999999999954, 0.0010200007481283582, 6, 3974,
+                      0.000749999999999954, 0.0010200007481283582, 6, 3973,
                       PlanStatus.SUCCESS),
         "fast": ((0.00899754010180246, 0.10324475288391115, "right", 0.05821614197364499),
-                 0.00016314562393896978, 0.001589958075972111, 58, 13981,
+                 0.00016314562393896978, 0.001589958075972111, 58, 7103,
                  PlanStatus.SUCCESS),
     }
     for fid, (x, tip, clearance, sims, seeds, status) in golden.items():

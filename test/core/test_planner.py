@@ -119,11 +119,16 @@ def test_default_matches_brute_force_with_an_obstacle() -> None:
 
 def test_paper_method_converges_on_an_easy_case() -> None:
     pr = problem([0.004, 0.06])
-    res = plan(pr, method="paper")
+    counting = CountingSimulator(KS)
+    counting.tip_at_depth = KS.tip_at_depth  # exact like KS: the depths of the plain model
+    res = plan(pr, counting, method="paper")
     assert res.status is PlanStatus.SUCCESS and res.feasible
     assert res.tip_error <= 1e-3
-    # 4 problems x 10 iterations, one simulation each, one to imply d, one verification
-    assert res.iterations == 40 and res.simulations == 42
+    # 4 problems x 10 iterations, one simulation each, one to imply d, one verification (42);
+    # a plan an iteration simulated already is not simulated again (the request's memo:
+    # 23), and the robustness corners are 4 more calls
+    assert res.iterations == 40 and res.simulations == 23 and res.corner_simulations == 4
+    assert len(counting.calls) == len(set(counting.calls)) == 27
     opt = plan(pr)
     assert res.plan.d == pytest.approx(opt.plan.d, rel=0.02)
 

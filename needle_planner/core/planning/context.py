@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Any, Callable
 
@@ -26,6 +27,11 @@ from needle_planner.core.planning.problem import (
     PlanningProblem,
     PlanStatus,
 )
+
+#: simulations of the search simulators a request keeps (:meth:`PlanningContext.simulate`)
+REQUEST_RUNS = 8
+#: seed-model paths a request keeps (:meth:`PlanningContext.seed_path`; ~4 KB each)
+REQUEST_SEED_PATHS = 4096
 
 
 class StopPlanningError(Exception):
@@ -96,6 +102,12 @@ class PlanningContext:
         self.grid_dtheta = math.radians(1.0)
         self.exact_depth = bool(getattr(simulator, "tip_at_depth", False))
         self.sim_depth = float(problem.limits.d_max)
+        #: the request's seed-model paths and grid batches, and its last simulations, by
+        #: their exact inputs (:meth:`seed_path`, :meth:`seed_batch`, :meth:`simulate`): a
+        #: result is a function of its inputs alone, so a repeat is the same numbers
+        self._seed_paths: dict[tuple, tuple[Any, np.ndarray, np.ndarray]] = {}
+        self._seed_batches: dict[tuple, tuple[Any, np.ndarray, np.ndarray]] = {}
+        self._runs: OrderedDict[tuple, Any] = OrderedDict()
 
     def cap_depth(self, tissue_boundary: np.ndarray) -> None:
         """Simulate no deeper than any plan can use: ``min(d_max, reach + pi * diagonal)``.
@@ -126,11 +138,75 @@ class PlanningContext:
             raise StopPlanningError(PlanStatus.TIMEOUT)
 
     def simulate(self, y0: float, theta: float, bevel: str, depth: float) -> Any:
-        """Simulate with the search simulator (counted; the budget checked after the first)."""
+        """Simulate with the search simulator (counted; the budget checked after the first).
+
+        A plan this request simulated on the same simulator among its last
+        :data:`REQUEST_RUNS` is not simulated again (nor counted): the same result. (A
+        correction tried with several clearance margins starts each from the same plan.)
+        """
+        key = (id(self.simulator), float(y0), float(theta), bevel, float(depth))
+        hit = self._runs.get(key)
+        if hit is not None and hit[0] is self.simulator:
+            self._runs.move_to_end(key)
+            return hit[1]
         if self.simulations > 0:  # the first simulation always runs: a best plan exists
             self.check_time()
         self.simulations += 1
-        return self.simulator.simulate_path(float(y0), float(theta), bevel, float(depth))
+        run = self.simulator.simulate_path(key[1], key[2], bevel, key[4])
+        self._runs[key] = (self.simulator, run)
+        if len(self._runs) > REQUEST_RUNS:
+            self._runs.popitem(last=False)
+        return run
+
+    def seed_path(self, seed: Any, bevel: str, y0: float, theta: float
+                  ) -> tuple[np.ndarray, np.ndarray]:
+        """``(path, s)`` of the seed model's insertion to :attr:`sim_depth` (counted once).
+
+        Kept for the rest of the request (up to :data:`REQUEST_SEED_PATHS`, then forgotten
+        all at once): the searches on the corrected model of several space mappings and
+        corrections ask for many of the same plans (on the default request about a fifth).
+        """
+        key = (id(seed), bevel, float(y0), float(theta), self.sim_depth)
+        hit = self._seed_paths.get(key)
+        if hit is None or hit[0] is not seed:
+            self.seed_evaluations += 1
+            sim = seed.simulate_path(key[2], key[3], bevel, self.sim_depth)
+            hit = (seed, np.asarray(sim.path, dtype=float), np.asarray(sim.s, dtype=float))
+            if len(self._seed_paths) >= REQUEST_SEED_PATHS:
+                self._seed_paths.clear()
+            self._seed_paths[key] = hit
+        return hit[1], hit[2]
+
+    def seed_batch(self, seed: Any, bevel: str, y0: np.ndarray, theta: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray]:
+        """Padded ``(points, s)`` of the seed model's insertions ``(y0[i], theta[i])``.
+
+        One batch per seed, bevel and grid for the request (counted once): the grid of the
+        search and the corrections' searches of the whole box is one grid. ``points``
+        ``(n, m, 2)``, ``s`` ``(n, m)``, a short path repeating its last point; not to be
+        written to.
+        """
+        y = np.ascontiguousarray(y0, dtype=float)
+        th = np.ascontiguousarray(theta, dtype=float)
+        key = (id(seed), bevel, self.sim_depth, y.tobytes(), th.tobytes())
+        hit = self._seed_batches.get(key)
+        if hit is None or hit[0] is not seed:
+            if hasattr(seed, "simulate_batch"):
+                batch = seed.simulate_batch(y, th, bevel, self.sim_depth)
+                pts, ss = batch.points, batch.s
+            else:
+                paths = [seed.simulate_path(a, b, bevel, self.sim_depth) for a, b in zip(y, th)]
+                m = max(len(p.s) for p in paths)
+                pts = np.empty((y.size, m, 2))
+                ss = np.empty((y.size, m))
+                for i, p in enumerate(paths):
+                    k = len(p.s)
+                    pts[i, :k], ss[i, :k] = p.path, p.s
+                    pts[i, k:], ss[i, k:] = p.path[-1], p.s[-1]
+            self.seed_evaluations += y.size
+            hit = (seed, pts, ss)
+            self._seed_batches[key] = hit
+        return hit[1], hit[2]
 
     def offer(self, cand: Candidate) -> None:
         """Keep ``cand`` if it beats the best candidate of its bevel."""

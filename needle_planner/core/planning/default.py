@@ -58,19 +58,7 @@ def _grid_assess(
     ctx.grid_dtheta = (lim.theta_max - lim.theta_min) / max(nt - 1, 1)
     Y, T = np.meshgrid(ys, ts, indexing="ij")
     y, th = Y.ravel(), T.ravel()
-    if hasattr(seed, "simulate_batch"):
-        batch = seed.simulate_batch(y, th, bevel, ctx.sim_depth)
-        pts, ss = batch.points, batch.s
-    else:
-        paths = [seed.simulate_path(a, b, bevel, ctx.sim_depth) for a, b in zip(y, th)]
-        m = max(len(p.s) for p in paths)
-        pts = np.empty((y.size, m, 2))
-        ss = np.empty((y.size, m))
-        for i, p in enumerate(paths):
-            k = len(p.s)
-            pts[i, :k], ss[i, :k] = p.path, p.s
-            pts[i, k:], ss[i, k:] = p.path[-1], p.s[-1]
-    ctx.seed_evaluations += y.size
+    pts, ss = ctx.seed_batch(seed, bevel, y, th)
     if model is not None and model.delta_s.size > 1:
         pts = pts + np.stack(
             [np.interp(ss, model.delta_s, model.delta[:, k]) for k in range(2)], axis=-1
@@ -151,22 +139,13 @@ class _CorrectedModel:
         self.bevel = bevel
         self.delta_s = np.zeros(1)
         self.delta = np.zeros((1, 2))
-        self._cache: dict[tuple[float, float], tuple[np.ndarray, np.ndarray]] = {}
 
     def set_delta(self, s: np.ndarray, delta: np.ndarray) -> None:
         self.delta_s, self.delta = s, delta
 
     def coarse(self, y0: float, theta: float) -> tuple[np.ndarray, np.ndarray]:
-        key = (float(y0), float(theta))
-        hit = self._cache.get(key)
-        if hit is None:
-            self.ctx.seed_evaluations += 1
-            sim = self.seed.simulate_path(key[0], key[1], self.bevel, self.ctx.sim_depth)
-            hit = (np.asarray(sim.path, dtype=float), np.asarray(sim.s, dtype=float))
-            if len(self._cache) > 256:
-                self._cache.clear()
-            self._cache[key] = hit
-        return hit
+        """The seed model's path, not corrected (:meth:`~.context.PlanningContext.seed_path`)."""
+        return self.ctx.seed_path(self.seed, self.bevel, y0, theta)
 
     def path(self, y0: float, theta: float) -> tuple[np.ndarray, np.ndarray]:
         path, s = self.coarse(y0, theta)
