@@ -281,19 +281,29 @@ class KinematicSimulator:
         """
         y = _finite_scalar(y0, "y0")
         th = _finite_scalar(theta, "theta")
-        sign = bevel_sign(bevel)
-        depth = _depth_value(depth)
-        flips = flip_array(flip_depths, depth)
-        path, s, code = _path_kernel(
-            y, th, self.z0, float(sign), self.deflection_angle, self.cut_step, depth,
-            self.boundary, self._edge_a, self._edge_b, self._edge_kind, self._rigid_start,
-            self._tol, flips, MAX_BATCH_BYTES,
-        )
+        args = self.path_kernel_args(bevel, depth, flip_depths)
+        path, s, code = path_kernel(y, th, *args)
         if code < 0:
-            raise _too_large(1, float(s[0]), depth)
+            raise _too_large(1, float(s[0]), args[4])
         status = InsertionStatus.from_code(int(code))
         message = "" if status == "completed" else f"stopped: {status} at s={s[-1]:.6g} m"
         return SimulatedPath(path=path, s=s, status=status, message=message)
+
+    def path_kernel_args(self, bevel: str, depth: float, flip_depths: Sequence[float] = ()
+                         ) -> tuple:
+        """The arguments of :func:`path_kernel` after ``(y0, theta)`` (validated).
+
+        :meth:`simulate_path` is ``path_kernel(y0, theta, *args)``; a compiled caller that
+        makes many insertions of one bevel and depth (the default method's Newton on the
+        corrected model) calls the kernel with the same arguments, so the same numbers.
+        ``args[4]`` is the depth [m].
+        """
+        sign = bevel_sign(bevel)
+        depth = _depth_value(depth)
+        flips = flip_array(flip_depths, depth)
+        return (self.z0, float(sign), self.deflection_angle, self.cut_step, depth, self.boundary,
+                self._edge_a, self._edge_b, self._edge_kind, self._rigid_start, self._tol, flips,
+                MAX_BATCH_BYTES)
 
     def simulate(
         self,
@@ -763,7 +773,7 @@ def _entry_kernel(
 
 
 @njit(cache=True)
-def _path_kernel(
+def path_kernel(
     y0: float, theta: float, z0: float, sign: float, theta_d: float, cut: float, depth: float,
     boundary: np.ndarray, edge_a: np.ndarray, edge_b: np.ndarray, edge_kind: np.ndarray,
     rigid_start: np.ndarray, tol: float, flips: np.ndarray, max_bytes: int,

@@ -14,9 +14,12 @@ import math
 from dataclasses import dataclass
 from typing import Any, Sequence
 
+import numba
 import numpy as np
 
+from needle_planner.core.kinematic import KinematicSimulator, path_kernel
 from needle_planner.core.penalty import (
+    _nearest_kernel,
     clearance_at_least,
     path_first_within,
     path_point_nearest,
@@ -182,15 +185,53 @@ def _through_target(
     path point); translating the path by ``dy`` changes ``h`` by ``q_z dy`` (the paper's
     path-transform derivative), exact for a flat entry boundary. Where the solution lies
     beyond a y0 limit the clipped y0 is kept if its path still enters the target disk of
-    radius ``FINE_AIM * eps_t``; otherwise None.
+    radius ``FINE_AIM * eps_t``; otherwise None. On the kinematic seed model the iteration
+    runs compiled (:func:`_newton_kernel`: the same arithmetic on the same kernels, so the
+    same numbers); on any other seed model, interpreted (:func:`_newton_steps`).
     """
     ctx.check_time()
     lim = ctx.problem.limits
     t = ctx.target
     y0 = _clip(float(y_start), lim.y_min, lim.y_max)
     fixed_y = not lim.y_max > lim.y_min
+    solved = None
+    if type(model.seed) is KinematicSimulator:
+        code, y_c, path, s, evals = _newton_kernel(
+            y0, float(theta), lim.y_min, lim.y_max, fixed_y, float(t[0]), float(t[1]),
+            model.delta_s, model.delta, *model.seed.path_kernel_args(model.bevel, ctx.sim_depth))
+        ctx.seed_evaluations += int(evals)
+        if code == _NEWTON_NONE:
+            return None
+        if code == _NEWTON_DONE:
+            solved = (float(y_c), path, s)
+    if solved is None:  # another seed model, or a case the kernel leaves to the seed (errors)
+        solved = _newton_steps(ctx, model, theta, y0, fixed_y)
+        if solved is None:
+            return None
+    y0, path, s = solved
+    hit = path_first_within(path, s, t, FINE_AIM * ctx.eps_t)
+    if hit is None:  # (a y0 clipped at a limit may still pass close enough)
+        return None
+    margin = max(0.02 * ctx.eps_o, 1e-5) if len(ctx.obstacles) else 0.0
+    eps_o = ctx.eps_o
+    # clear: min(cmin, 1) - eps_o - margin >= 0 with cmin violation_integral's minimum
+    # clearance up to the entry (clearance_at_least: that verdict, computed more cheaply)
+    clear = clearance_at_least(path, s, ctx.obstacles, eps_o, ctx.sample_step, hit[0],
+                               lambda c: min(c, 1.0) - eps_o - margin >= 0)
+    return _OnTarget(y0, theta, hit[0], clear is True, clear is False)
+
+
+def _newton_steps(ctx: PlanningContext, model: _CorrectedModel, theta: float, y0: float,
+                  fixed_y: bool) -> tuple[float, np.ndarray, np.ndarray] | None:
+    """:func:`_through_target`'s Newton iteration on any seed model: ``(y0, path, s)``.
+
+    None where the path runs along the entry boundary (no y0 step moves it across the
+    target). :func:`_newton_kernel` is the same iteration compiled.
+    """
+    lim = ctx.problem.limits
+    t = ctx.target
     at = math.nan  # the y0 whose path is ``path``
-    for _ in range(12):
+    for _ in range(NEWTON_STEPS):
         path, s = model.path(y0, theta)
         at = y0
         near = path_point_nearest(path, s, t)
@@ -209,16 +250,88 @@ def _through_target(
         y0 = y_new
     if at != y0:  # (the loop stopped on a path of this y0 but after its last step)
         path, s = model.path(y0, theta)
-    hit = path_first_within(path, s, t, FINE_AIM * ctx.eps_t)
-    if hit is None:  # (a y0 clipped at a limit may still pass close enough)
-        return None
-    margin = max(0.02 * ctx.eps_o, 1e-5) if len(ctx.obstacles) else 0.0
-    eps_o = ctx.eps_o
-    # clear: min(cmin, 1) - eps_o - margin >= 0 with cmin violation_integral's minimum
-    # clearance up to the entry (clearance_at_least: that verdict, computed more cheaply)
-    clear = clearance_at_least(path, s, ctx.obstacles, eps_o, ctx.sample_step, hit[0],
-                               lambda c: min(c, 1.0) - eps_o - margin >= 0)
-    return _OnTarget(y0, theta, hit[0], clear is True, clear is False)
+    return y0, path, s
+
+
+#: Newton steps of :func:`_through_target`
+NEWTON_STEPS = 12
+#: :func:`_newton_kernel`'s outcomes: solved; no solution (path along the boundary); left to
+#: the interpreted iteration (a y0 that is not finite, or a path beyond the batch limit: the
+#: seed model's own checks then raise its error)
+_NEWTON_DONE, _NEWTON_NONE, _NEWTON_INTERPRETED = 0, 1, 2
+
+
+@numba.njit(cache=True)
+def _corrected_path(y0, theta, delta_s, delta, z0, sign, theta_d, cut, depth, boundary,
+                    edge_a, edge_b, edge_kind, rigid_start, tol, flips, max_bytes):
+    """:meth:`_CorrectedModel.path` on the kinematic model; ``code`` < 0: beyond the limit."""
+    path, s, code = path_kernel(y0, theta, z0, sign, theta_d, cut, depth, boundary, edge_a,
+                                edge_b, edge_kind, rigid_start, tol, flips, max_bytes)
+    if code >= 0 and delta_s.shape[0] > 1:
+        path = path.copy()
+        for k in range(2):
+            shift = np.interp(s, delta_s, np.ascontiguousarray(delta[:, k]))
+            for j in range(path.shape[0]):
+                path[j, k] += shift[j]
+    return path, s, code
+
+
+@numba.njit(cache=True)
+def _clip_compiled(x, lo, hi):
+    """:func:`_clip` compiled (NaN stays NaN)."""
+    return lo if x < lo else hi if x > hi else x
+
+
+@numba.njit(cache=True)
+def _newton_kernel(y0, theta, y_min, y_max, fixed_y, ty, tz, delta_s, delta, z0, sign, theta_d,
+                   cut, depth, boundary, edge_a, edge_b, edge_kind, rigid_start, tol, flips,
+                   max_bytes):
+    """:func:`_newton_steps` on the kinematic model, compiled: ``(code, y0, path, s, evals)``.
+
+    The same operations in the same order (the path kernel, ``np.interp`` of the correction,
+    the nearest-point kernel, ``hypot``), so the same numbers; ``code`` as
+    :data:`_NEWTON_DONE`; ``evals`` the paths made.
+    """
+    evals = 0
+    at = np.nan
+    path = np.empty((0, 2))
+    s = np.empty(0)
+    for _ in range(NEWTON_STEPS):
+        if not math.isfinite(y0):
+            return _NEWTON_INTERPRETED, y0, path, s, evals
+        path, s, code = _corrected_path(y0, theta, delta_s, delta, z0, sign, theta_d, cut,
+                                        depth, boundary, edge_a, edge_b, edge_kind,
+                                        rigid_start, tol, flips, max_bytes)
+        evals += 1
+        if code < 0:
+            return _NEWTON_INTERPRETED, y0, path, s, evals
+        at = y0
+        i, _, cy, cz, dist = _nearest_kernel(path, ty, tz)
+        i = min(i, path.shape[0] - 2)
+        qy = path[i + 1, 0] - path[i, 0]
+        qz = path[i + 1, 1] - path[i, 1]
+        n = max(np.hypot(qy, qz), 1e-300)
+        qy = qy / n
+        qz = qz / n
+        off = qz * (ty - cy) - qy * (tz - cz)
+        if dist <= 1e-9 or fixed_y:
+            break
+        if abs(qz) < 1e-6:
+            return _NEWTON_NONE, y0, path, s, evals
+        y_new = _clip_compiled(y0 + off / qz, y_min, y_max)
+        if y_new == y0:
+            break
+        y0 = y_new
+    if at != y0:
+        if not math.isfinite(y0):
+            return _NEWTON_INTERPRETED, y0, path, s, evals
+        path, s, code = _corrected_path(y0, theta, delta_s, delta, z0, sign, theta_d, cut,
+                                        depth, boundary, edge_a, edge_b, edge_kind,
+                                        rigid_start, tol, flips, max_bytes)
+        evals += 1
+        if code < 0:
+            return _NEWTON_INTERPRETED, y0, path, s, evals
+    return _NEWTON_DONE, y0, path, s, evals
 
 
 def _refine_on_model(
