@@ -71,6 +71,15 @@ class ObstacleSet:
     def __len__(self) -> int:
         return len(self.polygons)
 
+    @property
+    def edges(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(a, b, start)``: the polygons' edges ``a[i] -> b[i]`` [m] in one array.
+
+        Polygon ``k`` has the edges ``start[k]:start[k + 1]``: the arrays of the compiled
+        clearance (:func:`point_clearance`).
+        """
+        return self._a, self._b, self._start
+
     def signed_clearance(self, points: np.ndarray) -> np.ndarray:
         """Signed distance [m] of each point to the nearest obstacle (negative inside), shapely.
 
@@ -270,13 +279,13 @@ def path_point_nearest(path: np.ndarray, s: np.ndarray, target: np.ndarray) -> N
     path = np.ascontiguousarray(path, dtype=np.float64)
     s = np.ascontiguousarray(s, dtype=np.float64)
     t = np.asarray(target, dtype=np.float64)
-    i, fr, cy, cz, dist = _nearest_kernel(path, float(t[0]), float(t[1]))
+    i, fr, cy, cz, dist = nearest_kernel(path, float(t[0]), float(t[1]))
     d = float(s[i] + fr * (s[i + 1] - s[i])) if path.shape[0] > 1 else float(s[0])
     return NearestPoint(d, np.array([cy, cz]), int(i), float(fr), float(dist))
 
 
 @njit(cache=True)
-def _nearest_kernel(path: np.ndarray, ty: float, tz: float
+def nearest_kernel(path: np.ndarray, ty: float, tz: float
                     ) -> tuple[int, float, float, float, float]:
     """``(segment, fraction, point y, point z, distance)`` of the nearest polyline point."""
     if path.shape[0] == 1:
@@ -329,7 +338,7 @@ def _paths_nearest_kernel(points: np.ndarray, s: np.ndarray, ty: float, tz: floa
     dist = np.empty(n)
     d = np.empty(n)
     for r in range(n):
-        i, fr, _, _, dist[r] = _nearest_kernel(points[r], ty, tz)
+        i, fr, _, _, dist[r] = nearest_kernel(points[r], ty, tz)
         d[r] = s[r, i] + fr * (s[r, i + 1] - s[r, i]) if s.shape[1] > 1 else s[r, 0]
     return dist, d
 
@@ -592,9 +601,13 @@ def _point_segment_sq(py: float, pz: float, ay: float, az: float, ey: float,
 
 
 @njit(cache=True)
-def _point_clearance(
+def point_clearance(
     py: float, pz: float, a: np.ndarray, b: np.ndarray, start: np.ndarray
 ) -> float:
+    """Signed distance [m] of the point ``(py, pz)`` to the nearest polygon (< 0 inside).
+
+    Polygons as :attr:`ObstacleSet.edges`; ``inf`` without one.
+    """
     best = np.inf
     for p in range(start.shape[0] - 1):
         dmin = np.inf
@@ -621,7 +634,7 @@ def _signed_clearance_loop(
 ) -> np.ndarray:
     out = np.empty(pts.shape[0])
     for i in range(pts.shape[0]):
-        out[i] = _point_clearance(pts[i, 0], pts[i, 1], a, b, start)
+        out[i] = point_clearance(pts[i, 0], pts[i, 1], a, b, start)
     return out
 
 
@@ -638,7 +651,7 @@ def _violation_kernel(
 ) -> np.ndarray:
     """(violation integral, min clearance) of the polyline up to ``depth``, sampled at ``step``."""
     out = np.empty(2)
-    c0 = _point_clearance(path[0, 0], path[0, 1], a, b, start)
+    c0 = point_clearance(path[0, 0], path[0, 1], a, b, start)
     cmin = c0
     g_prev = max(eps - c0, 0.0)
     s_prev = s[0]
@@ -657,7 +670,7 @@ def _violation_kernel(
         n_sub = max(1, int(math.ceil(length / step)))
         for k in range(1, n_sub + 1):
             f = k / n_sub
-            c = _point_clearance(path[i, 0] + f * ey, path[i, 1] + f * ez, a, b, start)
+            c = point_clearance(path[i, 0] + f * ey, path[i, 1] + f * ez, a, b, start)
             cmin = min(cmin, c)
             g = max(eps - c, 0.0)
             sk = s[i] + f * length

@@ -102,3 +102,46 @@ def test_a_fixed_entry_point_takes_one_path() -> None:
     assert (got is None) == (ref is None)
     if got is not None:
         assert (got.y0, got.d) == (ref.y0, ref.d) and got.y0 == 0.002
+
+
+def _grid_by_arrays(ctx: PlanningContext, seed, bevel: str, model) -> dict:
+    """The grid assessment as whole-array numpy code (the implementation before session 18)."""
+    from needle_planner.core.penalty import paths_nearest
+
+    lim = ctx.problem.limits
+    Y, T = np.meshgrid(np.linspace(lim.y_min, lim.y_max, dm.GRID_Y),
+                       np.linspace(lim.theta_min, lim.theta_max, dm.GRID_THETA), indexing="ij")
+    batch = seed.simulate_batch(Y.ravel(), T.ravel(), bevel, ctx.sim_depth)
+    pts, ss = batch.points, batch.s
+    if model is not None and model.delta_s.size > 1:
+        pts = pts + np.stack(
+            [np.interp(ss, model.delta_s, model.delta[:, k]) for k in range(2)], axis=-1)
+    err, d = paths_nearest(pts, ss, ctx.target)
+    lo, hi = ctx.obstacles.bbox
+    pad = ctx.eps_o + 1e-3
+    need = (ss <= d[:, None] + 1e-12) & np.all((pts >= lo - pad) & (pts <= hi + pad), axis=-1)
+    c = np.full(ss.shape, np.inf)
+    c[~need & (ss <= d[:, None] + 1e-12)] = pad
+    if np.any(need):
+        c[need] = ctx.obstacles.signed_clearance_fast(pts[need])
+    return {"d": d, "err": err, "cmin": c.min(axis=1)}
+
+
+@pytest.mark.parametrize("with_delta", [False, True])
+def test_the_compiled_grid_gives_the_numbers_of_the_array_code(with_delta: bool) -> None:
+    wall = np.array([[-0.05, 0.025], [0.010, 0.025], [0.010, 0.03], [-0.05, 0.03]])
+    disk = np.column_stack([0.012 + 0.004 * np.cos(np.linspace(0, 2 * np.pi, 24, False)),
+                            0.05 + 0.004 * np.sin(np.linspace(0, 2 * np.pi, 24, False))])
+    pr = PlanningProblem(target=np.array([-0.004, 0.05]), obstacles=(wall, disk),
+                         limits=LIMITS, target_tolerance=1e-3, obstacle_clearance=5e-4,
+                         bevel="either")
+    ctx = PlanningContext(pr, KS, ObstacleSet(pr.obstacles), None)
+    for bevel in ("left", "right"):
+        model = corrected(ctx, KS, bevel, with_delta)
+        got = dm._grid_assess(ctx, KS, bevel, model)
+        ref = _grid_by_arrays(ctx, KS, bevel, model)
+        for key in ("d", "err", "cmin"):
+            np.testing.assert_array_equal(got[key], ref[key])
+        # the clearance was computed on some paths and ranks some as blocked
+        assert np.any(got["cmin"] < pr.obstacle_clearance)
+        assert np.any(np.isfinite(got["cmin"]) & (got["cmin"] > pr.obstacle_clearance))

@@ -19,11 +19,11 @@ import numpy as np
 
 from needle_planner.core.kinematic import KinematicSimulator, path_kernel
 from needle_planner.core.penalty import (
-    _nearest_kernel,
     clearance_at_least,
+    nearest_kernel,
     path_first_within,
     path_point_nearest,
-    paths_nearest,
+    point_clearance,
     violation_integral,
 )
 from needle_planner.core.planning.context import (
@@ -62,28 +62,75 @@ def _grid_assess(
     Y, T = np.meshgrid(ys, ts, indexing="ij")
     y, th = Y.ravel(), T.ravel()
     pts, ss = ctx.seed_batch(seed, bevel, y, th)
-    if model is not None and model.delta_s.size > 1:
-        pts = pts + np.stack(
-            [np.interp(ss, model.delta_s, model.delta[:, k]) for k in range(2)], axis=-1
-        )
-    t = ctx.target
-    err, d = paths_nearest(pts, ss, t)
-    if len(ctx.obstacles):
-        # clearance only where it can matter: up to d and near the obstacles' bounding box
-        # (elsewhere it exceeds eps_o + 1 mm, which ranks the same)
-        lo, hi = ctx.obstacles.bbox
-        pad = ctx.eps_o + 1e-3
-        need = (ss <= d[:, None] + 1e-12) & np.all(
-            (pts >= lo - pad) & (pts <= hi + pad), axis=-1
-        )
-        c = np.full(ss.shape, np.inf)
-        c[~need & (ss <= d[:, None] + 1e-12)] = pad
-        if np.any(need):
-            c[need] = ctx.obstacles.signed_clearance_fast(pts[need])
-        cmin = c.min(axis=1)
-    else:
-        cmin = np.full(y.size, np.inf)
+    delta_s, delta = (model.delta_s, model.delta) if model is not None else (_NO_S, _NO_DELTA)
+    # clearance only where it can matter: up to d and near the obstacles' bounding box
+    # (elsewhere it exceeds eps_o + 1 mm, which ranks the same)
+    lo, hi = ctx.obstacles.bbox if len(ctx.obstacles) else (np.zeros(2), np.zeros(2))
+    pad = ctx.eps_o + 1e-3
+    a, b, start = ctx.obstacles.edges
+    err, d, cmin = _grid_kernel(pts, ss, delta_s, delta, float(ctx.target[0]),
+                                float(ctx.target[1]), len(ctx.obstacles) > 0,
+                                float(lo[0] - pad), float(lo[1] - pad), float(hi[0] + pad),
+                                float(hi[1] + pad), pad, a, b, start)
     return {"y0": y, "theta": th, "d": d, "err": err, "cmin": cmin, "shape": np.array([ny, nt])}
+
+
+_NO_S = np.zeros(1)
+_NO_DELTA = np.zeros((1, 2))
+
+
+@numba.njit(cache=True)
+def _grid_kernel(pts, ss, delta_s, delta, ty, tz, obstacles, lo_y, lo_z, hi_y, hi_z, pad, a, b,
+                 start):
+    """:func:`_grid_assess`'s numbers of the padded paths ``pts`` (n, m, 2), ``ss`` (n, m).
+
+    Each path corrected by ``delta(s)`` (when ``delta_s`` has more than one point; the
+    ``np.interp`` of :meth:`_CorrectedModel.path`), its nearest point to the target
+    (:func:`~.penalty.nearest_kernel`: distance ``err`` and depth ``d``) and, with
+    ``obstacles``, its smallest clearance ``cmin`` over the points up to ``d``: each point
+    inside the padded bounding box ``[lo, hi]`` by :func:`~.penalty.point_clearance`, each
+    other one ``pad`` (``inf`` without obstacles). The same operations as the array code it
+    replaced, point by point, so the same numbers.
+    """
+    n, m = ss.shape[0], ss.shape[1]
+    err = np.empty(n)
+    d = np.empty(n)
+    cmin = np.full(n, np.inf)
+    row = np.empty((m, 2))
+    corrected = delta_s.shape[0] > 1
+    shift_y = np.ascontiguousarray(delta[:, 0])
+    shift_z = np.ascontiguousarray(delta[:, 1])
+    for r in range(n):
+        if corrected:
+            sy = np.interp(ss[r], delta_s, shift_y)
+            sz = np.interp(ss[r], delta_s, shift_z)
+            for j in range(m):
+                row[j, 0] = pts[r, j, 0] + sy[j]
+                row[j, 1] = pts[r, j, 1] + sz[j]
+        else:
+            for j in range(m):
+                row[j, 0] = pts[r, j, 0]
+                row[j, 1] = pts[r, j, 1]
+        i, fr, _, _, err[r] = nearest_kernel(row, ty, tz)
+        d[r] = ss[r, i] + fr * (ss[r, i + 1] - ss[r, i]) if m > 1 else ss[r, 0]
+        if not obstacles:
+            continue
+        upto = d[r] + 1e-12
+        best = np.inf
+        for j in range(m):
+            if not ss[r, j] <= upto:
+                continue
+            py, pz = row[j, 0], row[j, 1]
+            if py >= lo_y and pz >= lo_z and py <= hi_y and pz <= hi_z:
+                c = point_clearance(py, pz, a, b, start)
+            else:
+                c = pad
+            if c < best or c != c:  # np.min's rule: a NaN is the minimum
+                best = c
+                if c != c:
+                    break
+        cmin[r] = best
+    return err, d, cmin
 
 
 @dataclass
@@ -306,7 +353,7 @@ def _newton_kernel(y0, theta, y_min, y_max, fixed_y, ty, tz, delta_s, delta, z0,
         if code < 0:
             return _NEWTON_INTERPRETED, y0, path, s, evals
         at = y0
-        i, _, cy, cz, dist = _nearest_kernel(path, ty, tz)
+        i, _, cy, cz, dist = nearest_kernel(path, ty, tz)
         i = min(i, path.shape[0] - 2)
         qy = path[i + 1, 0] - path[i, 0]
         qz = path[i + 1, 1] - path[i, 1]
