@@ -67,7 +67,9 @@ def test_bevel_target_and_method_overrides(capsys) -> None:
     code, out = run_json(capsys, "--bevel", "left", "--method", "paper")
     assert code == 0 and out["plan"]["bevel"] == "left" and out["method"] == "paper"
     assert list(out["per_bevel"]) == ["left"]
-    assert out["simulations"] == 42
+    # 4 problems x 10 iterations, one to imply d, one verification: 42 simulations asked for,
+    # 11 distinct plans (the request's memo does not simulate a plan again)
+    assert out["simulations"] == 11 and out["iterations"] == 40
     # a target outside the tissue is an invalid request: exit code 2, status named
     code, out = run_json(capsys, "--target", "0.5", "0.05")
     assert code == 2 and out["status"] == "INVALID_TARGET_OUTSIDE_TISSUE"
