@@ -340,10 +340,11 @@ def _newton_kernel(y0, theta, y_min, y_max, fixed_y, ty, tz, delta_s, delta, z0,
     :data:`_NEWTON_DONE`; ``evals`` the paths made.
     """
     evals = 0
-    at = np.nan
+    at = np.nan  # the y0 whose path is ``path``
     path = np.empty((0, 2))
     s = np.empty(0)
-    for _ in range(NEWTON_STEPS):
+    steps = 0
+    while at != y0:  # a path for each new y0: NEWTON_STEPS steps, then the last y0's path
         if not math.isfinite(y0):
             return _NEWTON_INTERPRETED, y0, path, s, evals
         path, s, code = _corrected_path(y0, theta, delta_s, delta, z0, sign, theta_d, cut,
@@ -353,6 +354,9 @@ def _newton_kernel(y0, theta, y_min, y_max, fixed_y, ty, tz, delta_s, delta, z0,
         if code < 0:
             return _NEWTON_INTERPRETED, y0, path, s, evals
         at = y0
+        if steps == NEWTON_STEPS:
+            break
+        steps += 1
         i, _, cy, cz, dist = nearest_kernel(path, ty, tz)
         i = min(i, path.shape[0] - 2)
         qy = path[i + 1, 0] - path[i, 0]
@@ -365,19 +369,7 @@ def _newton_kernel(y0, theta, y_min, y_max, fixed_y, ty, tz, delta_s, delta, z0,
             break
         if abs(qz) < 1e-6:
             return _NEWTON_NONE, y0, path, s, evals
-        y_new = _clip_compiled(y0 + off / qz, y_min, y_max)
-        if y_new == y0:
-            break
-        y0 = y_new
-    if at != y0:
-        if not math.isfinite(y0):
-            return _NEWTON_INTERPRETED, y0, path, s, evals
-        path, s, code = _corrected_path(y0, theta, delta_s, delta, z0, sign, theta_d, cut,
-                                        depth, boundary, edge_a, edge_b, edge_kind,
-                                        rigid_start, tol, flips, max_bytes)
-        evals += 1
-        if code < 0:
-            return _NEWTON_INTERPRETED, y0, path, s, evals
+        y0 = _clip_compiled(y0 + off / qz, y_min, y_max)
     return _NEWTON_DONE, y0, path, s, evals
 
 
