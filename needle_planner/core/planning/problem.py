@@ -174,9 +174,11 @@ class PlanResult:
         Constraint names violated by the verified plan: ``"target"``, ``"clearance"``,
         ``"insertion:<status>"`` (the insertion stopped before ``d``), ``"limits"``.
     simulations : int
-        Calls of the simulator and of the verify simulator.
+        Calls of the simulator and of the verify simulator (a plan the request simulated
+        already on the same simulator, among its last few, is not simulated or counted again).
     seed_evaluations : int
-        Calls of the (cheap) seed model.
+        Insertions made on the (cheap) seed model (a path or grid the request made already
+        is not made or counted again).
     iterations : int
     wall_time_s : float
     straight_reachable : bool
