@@ -21,10 +21,12 @@ from earlier requests; the factorizations and the response-column stores always 
   ignored).
 
 Prints each plan's wall time, CPU time and the 1-minute load (and, for ``new-targets``, its
-plan and verification level), then the medians, and a calibration: the median of 15 warm
-runs of one plan on a simulator of its own at ``balanced`` (8.2-8.4 ms on a quiet phase of the
-2-core machine, session 17; the same code took 1.3-1.4x as long on its slow phases), so that
-figures taken at different times can be compared.
+plan and verification level), then the medians, and two calibrations: the median of 15 warm
+runs of one plan on a simulator of its own at ``balanced`` (one thread; 8.2-8.4 ms on a quiet
+phase of the 2-core machine, session 17; the same code took 1.3-1.4x as long on its slow
+phases), and of 9 warm runs at ``accurate`` that solve and check their states whole each time
+(the kernel and the threaded solves), so that figures taken at different times can be
+compared.
 """
 
 from __future__ import annotations
@@ -90,19 +92,28 @@ def main() -> None:
     print(f"median of {len(targets)} ({args.mode}): {statistics.median(walls):.3f} s wall, "
           f"{statistics.median(cpus):.3f} s CPU")
     print(f"calibration: warm balanced run {calibration_ms():.2f} ms (median of 15)")
+    accurate = calibration_ms("accurate", 9, checks=True)
+    print(f"calibration: warm accurate run with its checks {accurate:.2f} ms (median of 9)")
 
 
-def calibration_ms(runs: int = 15) -> float:
-    """Median wall time [ms] of warm ``balanced`` runs of one default-scene plan.
+def calibration_ms(level: str = "balanced", runs: int = 15, checks: bool = False) -> float:
+    """Median wall time [ms] of warm runs of one default-scene plan at ``level``.
 
     On a simulator of its own (the planner's caches are not touched), after one run that
-    fills its compliance store: the machine's speed at the time, in the units of the kernel.
+    fills its compliance store: the machine's speed at the time, in the units of the kernel
+    (one thread). With ``checks`` every run solves and checks its states whole again (its
+    checked states forgotten before each run): the kernel and the checks' solves in numba's
+    threads, as a request's simulations at the verification level. The single-thread figure
+    alone does not scale a request when another tenant takes a core (session 18: a
+    ``balanced`` calibration 1.25x session 17's quiet one, and the new-target requests 1.4x).
     """
-    sim = fidelity.level_simulator(load_scene(default_scene_path()), "balanced")
+    sim = fidelity.level_simulator(load_scene(default_scene_path()), level)
     plan = (-1.4e-3, -0.297, "left", 0.0629)
     sim.simulate_path(*plan)
     times = []
     for _ in range(runs):
+        if checks and getattr(sim, "checked_states", None) is not None:
+            sim.checked_states.clear()
         t0 = time.perf_counter()
         sim.simulate_path(*plan)
         times.append(time.perf_counter() - t0)
