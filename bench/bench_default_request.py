@@ -105,7 +105,8 @@ def calibration_ms(level: str = "balanced", runs: int = 15, checks: bool = False
     checked states forgotten before each run): the kernel and the checks' solves in numba's
     threads, as a request's simulations at the verification level. The single-thread figure
     alone does not scale a request when another tenant takes a core (session 18: a
-    ``balanced`` calibration 1.25x session 17's quiet one, and the new-target requests 1.4x).
+    ``balanced`` calibration of 10.3 ms, 1.25x session 17's quiet one, beside a new-target
+    median of 1.23 s, against 0.87-0.98 s there with slower code).
     """
     sim = fidelity.level_simulator(load_scene(default_scene_path()), level)
     plan = (-1.4e-3, -0.297, "left", 0.0629)
