@@ -286,7 +286,7 @@ def path_point_nearest(path: np.ndarray, s: np.ndarray, target: np.ndarray) -> N
 
 @njit(cache=True)
 def nearest_kernel(path: np.ndarray, ty: float, tz: float
-                    ) -> tuple[int, float, float, float, float]:
+                   ) -> tuple[int, float, float, float, float]:
     """``(segment, fraction, point y, point z, distance)`` of the nearest polyline point."""
     if path.shape[0] == 1:
         return 0, 0.0, path[0, 0], path[0, 1], math.hypot(path[0, 0] - ty, path[0, 1] - tz)
