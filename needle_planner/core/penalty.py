@@ -338,8 +338,20 @@ def _paths_nearest_kernel(points: np.ndarray, s: np.ndarray, ty: float, tz: floa
     dist = np.empty(n)
     d = np.empty(n)
     for r in range(n):
-        i, fr, _, _, dist[r] = nearest_kernel(points[r], ty, tz)
-        d[r] = s[r, i] + fr * (s[r, i + 1] - s[r, i]) if s.shape[1] > 1 else s[r, 0]
+        dist[r], d[r] = padded_nearest(points[r], s[r], ty, tz)
+    return dist, d
+
+
+@njit(cache=True)
+def padded_nearest(points: np.ndarray, s: np.ndarray, ty: float, tz: float
+                   ) -> tuple[float, float]:
+    """``(distance, d)``: the nearest point of one (padded) path to the target and its depth.
+
+    ``points`` (m, 2), ``s`` (m,); :func:`nearest_kernel`'s segment and fraction, the depth
+    interpolated on that segment (``s[0]`` for a single point).
+    """
+    i, fr, _, _, dist = nearest_kernel(points, ty, tz)
+    d = s[i] + fr * (s[i + 1] - s[i]) if s.shape[0] > 1 else s[0]
     return dist, d
 
 

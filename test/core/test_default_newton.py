@@ -72,8 +72,8 @@ def test_the_compiled_newton_returns_its_path_and_counts_its_evaluations() -> No
     model = corrected(ctx, KS, "left", True)
     y0 = dm._clip(0.001, LIMITS.y_min, LIMITS.y_max)
     code, y, path, s, evals = dm._newton_kernel(
-        y0, -0.3, LIMITS.y_min, LIMITS.y_max, False, 0.004, 0.06, model.delta_s, model.delta,
-        *KS.path_kernel_args("left", ctx.sim_depth))
+        y0, -0.3, LIMITS.y_min, LIMITS.y_max, False, 0.004, 0.06, model.delta_s, model.shift_y,
+        model.shift_z, *KS.path_kernel_args("left", ctx.sim_depth))
     steps = dm._newton_steps(context([0.004, 0.06]), corrected(ctx, Wrapped(KS), "left", True),
                             -0.3, y0, False)
     assert code == dm._NEWTON_DONE and steps is not None and 1 <= evals <= dm.NEWTON_STEPS + 1
@@ -85,9 +85,29 @@ def test_the_compiled_newton_returns_its_path_and_counts_its_evaluations() -> No
     assert d < 1e-4 and LIMITS.y_min < y < LIMITS.y_max
     # a y0 that is not finite is left to the seed model's own checks (which refuse it)
     code, *_ = dm._newton_kernel(math.nan, 0.1, LIMITS.y_min, LIMITS.y_max, False, 0.004, 0.06,
-                                model.delta_s, model.delta,
+                                model.delta_s, model.shift_y, model.shift_z,
                                 *KS.path_kernel_args("left", ctx.sim_depth))
     assert code == dm._NEWTON_INTERPRETED
+
+
+def test_the_corrected_path_is_numpys_interpolation_of_the_correction() -> None:
+    """The one compiled correction rule gives numpy's ``np.interp`` of each component."""
+    ctx = context([0.004, 0.06])
+    model = corrected(ctx, KS, "right", True)
+    checked = 0
+    for y0, theta in ((0.0, 0.0), (-0.012, 0.31), (0.017, -0.2)):
+        path, s = model.path(y0, theta)
+        raw = KS.simulate_path(y0, theta, "right", ctx.sim_depth)
+        ref = np.asarray(raw.path, float).copy()
+        for k in range(2):
+            ref[:, k] += np.interp(raw.s, model.delta_s, model.delta[:, k])
+        np.testing.assert_array_equal(path, ref)
+        checked += ref.shape[0]
+    # and the model's path without a correction is the seed's own
+    plain = corrected(ctx, KS, "right", False)
+    np.testing.assert_array_equal(plain.path(0.0, 0.0)[0], KS.simulate_path(
+        0.0, 0.0, "right", ctx.sim_depth).path)
+    assert checked > 100
 
 
 def test_a_fixed_entry_point_takes_one_path() -> None:

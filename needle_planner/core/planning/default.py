@@ -21,6 +21,7 @@ from needle_planner.core.kinematic import KinematicSimulator, path_kernel
 from needle_planner.core.penalty import (
     clearance_at_least,
     nearest_kernel,
+    padded_nearest,
     path_first_within,
     path_point_nearest,
     point_clearance,
@@ -62,31 +63,31 @@ def _grid_assess(
     Y, T = np.meshgrid(ys, ts, indexing="ij")
     y, th = Y.ravel(), T.ravel()
     pts, ss = ctx.seed_batch(seed, bevel, y, th)
-    delta_s, delta = (model.delta_s, model.delta) if model is not None else (_NO_S, _NO_DELTA)
+    delta_s, shift_y, shift_z = ((model.delta_s, model.shift_y, model.shift_z)
+                                 if model is not None else (_NONE,) * 3)
     # clearance only where it can matter: up to d and near the obstacles' bounding box
     # (elsewhere it exceeds eps_o + 1 mm, which ranks the same)
     lo, hi = ctx.obstacles.bbox if len(ctx.obstacles) else (np.zeros(2), np.zeros(2))
     pad = ctx.eps_o + 1e-3
     a, b, start = ctx.obstacles.edges
-    err, d, cmin = _grid_kernel(pts, ss, delta_s, delta, float(ctx.target[0]),
+    err, d, cmin = _grid_kernel(pts, ss, delta_s, shift_y, shift_z, float(ctx.target[0]),
                                 float(ctx.target[1]), len(ctx.obstacles) > 0,
                                 float(lo[0] - pad), float(lo[1] - pad), float(hi[0] + pad),
                                 float(hi[1] + pad), pad, a, b, start)
     return {"y0": y, "theta": th, "d": d, "err": err, "cmin": cmin, "shape": np.array([ny, nt])}
 
 
-_NO_S = np.zeros(1)
-_NO_DELTA = np.zeros((1, 2))
+#: no correction (a ``delta(s)`` of one point, :func:`_corrected`)
+_NONE = np.zeros(1)
 
 
 @numba.njit(cache=True)
-def _grid_kernel(pts, ss, delta_s, delta, ty, tz, obstacles, lo_y, lo_z, hi_y, hi_z, pad, a, b,
-                 start):
+def _grid_kernel(pts, ss, delta_s, shift_y, shift_z, ty, tz, obstacles, lo_y, lo_z, hi_y, hi_z,
+                 pad, a, b, start):
     """:func:`_grid_assess`'s numbers of the padded paths ``pts`` (n, m, 2), ``ss`` (n, m).
 
-    Each path corrected by ``delta(s)`` (when ``delta_s`` has more than one point; the
-    ``np.interp`` of :meth:`_CorrectedModel.path`), its nearest point to the target
-    (:func:`~.penalty.nearest_kernel`: distance ``err`` and depth ``d``) and, with
+    Each path corrected by ``delta(s)`` (:func:`_corrected`), its nearest point to the
+    target (:func:`~.penalty.padded_nearest`: distance ``err`` and depth ``d``) and, with
     ``obstacles``, its smallest clearance ``cmin`` over the points up to ``d``: each point
     inside the padded bounding box ``[lo, hi]`` by :func:`~.penalty.point_clearance`, each
     other one ``pad`` (``inf`` without obstacles). The same operations as the array code it
@@ -97,22 +98,9 @@ def _grid_kernel(pts, ss, delta_s, delta, ty, tz, obstacles, lo_y, lo_z, hi_y, h
     d = np.empty(n)
     cmin = np.full(n, np.inf)
     row = np.empty((m, 2))
-    corrected = delta_s.shape[0] > 1
-    shift_y = np.ascontiguousarray(delta[:, 0])
-    shift_z = np.ascontiguousarray(delta[:, 1])
     for r in range(n):
-        if corrected:
-            sy = np.interp(ss[r], delta_s, shift_y)
-            sz = np.interp(ss[r], delta_s, shift_z)
-            for j in range(m):
-                row[j, 0] = pts[r, j, 0] + sy[j]
-                row[j, 1] = pts[r, j, 1] + sz[j]
-        else:
-            for j in range(m):
-                row[j, 0] = pts[r, j, 0]
-                row[j, 1] = pts[r, j, 1]
-        i, fr, _, _, err[r] = nearest_kernel(row, ty, tz)
-        d[r] = ss[r, i] + fr * (ss[r, i + 1] - ss[r, i]) if m > 1 else ss[r, 0]
+        _corrected(pts[r], ss[r], delta_s, shift_y, shift_z, row)
+        err[r], d[r] = padded_nearest(row, ss[r], ty, tz)
         if not obstacles:
             continue
         upto = d[r] + 1e-12
@@ -187,11 +175,24 @@ class _CorrectedModel:
         self.ctx = ctx
         self.seed = seed
         self.bevel = bevel
-        self.delta_s = np.zeros(1)
-        self.delta = np.zeros((1, 2))
+        self.set_delta(np.zeros(1), np.zeros((1, 2)))
+        self._kernel_args: tuple[float, tuple] | None = None
 
     def set_delta(self, s: np.ndarray, delta: np.ndarray) -> None:
         self.delta_s, self.delta = s, delta
+        # its components as the compiled correction reads them (:func:`_corrected`)
+        self.shift_y = np.ascontiguousarray(delta[:, 0], dtype=np.float64)
+        self.shift_z = np.ascontiguousarray(delta[:, 1], dtype=np.float64)
+
+    def kernel_args(self) -> tuple:
+        """The kinematic seed's path-kernel arguments for this bevel and the request's depth.
+
+        (:meth:`~.kinematic.KinematicSimulator.path_kernel_args`, made once per depth.)
+        """
+        depth = self.ctx.sim_depth
+        if self._kernel_args is None or self._kernel_args[0] != depth:
+            self._kernel_args = (depth, self.seed.path_kernel_args(self.bevel, depth))
+        return self._kernel_args[1]
 
     def coarse(self, y0: float, theta: float) -> tuple[np.ndarray, np.ndarray]:
         """The seed model's path, not corrected (:meth:`~.context.PlanningContext.seed_path`)."""
@@ -200,10 +201,31 @@ class _CorrectedModel:
     def path(self, y0: float, theta: float) -> tuple[np.ndarray, np.ndarray]:
         path, s = self.coarse(y0, theta)
         if self.delta_s.size > 1:
-            path = path.copy()
-            for k in range(2):
-                path[:, k] += np.interp(s, self.delta_s, self.delta[:, k])
+            path = _corrected(path, s, self.delta_s, self.shift_y, self.shift_z,
+                              np.empty_like(path))
         return path, s
+
+
+@numba.njit(cache=True)
+def _corrected(points, s, delta_s, shift_y, shift_z, out):
+    """``out`` (k, 2): the path ``points`` (k, 2) plus the correction ``delta(s)``.
+
+    Each component of the correction (``shift_y``, ``shift_z`` at the depths ``delta_s``) by
+    ``np.interp`` at the path's depths ``s``, added point by point; without a correction
+    (``delta_s`` of one point) a copy. The one rule of :meth:`_CorrectedModel.path`, the
+    compiled Newton (:func:`_corrected_path`) and the grid (:func:`_grid_kernel`).
+    """
+    if delta_s.shape[0] > 1:
+        sy = np.interp(s, delta_s, shift_y)
+        sz = np.interp(s, delta_s, shift_z)
+        for j in range(points.shape[0]):
+            out[j, 0] = points[j, 0] + sy[j]
+            out[j, 1] = points[j, 1] + sz[j]
+    else:
+        for j in range(points.shape[0]):
+            out[j, 0] = points[j, 0]
+            out[j, 1] = points[j, 1]
+    return out
 
 
 @dataclass
@@ -218,9 +240,10 @@ class _OnTarget:
     blocked: bool  # slack < 0 (neither when the clearance is not a number)
 
 
+@numba.njit(cache=True)
 def _clip(x: float, lo: float, hi: float) -> float:
     """``numpy.clip`` of one float (NaN stays NaN), without the array call."""
-    return float(lo if x < lo else hi if x > hi else x)
+    return lo if x < lo else hi if x > hi else x
 
 
 def _through_target(
@@ -245,7 +268,7 @@ def _through_target(
     if type(model.seed) is KinematicSimulator:
         code, y_c, path, s, evals = _newton_kernel(
             y0, float(theta), lim.y_min, lim.y_max, fixed_y, float(t[0]), float(t[1]),
-            model.delta_s, model.delta, *model.seed.path_kernel_args(model.bevel, ctx.sim_depth))
+            model.delta_s, model.shift_y, model.shift_z, *model.kernel_args())
         ctx.seed_evaluations += int(evals)
         if code == _NEWTON_NONE:
             return None
@@ -309,30 +332,20 @@ _NEWTON_DONE, _NEWTON_NONE, _NEWTON_INTERPRETED = 0, 1, 2
 
 
 @numba.njit(cache=True)
-def _corrected_path(y0, theta, delta_s, delta, z0, sign, theta_d, cut, depth, boundary,
-                    edge_a, edge_b, edge_kind, rigid_start, tol, flips, max_bytes):
+def _corrected_path(y0, theta, delta_s, shift_y, shift_z, z0, sign, theta_d, cut, depth,
+                    boundary, edge_a, edge_b, edge_kind, rigid_start, tol, flips, max_bytes):
     """:meth:`_CorrectedModel.path` on the kinematic model; ``code`` < 0: beyond the limit."""
     path, s, code = path_kernel(y0, theta, z0, sign, theta_d, cut, depth, boundary, edge_a,
                                 edge_b, edge_kind, rigid_start, tol, flips, max_bytes)
     if code >= 0 and delta_s.shape[0] > 1:
-        path = path.copy()
-        for k in range(2):
-            shift = np.interp(s, delta_s, np.ascontiguousarray(delta[:, k]))
-            for j in range(path.shape[0]):
-                path[j, k] += shift[j]
+        path = _corrected(path, s, delta_s, shift_y, shift_z, np.empty_like(path))
     return path, s, code
 
 
 @numba.njit(cache=True)
-def _clip_compiled(x, lo, hi):
-    """:func:`_clip` compiled (NaN stays NaN)."""
-    return lo if x < lo else hi if x > hi else x
-
-
-@numba.njit(cache=True)
-def _newton_kernel(y0, theta, y_min, y_max, fixed_y, ty, tz, delta_s, delta, z0, sign, theta_d,
-                   cut, depth, boundary, edge_a, edge_b, edge_kind, rigid_start, tol, flips,
-                   max_bytes):
+def _newton_kernel(y0, theta, y_min, y_max, fixed_y, ty, tz, delta_s, shift_y, shift_z, z0, sign,
+                   theta_d, cut, depth, boundary, edge_a, edge_b, edge_kind, rigid_start, tol,
+                   flips, max_bytes):
     """:func:`_newton_steps` on the kinematic model, compiled: ``(code, y0, path, s, evals)``.
 
     The same operations in the same order (the path kernel, ``np.interp`` of the correction,
@@ -347,8 +360,8 @@ def _newton_kernel(y0, theta, y_min, y_max, fixed_y, ty, tz, delta_s, delta, z0,
     while at != y0:  # a path for each new y0: NEWTON_STEPS steps, then the last y0's path
         if not math.isfinite(y0):
             return _NEWTON_INTERPRETED, y0, path, s, evals
-        path, s, code = _corrected_path(y0, theta, delta_s, delta, z0, sign, theta_d, cut,
-                                        depth, boundary, edge_a, edge_b, edge_kind,
+        path, s, code = _corrected_path(y0, theta, delta_s, shift_y, shift_z, z0, sign, theta_d,
+                                        cut, depth, boundary, edge_a, edge_b, edge_kind,
                                         rigid_start, tol, flips, max_bytes)
         evals += 1
         if code < 0:
@@ -369,7 +382,7 @@ def _newton_kernel(y0, theta, y_min, y_max, fixed_y, ty, tz, delta_s, delta, z0,
             break
         if abs(qz) < 1e-6:
             return _NEWTON_NONE, y0, path, s, evals
-        y0 = _clip_compiled(y0 + off / qz, y_min, y_max)
+        y0 = _clip(y0 + off / qz, y_min, y_max)
     return _NEWTON_DONE, y0, path, s, evals
 
 
