@@ -26,8 +26,13 @@ from needle_planner.core.parallel import PARALLEL_CALL
 
 #: source DOFs per tile of :class:`ForwardPaths` (a tile's forward solves share one row list)
 TILE = 64
-#: right-hand sides per call of :func:`_solve_columns` (its work arrays stay in cache)
+#: right-hand sides up to which a solve stays one call of :func:`_solve_columns` (no threads),
+#: and the fewest a group of a larger solve may be given
 SOLVE_BLOCK = 16
+#: bytes the threads' backward-sweep fields (each group's ``x``, 8 bytes a DOF a column) may
+#: take together: a group holds at most this over ``8 n threads`` columns (never fewer than
+#: :data:`SOLVE_BLOCK`), so that they stay in the 32 MiB L3 of the 2-core machine
+SOLVE_CACHE_BYTES = 20 * 2**20
 
 
 @numba.njit(cache=True)
@@ -379,18 +384,25 @@ def strictly_lower(low) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
                           np.asarray(low.data, dtype=np.float64))
 
 
-def solve_groups(k: int, threads: int) -> np.ndarray:
+def solve_groups(k: int, threads: int, n: int = 0) -> np.ndarray:
     """Bounds (g + 1,) of the column groups a solve of ``k`` fields runs in ``threads`` threads.
 
-    At most :data:`SOLVE_BLOCK` columns a group; more than one group: a multiple of
-    ``threads`` of them, sizes within one of each other. A sweep costs nearly as much for a few
-    columns as for 16 (at ``accurate``, one field's solve 4.3 ms, 8 fields 9.4 ms, 16 fields
-    11.8 ms), so up to 16 fields stay one group: two threads splitting them gain nothing.
+    Up to :data:`SOLVE_BLOCK` fields stay one group. More: a multiple of ``threads`` groups of
+    at most ``max(SOLVE_BLOCK, SOLVE_CACHE_BYTES // (8 n threads))`` columns (``n``: the
+    factor's rows; 0: :data:`SOLVE_BLOCK` columns), sizes within one of each other: as few
+    groups as keep every thread's backward-sweep fields in the cache together. Measured on a
+    run's 45-48 real checked states (medians of 9-15, session 19): at ``accurate`` (20,258
+    rows) 48 fields in 2 groups 13.7-14.1 ms against 18.5-19.9 ms in 4 groups of 12 (one
+    group 21.4-26.5 ms); at ``reference`` (79,838 rows, groups of at most 16) 40 fields in two
+    groups of 20 86 ms against 52 ms for 32 in two groups of 16: past the cache, a column
+    costs twice. Every column is the same numbers in any group (:func:`_solve_groups`).
     """
     groups = -(-k // SOLVE_BLOCK)
     if groups > 1:
         threads = max(int(threads), 1)
-        groups = min(-(-groups // threads) * threads, k)
+        most = max(SOLVE_BLOCK, SOLVE_CACHE_BYTES // (8 * max(int(n), 1) * threads)
+                   if n else SOLVE_BLOCK)
+        groups = min(-(-k // (most * threads)) * threads, k)
     return np.linspace(0, k, max(groups, 1) + 1).round().astype(np.int64)
 
 
@@ -473,9 +485,11 @@ class SparseInverse:
         1e-15 relative. The forward solve visits only the rows the forces reach
         (:func:`_solve_columns`): for a needle's nodal forces ~5 % of them at ``accurate``. 16
         such fields cost 0.55 of SuperLU's solve at ``accurate`` and 0.45 at ``reference``;
-        one field about as much as SuperLU's. More than 16 fields are solved in groups of at
-        most 16 in numba's threads (:func:`solve_groups`; 48 fields 36 → 31 ms at
-        ``accurate``, 176 → 114 ms at ``reference``, session 15). Each column is the same
+        one field about as much as SuperLU's. More than 16 fields are solved in groups in
+        numba's threads, as few as keep each thread's fields in the cache (:func:`solve_groups`:
+        48 fields at ``accurate`` in two groups 14 ms, in four of 12 19 ms, in one 21-27 ms,
+        session 19; at ``reference`` groups of at most 16, 48 fields 176 → 114 ms in threads,
+        session 15). Each column is the same
         numbers whatever other columns are solved with it and in any thread: a field is a
         function of its own forces only.
 
@@ -490,7 +504,7 @@ class SparseInverse:
         if f2.ndim != 2 or f2.shape[0] != self.reduced.shape[0] or not np.all(np.isfinite(f2)):
             raise NeedlePlannerError("force", f.shape,
                                      f"need finite ({self.reduced.shape[0]}, ...) force")
-        starts = solve_groups(f2.shape[1], numba.get_num_threads())
+        starts = solve_groups(f2.shape[1], numba.get_num_threads(), self.n)
         f2 = np.ascontiguousarray(f2)
         if starts.size == 2:  # one group: no threads
             u = _solve_columns(self.indptr, self.indices, self.data, self.d, f2, self.row_of)

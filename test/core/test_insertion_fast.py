@@ -767,6 +767,12 @@ def test_sparse_inverse_fields_equal_full_solves_and_each_column_alone(element):
         numba.set_num_threads(threads)
     assert [si.solve_groups(kk, 2).tolist() for kk in (1, 16, 17, 48)] == [
         [0, 1], [0, 16], [0, 8, 17], [0, 12, 24, 36, 48]]
+    # rows whose fields fit the cache in bigger groups: fewer of them, still one per thread
+    rows = si.SOLVE_CACHE_BYTES // (8 * 2 * 64)  # groups of up to 64 columns in two threads
+    assert [si.solve_groups(kk, 2, rows).tolist() for kk in (16, 17, 48, 128, 129)] == [
+        [0, 16], [0, 8, 17], [0, 24, 48], [0, 64, 128], [0, 32, 64, 97, 129]]
+    big = si.SOLVE_CACHE_BYTES  # past the cache: never fewer than SOLVE_BLOCK columns a group
+    assert si.solve_groups(48, 2, big).tolist() == si.solve_groups(48, 2).tolist()
     with pytest.raises(ValueError, match="force"):
         inverse.solve(np.full((n, 1), np.nan))
 
