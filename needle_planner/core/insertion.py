@@ -65,7 +65,7 @@ import math
 import time
 from collections import OrderedDict
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import scipy.spatial
@@ -96,8 +96,11 @@ from needle_planner.core.insertion_fast import (
     embed_channel_point,
     embed_force_point,
     field_deformation_gradient,
+    frames_to,
     known_elements,
+    no_resume,
     run_quasi_static,
+    snapshot_list,
     state_forces,
 )
 from needle_planner.core.integrators import make_integrator
@@ -127,6 +130,7 @@ logger = logging.getLogger(__name__)
 MAX_CUTS_PER_FRAME = 100_000
 #: a compiled run's store columns when its rows are the store's own (the dense compliance)
 _NO_COLUMNS = np.zeros(0, dtype=np.int64)
+_NO_RESUME = no_resume()  # the kernel's ``resume`` of a run from its entry
 #: the message of a stop whose new tip lies on nodes the supports hold (REASON_TIP_HELD)
 TIP_HELD_MESSAGE = ("the tip cannot carry a force there: the tissue around it is held by the "
                     "supports")
@@ -166,6 +170,15 @@ def _gather(idx: np.ndarray, w: np.ndarray, field2n: np.ndarray) -> np.ndarray:
 CHECK_BLOCK = 48
 #: memory cap [bytes] of a simulator's :class:`CheckedStates` (0: no cache)
 CHECKED_STATES_BYTES = 64 * 2**20
+#: a compiled run keeps its state at the start of each frame of its last this many cut steps
+#: (or frames, the longer), so that a later run of the same plan to a depth there resumes
+#: from it (:meth:`NeedleSimulator._resumed`): a plan's depth placed on a level's cut events
+#: (``verify._placed``: a run four cut steps deeper) or a lower level's run of a plan
+#: placed above, a few cut steps back
+RESUME_STEPS = 20
+#: bytes of the kept runs' states a simulator holds at most (the last runs' are kept; a state
+#: of the default scene's runs at ``accurate`` ~0.19 MB, most of it the slots' couplings)
+RESUME_BYTES = 32 * 2**20
 
 
 class CheckedStates:
@@ -483,6 +496,17 @@ def scene_display_mesh(scene: Any) -> DisplayMesh:
     return display_mesh(mesh, quadratic_mesh(mesh) if scene_element(scene) == "p2" else None)
 
 
+class _Resumable(NamedTuple):
+    """A compiled run's states near its end (:meth:`NeedleSimulator._resumed`)."""
+
+    depth: float  # the run's depth [m]
+    states: Any  # its KernelResume at the start of each frame of its end (a typed list)
+    # the run's rows: store_slot, read_cols, n_rows, the checks' corner and FE elements
+    rows: tuple
+    epoch: int  # the row store's epoch when it ran (a compacted store moved its columns)
+    nbytes: int  # bytes of its states' arrays (one the states share counted once)
+
+
 class NeedleSimulator:
     """Simulate bevel-tip needle insertions in one tissue model (mesh and model built once).
 
@@ -594,6 +618,12 @@ class NeedleSimulator:
         self._inverse: SparseInverse | None = None
         self._inverse_solver = None  # the factorization ``_inverse`` was built (or not) for
         self._cpaths: ForwardPaths | None = None  # the row store's forward solves (sparse)
+        self._store_epoch = 0  # changes when the row store is compacted (its columns move)
+        #: compiled runs done from a kept run's state (:meth:`_resumed`)
+        self.resumed_runs = 0
+        #: the last compiled runs' states near their ends (:meth:`_resumed`): start key ->
+        #: list of ``_Resumable``
+        self._resumables: OrderedDict[tuple, list[_Resumable]] = OrderedDict()
         lo, hi = self.mesh.nodes.min(axis=0), self.mesh.nodes.max(axis=0)
         self.scale = float(np.hypot(*(hi - lo)))
         loc = self.locator
@@ -948,6 +978,72 @@ class NeedleSimulator:
             self._cstore[:m0, 2 * m0 : 2 * m1] = x.transpose(1, 0, 3, 2).reshape(m0, 2 * nn, 2)
         return True
 
+    @staticmethod
+    def _resume_key(start: KernelStart, params: KernelParams) -> tuple:
+        """What two compiled runs share when one can resume from the other's state.
+
+        Everything a run's frames read but its depth: the start (base, direction, entry,
+        bevel flips) and the constants (the simulator's mesh and store are its own).
+        """
+        return (params, start.p0.tobytes(), start.q0.tobytes(), start.entry.tobytes(),
+                start.entry_in.tobytes(), float(start.s_entry), start.flip_depths.tobytes())
+
+    def _keep_resumable(self, key: tuple, depth: float, states: Any, rows: tuple) -> None:
+        """Keep a completed compiled run's states (the last runs', :data:`RESUME_BYTES`)."""
+        if not len(states):
+            return
+        held = {id(a): a.nbytes for state in states for a in state
+                if isinstance(a, np.ndarray)}  # each array once (the states share some)
+        size = sum(held.values())
+        runs = self._resumables.setdefault(key, [])
+        runs.append(_Resumable(float(depth), states, rows, self._store_epoch, size))
+        self._resumables.move_to_end(key)
+        while sum(r.nbytes for v in self._resumables.values() for r in v) > RESUME_BYTES:
+            oldest = next(iter(self._resumables))
+            self._resumables[oldest].pop(0)
+            if not self._resumables[oldest]:
+                del self._resumables[oldest]
+
+    def _resumed(self, key: tuple, start: KernelStart, params: KernelParams, store: Any,
+                 read_slot: np.ndarray):
+        """The compiled run of ``start`` from a kept run's state, or None when none serves.
+
+        A kept run of the same start and constants (:meth:`_resume_key`) that recorded the
+        state at the start of this run's last frame, and whose frames before it were whole
+        frames of this run too (this run's depth is at least one frame past the start of
+        the one before), did everything this run does before that frame: the kernel goes on
+        from there, on that run's rows (the store must not have been compacted since), and
+        does the last frame. Its result is the run's from the entry on those rows: each
+        number the same (the kernel's sums do not depend on the rows it is given, only on
+        the columns), the checked states the same (their verdicts come from
+        :class:`CheckedStates` or are solved again). None also when the last frame needs a
+        column the store lacks (the caller then runs from the entry).
+        """
+        runs = self._resumables.get(key)
+        if not runs:
+            return None
+        advance = params.v * params.h
+        last = frames_to(advance, start.s_entry, start.depth) - 1
+        for run in reversed(runs):
+            if run.epoch != self._store_epoch or run.depth < start.depth:
+                continue
+            i = last - int(run.states[0].frame)
+            if i < 0 or i >= len(run.states):
+                continue
+            state = run.states[i]
+            if last > 0 and not start.depth - state.prev_start >= advance:
+                continue
+            km = self.kernel_mesh
+            slots, read_cols, n_rows, corners, fe = run.rows
+            out = run_quasi_static(km, params, start, store, slots, n_rows, corners, fe,
+                                   read_slot, read_cols, state, math.inf, snapshot_list())
+            if out.status == NEED_COLUMNS:
+                return None
+            self.resumed_runs += 1
+            self.last_passes = 1
+            return out
+        return None
+
     def run_rows(self, nodes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The rows of one compiled run: the row store's nodes among ``nodes``, in store order.
 
@@ -1007,6 +1103,7 @@ class NeedleSimulator:
         for i, k in enumerate(slots):  # k >= i: row k is read before any write reaches it
             self._cstore[i, : dofs.size] = self._cstore[k, dofs]
         kept = self._cnodes[slots]
+        self._store_epoch += 1  # the kept states' columns moved: they cannot resume
         self._cslot[:] = -1
         self._cslot[kept] = np.arange(kept.size)
         self._cnodes = kept
@@ -1324,36 +1421,23 @@ class _InsertionRun:
             max_cuts=MAX_CUTS_PER_FRAME, check_every=CHECK_EVERY, sign=float(self.sign),
             with_friction=bool(self.with_friction))
 
-    def run_compiled(self) -> InsertionResult | None:
-        """The same run in the compiled quasi-static kernel (see :mod:`.insertion_fast`).
+    def _compiled_passes(self, start: KernelStart, params: KernelParams, dense: bool,
+                         rigid_kappa: float):
+        """The compiled kernel's passes of :meth:`run_compiled` from the entry.
 
-        The kernel reads the tissue's compliance from the simulator's column store: every
-        node's for a small model (:meth:`NeedleSimulator.dense_compliance`), else the rows of
-        the nodes this run asked for (:meth:`NeedleSimulator.run_rows`), first those within
-        ``reach = contact_radius + corridor_margin`` of the plan's channel predicted with the
-        curvature the simulator's last run showed (``curvature_ratio`` times the rigid-tissue
-        one; the rigid arc before any run). When the run reaches a node outside its rows, the
-        ``fetch_radius`` neighbourhood of that node, the end of the path the pass took and
-        the channel predicted from its tip with the curvature that end showed
-        (:meth:`NeedleSimulator._ahead_corridor`) are added (no solve for a node the store
-        holds for another run) and the run is repeated: the kernel is exact given the
-        columns, so the result does not depend on the passes. None when the columns one run
-        needs exceed the store's memory cap or after ``MAX_COMPILED_PASSES`` passes (the
-        caller runs the interpreted loop instead).
+        Returns ``(out, rows, states)``: the kernel's result of the whole plan, the rows it
+        ran on (``store_slot``, ``read_cols``, their count, the checks' corner and FE
+        elements) and its states near its end (:data:`RESUME_STEPS`); None when the columns
+        do not fit or after :data:`MAX_COMPILED_PASSES` passes.
         """
-        early = self.enter(create_nodes=False)
-        if early is not None:
-            return early
         sim = self.sim
-        entry = np.asarray(self.path[self.entry_index], dtype=float)
-        dense = sim.dense_compliance() is not None
         reach = float(self.needle.contact_radius) + sim.corridor_margin
-        rigid_kappa = self.theta_d / float(self.needle.cut_step)  # [1/m]
         depth = float(self.plan.depth)
         if not dense:
             ratio = sim.curvature_ratio if sim.follow_curvature else 1.0
-            arc = sim.needle_arc(self.plan.theta, self.sign, entry, depth - self.s_entry,
-                                 self.flips, self.s_entry, ratio * rigid_kappa)
+            arc = sim.needle_arc(self.plan.theta, self.sign, start.entry,
+                                 depth - self.s_entry, self.flips, self.s_entry,
+                                 ratio * rigid_kappa)
             first = sim.corridor_nodes(arc, reach)
             if (sim.follow_curvature and not sim.curvature_seen
                     and first.size > sim.scout_min_nodes
@@ -1365,10 +1449,9 @@ class _InsertionRun:
             wanted = [first]  # every node this run asked for (kept if the store is full)
             if not sim._ensure_rows(first):
                 return None
-        params = self.kernel_params()
-        start = KernelStart(p0=self.p0, q0=self.q0, entry=entry, entry_in=self.entry_in,
-                            s_entry=float(self.s_entry), depth=depth,
-                            flip_depths=np.ascontiguousarray(self.flips))
+        start = start._replace(depth=depth)
+        keep_from = float(self.plan.depth) - RESUME_STEPS * max(float(self.needle.cut_step),
+                                                                 params.v * params.h)
         sim.last_passes = 0
         while True:
             sim.last_passes += 1
@@ -1384,11 +1467,12 @@ class _InsertionRun:
             fe = corners if km.order == 1 else known_elements(km.fe_elements, slots,
                                                               km.fixed_nodes)
             n_rows = sim.n_dofs if dense else read_cols.size
+            states = snapshot_list()
             out = run_quasi_static(km, params, start, store, slots, n_rows, corners, fe,
-                                   read_slot, read_cols)
+                                   read_slot, read_cols, _NO_RESUME, keep_from, states)
             scouting = start.depth < self.plan.depth
             if out.status != NEED_COLUMNS and not scouting:
-                break
+                return out, (slots, read_cols, n_rows, corners, fe), states
             if dense or sim.last_passes > MAX_COMPILED_PASSES:
                 return None
             # the needle left the corridor (or the scout ended): the missing node's
@@ -1405,6 +1489,54 @@ class _InsertionRun:
             if not sim._ensure_rows(np.concatenate(need), keep=np.concatenate(wanted)):
                 return None
             start = start._replace(depth=float(self.plan.depth))
+
+    def run_compiled(self) -> InsertionResult | None:
+        """The same run in the compiled quasi-static kernel (see :mod:`.insertion_fast`).
+
+        The kernel reads the tissue's compliance from the simulator's column store: every
+        node's for a small model (:meth:`NeedleSimulator.dense_compliance`), else the rows of
+        the nodes this run asked for (:meth:`NeedleSimulator.run_rows`), first those within
+        ``reach = contact_radius + corridor_margin`` of the plan's channel predicted with the
+        curvature the simulator's last run showed (``curvature_ratio`` times the rigid-tissue
+        one; the rigid arc before any run). When the run reaches a node outside its rows, the
+        ``fetch_radius`` neighbourhood of that node, the end of the path the pass took and
+        the channel predicted from its tip with the curvature that end showed
+        (:meth:`NeedleSimulator._ahead_corridor`) are added (no solve for a node the store
+        holds for another run) and the run is repeated: the kernel is exact given the
+        columns, so the result does not depend on the passes. None when the columns one run
+        needs exceed the store's memory cap or after ``MAX_COMPILED_PASSES`` passes (the
+        caller runs the interpreted loop instead).
+
+        A run of a plan the simulator ran deeper a moment ago (the same start and constants,
+        its last frame among the :data:`RESUME_STEPS` last of that run's) goes on from that
+        run's state at the start of its last frame, on that run's rows
+        (:meth:`NeedleSimulator._resumed`): the same numbers as the run from the entry (a
+        large model's ``max_displacement`` is the whole-field checks' for that reason), for
+        one frame's work and the checks of its last state.
+        """
+        early = self.enter(create_nodes=False)
+        if early is not None:
+            return early
+        sim = self.sim
+        entry = np.asarray(self.path[self.entry_index], dtype=float)
+        dense = sim.dense_compliance() is not None
+        rigid_kappa = self.theta_d / float(self.needle.cut_step)  # [1/m]
+        params = self.kernel_params()
+        start = KernelStart(p0=self.p0, q0=self.q0, entry=entry, entry_in=self.entry_in,
+                            s_entry=float(self.s_entry), depth=float(self.plan.depth),
+                            flip_depths=np.ascontiguousarray(self.flips))
+        key = sim._resume_key(start, params)
+        if dense:
+            store, read_slot = sim._store_du, sim._store_slot
+        else:
+            store, read_slot = sim._cstore, sim._cslot
+        states = None
+        out = sim._resumed(key, start, params, store, read_slot)
+        if out is None:
+            passes = self._compiled_passes(start, params, dense, rigid_kappa)
+            if passes is None:
+                return None
+            out, rows, states = passes
         if not dense and rigid_kappa > 0:
             kappa = observed_curvature(out.path, out.s, self.sign, self.flips, math.inf)
             if kappa is not None and math.isfinite(kappa):
@@ -1421,8 +1553,12 @@ class _InsertionRun:
                                      inverse.solve if inverse is not None else None)
             if checked is None:
                 return None
-            u, full_umax = checked
-            umax = max(umax, full_umax)
+            # every node's largest displacement (the kernel's, on its rows only, is the
+            # same maximum to round-off: not kept, so that a run's number does not depend on
+            # the rows it was given)
+            u, umax = checked
+        if states is not None:
+            sim._keep_resumable(key, start.depth, states, rows)
         self.path = self.path[: self.entry_index] + list(out.path)
         self.svals = self.svals[: self.entry_index] + list(out.s)
         self.n_channel = len(out.path)

@@ -148,6 +148,83 @@ class KernelResult(NamedTuple):
     check_forces: np.ndarray  # (entries, 2) its y, z force [N] (repeated nodes add up)
 
 
+#: :class:`KernelResume` ``ints``: channel points, last element, tip slot, shaft points, free
+#: slots, frames run, cuts, checked states, slot capacity
+_R_NCH, _R_ELEM, _R_TIP, _R_NSHAFT, _R_NFREE, _R_STEPS, _R_CUTS, _R_NCHK, _R_CAP = range(9)
+#: :class:`KernelResume` ``floats``: tip direction (y, z), the next shaft node's arc [m], the
+#: depth [m], the gap [m], the largest checked displacement [m], the previous frame's start
+#: depth [m] (-inf: none)
+_R_TDY, _R_TDZ, _R_ARC, _R_DEPTH, _R_GAP, _R_UMAX, _R_PREV = range(7)
+
+
+class KernelResume(NamedTuple):
+    """A compiled run's state at the start of one frame: where another run can go on from.
+
+    :func:`run_quasi_static` records one at the start of every frame from ``keep_from`` on
+    (into its ``snapshots``), and runs from one given as ``resume``: a run of the same start,
+    constants and columns to a depth whose last frame is ``frame`` does the frames before it
+    as the recording run did (each of their steps a whole frame), so it can start there. The
+    per-slot arrays are copies; the channel, the histories and the checked states are the
+    recording run's arrays (written once per entry: the first ``ints`` counts of them are the
+    state's); ``u_good`` is the last good checked field (on the run's rows). The slots'
+    responses ``s_du`` are not kept: the resumed run reads them from the store again (the same
+    sums).
+    """
+
+    frame: int  # the frame this state starts (-1: no state: a run from the entry)
+    ints: np.ndarray  # (9,) int64, see _R_NCH ...
+    floats: np.ndarray  # (7,), see _R_TDY ...
+    s_idx: np.ndarray
+    s_w: np.ndarray
+    s_C: np.ndarray
+    s_S: np.ndarray
+    s_dir: np.ndarray
+    s_slip: np.ndarray
+    s_uprev: np.ndarray
+    s_target: np.ndarray
+    s_active: np.ndarray
+    shaft: np.ndarray
+    free_slots: np.ndarray
+    ch_x: np.ndarray
+    ch_s: np.ndarray
+    ch_arc: np.ndarray
+    ch_nodes: np.ndarray
+    ch_bary: np.ndarray
+    ch_rows: np.ndarray
+    h_tip: np.ndarray
+    h_stuck: np.ndarray
+    h_slip: np.ndarray
+    chk_ptr: np.ndarray
+    chk_nodes: np.ndarray
+    chk_f: np.ndarray
+    u_good: np.ndarray
+
+    @property
+    def prev_start(self) -> float:
+        """The start depth [m] of the frame before (-inf: none recorded)."""
+        return float(self.floats[_R_PREV])
+
+
+def no_resume() -> KernelResume:
+    """The ``resume`` of a run from its entry (``frame`` -1, empty arrays of the types)."""
+    i1 = np.zeros(0, dtype=np.int64)
+    f1 = np.zeros(0)
+    f2 = np.zeros((0, 2))
+    i2 = np.zeros((0, 0), dtype=np.int64)
+    b1 = np.zeros(0, dtype=np.bool_)
+    return KernelResume(-1, np.zeros(9, dtype=np.int64), np.zeros(7), i2, np.zeros((0, 0)),
+                        np.zeros((0, 0, 2, 2)), np.zeros((0, 0)), f2, b1, f2, f1, b1, i1, i1,
+                        f2, f1, f1, i2, np.zeros((0, 0)), i2, f1, i1, i1, i1, i1, f2, f1)
+
+
+def snapshot_list():
+    """An empty typed list of :class:`KernelResume` (``run_quasi_static``'s ``snapshots``)."""
+    return numba.typed.List.empty_list(_RESUME_TYPE)
+
+
+_RESUME_TYPE = numba.typeof(no_resume())
+
+
 # ---------------------------------------------------------------------------------------------
 # the shared steps
 # ---------------------------------------------------------------------------------------------
@@ -709,6 +786,15 @@ def state_forces(ptr, nodes, forces, states, n_dofs):
 
 
 @numba.njit(cache=True)
+def frames_to(advance, s_entry, depth):
+    """Frames of a run from the entry depth ``s_entry`` to ``depth`` [m], ``advance`` [m] each.
+
+    The last one may be shorter (a remainder below 1e-9 of a frame is dropped).
+    """
+    return max(int(math.ceil((depth - s_entry) / advance - 1e-9)), 0)
+
+
+@numba.njit(cache=True)
 def check_every_k(index, n_frames, k):
     """Whether frame ``index`` runs the divergence checks (every ``k`` frames and the last)."""
     return index % k == k - 1 or index == n_frames - 1
@@ -1029,7 +1115,8 @@ def _grow_slots(s_idx, s_w, s_du, s_C, s_S, s_dir, s_slip, s_uprev, s_target, s_
 # ---------------------------------------------------------------------------------------------
 @numba.njit(cache=True)
 def run_quasi_static(mesh, params, start, store, store_slot, n_rows,  # noqa: C901
-                     check_corners, check_fe, read_slot, read_cols):
+                     check_corners, check_fe, read_slot, read_cols, resume, keep_from,
+                     snapshots):
     """Run one quasi-static insertion from its entry point.
 
     Parameters
@@ -1052,6 +1139,16 @@ def run_quasi_static(mesh, params, start, store, store_slot, n_rows,  # noqa: C9
         The store column of each of the run's rows; empty when the run's rows are the
         store's own (``read_slot`` is then ``store_slot``). A run given the rows of its own
         corridor does work in proportion to them, not to all the store holds.
+    resume : KernelResume
+        The state to start from (:class:`KernelResume`: recorded by a run of the same
+        ``mesh``, ``params``, start (but its depth), store and rows, whose frames before
+        ``resume.frame`` were each a whole frame of this run too); ``frame`` -1
+        (:func:`no_resume`): from the entry.
+    keep_from : float
+        Depth [m] from which the state at the start of every frame is appended to
+        ``snapshots`` (``inf``: none).
+    snapshots : numba.typed.List
+        Where they go (:func:`snapshot_list`).
 
     Returns
     -------
@@ -1110,51 +1207,93 @@ def run_quasi_static(mesh, params, start, store, store_slot, n_rows,  # noqa: C9
     chk_f = np.zeros((64, 2))
     n_chk = 0
 
-    # channel point 0: the entry
-    e0, b0, b1, b2 = locate_point(entry_in[0], entry_in[1], mesh.loc)
-    ch_x[0, 0], ch_x[0, 1] = entry[0], entry[1]
-    ch_s[0] = start.s_entry
-    ch_arc[0] = 0.0
-    shape_weights(mesh, e0, b0, b1, b2, 1.0, ch_nodes[0], ch_bary[0], 0)
-    for a in range(K):
-        ch_rows[0, a] = _row_of(ch_nodes[0, a], store_slot, fixed, miss)
-    last_elem = e0
-    n_ch = 1
-
-    # first tip slot
-    ok = embed_force_point(entry_in[0], entry_in[1], mesh, radius, tmp_idx, tmp_w)
-    if not ok or not carries_force(tmp_idx, tmp_w, fixed):
-        return KernelResult(_LEFT, REASON_ENTRY_CANNOT_CARRY, ch_x[:n_ch].copy(),
-                            ch_s[:n_ch].copy(), ch_nodes[:n_ch].copy(), ch_bary[:n_ch].copy(),
-                            u_full, umax, h_tip[:0].copy(), h_stuck[:0].copy(),
-                            h_slip[:0].copy(), cuts, missing, n2,
-                            chk_ptr[: n_chk + 1].copy(),
-                            chk_nodes[: chk_ptr[n_chk]].copy(), chk_f[: chk_ptr[n_chk]].copy())
-    missing = _missing_columns(tmp_idx, tmp_w, fixed, store_slot)
-    if missing.shape[0]:
-        return KernelResult(NEED_COLUMNS, 0, ch_x[:n_ch].copy(), ch_s[:n_ch].copy(),
-                            ch_nodes[:n_ch].copy(), ch_bary[:n_ch].copy(), u_full, umax,
-                            h_tip[:0].copy(), h_stuck[:0].copy(), h_slip[:0].copy(), cuts,
-                            missing, n2,
-                            chk_ptr[: n_chk + 1].copy(),
-                            chk_nodes[: chk_ptr[n_chk]].copy(), chk_f[: chk_ptr[n_chk]].copy())
-    free_slots = np.arange(cap - 1, -1, -1)
-    n_free = cap
-    k = free_slots[n_free - 1]
-    n_free -= 1
-    _fill_slot(k, tmp_idx, tmp_w, q0y, q0z, s_idx, s_w, s_du, s_C, s_S, s_dir, s_active, s_slip,
-               fixed, store, store_slot, read_slot, read_cols)
-    s_uprev[k, 0] = 0.0
-    s_uprev[k, 1] = 0.0
-    tip = k
-    tip_dir_y, tip_dir_z = q0y, q0z
-    next_node_arc = 0.0 if p.with_friction else np.inf  # the next shaft node's arc [m]
-    depth = start.s_entry
     advance = p.v * p.h
-    n_frames = max(int(math.ceil((start.depth - start.s_entry) / advance - 1e-9)), 0)
-    gap = 0.0
+    n_frames = frames_to(advance, start.s_entry, start.depth)
+    frame0 = resume.frame
+    if frame0 < 0:
+        frame0 = 0
+        # channel point 0: the entry
+        e0, b0, b1, b2 = locate_point(entry_in[0], entry_in[1], mesh.loc)
+        ch_x[0, 0], ch_x[0, 1] = entry[0], entry[1]
+        ch_s[0] = start.s_entry
+        ch_arc[0] = 0.0
+        shape_weights(mesh, e0, b0, b1, b2, 1.0, ch_nodes[0], ch_bary[0], 0)
+        for a in range(K):
+            ch_rows[0, a] = _row_of(ch_nodes[0, a], store_slot, fixed, miss)
+        last_elem = e0
+        n_ch = 1
 
-    for _frame in range(n_frames):
+        # first tip slot
+        ok = embed_force_point(entry_in[0], entry_in[1], mesh, radius, tmp_idx, tmp_w)
+        if not ok or not carries_force(tmp_idx, tmp_w, fixed):
+            return KernelResult(_LEFT, REASON_ENTRY_CANNOT_CARRY, ch_x[:n_ch].copy(),
+                                ch_s[:n_ch].copy(), ch_nodes[:n_ch].copy(),
+                                ch_bary[:n_ch].copy(), u_full, umax, h_tip[:0].copy(),
+                                h_stuck[:0].copy(), h_slip[:0].copy(), cuts, missing, n2,
+                                chk_ptr[: n_chk + 1].copy(), chk_nodes[: chk_ptr[n_chk]].copy(),
+                                chk_f[: chk_ptr[n_chk]].copy())
+        missing = _missing_columns(tmp_idx, tmp_w, fixed, store_slot)
+        if missing.shape[0]:
+            return KernelResult(NEED_COLUMNS, 0, ch_x[:n_ch].copy(), ch_s[:n_ch].copy(),
+                                ch_nodes[:n_ch].copy(), ch_bary[:n_ch].copy(), u_full, umax,
+                                h_tip[:0].copy(), h_stuck[:0].copy(), h_slip[:0].copy(), cuts,
+                                missing, n2, chk_ptr[: n_chk + 1].copy(),
+                                chk_nodes[: chk_ptr[n_chk]].copy(),
+                                chk_f[: chk_ptr[n_chk]].copy())
+        free_slots = np.arange(cap - 1, -1, -1)
+        n_free = cap
+        k = free_slots[n_free - 1]
+        n_free -= 1
+        _fill_slot(k, tmp_idx, tmp_w, q0y, q0z, s_idx, s_w, s_du, s_C, s_S, s_dir, s_active,
+                   s_slip, fixed, store, store_slot, read_slot, read_cols)
+        s_uprev[k, 0] = 0.0
+        s_uprev[k, 1] = 0.0
+        tip = k
+        tip_dir_y, tip_dir_z = q0y, q0z
+        next_node_arc = 0.0 if p.with_friction else np.inf  # the next shaft node's arc [m]
+        depth = start.s_entry
+        gap = 0.0
+    else:
+        # the recorded state (slot arrays and the channel, histories and checks copied: this
+        # run writes its own)
+        r_i, r_f = resume.ints, resume.floats
+        n_ch, last_elem, tip = r_i[_R_NCH], r_i[_R_ELEM], r_i[_R_TIP]
+        n_shaft, n_free, steps = r_i[_R_NSHAFT], r_i[_R_NFREE], r_i[_R_STEPS]
+        cuts, n_chk, cap = r_i[_R_CUTS], r_i[_R_NCHK], r_i[_R_CAP]
+        tip_dir_y, tip_dir_z = r_f[_R_TDY], r_f[_R_TDZ]
+        next_node_arc, depth, gap, umax = r_f[_R_ARC], r_f[_R_DEPTH], r_f[_R_GAP], r_f[_R_UMAX]
+        s_idx, s_w = resume.s_idx.copy(), resume.s_w.copy()
+        s_C, s_S, s_dir = resume.s_C.copy(), resume.s_S.copy(), resume.s_dir.copy()
+        s_slip, s_uprev = resume.s_slip.copy(), resume.s_uprev.copy()
+        s_target, s_active = resume.s_target.copy(), resume.s_active.copy()
+        shaft, free_slots = resume.shaft.copy(), resume.free_slots.copy()
+        s_du = np.zeros((cap, n2, 2))
+        for a_ in range(cap):
+            if s_active[a_]:
+                _accumulate_response(s_du, a_, s_idx[a_], s_w[a_], fixed, store, read_slot,
+                                     read_cols)
+        ch_x, ch_s, ch_arc = resume.ch_x.copy(), resume.ch_s.copy(), resume.ch_arc.copy()
+        ch_nodes, ch_bary = resume.ch_nodes.copy(), resume.ch_bary.copy()
+        ch_rows = resume.ch_rows.copy()
+        h_tip, h_stuck, h_slip = resume.h_tip.copy(), resume.h_stuck.copy(), resume.h_slip.copy()
+        chk_ptr, chk_nodes, chk_f = (resume.chk_ptr.copy(), resume.chk_nodes.copy(),
+                                     resume.chk_f.copy())
+        u_good = resume.u_good
+        u_full = u_good
+    prev_start = -np.inf  # the previous frame's start depth (a state records it)
+
+    for _frame in range(frame0, n_frames):
+        if depth >= keep_from:
+            snapshots.append(KernelResume(
+                _frame,
+                np.array([n_ch, last_elem, tip, n_shaft, n_free, steps, cuts, n_chk, cap],
+                         dtype=np.int64),
+                np.array([tip_dir_y, tip_dir_z, next_node_arc, depth, gap, umax, prev_start]),
+                s_idx.copy(), s_w.copy(), s_C.copy(), s_S.copy(), s_dir.copy(), s_slip.copy(),
+                s_uprev.copy(), s_target.copy(), s_active.copy(), shaft.copy(),
+                free_slots.copy(), ch_x, ch_s, ch_arc, ch_nodes, ch_bary, ch_rows, h_tip,
+                h_stuck, h_slip, chk_ptr, chk_nodes, chk_f, u_good))
+        prev_start = depth
         step = min(advance, start.depth - depth)
         frame_end = depth + step
         remaining = step
