@@ -10,9 +10,10 @@ node's default (default method, both bevels, ladder verification, corners), afte
 warm-up (``ScenePlanner.warm_up``, which plans the same request once). Modes (what is kept
 from earlier requests; the factorizations and the response-column stores always are):
 
-- ``fresh``: nothing: the ladder's run cache and the simulators' checked blocks
-  (``insertion.CheckedStates``) emptied before each plan (the cost of a new request);
-- ``ladder-cleared``: the ladder's run cache emptied (the protocol of
+- ``fresh``: nothing: the ladder's run cache, the simulators' kept run states
+  (``LevelLadder.forget_runs``) and their checked blocks (``insertion.CheckedStates``)
+  emptied before each plan (the cost of a new request);
+- ``ladder-cleared``: the ladder's run cache and kept run states emptied (the protocol of
   ``bench/bench_plans_hold.py``);
 - ``node``: everything kept (the node answering the request its warm-up planned);
 - ``new-targets``: the scene's request for each of :data:`NEW_TARGETS` in turn, once each
@@ -62,7 +63,7 @@ def main() -> None:
     targets = NEW_TARGETS if args.mode == "new-targets" else (None,) * args.repeats
     for i, target in enumerate(targets):
         if args.mode not in ("node", "new-targets"):
-            ladder._runs.clear()
+            ladder.forget_runs()
         if args.mode == "fresh":
             for sim in ladder.simulators.values():
                 if getattr(sim, "checked_states", None) is not None:
@@ -113,6 +114,7 @@ def calibration_ms(level: str = "balanced", runs: int = 15, checks: bool = False
     sim.simulate_path(*plan)
     times = []
     for _ in range(runs):
+        sim.forget_runs()  # a run from the entry, not resumed from the last one's state
         if checks and getattr(sim, "checked_states", None) is not None:
             sim.checked_states.clear()
         t0 = time.perf_counter()

@@ -138,7 +138,7 @@ def measure(group: str, scene_name: str, case: str, bevel_request: str, planner:
     """Plan ``problem`` with ``planner``, then re-simulate the returned plan with ``check_sim``."""
     ladder = planner.verification.ladder if planner.verification is not None else None
     if ladder is not None:
-        ladder._runs.clear()  # no answer from an earlier request's simulations
+        ladder.forget_runs()  # no answer from an earlier request's simulations
     load = os.getloadavg()[0]
     res = planner.plan(problem)
     eps_t, eps_o = float(problem.target_tolerance), float(problem.obstacle_clearance)

@@ -73,7 +73,7 @@ def main() -> None:
         planner = ScenePlanner.from_scene(scene, "balanced")
         ladder = planner.verification.ladder
         for name, overrides, method in requests:
-            ladder._runs.clear()
+            ladder.forget_runs()
             res = planner.plan(planner.problem(**overrides), method=method)
             cli = result_to_dict(res, "balanced")
             cli.pop("wall_time_s")

@@ -710,6 +710,20 @@ class LevelLadder:
             self.simulators[lv.name] = sim
         return sim
 
+    def forget_runs(self) -> None:
+        """Forget every answer from earlier simulations (runs cached, run states kept).
+
+        The run cache and each simulator's kept run states
+        (:meth:`.insertion.NeedleSimulator.forget_runs`): what a benchmark of a new request
+        clears; the models, factorizations and column stores stay. The numbers of later runs
+        do not change, only their cost.
+        """
+        self._runs.clear()
+        for sim in self.simulators.values():
+            forget = getattr(sim, "forget_runs", None)
+            if forget is not None:
+                forget()
+
     def simulate(self, level: str | FidelityLevel, plan: InsertionPlan) -> Any:
         """The plan simulated at a level (cached per level and plan, bevel flips included)."""
         name = level.name if isinstance(level, FidelityLevel) else level

@@ -978,6 +978,13 @@ class NeedleSimulator:
             self._cstore[:m0, 2 * m0 : 2 * m1] = x.transpose(1, 0, 3, 2).reshape(m0, 2 * nn, 2)
         return True
 
+    def forget_runs(self) -> None:
+        """Drop the kept run states (:meth:`_resumed`): later runs go from their entries.
+
+        The same numbers either way; a benchmark of runs from the entry calls it.
+        """
+        self._resumables.clear()
+
     @staticmethod
     def _resume_key(start: KernelStart, params: KernelParams) -> tuple:
         """What two compiled runs share when one can resume from the other's state.

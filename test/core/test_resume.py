@@ -83,6 +83,10 @@ def test_a_run_resumes_only_where_a_kept_state_serves():
         got = sim.simulate(p)
         assert sim.resumed_runs == 0
         _assert_same(got, _sim(changes, dense).simulate(p))
+    # forgotten states serve no run
+    sim.forget_runs()
+    sim.simulate(_plan(plan, plan.d + step))
+    assert sim.resumed_runs == 0
     # the deeper run's state serves the plan's depth
     sim.simulate(plan)
     assert sim.resumed_runs == 1
