@@ -501,10 +501,11 @@ class _Resumable(NamedTuple):
 
     depth: float  # the run's depth [m]
     states: Any  # its KernelResume at the start of each frame of its end (a typed list)
+    first: int  # the frame of its first state
     # the run's rows: store_slot, read_cols, n_rows, the checks' corner and FE elements
     rows: tuple
     epoch: int  # the row store's epoch when it ran (a compacted store moved its columns)
-    nbytes: int  # bytes of its states' arrays (one the states share counted once)
+    nbytes: int  # bytes of its states' arrays, at most (one the states share counted once)
 
 
 class NeedleSimulator:
@@ -999,11 +1000,18 @@ class NeedleSimulator:
         """Keep a completed compiled run's states (the last runs', :data:`RESUME_BYTES`)."""
         if not len(states):
             return
-        held = {id(a): a.nbytes for state in states for a in state
-                if isinstance(a, np.ndarray)}  # each array once (the states share some)
-        size = sum(held.values())
+        # its size from its last state (the largest: slots and arrays only grow), its own
+        # arrays once a state and those the states share (the channel's, the histories',
+        # the checks', the fields) once: reading each state out of the typed list would
+        # cost more than the run saves
+        last = states[len(states) - 1]
+        shared = {"ch_x", "ch_s", "ch_arc", "ch_nodes", "ch_bary", "ch_rows", "h_tip",
+                  "h_stuck", "h_slip", "chk_ptr", "chk_nodes", "chk_f", "u_good"}
+        own = sum(getattr(last, f).nbytes for f in last._fields[1:] if f not in shared)
+        size = len(states) * own + sum(getattr(last, f).nbytes for f in shared)
         runs = self._resumables.setdefault(key, [])
-        runs.append(_Resumable(float(depth), states, rows, self._store_epoch, size))
+        runs.append(_Resumable(float(depth), states, int(states[0].frame), rows,
+                               self._store_epoch, size))
         self._resumables.move_to_end(key)
         while sum(r.nbytes for v in self._resumables.values() for r in v) > RESUME_BYTES:
             oldest = next(iter(self._resumables))
@@ -1034,7 +1042,7 @@ class NeedleSimulator:
         for run in reversed(runs):
             if run.epoch != self._store_epoch or run.depth < start.depth:
                 continue
-            i = last - int(run.states[0].frame)
+            i = last - run.first
             if i < 0 or i >= len(run.states):
                 continue
             state = run.states[i]
