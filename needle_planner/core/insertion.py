@@ -65,6 +65,7 @@ import math
 import time
 from collections import OrderedDict
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -176,6 +177,8 @@ CHECKED_STATES_BYTES = 64 * 2**20
 #: (``verify._placed``: a run four cut steps deeper) or a lower level's run of a plan
 #: placed above, a few cut steps back
 RESUME_STEPS = 20
+#: threads of :meth:`NeedleSimulator.simulate_batch`'s kernel calls
+BATCH_THREADS = 2
 #: bytes of the kept runs' states a simulator holds at most (the last runs' are kept; a state
 #: of the default scene's runs at ``accurate`` ~0.19 MB, most of it the slots' couplings)
 RESUME_BYTES = 32 * 2**20
@@ -854,6 +857,47 @@ class NeedleSimulator:
             run = _InsertionRun(self, plan, frame_every, callback)
         return run.run()
 
+    def simulate_batch(self, plans: Sequence[InsertionPlan]) -> list[InsertionResult]:
+        """:meth:`simulate` of each plan (no frames), their first compiled kernel calls in threads.
+
+        Each run is prepared in turn (its entry, corridor and columns), their first kernel
+        calls run together in :data:`BATCH_THREADS` threads (the kernel releases the GIL), and
+        each run is finished in turn (any further pass, its whole-field checks). The results
+        are the ones :meth:`simulate` gives each plan alone: a run's numbers do not depend on
+        the columns the store holds besides its own, and the runs are finished in their
+        order. When a preparation compacted the row store (moving the columns of the runs
+        prepared before it), every run is done alone instead.
+        """
+        if not (self.use_compiled and not self._dynamic) or len(plans) < 2:
+            return [self.simulate(plan) for plan in plans]
+        for plan in plans:
+            plan.validate()
+        epoch = self._store_epoch
+        runs, calls, done = [], [], {}
+        for i, plan in enumerate(plans):
+            run = _InsertionRun(self, plan, None, None)
+            gen = run.compiled()
+            try:
+                calls.append((i, gen, next(gen)))
+            except StopIteration as stop:
+                done[i] = stop.value
+            runs.append(run)
+        if self._store_epoch != epoch:  # a preparation moved the columns of those before it
+            return [self.simulate(plan) for plan in plans]
+        with ThreadPoolExecutor(max_workers=BATCH_THREADS) as pool:
+            firsts = list(pool.map(lambda call: run_quasi_static(*call[2]), calls))
+        # finished only once every kernel call is done: a finish may add columns to the store
+        # or compact it, which a kernel still running would read
+        for (i, gen, _), first in zip(calls, firsts):
+            done[i] = _drive(gen, first)
+        out = []
+        for i, plan in enumerate(plans):
+            result = done[i]
+            if result is None:  # the compiled run could not be done: the interpreted loop
+                result = _InsertionRun(self, plan, None, None).run()
+            out.append(result)
+        return out
+
     def warm_up(self) -> float:
         """Compile (or load from numba's disk cache) what a first insertion needs; seconds.
 
@@ -996,8 +1040,12 @@ class NeedleSimulator:
         return (params, start.p0.tobytes(), start.q0.tobytes(), start.entry.tobytes(),
                 start.entry_in.tobytes(), float(start.s_entry), start.flip_depths.tobytes())
 
-    def _keep_resumable(self, key: tuple, depth: float, states: Any, rows: tuple) -> None:
-        """Keep a completed compiled run's states (the last runs', :data:`RESUME_BYTES`)."""
+    def _keep_resumable(self, key: tuple, depth: float, states: Any, rows: tuple,
+                        epoch: int) -> None:
+        """Keep a completed compiled run's states (the last runs', :data:`RESUME_BYTES`).
+
+        ``rows``: the rows it ran on, taken from the store at its ``epoch``.
+        """
         if not len(states):
             return
         # its size from its last state (the largest: slots and arrays only grow), its own
@@ -1010,8 +1058,8 @@ class NeedleSimulator:
         own = sum(getattr(last, f).nbytes for f in last._fields[1:] if f not in shared)
         size = len(states) * own + sum(getattr(last, f).nbytes for f in shared)
         runs = self._resumables.setdefault(key, [])
-        runs.append(_Resumable(float(depth), states, int(states[0].frame), rows,
-                               self._store_epoch, size))
+        runs.append(_Resumable(float(depth), states, int(states[0].frame), rows, epoch,
+                               size))
         self._resumables.move_to_end(key)
         while sum(r.nbytes for v in self._resumables.values() for r in v) > RESUME_BYTES:
             oldest = next(iter(self._resumables))
@@ -1022,6 +1070,8 @@ class NeedleSimulator:
     def _resumed(self, key: tuple, start: KernelStart, params: KernelParams, store: Any,
                  read_slot: np.ndarray):
         """The compiled run of ``start`` from a kept run's state, or None when none serves.
+
+        A generator of the kernel's calls (:func:`_drive`), as :meth:`_InsertionRun.compiled`.
 
         A kept run of the same start and constants (:meth:`_resume_key`) that recorded the
         state at the start of this run's last frame, and whose frames before it were whole
@@ -1050,8 +1100,8 @@ class NeedleSimulator:
                 continue
             km = self.kernel_mesh
             slots, read_cols, n_rows, corners, fe = run.rows
-            out = run_quasi_static(km, params, start, store, slots, n_rows, corners, fe,
-                                   read_slot, read_cols, state, math.inf, snapshot_list())
+            out = yield (km, params, start, store, slots, n_rows, corners, fe, read_slot,
+                         read_cols, state, math.inf, snapshot_list())
             if out.status == NEED_COLUMNS:
                 return None
             self.resumed_runs += 1
@@ -1247,6 +1297,20 @@ class NeedleSimulator:
         return InsertionStatus.from_code(code), None, np.array([sy, sz]) if has_stop else None
 
 
+def _drive(run, first=None):
+    """Run a compiled run's generator (:meth:`_InsertionRun.compiled`) to its result.
+
+    Each kernel call it yields is made here, in this thread; ``first``: the result of its
+    first call, made elsewhere (:meth:`NeedleSimulator.simulate_batch`).
+    """
+    try:
+        args = next(run) if first is None else run.send(first)
+        while True:
+            args = run.send(run_quasi_static(*args))
+    except StopIteration as stop:
+        return stop.value
+
+
 class _InsertionRun:
     """One insertion while it runs: the channel, the needle nodes and the tissue state."""
 
@@ -1440,10 +1504,12 @@ class _InsertionRun:
                          rigid_kappa: float):
         """The compiled kernel's passes of :meth:`run_compiled` from the entry.
 
-        Returns ``(out, rows, states)``: the kernel's result of the whole plan, the rows it
-        ran on (``store_slot``, ``read_cols``, their count, the checks' corner and FE
-        elements) and its states near its end (:data:`RESUME_STEPS`); None when the columns
-        do not fit or after :data:`MAX_COMPILED_PASSES` passes.
+        Returns ``(out, rows, states, epoch)``: the kernel's result of the whole plan, the
+        rows it ran on (``store_slot``, ``read_cols``, their count, the checks' corner and FE
+        elements), its states near its end (:data:`RESUME_STEPS`) and the row store's epoch
+        the rows were taken at; None when the columns
+        do not fit or after :data:`MAX_COMPILED_PASSES` passes. A generator of the kernel's
+        calls (:func:`_drive`).
         """
         sim = self.sim
         reach = float(self.needle.contact_radius) + sim.corridor_margin
@@ -1477,17 +1543,18 @@ class _InsertionRun:
             else:
                 store, read_slot = sim._cstore, sim._cslot
                 slots, read_cols = sim.run_rows(np.concatenate(wanted))
+            epoch = sim._store_epoch  # of the rows' columns (a later compaction moves them)
             # the elements the per-frame checks do not skip (all nodes with a row or fixed)
             corners = known_elements(km.elements, slots, km.fixed_nodes)
             fe = corners if km.order == 1 else known_elements(km.fe_elements, slots,
                                                               km.fixed_nodes)
             n_rows = sim.n_dofs if dense else read_cols.size
             states = snapshot_list()
-            out = run_quasi_static(km, params, start, store, slots, n_rows, corners, fe,
-                                   read_slot, read_cols, _NO_RESUME, keep_from, states)
+            out = yield (km, params, start, store, slots, n_rows, corners, fe, read_slot,
+                         read_cols, _NO_RESUME, keep_from, states)
             scouting = start.depth < self.plan.depth
             if out.status != NEED_COLUMNS and not scouting:
-                return out, (slots, read_cols, n_rows, corners, fe), states
+                return out, (slots, read_cols, n_rows, corners, fe), states, epoch
             if dense or sim.last_passes > MAX_COMPILED_PASSES:
                 return None
             # the needle left the corridor (or the scout ended): the missing node's
@@ -1506,7 +1573,16 @@ class _InsertionRun:
             start = start._replace(depth=float(self.plan.depth))
 
     def run_compiled(self) -> InsertionResult | None:
+        """The same run in the compiled quasi-static kernel (:meth:`compiled`, driven here)."""
+        return _drive(self.compiled())
+
+    def compiled(self):
         """The same run in the compiled quasi-static kernel (see :mod:`.insertion_fast`).
+
+        A generator: it yields each call of :func:`.insertion_fast.run_quasi_static` it needs
+        (its arguments), is sent the kernel's result, and returns the run's result
+        (:func:`_drive` runs it; :meth:`NeedleSimulator.simulate_batch` runs several runs'
+        first calls in threads).
 
         The kernel reads the tissue's compliance from the simulator's column store: every
         node's for a small model (:meth:`NeedleSimulator.dense_compliance`), else the rows of
@@ -1546,12 +1622,12 @@ class _InsertionRun:
         else:
             store, read_slot = sim._cstore, sim._cslot
         states = None
-        out = sim._resumed(key, start, params, store, read_slot)
+        out = yield from sim._resumed(key, start, params, store, read_slot)
         if out is None:
-            passes = self._compiled_passes(start, params, dense, rigid_kappa)
+            passes = yield from self._compiled_passes(start, params, dense, rigid_kappa)
             if passes is None:
                 return None
-            out, rows, states = passes
+            out, rows, states, epoch = passes
         if not dense and rigid_kappa > 0:
             kappa = observed_curvature(out.path, out.s, self.sign, self.flips, math.inf)
             if kappa is not None and math.isfinite(kappa):
@@ -1573,7 +1649,7 @@ class _InsertionRun:
             # the rows it was given)
             u, umax = checked
         if states is not None:
-            sim._keep_resumable(key, start.depth, states, rows)
+            sim._keep_resumable(key, start.depth, states, rows, epoch)
         self.path = self.path[: self.entry_index] + list(out.path)
         self.svals = self.svals[: self.entry_index] + list(out.s)
         self.n_channel = len(out.path)

@@ -1113,7 +1113,7 @@ def _grow_slots(s_idx, s_w, s_du, s_C, s_S, s_dir, s_slip, s_uprev, s_target, s_
 # ---------------------------------------------------------------------------------------------
 # the compiled quasi-static run
 # ---------------------------------------------------------------------------------------------
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def run_quasi_static(mesh, params, start, store, store_slot, n_rows,  # noqa: C901
                      check_corners, check_fe, read_slot, read_cols, resume, keep_from,
                      snapshots):

@@ -390,10 +390,11 @@ def check_corners(ctx: PlanningContext, verifier: PathSimulator, verification: V
 
     Each corner ``(y0 ± y0_precision, theta ± theta_precision)`` (same depth, bevel and
     bevel flips) is simulated at the verification level and judged with the nominal plan's
-    bounds (counted in ``ctx.corner_simulations``, not in ``ctx.simulations``). When the
-    rest of the planning budget cannot pay four runs at the verification level
-    (:meth:`~.fidelity.LevelLadder.run_cost_s`) the corners are not simulated: ``robust``
-    stays None.
+    bounds (counted in ``ctx.corner_simulations``, not in ``ctx.simulations``; a tissue
+    simulator's :meth:`~.insertion.NeedleSimulator.simulate_batch` runs their kernels in
+    threads, the same results). When the rest of the planning budget cannot pay four runs
+    at the verification level (:meth:`~.fidelity.LevelLadder.run_cost_s`) the corners are
+    not simulated: ``robust`` stays None.
     """
     dy, dth = float(ctx.problem.y0_precision), float(ctx.problem.theta_precision)
     plan = summary.plan
@@ -409,22 +410,24 @@ def check_corners(ctx: PlanningContext, verifier: PathSimulator, verification: V
     flips = {"flip_depths": plan.flip_depths} if plan.flip_depths else {}  # kept at corners
     worst = 0.0
     robust = summary.feasible
-    for sy in (-1.0, 1.0):
-        for st in (-1.0, 1.0):
-            corner = InsertionPlan(plan.y0 + sy * dy, plan.theta + st * dth, plan.bevel, plan.d,
-                                   plan.flip_depths)
-            ctx.corner_simulations += 1
-            if ladder is not None and summary.verified_fidelity in fidelity.TISSUE_LADDER:
-                simulator = ladder.simulator(summary.verified_fidelity)
-            else:
-                simulator = verifier
-            sim = simulator.simulate_path(corner.y0, corner.theta, corner.bevel, corner.d,
-                                          **flips)
-            path, s, status, _ = as_arrays(sim)
-            err = float(np.hypot(*(path[-1] - ctx.target)))
-            worst = max(worst, err)
-            _, cmin = violation_integral(path, s, ctx.obstacles, ctx.eps_o, ctx.sample_step)
-            cl = cl_bound if len(ctx.obstacles) else 0.0
-            ok = status == "completed" and err + tip_bound <= ctx.eps_t and cmin - cl >= ctx.eps_o
-            robust = robust and ok
+    corners = [InsertionPlan(plan.y0 + sy * dy, plan.theta + st * dth, plan.bevel, plan.d,
+                             plan.flip_depths) for sy in (-1.0, 1.0) for st in (-1.0, 1.0)]
+    if ladder is not None and summary.verified_fidelity in fidelity.TISSUE_LADDER:
+        simulator = ladder.simulator(summary.verified_fidelity)
+    else:
+        simulator = verifier
+    ctx.corner_simulations += len(corners)
+    batch = getattr(simulator, "simulate_batch", None)  # their kernels in threads
+    if batch is not None:
+        runs = batch(corners)
+    else:
+        runs = [simulator.simulate_path(c.y0, c.theta, c.bevel, c.d, **flips) for c in corners]
+    for sim in runs:
+        path, s, status, _ = as_arrays(sim)
+        err = float(np.hypot(*(path[-1] - ctx.target)))
+        worst = max(worst, err)
+        _, cmin = violation_integral(path, s, ctx.obstacles, ctx.eps_o, ctx.sample_step)
+        cl = cl_bound if len(ctx.obstacles) else 0.0
+        ok = status == "completed" and err + tip_bound <= ctx.eps_t and cmin - cl >= ctx.eps_o
+        robust = robust and ok
     return replace(summary, robust=bool(robust), worst_perturbed_tip_error=worst)
