@@ -177,7 +177,7 @@ CHECKED_STATES_BYTES = 64 * 2**20
 #: (``verify._placed``: a run four cut steps deeper) or a lower level's run of a plan
 #: placed above, a few cut steps back
 RESUME_STEPS = 20
-#: threads of :meth:`NeedleSimulator.simulate_batch`'s kernel calls
+#: threads of :meth:`NeedleSimulator.simulate_plans`'s kernel calls
 BATCH_THREADS = 2
 #: bytes of the kept runs' states a simulator holds at most (the last runs' are kept; a state
 #: of the default scene's runs at ``accurate`` ~0.19 MB, most of it the slots' couplings)
@@ -857,7 +857,7 @@ class NeedleSimulator:
             run = _InsertionRun(self, plan, frame_every, callback)
         return run.run()
 
-    def simulate_batch(self, plans: Sequence[InsertionPlan]) -> list[InsertionResult]:
+    def simulate_plans(self, plans: Sequence[InsertionPlan]) -> list[InsertionResult]:
         """:meth:`simulate` of each plan (no frames), their first compiled kernel calls in threads.
 
         Each run is prepared in turn (its entry, corridor and columns), their first kernel
@@ -1301,7 +1301,7 @@ def _drive(run, first=None):
     """Run a compiled run's generator (:meth:`_InsertionRun.compiled`) to its result.
 
     Each kernel call it yields is made here, in this thread; ``first``: the result of its
-    first call, made elsewhere (:meth:`NeedleSimulator.simulate_batch`).
+    first call, made elsewhere (:meth:`NeedleSimulator.simulate_plans`).
     """
     try:
         args = next(run) if first is None else run.send(first)
@@ -1581,7 +1581,7 @@ class _InsertionRun:
 
         A generator: it yields each call of :func:`.insertion_fast.run_quasi_static` it needs
         (its arguments), is sent the kernel's result, and returns the run's result
-        (:func:`_drive` runs it; :meth:`NeedleSimulator.simulate_batch` runs several runs'
+        (:func:`_drive` runs it; :meth:`NeedleSimulator.simulate_plans` runs several runs'
         first calls in threads).
 
         The kernel reads the tissue's compliance from the simulator's column store: every

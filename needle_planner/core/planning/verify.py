@@ -391,7 +391,7 @@ def check_corners(ctx: PlanningContext, verifier: PathSimulator, verification: V
     Each corner ``(y0 ± y0_precision, theta ± theta_precision)`` (same depth, bevel and
     bevel flips) is simulated at the verification level and judged with the nominal plan's
     bounds (counted in ``ctx.corner_simulations``, not in ``ctx.simulations``; a tissue
-    simulator's :meth:`~.insertion.NeedleSimulator.simulate_batch` runs their kernels in
+    simulator's :meth:`~.insertion.NeedleSimulator.simulate_plans` runs their kernels in
     threads, the same results). When the rest of the planning budget cannot pay four runs
     at the verification level (:meth:`~.fidelity.LevelLadder.run_cost_s`) the corners are
     not simulated: ``robust`` stays None.
@@ -417,7 +417,7 @@ def check_corners(ctx: PlanningContext, verifier: PathSimulator, verification: V
     else:
         simulator = verifier
     ctx.corner_simulations += len(corners)
-    batch = getattr(simulator, "simulate_batch", None)  # their kernels in threads
+    batch = getattr(simulator, "simulate_plans", None)  # their kernels in threads
     if batch is not None:
         runs = batch(corners)
     else:

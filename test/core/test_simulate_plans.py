@@ -1,4 +1,4 @@
-"""``NeedleSimulator.simulate_batch``: the runs' kernels in threads, each run's own result."""
+"""``NeedleSimulator.simulate_plans``: the runs' kernels in threads, each run's own result."""
 
 from __future__ import annotations
 
@@ -35,7 +35,7 @@ def test_a_batch_gives_each_plan_its_own_result():
         plans = _corners(plan, 1e-4, 2e-3) + [dataclasses.replace(plan, y0=1.0)]
         sim = simulator(make_scene(**changes))
         sim.dense_max_dofs = 10  # columns on demand: each run fetches its own
-        got = sim.simulate_batch(plans)
+        got = sim.simulate_plans(plans)
         assert len(got) == len(plans)
         assert got[-1].status.value == "missed_tissue"
         alone = simulator(make_scene(**changes))
