@@ -32,6 +32,7 @@ import scipy.sparse.linalg
 from needle_planner.core import elements as el
 from needle_planner.core.errors import InvalidSceneError, NeedlePlannerError
 from needle_planner.core.mesh import QuadraticMesh, TissueMesh, quadratic_mesh
+from needle_planner.core.scene import MAX_THICKNESS
 
 logger = logging.getLogger(__name__)
 
@@ -335,8 +336,9 @@ def element_stiffness(
 
 def _validate_thickness(thickness: float) -> float:
     t = as_finite_float(thickness, "tissue.thickness")
-    if t <= 0.0:
-        raise InvalidSceneError("tissue.thickness", thickness, "thickness must be > 0 [m]")
+    if not 0.0 < t <= MAX_THICKNESS:
+        raise InvalidSceneError("tissue.thickness", thickness,
+                                f"thickness must be > 0 and <= {MAX_THICKNESS:g} [m]")
     return t
 
 

@@ -327,6 +327,10 @@ MESH_DEFAULTS: dict[str, Any] = {
 }
 TOLERANCE_DEFAULTS: dict[str, float] = {"target": 1.0e-3, "clearance": 0.0}
 TISSUE_DEFAULTS: dict[str, Any] = {"plane": "strain", "thickness": 0.01}
+#: Largest accepted slice thickness [m] (a tissue slice is millimetres to centimetres thick);
+#: with ``fem.MAX_YOUNGS_MODULUS`` it keeps the stiffness and the masses finite (a thickness
+#: of 1.7e308 m made the stiffness infinite, session 19)
+MAX_THICKNESS = 1e3
 DEFAULT_DENSITY = 1000.0
 
 
@@ -549,6 +553,9 @@ def _parse_tissue(d: Any, path: str = "tissue") -> Tissue:
     thickness = _number(
         d.get("thickness", TISSUE_DEFAULTS["thickness"]), f"{path}.thickness", positive=True
     )
+    if thickness > MAX_THICKNESS:
+        raise InvalidSceneError(f"{path}.thickness", thickness,
+                                f"thickness must be <= {MAX_THICKNESS:g} [m]")
     return Tissue(boundary, material, tuple(regions), tuple(sorted(fixed)), plane, thickness)
 
 

@@ -138,10 +138,11 @@ def test_from_mesh_with_hostile_settings(plane, thickness, alpha, beta):
 
 @pytest.mark.parametrize("kwargs", [
     {"thickness": "1cm"}, {"thickness": None}, {"rayleigh_alpha": "x"},
-    {"rayleigh_beta": None},
+    {"rayleigh_beta": None}, {"thickness": 1.7e308}, {"thickness": 1.0001e3},
 ])
 def test_from_mesh_non_numeric_settings_are_documented_errors(kwargs):
-    # (found by this file's fuzzing: a bare float()/np.isfinite() raised TypeError/ValueError)
+    # (found by this file's fuzzing: a bare float()/np.isfinite() raised TypeError/ValueError;
+    # session 19: a thickness of 1.7e308 m gave an infinite K without an error)
     with pytest.raises(NeedlePlannerError):
         TissueModel.from_mesh(_mesh(), **kwargs)
 

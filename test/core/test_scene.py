@@ -204,6 +204,7 @@ BAD = [
     (("tissue", "fixed_edges"), [1.5], "tissue.fixed_edges[0]"),
     (("tissue", "plane"), "membrane", "tissue.plane"),
     (("tissue", "thickness"), 0.0, "tissue.thickness"),
+    (("tissue", "thickness"), 1.7e308, "tissue.thickness"),
     (("mesh", "kind"), "quad", "mesh.kind"),
     (("mesh", "max_element_area"), 0.0, "mesh.max_element_area"),
     (("mesh", "min_angle"), 40.0, "mesh.min_angle"),
