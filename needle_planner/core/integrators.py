@@ -30,6 +30,11 @@ IntegratorKind = Literal["explicit", "implicit", "quasi_static"]
 KINDS: tuple[str, ...] = ("explicit", "implicit", "quasi_static")
 
 
+#: Shortest accepted frame [s]: a needle frame lasts milliseconds; below a nanosecond the
+#: reported velocities ``du / h`` can overflow (5e-324 s gave infinite ones, session 19)
+MIN_TIME_STEP = 1e-9
+
+
 @dataclass(frozen=True)
 class TissueState:
     """Tissue displacement and velocity, full-length (2n) arrays; fixed DOFs are zero."""
@@ -77,9 +82,10 @@ class _Base:
 
     def __init__(self, model: TissueModel, time_step: float):
         h = as_finite_float(time_step, "simulation.time_step", InvalidRequestError)
-        if h <= 0.0:
+        if not h >= MIN_TIME_STEP:
             raise InvalidRequestError("simulation.time_step", time_step,
-                                      "time step must be a finite positive number [s]")
+                                      f"time step must be a finite number >= "
+                                      f"{MIN_TIME_STEP:g} [s]")
         self.model = model
         self.time_step = h
         self.substeps = 1

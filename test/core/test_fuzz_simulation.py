@@ -212,6 +212,7 @@ def test_make_integrator_gives_an_integrator_or_a_documented_error(kind, time_st
 @pytest.mark.parametrize("kind, time_step, safety", [
     ("implicit", None, 0.9), ("quasi_static", "0.01", 0.9), ("explicit", 0.01, None),
     ("explicit", 0.01, "0.5"), ("explicit", 0.01, 5e-324),
+    ("quasi_static", 5e-324, 1.0), ("implicit", 1e-10, 0.9),  # velocities overflowed
 ])
 def test_make_integrator_hostile_scalars_are_documented_errors(kind, time_step, safety):
     # (found by this file's fuzzing: TypeError for None/str and ZeroDivisionError for 5e-324)
