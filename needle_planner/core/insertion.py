@@ -1507,9 +1507,8 @@ class _InsertionRun:
         Returns ``(out, rows, states, epoch)``: the kernel's result of the whole plan, the
         rows it ran on (``store_slot``, ``read_cols``, their count, the checks' corner and FE
         elements), its states near its end (:data:`RESUME_STEPS`) and the row store's epoch
-        the rows were taken at; None when the columns
-        do not fit or after :data:`MAX_COMPILED_PASSES` passes. A generator of the kernel's
-        calls (:func:`_drive`).
+        the rows were taken at; None when the columns do not fit or after
+        :data:`MAX_COMPILED_PASSES` passes. A generator of the kernel's calls (:func:`_drive`).
         """
         sim = self.sim
         reach = float(self.needle.contact_radius) + sim.corridor_margin

@@ -28,7 +28,9 @@ or the tip's disk), it returns :data:`NEED_COLUMNS` with the node, and the simul
 (and its neighbourhood) and runs again: the run is deterministic, so the answer does not
 depend on how many passes it took. The per-frame divergence checks read the rows; the
 simulator checks every checked state of a large model whole (from the returned nodal forces,
-sparse solves).
+sparse solves). A run records its state at the start of each of its last frames
+(:class:`KernelResume`), from which a run of the same plan to a depth there goes on (the
+simulator's ``_resumed``: one frame instead of all).
 ``test_insertion_fast.py`` checks that both runs give the same path, depths, displacement and
 statuses to round-off.
 
