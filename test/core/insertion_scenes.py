@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 
 import numpy as np
 
@@ -147,3 +148,15 @@ def model_simulator(scene, mesh: TissueMesh, integrator: str = "quasi_static"):
     model = TissueModel.from_mesh(mesh, scene.tissue.plane, scene.tissue.thickness)
     integ = make_integrator(model, integrator, scene.needle.time_step)
     return NeedleSimulator(model, scene.needle, integ, scene.insertion.z0, scene.tissue.boundary)
+
+
+def assert_same_result(a, b) -> None:
+    """Every field of two insertion results equal, bit for bit (but their wall times)."""
+    for f in dataclasses.fields(a):
+        if f.name == "wall_time_s":
+            continue
+        x, y = getattr(a, f.name), getattr(b, f.name)
+        if isinstance(x, np.ndarray):
+            np.testing.assert_array_equal(x, y, err_msg=f.name)
+        else:
+            assert x == y, f.name

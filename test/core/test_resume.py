@@ -10,9 +10,8 @@ from __future__ import annotations
 
 import dataclasses
 
-import numpy as np
 import pytest
-from insertion_scenes import make_scene, simulator
+from insertion_scenes import assert_same_result, make_scene, simulator
 
 from needle_planner.core import insertion
 from needle_planner.core.paths import InsertionPlan
@@ -36,18 +35,6 @@ def _sim(changes: dict, dense: bool):
     return sim
 
 
-def _assert_same(a, b) -> None:
-    """Every field of two insertion results equal (but their wall times)."""
-    for f in dataclasses.fields(a):
-        if f.name == "wall_time_s":
-            continue
-        x, y = getattr(a, f.name), getattr(b, f.name)
-        if isinstance(x, np.ndarray):
-            np.testing.assert_array_equal(x, y, err_msg=f.name)
-        else:
-            assert x == y, f.name
-
-
 def _plan(plan: InsertionPlan, depth: float) -> InsertionPlan:
     return dataclasses.replace(plan, depth=depth)
 
@@ -66,7 +53,7 @@ def test_a_resumed_run_is_the_run_from_the_entry(name):
         assert sim.resumed_runs == before + 1, back
         assert sim.last_passes == 1
         fresh = _sim(changes, dense)
-        _assert_same(got, fresh.simulate(shorter))
+        assert_same_result(got, fresh.simulate(shorter))
         assert fresh.resumed_runs == 0
     assert got.status.value == "completed" and got.cuts > 10
 
@@ -82,7 +69,7 @@ def test_a_run_resumes_only_where_a_kept_state_serves():
     for p in (far, deeper, other):
         got = sim.simulate(p)
         assert sim.resumed_runs == 0
-        _assert_same(got, _sim(changes, dense).simulate(p))
+        assert_same_result(got, _sim(changes, dense).simulate(p))
     # forgotten states serve no run
     sim.forget_runs()
     sim.simulate(_plan(plan, plan.d + step))
@@ -98,7 +85,7 @@ def test_a_run_resumes_only_where_a_kept_state_serves():
     sim.simulate(_plan(plan, plan.d + step))
     got = sim.simulate(_plan(plan, plan.d - 2.0 * step))
     assert sim.resumed_runs == 2
-    _assert_same(got, _sim(changes, dense).simulate(_plan(plan, plan.d - 2.0 * step)))
+    assert_same_result(got, _sim(changes, dense).simulate(_plan(plan, plan.d - 2.0 * step)))
 
 
 def test_the_kept_states_stay_within_their_memory_cap(monkeypatch):

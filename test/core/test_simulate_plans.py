@@ -4,22 +4,9 @@ from __future__ import annotations
 
 import dataclasses
 
-import numpy as np
-from insertion_scenes import make_scene, simulator
+from insertion_scenes import assert_same_result, make_scene, simulator
 
 from needle_planner.core.paths import InsertionPlan
-
-
-def _assert_same(a, b) -> None:
-    """Every field of two insertion results equal (but their wall times)."""
-    for f in dataclasses.fields(a):
-        if f.name == "wall_time_s":
-            continue
-        x, y = getattr(a, f.name), getattr(b, f.name)
-        if isinstance(x, np.ndarray):
-            np.testing.assert_array_equal(x, y, err_msg=f.name)
-        else:
-            assert x == y, f.name
 
 
 def _corners(plan: InsertionPlan, dy: float, dth: float) -> list[InsertionPlan]:
@@ -42,5 +29,5 @@ def test_a_batch_gives_each_plan_its_own_result():
         alone.dense_max_dofs = 10
         for g, p in zip(got, plans):
             assert g.plan == p
-            _assert_same(g, alone.simulate(p))
+            assert_same_result(g, alone.simulate(p))
         assert all(g.status.value == "completed" for g in got[:4])
