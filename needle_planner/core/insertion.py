@@ -86,6 +86,8 @@ from needle_planner.core.insertion_fast import (
     NEED_COLUMNS,
     REASON_ENTRY_CANNOT_CARRY,
     REASON_TIP_HELD,
+    RESUME_OWN_FIELDS,
+    RESUME_SHARED_FIELDS,
     KernelMesh,
     KernelParams,
     KernelStart,
@@ -97,7 +99,6 @@ from needle_planner.core.insertion_fast import (
     embed_channel_point,
     embed_force_point,
     field_deformation_gradient,
-    frames_to,
     known_elements,
     no_resume,
     run_quasi_static,
@@ -122,6 +123,7 @@ from needle_planner.core.paths import (
     InsertionPlan,
     InsertionResult,
     InsertionStatus,
+    frames_to,
 )
 from needle_planner.core.sparse_inverse import ForwardPaths, SparseInverse, reserved
 
@@ -873,15 +875,13 @@ class NeedleSimulator:
         for plan in plans:
             plan.validate()
         epoch = self._store_epoch
-        runs, calls, done = [], [], {}
+        calls, done = [], {}
         for i, plan in enumerate(plans):
-            run = _InsertionRun(self, plan, None, None)
-            gen = run.compiled()
+            gen = _InsertionRun(self, plan, None, None).compiled()
             try:
                 calls.append((i, gen, next(gen)))
             except StopIteration as stop:
                 done[i] = stop.value
-            runs.append(run)
         if self._store_epoch != epoch:  # a preparation moved the columns of those before it
             return [self.simulate(plan) for plan in plans]
         with ThreadPoolExecutor(max_workers=BATCH_THREADS) as pool:
@@ -1053,10 +1053,8 @@ class NeedleSimulator:
         # the checks', the fields) once: reading each state out of the typed list would
         # cost more than the run saves
         last = states[len(states) - 1]
-        shared = {"ch_x", "ch_s", "ch_arc", "ch_nodes", "ch_bary", "ch_rows", "h_tip",
-                  "h_stuck", "h_slip", "chk_ptr", "chk_nodes", "chk_f", "u_good"}
-        own = sum(getattr(last, f).nbytes for f in last._fields[1:] if f not in shared)
-        size = len(states) * own + sum(getattr(last, f).nbytes for f in shared)
+        own = sum(getattr(last, f).nbytes for f in RESUME_OWN_FIELDS)
+        size = len(states) * own + sum(getattr(last, f).nbytes for f in RESUME_SHARED_FIELDS)
         runs = self._resumables.setdefault(key, [])
         runs.append(_Resumable(float(depth), states, int(states[0].frame), rows, epoch,
                                size))
@@ -1688,7 +1686,7 @@ class _InsertionRun:
         if early is not None:
             return early
         advance = self.v * self.h
-        n_frames = max(math.ceil((self.plan.depth - self.s_entry) / advance - 1e-9), 0)
+        n_frames = frames_to(advance, self.s_entry, self.plan.depth)
         self.gap_now = 0.0
         for index in range(n_frames):
             step = min(advance, self.plan.depth - self.depth)

@@ -46,6 +46,7 @@ from typing import NamedTuple
 import numba
 import numpy as np
 
+from needle_planner.core import paths
 from needle_planner.core.cutting import bevel_sign_at, material_cut
 from needle_planner.core.elements import P2_EDGES, P2_NODE_BARY
 from needle_planner.core.fem import quadratic_min_compiled
@@ -205,6 +206,14 @@ class KernelResume(NamedTuple):
     def prev_start(self) -> float:
         """The start depth [m] of the frame before (-inf: none recorded)."""
         return float(self.floats[_R_PREV])
+
+
+#: the :class:`KernelResume` arrays a state holds alone (copies) and those it shares with the
+#: recording run's other states (written once per entry)
+RESUME_OWN_FIELDS = ("ints", "floats", "s_idx", "s_w", "s_C", "s_S", "s_dir", "s_slip",
+                     "s_uprev", "s_target", "s_active", "shaft", "free_slots")
+RESUME_SHARED_FIELDS = ("ch_x", "ch_s", "ch_arc", "ch_nodes", "ch_bary", "ch_rows", "h_tip",
+                        "h_stuck", "h_slip", "chk_ptr", "chk_nodes", "chk_f", "u_good")
 
 
 def no_resume() -> KernelResume:
@@ -787,13 +796,8 @@ def state_forces(ptr, nodes, forces, states, n_dofs):
     return out
 
 
-@numba.njit(cache=True)
-def frames_to(advance, s_entry, depth):
-    """Frames of a run from the entry depth ``s_entry`` to ``depth`` [m], ``advance`` [m] each.
-
-    The last one may be shorter (a remainder below 1e-9 of a frame is dropped).
-    """
-    return max(int(math.ceil((depth - s_entry) / advance - 1e-9)), 0)
+#: :func:`.paths.frames_to` compiled (the kernel's frames)
+frames_to = numba.njit(cache=True)(paths.frames_to)
 
 
 @numba.njit(cache=True)

@@ -61,6 +61,7 @@ from needle_planner.core.paths import (
     InsertionStatus,
     SimulatedPath,
     flip_array,
+    frames_to,
 )
 
 logger = logging.getLogger(__name__)
@@ -351,7 +352,7 @@ class KinematicSimulator:
             s_entry = float(s[1])
             reached = float(s[-1])
             advance = self.insertion_speed * self.time_step
-            n_frames = max(math.ceil((reached - s_entry) / advance - 1e-9), 0)
+            n_frames = frames_to(advance, s_entry, reached)
             steps = n_frames
             for index in range(n_frames):
                 depth = min(s_entry + (index + 1) * advance, reached)

@@ -24,6 +24,16 @@ from needle_planner.core.geometry import bevel_sign
 BEVELS: tuple[str, str] = ("left", "right")
 
 
+
+def frames_to(advance: float, s_entry: float, depth: float) -> int:
+    """Frames of an insertion from the entry depth ``s_entry`` to ``depth`` [m], ``advance`` each.
+
+    The last one may be shorter (a remainder below 1e-9 of a frame is dropped). The one rule
+    of the interpreted loop, the compiled kernel (``insertion_fast.frames_to``, this function
+    compiled) and the kinematic model's frames.
+    """
+    return max(int(math.ceil((depth - s_entry) / advance - 1e-9)), 0)
+
 class InsertionStatus(str, enum.Enum):
     """Why an insertion ended (a ``str`` enum: compares equal to its value).
 

@@ -102,3 +102,12 @@ def test_the_kept_states_stay_within_their_memory_cap(monkeypatch):
     # the last runs are the ones kept
     kept = [r for runs in sim._resumables.values() for r in runs]
     assert len(kept) == 2
+
+
+def test_a_state_s_fields_are_its_own_or_shared():
+    """The kept states' size rule counts every array of a state once (its own or shared)."""
+    from needle_planner.core import insertion_fast as f
+
+    own, shared = set(f.RESUME_OWN_FIELDS), set(f.RESUME_SHARED_FIELDS)
+    assert not own & shared
+    assert own | shared | {"frame"} == set(f.KernelResume._fields)
