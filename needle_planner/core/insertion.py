@@ -123,6 +123,7 @@ from needle_planner.core.paths import (
     InsertionPlan,
     InsertionResult,
     InsertionStatus,
+    continuous_cut_path,
     frames_to,
 )
 from needle_planner.core.sparse_inverse import ForwardPaths, SparseInverse, reserved
@@ -1371,7 +1372,10 @@ class _InsertionRun:
         """The frozen result of the run so far."""
         if status is not None:
             self.status, self.message = status, message
-        path = np.array(self.path)
+        path, s = np.array(self.path), np.array(self.svals)
+        if self.status is InsertionStatus.COMPLETED:
+            # the reported path is the continuous cut's, not the cut-step staircase's
+            path, s = continuous_cut_path(path, s, self.entry_index, float(self.plan.depth))
         if self.entry_index >= 0 and self.n_channel:
             channel_w = self.world_channel(self.u_full)
             needle_w = np.vstack([self.p0[None, :], channel_w])
@@ -1382,7 +1386,7 @@ class _InsertionRun:
             message=self.message or STATUS_MESSAGES[self.status],
             plan=self.plan,
             path=path,
-            s=np.array(self.svals),
+            s=s,
             entry_index=self.entry_index,
             tip_material=path[-1].copy(),
             tip_world=needle_w[-1].copy(),

@@ -24,7 +24,6 @@ from needle_planner.core.geometry import bevel_sign
 BEVELS: tuple[str, str] = ("left", "right")
 
 
-
 def frames_to(advance: float, s_entry: float, depth: float) -> int:
     """Frames of an insertion from the entry depth ``s_entry`` to ``depth`` [m], ``advance`` each.
 
@@ -33,6 +32,61 @@ def frames_to(advance: float, s_entry: float, depth: float) -> int:
     compiled) and the kinematic model's frames.
     """
     return max(int(math.ceil((depth - s_entry) / advance - 1e-9)), 0)
+
+
+#: cut intervals (insertion depth between successive cuts) averaged to place the tip of a
+#: run between its last cut and the next (:func:`continuous_cut_path`)
+CUT_INTERVAL_WINDOW = 4
+
+
+def continuous_cut_path(path: np.ndarray, s: np.ndarray, entry_index: int, depth: float
+                        ) -> tuple[np.ndarray, np.ndarray]:
+    """The material path of the continuous cut that a run's discrete cuts approximate.
+
+    The tissue simulation cuts in steps: at the insertion depth ``s_k`` where the tip force
+    reaches the cut threshold the channel grows by one cut step, from ``X_{k-1}`` to
+    ``X_k``. Just before that event the channel ends at ``X_{k-1}`` with the tip pushing at
+    the threshold: the state of a continuously cut channel at depth ``s_k``. Just after it,
+    the channel end leads that state by one cut step, until the next event. So the channel
+    end, as a function of depth, is a staircase whose treads lead the continuous cut by
+    between zero and one cut step, a sawtooth whose phase at a given depth changes
+    erratically from one discretization to the next (``docs/needle_model.md``, "The tip of
+    the continuous cut"). The continuous cut passes ``X_{k-1}`` at depth ``s_k``.
+
+    Parameters
+    ----------
+    path, s : numpy.ndarray
+        ``(k, 2)`` material path [m] (base, entry ``path[entry_index]``, then one vertex per
+        cut) and ``(k,)`` the insertion depth [m] of each cut.
+    entry_index : int
+        Index of the entry point (``-1``: the needle never entered).
+    depth : float
+        Insertion depth [m] the run ended at, ``>= s[-1]``.
+
+    Returns
+    -------
+    tuple of numpy.ndarray
+        ``(path, s)``: the cut vertices each paired with the depth of the *next* cut (the
+        entry and the base keep theirs), ending at ``depth`` with the tip the fraction
+        ``(depth - s_n) / Δ`` (clipped to ``[0, 1]``) of the way from ``X_{n-1}`` to the
+        last vertex ``X_n``, ``Δ`` the mean of the last :data:`CUT_INTERVAL_WINDOW` cut
+        intervals (the next event's depth is not known yet). With fewer than two cuts, the
+        input unchanged.
+    """
+    path = np.asarray(path, dtype=float)
+    s = np.asarray(s, dtype=float)
+    n = path.shape[0] - 1
+    if entry_index < 0 or n - entry_index < 2:
+        return path, s
+    k = min(CUT_INTERVAL_WINDOW, n - entry_index - 1)
+    interval = (s[n] - s[n - k]) / k
+    t = min(max((float(depth) - s[n]) / interval, 0.0), 1.0) if interval > 0.0 else 1.0
+    out_s = np.concatenate([s[: entry_index + 1], s[entry_index + 2:]])
+    if t > 0.0:
+        tip = path[n - 1] + t * (path[n] - path[n - 1])
+        return np.vstack([path[:n], tip]), np.append(out_s, float(depth))
+    return path[:n].copy(), out_s
+
 
 class InsertionStatus(str, enum.Enum):
     """Why an insertion ended (a ``str`` enum: compares equal to its value).

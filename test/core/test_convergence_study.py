@@ -166,8 +166,12 @@ def test_real_ladder_converges(ladder):
     assert pc.monotone
     (order,) = pc.tip_orders
     assert order > 0.0
-    # the extrapolated limit lies beyond the finest run by less than its last change
-    assert 0.0 < pc.error_vs_limit_m[-1] < d[-1]
+    # the extrapolated limit lies beyond the finest run by its last change / (2^p - 1), and
+    # nearer it than the coarsest run (the order observed on this coarse CST ladder is below
+    # one, 0.67 with the continuous cut's tip, so the limit lies beyond the last change; with
+    # the channel end's staircase the order was 1.72 and the limit within the last change)
+    assert pc.error_vs_limit_m[-1] == pytest.approx(d[-1] / (2.0 ** order - 1.0), rel=1e-9)
+    assert 0.0 < pc.error_vs_limit_m[-1] < pc.error_vs_limit_m[0]
     assert pc.error_vs_refined_m[-1] == 0.0
     # the finest run's estimate is its distance to the limit (same arithmetic, same order)
     assert pc.estimate_m[-1] == pytest.approx(pc.error_vs_limit_m[-1], rel=1e-9)

@@ -217,9 +217,12 @@ def test_cut_step_from_10_micrometres_to_5_millimetres(cut_step):
     assert res.cuts > 0
     # each cut is cut_step long in the world frame, mapped to the material frame by F^-1:
     # material segments are cut_step within the tissue strain (< 5 % here)
+    # (the path's last point is the continuous cut's tip, part of the way along the last cut:
+    # paths.continuous_cut_path)
     seg = np.hypot(*np.diff(res.path[res.entry_index:], axis=0).T)
     assert seg.size == res.cuts
-    np.testing.assert_allclose(seg, cut_step, rtol=0.05)
+    np.testing.assert_allclose(seg[:-1], cut_step, rtol=0.05)
+    assert 0.0 < seg[-1] <= 1.05 * cut_step
 
 
 @pytest.mark.parametrize(("slip", "kinetic"), [(0.0, 0.0), (0.05, 1.0), (0.5, 10.0),

@@ -231,9 +231,38 @@ def test_integrators_agree_in_slow_insertion():
     assert ex.substeps > 10  # h = 50 ms is far above the explicit stability limit
     bend = abs(qs.tip_material[0])
     assert bend > 2e-3
-    # dynamic effects at 1 cm/s are tiny compared with the 3 mm the path bends
+    # dynamic effects at 1 cm/s are tiny compared with the 3 mm the path bends: on the cut
+    # vertices (the last one the continuous cut reached at an event)
+    assert np.hypot(*(qs.path[-2] - im.path[-2])) < 1e-5
+    assert np.hypot(*(im.path[-2] - ex.path[-2])) < 2e-5
+    # and on the tip, which also carries the events' depths (paths.continuous_cut_path):
+    # measured 0.0237 mm between the implicit and the explicit run
     assert np.hypot(*(qs.tip_material - im.tip_material)) < 1e-5
-    assert np.hypot(*(im.tip_material - ex.tip_material)) < 2e-5
+    assert np.hypot(*(im.tip_material - ex.tip_material)) < 1e-4
+
+
+def test_the_tip_advances_with_the_needle_not_by_cut_steps():
+    """The reported tip is the continuous cut's (``paths.continuous_cut_path``).
+
+    The channel end jumps one cut step at each cut event and waits in between (a staircase
+    in depth); the tip reported moves with the needle's advance: measured on this scene at
+    advances of a tenth of a cut step, moves of 0.016-0.176 cut steps, mean 0.0996 (the
+    staircase: 0 or 1).
+    """
+    scene = make_scene()
+    sim = simulator(scene)
+    c = scene.needle.cut_step
+    depths = np.arange(0.030, 0.034, 0.1 * c)
+    runs = [sim.simulate(InsertionPlan(0.0, 0.1, "left", float(d))) for d in depths]
+    assert all(r.status is InsertionStatus.COMPLETED for r in runs)
+    tips = np.array([r.tip_material for r in runs])
+    moves = np.hypot(*np.diff(tips, axis=0).T) / c
+    assert moves.max() < 0.25
+    assert moves.mean() == pytest.approx(0.1, rel=0.1)
+    # the path ends at the tip, reached at the run's depth
+    for r, d in zip(runs, depths):
+        np.testing.assert_array_equal(r.tip_material, r.path[-1])
+        assert r.s[-1] == pytest.approx(d, abs=1e-15)
 
 
 def lateral_at(result, z: float) -> float:

@@ -4,11 +4,18 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 
 from needle_planner.core import insertion_fast
 from needle_planner.core.errors import InvalidRequestError
-from needle_planner.core.paths import STATUS_MESSAGES, InsertionPlan, InsertionStatus
+from needle_planner.core.paths import (
+    CUT_INTERVAL_WINDOW,
+    STATUS_MESSAGES,
+    InsertionPlan,
+    InsertionStatus,
+    continuous_cut_path,
+)
 
 
 def test_status_codes_round_trip_and_are_dense():
@@ -62,3 +69,56 @@ def test_plan_validate_names_the_field(field, plan):
 def test_plan_validate_refuses_unknown_bevel():
     with pytest.raises(InvalidRequestError):
         InsertionPlan(0.0, 0.0, "up", 0.01).validate()
+
+
+def _staircase(n_cuts: int, interval: float = 0.5e-3, cut: float = 0.5e-3):
+    # base (s = 0), entry at depth 2 mm (s = 2 mm), then one vertex per cut, cut k at depth
+    # 2 mm + k interval, vertices cut apart along z
+    z = [0.0, 0.0] + [cut * k for k in range(1, n_cuts + 1)]
+    path = np.column_stack([np.zeros(len(z)), z])
+    s = np.array([0.0, 2e-3] + [2e-3 + interval * k for k in range(1, n_cuts + 1)])
+    return path, s
+
+
+def test_continuous_cut_pairs_each_vertex_with_the_next_cut_and_ends_between_cuts():
+    path, s = _staircase(6)
+    depth = s[-1] + 0.3 * 0.5e-3  # 30 % of an interval past the last cut
+    out_p, out_s = continuous_cut_path(path, s, 1, depth)
+    # the base and the entry keep their depths; vertex k is reached at cut k + 1
+    np.testing.assert_array_equal(out_p[:-1], path[:-1])
+    np.testing.assert_array_equal(out_s[:2], s[:2])
+    np.testing.assert_array_equal(out_s[2:-1], s[3:])
+    # the tip: 30 % of the way from the last-but-one vertex to the last
+    np.testing.assert_allclose(out_p[-1], path[-2] + 0.3 * (path[-1] - path[-2]), atol=1e-15)
+    assert out_s[-1] == depth
+    assert np.all(np.diff(out_s) >= 0.0)
+
+
+def test_continuous_cut_uses_the_mean_of_the_last_intervals_and_clips():
+    path, s = _staircase(8)
+    s = s.copy()
+    s[-1] += 0.2e-3  # the last interval 0.7 mm, the ones before 0.5 mm
+    k = CUT_INTERVAL_WINDOW
+    mean = (s[-1] - s[-1 - k]) / k
+    depth = s[-1] + 0.25e-3
+    out_p, _ = continuous_cut_path(path, s, 1, depth)
+    t = 0.25e-3 / mean
+    np.testing.assert_allclose(out_p[-1], path[-2] + t * (path[-1] - path[-2]), atol=1e-15)
+    # a depth a whole interval past the last cut: the channel end (the next cut is due)
+    far, _ = continuous_cut_path(path, s, 1, s[-1] + 2.0 * mean)
+    np.testing.assert_array_equal(far[-1], path[-1])
+    # the run ended at its last cut: the tip is the vertex before it (no zero-length segment)
+    at, at_s = continuous_cut_path(path, s, 1, s[-1])
+    np.testing.assert_array_equal(at, path[:-1])
+    assert at_s[-1] == s[-1] and at.shape[0] == at_s.shape[0]
+
+
+def test_continuous_cut_leaves_runs_with_fewer_than_two_cuts():
+    for n in (0, 1):
+        path, s = _staircase(n)
+        out_p, out_s = continuous_cut_path(path, s, 1, s[-1] + 1e-4)
+        np.testing.assert_array_equal(out_p, path)
+        np.testing.assert_array_equal(out_s, s)
+    path, s = _staircase(3)
+    out_p, _ = continuous_cut_path(path, s, -1, s[-1] + 1e-4)  # never entered
+    np.testing.assert_array_equal(out_p, path)

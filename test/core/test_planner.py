@@ -17,7 +17,12 @@ from needle_planner.core.errors import (
     bounded_repr,
 )
 from needle_planner.core.kinematic import KinematicSimulator
-from needle_planner.core.penalty import ObstacleSet, path_first_within, violation_integral
+from needle_planner.core.penalty import (
+    ObstacleSet,
+    path_first_within,
+    path_point_nearest,
+    violation_integral,
+)
 from needle_planner.core.planning import (
     PlanningCancelled,
     PlanningProblem,
@@ -315,9 +320,26 @@ def test_default_scene_both_bevels_in_deforming_tissue() -> None:
     0.152 +- 0.437, right 0.165 +- 0.422 mm; while an observed order beyond twice the formal
     one was not trusted (``fidelity.ASYMPTOTIC_ORDER_FACTOR`` = 2) both verified at
     ``reference``: left 0.222 +- 0.178, right 0.235 +- 0.323 mm; with the factor 3 at
-    ``accurate`` again (0.152 +- 0.437 / 0.165 +- 0.422 mm).
+    ``accurate`` again (0.152 +- 0.437 / 0.165 +- 0.422 mm). With the continuous cut's tip
+    (``paths.continuous_cut_path``, session 20) the request for either bevel returns the right
+    bevel at ``accurate`` (0.105 +- 0.467 mm) and leaves the longer left plan at ``accurate``,
+    where it misses the clearance by its bound (1.549 +- 0.661 mm; a bevel that cannot win is
+    not verified further), so each bevel is also requested alone: left 0.188 +- 0.137 mm at
+    ``reference``, right as above.
     """
-    _both_bevels_verified("default")
+    scene = load_scene(default_scene_path())
+    planner = ScenePlanner.from_scene(scene)  # balanced: the deforming-tissue simulation
+    res = planner.plan(method="default")
+    assert res.status is PlanStatus.SUCCESS
+    assert not res.straight_reachable
+    assert res.per_bevel[res.plan.bevel].feasible
+    for bevel in ("left", "right"):
+        one = planner.plan(planner.problem(bevel=bevel), method="default")
+        assert one.status is PlanStatus.SUCCESS, bevel
+        b = one.per_bevel[bevel]
+        assert b.feasible, bevel
+        assert b.tip_error + b.tip_error_bound <= scene.tolerances.target
+        assert b.min_clearance - b.clearance_bound >= scene.tolerances.clearance
 
 
 @pytest.mark.xfail(strict=True, reason=(
@@ -331,39 +353,42 @@ def test_default_scene_both_bevels_in_deforming_tissue_paper_method() -> None:
     _both_bevels_verified("paper")
 
 
-class VertexTipSimulator:
-    """The kinematic needle with its tip only at full cut vertices (like the tissue model)."""
+class SegmentTipSimulator:
+    """The kinematic needle, declared without exact tips (as the tissue model is).
+
+    Its tip at a depth between two path vertices lies on the segment joining them, as on the
+    tissue model's path (the continuous cut's, ``paths.continuous_cut_path``), but the
+    planner is not told so (``tip_at_depth`` False).
+    """
 
     tip_at_depth = False
-    tip_error_bound = 0.0  # the kinematic model's vertices are exact
+    tip_error_bound = 0.0  # the kinematic model is exact
 
     def __init__(self, inner: KinematicSimulator) -> None:
         self.inner = inner
 
     def simulate_path(self, y0, theta, bevel, depth):
-        res = self.inner.simulate_path(y0, theta, bevel, depth)
-        if res.s.size <= 2:
-            return res
-        steps = (res.s[1:] - res.s[1]) / self.inner.cut_step
-        keep = np.concatenate([[True], np.abs(steps - np.round(steps)) < 1e-9])
-        return replace(res, path=res.path[keep], s=res.s[keep])
+        return self.inner.simulate_path(y0, theta, bevel, depth)
 
 
-def test_depths_are_cut_vertices_for_a_simulator_without_exact_tips() -> None:
-    sim = VertexTipSimulator(KS)
+def test_depths_are_closest_approaches_for_a_simulator_without_exact_tips() -> None:
+    # a simulator whose tips are not exact at any depth: the planner's depth is where the
+    # simulated path comes nearest the target (on its segments), not its first entry into the
+    # tolerance disk; the rest of eps_t is margin for the simulator's error
+    sim = SegmentTipSimulator(KS)
     pr = problem([-0.004, 0.05], [WALL], bevel="either")
     easy = problem([0.004, 0.06], bevel="either")  # the paper's method solves this one
     for method, case in (("default", pr), ("paper", easy)):
         res = plan(case, sim, method=method)
         assert res.feasible, method
-        # the verified tip is the vertex the search chose: (d - s_entry) is whole cut steps
         for summary in res.per_bevel.values():
-            steps = (summary.s[-1] - summary.s[1]) / CUT
-            assert abs(steps - round(steps)) < 1e-6
-            # and the depth is half-way to the next cut event (no knife edge, issue 13)
-            # (half of the next interval, which the simulated path may end early)
-            half = (summary.plan.d - summary.s[-1]) / CUT
-            assert 0.25 < half < 0.75
+            p = summary.plan
+            deeper = KS.simulate_path(p.y0, p.theta, p.bevel, p.d + 10 * CUT)
+            near = path_point_nearest(deeper.path, deeper.s, case.target)
+            assert p.d == pytest.approx(near.d, abs=1e-9), method
+            assert summary.tip_error == pytest.approx(near.distance, abs=1e-9), method
+            first = path_first_within(deeper.path, deeper.s, case.target, case.target_tolerance)
+            assert first is not None and first[0] < p.d  # deeper than the first entry
     res = plan(pr, sim)
     assert res.tip_error <= 0.75e-3 + 1e-12
 

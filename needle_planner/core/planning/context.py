@@ -248,44 +248,18 @@ class PlanningContext:
     def assess(self, path: np.ndarray, s: np.ndarray) -> tuple[float, float, float, float]:
         """(d implied, tip error, violation integral, min clearance) of a simulated path.
 
-        ``d`` is the arc length of the path point nearest the target, on segments when the
-        simulator ends an insertion exactly there (``tip_at_depth``); otherwise (the tissue
-        simulation, whose tip at a depth between two cut vertices is not on the segment
-        joining them) the depth half-way between the cut event of the nearest path vertex
-        and the next one (:func:`depth_between_cuts`), so re-simulating to ``d`` ends at that
-        vertex and a perturbation must move a cut event by half a cut step to change it.
+        ``d`` is the depth of the path point nearest the target, on segments: the kinematic
+        model ends an insertion exactly there (``tip_at_depth``), and the tissue
+        simulation's path is the continuous cut's
+        (:func:`~needle_planner.core.paths.continuous_cut_path`), on which the tip of a run
+        to any depth lies (to within its extrapolation past the run's last cut).
         """
         near = path_point_nearest(path, s, self.target)
         d, err = near.d, near.distance
-        if not self.exact_depth:
-            k, err = closest_vertex(path, self.target)
-            d = depth_between_cuts(s, k)
         viol, cmin = violation_integral(
             path, s, self.obstacles, self.eps_o, self.sample_step, depth=d
         )
         return d, err, viol, cmin
-
-
-def closest_vertex(path: np.ndarray, target: np.ndarray) -> tuple[int, float]:
-    """``(index, distance [m])`` of the path vertex nearest ``target``."""
-    dist = np.hypot(path[:, 0] - target[0], path[:, 1] - target[1])
-    k = int(np.argmin(dist))
-    return k, float(dist[k])
-
-
-def depth_between_cuts(s: np.ndarray, k: int) -> float:
-    """Insertion depth [m] that ends with the tip on cut vertex ``k``, away from cut events.
-
-    The tissue simulation's tip stays on the last cut vertex until the next cut event, where
-    it jumps one cut step. A depth just past event ``k`` (``s[k] + 1e-7``) sits on a knife
-    edge: a perturbation that delays the event by 0.1 µm drops the cut. The depth half-way
-    between event ``k`` and event ``k + 1`` (or, at the path's last vertex, half the previous
-    interval past it) tolerates an event moving by half a cut step either way.
-    """
-    if k + 1 < s.size:
-        return float(s[k] + 0.5 * (s[k + 1] - s[k]))
-    prev = float(s[k] - s[k - 1]) if k > 0 else 1e-3
-    return float(s[k] + 0.5 * prev)
 
 
 def as_arrays(sim: Any) -> tuple[np.ndarray, np.ndarray, str, str]:

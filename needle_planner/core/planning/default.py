@@ -31,8 +31,6 @@ from needle_planner.core.planning.context import (
     Candidate,
     PlanningContext,
     as_arrays,
-    closest_vertex,
-    depth_between_cuts,
 )
 
 #: seeding grid size (locations x angles) of the default method
@@ -498,18 +496,17 @@ def _first_reach(
 
     For a simulator whose insertion to depth ``d`` ends exactly at ``s = d`` (``tip_at_depth``,
     the kinematic model, exact at any depth) that is the shortest such depth: the entry into
-    the disk on a segment. Otherwise (the tissue simulation, whose tip advances by cut steps
-    and carries a discretization error) it is the closest approach: the path vertex nearest
-    the target, at the depth half-way to the next cut event
-    (:func:`~.context.depth_between_cuts`), so the tip is robust to a small shift of the cut
-    events and the rest of ``eps_t`` is margin for the error bound.
+    the disk on a segment. Otherwise (the tissue simulation, whose path is the continuous
+    cut's, :func:`~needle_planner.core.paths.continuous_cut_path`, and carries a
+    discretization error) it is the closest approach on the path's segments, so the rest of
+    ``eps_t`` is margin for the error bound.
     """
     if exact:
         return path_first_within(path, s, target, radius)
-    k, dist = closest_vertex(path, target)
-    if dist > radius:
+    near = path_point_nearest(path, s, target)
+    if near.distance > radius:
         return None
-    return depth_between_cuts(s, k), path[k].copy()
+    return near.d, near.point.copy()
 
 
 def space_map(ctx: PlanningContext, seed: Any, bevel: str, x: tuple[float, float, float],

@@ -36,15 +36,13 @@ import numpy as np
 
 from needle_planner.core import fidelity
 from needle_planner.core.paths import InsertionPlan, PathSimulator
-from needle_planner.core.penalty import violation_integral
+from needle_planner.core.penalty import path_point_nearest, violation_integral
 from needle_planner.core.planning import default
 from needle_planner.core.planning.context import (
     Candidate,
     PlanningContext,
     StopPlanningError,
     as_arrays,
-    closest_vertex,
-    depth_between_cuts,
 )
 from needle_planner.core.planning.problem import BevelSummary
 
@@ -135,15 +133,14 @@ def _plan_of(ctx: PlanningContext, cand: Candidate) -> InsertionPlan:
 
 def _placed(ctx: PlanningContext, ladder: Any, level: str, plan: InsertionPlan
             ) -> InsertionPlan:
-    """``plan`` with its depth placed in the middle of the tip's plateau on ``level``.
+    """``plan`` with its depth placed where the tip on ``level`` comes nearest the target.
 
-    The tissue simulation records each cut at the insertion depth ``s_k`` where it happens
-    (the cut is located along the needle's advance, not at the end of a frame), so the tip
-    sits on vertex ``k`` for depths in ``[s_k, s_{k+1})``. One deeper run (four cut steps
-    or frames past the plan; causal, so its path up to ``k`` is the placed run's) gives the
-    events around the vertex nearest the target, and the depth goes half-way between them
-    (:func:`~.context.depth_between_cuts`): a perturbation must move an event by half a
-    plateau to change the tip.
+    One deeper run (four cut steps or frames past the plan; causal, so its path up to the
+    plan's depth is the plan's) gives the level's path around the target; its path is the
+    continuous cut's (:func:`~needle_planner.core.paths.continuous_cut_path`), so the depth
+    of the point nearest the target on its segments is where a run of the plan ends nearest
+    it. A nearest point on the run's last segment (extrapolated past its last cut, or the
+    tip still approaching) keeps the plan's depth.
     """
     sim = ladder.simulator(level)
     needle = sim.needle
@@ -156,10 +153,10 @@ def _placed(ctx: PlanningContext, ladder: Any, level: str, plan: InsertionPlan
     path, s, _, _ = as_arrays(run)
     if s.size < 3:
         return plan
-    k, _ = closest_vertex(path, ctx.target)
-    if k + 1 >= s.size:
+    near = path_point_nearest(path, s, ctx.target)
+    if near.index + 2 >= s.size:
         return plan  # still approaching where the run ended: keep the plan's depth
-    return replace(plan, depth=float(min(depth_between_cuts(s, k), d_max)))
+    return replace(plan, depth=float(min(near.d, d_max)))
 
 
 def _budget_pays(ctx: PlanningContext, seconds: float) -> bool:
