@@ -46,7 +46,7 @@ import math
 import time
 import weakref
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -521,8 +521,9 @@ TISSUE_LADDER: tuple[str, ...] = ("fast", "balanced", "accurate", "reference")
 #: from three discretizations, and on the larger of the two changes (order not observed)
 ESTIMATE_SAFETY_OBSERVED = 1.25
 ESTIMATE_SAFETY_UNOBSERVED = 3.0
-#: formal order of the discretization (the tip staircase of the cut step and the frame's
-#: Euler step are first order): an observed order above it is capped at it in the estimate
+#: formal order of the discretization (the continuous cut's tip carries the cut events'
+#: depths, whose errors in the cut step and the frame's Euler step are first order,
+#: ``paths.continuous_cut_path``): an observed order above it is capped at it in the estimate
 #: (the GCI procedure's rule; a larger apparent order is outside the asymptotic range)
 FORMAL_ORDER = 1.0
 #: an observed order above this many times :data:`FORMAL_ORDER` is not taken as observed: the
@@ -537,6 +538,15 @@ FORMAL_ORDER = 1.0
 ASYMPTOTIC_ORDER_FACTOR = 3.0
 #: path stations compared between discretizations (path error estimate)
 PATH_STATIONS = 64
+#: tissue levels whose estimate goes through the next finer level: the change to it plus that
+#: level's own estimate (the triangle inequality, as ``auto`` bounds ``kinematic`` through
+#: ``fast``). A three-level estimate of ``fast`` would compare it with two coarsenings that
+#: no level uses (elements 4x and 16x ``fast``'s area); with the continuous cut's tip they
+#: were outside the asymptotic range on 4 of the convergence study's 15 plans, where that
+#: estimate fell 1.2-15x short of ``fast``'s distance to the refined check (the default probe:
+#: 0.216 against 3.219 mm), while ``balanced``'s own estimate bounded all 15
+#: (``docs/convergence.md``, "The tip of the continuous cut")
+THROUGH_FINER_LEVELS: tuple[str, ...] = ("fast",)
 
 
 def ladder_level(index: int) -> FidelityLevel:
@@ -606,7 +616,11 @@ class ErrorEstimate:
         Whether ``observed_order`` was observed within the asymptotic range (else the
         unobserved-order rule was used).
     tip_changes : tuple of float
-        ``(e1, e2)`` [m]: tip changes coarsest → middle → ``level``.
+        ``(e1, e2)`` [m]: tip changes coarsest → middle → ``level`` (→ ``through`` when set).
+    through : str
+        For a level of :data:`THROUGH_FINER_LEVELS`: the next finer level the estimate goes
+        through (the bounds are the distance to its run plus its own estimate, whose
+        ``coarser``, order and changes these fields then hold); else ``""``.
     """
 
     level: str
@@ -617,10 +631,32 @@ class ErrorEstimate:
     observed_order: float
     order_trusted: bool
     tip_changes: tuple[float, float]
+    through: str = ""
 
 
 def _stations(path: np.ndarray, s: np.ndarray, stations: np.ndarray) -> np.ndarray:
     return np.stack([np.interp(stations, s, path[:, k]) for k in range(2)], axis=1)
+
+
+def _tip(run: Any) -> np.ndarray:
+    return np.asarray(run.path, dtype=float)[-1].copy()
+
+
+def _sampled_paths(runs: Sequence[Any]) -> tuple[list[np.ndarray], list[np.ndarray]] | None:
+    """Each run's path, and each sampled at :data:`PATH_STATIONS` stations of equal arc length.
+
+    The stations run up to the shortest path's length; None unless every run completed
+    with a finite path of two points or more.
+    """
+    paths = [np.asarray(r.path, dtype=float) for r in runs]
+    ok = all(str(r.status) == "completed" for r in runs) and all(
+        p.shape[0] >= 2 and np.all(np.isfinite(p)) for p in paths)
+    if not ok:
+        return None
+    arcs = [np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(p, axis=0).T))])
+            for p in paths]
+    st = np.linspace(0.0, min(float(a[-1]) for a in arcs), PATH_STATIONS)
+    return paths, [_stations(p, a, st) for p, a in zip(paths, arcs)]
 
 
 def error_bound(values: Sequence[np.ndarray]) -> tuple[float, float, bool]:
@@ -772,27 +808,40 @@ class LevelLadder:
 
     def estimate(self, level: str | FidelityLevel, plan: InsertionPlan,
                  result: Any = None) -> ErrorEstimate:
-        """The :class:`ErrorEstimate` of ``plan`` simulated at ``level`` (``result`` reused)."""
+        """The :class:`ErrorEstimate` of ``plan`` simulated at ``level`` (``result`` reused).
+
+        A level of :data:`THROUGH_FINER_LEVELS` is estimated through the next finer one:
+        its distance to that level's run (tip, and path at :data:`PATH_STATIONS` stations)
+        plus that level's estimate.
+        """
         i = ladder_index(level)
-        names = [ladder_level(i - 2).name, ladder_level(i - 1).name, ladder_level(i).name]
+        name = ladder_level(i).name
+        run = result if result is not None else self.simulate(ladder_level(i), plan)
+        if name in THROUGH_FINER_LEVELS:
+            finer = self.estimate(ladder_level(i + 1), plan)
+            other = self.simulate(ladder_level(i + 1), plan)
+            sampled = _sampled_paths([run, other])
+            if sampled is None or not math.isfinite(finer.tip_error_bound):
+                return replace(finer, level=name, tip=_tip(run), tip_error_bound=math.inf,
+                               path_error_bound=math.inf, through=finer.level)
+            tips = [p[-1] for p in sampled[0]]
+            shift = float(np.max(np.hypot(*(sampled[1][0] - sampled[1][1]).T)))
+            tip_bound = richardson.distance(tips[0], tips[1]) + finer.tip_error_bound
+            return replace(finer, level=name, tip=tips[0].copy(), tip_error_bound=tip_bound,
+                           path_error_bound=max(shift + finer.path_error_bound, tip_bound),
+                           through=finer.level)
+        names = [ladder_level(i - 2).name, ladder_level(i - 1).name, name]
         runs = [self.simulate(ladder_level(i - 2), plan), self.simulate(ladder_level(i - 1), plan),
-                result if result is not None else self.simulate(ladder_level(i), plan)]
-        paths = [np.asarray(r.path, dtype=float) for r in runs]
-        tip = paths[2][-1].copy()
-        ok = all(str(r.status) == "completed" for r in runs) and all(
-            p.shape[0] >= 2 and np.all(np.isfinite(p)) for p in paths)
-        if not ok:
-            return ErrorEstimate(names[2], (names[0], names[1]), tip, math.inf, math.inf,
-                                 float("nan"), False, (math.nan, math.nan))
-        tips = [p[-1] for p in paths]
+                run]
+        sampled = _sampled_paths(runs)
+        if sampled is None:
+            return ErrorEstimate(names[2], (names[0], names[1]), _tip(run), math.inf,
+                                 math.inf, float("nan"), False, (math.nan, math.nan))
+        tips = [p[-1] for p in sampled[0]]
         tip_bound, order, trusted = error_bound(tips)
-        arcs = [np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(p, axis=0).T))])
-                for p in paths]
-        st = np.linspace(0.0, min(float(a[-1]) for a in arcs), PATH_STATIONS)
-        sampled = [_stations(p, a, st) for p, a in zip(paths, arcs)]
-        path_bound, _, _ = error_bound(sampled)
+        path_bound, _, _ = error_bound(sampled[1])
         changes = (richardson.distance(tips[1], tips[0]), richardson.distance(tips[2], tips[1]))
-        return ErrorEstimate(names[2], (names[0], names[1]), tip, tip_bound,
+        return ErrorEstimate(names[2], (names[0], names[1]), tips[2].copy(), tip_bound,
                              max(path_bound, tip_bound), order, trusted, changes)
 
 

@@ -146,16 +146,20 @@ def test_zero_flips_reproduce_the_plans_of_the_single_bevel_planner() -> None:
     kept its seed-model paths and grid batches (``PlanningContext.seed_path``/``seed_batch``,
     session 18: the same numbers, each distinct evaluation counted once: 3,973 of 3,974 and
     7,103 of 13,981) and its Newton through the target ran compiled (``default._newton_kernel``,
-    the same numbers; each of its paths counted: 4,012 and 7,408). The zero-flip planner must
-    still reproduce them exactly.
+    the same numbers; each of its paths counted: 4,012 and 7,408), and when the tissue
+    simulation's tip became the continuous cut's and ``fast`` was estimated through
+    ``balanced`` (``paths.continuous_cut_path``, ``fidelity.THROUGH_FINER_LEVELS``, session 20:
+    right bevel verified at ``accurate``, tip 0.177 +- 0.456 mm, 58 simulations, 7,455 seed
+    evaluations; the kinematic numbers unchanged). The zero-flip planner must still reproduce
+    them exactly.
     """
     scene = load_scene(default_scene_path())
     golden = {
         "kinematic": ((-0.0054048565590092, -0.2187417221069336, "left", 0.055574953357971434),
                       0.000749999999999954, 0.0010200007481283582, 6, 4012,
                       PlanStatus.SUCCESS),
-        "fast": ((0.00899754010180246, 0.10324475288391115, "right", 0.05821614197364499),
-                 0.00016314562393896978, 0.001589958075972111, 58, 7408,
+        "fast": ((0.009087285481410055, 0.10198479818826577, "right", 0.05837173731880308),
+                 0.0001767469670253562, 0.0016244996577661288, 58, 7455,
                  PlanStatus.SUCCESS),
     }
     for fid, (x, tip, clearance, sims, seeds, status) in golden.items():

@@ -121,6 +121,31 @@ def test_error_estimate_formula_on_the_ladder() -> None:
     np.testing.assert_array_equal(est.tip, tips[2])
 
 
+def test_fast_is_estimated_through_balanced() -> None:
+    """``fast``'s estimate: its distance to ``balanced`` plus ``balanced``'s own estimate.
+
+    (The triangle inequality; a three-level estimate of ``fast`` would compare it with two
+    coarsenings no level uses, outside the asymptotic range on 4 of the convergence study's
+    15 plans: ``fidelity.THROUGH_FINER_LEVELS``.)
+    """
+    scene = small_scene()
+    plan = InsertionPlan(0.0, 0.1, "left", 0.04)
+    ladder = fidelity.LevelLadder(scene)
+    est = ladder.estimate("fast", plan)
+    bal = ladder.estimate("balanced", plan)
+    assert est.level == "fast" and est.through == "balanced" and bal.through == ""
+    fast_tip = np.asarray(ladder.simulate("fast", plan).path[-1])
+    bal_tip = np.asarray(ladder.simulate("balanced", plan).path[-1])
+    shift = float(np.hypot(*(fast_tip - bal_tip)))
+    assert shift > 0.0
+    assert est.tip_error_bound == pytest.approx(shift + bal.tip_error_bound, rel=1e-12)
+    assert est.path_error_bound > bal.path_error_bound  # plus the largest path shift
+    assert est.path_error_bound >= est.tip_error_bound
+    np.testing.assert_array_equal(est.tip, fast_tip)
+    assert (est.coarser, est.tip_changes, est.observed_order) == (
+        bal.coarser, bal.tip_changes, bal.observed_order) or math.isnan(bal.observed_order)
+
+
 def test_opening_cost_of_a_level_is_extrapolated_from_the_finest_first_simulation() -> None:
     """A budgeted verification opens a finer level only when it can pay its first run."""
     scene = small_scene()
