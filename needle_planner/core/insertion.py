@@ -102,6 +102,8 @@ from needle_planner.core.insertion_fast import (
     known_elements,
     no_resume,
     run_quasi_static,
+    snapshot_at,
+    snapshot_count,
     snapshot_list,
     state_forces,
 )
@@ -508,6 +510,7 @@ class _Resumable(NamedTuple):
     depth: float  # the run's depth [m]
     states: Any  # its KernelResume at the start of each frame of its end (a typed list)
     first: int  # the frame of its first state
+    count: int  # how many states
     # the run's rows: store_slot, read_cols, n_rows, the checks' corner and FE elements
     rows: tuple
     epoch: int  # the row store's epoch when it ran (a compacted store moved its columns)
@@ -1047,18 +1050,19 @@ class NeedleSimulator:
 
         ``rows``: the rows it ran on, taken from the store at its ``epoch``.
         """
-        if not len(states):
+        count = snapshot_count(states)
+        if not count:
             return
         # its size from its last state (the largest: slots and arrays only grow), its own
         # arrays once a state and those the states share (the channel's, the histories',
         # the checks', the fields) once: reading each state out of the typed list would
         # cost more than the run saves
-        last = states[len(states) - 1]
+        last = snapshot_at(states, count - 1)
         own = sum(getattr(last, f).nbytes for f in RESUME_OWN_FIELDS)
-        size = len(states) * own + sum(getattr(last, f).nbytes for f in RESUME_SHARED_FIELDS)
+        size = count * own + sum(getattr(last, f).nbytes for f in RESUME_SHARED_FIELDS)
         runs = self._resumables.setdefault(key, [])
-        runs.append(_Resumable(float(depth), states, int(states[0].frame), rows, epoch,
-                               size))
+        runs.append(_Resumable(float(depth), states, int(snapshot_at(states, 0).frame), count,
+                               rows, epoch, size))
         self._resumables.move_to_end(key)
         while sum(r.nbytes for v in self._resumables.values() for r in v) > RESUME_BYTES:
             oldest = next(iter(self._resumables))
@@ -1092,9 +1096,9 @@ class NeedleSimulator:
             if run.epoch != self._store_epoch or run.depth < start.depth:
                 continue
             i = last - run.first
-            if i < 0 or i >= len(run.states):
+            if i < 0 or i >= run.count:
                 continue
-            state = run.states[i]
+            state = snapshot_at(run.states, i)
             if last > 0 and not start.depth - state.prev_start >= advance:
                 continue
             km = self.kernel_mesh

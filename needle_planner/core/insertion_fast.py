@@ -228,12 +228,33 @@ def no_resume() -> KernelResume:
                         f2, f1, f1, i2, np.zeros((0, 0)), i2, f1, i1, i1, i1, i1, f2, f1)
 
 
-def snapshot_list():
-    """An empty typed list of :class:`KernelResume` (``run_quasi_static``'s ``snapshots``)."""
+_RESUME_TYPE = numba.typeof(no_resume())
+
+
+# The typed list of a run's states is made, counted and read through these compiled (and
+# disk-cached) functions: numba.typed.List's own methods, called from Python, compile on
+# their first call in every process (its __getitem__ on this type took 1.1-1.3 s of a
+# process's first kept run, session 20).
+@numba.njit(cache=True)
+def _empty_snapshots():
     return numba.typed.List.empty_list(_RESUME_TYPE)
 
 
-_RESUME_TYPE = numba.typeof(no_resume())
+def snapshot_list():
+    """An empty typed list of :class:`KernelResume` (``run_quasi_static``'s ``snapshots``)."""
+    return _empty_snapshots()
+
+
+@numba.njit(cache=True)
+def snapshot_count(states) -> int:
+    """The number of states in a typed list of :class:`KernelResume`."""
+    return len(states)
+
+
+@numba.njit(cache=True)
+def snapshot_at(states, i: int) -> KernelResume:
+    """State ``i`` of a typed list of :class:`KernelResume`."""
+    return states[i]
 
 
 # ---------------------------------------------------------------------------------------------

@@ -111,3 +111,21 @@ def test_a_state_s_fields_are_its_own_or_shared():
     own, shared = set(f.RESUME_OWN_FIELDS), set(f.RESUME_SHARED_FIELDS)
     assert not own & shared
     assert own | shared | {"frame"} == set(f.KernelResume._fields)
+
+
+def test_kept_states_are_read_through_the_compiled_accessors():
+    """A kept run's states, counted and read by the compiled (disk-cached) accessors.
+
+    (``numba.typed.List``'s own methods called from Python compile in every process: its
+    ``__getitem__`` took 1.1-1.3 s of a process's first kept run.)
+    """
+    from needle_planner.core import insertion_fast as f
+
+    changes, plan, dense = CASES["large model, friction"]
+    sim = _sim(changes, dense)
+    sim.simulate(plan)
+    (run,) = [r for runs in sim._resumables.values() for r in runs]
+    assert run.count == f.snapshot_count(run.states) == len(run.states) > 1
+    for i in (0, run.count - 1):
+        assert f.snapshot_at(run.states, i).frame == run.first + i == run.states[i].frame
+    assert f.snapshot_count(f.snapshot_list()) == 0
