@@ -74,6 +74,17 @@ def timed_runs(fn, repeats: int, *, warm_up: bool = True,
     return times, out
 
 
+def from_entry(sim, plan: InsertionPlan):
+    """``sim.simulate(plan)`` from the entry: the simulator's kept run states forgotten first.
+
+    A repeat of the same plan would otherwise resume at its last frame (session 19,
+    ``NeedleSimulator.forget_runs``) and time one frame; the model, its columns and its
+    checked fields stay (a warm run).
+    """
+    sim.forget_runs()
+    return sim.simulate(plan)
+
+
 def median_time(fn, repeats: int) -> tuple[float, object]:
     """Median wall time [s] of ``fn()`` over ``repeats`` runs (after one warm-up) and a result."""
     times, out = timed_runs(fn, repeats)
@@ -110,7 +121,7 @@ def cold_and_warm(scene, plan: InsertionPlan, repeats: int, mesh=None,
     sim.simulate(plan)
     cold = time.perf_counter() - t
     passes = sim.last_passes
-    times, res = timed_runs(lambda: sim.simulate(plan), repeats, warm_up=False,
+    times, res = timed_runs(lambda: from_entry(sim, plan), repeats, warm_up=False,
                             budget_s=budget_s)
     rows = sim.mesh.n_nodes if sim.dense_compliance() is not None else int(sim._cnodes.size)
     return dict(elements=sim.mesh.n_elements, dofs=int(sim.model.free_dofs.size), build=build,
@@ -203,7 +214,7 @@ def basic(scene, repeats: int) -> None:
           f"{'frames/s':>11}{'x paper':>9}{'x goal':>8}")
     for kind in ("quasi_static", "implicit", "explicit"):
         sim = NeedleSimulator.from_scene(s1250, integrator=kind, mesh=mesh1250)
-        t, res = median_time(lambda sim=sim: sim.simulate(plan), repeats)
+        t, res = median_time(lambda sim=sim: from_entry(sim, plan), repeats)
         fps = res.steps / t
         print(f"{kind:<14}{res.substeps:>9}{res.steps:>8}{1e3 * t:>16.1f}{fps:>11.0f}"
               f"{fps / PAPER_FPS:>9.1f}{fps / GOAL_FPS:>8.2f}")
@@ -214,7 +225,7 @@ def basic(scene, repeats: int) -> None:
           f"{scene.insertion.d_max * 1e3:.0f} mm)")
     for kind in ("quasi_static", "implicit", "explicit"):
         sim = NeedleSimulator.from_scene(scene, integrator=kind, mesh=mesh)
-        t, res = median_time(lambda sim=sim: sim.simulate(default_plan(scene)), repeats)
+        t, res = median_time(lambda sim=sim: from_entry(sim, default_plan(scene)), repeats)
         print(f"{kind:<14} {1e3 * t:8.1f} ms  ({res.steps} frames, {res.cuts} cuts, "
               f"status {res.status}; goal {1e3 * GOAL_INSERTION_S:.0f} ms: "
               f"{'met' if t < GOAL_INSERTION_S else 'not met'})")
@@ -226,7 +237,7 @@ def basic(scene, repeats: int) -> None:
     for spacing in (8e-3, 4e-3, 2e-3, 1e-3, 5e-4):
         sc = with_needle(s1250, shaft_node_spacing=spacing)
         sim = NeedleSimulator.from_scene(sc, mesh=mesh1250)
-        t, res = median_time(lambda sim=sim, sc=sc: sim.simulate(default_plan(sc)), repeats)
+        t, res = median_time(lambda sim=sim, sc=sc: from_entry(sim, default_plan(sc)), repeats)
         n_shaft = int(res.n_stuck[-1] + res.n_slipping[-1]) if res.steps else 0
         rows.append((n_shaft, 1e3 * t / max(res.steps, 1)))
         print(f"{spacing * 1e3:>13.1f}{n_shaft:>12d}{rows[-1][1]:>10.3f}")

@@ -131,6 +131,7 @@ def run_one(scene_name: str, plan_index: int, element: str, level_name: str,
     runs = []
     for k in range(1 + repeats):
         before = dict(log)
+        sim.forget_runs()  # a repeat runs from the entry, not resumed at its last frame
         t1 = time.perf_counter()
         try:
             res = sim.simulate(plan)

@@ -301,6 +301,15 @@ def _model_size(sim) -> tuple[int, int, int]:
 
 
 def _simulate(sim, plan):
+    """One simulation of ``plan`` from the entry.
+
+    The simulator's kept run states are forgotten first (``NeedleSimulator.forget_runs``):
+    a repeat of the same plan would otherwise resume at its last frame (session 19) and time
+    one frame; the model, its columns and its checked fields stay (a warm run).
+    """
+    forget = getattr(sim, "forget_runs", None)
+    if forget is not None:
+        forget()
     return sim.simulate_path(plan.y0, plan.theta, plan.bevel, plan.depth)
 
 

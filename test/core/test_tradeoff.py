@@ -232,3 +232,17 @@ def test_levels_measured_against_the_extrapolated_limit():
     assert ref.tip_error_m == 0.0  # against itself, as before
     for name in ("accurate", "reference"):
         assert math.isfinite(got[name].tip_estimate_m) and got[name].tip_estimate_m >= 0.0
+
+
+def test_timed_repeats_run_from_the_entry_not_resumed(scene):
+    # a repeat of the same plan must simulate it, not resume the kept state of the run before
+    # (NeedleSimulator._resumed): the tool times insertions
+    sim = fidelity.level_simulator(scene, "balanced")
+    plan = fidelity.probe_plan(scene)
+    first = tradeoff._simulate(sim, plan)
+    again = tradeoff._simulate(sim, plan)
+    assert sim.resumed_runs == 0
+    np.testing.assert_array_equal(first.path, again.path)
+    # without forgetting, the same call resumes (what the tool used to time)
+    sim.simulate_path(plan.y0, plan.theta, plan.bevel, plan.depth)
+    assert sim.resumed_runs == 1
