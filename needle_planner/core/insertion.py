@@ -178,9 +178,9 @@ CHECK_BLOCK = 48
 CHECKED_STATES_BYTES = 64 * 2**20
 #: a compiled run keeps its state at the start of each frame of its last this many cut steps
 #: (or frames, the longer), so that a later run of the same plan to a depth there resumes
-#: from it (:meth:`NeedleSimulator._resumed`): a plan's depth placed on a level's cut events
-#: (``verify._placed``: a run four cut steps deeper) or a lower level's run of a plan
-#: placed above, a few cut steps back
+#: from it (:meth:`NeedleSimulator._resumed`): a plan's depth placed at a level's nearest
+#: approach (``verify._placed``: a run four cut steps deeper) or a lower level's run of a
+#: plan placed above, a few cut steps back
 RESUME_STEPS = 20
 #: threads of :meth:`NeedleSimulator.simulate_plans`'s kernel calls
 BATCH_THREADS = 2

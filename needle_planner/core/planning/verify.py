@@ -168,11 +168,11 @@ def _at_level(ctx: PlanningContext, ladder: Any, level: str, plan: InsertionPlan
               search_run_s: float) -> BevelSummary:
     """``plan`` simulated at a tissue level and judged with that level's estimate.
 
-    The depth is first re-placed on the level's own cut events (:func:`_placed`), unless the
-    planning budget cannot pay that deeper run and the run itself (each at the ladder's
-    :meth:`~.fidelity.LevelLadder.run_cost_s`, the search's mean ``search_run_s`` when the
-    ladder has none): then the plan is judged at the depth the search gave it (the verdict
-    stays honest; only the margin from a cut event is not sought).
+    The depth is first re-placed at the level's own nearest approach (:func:`_placed`),
+    unless the planning budget cannot pay that deeper run and the run itself (each at the
+    ladder's :meth:`~.fidelity.LevelLadder.run_cost_s`, the search's mean ``search_run_s``
+    when the ladder has none): then the plan is judged at the depth the search gave it (the
+    verdict stays honest; only the level's own nearest approach is not sought).
     """
     if _budget_pays(ctx, 2.0 * ladder.run_cost_s(level, default=search_run_s)):
         plan = _placed(ctx, ladder, level, plan)
