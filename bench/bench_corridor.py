@@ -56,14 +56,20 @@ class Meter:
 
 
 def clear_store(sim: NeedleSimulator) -> None:
-    """Empty the simulator's column store (the factorization is kept)."""
+    """Empty the simulator's column store (the factorization is kept).
+
+    The kept run states go too: they ran on rows of the store this empties (a resume on
+    them would read other columns).
+    """
     sim._cslot[:] = -1
     sim._cnodes = np.zeros(0, dtype=np.int64)
+    sim.forget_runs()
 
 
 def run_case(sim: NeedleSimulator, meter: Meter, plan: InsertionPlan) -> dict:
     """One insertion: time, passes, columns fetched, store size, tip."""
     meter.reset()
+    sim.forget_runs()  # from the entry: a repeat of a plan would resume at its last frame
     t0 = time.perf_counter()
     out = sim.simulate(plan)
     wall = time.perf_counter() - t0

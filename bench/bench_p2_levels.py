@@ -167,6 +167,7 @@ def run_one(scene_name: str, plan_index: int, element: str, level_name: str,
         # the factorization kept, the row store emptied (the plan in a new region)
         sim._cslot[:] = -1
         sim._cnodes = np.zeros(0, dtype=np.int64)
+        sim.forget_runs()  # the kept states ran on the rows just emptied
         t1 = time.perf_counter()
         res = sim.simulate(plan)
         runs.append({"kind": "cleared", "wall_s": time.perf_counter() - t1,

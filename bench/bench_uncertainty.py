@@ -115,6 +115,7 @@ def main() -> None:
     sim.simulate_path(plan.y0, plan.theta, plan.bevel, plan.depth)  # warm (columns)
     reps = []
     for _ in range(20):
+        sim.forget_runs()  # from the entry: a repeat of the plan would resume at its last frame
         t = time.perf_counter()
         sim.simulate_path(plan.y0, plan.theta, plan.bevel, plan.depth)
         reps.append(time.perf_counter() - t)

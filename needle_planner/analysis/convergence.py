@@ -270,8 +270,8 @@ def resample_path(path: np.ndarray, s: np.ndarray, depth: float,
     """The path at ``stations`` equal insertion depths from 0 to ``depth`` [m].
 
     ``reached`` is the insertion depth the run got to [m] (default: its last point's
-    ``s``; a completed tissue run reached ``depth`` although its last cut, where its last
-    point is, happened up to a cut step before). Stations more than half a station spacing
+    ``s``, which for a completed tissue run is ``depth``: its path ends at the continuous
+    cut's tip, ``paths.continuous_cut_path``). Stations more than half a station spacing
     beyond it (a run that stopped early) are ``nan``, so a comparison with it is ``nan``
     rather than a small number.
     """

@@ -142,7 +142,7 @@ def run(args: argparse.Namespace) -> int:
     if args.error_estimate:
         est = fidelity.estimate_tip_error(scene, choice.level, plan, result)
         summary["error_estimate"] = {
-            "level": est.level, "coarser": list(est.coarser),
+            "level": est.level, "coarser": list(est.coarser), "through": est.through or None,
             "tip_error_bound": est.tip_error_bound if math.isfinite(est.tip_error_bound)
             else None,
             "path_error_bound": est.path_error_bound if math.isfinite(est.path_error_bound)
@@ -166,7 +166,9 @@ def run(args: argparse.Namespace) -> int:
               f"wall time {result.wall_time_s * 1e3:.1f} ms")
         if args.error_estimate:
             e = summary["error_estimate"]
-            print(f"error estimate at {e['level']} (from {', '.join(e['coarser'])}): tip "
+            source = (f"through {e['through']}, from " if e["through"] else "from ") + \
+                ", ".join(e["coarser"])
+            print(f"error estimate at {e['level']} ({source}): tip "
                   f"{e['tip_error_bound']} m, path {e['path_error_bound']} m, observed order "
                   f"{e['observed_order']}")
     if args.png:

@@ -823,7 +823,8 @@ class LevelLadder:
             sampled = _sampled_paths([run, other])
             if sampled is None or not math.isfinite(finer.tip_error_bound):
                 return replace(finer, level=name, tip=_tip(run), tip_error_bound=math.inf,
-                               path_error_bound=math.inf, through=finer.level)
+                               path_error_bound=math.inf, observed_order=float("nan"),
+                               order_trusted=False, through=finer.level)
             tips = [p[-1] for p in sampled[0]]
             shift = float(np.max(np.hypot(*(sampled[1][0] - sampled[1][1]).T)))
             tip_bound = richardson.distance(tips[0], tips[1]) + finer.tip_error_bound

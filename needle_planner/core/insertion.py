@@ -1377,14 +1377,16 @@ class _InsertionRun:
         if status is not None:
             self.status, self.message = status, message
         path, s = np.array(self.path), np.array(self.svals)
-        if self.status is InsertionStatus.COMPLETED:
-            # the reported path is the continuous cut's, not the cut-step staircase's
-            path, s = continuous_cut_path(path, s, self.entry_index, float(self.plan.depth))
         if self.entry_index >= 0 and self.n_channel:
             channel_w = self.world_channel(self.u_full)
             needle_w = np.vstack([self.p0[None, :], channel_w])
         else:
             needle_w = path.copy()
+        # the reported material path is the continuous cut's, not the cut-step staircase's
+        # (a run that stopped keeps the point where it stopped); the world shape is the
+        # needle's, its tip pushing the channel end
+        depth = float(self.plan.depth) if self.status is InsertionStatus.COMPLETED else None
+        path, s = continuous_cut_path(path, s, self.entry_index, depth)
         return InsertionResult(
             status=self.status,
             message=self.message or STATUS_MESSAGES[self.status],

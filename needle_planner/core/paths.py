@@ -39,8 +39,8 @@ def frames_to(advance: float, s_entry: float, depth: float) -> int:
 CUT_INTERVAL_WINDOW = 4
 
 
-def continuous_cut_path(path: np.ndarray, s: np.ndarray, entry_index: int, depth: float
-                        ) -> tuple[np.ndarray, np.ndarray]:
+def continuous_cut_path(path: np.ndarray, s: np.ndarray, entry_index: int,
+                        depth: float | None) -> tuple[np.ndarray, np.ndarray]:
     """The material path of the continuous cut that a run's discrete cuts approximate.
 
     The tissue simulation cuts in steps: at the insertion depth ``s_k`` where the tip force
@@ -53,39 +53,49 @@ def continuous_cut_path(path: np.ndarray, s: np.ndarray, entry_index: int, depth
     erratically from one discretization to the next (``docs/needle_model.md``, "The tip of
     the continuous cut"). The continuous cut passes ``X_{k-1}`` at depth ``s_k``.
 
+    Only the material path is the continuous cut's. The world shape stays the simulation's:
+    its tip (``InsertionResult.tip_world``) is the channel end's place in the deformed tissue,
+    which the needle pushes; at each cut the tissue springs back, and that place moves by up
+    to about half a cut step, with the material interpolation mapped to the world or not
+    (measured on the unit-test scene).
+
     Parameters
     ----------
     path, s : numpy.ndarray
         ``(k, 2)`` material path [m] (base, entry ``path[entry_index]``, then one vertex per
-        cut) and ``(k,)`` the insertion depth [m] of each cut.
+        cut, or the point where a stopped run stopped) and ``(k,)`` the insertion depth [m]
+        at which each was reached.
     entry_index : int
         Index of the entry point (``-1``: the needle never entered).
-    depth : float
-        Insertion depth [m] the run ended at, ``>= s[-1]``.
+    depth : float or None
+        Insertion depth [m] a completed run ended at (``>= s[-1]``); None for a run that
+        stopped: its last point (where it stopped) is kept, at its own depth.
 
     Returns
     -------
     tuple of numpy.ndarray
         ``(path, s)``: the cut vertices each paired with the depth of the *next* cut (the
-        entry and the base keep theirs), ending at ``depth`` with the tip the fraction
-        ``(depth - s_n) / Δ`` (clipped to ``[0, 1]``) of the way from ``X_{n-1}`` to the
-        last vertex ``X_n``, ``Δ`` the mean of the last :data:`CUT_INTERVAL_WINDOW` cut
-        intervals (the next event's depth is not known yet). With fewer than two cuts, the
-        input unchanged.
+        entry and the base keep theirs). A completed run ends at ``depth`` with the tip the
+        fraction ``(depth - s_n) / Δ`` (clipped to ``[0, 1]``) of the way from ``X_{n-1}``
+        to the last vertex ``X_n``, ``Δ`` the mean of the last :data:`CUT_INTERVAL_WINDOW`
+        cut intervals (the next event's depth is not known yet). With fewer than two cuts,
+        the input unchanged.
     """
     path = np.asarray(path, dtype=float)
     s = np.asarray(s, dtype=float)
     n = path.shape[0] - 1
     if entry_index < 0 or n - entry_index < 2:
         return path, s
+    paired = np.concatenate([s[: entry_index + 1], s[entry_index + 2:]])
+    if depth is None:
+        return path, np.append(paired, s[n])
     k = min(CUT_INTERVAL_WINDOW, n - entry_index - 1)
     interval = (s[n] - s[n - k]) / k
     t = min(max((float(depth) - s[n]) / interval, 0.0), 1.0) if interval > 0.0 else 1.0
-    out_s = np.concatenate([s[: entry_index + 1], s[entry_index + 2:]])
     if t > 0.0:
         tip = path[n - 1] + t * (path[n] - path[n - 1])
-        return np.vstack([path[:n], tip]), np.append(out_s, float(depth))
-    return path[:n].copy(), out_s
+        return np.vstack([path[:n], tip]), np.append(paired, float(depth))
+    return path[:n].copy(), paired
 
 
 class InsertionStatus(str, enum.Enum):
@@ -296,8 +306,10 @@ class InsertionResult:
     status: InsertionStatus
     message: str
     plan: InsertionPlan
-    path: np.ndarray  # (k, 2) material-frame path [m], base, entry, cut points
-    s: np.ndarray  # (k,) insertion depth at which the tip reached each point [m]
+    path: np.ndarray  # (k, 2) material-frame path [m]: base, entry, cut points, tip
+    # (k,) insertion depth [m] at which the tip reached each point (the continuous cut's,
+    # paths.continuous_cut_path)
+    s: np.ndarray
     entry_index: int  # index of the tissue entry point in path (-1: never entered)
     tip_material: np.ndarray  # (2,) final tip, material frame [m]
     tip_world: np.ndarray  # (2,) final tip, world frame [m]

@@ -257,7 +257,7 @@ def test_the_tip_advances_with_the_needle_not_by_cut_steps():
     assert all(r.status is InsertionStatus.COMPLETED for r in runs)
     tips = np.array([r.tip_material for r in runs])
     moves = np.hypot(*np.diff(tips, axis=0).T) / c
-    assert moves.max() < 0.25
+    assert moves.max() < 0.25  # the staircase's largest move is a whole cut step
     assert moves.mean() == pytest.approx(0.1, rel=0.1)
     # the path ends at the tip, reached at the run's depth
     for r, d in zip(runs, depths):

@@ -122,3 +122,13 @@ def test_continuous_cut_leaves_runs_with_fewer_than_two_cuts():
     path, s = _staircase(3)
     out_p, _ = continuous_cut_path(path, s, -1, s[-1] + 1e-4)  # never entered
     np.testing.assert_array_equal(out_p, path)
+
+
+def test_continuous_cut_keeps_the_point_where_a_run_stopped():
+    # a run that stopped: the vertices paired alike, the stop point kept at its own depth
+    path, s = _staircase(6)
+    stop_p, stop_s = continuous_cut_path(path, s, 1, None)
+    np.testing.assert_array_equal(stop_p, path)
+    np.testing.assert_array_equal(stop_s[:2], s[:2])
+    np.testing.assert_array_equal(stop_s[2:-1], s[3:])
+    assert stop_s[-1] == s[-1] and stop_s.shape == s.shape
