@@ -1112,6 +1112,16 @@ class NeedleSimulator:
             return out
         return None
 
+    def _kernel_store(self, dense: bool) -> tuple[np.ndarray, np.ndarray]:
+        """``(store, read_slot)`` a compiled run reads its columns from, as they are now.
+
+        The dense compliance for a small model, else the row store (which a fetch may grow,
+        so a run takes it again at each pass).
+        """
+        if dense:
+            return self._store_du, self._store_slot
+        return self._cstore, self._cslot
+
     def run_rows(self, nodes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The rows of one compiled run: the row store's nodes among ``nodes``, in store order.
 
@@ -1544,11 +1554,10 @@ class _InsertionRun:
         while True:
             sim.last_passes += 1
             km = sim.kernel_mesh
+            store, read_slot = sim._kernel_store(dense)
             if dense:
-                store, slots, read_slot, read_cols = (sim._store_du, sim._store_slot,
-                                                      sim._store_slot, _NO_COLUMNS)
+                slots, read_cols = read_slot, _NO_COLUMNS
             else:
-                store, read_slot = sim._cstore, sim._cslot
                 slots, read_cols = sim.run_rows(np.concatenate(wanted))
             epoch = sim._store_epoch  # of the rows' columns (a later compaction moves them)
             # the elements the per-frame checks do not skip (all nodes with a row or fixed)
@@ -1624,12 +1633,8 @@ class _InsertionRun:
                             s_entry=float(self.s_entry), depth=float(self.plan.depth),
                             flip_depths=np.ascontiguousarray(self.flips))
         key = sim._resume_key(start, params)
-        if dense:
-            store, read_slot = sim._store_du, sim._store_slot
-        else:
-            store, read_slot = sim._cstore, sim._cslot
         states = None
-        out = yield from sim._resumed(key, start, params, store, read_slot)
+        out = yield from sim._resumed(key, start, params, *sim._kernel_store(dense))
         if out is None:
             passes = yield from self._compiled_passes(start, params, dense, rigid_kappa)
             if passes is None:
