@@ -54,6 +54,7 @@ LAYERS: dict[str, int] = {
     # insertion
     "needle_planner.core.insertion_fast": 3,
     "needle_planner.core.insertion": 3,
+    "needle_planner.core.plan_corridor": 3,  # a model per plan, above the insertion
     # fidelity
     "needle_planner.core.fidelity": 4,
     # planning (the package and the penalty objective it optimizes)

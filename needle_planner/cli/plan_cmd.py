@@ -269,6 +269,7 @@ def write_png(
     sim = planner.simulator
     mesh, displacement, needle_world = None, None, None
     if result.plan is not None and hasattr(sim, "simulate") and hasattr(sim, "display_mesh"):
+        sim = sim.for_plan(result.plan) if hasattr(sim, "for_plan") else sim
         full = sim.simulate(result.plan)
         mesh, displacement, needle_world = sim.display_mesh, full.displacement, full.needle_world
     render.draw_scene(ax, shown, mesh=mesh, displacement=displacement,

@@ -15,6 +15,7 @@ from needle_planner.core import fidelity, render
 from needle_planner.core.errors import InvalidRequestError
 from needle_planner.core.fidelity import FIDELITY_NAMES
 from needle_planner.core.paths import InsertionPlan, InsertionResult
+from needle_planner.core.plan_corridor import PlanCorridorSimulator
 from needle_planner.core.scene import load_scene, resolve_scene_path
 
 
@@ -139,6 +140,8 @@ def run(args: argparse.Namespace) -> int:
         print(file=sys.stderr)
     summary = result_to_dict(result, sim)
     summary["rules"] = list(level_rules) + summary["rules"]
+    if isinstance(sim, PlanCorridorSimulator):  # reference: the plan's own fine zone
+        summary["plan_corridor"] = sim.report(plan)
     if args.error_estimate:
         est = fidelity.estimate_tip_error(scene, choice.level, plan, result)
         summary["error_estimate"] = {
@@ -164,6 +167,10 @@ def run(args: argparse.Namespace) -> int:
         print(f"mesh: {summary['nodes']} nodes, {summary['elements']} {summary['element']} "
               f"elements ({summary['dofs']} DOFs); "
               f"wall time {result.wall_time_s * 1e3:.1f} ms")
+        if "plan_corridor" in summary:
+            pc = summary["plan_corridor"]
+            print(f"plan corridor: {pc['corridor_elements']} elements in the fine zone around "
+                  f"the plan's path, {pc['far_field_elements']} outside")
         if args.error_estimate:
             e = summary["error_estimate"]
             source = (f"through {e['through']}, from " if e["through"] else "from ") + \

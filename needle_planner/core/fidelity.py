@@ -57,6 +57,7 @@ from needle_planner.core.geometry import direction, ray_polygon_entry
 from needle_planner.core.insertion import NeedleSimulator
 from needle_planner.core.kinematic import KinematicSimulator
 from needle_planner.core.paths import InsertionPlan, PathSimulator
+from needle_planner.core.plan_corridor import PlanCorridorSimulator
 from needle_planner.core.scene import with_mesh, with_needle
 
 logger = logging.getLogger(__name__)
@@ -80,6 +81,9 @@ class FidelityLevel:
     #: memory cap [bytes] of the simulator's response stores (None: the simulator's default,
     #: ``NeedleSimulator.response_cache_bytes``); the refined checks hold one plan's corridor
     store_bytes: int | None = None
+    #: fine elements only around each plan's own path (:mod:`.plan_corridor`; triangle meshes),
+    #: the scene's own mesh elsewhere, instead of the whole reachable hull at this level's area
+    plan_corridor: bool = False
 
 
 #: the element order of every tissue level where the scene's ``mesh.element`` is ``auto``:
@@ -104,9 +108,10 @@ LEVELS: dict[str, FidelityLevel] = {
         FidelityLevel("accurate", "fine mesh (1/4 area), half cut and time steps",
                       mesh_area_factor=0.25, cut_step_factor=0.5, time_step_factor=0.5,
                       element=LEVEL_ELEMENT),
-        FidelityLevel("reference", "finest mesh (1/16 area), quarter cut and time steps",
+        FidelityLevel("reference", "finest mesh (1/16 area) around the plan's path, quarter "
+                      "cut and time steps",
                       mesh_area_factor=1.0 / 16, cut_step_factor=0.25, time_step_factor=0.25,
-                      element=LEVEL_ELEMENT),
+                      element=LEVEL_ELEMENT, plan_corridor=True),
     )
 }
 #: ratio of successive levels' element size, cut step and time step (area ratio 4)
@@ -311,7 +316,9 @@ def level_simulator(scene: Any, level: str | FidelityLevel | None = None, *,
                     rules: ModelRules = ALL_RULES) -> PathSimulator:
     """The simulator of exactly one level (no level-changing rule applied).
 
-    Returns a :class:`~.kinematic.KinematicSimulator` for ``kinematic``, else a
+    Returns a :class:`~.kinematic.KinematicSimulator` for ``kinematic``; for a level with a
+    plan corridor (``reference``) on a triangle mesh, without ``mesh``, a
+    :class:`~.plan_corridor.PlanCorridorSimulator` (a model per plan); else a
     :class:`~.insertion.NeedleSimulator` on the level's mesh (``mesh`` reused when given).
     ``integrator`` overrides the level's; with ``rules.frictionless_shaft`` off a frictionless
     needle carries its shaft nodes (slip force :data:`CARRIED_SLIP_FORCE`).
@@ -319,6 +326,8 @@ def level_simulator(scene: Any, level: str | FidelityLevel | None = None, *,
     level = get_level(level) if not isinstance(level, FidelityLevel) else level
     if level.kinematic:
         return KinematicSimulator.from_scene(scene)
+    if level.plan_corridor and mesh is None and scene.mesh.kind == "triangle":
+        return _plan_corridor_simulator(scene, level, integrator, rules)
     scaled = scene_at_level(scene, level)
     needle = scaled.needle
     if not rules.frictionless_shaft and needle.slip_force == 0 and needle.kinetic_friction == 0:
@@ -329,6 +338,27 @@ def level_simulator(scene: Any, level: str | FidelityLevel | None = None, *,
     if level.store_bytes is not None:
         sim.response_cache_bytes = int(level.store_bytes)
     return sim
+
+
+def _plan_corridor_simulator(scene: Any, level: FidelityLevel, integrator: str | None,
+                             rules: ModelRules) -> PlanCorridorSimulator:
+    """``level`` with a fine zone around each plan's own path (:mod:`.plan_corridor`).
+
+    The pilots run on ``balanced`` (the scene's own mesh, cut and time steps; same physics and
+    rules); outside the zone the scene's own mesh; a run that leaves its zone is done on the
+    level's whole-hull model (``level`` without the plan corridor).
+    """
+    whole = replace(level, plan_corridor=False)
+    scaled = scene_at_level(scene, level)
+    mesh_scene = replace(scaled, mesh=replace(scene.mesh, element=scaled.mesh.element))
+    fine = scaled.mesh.needle_corridor_area or scaled.mesh.max_element_area
+    return PlanCorridorSimulator(
+        pilot=level_simulator(scene, "balanced", integrator=integrator, rules=rules),
+        build=lambda mesh: level_simulator(scene, whole, integrator=integrator, mesh=mesh,
+                                           rules=rules),
+        flat=lambda: level_simulator(scene, whole, integrator=integrator, rules=rules),
+        mesh_scene=mesh_scene, fine_area=fine, needle=scaled.needle,
+        pilot_depth=float(scene.insertion.d_max))
 
 
 def choose_level(scene: Any, name: str | None, *, tolerance: float | None = None,

@@ -863,8 +863,12 @@ class NeedleSimulator:
             run = _InsertionRun(self, plan, frame_every, callback)
         return run.run()
 
-    def simulate_plans(self, plans: Sequence[InsertionPlan]) -> list[InsertionResult]:
+    def simulate_plans(self, plans: Sequence[InsertionPlan],
+                       model_of: InsertionPlan | None = None) -> list[InsertionResult]:
         """:meth:`simulate` of each plan (no frames), their first compiled kernel calls in threads.
+
+        ``model_of`` changes nothing here (every plan runs on this simulator's mesh); a
+        :class:`~.plan_corridor.PlanCorridorSimulator` runs the plans on that plan's model.
 
         Each run is prepared in turn (its entry, corridor and columns), their first kernel
         calls run together in :data:`BATCH_THREADS` threads (the kernel releases the GIL), and
@@ -910,12 +914,30 @@ class NeedleSimulator:
         start-up so that its first request is not charged the compile time.
         """
         t0 = time.perf_counter()
+        plan = self.warm_up_plan()
+        if plan is not None:
+            self.simulate(plan)
+        return time.perf_counter() - t0
+
+    def warm_up_plan(self) -> InsertionPlan | None:
+        """:meth:`warm_up`'s insertion: three frames into the tissue from the base line's middle.
+
+        None when that line misses the tissue.
+        """
         y0 = float(self.boundary[:, 0].mean())
         s_entry = ray_polygon_entry(np.array([y0, self.z0]), direction(0.0), self.boundary)
-        if s_entry is not None:
-            advance = self.needle.insertion_speed * self.integrator.time_step
-            self.simulate(InsertionPlan(y0, 0.0, "left", s_entry + 3 * advance))
-        return time.perf_counter() - t0
+        if s_entry is None:
+            return None
+        advance = self.needle.insertion_speed * self.integrator.time_step
+        return InsertionPlan(y0, 0.0, "left", s_entry + 3 * advance)
+
+    def for_plan(self, plan: InsertionPlan) -> NeedleSimulator:
+        """The simulator ``plan`` runs on: this one (every plan shares its mesh).
+
+        A :class:`~.plan_corridor.PlanCorridorSimulator` gives each plan its own; a playback
+        asks this before it draws the mesh.
+        """
+        return self
 
     @functools.cached_property
     def display_mesh(self) -> DisplayMesh:

@@ -128,6 +128,8 @@ class PlanExecution:
         ``mesh_rate`` times per wall second, and always with the last frame.
         """
         kinematic = isinstance(sim, KinematicSimulator)
+        if not kinematic:
+            sim = sim.for_plan(plan)  # the model the plan runs on (a mesh per plan at reference)
         mesh = self.rest_mesh if kinematic else sim.display_mesh
         h = float(sim.time_step if kinematic else sim.integrator.time_step)
         rate, scale = float(self._param("publish_rate")), float(self._param("time_scale"))

@@ -144,7 +144,7 @@ def _placed(ctx: PlanningContext, ladder: Any, level: str, plan: InsertionPlan
     """
     sim = ladder.simulator(level)
     needle = sim.needle
-    frame = float(needle.insertion_speed * sim.integrator.time_step)
+    frame = float(needle.insertion_speed * needle.time_step)  # the integrator's frame [s]
     d_max = float(ctx.problem.limits.d_max)
     deeper = min(plan.d + 4.0 * max(float(needle.cut_step), frame), d_max)
     before = ladder.simulations
@@ -389,9 +389,11 @@ def check_corners(ctx: PlanningContext, verifier: PathSimulator, verification: V
     bevel flips) is simulated at the verification level and judged with the nominal plan's
     bounds (counted in ``ctx.corner_simulations``, not in ``ctx.simulations``; a tissue
     simulator's :meth:`~.insertion.NeedleSimulator.simulate_plans` runs their kernels in
-    threads, the same results). When the rest of the planning budget cannot pay four runs
-    at the verification level (:meth:`~.fidelity.LevelLadder.run_cost_s`) the corners are
-    not simulated: ``robust`` stays None.
+    threads, the same results; at ``reference`` on the plan's own model,
+    :meth:`~.plan_corridor.PlanCorridorSimulator.simulate_plans`). When the rest of the
+    planning budget cannot pay four runs at the verification level
+    (:meth:`~.fidelity.LevelLadder.run_cost_s`) the corners are not simulated: ``robust``
+    stays None.
     """
     dy, dth = float(ctx.problem.y0_precision), float(ctx.problem.theta_precision)
     plan = summary.plan
@@ -416,7 +418,7 @@ def check_corners(ctx: PlanningContext, verifier: PathSimulator, verification: V
     ctx.corner_simulations += len(corners)
     batch = getattr(simulator, "simulate_plans", None)  # their kernels in threads
     if batch is not None:
-        runs = batch(corners)
+        runs = batch(corners, model_of=plan)  # at reference: on the plan's own model
     else:
         runs = [simulator.simulate_path(c.y0, c.theta, c.bevel, c.d, **flips) for c in corners]
     for sim in runs:
