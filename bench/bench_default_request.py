@@ -41,6 +41,7 @@ import time
 import numpy as np
 
 from needle_planner.core import fidelity
+from needle_planner.core.paths import InsertionPlan
 from needle_planner.core.planning import ScenePlanner
 from needle_planner.core.scene import default_scene_path, load_scene
 
@@ -112,6 +113,7 @@ def calibration_ms(level: str = "balanced", runs: int = 15, checks: bool = False
     sim = fidelity.level_simulator(load_scene(default_scene_path()), level)
     plan = (-1.4e-3, -0.297, "left", 0.0629)
     sim.simulate_path(*plan)
+    sim = sim.for_plan(InsertionPlan(*plan))  # the plan's own model at reference
     times = []
     for _ in range(runs):
         sim.forget_runs()  # a run from the entry, not resumed from the last one's state

@@ -28,9 +28,15 @@ import numpy as np
 
 from bench.bench_planner import scene_with_elements
 from needle_planner.core.elements import ELEMENT_CHOICES
-from needle_planner.core.fidelity import CHECK_STORE_BYTES, LEVEL_ELEMENT, scene_at_level
+from needle_planner.core.fidelity import (
+    CHECK_STORE_BYTES,
+    LEVEL_ELEMENT,
+    level_simulator,
+    scene_at_level,
+)
 from needle_planner.core.insertion import InsertionPlan, NeedleSimulator
 from needle_planner.core.mesh import build_mesh
+from needle_planner.core.plan_corridor import PlanCorridorSimulator
 from needle_planner.core.scene import default_scene_path, load_scene, with_mesh, with_needle
 
 PAPER_FPS = 100.0  # frames/s, 1250 elements, Pentium M 1.6 GHz (paper §III-F)
@@ -103,26 +109,37 @@ def default_plan(scene) -> InsertionPlan:
 
 
 def cold_and_warm(scene, plan: InsertionPlan, repeats: int, mesh=None,
-                  budget_s: float | None = None, store_bytes: int | None = None) -> dict:
+                  budget_s: float | None = None, store_bytes: int | None = None,
+                  level: str | None = None) -> dict:
     """Build a quasi-static simulator of ``scene``; time its first and its repeated insertions.
 
-    ``store_bytes``: the simulator's response store cap (``response_cache_bytes``; None: its
-    default). Returns the element count, the free DOFs, the build time [s] (mesh, model,
-    factorization), the first insertion [s] (compliance columns computed), the median of the
-    repeated ones [s] (the first run is their warm-up; at most ``budget_s`` of repeats), the
-    number of timed repeats, the result, the compiled passes and the store's rows (nodes).
+    ``level``: the simulator is ``fidelity.level_simulator(scene, level)`` (``scene`` then the
+    unscaled scene; at ``reference`` a plan-corridor simulator, whose build includes the plan's
+    pilot run, mesh and factorization, ``PlanCorridorSimulator.prepare``); None:
+    ``NeedleSimulator.from_scene(scene, mesh=mesh)``. ``store_bytes``: the simulator's
+    response store cap (``response_cache_bytes``; None: its default). Returns the element
+    count, the free DOFs, the build time [s] (mesh, model, factorization), the first insertion
+    [s] (compliance columns computed), the median of the repeated ones [s] (the first run is
+    their warm-up; at most ``budget_s`` of repeats), the number of timed repeats, the result,
+    the compiled passes and the store's rows (nodes).
     """
     t = time.perf_counter()
-    sim = NeedleSimulator.from_scene(scene, integrator="quasi_static", mesh=mesh)
+    if level is None:
+        sim = NeedleSimulator.from_scene(scene, integrator="quasi_static", mesh=mesh)
+    else:
+        sim = level_simulator(scene, level, integrator="quasi_static")
     if store_bytes is not None:
         sim.response_cache_bytes = int(store_bytes)
+    if isinstance(sim, PlanCorridorSimulator):
+        sim.prepare(plan)
     build = time.perf_counter() - t
     t = time.perf_counter()
     sim.simulate(plan)
     cold = time.perf_counter() - t
-    passes = sim.last_passes
+    passes = sim.for_plan(plan).last_passes
     times, res = timed_runs(lambda: from_entry(sim, plan), repeats, warm_up=False,
                             budget_s=budget_s)
+    sim = sim.for_plan(plan)
     rows = sim.mesh.n_nodes if sim.dense_compliance() is not None else int(sim._cnodes.size)
     return dict(elements=sim.mesh.n_elements, dofs=int(sim.model.free_dofs.size), build=build,
                 cold=cold, warm=statistics.median(times), repeats=len(times), result=res,
@@ -182,9 +199,8 @@ def main() -> int:
           "plan)")
     rows = []
     for level in args.levels:
-        sc = scene_at_level(scene, level)
-        rows.append(dict(name=level, **cold_and_warm(sc, default_plan(sc), args.repeats,
-                                                     budget_s=args.budget)))
+        rows.append(dict(name=level, **cold_and_warm(scene, default_plan(scene), args.repeats,
+                                                     budget_s=args.budget, level=level)))
     print_sweep(rows)
 
     # 5. model size, quasi-static

@@ -84,6 +84,7 @@ def run_one(scene_name: str, plan_index: int, element: str, level_name: str,
     from needle_planner.analysis.convergence import representative_plans
     from needle_planner.core import fidelity
     from needle_planner.core import insertion as ins_mod
+    from needle_planner.core.plan_corridor import PlanCorridorSimulator
     from needle_planner.core.scene import find_scene, load_scene, with_mesh
 
     log: dict = {"compiled_none": 0, "cap_refusals": 0, "max_store_asked": 0,
@@ -112,6 +113,8 @@ def run_one(scene_name: str, plan_index: int, element: str, level_name: str,
         level_name)
     t0 = time.perf_counter()
     sim = fidelity.level_simulator(scene, level)
+    if isinstance(sim, PlanCorridorSimulator):
+        sim = sim.prepare(plan)  # the plan's own model (reference): its pilot, mesh, factor
     build_s = time.perf_counter() - t0
     sim.response_cache_bytes = int(cap_mb * 2**20)
     inner_rows = sim._ensure_rows

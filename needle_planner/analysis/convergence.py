@@ -48,6 +48,7 @@ from needle_planner.core.errors import InvalidRequestError
 from needle_planner.core.kinematic import KinematicSimulator
 from needle_planner.core.mesh import build_mesh, path_corridor
 from needle_planner.core.paths import InsertionPlan, InsertionStatus
+from needle_planner.core.plan_corridor import PlanCorridorSimulator, plan_corridor_half_width
 from needle_planner.core.scene import with_mesh, with_needle
 
 logger = logging.getLogger(__name__)
@@ -413,18 +414,23 @@ def corridor_half_width(scene, plans: Sequence[InsertionPlan],
             d = richardson.distance(kp, run.path)
             if math.isfinite(d):
                 deflection = max(deflection, d)
-    return deflection + CORRIDOR_MARGIN_M + 2.0 * scene.needle.contact_radius
+    return plan_corridor_half_width(scene.needle.contact_radius,
+                                    margin=deflection + CORRIDOR_MARGIN_M)
 
 
 def quarter_area_corridor_mesh(scene, plans: Sequence[InsertionPlan], half_width: float,
-                               level: str | fidelity.FidelityLevel = "reference"):
+                               level: str | fidelity.FidelityLevel = "reference",
+                               simulator=None):
     """The level's mesh with a graded corridor at ¼ of its finest area around the plans.
 
     Triangle meshes: the level's scene meshed with an extra graded zone
     (:func:`~needle_planner.core.mesh.path_corridor` of the plans' kinematic paths) whose
-    area is ¼ of the level's needle-corridor area (or of its max element area without one).
-    Regular meshes (no zones): the level's mesh at half the spacing (¼ area everywhere).
-    Returns ``(mesh, corridor or None, area of the zone [m²] or nan)``.
+    area is ¼ of the level's needle-corridor area (or of its max element area without one);
+    for a level with a plan corridor (``simulator``: its
+    :class:`~needle_planner.core.plan_corridor.PlanCorridorSimulator`), the first plan's own
+    mesh with that zone added. Regular meshes (no zones): the level's mesh at half the
+    spacing (¼ area everywhere). Returns ``(mesh, corridor or None, area of the zone [m²] or
+    nan)``.
     """
     scaled = fidelity.scene_at_level(scene, level)
     spec = scaled.mesh
@@ -435,6 +441,9 @@ def quarter_area_corridor_mesh(scene, plans: Sequence[InsertionPlan], half_width
     corridor = path_corridor(paths, half_width)
     finest = spec.needle_corridor_area or spec.max_element_area
     area = finest / (RATIO * RATIO)
+    if isinstance(simulator, PlanCorridorSimulator):
+        own = simulator.corridor(plans[0])
+        return simulator.plan_mesh(own, extra_zones=((corridor, area),)), corridor, area
     return build_mesh(scaled, zones=[(corridor, area)]), corridor, area
 
 
@@ -444,11 +453,13 @@ def sensitivities(scene, plan: InsertionPlan | None = None, *,
                   progress: Callable[[str], None] | None = None) -> tuple[Sensitivity, ...]:
     """Tip shifts at ``reference`` on ``plan`` (default: the probe) of the separate changes.
 
-    ``time_step/2`` and ``cut_step/2`` (curvature kept) at the reference mesh;
-    ``corridor_area/4`` (:func:`quarter_area_corridor_mesh` around ``plans_for_corridor``,
-    default: the plan itself); ``speed=v`` for each of ``speeds``: the insertion speed set to
-    ``v`` with the time step scaled by ``v0 / v`` so each frame advances the needle by the same
-    distance. The quasi-static model then changes only through the kinetic friction force
+    ``time_step/2`` and ``cut_step/2`` (curvature kept) on the plan's reference mesh (its own
+    plan corridor on triangle meshes); ``corridor_area/4`` (:func:`quarter_area_corridor_mesh`
+    around ``plans_for_corridor``, default: the plan itself); ``speed=v`` for each of
+    ``speeds``: the insertion speed set to ``v`` with the time step scaled by ``v0 / v`` so each
+    frame advances the needle by the same distance, at ``reference`` (its plan corridor
+    around the path at that speed, which moves by millimetres). The quasi-static model then
+    changes only through the kinetic friction force
     ``f_k = kinetic_friction * insertion_speed`` (Coulomb-type, rate-independent at fixed
     ``f_k``; ``docs/needle_model.md``): the rows measure how much a scene written with a
     speed-proportional ``f_k`` depends on the speed.
@@ -458,8 +469,8 @@ def sensitivities(scene, plan: InsertionPlan | None = None, *,
     corridor_plans = tuple(plans_for_corridor or (plan,))
     ref = fidelity.get_level("reference")
     base_sim = fidelity.level_simulator(scene, ref)
-    mesh = base_sim.mesh
     base = _run(base_sim, "reference", plan, stations)
+    mesh = base_sim.for_plan(plan).mesh  # the plan's own at a level with a plan corridor
     scaled = fidelity.scene_at_level(scene, ref)
     needle = scaled.needle
     out: list[Sensitivity] = []
@@ -479,7 +490,8 @@ def sensitivities(scene, plan: InsertionPlan | None = None, *,
     record("cut_step/2", fidelity.level_simulator(half_cut, "balanced", mesh=mesh),
            f"cut step {needle.cut_step:.4g} -> {needle.cut_step / RATIO:.4g} m")
     width = corridor_half_width(scene, (plan,), (base,))
-    qmesh, corridor, area = quarter_area_corridor_mesh(scene, corridor_plans, width)
+    qmesh, corridor, area = quarter_area_corridor_mesh(scene, corridor_plans, width,
+                                                       simulator=base_sim)
     note = (f"{mesh.n_elements} -> {qmesh.n_elements} elements; "
             + (f"graded corridor area {area:.3g} m^2, half-width {width:.3g} m"
                if corridor is not None else "regular mesh: spacing / 2 everywhere"))
@@ -489,9 +501,10 @@ def sensitivities(scene, plan: InsertionPlan | None = None, *,
     record("corridor_area/4", fidelity.level_simulator(scaled, check, mesh=qmesh), note)
     v0 = needle.insertion_speed
     for v in speeds:
-        slow = with_needle(scaled, insertion_speed=float(v), curvature=needle.curvature,
-                           time_step=needle.time_step * v0 / float(v))
-        record(f"speed={v:g} m/s", fidelity.level_simulator(slow, "balanced", mesh=mesh),
+        # the scene at another speed, at reference: a plan corridor follows its own path
+        slow = with_needle(scene, insertion_speed=float(v), curvature=scene.needle.curvature,
+                           time_step=scene.needle.time_step * v0 / float(v))
+        record(f"speed={v:g} m/s", fidelity.level_simulator(slow, ref),
                f"speed {v0:g} -> {v:g} m/s, time step x {v0 / v:.3g} (same frame advance)")
     return tuple(out)
 
