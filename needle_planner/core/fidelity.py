@@ -4,7 +4,9 @@ A level scales the scene's own discretization (its mesh areas, cut step and fram
 the element is P2 where the scene's ``mesh.element`` is ``auto``) and nothing else: the
 physics (integrator, material, friction law, needle) is the scene's at every level, so the
 levels are discretizations of one model;
-``balanced`` is the scene's own mesh, cut and time steps. Every tissue level has one element
+``balanced`` is the scene's own mesh, cut and time steps; ``reference`` refines only a
+corridor around each plan's own path (:mod:`.plan_corridor`: a model per plan's start, the
+scene's own mesh elsewhere). Every tissue level has one element
 order (:data:`LEVEL_ELEMENT`, P2), so an error estimate compares discretizations of one
 model and one element. ``kinematic`` drops the
 FEM altogether (the constant-curvature rigid-tissue limit). ``auto`` picks the cheapest level

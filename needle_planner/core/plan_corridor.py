@@ -56,8 +56,11 @@ PLAN_CORRIDOR_MARGIN_M = 2.0e-3
 #: [m] how far the fine zone's outline may move when its pilot path is simplified (10 µm:
 #: 1/60 of the contact radius)
 OUTLINE_TOLERANCE_M = 1.0e-5
-#: plans' models a simulator keeps (each its mesh, factorization and column stores)
-KEPT_MODELS = 2
+#: plans' models a simulator keeps (each its mesh, factorization and column stores: on the
+#: default scene a store of 142-183 MB each): the three plans the tradeoff tool and the
+#: convergence study cycle through, both bevels of a request (with 2, the tradeoff tool's
+#: repeats rebuilt a model every run: 1.18 s a probe instead of 0.12 s)
+KEPT_MODELS = 3
 
 
 def plan_corridor_half_width(contact_radius: float,

@@ -63,3 +63,41 @@ def test_simulation_tip_error_equals_the_planners_for_a_custom_problem(both, cal
     assert done.success, done.message
     tip = np.array([done.tip.y, done.tip.z])
     assert done.tip_error == pytest.approx(np.hypot(*(tip - SCENE.target)), rel=1e-9)
+
+
+class _Frames:
+    """A MarkerStream stand-in that keeps what a playback sends."""
+
+    def __init__(self) -> None:
+        self.meshes: list = []
+        self.displacements: list = []
+
+    def frame(self, mesh, displacement, needle, tip, bevel) -> None:
+        if mesh is not None:
+            self.meshes.append(mesh)
+        self.displacements.append(displacement)
+
+
+class _Log:
+    def info(self, *_): ...
+
+    warning = error = info
+
+
+def test_a_reference_playback_draws_the_plans_own_mesh():
+    """At reference each plan has its own mesh (plan corridor): the frames fit it."""
+    from needle_planner.core import fidelity
+    from needle_planner.core.paths import InsertionPlan as Plan
+    from needle_planner.nodes.plan_execution import PlanExecution
+
+    stream = _Frames()
+    params = {"publish_rate": 1000.0, "time_scale": 1e6, "mesh_rate": 1000.0}
+    execution = PlanExecution(SCENE, stream, params.__getitem__, _Log())
+    sim = fidelity.level_simulator(SCENE, "reference")
+    plan = Plan(0.0, 0.1, "left", 0.02)
+    result, frames = execution._play(sim, plan)
+    assert frames == len(stream.displacements) > 1 and result.ok
+    own = sim.for_plan(plan)
+    assert all(m is own.display_mesh for m in stream.meshes)
+    assert all(d.shape[0] == own.model.n_dofs for d in stream.displacements)
+    assert np.allclose(result.path, sim.simulate(plan).path, rtol=0.0, atol=1e-9)
