@@ -393,7 +393,10 @@ def choose_level(scene: Any, name: str | None, *, tolerance: float | None = None
     if not level.kinematic and rules.kinematic_stiff_tissue:
         sim = simulators.get(level.name) or level_simulator(scene, level, rules=rules)
         simulators[level.name] = sim
-        deformation = predicted_tip_deformation(scene_at_level(scene, level), sim)
+        # a plan corridor's compliance is its models': the probe's (built, not run)
+        probe_sim = (sim.prepare(probe_plan(scene)) if isinstance(sim, PlanCorridorSimulator)
+                     else sim)
+        deformation = predicted_tip_deformation(scene_at_level(scene, level), probe_sim)
         if deformation < STIFF_TISSUE_FRACTION * tol:
             return FidelityChoice(
                 LEVELS["kinematic"], ("kinematic_stiff_tissue",),

@@ -331,6 +331,11 @@ class PlanCorridorSimulator:
         return self._latest().display_mesh
 
     @property
+    def n_dofs(self) -> int:
+        """DOFs of the last plan's model."""
+        return int(self._latest().n_dofs)
+
+    @property
     def element(self) -> str:
         """The element order of every plan's model (``"cst"`` or ``"p2"``)."""
         return scene_element(self.mesh_scene)

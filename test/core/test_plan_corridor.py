@@ -153,3 +153,25 @@ def test_placement_corners_run_on_their_plans_model(scene):
     assert sim.models_built == 1 + len(corners)
     for a, b in zip(on_plan, own):
         assert float(np.hypot(*(np.asarray(a.path)[-1] - np.asarray(b.path)[-1]))) < 0.02e-3
+
+
+
+def test_the_cli_reports_the_plans_own_model(tmp_path, capsys):
+    import json
+
+    import yaml
+    from insertion_scenes import scene_dict
+
+    from needle_planner.cli.main import main
+
+    path = tmp_path / "scene.yaml"
+    path.write_text(yaml.safe_dump(scene_dict(**COARSE)))
+    code = main(["simulate", str(path), "--fidelity", "reference", "--y0", str(PLAN.y0),
+                 "--theta", str(PLAN.theta), "--bevel", PLAN.bevel, "--depth", str(PLAN.depth),
+                 "--json"])
+    assert code == 0
+    summary = json.loads(capsys.readouterr().out)
+    pc = summary["plan_corridor"]
+    assert pc["elements"] == summary["elements"] > 0
+    assert pc["corridor_elements"] + pc["far_field_elements"] == pc["elements"]
+    assert summary["element"] == "p2" and summary["dofs"] > summary["nodes"]
