@@ -354,13 +354,16 @@ def _plan_corridor_simulator(scene: Any, level: FidelityLevel, integrator: str |
     scaled = scene_at_level(scene, level)
     mesh_scene = replace(scaled, mesh=replace(scene.mesh, element=scaled.mesh.element))
     fine = scaled.mesh.needle_corridor_area or scaled.mesh.max_element_area
-    return PlanCorridorSimulator(
+    out = PlanCorridorSimulator(
         pilot=level_simulator(scene, "balanced", integrator=integrator, rules=rules),
         build=lambda mesh: level_simulator(scene, whole, integrator=integrator, mesh=mesh,
                                            rules=rules),
         flat=lambda: level_simulator(scene, whole, integrator=integrator, rules=rules),
         mesh_scene=mesh_scene, fine_area=fine, needle=scaled.needle,
         pilot_depth=float(scene.insertion.d_max))
+    if level.store_bytes is not None:  # its models' cap (the pilot keeps the default)
+        out.response_cache_bytes = int(level.store_bytes)
+    return out
 
 
 def choose_level(scene: Any, name: str | None, *, tolerance: float | None = None,

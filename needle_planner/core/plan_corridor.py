@@ -169,10 +169,7 @@ class PlanCorridorSimulator:
                                                   plan.flip_depths))
         path = np.asarray(pilot.path, dtype=np.float64).reshape(-1, 2)
         zone = path_corridor([_outline(path)], self.half_width)
-        sim = self._build(self.plan_mesh(zone))
-        if self._store_bytes is not None:
-            sim.response_cache_bytes = self._store_bytes
-        model = _PlanModel(path, zone, sim)
+        model = _PlanModel(path, zone, self._capped(self._build(self.plan_mesh(zone))))
         self.models_built += 1
         self._models[key] = model
         while len(self._models) > KEPT_MODELS:
@@ -198,10 +195,18 @@ class PlanCorridorSimulator:
     def flat(self) -> Any:
         """The level's whole-hull model (every reachable region fine), built on first use."""
         if self._flat is None:
-            self._flat = self._make_flat()
-            if self._store_bytes is not None:
-                self._flat.response_cache_bytes = self._store_bytes
+            self._flat = self._capped(self._make_flat())
         return self._flat
+
+    def _capped(self, sim: Any) -> Any:
+        """``sim`` with the store cap set on this simulator (if any)."""
+        if self._store_bytes is not None:
+            sim.response_cache_bytes = self._store_bytes
+        return sim
+
+    def _stays(self, model: _PlanModel, run: Any) -> bool:
+        """Whether ``run`` lies within the margin of ``model``'s pilot path (its fine zone)."""
+        return path_deviation(run.path, model.pilot_path) <= self.margin
 
     def _checked(self, plan: InsertionPlan) -> tuple[Any, Any]:
         """The simulator ``plan`` runs on, and its run when checking it just made one."""
@@ -211,14 +216,14 @@ class PlanCorridorSimulator:
         if float(plan.depth) <= model.checked_depth:
             return model.sim, None
         run = model.sim.simulate(plan)
-        deviation = path_deviation(run.path, model.pilot_path)
-        if deviation <= self.margin:
+        if self._stays(model, run):
             model.checked_depth = float(plan.depth)
             return model.sim, run
         self.fallbacks += 1
         logger.warning("plan (y0=%.4g m, theta=%.4g rad, %s) left its fine zone (%.3g mm from "
                        "the pilot path, margin %.3g mm): simulated on the whole-hull model",
-                       plan.y0, plan.theta, plan.bevel, deviation * 1e3, self.margin * 1e3)
+                       plan.y0, plan.theta, plan.bevel,
+                       path_deviation(run.path, model.pilot_path) * 1e3, self.margin * 1e3)
         model.flat, model.sim = True, None
         return self.flat(), None
 
@@ -277,8 +282,8 @@ class PlanCorridorSimulator:
         runs = sim.simulate_plans(plans)
         if model.flat:
             return runs
-        return [run if path_deviation(run.path, model.pilot_path) <= self.margin
-                else self.simulate(plan) for plan, run in zip(plans, runs)]
+        return [run if self._stays(model, run) else self.simulate(plan)
+                for plan, run in zip(plans, runs)]
 
     def warm_up(self) -> float:
         """Compile what a first insertion needs: the pilot's warm-up plan on its own model."""
@@ -307,7 +312,7 @@ class PlanCorridorSimulator:
         self._store_bytes = int(value)
         for sim in [self._flat] + [m.sim for m in self._models.values()]:
             if sim is not None:
-                sim.response_cache_bytes = self._store_bytes
+                self._capped(sim)
 
     def _latest(self) -> Any:
         if self._last is None:
